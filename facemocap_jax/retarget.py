@@ -1,0 +1,731 @@
+"""Retargeting by expression cloning (Noh & Neumann, "Expression cloning", SIGGRAPH 2001).
+
+Paper section 5. A source animation (frames of a source mesh) is carried onto a target face:
+each motion vector ``frame - source_neutral`` is re-expressed in the target's local surface frame
+(direction) and re-sized by the ratio of the local surface extents (magnitude)::
+
+    target_frame[j] = target_neutral[j] + M_j @ motion(j)
+    M_j = F_t(j)^T diag(s_j) F_s(j)
+
+``F_s``/``F_t`` are orthonormal frames (rows: tangent, bitangent, normal) of the source surface at
+the point that corresponds to target vertex ``j`` and of the target at ``j``; ``s_j`` are the
+per-axis scales (target extent / source extent of the same neighbourhood, measured in each
+frame: Noh & Neumann's local bounding-box scaling).
+
+Everything that depends only on the two neutral faces is precomputed once by :func:`clone_map`
+into a :class:`CloneMap`; :func:`apply_clone` is then one jitted, frame-vectorized kernel
+(gathers and explicit per-component multiply-adds). :func:`clone_motion` = both.
+
+Same topology (the paper's case, e.g. a scan parameterized to the databank topology with
+``fm.parameterize``) is the fast path: vertex ``j`` of the target corresponds to vertex ``j`` of
+the source. For a different topology, :func:`build_correspondence` builds a dense
+correspondence from landmark pairs (RBF deformation of the source onto the target landmarks,
+then closest-point or cylindrical projection of every target vertex onto the deformed source
+surface; source motion is interpolated barycentrically).
+
+Local frames
+------------
+- normal: area-weighted vertex normal (sum of the unnormalised face normals around the vertex).
+- tangent: the direction to one neighbour of the *target* vertex, projected into the tangent
+  plane: the neighbour with the largest in-plane offset (chosen on the target, and the *same*
+  neighbour, through the correspondence, on the source). Both choices are rotation-covariant,
+  so a rotated target gives rotated frames.
+- scales: bounding box of the k-ring neighbourhood offsets (including the vertex itself) in each
+  frame; ``s_t``, ``s_b`` = target/source extent along tangent and bitangent. The normal scale is
+  the geometric mean ``sqrt(s_t s_b)`` by default (``normal_scale="tangent"``): a near-flat
+  neighbourhood has a tiny, meaningless extent along the normal. ``normal_scale="extent"`` uses
+  the bounding-box ratio along the normal as in the paper. Every scale is clamped to
+  ``[g / max_scale_ratio, g * max_scale_ratio]`` where ``g`` is the median of ``sqrt(s_t s_b)``
+  over the valid vertices (so the clamp follows the global size ratio and works in any unit).
+
+Degenerate input
+----------------
+Vertices whose frame cannot be built (isolated vertices, only degenerate triangles around them,
+zero-length neighbourhoods) are flagged ``valid = False`` in the map: their transfer matrix is
+the mean of their valid neighbours' matrices, or ``g * I`` when no neighbour is valid. A
+``UserWarning`` says how many vertices fell back. Non-finite frame values never spread: motion
+is set to zero where a frame is not finite and the frame is reported (error by default, or a
+per-frame flag with ``on_invalid="flag"``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from .types import Mesh
+
+__all__ = [
+    "CloneMap",
+    "Correspondence",
+    "build_correspondence",
+    "clone_map",
+    "apply_clone",
+    "clone_motion",
+    "fit_neutral_from_markers",
+    "local_frames",
+]
+
+_NORMAL_SCALES = ("tangent", "extent")
+_PROJECTIONS = ("closest", "cylindrical")
+_ON_INVALID = ("raise", "flag")
+
+
+class Correspondence(eqx.Module):
+    """Dense correspondence: each target vertex as a barycentric point of the source surface.
+
+    Attributes
+    ----------
+    source_ids : (V', 3) int32
+        Source vertex ids of the source triangle that holds each target vertex's point.
+    weights : (V', 3) float
+        Barycentric weights (non-negative, summing to one) on ``source_ids``.
+    distance : (V',) float
+        Distance from the target vertex to its point on the *deformed* source surface, in target
+        units (0 for a same-topology identity correspondence).
+    hit : (V',) bool
+        True where the point came from the requested projection (cylindrical hit); False where
+        the closest-point fallback was used. All True for ``projection="closest"``.
+    """
+
+    source_ids: Int[Array, "V 3"]
+    weights: Float[Array, "V 3"]
+    distance: Float[Array, " V"]
+    hit: Bool[Array, " V"]
+
+
+class CloneMap(eqx.Module):
+    """Precomputed expression-cloning map for one (source, target) pair (a pytree).
+
+    Attributes
+    ----------
+    matrix : (V', 3, 3) float
+        Per-target-vertex transfer matrix ``M_j``: target motion = ``M_j @ source motion``.
+    scales : (V', 3) float
+        Per-axis scales (tangent, bitangent, normal) after clamping (diagnostic).
+    valid : (V',) bool
+        False where the local frame could not be built and the matrix is a fallback.
+    source_neutral : (V, 3) float
+        Source neutral vertices (motion = frame - source_neutral).
+    target_neutral : (V', 3) float
+        Target neutral vertices (output = target_neutral + transferred motion).
+    source_ids, weights : (V', 3) int32 / float, or None
+        Correspondence (None on the same-topology fast path: target vertex j <- source vertex j).
+    """
+
+    matrix: Float[Array, "V 3 3"]
+    scales: Float[Array, "V 3"]
+    valid: Bool[Array, " V"]
+    source_neutral: Float[Array, "Vs 3"]
+    target_neutral: Float[Array, "V 3"]
+    source_ids: Int[Array, "V 3"] | None
+    weights: Float[Array, "V 3"] | None
+
+    @property
+    def same_topology(self) -> bool:
+        return self.source_ids is None
+
+    @property
+    def n_source_vertices(self) -> int:
+        return int(self.source_neutral.shape[0])
+
+    @property
+    def n_target_vertices(self) -> int:
+        return int(self.target_neutral.shape[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# topology (numpy, once)
+# ----------------------------------------------------------------------------------------------
+
+def _ring_table(faces: np.ndarray, n_vertices: int, rings: int):
+    """Padded k-ring neighbour table (V, K) int32 (self-padded) and its mask (V, K) bool."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    e = e[e[:, 0] != e[:, 1]]
+    e = np.unique(e, axis=0)
+    import scipy.sparse as sp
+
+    a = sp.csr_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
+                      shape=(n_vertices, n_vertices))
+    reach = a.copy()
+    frontier = a.copy()
+    for _ in range(rings - 1):
+        frontier = (frontier @ a).astype(bool).astype(np.int8)
+        reach = (reach + frontier).astype(bool).astype(np.int8)
+    reach.setdiag(0)
+    reach.eliminate_zeros()
+    reach = reach.tocsr()
+    reach.sort_indices()
+    deg = np.diff(reach.indptr)
+    k = max(int(deg.max()) if deg.size else 0, 1)
+    table = np.repeat(np.arange(n_vertices, dtype=np.int64)[:, None], k, axis=1)
+    mask = np.zeros((n_vertices, k), dtype=bool)
+    rows = np.repeat(np.arange(n_vertices), deg)
+    cols = np.arange(len(reach.indices)) - np.repeat(reach.indptr[:-1], deg)
+    table[rows, cols] = reach.indices
+    mask[rows, cols] = True
+    return table.astype(np.int32), mask
+
+
+def _face_checks(mesh: Mesh, name: str):
+    """Count isolated vertices and degenerate triangles (numpy; for warnings)."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    used = np.zeros(len(v), dtype=bool)
+    used[f.ravel()] = True
+    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area2 = np.linalg.norm(cr, axis=1)
+    scale = np.ptp(v, axis=0).max() if len(v) > 1 else 1.0
+    degenerate = area2 <= 1e-12 * max(scale, 1e-30) ** 2
+    return int((~used).sum()), int(degenerate.sum())
+
+
+# ----------------------------------------------------------------------------------------------
+# numerics (jitted)
+# ----------------------------------------------------------------------------------------------
+
+def _cross(a, b):
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _vertex_normals_raw(vertices, faces):
+    """Area-weighted vertex normals, unnormalised (V, 3)."""
+    p = vertices[faces]                                     # (F, 3, 3)
+    fn = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])       # 2 * area * unit normal
+    n = jnp.zeros_like(vertices)
+    for c in range(3):
+        n = n.at[faces[:, c]].add(fn)
+    return n
+
+
+def _normalize(x, eps):
+    ln = jnp.sqrt(_dot(x, x))
+    ok = ln > eps
+    return x / jnp.where(ok, ln, 1.0)[..., None], ok
+
+
+@jax.jit
+def _normals(vertices, faces):
+    n = _vertex_normals_raw(vertices, faces)
+    size = jnp.max(jnp.max(vertices, axis=0) - jnp.min(vertices, axis=0))
+    eps = jnp.asarray(jnp.finfo(vertices.dtype).eps, vertices.dtype) * 10.0 * size * size
+    return _normalize(n, eps)
+
+
+def _frames(points, normals, table, mask, pick, eps):
+    """Orthonormal frames (V, 3, 3) with rows (t, b, n), local offsets and validity.
+
+    ``pick`` (V,) is the neighbour slot giving the tangent direction.
+    """
+    off = points[table] - points[:, None, :]                             # (V, K, 3)
+    nb = off[jnp.arange(points.shape[0]), pick]                           # (V, 3)
+    t = nb - _dot(nb, normals)[:, None] * normals
+    t, ok_t = _normalize(t, eps)
+    b = _cross(normals, t)
+    fr = jnp.stack([t, b, normals], axis=1)                              # (V, 3, 3)
+    loc = jnp.stack([_dot(off, t[:, None, :]), _dot(off, b[:, None, :]),
+                     _dot(off, normals[:, None, :])], axis=-1)           # (V, K, 3)
+    big = jnp.asarray(jnp.inf, points.dtype)
+    hi = jnp.maximum(jnp.max(jnp.where(mask[..., None], loc, -big), axis=1), 0.0)
+    lo = jnp.minimum(jnp.min(jnp.where(mask[..., None], loc, big), axis=1), 0.0)
+    return fr, hi - lo, ok_t
+
+
+@jax.jit
+def _build_matrices(tgt_pts, tgt_nrm, tgt_nok, src_pts, src_nrm, src_nok, table, mask,
+                    max_scale_ratio, normal_extent):
+    """Per-target-vertex transfer matrices from both frames (see module docstring)."""
+    dt = tgt_pts.dtype
+    n = tgt_pts.shape[0]
+    size_t = jnp.max(jnp.max(tgt_pts, axis=0) - jnp.min(tgt_pts, axis=0))
+    size_s = jnp.max(jnp.max(src_pts, axis=0) - jnp.min(src_pts, axis=0))
+    feps = jnp.asarray(jnp.finfo(dt).eps, dt)
+    eps_t = feps * 100.0 * size_t
+    eps_s = feps * 100.0 * size_s
+    # tangent neighbour: largest in-plane offset on the target
+    off_t = tgt_pts[table] - tgt_pts[:, None, :]
+    inplane = _dot(off_t, off_t) - _dot(off_t, tgt_nrm[:, None, :]) ** 2
+    pick = jnp.argmax(jnp.where(mask, inplane, -1.0), axis=1)
+    ft, ext_t, ok_tt = _frames(tgt_pts, tgt_nrm, table, mask, pick, eps_t)
+    fs, ext_s, ok_st = _frames(src_pts, src_nrm, table, mask, pick, eps_s)
+    has_nb = jnp.any(mask, axis=1)
+    ok_ext = jnp.all(ext_s[:, :2] > eps_s, axis=1) & jnp.all(ext_t[:, :2] > eps_t, axis=1)
+    valid = tgt_nok & src_nok & ok_tt & ok_st & has_nb & ok_ext
+    safe = jnp.where(valid[:, None], ext_s, 1.0)
+    ratio = jnp.where(valid[:, None], ext_t, 1.0) / safe
+    tan_mean = jnp.sqrt(ratio[:, 0] * ratio[:, 1])
+    s_n_ext = jnp.where(ext_s[:, 2] > eps_s, ext_t[:, 2] / jnp.where(ext_s[:, 2] > eps_s,
+                                                                    ext_s[:, 2], 1.0), tan_mean)
+    s_n = jnp.where(normal_extent, s_n_ext, tan_mean)
+    scales = jnp.stack([ratio[:, 0], ratio[:, 1], s_n], axis=1)
+    g = jnp.nanmedian(jnp.where(valid, tan_mean, jnp.nan))
+    g = jnp.where(jnp.isfinite(g), g, size_t / jnp.where(size_s > 0, size_s, 1.0))
+    lo = g / max_scale_ratio
+    hi = g * max_scale_ratio
+    scales = jnp.clip(scales, lo, hi)
+    # M = F_t^T diag(s) F_s ; M[i, j] = sum_a ft[a, i] s[a] fs[a, j]
+    m = jnp.einsum("vai,va,vaj->vij", ft, scales, fs)
+    # fallback: mean of valid neighbours' matrices, else g * I
+    eye = jnp.eye(3, dtype=dt)
+    nb_valid = mask & valid[table]
+    cnt = jnp.sum(nb_valid, axis=1)
+    m_valid = jnp.where(valid[:, None, None], m, 0.0)
+    nb_sum = jnp.sum(jnp.where(nb_valid[..., None, None], m_valid[table], 0.0), axis=1)
+    m_nb = nb_sum / jnp.maximum(cnt, 1).astype(dt)[:, None, None]
+    m_fb = jnp.where((cnt > 0)[:, None, None], m_nb, g * eye[None])
+    m = jnp.where(valid[:, None, None], m, m_fb)
+    s_fb = jnp.broadcast_to(g, (n, 3))
+    scales = jnp.where(valid[:, None], scales, s_fb)
+    return m, scales, valid
+
+
+def local_frames(mesh: Mesh, *, rings: int = 1):
+    """Per-vertex local frames of a mesh (the frames :func:`clone_map` uses on the target).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        (V, 3) float vertices, (F, 3) int faces.
+    rings : int
+        Neighbourhood size (k-ring) used for the tangent choice and the extents.
+
+    Returns
+    -------
+    frames : (V, 3, 3) float
+        Rows: tangent, bitangent, area-weighted normal (orthonormal, right-handed).
+    extents : (V, 3) float
+        Bounding-box extents of the k-ring offsets along the three axes.
+    valid : (V,) bool
+        False for isolated / degenerate vertices (their frame is meaningless).
+    """
+    if not isinstance(mesh, Mesh):
+        raise ValueError(f"mesh must be a facemocap_jax.Mesh, got {type(mesh).__name__}")
+    rings = check_positive(rings, "rings", integer=True)
+    table, mask = _ring_table(np.asarray(mesh.faces), mesh.n_vertices, rings)
+    return _local_frames(mesh.vertices, mesh.faces, jnp.asarray(table), jnp.asarray(mask))
+
+
+@jax.jit
+def _local_frames(vertices, faces, table, mask):
+    nrm, nok = _normals(vertices, faces)
+    size = jnp.max(jnp.max(vertices, axis=0) - jnp.min(vertices, axis=0))
+    eps = jnp.asarray(jnp.finfo(vertices.dtype).eps, vertices.dtype) * 100.0 * size
+    off = vertices[table] - vertices[:, None, :]
+    inplane = _dot(off, off) - _dot(off, nrm[:, None, :]) ** 2
+    pick = jnp.argmax(jnp.where(mask, inplane, -1.0), axis=1)
+    fr, ext, ok_t = _frames(vertices, nrm, table, mask, pick, eps)
+    return fr, ext, nok & ok_t & jnp.any(mask, axis=1)
+
+
+# ----------------------------------------------------------------------------------------------
+# correspondence for different topologies
+# ----------------------------------------------------------------------------------------------
+
+def _landmark_points(lm, mesh: Mesh, name: str):
+    if lm is None:
+        raise ValueError(f"{name} is required when the meshes have different topology "
+                         "(vertex ids (L,) or points (L, 3)); got None")
+    arr = np.asarray(lm)
+    if arr.ndim == 1:
+        idx = index_array(arr, name, (None,), upper=mesh.n_vertices, what="(L,)")
+        return np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(idx)]
+    pts = float_array(arr, name, (None, 3), what="(L,) vertex ids or (L, 3) points",
+                      finite=True, allow_nan=False)
+    return np.asarray(pts, dtype=np.float64)
+
+
+def _barycentric(p, a, b, c):
+    """Barycentric coordinates of points p (N,3) in triangles (a,b,c) (N,3 each), clipped >=0."""
+    v0, v1, v2 = b - a, c - a, p - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    good = np.abs(den) > 1e-300
+    den = np.where(good, den, 1.0)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    bc = np.stack([1.0 - v - w, v, w], axis=1)
+    bc = np.where(good[:, None], bc, 1.0 / 3.0)
+    bc = np.clip(bc, 0.0, None)
+    return bc / bc.sum(axis=1, keepdims=True)
+
+
+def _closest(points, verts, faces):
+    import igl
+
+    v = np.ascontiguousarray(verts, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    sqd, tri, cp = igl.point_mesh_squared_distance(p, v, f)
+    tri = np.asarray(tri, dtype=np.int64).ravel()
+    bc = _barycentric(np.asarray(cp), v[f[tri, 0]], v[f[tri, 1]], v[f[tri, 2]])
+    return tri, bc, np.sqrt(np.maximum(np.asarray(sqd).ravel(), 0.0))
+
+
+def build_correspondence(source_neutral: Mesh, target_neutral: Mesh, *, source_landmarks,
+                         target_landmarks, kernel: str = "thin_plate_spline",
+                         smoothing: float = 0.0, projection: str = "closest",
+                         axis_origin=None, axis_direction=(0.0, 1.0, 0.0)) -> Correspondence:
+    """Dense correspondence between meshes of different topology, from landmark pairs.
+
+    1. ``fm.rbf_deform`` moves the source neutral so its landmarks land on the target's.
+    2. Every target vertex is projected onto the deformed source surface: ``"closest"`` = closest
+       point (libigl ``point_mesh_squared_distance``); ``"cylindrical"`` = ``fm``'s cylindrical
+       projection about ``axis_origin``/``axis_direction`` with barycentric output, falling back
+       to the closest point for rays that miss (``hit = False`` there).
+    3. The point is stored as (source triangle vertex ids, barycentric weights), so it refers to
+       the *undeformed* source as well.
+
+    This is numpy/libigl precompute, run once per (source, target) pair.
+
+    Parameters
+    ----------
+    source_neutral, target_neutral : Mesh
+        (V, 3) / (V', 3) float vertices; any topologies.
+    source_landmarks, target_landmarks : (L,) int vertex ids or (L, 3) float points
+        Corresponding landmarks, L >= 4 and not coplanar (for the affine part of the RBF).
+    kernel : str
+        RBF kernel passed to ``fm.rbf_deform``.
+    smoothing : float
+        RBF smoothing (0 = interpolate the landmarks exactly).
+    projection : {"closest", "cylindrical"}
+    axis_origin, axis_direction : (3,) float, optional
+        Cylinder axis for ``projection="cylindrical"`` (default origin: the target's centroid).
+
+    Returns
+    -------
+    Correspondence
+        (V', 3) int32 source ids, (V', 3) float weights, (V',) distance, (V',) bool hit.
+    """
+    for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
+        if not isinstance(m, Mesh):
+            raise ValueError(f"{nm} must be a facemocap_jax.Mesh, got {type(m).__name__}")
+    check_option(projection, "projection", _PROJECTIONS)
+    src_lm = _landmark_points(source_landmarks, source_neutral, "source_landmarks")
+    tgt_lm = _landmark_points(target_landmarks, target_neutral, "target_landmarks")
+    if len(src_lm) != len(tgt_lm):
+        raise ValueError(f"source_landmarks and target_landmarks must have the same length, got "
+                         f"{len(src_lm)} and {len(tgt_lm)}")
+    if len(src_lm) < 4:
+        raise ValueError(f"source_landmarks must hold at least 4 landmarks, got {len(src_lm)}")
+    from .rbf import rbf_deform
+
+    dt = source_neutral.vertices.dtype
+    deformed = rbf_deform(source_neutral.vertices, jnp.asarray(src_lm, dt),
+                          jnp.asarray(tgt_lm, dt), kernel=kernel, smoothing=smoothing)
+    dverts = np.asarray(deformed, dtype=np.float64)
+    sf = np.asarray(source_neutral.faces, dtype=np.int64)
+    tv = np.asarray(target_neutral.vertices, dtype=np.float64)
+    tri, bc, dist = _closest(tv, dverts, sf)
+    hit = np.ones(len(tv), dtype=bool)
+    if projection == "cylindrical":
+        from . import projection as _proj
+
+        if not hasattr(_proj, "project_cylindrical_barycentric"):
+            raise ValueError("projection='cylindrical' needs fm.project_cylindrical_barycentric, "
+                             "which this install lacks; use projection='closest'")
+        origin = tv.mean(axis=0) if axis_origin is None else np.asarray(axis_origin, np.float64)
+        res = _proj.project_cylindrical_barycentric(
+            jnp.asarray(tv, dt), Mesh(jnp.asarray(dverts, dt), source_neutral.faces),
+            axis_origin=jnp.asarray(origin, dt), axis_direction=jnp.asarray(axis_direction, dt))
+        pts, h, ctri, cbc = (np.asarray(r) for r in res[:4])
+        h = h.astype(bool)
+        tri = np.where(h, ctri.astype(np.int64), tri)
+        bc = np.where(h[:, None], cbc.astype(np.float64), bc)
+        dist = np.where(h, np.linalg.norm(pts.astype(np.float64) - tv, axis=1), dist)
+        hit = h
+    fdt = target_neutral.vertices.dtype
+    return Correspondence(jnp.asarray(sf[tri], jnp.int32), jnp.asarray(bc, fdt),
+                          jnp.asarray(dist, fdt), jnp.asarray(hit))
+
+
+# ----------------------------------------------------------------------------------------------
+# public: clone_map / apply_clone / clone_motion
+# ----------------------------------------------------------------------------------------------
+
+def _same_faces(a: Mesh, b: Mesh) -> bool:
+    if a.n_vertices != b.n_vertices or a.faces.shape != b.faces.shape:
+        return False
+    return bool(np.array_equal(np.asarray(a.faces), np.asarray(b.faces)))
+
+
+def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None,
+              source_landmarks=None, target_landmarks=None, rings: int = 1,
+              normal_scale: str = "tangent", max_scale_ratio: float = 3.0,
+              kernel: str = "thin_plate_spline", smoothing: float = 0.0,
+              projection: str = "closest", warn: bool = True) -> CloneMap:
+    """Precompute the expression-cloning map from a source face to a target face.
+
+    Parameters
+    ----------
+    source_neutral : Mesh
+        Source neutral face, (V, 3) float vertices, (F, 3) int faces.
+    target_neutral : Mesh
+        Target neutral face, (V', 3) float vertices (same dtype), (F', 3) int faces.
+    correspondence : Correspondence, optional
+        Precomputed correspondence (:func:`build_correspondence`). Default: identity when both
+        meshes have the same faces (the fast path), else built from the landmarks.
+    source_landmarks, target_landmarks : (L,) int or (L, 3) float, optional
+        Landmark pairs, needed for different topologies without ``correspondence``.
+    rings : int
+        k-ring neighbourhood for the tangent choice and the local extents (default 1).
+    normal_scale : {"tangent", "extent"}
+        Normal-axis scale: geometric mean of the tangent scales (default, robust on flat
+        neighbourhoods) or the bounding-box ratio along the normal (paper; clamped).
+    max_scale_ratio : float
+        Clamp: every scale lies in ``[g / r, g * r]`` with ``g`` the median tangential scale.
+    kernel, smoothing, projection
+        Passed to :func:`build_correspondence` when it is built here.
+    warn : bool
+        Warn about isolated vertices, degenerate triangles and fallback frames.
+
+    Returns
+    -------
+    CloneMap
+        ``matrix (V', 3, 3)``, ``scales (V', 3)``, ``valid (V',)`` and the neutrals.
+    """
+    for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
+        if not isinstance(m, Mesh):
+            raise ValueError(f"{nm} must be a facemocap_jax.Mesh, got {type(m).__name__}")
+    if source_neutral.vertices.dtype != target_neutral.vertices.dtype:
+        raise ValueError(f"target_neutral must have the dtype of source_neutral "
+                         f"({source_neutral.vertices.dtype}), got "
+                         f"{target_neutral.vertices.dtype}")
+    rings = check_positive(rings, "rings", integer=True)
+    check_option(normal_scale, "normal_scale", _NORMAL_SCALES)
+    ratio = check_positive(max_scale_ratio, "max_scale_ratio")
+    if ratio < 1.0:
+        raise ValueError(f"max_scale_ratio must be >= 1, got {max_scale_ratio!r}")
+    dt = target_neutral.vertices.dtype
+    if correspondence is None and _same_faces(source_neutral, target_neutral):
+        corr = None
+    elif correspondence is None:
+        corr = build_correspondence(source_neutral, target_neutral,
+                                    source_landmarks=source_landmarks,
+                                    target_landmarks=target_landmarks, kernel=kernel,
+                                    smoothing=smoothing, projection=projection)
+    else:
+        if not isinstance(correspondence, Correspondence):
+            raise ValueError(f"correspondence must be a Correspondence "
+                             f"(fm.build_correspondence), got {type(correspondence).__name__}")
+        corr = correspondence
+        if corr.source_ids.shape != (target_neutral.n_vertices, 3):
+            raise ValueError(f"correspondence must have one entry per target vertex: "
+                             f"source_ids shape ({target_neutral.n_vertices}, 3), got "
+                             f"{tuple(corr.source_ids.shape)}")
+        index_array(corr.source_ids, "correspondence.source_ids", (None, 3),
+                    upper=source_neutral.n_vertices)
+    if warn:
+        for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
+            iso, deg = _face_checks(m, nm)
+            if iso or deg:
+                warnings.warn(f"{nm} has {iso} isolated vertices and {deg} degenerate "
+                              "triangles; their local frames fall back to neighbours' "
+                              "(or identity) transfer", UserWarning, stacklevel=2)
+    table, mask = _ring_table(np.asarray(target_neutral.faces), target_neutral.n_vertices, rings)
+    table, mask = jnp.asarray(table), jnp.asarray(mask)
+    src_nrm, src_nok = _normals(source_neutral.vertices, source_neutral.faces)
+    tgt_nrm, tgt_nok = _normals(target_neutral.vertices, target_neutral.faces)
+    if corr is None:
+        src_pts, s_nrm, s_nok = source_neutral.vertices, src_nrm, src_nok
+        ids = w = None
+    else:
+        ids = corr.source_ids
+        w = corr.weights.astype(dt)
+        src_pts, s_nrm, s_nok = _interp_frame_inputs(source_neutral.vertices, src_nrm,
+                                                     src_nok, ids, w)
+    m, scales, valid = _build_matrices(
+        target_neutral.vertices, tgt_nrm, tgt_nok, src_pts, s_nrm, s_nok, table, mask,
+        jnp.asarray(ratio, dt), jnp.asarray(normal_scale == "extent"))
+    if warn and is_concrete(valid):
+        n_bad = int(np.size(valid) - np.count_nonzero(np.asarray(valid)))
+        if n_bad:
+            warnings.warn(f"{n_bad} target vertices have no usable local frame; their transfer "
+                          "uses the mean of their neighbours' (or g * identity)", UserWarning,
+                          stacklevel=2)
+    return CloneMap(m, scales, valid, source_neutral.vertices, target_neutral.vertices, ids, w)
+
+
+@jax.jit
+def _interp_frame_inputs(src_verts, src_nrm, src_nok, ids, w):
+    pts = jnp.sum(src_verts[ids] * w[..., None], axis=1)
+    nrm = jnp.sum(src_nrm[ids] * w[..., None], axis=1)
+    nrm, ok = _normalize(nrm, jnp.asarray(1e-6, src_verts.dtype))
+    return pts, nrm, ok & jnp.all(src_nok[ids], axis=1)
+
+
+def _apply_one(matrix, src_neutral, tgt_neutral, ids, w, frame):
+    """One frame (V, 3) -> (V', 3) target frame and finite flag (explicit components)."""
+    d = frame - src_neutral
+    if ids is not None:
+        d = (d[ids[:, 0]] * w[:, 0:1] + d[ids[:, 1]] * w[:, 1:2] + d[ids[:, 2]] * w[:, 2:3])
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    fin = jnp.isfinite(dx) & jnp.isfinite(dy) & jnp.isfinite(dz)
+    dx = jnp.where(fin, dx, 0.0)
+    dy = jnp.where(fin, dy, 0.0)
+    dz = jnp.where(fin, dz, 0.0)
+    out = jnp.stack([
+        tgt_neutral[:, 0] + matrix[:, 0, 0] * dx + matrix[:, 0, 1] * dy + matrix[:, 0, 2] * dz,
+        tgt_neutral[:, 1] + matrix[:, 1, 0] * dx + matrix[:, 1, 1] * dy + matrix[:, 1, 2] * dz,
+        tgt_neutral[:, 2] + matrix[:, 2, 0] * dx + matrix[:, 2, 1] * dy + matrix[:, 2, 2] * dz,
+    ], axis=-1)
+    return out, jnp.all(fin)
+
+
+@jax.jit
+def _apply(cmap: CloneMap, frames):
+    fn = lambda f: _apply_one(cmap.matrix, cmap.source_neutral, cmap.target_neutral,
+                              cmap.source_ids, cmap.weights, f)
+    return jax.vmap(fn)(frames)
+
+
+def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
+    """Carry source frames onto the target with a precomputed :class:`CloneMap`.
+
+    Parameters
+    ----------
+    cmap : CloneMap
+        From :func:`clone_map`.
+    frames : (T, V, 3) or (V, 3) float
+        Source frames (same dtype as the map), V = ``cmap.n_source_vertices``.
+    on_invalid : {"raise", "flag"}
+        Non-finite frame values get zero motion (the target neutral there) either way.
+        ``"raise"``: raise ``ValueError`` naming the bad frames (only when the values are
+        concrete; under an outer ``jit``/``vmap`` nothing is raised). ``"flag"``: also return a
+        per-frame bool, True where the frame was finite.
+
+    Returns
+    -------
+    target_frames : (T, V', 3) or (V', 3) float
+        ``target_neutral + M_j @ (interpolated source motion)``.
+    frame_ok : (T,) or () bool
+        Only with ``on_invalid="flag"``.
+    """
+    if not isinstance(cmap, CloneMap):
+        raise ValueError(f"cmap must be a CloneMap (fm.clone_map), got {type(cmap).__name__}")
+    check_option(on_invalid, "on_invalid", _ON_INVALID)
+    nv = cmap.n_source_vertices
+    f = float_array(frames, "frames")
+    if f.ndim not in (2, 3) or f.shape[-1] != 3 or f.shape[-2] != nv:
+        raise ValueError(f"frames must have shape (T, {nv}, 3) or ({nv}, 3) (V = the source "
+                         f"neutral's vertex count), got {tuple(f.shape)}")
+    if f.dtype != cmap.matrix.dtype:
+        raise ValueError(f"frames must have the dtype of the clone map ({cmap.matrix.dtype}), "
+                         f"got {f.dtype}")
+    single = f.ndim == 2
+    out, ok = _apply(cmap, f[None] if single else f)
+    if single:
+        out, ok = out[0], ok[0]
+    if on_invalid == "raise" and is_concrete(ok):
+        okn = np.atleast_1d(np.asarray(ok))
+        if not okn.all():
+            bad = np.flatnonzero(~okn)
+            raise ValueError(f"frames must be finite; frames {bad[:10].tolist()}"
+                             f"{' ...' if len(bad) > 10 else ''} ({len(bad)} in all) hold NaN "
+                             "or inf (use on_invalid='flag' to get those frames flagged, with "
+                             "zero motion where values are missing)")
+        return out
+    return (out, ok) if on_invalid == "flag" else out
+
+
+def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
+                 correspondence=None, source_landmarks=None, target_landmarks=None,
+                 on_invalid: str = "raise", **map_options):
+    """Expression cloning: ``apply_clone(clone_map(source_neutral, target_neutral), frames)``.
+
+    Parameters
+    ----------
+    source_neutral : Mesh
+        (V, 3) float vertices, (F, 3) faces.
+    source_frames : (T, V, 3) or (V, 3) float
+        Source animation.
+    target_neutral : Mesh
+        (V', 3) float vertices, (F', 3) faces (same topology as the source, or any topology with
+        ``correspondence`` or landmark pairs).
+    correspondence, source_landmarks, target_landmarks, **map_options
+        See :func:`clone_map`.
+    on_invalid : {"raise", "flag"}
+        See :func:`apply_clone`.
+
+    Returns
+    -------
+    target_frames : (T, V', 3) or (V', 3) float
+        (plus the per-frame flags with ``on_invalid="flag"``).
+    """
+    if isinstance(source_neutral, Mesh):
+        nv = source_neutral.n_vertices
+        shp = tuple(np.shape(source_frames))
+        if len(shp) not in (2, 3) or shp[-1] != 3 or shp[-2] != nv:
+            raise ValueError(f"source_frames must have shape (T, {nv}, 3) or ({nv}, 3) (V = the "
+                             f"source neutral's vertex count), got {shp}")
+    cmap = clone_map(source_neutral, target_neutral, correspondence=correspondence,
+                     source_landmarks=source_landmarks, target_landmarks=target_landmarks,
+                     **map_options)
+    return apply_clone(cmap, source_frames, on_invalid=on_invalid)
+
+
+def fit_neutral_from_markers(databank_neutral: Mesh, feature_idx, markers, *,
+                             kernel: str = "thin_plate_spline", smoothing: float = 0.0) -> Mesh:
+    """A performer's neutral face from neutral markers, when there is no scan (lower quality).
+
+    RBF-deforms the databank neutral so its feature vertices land on the (scaled, normalized)
+    neutral-pose markers. Only the M marker positions constrain the shape; everything between
+    them is the databank face's shape, smoothly bent. Prefer a scan parameterized with
+    ``fm.parameterize`` to the databank topology when one exists.
+
+    Parameters
+    ----------
+    databank_neutral : Mesh
+        (V, 3) float vertices, (F, 3) faces.
+    feature_idx : (M,) int
+        Databank vertex id of each marker, M >= 4 (e.g. ``fm.mpeg4.ICT_FEATURE_VERTICES``).
+    markers : (M, 3) float
+        Neutral marker positions in databank space (same dtype), no NaN.
+    kernel : str
+        RBF kernel (``fm.rbf_deform``).
+    smoothing : float
+        RBF smoothing (0 = markers reproduced exactly).
+
+    Returns
+    -------
+    Mesh
+        The databank topology with the fitted vertices (same dtype).
+    """
+    if not isinstance(databank_neutral, Mesh):
+        raise ValueError(f"databank_neutral must be a facemocap_jax.Mesh, got "
+                         f"{type(databank_neutral).__name__}")
+    idx = index_array(feature_idx, "feature_idx", (None,), upper=databank_neutral.n_vertices,
+                      what="(M,)")
+    m = idx.shape[0]
+    mk = float_array(markers, "markers", (m, 3), what=f"({m}, 3) (one row per feature_idx)",
+                     finite=True, allow_nan=False)
+    if m < 4:
+        raise ValueError(f"feature_idx must hold at least 4 vertices, got {m}")
+    if len(np.unique(np.asarray(idx))) != m:
+        raise ValueError("feature_idx must not repeat a vertex")
+    if mk.dtype != databank_neutral.vertices.dtype:
+        raise ValueError(f"markers must have the dtype of databank_neutral "
+                         f"({databank_neutral.vertices.dtype}), got {mk.dtype}")
+    from .rbf import rbf_deform
+
+    v = databank_neutral.vertices
+    out = rbf_deform(v, v[idx], mk, kernel=kernel, smoothing=smoothing)
+    return databank_neutral.with_vertices(out)
