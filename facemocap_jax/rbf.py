@@ -1,0 +1,351 @@
+"""Radial-basis-function warps: carry landmarks ``source`` onto ``target`` and move everything else.
+
+Paper section 2 (consistent parameterization), step one: the generic mesh is deformed so that its
+landmarks land on the scan's landmarks. The displacement field is
+
+.. math::
+
+    u(x) = \\sum_i c_i\\, \\phi(\\varepsilon \\lVert x - y_i \\rVert) + a_0 + A \\hat{x},
+    \\qquad \\hat{x} = (x - \\text{shift}) / \\text{scale}
+
+with a degree-1 polynomial, solved once from the ``(L + 4) x (L + 4)`` augmented system
+
+.. math::
+
+    \\begin{pmatrix} K + \\lambda I & P \\\\ P^T & 0 \\end{pmatrix}
+    \\begin{pmatrix} c \\\\ a \\end{pmatrix} = \\begin{pmatrix} t - s \\\\ 0 \\end{pmatrix}.
+
+Kernels, their signs, the ``epsilon`` scaling, the smoothing term and the shift/scale of the
+polynomial domain follow :class:`scipy.interpolate.RBFInterpolator` exactly (``degree=1``), so
+the two agree to rounding.
+
+``rbf_fit`` returns an :class:`RBFWarp` pytree (vmappable over several landmark sets) and
+``rbf_apply`` evaluates it at any number of points in chunks, so 1e6 points never build an
+``N x L`` matrix at once. ``rbf_deform`` is both in one call.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._checks import check_option, check_positive, float_array, is_concrete
+
+__all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS"]
+
+#: Kernel names accepted by :func:`rbf_fit` (``phi(r)`` with ``r`` already scaled by epsilon).
+RBF_KERNELS = ("thin_plate_spline", "linear", "cubic", "gaussian", "multiquadric",
+               "inverse_multiquadric", "inverse_quadratic")
+
+_DEFAULT_CHUNK = 8192
+_SCALE_INVARIANT = {"thin_plate_spline": 2, "linear": 1, "cubic": 3}  # kernel: homogeneity
+
+
+def _phi_from_sq(kernel: str, r2):
+    """phi as a function of the squared (epsilon-scaled) distance; safe at r = 0."""
+    one = jnp.ones((), r2.dtype)
+    if kernel == "thin_plate_spline":
+        # r^2 log r = 0.5 r^2 log r^2, with the limit 0 at r = 0 (safe where: no NaN in grads).
+        pos = r2 > 0
+        safe = jnp.where(pos, r2, one)
+        return jnp.where(pos, 0.5 * safe * jnp.log(safe), jnp.zeros((), r2.dtype))
+    if kernel == "linear":
+        return -_safe_sqrt(r2)
+    if kernel == "cubic":
+        return r2 * _safe_sqrt(r2)
+    if kernel == "gaussian":
+        return jnp.exp(-r2)
+    if kernel == "multiquadric":
+        return -jnp.sqrt(r2 + one)
+    if kernel == "inverse_multiquadric":
+        return jax.lax.rsqrt(r2 + one)
+    if kernel == "inverse_quadratic":
+        return one / (r2 + one)
+    raise ValueError(f"kernel must be one of {RBF_KERNELS}, got {kernel!r}")  # pragma: no cover
+
+
+def _safe_sqrt(r2):
+    pos = r2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, jnp.ones((), r2.dtype))),
+                     jnp.zeros((), r2.dtype))
+
+
+def _sq_dist(x, y):
+    """(A, 3), (B, 3) -> (A, B) squared distances by explicit component arithmetic."""
+    d0 = x[:, 0:1] - y[None, :, 0]
+    d1 = x[:, 1:2] - y[None, :, 1]
+    d2 = x[:, 2:3] - y[None, :, 2]
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+class RBFWarp(eqx.Module):
+    """A fitted RBF displacement field (a pytree; batch it with ``jax.vmap(rbf_fit)``).
+
+    Attributes
+    ----------
+    centers : (L, 3) float
+        The source landmarks.
+    weights : (L, 3) float
+        RBF coefficients ``c``, one column per output coordinate.
+    poly : (4, 3) float
+        Polynomial coefficients: row 0 constant, rows 1-3 the scaled x, y, z terms.
+    shift, scale : (3,) float
+        Polynomial domain normalization (as in scipy): ``x_hat = (x - shift) / scale``.
+    epsilon : () float
+        Shape parameter actually used; distances are multiplied by it before ``phi`` (for the
+        scale-invariant kernels, 1 / half the largest landmark extent: same field).
+    kernel : str (static)
+        The kernel name.
+    """
+
+    centers: Float[Array, "L 3"]
+    weights: Float[Array, "L 3"]
+    poly: Float[Array, "4 3"]
+    shift: Float[Array, " 3"]
+    scale: Float[Array, " 3"]
+    epsilon: Float[Array, ""]
+    kernel: str = eqx.field(static=True)
+
+    @property
+    def n_centers(self) -> int:
+        return int(self.centers.shape[-2])
+
+
+def _system(source, smoothing, epsilon, kernel):
+    """The augmented (L+4, L+4) matrix, shift, scale and the epsilon used (scipy's construction).
+
+    For the scale-invariant kernels the interpolant does not depend on epsilon (the degree-1
+    polynomial absorbs the change), so distances are scaled by 1 / (half the largest extent of
+    the landmarks): the same field, better conditioned in float32.
+    """
+    n = source.shape[0]
+    dt = source.dtype
+    mins = jnp.min(source, axis=0)
+    maxs = jnp.max(source, axis=0)
+    shift = (maxs + mins) / 2
+    scale = (maxs - mins) / 2
+    scale = jnp.where(scale == 0, jnp.ones((), dt), scale)
+    if kernel in _SCALE_INVARIANT:
+        # phi(c r) = c^k phi(r) (+ a term the polynomial absorbs for the thin-plate spline), so
+        # scaling the smoothing by c^k / epsilon^k keeps the field identical.
+        new_eps = jnp.ones((), dt) / jnp.max(scale)
+        smoothing = smoothing * (new_eps / epsilon) ** _SCALE_INVARIANT[kernel]
+        epsilon = new_eps
+    ys = source * epsilon
+    k = _phi_from_sq(kernel, _sq_dist(ys, ys))
+    k = k + jnp.diag(smoothing)
+    yhat = (source - shift[None]) / scale[None]
+    p = jnp.concatenate([jnp.ones((n, 1), dt), yhat], axis=1)
+    top = jnp.concatenate([k, p], axis=1)
+    bot = jnp.concatenate([p.T, jnp.zeros((4, 4), dt)], axis=1)
+    return jnp.concatenate([top, bot], axis=0), shift, scale, epsilon
+
+
+@jax.jit(static_argnames=("kernel",))
+def _fit(source, target, smoothing, epsilon, kernel):
+    dt = source.dtype
+    n = source.shape[0]
+    lhs, shift, scale, epsilon = _system(source, smoothing, epsilon, kernel)
+    rhs = jnp.concatenate([target - source, jnp.zeros((4, 3), dt)], axis=0)
+    coef = jnp.linalg.solve(lhs, rhs)
+    coef = eqx.error_if(
+        coef, ~jnp.all(jnp.isfinite(coef)),
+        "rbf_fit: the RBF system is singular (duplicate landmarks with smoothing=0, or coplanar "
+        "landmarks); use smoothing > 0 or non-coplanar landmarks")
+    return RBFWarp(centers=source, weights=coef[:n], poly=coef[n:], shift=shift, scale=scale,
+                   epsilon=epsilon, kernel=kernel)
+
+
+def _eval_chunk(warp: RBFWarp, x):
+    """(C, 3) points -> (C, 3) displacements."""
+    eps = warp.epsilon
+    phi = _phi_from_sq(warp.kernel, _sq_dist(x * eps, warp.centers * eps))  # (C, L)
+    xh = (x - warp.shift[None]) / warp.scale[None]
+    w = warp.weights
+    out = phi @ w
+    out = out + warp.poly[0][None] + xh[:, 0:1] * warp.poly[1][None] \
+        + xh[:, 1:2] * warp.poly[2][None] + xh[:, 2:3] * warp.poly[3][None]
+    return out
+
+
+@jax.jit(static_argnames=("chunk_size",))
+def _apply(warp: RBFWarp, points, chunk_size: int):
+    n = points.shape[0]
+    dt = points.dtype
+    warp = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating)
+                                  else a, warp)
+    if n <= chunk_size:
+        return points + _eval_chunk(warp, points)
+    n_chunks = -(-n // chunk_size)
+    pad = n_chunks * chunk_size - n
+    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))], axis=0) \
+        if pad else points
+    chunks = padded.reshape(n_chunks, chunk_size, 3)
+    disp = jax.lax.map(lambda c: _eval_chunk(warp, c), chunks)
+    return points + disp.reshape(n_chunks * chunk_size, 3)[:n]
+
+
+def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray, kernel: str) -> None:
+    """Value checks on concrete landmarks: duplicates and coplanarity make the system singular."""
+    n = src.shape[0]
+    eps_dt = float(np.finfo(src.dtype).eps)
+    src = src.astype(np.float64)
+    extent = float(np.max(np.ptp(src, axis=0))) if n else 0.0
+    # Polynomial block: [1, x, y, z] must have full column rank 4 (no coplanar landmark sets).
+    centred = src - src.mean(axis=0, keepdims=True)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    rank = int(np.sum(sv > sv[0] * 10 * n * eps_dt)) if sv[0] > 0 else 0
+    if rank < 3:
+        shape = {0: "all identical", 1: "collinear", 2: "coplanar"}[rank]
+        raise ValueError(
+            f"source landmarks are {shape} (affine rank {rank}/3): the degree-1 RBF system is "
+            "singular whatever the smoothing; give at least 4 landmarks that do not lie in one "
+            "plane")
+    # Duplicates with zero smoothing: two equal rows of K.
+    if np.any(smooth == 0):
+        order = np.lexsort(src.T[::-1])
+        s = src[order]
+        gap = np.max(np.abs(np.diff(s, axis=0)), axis=1) if n > 1 else np.ones(0)
+        dup = gap <= 4 * eps_dt * max(extent, 1e-300)
+        both_zero = (smooth[order][1:] == 0) & (smooth[order][:-1] == 0)
+        if np.any(dup & both_zero):
+            i = int(np.flatnonzero(dup & both_zero)[0])
+            raise ValueError(
+                f"source landmarks {int(order[i])} and {int(order[i + 1])} coincide "
+                f"({s[i].tolist()}): with smoothing=0 the RBF system is singular; remove the "
+                "duplicate or use smoothing > 0")
+
+
+def _prepare(source, target, smoothing, epsilon, kernel):
+    check_option(kernel, "kernel", RBF_KERNELS)
+    src = float_array(source, "source", (None, 3), what="(L, 3)", finite=True, allow_nan=False)
+    tgt = float_array(target, "target", (None, 3), what="(L, 3)", finite=True, allow_nan=False)
+    if src.shape[0] != tgt.shape[0]:
+        raise ValueError(f"source and target must hold the same number of landmarks, got "
+                         f"source {src.shape[0]} and target {tgt.shape[0]}")
+    if src.shape[0] < 4:
+        raise ValueError(f"source must hold at least 4 landmarks (degree-1 polynomial term), "
+                         f"got {src.shape[0]}")
+    dt = jnp.result_type(src.dtype, tgt.dtype)
+    src, tgt = src.astype(dt), tgt.astype(dt)
+    n = src.shape[0]
+    if is_concrete(epsilon) and np.shape(epsilon) == ():
+        check_positive(np.asarray(epsilon).item(), "epsilon")
+    eps = jnp.asarray(epsilon, dtype=dt)
+    if eps.shape != ():
+        raise ValueError(f"epsilon must be a scalar, got shape {eps.shape}")
+    sm = jnp.asarray(smoothing, dtype=dt)
+    if sm.shape == ():
+        sm = jnp.broadcast_to(sm, (n,))
+    elif sm.shape != (n,):
+        raise ValueError(f"smoothing must be a scalar or have shape (L,) = ({n},), got "
+                         f"{sm.shape}")
+    if is_concrete(sm):
+        smn = np.asarray(sm)
+        if not np.all(np.isfinite(smn)) or np.any(smn < 0):
+            raise ValueError(f"smoothing must be finite and >= 0, got min {float(smn.min())}")
+        if is_concrete(src):
+            _check_landmarks_concrete(np.asarray(src), smn, kernel)
+    return src, tgt, sm, eps
+
+
+def rbf_fit(source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,
+            epsilon=1.0) -> RBFWarp:
+    """Fit the RBF displacement field that carries ``source`` landmarks onto ``target``.
+
+    Parameters
+    ----------
+    source : (L, 3) float
+        Landmarks on the mesh to deform, ``L >= 4``, not all in one plane.
+    target : (L, 3) float
+        Where each source landmark must go.
+    kernel : str, optional
+        One of :data:`RBF_KERNELS`, with scipy's sign conventions: ``thin_plate_spline``
+        ``r^2 log r``, ``linear`` ``-r`` (the biharmonic kernel in 3D), ``cubic`` ``r^3``,
+        ``gaussian`` ``exp(-r^2)``, ``multiquadric`` ``-sqrt(1 + r^2)``,
+        ``inverse_multiquadric`` ``1 / sqrt(1 + r^2)``, ``inverse_quadratic`` ``1 / (1 + r^2)``,
+        where ``r = epsilon * |x - y|``. Static (changing it recompiles).
+    smoothing : float or (L,) float, optional
+        Added to the diagonal of the kernel matrix (0: interpolate exactly). Traced.
+    epsilon : float, optional
+        Shape parameter, > 0 (no effect for the scale-invariant ``thin_plate_spline``,
+        ``linear``, ``cubic``). Traced.
+
+    Returns
+    -------
+    RBFWarp
+        The coefficients, dtype of the inputs. ``jax.vmap(rbf_fit)`` on ``(B, L, 3)`` landmark
+        sets gives a batched warp.
+
+    Raises
+    ------
+    ValueError
+        On bad shapes, ``L < 4``, mismatched lengths, negative smoothing, and, for concrete
+        input, coplanar/collinear landmarks or duplicate landmarks with zero smoothing (the
+        system is singular; use ``smoothing > 0``). Under ``jit`` the value checks cannot run
+        before tracing; a singular solve then raises an ``EqxRuntimeError`` instead of
+        returning NaN.
+    """
+    check_option(kernel, "kernel", RBF_KERNELS)
+    src, tgt, sm, eps = _prepare(source, target, smoothing, epsilon, kernel)
+    return _fit(src, tgt, sm, eps, kernel)
+
+
+def rbf_apply(warp: RBFWarp, points, *, chunk_size: int = _DEFAULT_CHUNK):
+    """Deform points with a fitted warp: ``points + u(points)``.
+
+    Parameters
+    ----------
+    warp : RBFWarp
+        From :func:`rbf_fit` (unbatched; use ``jax.vmap(rbf_apply)`` for a batched warp).
+    points : (N, 3) float
+        Points to move. The output dtype follows ``points``.
+    chunk_size : int, optional
+        Points evaluated per chunk (static); memory is ``chunk_size x L`` at a time.
+
+    Returns
+    -------
+    (N, 3) float
+        Deformed points.
+    """
+    if not isinstance(warp, RBFWarp):
+        raise ValueError(f"warp must be an RBFWarp (from rbf_fit), got {type(warp).__name__}")
+    chunk_size = check_positive(chunk_size, "chunk_size", integer=True)
+    pts = float_array(points, "points", (None, 3), what="(N, 3)")
+    if warp.centers.ndim != 2:
+        raise ValueError(f"warp must be unbatched (centers of shape (L, 3)), got centers of "
+                         f"shape {warp.centers.shape}; use jax.vmap(rbf_apply)")
+    return _apply(warp, pts, chunk_size)
+
+
+def rbf_deform(points, source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,
+               epsilon=1.0, chunk_size: int = _DEFAULT_CHUNK):
+    """Move ``points`` by the RBF displacement field carrying ``source`` onto ``target``.
+
+    Equivalent to ``rbf_apply(rbf_fit(source, target, ...), points)`` and to
+    ``points + scipy.interpolate.RBFInterpolator(source, target - source, kernel=kernel,
+    degree=1, smoothing=smoothing, epsilon=epsilon)(points)``.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Points to deform (e.g. the generic mesh vertices).
+    source : (L, 3) float
+        Landmarks on the points' surface, ``L >= 4``.
+    target : (L, 3) float
+        Where the landmarks go.
+    kernel, smoothing, epsilon
+        See :func:`rbf_fit`.
+    chunk_size : int, optional
+        Points evaluated per chunk (static).
+
+    Returns
+    -------
+    (N, 3) float
+        Deformed points, dtype of ``points``.
+    """
+    warp = rbf_fit(source, target, kernel=kernel, smoothing=smoothing, epsilon=epsilon)
+    return rbf_apply(warp, points, chunk_size=chunk_size)

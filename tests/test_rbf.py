@@ -1,0 +1,236 @@
+"""rbf_fit / rbf_apply / rbf_deform against scipy.interpolate.RBFInterpolator and properties."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import tol
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.interpolate import RBFInterpolator
+from scipy.spatial.transform import Rotation
+
+import facemocap_jax as fm
+
+KERNELS = fm.RBF_KERNELS
+
+
+def _problem(seed, n_land=20, n_pts=200, spread=3.0, noise=0.3):
+    rng = np.random.default_rng(seed)
+    src = rng.uniform(-spread, spread, (n_land, 3))
+    tgt = src + rng.normal(0.0, noise, (n_land, 3))
+    pts = rng.uniform(-1.2 * spread, 1.2 * spread, (n_pts, 3))
+    return src, tgt, pts
+
+
+def _scipy(pts, src, tgt, kernel, smoothing=0.0, epsilon=1.0):
+    return pts + RBFInterpolator(src, tgt - src, kernel=kernel, degree=1, smoothing=smoothing,
+                                 epsilon=epsilon)(pts)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_reproduces_landmarks_exactly(x64, kernel):
+    src, tgt, _ = _problem(1)
+    out = np.asarray(fm.rbf_deform(src, src, tgt, kernel=kernel, epsilon=0.8))
+    assert out.dtype == np.float64
+    np.testing.assert_allclose(out, tgt, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_matches_scipy_each_kernel(x64, kernel):
+    src, tgt, pts = _problem(2, n_land=40, n_pts=500)
+    for smoothing in (0.0, 0.05):
+        ref = _scipy(pts, src, tgt, kernel, smoothing, 0.7)
+        out = np.asarray(fm.rbf_deform(pts, src, tgt, kernel=kernel, smoothing=smoothing,
+                                       epsilon=0.7))
+        scale = np.abs(ref - pts).max()
+        assert np.abs(out - ref).max() <= 1e-6 * scale, kernel
+
+
+@settings(max_examples=12)
+@given(seed=st.integers(0, 2**31 - 1), n_land=st.integers(5, 40),
+       kernel=st.sampled_from(KERNELS), smooth=st.sampled_from([0.0, 1e-3, 0.3]),
+       epsilon=st.floats(0.5, 2.0), per_point=st.booleans())
+def test_matches_scipy_random(seed, n_land, kernel, smooth, epsilon, per_point):
+    with jax.enable_x64(True):
+        src, tgt, pts = _problem(seed, n_land=n_land, n_pts=64)
+        sm = smooth
+        if per_point:
+            sm = np.random.default_rng(seed + 1).uniform(0, smooth, n_land)
+        ref = _scipy(pts, src, tgt, kernel, sm, epsilon)
+        out = np.asarray(fm.rbf_deform(pts, src, tgt, kernel=kernel, smoothing=sm,
+                                       epsilon=epsilon))
+        scale = max(np.abs(ref - pts).max(), 1e-12)
+        assert np.abs(out - ref).max() <= 1e-6 * scale
+
+
+def test_float32_path_close_to_scipy(dtype):
+    src, tgt, pts = _problem(3, n_land=60, n_pts=1000, spread=10.0, noise=0.5)
+    ref = _scipy(pts, src, tgt, "thin_plate_spline")
+    out = fm.rbf_deform(pts.astype(dtype), src.astype(dtype), tgt.astype(dtype))
+    assert out.dtype == dtype
+    err = np.abs(np.asarray(out, np.float64) - ref).max()
+    assert err <= tol(dtype, 2e-3, 1e-9)
+    # and the displacement error is small compared with the displacement itself
+    assert err <= tol(dtype, 3e-3, 1e-9) * np.abs(ref - pts).max()
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_affine_maps_are_reproduced(dtype, kernel):
+    rng = np.random.default_rng(4)
+    src = rng.uniform(-2, 2, (15, 3))
+    a = np.eye(3) + 0.2 * rng.normal(size=(3, 3))
+    b = rng.normal(size=3)
+    tgt = src @ a.T + b
+    pts = rng.uniform(-3, 3, (300, 3))
+    warp = fm.rbf_fit(src.astype(dtype), tgt.astype(dtype), kernel=kernel, epsilon=0.9)
+    out = np.asarray(fm.rbf_apply(warp, pts.astype(dtype)), np.float64)
+    np.testing.assert_allclose(out, pts @ a.T + b, atol=tol(dtype, 5e-4, 1e-9), rtol=0)
+    assert np.abs(np.asarray(warp.weights)).max() <= tol(dtype, 1e-2, 1e-8)
+
+
+def test_rigid_motion_in_rigid_motion_out(x64):
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(12, 3))
+    rot = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    tgt = src @ rot.T + np.array([1.0, 2.0, -3.0])
+    pts = rng.normal(size=(100, 3))
+    out = np.asarray(fm.rbf_deform(pts, src, tgt))
+    d_in = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    d_out = np.linalg.norm(out[:, None] - out[None], axis=-1)
+    np.testing.assert_allclose(d_out, d_in, atol=1e-9)
+
+
+def test_jit_equals_eager(dtype):
+    src, tgt, pts = _problem(6)
+    args = [a.astype(dtype) for a in (pts, src, tgt)]
+    f = jax.jit(fm.rbf_deform, static_argnames=("kernel", "chunk_size"))
+    for kernel in ("thin_plate_spline", "gaussian"):
+        eager = np.asarray(fm.rbf_deform(*args, kernel=kernel, smoothing=0.01, epsilon=0.5))
+        jitted = np.asarray(f(*args, kernel=kernel, smoothing=jnp.asarray(0.01, dtype),
+                              epsilon=jnp.asarray(0.5, dtype)))
+        np.testing.assert_allclose(jitted, eager, atol=tol(dtype, 1e-5, 1e-12), rtol=0)
+
+
+def test_numeric_hyperparameters_do_not_recompile():
+    src, tgt, pts = _problem(7)
+    src, tgt, pts = (a.astype(np.float32) for a in (src, tgt, pts))
+    fit = eqx.debug.assert_max_traces(max_traces=1)(
+        lambda s, t, sm, e: fm.rbf_fit(s, t, kernel="gaussian", smoothing=sm, epsilon=e))
+    f = jax.jit(fit)
+    w1 = f(src, tgt, np.float32(0.0), np.float32(0.5))
+    w2 = f(src, tgt, np.float32(0.1), np.float32(0.9))
+    assert not np.allclose(np.asarray(w1.weights), np.asarray(w2.weights))
+
+
+def test_vmap_over_landmark_sets_equals_loop(dtype):
+    rng = np.random.default_rng(8)
+    b, n_land = 4, 16
+    src = rng.uniform(-2, 2, (b, n_land, 3)).astype(dtype)
+    tgt = (src + rng.normal(0, 0.2, src.shape)).astype(dtype)
+    pts = rng.uniform(-2, 2, (50, 3)).astype(dtype)
+    warps = jax.vmap(lambda s, t: fm.rbf_fit(s, t, kernel="thin_plate_spline"))(src, tgt)
+    assert warps.weights.shape == (b, n_land, 3)
+    batched = np.asarray(jax.vmap(fm.rbf_apply, in_axes=(0, None))(warps, pts))
+    for i in range(b):
+        single = np.asarray(fm.rbf_deform(pts, src[i], tgt[i]))
+        np.testing.assert_allclose(batched[i], single, atol=tol(dtype, 1e-4, 1e-12), rtol=0)
+
+
+def test_chunked_equals_unchunked(dtype):
+    src, tgt, pts = _problem(9, n_pts=1001)
+    args = [a.astype(dtype) for a in (pts, src, tgt)]
+    whole = np.asarray(fm.rbf_deform(*args, chunk_size=4096))
+    for cs in (1, 7, 250, 1000):
+        np.testing.assert_allclose(np.asarray(fm.rbf_deform(*args, chunk_size=cs)), whole,
+                                   atol=tol(dtype, 5e-5, 1e-13), rtol=0)
+
+
+def test_many_points_in_chunks():
+    src, tgt, _ = _problem(10, n_land=50)
+    pts = np.random.default_rng(11).uniform(-3, 3, (300_000, 3)).astype(np.float32)
+    out = fm.rbf_deform(pts, src.astype(np.float32), tgt.astype(np.float32), chunk_size=16384)
+    ref = _scipy(pts[:2000].astype(np.float64), src, tgt, "thin_plate_spline")
+    assert out.shape == pts.shape and np.isfinite(np.asarray(out)).all()
+    np.testing.assert_allclose(np.asarray(out[:2000]), ref, atol=2e-4)
+
+
+def test_gradient_at_landmarks_is_finite():
+    src, tgt, _ = _problem(12)
+    src, tgt = src.astype(np.float32), tgt.astype(np.float32)
+    for kernel in ("thin_plate_spline", "linear", "cubic"):
+        warp = fm.rbf_fit(src, tgt, kernel=kernel)
+        g = jax.grad(lambda p: fm.rbf_apply(warp, p).sum())(jnp.asarray(src))
+        assert np.isfinite(np.asarray(g)).all(), kernel
+
+
+def test_inputs_not_modified():
+    src, tgt, pts = _problem(13)
+    copies = [a.copy() for a in (src, tgt, pts)]
+    fm.rbf_deform(pts, src, tgt)
+    for a, c in zip((src, tgt, pts), copies):
+        np.testing.assert_array_equal(a, c)
+
+
+# --- degenerate and bad input -------------------------------------------------------------------
+
+def test_duplicate_landmarks_need_smoothing():
+    src, tgt, pts = _problem(14)
+    src[5] = src[2]
+    with pytest.raises(ValueError, match=r"coincide.*smoothing"):
+        fm.rbf_fit(src, tgt)
+    out = np.asarray(fm.rbf_deform(pts, src, tgt, smoothing=1e-3))
+    assert np.isfinite(out).all()
+
+
+@pytest.mark.parametrize("what", ["coplanar", "collinear", "identical"])
+def test_flat_landmark_sets_raise(what):
+    rng = np.random.default_rng(15)
+    src = rng.normal(size=(10, 3))
+    if what == "coplanar":
+        src[:, 2] = 0.5 * src[:, 0] - src[:, 1]
+    elif what == "collinear":
+        src = np.outer(rng.normal(size=10), [1.0, 2.0, 3.0])
+    else:
+        src = np.ones((10, 3))
+    with pytest.raises(ValueError, match=what):
+        fm.rbf_fit(src, src + 0.1, smoothing=0.1)
+
+
+def test_singular_system_under_jit_raises_not_nan():
+    src, tgt, _ = _problem(16)
+    src[3] = src[0]
+    f = jax.jit(lambda s, t: fm.rbf_fit(s, t).weights)
+    with pytest.raises(Exception, match="singular"):
+        jax.block_until_ready(f(src.astype(np.float32), tgt.astype(np.float32)))
+
+
+def test_bad_inputs():
+    src, tgt, pts = _problem(17)
+    with pytest.raises(ValueError, match="at least 4"):
+        fm.rbf_fit(src[:3], tgt[:3])
+    with pytest.raises(ValueError, match=r"source 20 and target 19"):
+        fm.rbf_fit(src, tgt[:19])
+    with pytest.raises(ValueError, match="kernel"):
+        fm.rbf_fit(src, tgt, kernel="quintic_spline")
+    with pytest.raises(ValueError, match=r"source must have shape \(L, 3\)"):
+        fm.rbf_fit(src[:, :2], tgt)
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+        fm.rbf_deform(pts[:, :2], src, tgt)
+    with pytest.raises(ValueError, match="smoothing"):
+        fm.rbf_fit(src, tgt, smoothing=-1.0)
+    with pytest.raises(ValueError, match="smoothing"):
+        fm.rbf_fit(src, tgt, smoothing=np.zeros(5))
+    with pytest.raises(ValueError, match="epsilon"):
+        fm.rbf_fit(src, tgt, epsilon=0.0)
+    bad = src.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="source must not contain NaN"):
+        fm.rbf_fit(bad, tgt)
+    with pytest.raises(ValueError, match="chunk_size"):
+        fm.rbf_deform(pts, src, tgt, chunk_size=0)
+    with pytest.raises(ValueError, match="warp"):
+        fm.rbf_apply(src, pts)
