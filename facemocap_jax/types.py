@@ -16,7 +16,7 @@ from jaxtyping import Array, Float, Int
 
 from ._checks import check_positive, float_array, index_array
 
-__all__ = ["Mesh", "MarkerTake"]
+__all__ = ["Mesh", "MarkerTake", "Databank"]
 
 
 class Mesh(eqx.Module):
@@ -143,3 +143,92 @@ class MarkerTake(eqx.Module):
         """A take with frames ``[start, stop)``."""
         return MarkerTake(self.positions[start:stop], self.names, self.rate)
 
+
+
+class Databank(eqx.Module):
+    """An example databank for surface blending: one neutral face, K examples, M feature points.
+
+    Every example is stored as a *full* shape (same topology as ``neutral``). A blend with weights
+    ``w`` (K,) is always evaluated with one formula (see ``facemocap_jax.blend``)::
+
+        blend(w) = neutral + sum_k w_k (examples[k] - neutral)
+
+    which serves both weight conventions: for the paper's whole-face examples the weights are an
+    affine/convex combination (``sum w = 1``), and then the formula equals ``sum_k w_k examples[k]``;
+    for a bank of delta shapes (ICT's 53 FACS-like shapes) each ``w_k`` lies in ``[0, 1]`` with no
+    sum constraint (``constraint="box"``) and ``w = 0`` is the neutral face.
+
+    Parameters
+    ----------
+    neutral : (V, 3) float
+        Neutral face.
+    examples : (K, V, 3) float
+        Example faces (full shapes, not deltas), K >= 1, same dtype as ``neutral``.
+    faces : (F, 3) int
+        Triangles shared by the neutral face and every example.
+    feature_idx : (M,) int
+        Vertex id of each feature point (marker) on the faces, each in ``[0, V)``.
+    feature_names : tuple of str, length M
+        Marker name of each feature point (e.g. MPEG-4 names ``"2.1"``).
+    example_names : tuple of str, length K
+        Name of each example.
+    """
+
+    neutral: Float[Array, "V 3"]
+    examples: Float[Array, "K V 3"]
+    faces: Int[Array, "F 3"]
+    feature_idx: Int[Array, " M"]
+    feature_names: tuple[str, ...] = eqx.field(static=True)
+    example_names: tuple[str, ...] = eqx.field(static=True)
+
+    def __init__(self, neutral, examples, faces, feature_idx, feature_names: Sequence[str],
+                 example_names: Sequence[str]):
+        n = float_array(neutral, "neutral", (None, 3), what="(V, 3)", finite=True,
+                        allow_nan=False)
+        if n.shape[0] == 0:
+            raise ValueError("neutral must hold at least one vertex, got shape (0, 3)")
+        if np.ndim(examples) == 3 and np.shape(examples)[0] == 0:
+            raise ValueError("examples must hold at least one example (K >= 1), got K = 0")
+        e = float_array(examples, "examples", (None, n.shape[0], 3),
+                        what=f"(K, V={n.shape[0]}, 3) (the neutral's vertex count)", finite=True,
+                        allow_nan=False)
+        if e.dtype != n.dtype:
+            raise ValueError(f"examples must have the neutral's dtype {n.dtype}, got {e.dtype}")
+        f = index_array(faces, "faces", (None, 3), upper=n.shape[0], what="(F, 3)")
+        if f.shape[0] == 0:
+            raise ValueError("faces must hold at least one triangle, got shape (0, 3)")
+        idx = index_array(feature_idx, "feature_idx", (None,), upper=n.shape[0], what="(M,)")
+        if idx.shape[0] == 0:
+            raise ValueError("feature_idx must hold at least one feature point, got M = 0")
+        for label, names, count in (("feature_names", feature_names, idx.shape[0]),
+                                    ("example_names", example_names, e.shape[0])):
+            if isinstance(names, str):
+                raise ValueError(f"{label} must be a sequence of names, got the string {names!r}")
+            if len(tuple(names)) != count:
+                raise ValueError(f"{label} must have {count} entries, got {len(tuple(names))}")
+        self.neutral = n
+        self.examples = e
+        self.faces = f
+        self.feature_idx = idx
+        self.feature_names = tuple(str(x) for x in feature_names)
+        self.example_names = tuple(str(x) for x in example_names)
+
+    @property
+    def n_examples(self) -> int:
+        return int(self.examples.shape[-3])
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.neutral.shape[-2])
+
+    @property
+    def n_features(self) -> int:
+        return int(self.feature_idx.shape[-1])
+
+    def example_mesh(self, k: int) -> Mesh:
+        """Example ``k`` as a ``Mesh``."""
+        return Mesh(self.examples[k], self.faces)
+
+    def neutral_mesh(self) -> Mesh:
+        """The neutral face as a ``Mesh``."""
+        return Mesh(self.neutral, self.faces)

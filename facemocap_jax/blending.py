@@ -1,0 +1,1093 @@
+"""Surface blending (Zhu & Lee, section 4.2): blend, genetic-algorithm and least-squares solvers.
+
+Weight convention
+-----------------
+One formula evaluates every blend (``Databank`` stores full shapes)::
+
+    blend(w) = neutral + sum_k w_k (examples[k] - neutral)
+
+* Whole-face examples (the paper's bank, ``databank_from_ict(bank="paper25")``): the weights are
+  an affine (``constraint="none"``) or convex (``"convex"``: ``w >= 0``, ``sum w = 1``)
+  combination; since ``sum w = 1`` the formula equals ``sum_k w_k examples[k]``.
+* Delta shapes (ICT's 53 FACS-like shapes, ``bank="shapes53"``): each ``w_k`` in ``[0, 1]`` with
+  no sum constraint (``constraint="box"``); ``w = 0`` is the neutral face.
+
+Fitness
+-------
+Both solvers minimise the same objective: the feature-point error of the blend against the target
+marker positions (in databank space). It is reported as the RMS distance over the markers present
+in the frame, in the databank's units::
+
+    fitness(w) = sqrt( sum_{m present} |blend(w)[feature_idx[m]] - target[m]|^2 / M_present )
+
+Markers with a NaN coordinate are left out of that frame's fitness. A frame with fewer than
+``min_markers`` (default 3) present markers is flagged ``valid=False``; its weights are all zero
+(the neutral face under the formula above), its fitness is NaN (flagged, never silent).
+
+The feature map is linear: with ``B = (examples - neutral)[:, feature_idx]`` flattened to (K, 3M),
+the features of a blend are ``neutral[feature_idx] + w @ B``, so a fitness evaluation is one small
+dot product; ``ga_blend`` evaluates whole generations of a whole take as one GEMM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from functools import partial
+from pathlib import Path
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from .types import Databank, Mesh
+
+__all__ = [
+    "Databank",
+    "GAResult",
+    "LSQResult",
+    "blend",
+    "blend_features",
+    "ga_blend",
+    "lsq_blend",
+    "blend_fitness",
+    "databank_from_meshes",
+    "databank_from_ict",
+    "databank_from_synthetic",
+    "PAPER25_RECIPES",
+]
+
+
+# ----------------------------------------------------------------------------------------------
+# results
+
+
+class GAResult(NamedTuple):
+    """Result of ``ga_blend``; leading axes ``...`` are the frame axes of the targets.
+
+    Attributes
+    ----------
+    weights : (..., K) float
+        Best individual found (blend weights).
+    fitness : (..., ) float
+        Its fitness (RMS feature-point distance over present markers); NaN where not ``valid``.
+    history : (..., generations) float
+        Best-so-far fitness after each generation.
+    valid : (...,) bool
+        False where the frame had fewer than ``min_markers`` present markers.
+    """
+
+    weights: Array
+    fitness: Array
+    history: Array
+    valid: Array
+
+
+class LSQResult(NamedTuple):
+    """Result of ``lsq_blend``.
+
+    Attributes
+    ----------
+    weights : (..., K) float
+        Least-squares weights.
+    fitness : (...,) float
+        RMS feature-point distance over present markers (ridge/smoothness terms excluded); NaN
+        where not ``valid``.
+    valid : (...,) bool
+        False where the frame had fewer than ``min_markers`` present markers.
+    status : (...,) int32
+        0 converged (exact KKT point), 1 iteration cap reached (weights feasible, maybe not
+        optimal), 2 invalid frame (too few markers).
+    iterations : (...,) int32
+        Active-set iterations used (0 for the closed forms).
+    """
+
+    weights: Array
+    fitness: Array
+    valid: Array
+    status: Array
+    iterations: Array
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def _check_databank(databank):
+    if not isinstance(databank, Databank):
+        raise ValueError(f"databank must be a facemocap_jax.Databank, got {type(databank).__name__}")
+
+
+def _feature_map(databank: Databank, dtype):
+    """(K, 3M) linear feature map and (3M,) neutral features."""
+    idx = databank.feature_idx
+    n0 = databank.neutral[idx].astype(dtype)  # (M, 3)
+    ex = databank.examples[:, idx].astype(dtype)  # (K, M, 3)
+    k, m = ex.shape[0], ex.shape[1]
+    b = (ex - n0[None]).reshape(k, 3 * m)
+    return b, n0.reshape(3 * m)
+
+
+def _targets(databank, targets, name="targets"):
+    """Validate targets -> (T, M, 3) array, squeeze flag, dtype."""
+    _check_databank(databank)
+    t = float_array(targets, name, finite=True, allow_nan=True)
+    m = databank.n_features
+    if t.ndim not in (2, 3) or t.shape[-1] != 3 or t.shape[-2] != m:
+        raise ValueError(f"{name} must have shape (M, 3) or (T, M, 3) with M = {m} (the "
+                         f"databank's feature points), got {tuple(t.shape)}")
+    single = t.ndim == 2
+    if single:
+        t = t[None]
+    dtype = jnp.result_type(t.dtype, databank.neutral.dtype)
+    return t.astype(dtype), single, dtype
+
+
+def _prepare(databank, t, dtype):
+    """Displacements d (T, 3M) with NaN -> 0, mask (T, 3M), present count (T,)."""
+    b, n0 = _feature_map(databank, dtype)
+    tt, mm = t.shape[0], t.shape[1]
+    present = ~jnp.isnan(t).any(axis=-1)  # (T, M)
+    flat = t.reshape(tt, 3 * mm)
+    m3 = jnp.broadcast_to(present[:, :, None], (tt, mm, 3)).reshape(tt, 3 * mm)
+    d = jnp.where(m3, flat - n0[None], jnp.zeros((), dtype))
+    return b, d, m3.astype(dtype), present.sum(axis=-1).astype(jnp.int32)
+
+
+def _rms(sse, count, dtype):
+    c = jnp.maximum(count, 1).astype(dtype)
+    return jnp.sqrt(jnp.maximum(sse, jnp.zeros((), dtype)) / c)
+
+
+# ----------------------------------------------------------------------------------------------
+# blend
+
+
+@jax.jit
+def _blend_impl(databank, w):
+    dtype = jnp.result_type(w.dtype, databank.neutral.dtype)
+    k, v = databank.examples.shape[0], databank.neutral.shape[0]
+    n = databank.neutral.astype(dtype)
+    deltas = (databank.examples.astype(dtype) - n[None]).reshape(k, 3 * v)
+    lead = w.shape[:-1]
+    flat = w.reshape(-1, k).astype(dtype)
+    out = flat @ deltas + n.reshape(1, 3 * v)
+    return out.reshape(*lead, v, 3)
+
+
+def blend(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, "... V 3"]:
+    """Blend the databank: ``neutral + sum_k w_k (examples[k] - neutral)``.
+
+    Parameters
+    ----------
+    databank : Databank
+        The example databank (K examples of V vertices).
+    weights : (..., K) float
+        Blend weights, any leading batch axes (e.g. frames).
+
+    Returns
+    -------
+    vertices : (..., V, 3) float
+        Blended faces; dtype is the common float type of ``weights`` and the databank.
+    """
+    _check_databank(databank)
+    w = float_array(weights, "weights")
+    if w.ndim < 1 or w.shape[-1] != databank.n_examples:
+        raise ValueError(f"weights must have shape (..., K) with K = {databank.n_examples}, "
+                         f"got {tuple(w.shape)}")
+    return _blend_impl(databank, w)
+
+
+@jax.jit
+def _blend_features_impl(databank, w):
+    dtype = jnp.result_type(w.dtype, databank.neutral.dtype)
+    b, n0 = _feature_map(databank, dtype)
+    k, m = b.shape[0], databank.feature_idx.shape[0]
+    lead = w.shape[:-1]
+    out = w.reshape(-1, k).astype(dtype) @ b + n0[None]
+    return out.reshape(*lead, m, 3)
+
+
+def blend_features(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, "... M 3"]:
+    """Feature points of a blend only (fast path of ``blend`` for the M markers).
+
+    Parameters
+    ----------
+    databank : Databank
+    weights : (..., K) float
+
+    Returns
+    -------
+    features : (..., M, 3) float
+        ``blend(databank, weights)[..., feature_idx, :]``.
+    """
+    _check_databank(databank)
+    w = float_array(weights, "weights")
+    if w.ndim < 1 or w.shape[-1] != databank.n_examples:
+        raise ValueError(f"weights must have shape (..., K) with K = {databank.n_examples}, "
+                         f"got {tuple(w.shape)}")
+    return _blend_features_impl(databank, w)
+
+
+@jax.jit
+def _fitness_impl(databank, w, t):
+    dtype = t.dtype
+    b, d, m3, count = _prepare(databank, t, dtype)
+    r = (w.astype(dtype) @ b - d) * m3
+    return _rms((r * r).sum(-1), count, dtype)
+
+
+def blend_fitness(databank: Databank, weights, targets) -> Float[Array, "..."]:
+    """The solvers' fitness: RMS feature-point distance over present (non-NaN) markers.
+
+    Parameters
+    ----------
+    databank : Databank
+    weights : (K,) or (T, K) float
+    targets : (M, 3) or (T, M, 3) float, NaN = missing marker
+
+    Returns
+    -------
+    fitness : () or (T,) float
+        0 for a frame with no present marker.
+    """
+    t, single, dtype = _targets(databank, targets)
+    w = float_array(weights, "weights")
+    k = databank.n_examples
+    if w.shape != ((k,) if single else (t.shape[0], k)):
+        raise ValueError(f"weights must have shape {((k,) if single else (t.shape[0], k))}, "
+                         f"got {tuple(w.shape)}")
+    out = _fitness_impl(databank, w.reshape(-1, k).astype(dtype), t)
+    return out[0] if single else out
+
+
+# ----------------------------------------------------------------------------------------------
+# genetic algorithm
+
+
+def _distinct(u, p):
+    """Map uniforms u (..., J) to J distinct ints in [0, p) (sequential draw without replacement)."""
+    j_total = u.shape[-1]
+    chosen = []
+    for j in range(j_total):
+        r = jnp.floor(u[..., j] * (p - j)).astype(jnp.int32)
+        r = jnp.minimum(r, p - j - 1)
+        if chosen:
+            s = jnp.sort(jnp.stack(chosen, axis=-1), axis=-1)
+            for i in range(j):
+                r = r + (r >= s[..., i]).astype(jnp.int32)
+        chosen.append(r)
+    return jnp.stack(chosen, axis=-1)
+
+
+def _project_simplex(v):
+    """Euclidean projection of rows of v (..., K) onto the probability simplex."""
+    k = v.shape[-1]
+    u = -jnp.sort(-v, axis=-1)
+    css = jnp.cumsum(u, axis=-1) - jnp.ones((), v.dtype)
+    ind = jnp.arange(1, k + 1, dtype=v.dtype)
+    cond = (u - css / ind.reshape((1,) * (v.ndim - 1) + (k,))) > 0
+    rho = jnp.sum(cond, axis=-1, keepdims=True)
+    theta = jnp.take_along_axis(css, rho - 1, axis=-1) / rho.astype(v.dtype)
+    return jnp.maximum(v - theta, jnp.zeros((), v.dtype))
+
+
+def _project(w, constraint):
+    if constraint == "convex":
+        return _project_simplex(w)
+    return jnp.clip(w, jnp.zeros((), w.dtype), jnp.ones((), w.dtype))
+
+
+@partial(jax.jit, static_argnames=("generations", "tournament_size", "offspring_per_generation",
+                                   "constraint", "mutation"))
+def _ga_impl(databank, t, pop0, keys, mutation_scale, min_markers, *, generations,
+             tournament_size, offspring_per_generation, constraint, mutation):
+    dtype = t.dtype
+    b, d, m3, count = _prepare(databank, t, dtype)
+    tt = t.shape[0]
+    p, k = pop0.shape[-2], pop0.shape[-1]
+    n, ts = offspring_per_generation, tournament_size
+
+    def draws(key):
+        k1, k2 = jax.random.split(key)
+        u = jax.random.uniform(k1, (generations, n * ts + n), dtype=dtype)
+        z = (jax.random.normal(k2, (generations, n, k), dtype=dtype) if mutation
+             else jnp.zeros((generations, n, 0), dtype))
+        return u, z
+
+    u, z = jax.vmap(draws)(keys)  # (T, G, n*ts+n), (T, G, n, K|0)
+    idx = _distinct(u[..., : n * ts], p).reshape(tt, generations, n, ts)
+    mix = u[..., n * ts:]  # (T, G, n)
+
+    def sse(w):  # w (T, J, K) -> (T, J)
+        r = (jnp.einsum("tjk,kc->tjc", w, b) - d[:, None]) * m3[:, None]
+        return (r * r).sum(-1)
+
+    pop = jnp.broadcast_to(pop0, (tt, p, k)) if pop0.ndim == 2 else pop0
+    fit = sse(pop)
+    best = jnp.argmin(fit, axis=-1)
+    best_w = jnp.take_along_axis(pop, best[:, None, None], axis=1)[:, 0]
+    best_f = jnp.take_along_axis(fit, best[:, None], axis=1)[:, 0]
+
+    def step(carry, xs):
+        pop, fit, best_w, best_f = carry
+        ix, a, zz = xs  # (T, n, ts), (T, n), (T, n, K|0)
+        fsel = jnp.take_along_axis(fit, ix.reshape(tt, n * ts), axis=1).reshape(tt, n, ts)
+        order = jnp.argsort(fsel, axis=-1)
+        ranked = jnp.take_along_axis(ix, order, axis=-1)
+        w1 = jnp.take_along_axis(pop, ranked[..., 0][..., None], axis=1)
+        w2 = jnp.take_along_axis(pop, ranked[..., 1][..., None], axis=1)
+        child = a[..., None] * w1 + (jnp.ones((), dtype) - a[..., None]) * w2
+        if mutation:
+            child = _project(child + mutation_scale * zz, constraint)
+        cf = sse(child)  # (T, n)
+        loser = ranked[..., -1]  # (T, n)
+        onehot = loser[..., None] == jnp.arange(p, dtype=jnp.int32)[None, None]  # (T, n, P)
+        hit = onehot.any(axis=1)  # (T, P)
+        src = jnp.argmax(onehot, axis=1)  # (T, P) which child goes there
+        new_w = jnp.take_along_axis(child, src[..., None], axis=1)
+        new_f = jnp.take_along_axis(cf, src, axis=1)
+        pop = jnp.where(hit[..., None], new_w, pop)
+        fit = jnp.where(hit, new_f, fit)
+        cb = jnp.argmin(cf, axis=-1)
+        cbf = jnp.take_along_axis(cf, cb[:, None], axis=1)[:, 0]
+        cbw = jnp.take_along_axis(child, cb[:, None, None], axis=1)[:, 0]
+        better = cbf < best_f
+        best_w = jnp.where(better[:, None], cbw, best_w)
+        best_f = jnp.where(better, cbf, best_f)
+        return (pop, fit, best_w, best_f), best_f
+
+    xs = (jnp.moveaxis(idx, 1, 0), jnp.moveaxis(mix, 1, 0), jnp.moveaxis(z, 1, 0))
+    (_, _, best_w, best_f), hist = jax.lax.scan(step, (pop, fit, best_w, best_f), xs)
+    valid = count >= min_markers
+    nan = jnp.full((), jnp.nan, dtype)
+    weights = jnp.where(valid[:, None], best_w, jnp.zeros((), dtype))
+    fitness = jnp.where(valid, _rms(best_f, count, dtype), nan)
+    history = jnp.where(valid[:, None], _rms(hist.T, count[:, None], dtype), nan)
+    return GAResult(weights, fitness, history, valid)
+
+
+def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
+             tournament_size: int = 3, offspring_per_generation: int = 1,
+             constraint: str = "convex", mutation_scale=0.0, extra_individuals=None,
+             min_markers: int = 3) -> GAResult:
+    """Blend weights by the paper's steady-state genetic algorithm (Zhu & Lee, section 4.2).
+
+    Paper mode (the defaults): the initial population is the K databank examples (one-hot
+    weights). Each generation draws ``tournament_size`` *distinct* individuals at random; the
+    worst of them (by fitness) is replaced by the arithmetic crossover of the two best,
+    ``child = a w1 + (1 - a) w2`` with ``a ~ U(0, 1)``, so every individual stays a convex
+    combination of examples. The best individual over all generations is returned.
+
+    Fitness is the RMS feature-point distance over present markers (module docstring).
+    The paper's settings are a weak search (70 evaluations for 25 unknowns): the result barely
+    improves on the best single example; see docs/blending.md. Stronger, documented options:
+    more ``generations``, ``offspring_per_generation > 1`` (disjoint tournaments in parallel,
+    ``offspring_per_generation * tournament_size <= P``), Gaussian ``mutation_scale`` (child
+    projected back onto the constraint set) and ``extra_individuals`` (e.g. least-squares seeds).
+
+    Parameters
+    ----------
+    databank : Databank
+        K examples, M feature points.
+    targets : (M, 3) or (T, M, 3) float
+        Target feature-point positions in databank space; NaN marks a missing marker.
+    key : jax.random.key
+        Keyword-only PRNG key. Frame ``t`` of a (T, M, 3) call uses
+        ``jax.random.split(key, T)[t]``; a single (M, 3) frame uses ``key`` itself. The same key
+        gives the same answer.
+    generations : int
+        Number of generations (each evaluates ``offspring_per_generation`` children).
+    tournament_size : int, >= 3
+        Individuals per tournament.
+    offspring_per_generation : int
+        Disjoint tournaments run in parallel per generation (1 = the paper).
+    constraint : {"convex", "box"}
+        ``"convex"``: the population is the K one-hot examples (whole-face bank).
+        ``"box"`` (delta bank): the all-zero individual (the neutral face) is added to the
+        population, so crossovers span ``{w >= 0, sum w <= 1}``; with mutation each weight is
+        clipped to [0, 1].
+    mutation_scale : float
+        Standard deviation of a Gaussian mutation added to each child (0 = the paper: none).
+    extra_individuals : (E, K) or (T, E, K) float, optional
+        Added to the initial population (e.g. least-squares solutions as seeds).
+    min_markers : int
+        Frames with fewer present markers are flagged invalid (weights 0, fitness NaN).
+
+    Returns
+    -------
+    GAResult
+        ``weights (..., K)``, ``fitness (...)``, ``history (..., generations)``, ``valid (...)``;
+        ``...`` is ``()`` for (M, 3) targets and ``(T,)`` for (T, M, 3).
+    """
+    t, single, dtype = _targets(databank, targets)
+    generations = check_positive(generations, "generations", integer=True)
+    tournament_size = check_positive(tournament_size, "tournament_size", integer=True)
+    if tournament_size < 3:
+        raise ValueError(f"tournament_size must be >= 3 (two winners and one loser), "
+                         f"got {tournament_size}")
+    offspring_per_generation = check_positive(offspring_per_generation,
+                                              "offspring_per_generation", integer=True)
+    check_option(constraint, "constraint", ("convex", "box"))
+    min_markers = check_positive(min_markers, "min_markers", integer=True, allow_zero=True)
+    k = databank.n_examples
+    pop0 = jnp.eye(k, dtype=dtype)
+    if constraint == "box":
+        pop0 = jnp.concatenate([pop0, jnp.zeros((1, k), dtype)], axis=0)
+    tt = t.shape[0]
+    if extra_individuals is not None:
+        e = float_array(extra_individuals, "extra_individuals", finite=True, allow_nan=False)
+        if e.ndim == 2 and e.shape[1] == k:
+            pop0 = jnp.concatenate([pop0, e.astype(dtype)], axis=0)
+        elif e.ndim == 3 and e.shape[0] == tt and e.shape[2] == k:
+            pop0 = jnp.concatenate([jnp.broadcast_to(pop0, (tt,) + pop0.shape),
+                                    e.astype(dtype)], axis=1)
+        else:
+            raise ValueError(f"extra_individuals must have shape (E, {k}) or ({tt}, E, {k}), "
+                             f"got {tuple(e.shape)}")
+    p = pop0.shape[-2]
+    if offspring_per_generation * tournament_size > p:
+        raise ValueError(
+            f"offspring_per_generation * tournament_size must be <= the population size {p} "
+            f"(disjoint tournaments), got {offspring_per_generation} * {tournament_size}")
+    try:
+        keys = jax.random.split(key, tt) if not single else jnp.asarray(key)[None]
+    except Exception as err:
+        raise ValueError(f"key must be a jax.random.key, got {type(key).__name__}: {err}") \
+            from None
+    ms = float_array(mutation_scale, "mutation_scale")
+    if ms.ndim != 0:
+        raise ValueError(f"mutation_scale must be a scalar, got shape {tuple(ms.shape)}")
+    mutation = (not is_concrete(ms)) or float(ms) != 0.0
+    out = _ga_impl(databank, t, pop0, keys, ms.astype(dtype), jnp.asarray(min_markers, jnp.int32),
+                   generations=generations, tournament_size=tournament_size,
+                   offspring_per_generation=offspring_per_generation, constraint=constraint,
+                   mutation=mutation)
+    if single:
+        out = GAResult(*(x[0] for x in out))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# least squares
+
+
+def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
+    """Primal active-set QP for one frame: min 0.5 w'Hw - g'w, lo <= w <= hi, (a'w = 1).
+
+    Starts from a feasible ``w0`` with the bounds in ``atlo0`` active; each iteration solves the
+    equality-constrained problem on the free set by a (K+1) KKT system, steps to it or to the
+    first blocking bound (which becomes active), and at a stationary point releases the bound
+    with the most negative multiplier (Lawson-Hanson style). Returns w, iterations, converged.
+    """
+    k = h.shape[0]
+    dtype = h.dtype
+    eps = jnp.finfo(dtype).eps
+    scale = jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(jnp.diagonal(h))) + jnp.ones((), dtype)
+    tol = jnp.sqrt(eps) * scale
+    eye = jnp.eye(k, dtype=dtype)
+    zero = jnp.zeros((), dtype)
+    one = jnp.ones((), dtype)
+    inf = jnp.full((), jnp.inf, dtype)
+
+    def kkt(w, atlo, athi):
+        free = ~(atlo | athi)
+        gr = h @ w - g
+        ff = free[:, None] & free[None, :]
+        hk = jnp.where(ff, h, eye)  # SPD: free block of H, identity elsewhere
+        rhs = jnp.where(free, -gr, zero)
+        chol = jax.scipy.linalg.cho_factor(hk, lower=True)
+        if use_eq:
+            af = jnp.where(free, a, zero)
+            x = jax.scipy.linalg.cho_solve(chol, jnp.stack([rhs, af], axis=1))
+            den = af @ x[:, 1]
+            nu = jnp.where(den > zero, (af @ x[:, 0]) / jnp.where(den > zero, den, one), zero)
+            p = x[:, 0] - nu * x[:, 1]
+        else:
+            p = jax.scipy.linalg.cho_solve(chol, rhs[:, None])[:, 0]
+            nu = zero
+        return free, gr, jnp.where(free, p, zero), nu
+
+    def cond(state):
+        _, _, _, it, done = state
+        return (~done) & (it < max_iter)
+
+    def body(state):
+        w, atlo, athi, it, _ = state
+        free, gr, p, nu = kkt(w, atlo, athi)
+        # largest feasible step along p
+        neg = free & (p < zero)
+        pos = free & (p > zero)
+        alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
+        ahi = jnp.where(pos, (hi - w) / jnp.where(pos, p, one), inf)
+        amin = jnp.minimum(alo, ahi)
+        j = jnp.argmin(amin)
+        alpha = jnp.clip(amin[j], zero, one)
+        blocked = amin[j] < one
+        w_new = w + alpha * p
+        # blocked: put variable j on its bound
+        to_lo = blocked & (alo[j] <= ahi[j])
+        to_hi = blocked & ~(alo[j] <= ahi[j])
+        onej = jnp.arange(k) == j
+        w_new = jnp.where(onej & to_lo, lo, jnp.where(onej & to_hi, hi, w_new))
+        w_new = jnp.clip(w_new, lo, hi)
+        atlo_n = atlo | (onej & to_lo)
+        athi_n = athi | (onej & to_hi)
+        # stationary: multipliers of active bounds at the new point
+        grn = h @ w_new - g + nu * a
+        viol = jnp.where(atlo, -grn, jnp.where(athi, grn, -inf))  # > tol: release it
+        r = jnp.argmax(viol)
+        opt = viol[r] <= tol
+        release = (~blocked) & (~opt)
+        onr = jnp.arange(k) == r
+        atlo_n = jnp.where(release & onr, False, atlo_n)
+        athi_n = jnp.where(release & onr, False, athi_n)
+        done = (~blocked) & opt
+        return w_new, atlo_n, athi_n, it + 1, done
+
+    state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    w, _, _, it, done = jax.lax.while_loop(cond, body, state)
+    return w, it, done
+
+
+def _eq_solve(h, g, a):
+    """argmin 0.5 w'Hw - g'w subject to a'w = 1 (H SPD), by one Cholesky with two RHS."""
+    x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h, lower=True),
+                                   jnp.stack([g, a], axis=1))
+    nu = (a @ x[:, 0] - jnp.ones((), h.dtype)) / (a @ x[:, 1])
+    return x[:, 0] - nu * x[:, 1]
+
+
+def _second_diff(t, dtype):
+    """(T-2, T) second-difference matrix (numpy)."""
+    d = np.zeros((max(t - 2, 0), t))
+    for i in range(t - 2):
+        d[i, i:i + 3] = (1.0, -2.0, 1.0)
+    return jnp.asarray(d, dtype)
+
+
+@partial(jax.jit, static_argnames=("constraint", "masked", "max_iter", "smooth"))
+def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked, max_iter,
+              smooth):
+    dtype = t.dtype
+    b, d, m3, count = _prepare(databank, t, dtype)
+    tt = t.shape[0]
+    k = b.shape[0]
+    zero = jnp.zeros((), dtype)
+    one = jnp.ones((), dtype)
+    valid = count >= min_markers
+    iters = jnp.zeros((tt,), jnp.int32)
+    conv = jnp.ones((tt,), bool)
+
+    if constraint == "none":
+        # w = 1/K + N z with N an orthonormal basis of {sum = 0}: unconstrained in z.
+        q, _ = jnp.linalg.qr(jnp.concatenate(
+            [jnp.ones((k, 1), dtype), jnp.eye(k, dtype=dtype)[:, : k - 1]], axis=1))
+        nb = q[:, 1:]  # (K, K-1)
+        w0 = jnp.full((k,), 1.0 / k, dtype)
+        a = (nb.T @ b).T  # (3M, K-1)
+        rhs = d - (w0 @ b)[None]  # (T, 3M)
+        sr = jnp.sqrt(ridge)
+        reg = sr * jnp.eye(k - 1, dtype=dtype)
+        if smooth:
+            am = m3[:, :, None] * a[None]  # (T, 3M, K-1)
+            hz = jnp.einsum("tck,tcl->tkl", am, am) + ridge * jnp.eye(k - 1, dtype=dtype)[None]
+            gz = jnp.einsum("tck,tc->tk", am, rhs * m3)
+            dd = _second_diff(tt, dtype)
+            lap = smoothness * (dd.T @ dd)  # (T, T)
+            big = (jnp.einsum("tkl,ts->tksl", hz, jnp.eye(tt, dtype=dtype))
+                   + jnp.einsum("ts,kl->tksl", lap, jnp.eye(k - 1, dtype=dtype)))
+            n = tt * (k - 1)
+            z = jnp.linalg.solve(big.reshape(n, n), gz.reshape(n)).reshape(tt, k - 1)
+        elif masked:
+            def one_frame(mrow, r):
+                aa = jnp.concatenate([mrow[:, None] * a, reg], axis=0)
+                rr = jnp.concatenate([mrow * r, jnp.zeros((k - 1,), dtype)])
+                return jnp.linalg.pinv(aa) @ rr
+            z = jax.vmap(one_frame)(m3, rhs)
+        else:
+            pinv = jnp.linalg.pinv(jnp.concatenate([a, reg], axis=0))[:, : a.shape[0]]
+            z = rhs @ pinv.T
+        w = w0[None] + z @ nb.T
+    else:
+        if smooth:
+            raise NotImplementedError  # guarded in the wrapper
+        bm = m3[:, None, :] * b[None]  # (T, K, 3M)
+        h = jnp.einsum("tkc,tlc->tkl", bm, b[None] * m3[:, None, :]) \
+            + ridge * jnp.eye(k, dtype=dtype)[None]
+        g = jnp.einsum("tkc,tc->tk", bm, d)
+        # Jacobi scaling w = s * v for conditioning
+        diag = jnp.diagonal(h, axis1=1, axis2=2)
+        dmax = jnp.max(diag, axis=1, keepdims=True)
+        tiny = jnp.finfo(dtype).eps * dmax
+        s = jnp.where(diag > tiny, 1.0 / jnp.sqrt(jnp.where(diag > tiny, diag, one)), one)
+        hs = s[:, :, None] * h * s[:, None, :] + (jnp.sqrt(jnp.finfo(dtype).eps) * 1e-2) * \
+            jnp.eye(k, dtype=dtype)[None]
+        gs = s * g
+        lo = jnp.zeros((tt, k), dtype)
+        # warm start: the unconstrained (box) / affine (convex) solution projected onto the
+        # feasible set; bounds active where the projection put a weight on them.
+        if constraint == "box":
+            hi = 1.0 / s
+            wu = jax.vmap(lambda hh, gg: jax.scipy.linalg.cho_solve(
+                jax.scipy.linalg.cho_factor(hh, lower=True), gg[:, None])[:, 0])(hs, gs) * s
+            wst = jnp.clip(wu, zero, one)
+            atlo0 = wst <= zero
+            athi0 = wst >= one
+            v0 = jnp.where(atlo0, zero, jnp.where(athi0, hi, wst / s))
+            av = jnp.zeros((tt, k), dtype)
+            use_eq = False
+        else:
+            hi = jnp.full((tt, k), jnp.inf, dtype)
+            wu = jax.vmap(lambda hh, gg, aa: _eq_solve(hh, gg, aa))(hs, gs, s) * s
+            wst = _project_simplex(wu)
+            atlo0 = wst <= zero
+            athi0 = jnp.zeros((tt, k), bool)
+            v0 = jnp.where(atlo0, zero, wst / s)
+            av = s
+            use_eq = True
+        solve = jax.vmap(partial(_active_set, use_eq=use_eq, max_iter=max_iter))
+        v, iters, conv = solve(hs, gs, lo, hi, av, w0=v0, atlo0=atlo0, athi0=athi0)
+        w = v * s
+        if constraint == "box":
+            w = jnp.clip(w, zero, one)
+        else:
+            w = jnp.maximum(w, zero)
+            w = w / w.sum(axis=1, keepdims=True)
+    r = (w @ b - d) * m3
+    fit = _rms((r * r).sum(-1), count, dtype)
+    nan = jnp.full((), jnp.nan, dtype)
+    status = jnp.where(valid, jnp.where(conv, 0, 1), 2).astype(jnp.int32)
+    return LSQResult(jnp.where(valid[:, None], w, zero), jnp.where(valid, fit, nan), valid,
+                     status, iters.astype(jnp.int32))
+
+
+def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
+              smoothness=0.0, min_markers: int = 3, max_iter: int | None = None) -> LSQResult:
+    """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
+
+    Minimises ``sum_{present m} |blend_features(w)[m] - target[m]|^2 + ridge |w|^2`` per frame
+    (plus ``smoothness * sum_t |w_{t-1} - 2 w_t + w_{t+1}|^2`` jointly over the take), subject to
+
+    * ``"none"``: affine, ``sum w = 1`` (closed form: a pseudo-inverse in the null space of the
+      sum constraint, computed once per call; per frame when markers are missing);
+    * ``"convex"``: simplex, ``w >= 0``, ``sum w = 1`` (whole-face bank);
+    * ``"box"``: each ``w_k`` in [0, 1], no sum constraint (delta bank).
+
+    ``"convex"`` and ``"box"`` are solved exactly per frame by a primal active-set method
+    (Lawson-Hanson style, KKT solves of size K+1 with Jacobi column scaling) in a
+    ``lax.while_loop`` with an iteration cap, vmapped over frames; ``status`` reports frames
+    that hit the cap. Accuracy follows the conditioning of the bank: the normal equations square
+    it, so use float64 (x64) or a ridge for badly conditioned banks in float32.
+
+    Parameters
+    ----------
+    databank : Databank
+    targets : (M, 3) or (T, M, 3) float
+        Target feature points in databank space; NaN = missing marker (left out of the fit).
+    constraint : {"none", "convex", "box"}
+    ridge : float >= 0
+        Tikhonov weight on ``|w|^2`` (for ``"none"``: on the deviation from uniform weights).
+    smoothness : float >= 0
+        Weight of the second-difference penalty over frames (needs (T, M, 3) targets; supported
+        for ``constraint="none"``, solved as one dense joint system: keep T * K moderate).
+    min_markers : int
+        Frames with fewer present markers are flagged invalid (weights 0, fitness NaN).
+    max_iter : int, optional
+        Active-set iteration cap (default ``3 K + 10``).
+
+    Returns
+    -------
+    LSQResult
+        ``weights (..., K)``, ``fitness (...)``, ``valid (...)``, ``status (...)``,
+        ``iterations (...)``.
+    """
+    t, single, dtype = _targets(databank, targets)
+    check_option(constraint, "constraint", ("none", "convex", "box"))
+    min_markers = check_positive(min_markers, "min_markers", integer=True, allow_zero=True)
+    k = databank.n_examples
+    if max_iter is None:
+        max_iter = 3 * k + 10
+    max_iter = check_positive(max_iter, "max_iter", integer=True)
+    vals = {}
+    for name, val in (("ridge", ridge), ("smoothness", smoothness)):
+        arr = float_array(val, name)
+        if arr.ndim != 0:
+            raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
+        if is_concrete(arr):
+            check_positive(float(arr), name, allow_zero=True)
+        vals[name] = arr.astype(dtype)
+    smooth = (not is_concrete(vals["smoothness"])) or float(vals["smoothness"]) != 0.0
+    if smooth and single:
+        raise ValueError("smoothness needs a take: targets of shape (T, M, 3), got (M, 3)")
+    if smooth and constraint != "none":
+        raise ValueError(f"smoothness > 0 is implemented for constraint='none' only, got "
+                         f"constraint={constraint!r}")
+    if constraint == "none" and k < 2:
+        raise ValueError("constraint='none' needs at least 2 examples (K >= 2), got K = 1")
+    masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
+    out = _lsq_impl(databank, t, vals["ridge"], vals["smoothness"],
+                    jnp.asarray(min_markers, jnp.int32), constraint=constraint, masked=masked,
+                    max_iter=max_iter, smooth=smooth)
+    if single:
+        out = LSQResult(*(x[0] for x in out))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# builders
+
+#: The 25-example whole-face bank of ``databank_from_ict(bank="paper25")``: neutral, 10
+#: expressions and 14 visemes (the MPEG-4 viseme classes), each a combination of ICT shapes
+#: (ICT name -> weight). The paper used 11 expressions and 14 visemes of one person; ICT has no
+#: tongue shape, so tongue visemes (TH, T/D, N/L) differ only by jaw and lip shapes.
+PAPER25_RECIPES: dict[str, dict[str, float]] = {
+    "neutral": {},
+    "smile": {"mouthSmile_L": 0.8, "mouthSmile_R": 0.8, "cheekSquint_L": 0.5,
+              "cheekSquint_R": 0.5},
+    "laugh": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "jawOpen": 0.4, "cheekSquint_L": 0.7,
+              "cheekSquint_R": 0.7, "eyeSquint_L": 0.4, "eyeSquint_R": 0.4},
+    "sad": {"mouthFrown_L": 0.8, "mouthFrown_R": 0.8, "browInnerUp_L": 0.7,
+            "browInnerUp_R": 0.7, "mouthShrugLower": 0.3},
+    "angry": {"browDown_L": 1.0, "browDown_R": 1.0, "noseSneer_L": 0.6, "noseSneer_R": 0.6,
+              "mouthPress_L": 0.5, "mouthPress_R": 0.5, "eyeSquint_L": 0.4, "eyeSquint_R": 0.4},
+    "surprise": {"browInnerUp_L": 1.0, "browInnerUp_R": 1.0, "browOuterUp_L": 1.0,
+                 "browOuterUp_R": 1.0, "eyeWide_L": 1.0, "eyeWide_R": 1.0, "jawOpen": 0.5},
+    "fear": {"browInnerUp_L": 0.8, "browInnerUp_R": 0.8, "eyeWide_L": 0.8, "eyeWide_R": 0.8,
+             "mouthStretch_L": 0.7, "mouthStretch_R": 0.7, "jawOpen": 0.2},
+    "disgust": {"noseSneer_L": 1.0, "noseSneer_R": 1.0, "mouthUpperUp_L": 0.7,
+                "mouthUpperUp_R": 0.7, "browDown_L": 0.4, "browDown_R": 0.4,
+                "cheekSquint_L": 0.4, "cheekSquint_R": 0.4},
+    "smirk_left": {"mouthSmile_L": 0.7, "mouthDimple_L": 0.5, "eyeSquint_L": 0.2,
+                   "mouthLeft": 0.2},
+    "eyes_closed": {"eyeBlink_L": 1.0, "eyeBlink_R": 1.0},
+    "cheek_puff": {"cheekPuff_L": 1.0, "cheekPuff_R": 1.0, "mouthPress_L": 0.3,
+                   "mouthPress_R": 0.3},
+    "viseme_PBM": {"mouthPress_L": 0.7, "mouthPress_R": 0.7, "mouthRollLower": 0.3,
+                   "mouthRollUpper": 0.3},
+    "viseme_FV": {"mouthRollLower": 0.6, "mouthUpperUp_L": 0.3, "mouthUpperUp_R": 0.3,
+                  "jawOpen": 0.1},
+    "viseme_TH": {"jawOpen": 0.2, "mouthLowerDown_L": 0.2, "mouthLowerDown_R": 0.2,
+                  "mouthUpperUp_L": 0.2, "mouthUpperUp_R": 0.2},
+    "viseme_TD": {"jawOpen": 0.15, "mouthStretch_L": 0.2, "mouthStretch_R": 0.2},
+    "viseme_KG": {"jawOpen": 0.3, "mouthStretch_L": 0.2, "mouthStretch_R": 0.2},
+    "viseme_CH": {"mouthFunnel": 0.6, "mouthShrugUpper": 0.3, "jawOpen": 0.15},
+    "viseme_SZ": {"mouthStretch_L": 0.4, "mouthStretch_R": 0.4, "mouthSmile_L": 0.2,
+                  "mouthSmile_R": 0.2, "jawOpen": 0.05},
+    "viseme_NL": {"jawOpen": 0.2, "mouthLowerDown_L": 0.3, "mouthLowerDown_R": 0.3},
+    "viseme_R": {"mouthPucker": 0.4, "mouthFunnel": 0.3, "jawOpen": 0.1},
+    "viseme_AA": {"jawOpen": 0.7, "mouthLowerDown_L": 0.3, "mouthLowerDown_R": 0.3},
+    "viseme_EH": {"jawOpen": 0.35, "mouthStretch_L": 0.4, "mouthStretch_R": 0.4,
+                  "mouthSmile_L": 0.2, "mouthSmile_R": 0.2},
+    "viseme_IH": {"jawOpen": 0.15, "mouthSmile_L": 0.5, "mouthSmile_R": 0.5,
+                  "mouthStretch_L": 0.3, "mouthStretch_R": 0.3},
+    "viseme_OH": {"jawOpen": 0.45, "mouthFunnel": 0.7},
+    "viseme_UU": {"mouthPucker": 1.0, "mouthFunnel": 0.3, "jawOpen": 0.1},
+}
+
+
+def _load_ict(model):
+    if isinstance(model, (str, os.PathLike)):
+        path = Path(model)
+        if not path.is_file():
+            raise ValueError(f"ict model path {str(path)!r} does not exist")
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    if isinstance(model, Mapping):
+        return model
+    if hasattr(model, "_asdict"):
+        return model._asdict()
+    if hasattr(model, "__dict__"):
+        return {k: getattr(model, k) for k in dir(model) if not k.startswith("_")}
+    raise ValueError(f"ict_model must be a path to ict_facekit_face.npz or a mapping of its "
+                     f"arrays, got {type(model).__name__}")
+
+
+def _feature_lookup(feature_names, feature_idx, n_vertices):
+    if feature_idx is not None:
+        idx = np.asarray(feature_idx)
+        names = (tuple(feature_names) if feature_names is not None
+                 else tuple(f"v{int(i)}" for i in idx))
+        return idx, names
+    from . import mpeg4
+
+    table = getattr(mpeg4, "ICT_FEATURE_VERTICES", None)
+    if table is None:
+        raise ValueError("feature_idx is required: facemocap_jax.mpeg4.ICT_FEATURE_VERTICES "
+                         "is not available")
+    if feature_names is None:
+        feature_names = mpeg4.DEFAULT_MARKERS
+    missing = [n for n in feature_names if n not in table]
+    if missing:
+        raise ValueError(f"feature_names {missing} have no ICT vertex in "
+                         f"mpeg4.ICT_FEATURE_VERTICES")
+    return np.asarray([int(table[n]) for n in feature_names]), tuple(feature_names)
+
+
+def databank_from_ict(ict_model, *, bank: str = "paper25", identity_coeffs=None,
+                      region: str = "face", feature_names: Sequence[str] | None = None,
+                      feature_idx=None, dtype=None) -> Databank:
+    """A databank from the ICT-FaceKit model (``ict_facekit_face.npz``, centimetres).
+
+    Parameters
+    ----------
+    ict_model : path or mapping
+        Path to ``ict_facekit_face.npz`` or a mapping with its arrays (``neutral``,
+        ``expression_names``, ``expression_deltas``, ``identity_deltas``, ``face_tris``,
+        ``headneck_tris``).
+    bank : {"paper25", "shapes53"}
+        ``"paper25"``: 25 whole-face examples (neutral, 10 expressions, 14 visemes) made from
+        the ICT shapes by ``PAPER25_RECIPES`` (use ``constraint="convex"``/``"none"``).
+        ``"shapes53"``: the 53 ICT expression shapes, each ``neutral + delta`` (delta bank, use
+        ``constraint="box"``).
+    identity_coeffs : (<= 8,) float, optional
+        ICT identity coefficients: neutral = generic neutral + sum_i c_i identity_deltas[i].
+        The expression deltas are added to that neutral (as ICT-FaceKit does).
+    region : {"face", "full"}
+        ``"face"``: vertices [0, 9409) and ``face_tris`` (dense errors are about the face);
+        ``"full"``: all 11248 kept vertices, face and head/neck triangles.
+    feature_names : sequence of str, optional
+        Marker names (default ``mpeg4.DEFAULT_MARKERS``), looked up in
+        ``mpeg4.ICT_FEATURE_VERTICES`` unless ``feature_idx`` is given.
+    feature_idx : (M,) int, optional
+        Explicit feature vertex ids (overrides the lookup).
+    dtype : numpy dtype, optional
+        float32 (default) or float64 (with x64 enabled).
+
+    Returns
+    -------
+    Databank
+
+    Notes
+    -----
+    The ``paper25`` recipes (ICT shape: weight):
+
+    ============  ===============================================================
+    example       recipe
+    ============  ===============================================================
+    neutral       (none)
+    smile         mouthSmile_L/R .8, cheekSquint_L/R .5
+    laugh         mouthSmile_L/R 1, jawOpen .4, cheekSquint_L/R .7, eyeSquint_L/R .4
+    sad           mouthFrown_L/R .8, browInnerUp_L/R .7, mouthShrugLower .3
+    angry         browDown_L/R 1, noseSneer_L/R .6, mouthPress_L/R .5, eyeSquint_L/R .4
+    surprise      browInnerUp_L/R 1, browOuterUp_L/R 1, eyeWide_L/R 1, jawOpen .5
+    fear          browInnerUp_L/R .8, eyeWide_L/R .8, mouthStretch_L/R .7, jawOpen .2
+    disgust       noseSneer_L/R 1, mouthUpperUp_L/R .7, browDown_L/R .4, cheekSquint_L/R .4
+    smirk_left    mouthSmile_L .7, mouthDimple_L .5, eyeSquint_L .2, mouthLeft .2
+    eyes_closed   eyeBlink_L/R 1
+    cheek_puff    cheekPuff_L/R 1, mouthPress_L/R .3
+    viseme_PBM    mouthPress_L/R .7, mouthRollLower .3, mouthRollUpper .3
+    viseme_FV     mouthRollLower .6, mouthUpperUp_L/R .3, jawOpen .1
+    viseme_TH     jawOpen .2, mouthLowerDown_L/R .2, mouthUpperUp_L/R .2
+    viseme_TD     jawOpen .15, mouthStretch_L/R .2
+    viseme_KG     jawOpen .3, mouthStretch_L/R .2
+    viseme_CH     mouthFunnel .6, mouthShrugUpper .3, jawOpen .15
+    viseme_SZ     mouthStretch_L/R .4, mouthSmile_L/R .2, jawOpen .05
+    viseme_NL     jawOpen .2, mouthLowerDown_L/R .3
+    viseme_R      mouthPucker .4, mouthFunnel .3, jawOpen .1
+    viseme_AA     jawOpen .7, mouthLowerDown_L/R .3
+    viseme_EH     jawOpen .35, mouthStretch_L/R .4, mouthSmile_L/R .2
+    viseme_IH     jawOpen .15, mouthSmile_L/R .5, mouthStretch_L/R .3
+    viseme_OH     jawOpen .45, mouthFunnel .7
+    viseme_UU     mouthPucker 1, mouthFunnel .3, jawOpen .1
+    ============  ===============================================================
+    """
+    check_option(bank, "bank", ("paper25", "shapes53"))
+    check_option(region, "region", ("face", "full"))
+    z = _load_ict(ict_model)
+    for key_ in ("neutral", "expression_names", "expression_deltas", "face_tris"):
+        if key_ not in z:
+            raise ValueError(f"ict_model is missing the array {key_!r}")
+    neutral = np.asarray(z["neutral"], np.float64)
+    deltas = np.asarray(z["expression_deltas"], np.float64)
+    names = [str(n) for n in np.asarray(z["expression_names"])]
+    if identity_coeffs is not None:
+        c = np.asarray(identity_coeffs, np.float64)
+        ids = np.asarray(z["identity_deltas"], np.float64)
+        if c.ndim != 1 or c.shape[0] > ids.shape[0]:
+            raise ValueError(f"identity_coeffs must have shape (n <= {ids.shape[0]},), "
+                             f"got {c.shape}")
+        neutral = neutral + np.tensordot(c, ids[: c.shape[0]], axes=1)
+    if region == "face":
+        nv = 9409
+        if "face_vertex_range" in z:
+            nv = int(np.asarray(z["face_vertex_range"])[1])
+        faces = np.asarray(z["face_tris"])
+    else:
+        nv = neutral.shape[0]
+        faces = np.concatenate([np.asarray(z["face_tris"]), np.asarray(z["headneck_tris"])])
+    neutral = neutral[:nv]
+    deltas = deltas[:, :nv]
+    if bank == "shapes53":
+        ex = neutral[None] + deltas
+        ex_names = tuple(names)
+    else:
+        ex, ex_names = [], []
+        for ename, recipe in PAPER25_RECIPES.items():
+            shape = neutral.copy()
+            for sname, wgt in recipe.items():
+                shape += wgt * deltas[names.index(sname)]
+            ex.append(shape)
+            ex_names.append(ename)
+        ex = np.stack(ex)
+        ex_names = tuple(ex_names)
+    idx, fnames = _feature_lookup(feature_names, feature_idx, nv)
+    dt = np.dtype(dtype) if dtype is not None else np.dtype(np.float32)
+    return Databank(jnp.asarray(neutral.astype(dt)), jnp.asarray(ex.astype(dt)), faces, idx,
+                    fnames, ex_names)
+
+
+def databank_from_meshes(folder_or_paths, *, neutral=None, feature_idx,
+                         feature_names: Sequence[str] | None = None, include_neutral: bool = True,
+                         dtype=None) -> Databank:
+    """A databank from consistent meshes on disk (OBJ/PLY/..., read with trimesh process=False).
+
+    Parameters
+    ----------
+    folder_or_paths : path or sequence of paths
+        A folder (every ``.obj``/``.ply``/``.off``/``.stl`` file in it, sorted by name) or a list
+        of mesh files. All must share one topology (vertex count and faces).
+    neutral : path, str or int, optional
+        The neutral face: a path, a file stem among the files, or an index into them. Default:
+        the file whose stem is ``"neutral"``.
+    feature_idx : (M,) int
+        Feature vertex ids.
+    feature_names : sequence of str, optional
+        Default ``("f0", "f1", ...)``.
+    include_neutral : bool
+        Also put the neutral face in the examples (first), so convex blends can reach it.
+    dtype : numpy dtype, optional
+        float32 (default) or float64.
+
+    Returns
+    -------
+    Databank
+        Example names are the file stems.
+    """
+    import trimesh
+
+    if isinstance(folder_or_paths, (str, os.PathLike)) and Path(folder_or_paths).is_dir():
+        folder = Path(folder_or_paths)
+        paths = sorted(p for p in folder.iterdir()
+                       if p.suffix.lower() in (".obj", ".ply", ".off", ".stl"))
+    elif isinstance(folder_or_paths, (str, os.PathLike)):
+        raise ValueError(f"folder_or_paths {str(folder_or_paths)!r} is not a folder")
+    else:
+        paths = [Path(p) for p in folder_or_paths]
+    if not paths:
+        raise ValueError(f"folder_or_paths holds no mesh files, got {folder_or_paths!r}")
+    stems = [p.stem for p in paths]
+    if neutral is None:
+        if "neutral" not in stems:
+            raise ValueError("neutral must name the neutral mesh: no file called 'neutral.*' "
+                             f"among {stems}")
+        ni = stems.index("neutral")
+    elif isinstance(neutral, int):
+        if not -len(paths) <= neutral < len(paths):
+            raise ValueError(f"neutral index must be in [0, {len(paths)}), got {neutral}")
+        ni = neutral % len(paths)
+    elif str(neutral) in stems:
+        ni = stems.index(str(neutral))
+    else:
+        np_ = Path(neutral)
+        if not np_.is_file():
+            raise ValueError(f"neutral {str(neutral)!r} is neither a file nor one of {stems}")
+        paths = [np_] + paths
+        stems = [np_.stem] + stems
+        ni = 0
+
+    def load(p):
+        if not p.is_file():
+            raise ValueError(f"mesh file {str(p)!r} does not exist")
+        m = trimesh.load(str(p), process=False, force="mesh")
+        return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+    nv, nf = load(paths[ni])
+    shapes, names = [], []
+    for i, p in enumerate(paths):
+        if i == ni:
+            if include_neutral:
+                shapes.insert(0, nv)
+                names.insert(0, stems[i])
+            continue
+        v, f = load(p)
+        if v.shape != nv.shape or f.shape != nf.shape or not np.array_equal(f, nf):
+            raise ValueError(f"mesh {str(p)!r} has another topology than the neutral "
+                             f"{str(paths[ni])!r}: {v.shape[0]} vertices / {f.shape[0]} faces, "
+                             f"expected {nv.shape[0]} / {nf.shape[0]} with identical faces")
+        shapes.append(v)
+        names.append(stems[i])
+    if not shapes:
+        raise ValueError("the databank needs at least one example (got only the neutral mesh "
+                         "with include_neutral=False)")
+    idx = np.asarray(feature_idx)
+    if feature_names is None:
+        feature_names = tuple(f"f{i}" for i in range(idx.shape[0]))
+    dt = np.dtype(dtype) if dtype is not None else np.dtype(np.float32)
+    return Databank(jnp.asarray(nv.astype(dt)), jnp.asarray(np.stack(shapes).astype(dt)), nf,
+                    idx, tuple(feature_names), tuple(names))
+
+
+def databank_from_synthetic(face=None, *, feature_names: Sequence[str] | None = None,
+                            include_neutral: bool = True) -> Databank:
+    """A databank from ``facemocap_jax.datasets.synthetic_face()`` (or a compatible tuple).
+
+    Parameters
+    ----------
+    face : object, optional
+        The result of ``datasets.synthetic_face()`` (default: call it). It must provide the
+        neutral ``Mesh``, the expression full shapes ``(K, V, 3)`` (or a name -> shape mapping)
+        and a ``feature_vertices`` mapping name -> vertex id, either as attributes
+        (``neutral``, ``expressions``, ``feature_vertices``, optional ``expression_names``) or
+        as a 3-tuple in that order.
+    feature_names : sequence of str, optional
+        Subset/order of the feature points (default: all, in mapping order).
+    include_neutral : bool
+        Put the neutral face first in the examples.
+
+    Returns
+    -------
+    Databank
+    """
+    if face is None:
+        from . import datasets
+
+        face = datasets.synthetic_face()
+    if isinstance(face, tuple) and not hasattr(face, "_fields"):
+        mesh, expr, fv = face[:3]
+        enames = None
+    else:
+        get = face.get if isinstance(face, Mapping) else (lambda k, d=None: getattr(face, k, d))
+        mesh = get("neutral")
+        expr = get("expressions")
+        if expr is None:
+            expr = get("expression_shapes")
+        fv = get("feature_vertices")
+        enames = get("expression_names")
+    if mesh is None or expr is None or fv is None:
+        raise ValueError("face must provide neutral, expressions and feature_vertices")
+    if isinstance(expr, Mapping):
+        enames = list(expr.keys())
+        expr = np.stack([np.asarray(v) for v in expr.values()])
+    expr = np.asarray(expr)
+    if isinstance(mesh, Mesh):
+        nverts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    else:
+        nverts, faces = np.asarray(mesh[0]), np.asarray(mesh[1])
+    if enames is None:
+        enames = [f"expression{i}" for i in range(expr.shape[0])]
+    enames = [str(e) for e in enames]
+    if feature_names is None:
+        feature_names = list(fv.keys())
+    idx = [int(fv[n]) for n in feature_names]
+    ex = expr.astype(nverts.dtype)
+    if include_neutral:
+        ex = np.concatenate([nverts[None], ex])
+        enames = ["neutral"] + enames
+    return Databank(jnp.asarray(nverts), jnp.asarray(ex), faces, np.asarray(idx),
+                    tuple(feature_names), tuple(enames))
