@@ -294,7 +294,7 @@ def _build_matrices(tgt_pts, tgt_nrm, tgt_nok, src_pts, src_nrm, src_nok, table,
     return m, scales, valid
 
 
-def local_frames(mesh: Mesh, *, rings: int = 1):
+def local_frames(mesh: Mesh, *, rings: int = 2):
     """Per-vertex local frames of a mesh (the frames :func:`clone_map` uses on the target).
 
     Parameters
@@ -468,7 +468,7 @@ def _same_faces(a: Mesh, b: Mesh) -> bool:
 
 
 def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None,
-              source_landmarks=None, target_landmarks=None, rings: int = 1,
+              source_landmarks=None, target_landmarks=None, rings: int = 2,
               normal_scale: str = "tangent", max_scale_ratio: float = 3.0,
               kernel: str = "thin_plate_spline", smoothing: float = 0.0,
               projection: str = "closest", warn: bool = True) -> CloneMap:
@@ -486,7 +486,8 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
     source_landmarks, target_landmarks : (L,) int or (L, 3) float, optional
         Landmark pairs, needed for different topologies without ``correspondence``.
     rings : int
-        k-ring neighbourhood for the tangent choice and the local extents (default 1).
+        k-ring neighbourhood for the tangent choice and the local extents (default 2: on ICT
+        identities it gives smoother scales than the one-ring).
     normal_scale : {"tangent", "extent"}
         Normal-axis scale: geometric mean of the tangent scales (default, robust on flat
         neighbourhoods) or the bounding-box ratio along the normal (paper; clamped).
