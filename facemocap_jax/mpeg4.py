@@ -248,10 +248,12 @@ SCALE_PAIRS: tuple[tuple[str, str], ...] = (
 #: * ``Leye_Up``/``Reye_Up`` sit about 2.2 cm above the eye corners (on the upper rim of the
 #:   socket, between brow and lid) and ``Leye_Down``/``Reye_Down`` on the lower rim; they are not
 #:   eyelid points and are left out, as are ``ForeHead_*`` (no hair line), ``Eyebrow_Center``
-#:   (glabella), ``NoseTop``, ``L/Rcheek_Down`` (beside the mouth corners) and ``Chin_L2/R2``
+#:   (glabella), ``NoseTop``, ``L/Rcheek_Down``, ``L/Rcheek_Outside`` and ``Chin_L2/R2``
 #:   (on the jaw line at mouth height, well in front of the jaw-bone corners).
-#: * Cheeks: ``L/Rcheek_Outside`` (most lateral, about 3 cm below the outer eye marker) are the
-#:   cheek bones 5.3/5.4; ``L/Rcheek_Up`` (below the eye, at nostril height) the cheek centres.
+#: * Cheeks: ``L/Rcheek_Up`` (below the outer eye, at nostril height) are the cheek centres
+#:   5.1/5.2. ``L/Rcheek_Outside`` sit on the side of the face, 3 cm behind the outer eye marker
+#:   (4.3 cm from ICT's cheek bone after a similarity fit of the other markers), and
+#:   ``L/Rcheek_Down`` beside the mouth corners: neither has an FDP, so AnimFace has no 5.3/5.4.
 #: * ``Mouth_UpL1``/``Mouth_UpR1`` lie 58% of the way from the lip middle to the corners: the
 #:   upper-lip midpoints 8.5/8.6 rather than the Cupid's-bow peaks.
 ANIMFACE_TO_MPEG4: dict[str, str] = {
@@ -260,7 +262,7 @@ ANIMFACE_TO_MPEG4: dict[str, str] = {
     "Leyebrow_Outside": "4.5", "Reyebrow_Outside": "4.6",
     "Leye_Outside": "3.7", "Reye_Inside": "3.8", "Leye_Inside": "3.11", "Reye_Outside": "3.12",
     "NoseHead_L": "9.1", "NoseHead_R": "9.2", "NoseHead": "9.3",
-    "Lcheek_Up": "5.1", "Rcheek_Up": "5.2", "Lcheek_Outside": "5.3", "Rcheek_Outside": "5.4",
+    "Lcheek_Up": "5.1", "Rcheek_Up": "5.2",
     "Mouth_Up": "8.1", "Mouth_Down": "8.2", "Mouth_Lend": "8.3", "Mouth_Rend": "8.4",
     "Mouth_UpL1": "8.5", "Mouth_UpR1": "8.6", "Mouth_DownL": "8.7", "Mouth_DownR": "8.8",
     "Chin": "2.1", "Chin_L1": "2.11", "Chin_R1": "2.12",
