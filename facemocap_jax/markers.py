@@ -1,0 +1,650 @@
+"""Marker normalization and scale (paper sections 3 and 4.1).
+
+Rigid head motion is removed from a motion-capture take with a weighted least-squares rotation
+(Horn's closed-form quaternion method, solved by a batched 4x4 Jacobi eigen-iteration written in
+explicit component arithmetic: no per-frame SVD) and one of two translation rules:
+
+* ``translation="nose"`` (the paper's rule): rotate about the rigid-marker centroid, then
+  translate so that the nose tip coincides with the reference frame's nose tip. The result does
+  not depend on the rotation centre: ``t = nose_ref - R @ nose``.
+* ``translation="rigid"``: the least-squares (Kabsch) translation of the rigid markers,
+  ``t = c_ref - R @ c`` with ``c`` and ``c_ref`` the centroids of the rigid markers present in
+  both frames. Use this when the nose tip moves with expression (AnimFace takes, no head jig).
+
+The motion of each marker relative to the reference (neutral) frame is then mapped into the
+databank's space by one scale factor ``S`` (:func:`scale_factor`): ``S * motion``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import mpeg4 as _mpeg4
+from ._checks import check_option, check_positive, check_shape, float_array, is_concrete
+from .types import MarkerTake
+
+__all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_frame",
+           "fit_rigid", "scale_factor"]
+
+# Constants from mpeg4.py (literals until that module defines them).
+HEAD_MARKERS: tuple[str, ...] = tuple(getattr(_mpeg4, "HEAD_MARKERS",
+                                              ("jig_top", "jig_left", "jig_right")))
+NOSE_TIP: str = getattr(_mpeg4, "NOSE_TIP", "9.3")
+SCALE_PAIRS: tuple[tuple[str, str], ...] = tuple(
+    tuple(p) for p in getattr(_mpeg4, "SCALE_PAIRS",
+                              (("3.7", "3.8"), ("8.3", "8.4"), ("9.15", "9.3"), ("9.3", "2.1"))))
+
+#: Per-frame status codes of :class:`NormalizedTake`.
+STATUS_OK = 0
+STATUS_TOO_FEW = 1        # fewer than 3 rigid markers present (in this frame and the reference)
+STATUS_COLLINEAR = 2      # the present rigid markers are (nearly) collinear
+STATUS_NO_NOSE = 3        # translation="nose" and the nose tip is missing in this frame
+STATUS_BAD_REFERENCE = 4  # the reference frame itself is invalid (only seen under a user's jit)
+
+_MAX_SWEEPS = 10
+
+
+class NormalizedTake(NamedTuple):
+    """Result of :func:`normalize_markers`.
+
+    Attributes
+    ----------
+    stabilized : (T, M, 3) float
+        Marker positions in the reference frame's head pose, ``R[t] @ x + translation[t]``.
+        NaN where the marker is missing and in every marker of an invalid frame.
+    motion : (T, M, 3) float
+        ``stabilized - stabilized[reference_frame]``: the displacement of each marker from the
+        reference (neutral) frame. NaN like ``stabilized`` (and where the marker is missing in
+        the reference frame).
+    rotation : (T, 3, 3) float
+        Proper rotation (det +1) per frame; the identity for invalid frames.
+    translation : (T, 3) float
+        Translation per frame; zero for invalid frames.
+    valid : (T,) bool
+        ``status == 0``.
+    residual : (T,) float
+        RMS distance of the rigid markers (present in the frame and the reference) to their
+        reference positions after stabilization, in the input's unit; NaN for invalid frames.
+    status : (T,) int32
+        0 ok, 1 fewer than 3 rigid markers, 2 collinear rigid markers, 3 nose tip missing
+        (``translation="nose"``), 4 invalid reference frame.
+    names : tuple of str, length M
+        Marker names (as in the take).
+    rate : float
+        Frame rate of the take.
+    reference_frame : int
+        Index of the reference frame.
+    """
+
+    stabilized: Float[Array, "T M 3"]
+    motion: Float[Array, "T M 3"]
+    rotation: Float[Array, "T 3 3"]
+    translation: Float[Array, "T 3"]
+    valid: Bool[Array, " T"]
+    residual: Float[Array, " T"]
+    status: Int[Array, " T"]
+    names: tuple[str, ...]
+    rate: float
+    reference_frame: int
+
+    def motion_take(self) -> MarkerTake:
+        """The motion as a :class:`MarkerTake` (same names and rate)."""
+        return MarkerTake(self.motion, self.names, self.rate)
+
+    def stabilized_take(self) -> MarkerTake:
+        """The stabilized positions as a :class:`MarkerTake` (same names and rate)."""
+        return MarkerTake(self.stabilized, self.names, self.rate)
+
+
+class RigidFit(NamedTuple):
+    """Result of :func:`fit_rigid`: ``target ~ rotation @ source + translation``.
+
+    Attributes
+    ----------
+    rotation : (..., 3, 3) float
+        Proper rotation; identity where ``valid`` is False.
+    translation : (..., 3) float
+        Least-squares translation (weighted centroids); zero where ``valid`` is False.
+    rms : (..., ) float
+        Weighted RMS distance ``sqrt(sum w |R a + t - b|^2 / sum w)``; NaN where invalid.
+    valid : (...,) bool
+        At least 3 points with positive weight, not collinear.
+    """
+
+    rotation: Float[Array, "*B 3 3"]
+    translation: Float[Array, "*B 3"]
+    rms: Float[Array, " *B"]
+    valid: Bool[Array, " *B"]
+
+
+# --------------------------------------------------------------------------------------------
+# Per-frame kernels in explicit component arithmetic (vmapped over frames).
+
+
+def _jacobi_sweep(A, V):
+    """One cyclic Jacobi sweep on a symmetric 4x4 matrix held as nested tuples of scalars."""
+    A = [list(r) for r in A]
+    V = [list(r) for r in V]
+    for p in range(3):
+        for q in range(p + 1, 4):
+            apq, app, aqq = A[p][q], A[p][p], A[q][q]
+            nz = apq != 0
+            theta = (aqq - app) / jnp.where(nz, apq + apq, jnp.ones_like(apq))
+            sgn = jnp.where(theta >= 0, jnp.ones_like(theta), -jnp.ones_like(theta))
+            t = sgn / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1))
+            t = jnp.where(nz, t, jnp.zeros_like(t))
+            c = 1 / jnp.sqrt(t * t + 1)
+            s = t * c
+            for r in range(4):
+                if r == p or r == q:
+                    continue
+                arp, arq = A[r][p], A[r][q]
+                A[r][p] = A[p][r] = c * arp - s * arq
+                A[r][q] = A[q][r] = s * arp + c * arq
+            A[p][p] = app - t * apq
+            A[q][q] = aqq + t * apq
+            A[p][q] = A[q][p] = jnp.zeros_like(apq)
+            for r in range(4):
+                vrp, vrq = V[r][p], V[r][q]
+                V[r][p] = c * vrp - s * vrq
+                V[r][q] = s * vrp + c * vrq
+    return tuple(map(tuple, A)), tuple(map(tuple, V))
+
+
+def _off2(A):
+    return sum(A[i][j] * A[i][j] for i in range(4) for j in range(4) if i != j)
+
+
+def _top_eigvec4(A):
+    """Unit eigenvector of the largest eigenvalue of a symmetric 4x4 (nested tuples)."""
+    one = jnp.ones_like(A[0][0])
+    zero = jnp.zeros_like(one)
+    V = tuple(tuple(one if i == j else zero for j in range(4)) for i in range(4))
+    fro2 = sum(A[i][j] * A[i][j] for i in range(4) for j in range(4))
+    eps = jnp.finfo(one.dtype).eps
+    stop = (eps * eps) * fro2
+
+    def cond(c):
+        k, A_, _ = c
+        return (k < _MAX_SWEEPS) & (_off2(A_) > stop)
+
+    def body(c):
+        k, A_, V_ = c
+        A_, V_ = _jacobi_sweep(A_, V_)
+        return k + 1, A_, V_
+
+    _, A, V = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), A, V))
+    d = [A[i][i] for i in range(4)]
+    # argmax over the diagonal with explicit selects (first index wins ties)
+    best = d[0]
+    vec = [V[r][0] for r in range(4)]
+    for j in range(1, 4):
+        take = d[j] > best
+        best = jnp.where(take, d[j], best)
+        vec = [jnp.where(take, V[r][j], vec[r]) for r in range(4)]
+    n = jnp.sqrt(sum(v * v for v in vec))
+    return [v / n for v in vec]
+
+
+def _fit_components(a, b, w, collinear_tol):
+    """Weighted rigid fit of one frame. a, b: (K, 3) with zeros where w == 0; w: (K,) float.
+
+    Returns (R as 3x3 nested list, ca, cb as 3-lists, wsum, planarity ratio).
+    """
+    wsum = jnp.sum(w)
+    inv = 1 / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum))
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    ca = [jnp.sum(w * ax) * inv, jnp.sum(w * ay) * inv, jnp.sum(w * az) * inv]
+    cb = [jnp.sum(w * bx) * inv, jnp.sum(w * by) * inv, jnp.sum(w * bz) * inv]
+    pa = [ax - ca[0], ay - ca[1], az - ca[2]]
+    pb = [bx - cb[0], by - cb[1], bz - cb[2]]
+    S = [[jnp.sum(w * pa[i] * pb[j]) for j in range(3)] for i in range(3)]
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = S
+    # Horn (1987): the unit quaternion maximizing sum w b.(R a) is the top eigenvector of N.
+    N = ((sxx + syy + szz, syz - szy, szx - sxz, sxy - syx),
+         (syz - szy, sxx - syy - szz, sxy + syx, szx + sxz),
+         (szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy),
+         (sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz))
+    qw, qx, qy, qz = _top_eigvec4(N)
+    R = [[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+         [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+         [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)]]
+
+    def flatness(p):
+        c = [[jnp.sum(w * p[i] * p[j]) for j in range(3)] for i in range(3)]
+        tr = c[0][0] + c[1][1] + c[2][2]
+        i2 = (c[0][0] * c[1][1] + c[0][0] * c[2][2] + c[1][1] * c[2][2]
+              - c[0][1] * c[0][1] - c[0][2] * c[0][2] - c[1][2] * c[1][2])
+        return i2 / jnp.where(tr > 0, tr * tr, jnp.ones_like(tr))
+
+    ratio = jnp.minimum(flatness(pa), flatness(pb))
+    ok = (jnp.sum((w > 0).astype(jnp.int32)) >= 3) & (ratio > collinear_tol)
+    return R, ca, cb, wsum, ratio, ok
+
+
+def _apply(R, t, x):
+    """R @ x + t for x (..., 3) in components."""
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    return jnp.stack([R[i][0] * x0 + R[i][1] * x1 + R[i][2] * x2 + t[i] for i in range(3)],
+                     axis=-1)
+
+
+def _identity_where(ok, R, t):
+    one = jnp.ones_like(t[0])
+    zero = jnp.zeros_like(one)
+    R = [[jnp.where(ok, R[i][j], one if i == j else zero) for j in range(3)] for i in range(3)]
+    t = [jnp.where(ok, t[i], zero) for i in range(3)]
+    return R, t
+
+
+def _fit_one(a, b, w, collinear_tol):
+    present = (w > 0) & ~jnp.isnan(a).any(-1) & ~jnp.isnan(b).any(-1)
+    w = jnp.where(present, w, jnp.zeros_like(w))
+    a0 = jnp.where(present[:, None], a, jnp.zeros_like(a))
+    b0 = jnp.where(present[:, None], b, jnp.zeros_like(b))
+    R, ca, cb, wsum, _, ok = _fit_components(a0, b0, w, collinear_tol)
+    t = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
+    R, t = _identity_where(ok, R, t)
+    d = _apply(R, t, a0) - b0
+    sq = jnp.sum(w * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]))
+    rms = jnp.sqrt(sq / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum)))
+    rms = jnp.where(ok, rms, jnp.full_like(rms, jnp.nan))
+    return (jnp.stack([jnp.stack(r) for r in R]), jnp.stack(t), rms, ok)
+
+
+@jax.jit
+def _fit_rigid_kernel(source, target, weights, collinear_tol):
+    B = source.shape[:-2]
+    K = source.shape[-2]
+    s = source.reshape((-1, K, 3))
+    g = target.reshape((-1, K, 3))
+    w = weights.reshape((-1, K))
+    R, t, rms, ok = jax.vmap(_fit_one, in_axes=(0, 0, 0, None))(s, g, w, collinear_tol)
+    return R.reshape(B + (3, 3)), t.reshape(B + (3,)), rms.reshape(B), ok.reshape(B)
+
+
+def fit_rigid(source, target, weights=None, *, collinear_tol=1e-6) -> RigidFit:
+    """Weighted least-squares rigid transform (rotation + translation, no scale).
+
+    Finds the proper rotation ``R`` (det +1; a best-fit reflection is never returned) and
+    translation ``t`` minimizing ``sum_k w_k |R @ source_k + t - target_k|^2``, by Horn's
+    quaternion method (top eigenvector of a 4x4 symmetric matrix by Jacobi sweeps, in
+    explicit component arithmetic). Points with weight 0 or NaN coordinates are ignored.
+
+    Parameters
+    ----------
+    source : (..., K, 3) float
+        Points to move.
+    target : (..., K, 3) float
+        Where they should go (same shape and dtype as ``source``).
+    weights : (..., K) float, optional
+        Non-negative weights; default 1.
+    collinear_tol : float
+        A fit is invalid when ``I2 / tr^2 <= collinear_tol`` for the centred weighted scatter
+        matrix of either point set (``I2`` its second invariant; about the squared
+        width-to-length ratio of the point cloud), or fewer than 3 points have weight > 0.
+
+    Returns
+    -------
+    RigidFit
+        ``rotation (..., 3, 3)``, ``translation (..., 3)``, ``rms (...)``, ``valid (...)``.
+    """
+    s = float_array(source, "source", None)
+    if s.ndim < 2 or s.shape[-1] != 3:
+        raise ValueError(f"source must have shape (..., K, 3), got {tuple(s.shape)}")
+    g = float_array(target, "target", None)
+    check_shape(g, "target", s.shape, what=f"{tuple(s.shape)} (like source)")
+    if g.dtype != s.dtype:
+        raise ValueError(f"target must have the dtype of source ({s.dtype}), got {g.dtype}")
+    if weights is None:
+        w = jnp.ones(s.shape[:-1], s.dtype)
+    else:
+        w = float_array(weights, "weights", None).astype(s.dtype)
+        check_shape(w, "weights", s.shape[:-1], what=f"{tuple(s.shape[:-1])}")
+        if is_concrete(w) and np.any(np.asarray(w) < 0):
+            raise ValueError("weights must be >= 0, got negative values")
+    tol = jnp.asarray(check_positive(collinear_tol, "collinear_tol", allow_zero=True), s.dtype)
+    return RigidFit(*_fit_rigid_kernel(s, g, w, tol))
+
+
+# --------------------------------------------------------------------------------------------
+# normalize_markers
+
+
+def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol,
+                     translation):
+    a = x[rigid_idx]
+    present = ~jnp.isnan(a).any(-1) & ~jnp.isnan(ref_rigid).any(-1)
+    w = present.astype(x.dtype)
+    a0 = jnp.where(present[:, None], a, jnp.zeros_like(a))
+    b0 = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
+    R, ca, cb, wsum, ratio, ok = _fit_components(a0, b0, w, collinear_tol)
+    n_present = jnp.sum(present.astype(jnp.int32))
+    status = jnp.where(n_present < 3, STATUS_TOO_FEW,
+                       jnp.where(ratio <= collinear_tol, STATUS_COLLINEAR, STATUS_OK))
+    if translation == "nose":
+        nose = x[nose_idx]
+        has_nose = ~jnp.isnan(nose).any()
+        nose0 = jnp.where(has_nose, nose, jnp.zeros_like(nose))
+        t = [ref_nose[i] - (R[i][0] * nose0[0] + R[i][1] * nose0[1] + R[i][2] * nose0[2])
+             for i in range(3)]
+        status = jnp.where((status == STATUS_OK) & ~has_nose, STATUS_NO_NOSE, status)
+    else:
+        t = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
+    status = jnp.where(ref_ok, status, STATUS_BAD_REFERENCE).astype(jnp.int32)
+    ok = status == STATUS_OK
+    R, t = _identity_where(ok, R, t)
+    y = _apply(R, t, x)
+    y = jnp.where(ok, y, jnp.full_like(y, jnp.nan))
+    d = _apply(R, t, a0) - b0
+    sq = jnp.sum(w * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]))
+    res = jnp.sqrt(sq / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum)))
+    res = jnp.where(ok, res, jnp.full_like(res, jnp.nan))
+    return y, jnp.stack([jnp.stack(r) for r in R]), jnp.stack(t), ok, res, status
+
+
+def _reference_ok(ref_rigid, collinear_tol):
+    present = ~jnp.isnan(ref_rigid).any(-1)
+    w = present.astype(ref_rigid.dtype)
+    b0 = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
+    *_, ok = _fit_components(b0, b0, w, collinear_tol)
+    return ok
+
+
+@jax.jit(static_argnames=("translation",))
+def _normalize_kernel(positions, rigid_idx, nose_idx, reference_frame, collinear_tol, *,
+                      translation):
+    ref = positions[reference_frame]
+    ref_rigid = ref[rigid_idx]
+    ref_nose = ref[nose_idx]
+    ref_ok = _reference_ok(ref_rigid, collinear_tol)
+    if translation == "nose":
+        ref_ok = ref_ok & ~jnp.isnan(ref_nose).any()
+    y, R, t, ok, res, status = jax.vmap(
+        _normalize_frame, in_axes=(0, None, None, None, None, None, None, None))(
+        positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol, translation)
+    motion = y - y[reference_frame][None]
+    return y, motion, R, t, ok, res, status
+
+
+def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
+    """Reference-frame check in numpy (before tracing), mirroring the kernel's test."""
+    p = pts[~np.isnan(pts).any(-1)].astype(np.float64)
+    if len(p) < 3:
+        return False, f"only {len(p)} of its {len(pts)} rigid markers are present (need 3)"
+    p = p - p.mean(0)
+    c = p.T @ p
+    tr = np.trace(c)
+    i2 = 0.5 * (tr * tr - np.sum(c * c))
+    if tr <= 0 or i2 / (tr * tr) <= collinear_tol:
+        return False, "its rigid markers are collinear"
+    return True, ""
+
+
+def _resolve_names(take: MarkerTake, rigid, nose, translation):
+    if isinstance(rigid, str):
+        raise ValueError(f"rigid must be a sequence of at least 3 marker names, got {rigid!r}")
+    rigid = tuple(rigid)
+    if len(rigid) < 3:
+        raise ValueError(f"rigid must name at least 3 markers, got {len(rigid)}: {list(rigid)}")
+    if len(set(rigid)) != len(rigid):
+        raise ValueError(f"rigid must name distinct markers, got {list(rigid)}")
+    missing = [n for n in rigid if n not in take.names]
+    if missing:
+        raise ValueError(f"rigid markers {missing} are not in the take; it has "
+                         f"{list(take.names)}")
+    rigid_idx = np.asarray([take.names.index(n) for n in rigid], dtype=np.int32)
+    nose_idx = 0
+    if translation == "nose":
+        if nose is None:
+            raise ValueError("nose must name the nose-tip marker when translation='nose', "
+                             "got None (use translation='rigid' for takes without one)")
+        if nose not in take.names:
+            raise ValueError(f"nose marker {nose!r} is not in the take; it has "
+                             f"{list(take.names)}")
+        nose_idx = take.names.index(nose)
+    return rigid, rigid_idx, nose_idx
+
+
+def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
+                      nose: str | None = NOSE_TIP, reference_frame: int = 0,
+                      translation: str = "nose", collinear_tol: float = 1e-6) -> NormalizedTake:
+    """Remove rigid head motion from a take (paper section 3).
+
+    Per frame ``t``, the rotation ``R[t]`` is the weighted least-squares proper rotation of
+    the rigid markers present in both that frame and the reference frame onto their reference
+    positions (Kabsch without scale, reflection-safe; computed by Horn's quaternion method).
+    Then ``stabilized[t] = R[t] @ x + translation[t]`` for every marker, with
+
+    * ``translation="nose"`` (paper): ``translation[t] = nose_ref - R[t] @ nose[t]``, i.e.
+      rotate about the rigid centroid, then shift so the nose tip coincides with the reference
+      nose tip. Only correct if the nose tip does not move with expression.
+    * ``translation="rigid"``: ``translation[t] = c_ref - R[t] @ c[t]`` (least-squares
+      translation; ``c`` the centroid of the rigid markers present in both frames). Better
+      for takes without a head jig (e.g. AnimFace), where the nose tip moves.
+
+    Frames with fewer than 3 present rigid markers, collinear ones, or (nose rule) a missing
+    nose tip are invalid: ``valid=False``, ``status`` says why, ``rotation`` is the identity,
+    ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
+    missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
+    is traced (changing it does not recompile).
+
+    Parameters
+    ----------
+    take : MarkerTake
+        Positions ``(T, M, 3)`` float, NaN where missing.
+    rigid : sequence of str, at least 3
+        Names of markers that move with the skull (head jig). Default ``mpeg4.HEAD_MARKERS``;
+        for AnimFace use ``mpeg4.ANIMFACE_RIGID``.
+    nose : str or None
+        Nose-tip marker, used only with ``translation="nose"`` (ignored otherwise). Default
+        ``mpeg4.NOSE_TIP``; for AnimFace ``mpeg4.ANIMFACE_NOSE``.
+    reference_frame : int
+        Frame defining the head pose (and the neutral face for ``motion``); must be valid.
+        See :func:`select_reference_frame`.
+    translation : {"nose", "rigid"}
+        Translation rule (above).
+    collinear_tol : float
+        Collinearity threshold on ``I2 / tr^2`` of the rigid markers' scatter (see
+        :func:`fit_rigid`).
+
+    Returns
+    -------
+    NormalizedTake
+        ``stabilized, motion (T, M, 3)``, ``rotation (T, 3, 3)``, ``translation (T, 3)``,
+        ``valid (T,) bool``, ``residual (T,)``, ``status (T,) int32``, ``names``, ``rate``,
+        ``reference_frame``. Float outputs have the dtype of ``take.positions``.
+
+    Raises
+    ------
+    ValueError
+        Unknown marker names (the message lists the take's names), fewer than 3 rigid
+        markers, a bad option, a reference frame out of range or invalid.
+    """
+    if not isinstance(take, MarkerTake):
+        raise ValueError(f"take must be a MarkerTake, got {type(take).__name__}")
+    check_option(translation, "translation", ("nose", "rigid"))
+    tol = check_positive(collinear_tol, "collinear_tol", allow_zero=True)
+    rigid, rigid_idx, nose_idx = _resolve_names(take, rigid, nose, translation)
+    T = take.n_frames
+    if isinstance(reference_frame, bool) or not isinstance(reference_frame, (int, np.integer)):
+        raise ValueError(f"reference_frame must be an int, got {reference_frame!r}")
+    ref = int(reference_frame)
+    if not 0 <= ref < T:
+        raise ValueError(f"reference_frame must be in [0, {T}), got {ref}")
+    pos = take.positions
+    if is_concrete(pos):
+        ref_pts = np.asarray(pos[ref])
+        ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
+        if not ok:
+            raise ValueError(f"reference_frame {ref} is not valid: {why} (rigid={list(rigid)}); "
+                             "pick another frame")
+        if translation == "nose" and np.isnan(ref_pts[nose_idx]).any():
+            raise ValueError(f"reference_frame {ref} is not valid: the nose tip {nose!r} is "
+                             "missing there; pick another frame")
+    out = _normalize_kernel(pos, jnp.asarray(rigid_idx), jnp.asarray(nose_idx, jnp.int32),
+                            jnp.asarray(ref, jnp.int32), jnp.asarray(tol, pos.dtype),
+                            translation=translation)
+    return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref)
+
+
+# --------------------------------------------------------------------------------------------
+# select_reference_frame
+
+
+@jax.jit
+def _rest_distance(stabilized, valid):
+    """RMS distance of each frame's markers to the per-marker median over the valid frames."""
+    masked = jnp.where(valid[:, None, None], stabilized, jnp.full_like(stabilized, jnp.nan))
+    med = jnp.nanmedian(masked, axis=0)
+    d = stabilized - med[None]
+    sq = jnp.sum(d * d, axis=-1)
+    present = ~jnp.isnan(sq)
+    n = jnp.sum(present.astype(jnp.int32), axis=-1)
+    tot = jnp.sum(jnp.where(present, sq, jnp.zeros_like(sq)), axis=-1)
+    rms = jnp.sqrt(tot / jnp.maximum(n, 1).astype(sq.dtype))
+    return jnp.where(valid & (n > 0), rms, jnp.full_like(rms, jnp.inf))
+
+
+def select_reference_frame(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
+                           window: float = 1.5, collinear_tol: float = 1e-6) -> int:
+    """Pick the frame closest to the take's rest (neutral) pose.
+
+    Criterion: over the first ``window`` seconds, stabilize the markers with the rigid
+    (Kabsch) rule against the first valid frame there, take the per-marker median position
+    over the valid frames of the window (the "rest face": the performer is mostly at rest at
+    the start of a take), and return the valid frame whose markers (all of them, not only the
+    rigid ones) are nearest that median in RMS distance. The result does not depend on the
+    provisional reference (up to rounding), because stabilizations differ by one rigid motion.
+
+    Parameters
+    ----------
+    take : MarkerTake
+        Positions ``(T, M, 3)``.
+    rigid : sequence of str
+        Rigid markers, as in :func:`normalize_markers`.
+    window : float
+        Length of the search window in seconds (at least one frame), > 0.
+    collinear_tol : float
+        As in :func:`normalize_markers`.
+
+    Returns
+    -------
+    int
+        Frame index in ``[0, min(T, round(window * rate)))``.
+    """
+    if not isinstance(take, MarkerTake):
+        raise ValueError(f"take must be a MarkerTake, got {type(take).__name__}")
+    window = check_positive(window, "window")
+    tol = check_positive(collinear_tol, "collinear_tol", allow_zero=True)
+    _, rigid_idx, _ = _resolve_names(take, rigid, None, "rigid")
+    n = int(min(take.n_frames, max(1, round(window * take.rate))))
+    sub = np.asarray(take.positions[:n])
+    first = next((i for i in range(n) if _numpy_frame_ok(sub[i][rigid_idx], tol)[0]), None)
+    if first is None:
+        raise ValueError(f"no valid frame (3 non-collinear rigid markers {list(rigid)}) in the "
+                         f"first {window} s ({n} frames) of the take")
+    norm = normalize_markers(take.frames(0, n), rigid=rigid, reference_frame=first,
+                             translation="rigid", collinear_tol=tol)
+    dist = _rest_distance(norm.stabilized, norm.valid)
+    return int(jnp.argmin(dist))
+
+
+# --------------------------------------------------------------------------------------------
+# scale_factor
+
+
+@jax.jit
+def _scale_kernel(mocap, model, pairs):
+    da = mocap[pairs[:, 0]] - mocap[pairs[:, 1]]
+    db = model[pairs[:, 0]] - model[pairs[:, 1]]
+    la = jnp.sqrt(jnp.sum(da * da, axis=-1))
+    lb = jnp.sqrt(jnp.sum(db * db, axis=-1))
+    return jnp.mean(lb / la)
+
+
+def scale_factor(mocap_neutral, model_neutral, pairs=None, *, names=None):
+    """Scale mapping mocap distances into databank (model) space (paper section 4.1).
+
+    ``S = mean_p |model[a_p] - model[b_p]| / |mocap[a_p] - mocap[b_p]|``. Apply it to the
+    normalized motion as ``S * motion`` (a plain multiplication; no helper needed).
+
+    Parameters
+    ----------
+    mocap_neutral : (M, 3) float
+        Marker positions of the neutral (reference) mocap frame.
+    model_neutral : (M, 3) float
+        The corresponding points on the neutral model, same order (same dtype).
+    pairs : (P, 2) int array, or sequence of (str, str) with ``names``, or None
+        Marker pairs whose distances are compared. ``None`` means ``mpeg4.SCALE_PAIRS``
+        (needs ``names``).
+    names : sequence of str, length M, optional
+        Row names, to give ``pairs`` by name.
+
+    Returns
+    -------
+    () float
+        The scale factor, dtype of the inputs.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, unknown names, indices out of range, NaN in a used row, zero distance.
+    """
+    a = float_array(mocap_neutral, "mocap_neutral", (None, 3), what="(M, 3)")
+    b = float_array(model_neutral, "model_neutral", a.shape, what=f"{tuple(a.shape)} (M, 3)")
+    if a.dtype != b.dtype:
+        raise ValueError(f"model_neutral must have the dtype of mocap_neutral ({a.dtype}), "
+                         f"got {b.dtype}")
+    M = a.shape[0]
+    if names is not None:
+        if isinstance(names, str):
+            raise ValueError(f"names must be a sequence of marker names, got {names!r}")
+        names = tuple(str(n) for n in names)
+        if len(names) != M:
+            raise ValueError(f"names must have one entry per row (M={M}), got {len(names)}")
+    if pairs is None:
+        if names is None:
+            raise ValueError("pairs=None uses mpeg4.SCALE_PAIRS (marker names), so names is "
+                             "required; got names=None")
+        pairs = SCALE_PAIRS
+    if names is not None and len(pairs) and isinstance(np.asarray(pairs, dtype=object)
+                                                       .reshape(-1)[0], str):
+        unknown = sorted({n for p in pairs for n in p if n not in names})
+        if unknown:
+            raise ValueError(f"pair names {unknown} are not in names; names are {list(names)}")
+        try:
+            idx = np.asarray([[names.index(p[0]), names.index(p[1])] for p in pairs], np.int32)
+        except (IndexError, TypeError):
+            raise ValueError(f"pairs must be (name, name) pairs, got {pairs!r}") from None
+    else:
+        idx = np.asarray(pairs)
+        if idx.dtype.kind not in "iu":
+            raise ValueError(f"pairs must be an integer (P, 2) array (or name pairs with names), "
+                             f"got dtype {idx.dtype}")
+    check_shape(idx, "pairs", (None, 2), what="(P, 2)")
+    if idx.shape[0] == 0:
+        raise ValueError("pairs must hold at least one pair, got 0")
+    if idx.min() < 0 or idx.max() >= M:
+        raise ValueError(f"pairs must hold indices in [0, {M}), got values in "
+                         f"[{idx.min()}, {idx.max()}]")
+    idx = idx.astype(np.int32)
+    if is_concrete(a) and is_concrete(b):
+        na, nb = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        used = np.unique(idx)
+        for arr, nm in ((na, "mocap_neutral"), (nb, "model_neutral")):
+            bad = used[np.isnan(arr[used]).any(-1)]
+            if bad.size:
+                raise ValueError(f"{nm} has NaN in rows {bad.tolist()} used by pairs")
+            dist = np.linalg.norm(arr[idx[:, 0]] - arr[idx[:, 1]], axis=-1)
+            zero = np.nonzero(dist == 0)[0]
+            if zero.size:
+                raise ValueError(f"{nm} has zero distance for pairs {idx[zero].tolist()}")
+    return _scale_kernel(a, b, jnp.asarray(idx))
