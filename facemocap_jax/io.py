@@ -382,6 +382,18 @@ def _off_bytes(v: np.ndarray, f: np.ndarray) -> bytes:
     return out.getvalue().encode()
 
 
+def _ply_bytes(v: np.ndarray, f: np.ndarray) -> bytes:
+    kind, vt = ("double", "<f8") if v.dtype == np.float64 else ("float", "<f4")
+    head = ("ply\nformat binary_little_endian 1.0\ncomment written by facemocap_jax\n"
+            f"element vertex {v.shape[0]}\n"
+            f"property {kind} x\nproperty {kind} y\nproperty {kind} z\n"
+            f"element face {f.shape[0]}\nproperty list uchar int vertex_indices\nend_header\n")
+    faces = np.empty(f.shape[0], dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    faces["n"] = 3
+    faces["i"] = f
+    return head.encode("ascii") + np.ascontiguousarray(v, dtype=vt).tobytes() + faces.tobytes()
+
+
 def _check_mesh(mesh) -> tuple[np.ndarray, np.ndarray]:
     if not isinstance(mesh, Mesh):
         raise ValueError(f"mesh must be a facemocap_jax.Mesh, got {type(mesh).__name__}")
@@ -397,7 +409,8 @@ def save_mesh(mesh: Mesh, path) -> None:
         ``vertices`` (V, 3) float, ``faces`` (F, 3) int.
     path : str or os.PathLike
         ``.obj`` / ``.off`` (text; 9 significant digits for float32, 17 for float64, so the
-        values read back exactly), ``.ply`` (binary, float64 vertices), ``.glb`` (float32
+        values read back exactly), ``.ply`` (binary little-endian, float32 or
+        float64 vertices as given), ``.glb`` (float32
         vertices) or ``.stl`` (binary; shared vertices are not stored). Vertex order is kept.
         The folder must exist.
     """
@@ -408,6 +421,8 @@ def save_mesh(mesh: Mesh, path) -> None:
         data = _obj_bytes(v, f)
     elif ext == "off":
         data = _off_bytes(v, f)
+    elif ext == "ply":
+        data = _ply_bytes(v, f)
     else:
         import trimesh
 
@@ -665,12 +680,13 @@ def _c3d_validate(p: Path) -> int:
         params = fh.read(512 * nblocks)
     h16 = struct.unpack(end + "256H", head)
     n_points, n_analog, first, last, data_start = h16[1], h16[2], h16[3], h16[4], h16[8]
+    # header words 7-8 (bytes 12-15): the point scale factor; negative = float data
     if proc == 85:
-        scale_negative = bool(head[15] & 0x80)   # VAX F-float: sign in bit 15 of word 0
+        scale_negative = bool(head[13] & 0x80)   # VAX F-float: sign in bit 15 of word 0
     elif end == "<":
-        scale_negative = bool(head[17] & 0x80)
+        scale_negative = bool(head[15] & 0x80)
     else:
-        scale_negative = bool(head[14] & 0x80)
+        scale_negative = bool(head[12] & 0x80)
     _c3d_walk_params(p, params, end)
     if data_start < 2 or (data_start - 1) * 512 < poff + 4:
         raise _c3d_error(p, f"data start block {data_start} points into the header or the "
@@ -777,7 +793,7 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         negative (the C3D "invalid" flag, as VICON writes gaps: zero position, residual -1).
         Names from ``POINT:LABELS`` (+ ``LABELS2``, ... beyond 255 markers), spaces trimmed;
         empty or duplicate labels are made unique (``M007``, ``name_2``). Rate from
-        ``POINT:RATE`` (header rate if absent).
+        ``POINT:RATE`` (header rate if absent), as the shortest decimal of its float32 value.
 
     Raises
     ------
@@ -787,8 +803,8 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         Not a C3D file, corrupt, or truncated (the header's frame count is checked against
         the data present).
     """
-    p = _read_path(path, "C3D file")
     check_option(units, "units", tuple(_UNITS_TO_CM))
+    p = _read_path(path, "C3D file")
     declared = _c3d_validate(p)
     import ezc3d
 
@@ -819,6 +835,7 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         rate = float(c["header"]["points"]["frame_rate"])
     if not (np.isfinite(rate) and rate > 0):
         raise _c3d_error(p, f"no positive point rate (POINT:RATE / header), got {rate}")
+    rate = float(str(np.float32(rate)))  # C3D stores float32: 29.97 reads back as 29.97
     if file_units is None:
         u = _param(params, "POINT", "UNITS")
         file_units = str(u[0]).strip() if u is not None and len(u) and str(u[0]).strip() else "mm"
@@ -918,8 +935,8 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         Missing header fields, name/column count mismatch, a frame count different from
         ``NumFrames``, or a non-numeric cell.
     """
-    p = _read_path(path, "TRC file")
     check_option(units, "units", tuple(_UNITS_TO_CM))
+    p = _read_path(path, "TRC file")
     lines = p.read_text(encoding="utf-8", errors="replace").splitlines()
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise MarkerFormatError(f"{str(p)!r} is not a TRC file (expected 'PathFileType' on line 1 "
@@ -1039,8 +1056,8 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
     take : MarkerTake
         ``positions`` (T, M, 3) float32 (float64 with x64).
     """
-    p = _read_path(path, "CSV file")
     check_option(units, "units", tuple(_UNITS_TO_CM))
+    p = _read_path(path, "CSV file")
     factor = _unit_factor(file_units, units, p)
     with open(p, newline="", encoding="utf-8", errors="replace") as fh:
         rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]

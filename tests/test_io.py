@@ -1,0 +1,636 @@
+"""Tests for facemocap_jax.io: meshes, animations, C3D / TRC / CSV / npz markers."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import ezc3d
+import jax
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given
+from hypothesis import strategies as st
+
+import facemocap_jax as fm
+from facemocap_jax import io as fio
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def _scrambled_mesh(dtype, seed=0):
+    """A closed mesh (icosphere) whose vertices are shuffled and carry duplicate positions."""
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    rng = np.random.default_rng(seed)
+    v = np.asarray(ico.vertices)
+    f = np.asarray(ico.faces)
+    perm = rng.permutation(len(v))
+    inv = np.argsort(perm)
+    v = v[perm]
+    f = inv[f]
+    # duplicate positions: two extra vertices at the positions of vertices 0 and 5, used by
+    # a copy of two faces, so order, not position, identifies a vertex
+    v = np.concatenate([v, v[[0, 5]]])
+    extra = f[:2].copy()
+    extra[extra == 0] = len(v) - 2
+    extra[extra == 5] = len(v) - 1
+    f = np.concatenate([f, extra[:, ::-1]])
+    assert not np.all(np.diff(v[:, 0]) >= 0)  # not sorted
+    return fm.Mesh(v.astype(dtype), f.astype(np.int32))
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+def _take(rng, T, M, names=None, gaps=0.1, rate=60.0, dtype=np.float32):
+    pos = rng.uniform(-30, 30, size=(T, M, 3)).astype(dtype)
+    pos[rng.random((T, M)) < gaps] = np.nan
+    names = names or [f"mk {i}" for i in range(M)]
+    return fm.MarkerTake(pos, names, rate)
+
+
+def _assert_take_equal(a, b, *, exact=True, rtol=0.0):
+    assert a.names == b.names
+    pa, pb = np.asarray(a.positions), np.asarray(b.positions)
+    assert pa.shape == pb.shape
+    np.testing.assert_array_equal(np.isnan(pa), np.isnan(pb))
+    if exact:
+        np.testing.assert_array_equal(pa, pb)
+    else:
+        np.testing.assert_allclose(pa, pb, rtol=rtol, atol=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# meshes
+
+
+@pytest.mark.parametrize("ext", ["obj", "off", "ply", "glb"])
+def test_mesh_round_trip_keeps_order(tmp_path, dtype, ext):
+    m = _scrambled_mesh(dtype)
+    path = tmp_path / f"m.{ext}"
+    fm.save_mesh(m, path)
+    back = fm.load_mesh(path)
+    assert back.vertices.dtype == m.vertices.dtype
+    assert back.n_vertices == m.n_vertices and back.n_faces == m.n_faces
+    np.testing.assert_array_equal(np.asarray(back.faces), np.asarray(m.faces))
+    if ext == "glb" and dtype == np.float64:  # glTF stores float32
+        np.testing.assert_array_equal(np.asarray(back.vertices),
+                                      np.asarray(m.vertices).astype(np.float32))
+    else:
+        np.testing.assert_array_equal(np.asarray(back.vertices), np.asarray(m.vertices))
+    # the trimesh reference reads our files with the same vertex order
+    ref = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
+    np.testing.assert_allclose(np.asarray(ref.vertices), np.asarray(back.vertices),
+                               rtol=0, atol=1e-6 if ext in ("obj", "off") else 0)
+    np.testing.assert_array_equal(np.asarray(ref.faces), np.asarray(back.faces))
+
+
+def test_stl_round_trip_merges_corners(tmp_path):
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    m = fm.Mesh(np.asarray(ico.vertices, np.float32), np.asarray(ico.faces, np.int32))
+    fm.save_mesh(m, tmp_path / "m.stl")
+    back = fm.load_mesh(tmp_path / "m.stl")
+    # STL has no shared vertices; merged bit-identical corners rebuild the same surface
+    assert back.n_vertices == m.n_vertices and back.n_faces == m.n_faces
+    tri_a = np.asarray(m.vertices)[np.asarray(m.faces)]
+    tri_b = np.asarray(back.vertices)[np.asarray(back.faces)]
+    np.testing.assert_array_equal(tri_a, tri_b)
+
+
+def test_obj_reader_matches_file_lines(tmp_path):
+    text = """# quads, uv/normal indices, negative indices, a polygon and a continuation
+o first
+v 1 0 0
+v 0 0 0
+v 0 1 0 1.0
+v 1 1 0
+v 0 0 0
+vt 0 0
+vt 1 0
+vt 1 1
+vt 0 1
+vn 0 0 1
+usemtl a
+f 1/1/1 2/2/1 3/3/1 4/4/1
+g second
+v 2 0 0
+v 2 1 \\
+  0.5
+f -2/1 -5/2 -1/3
+f 1//1 4//1 6//1 7//1 3//1
+"""
+    path = tmp_path / "q.obj"
+    path.write_text(text)
+    m = fm.load_mesh(path)
+    v_lines = np.array([[1, 0, 0], [0, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 0], [2, 0, 0],
+                        [2, 1, 0.5]], np.float32)
+    np.testing.assert_array_equal(np.asarray(m.vertices), v_lines)
+    expected = [[0, 1, 2], [0, 2, 3], [5, 2, 6], [0, 3, 5], [0, 5, 6], [0, 6, 2]]
+    np.testing.assert_array_equal(np.asarray(m.faces), expected)
+    # same surface as trimesh's reader (which triangulates quads differently)
+    ref = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
+    assert ref.faces.shape[0] == m.n_faces
+    np.testing.assert_allclose(m.to_trimesh().area, ref.area, rtol=1e-6)
+
+
+def test_off_and_ply_polygons(tmp_path):
+    off = tmp_path / "p.off"
+    off.write_text("OFF\n# comment\n5 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n0.5 2 0\n"
+                   "4 0 1 2 3\n3 3 2 4\n")
+    m = fm.load_mesh(off)
+    np.testing.assert_array_equal(np.asarray(m.faces), [[0, 1, 2], [0, 2, 3], [3, 2, 4]])
+    ply = tmp_path / "p.ply"
+    ply.write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+                   "property float z\nelement face 2\nproperty list uchar int vertex_indices\n"
+                   "end_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n0.5 2 0\n4 0 1 2 3\n3 3 2 4\n")
+    mp = fm.load_mesh(ply)
+    assert mp.n_faces == 3 and mp.n_vertices == 5
+    np.testing.assert_array_equal(np.asarray(mp.vertices), np.asarray(m.vertices))
+    np.testing.assert_allclose(mp.to_trimesh().area, 1.5, rtol=1e-6)
+    np.testing.assert_allclose(m.to_trimesh().area, 1.5, rtol=1e-6)
+
+
+def test_glb_scene_concatenated_in_order(tmp_path):
+    a = trimesh.creation.box()
+    b = trimesh.creation.icosphere(subdivisions=1)
+    shift = np.eye(4)
+    shift[:3, 3] = [5.0, 0.0, 0.0]
+    scene = trimesh.Scene()
+    scene.add_geometry(a, geom_name="a")
+    scene.add_geometry(b, geom_name="b", transform=shift)
+    path = tmp_path / "s.glb"
+    path.write_bytes(scene.export(file_type="glb"))
+    m = fm.load_mesh(path)
+    assert m.n_vertices == len(a.vertices) + len(b.vertices)
+    assert m.n_faces == len(a.faces) + len(b.faces)
+    v = np.asarray(m.vertices)
+    np.testing.assert_allclose(v[:len(a.vertices)], a.vertices, atol=1e-6)
+    np.testing.assert_allclose(v[len(a.vertices):], b.vertices + [5.0, 0, 0], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(m.faces)[len(a.faces):] - len(a.vertices), b.faces)
+    # trimesh's own concatenation gives the same surface
+    ref = trimesh.load(str(path), force="mesh", process=False)
+    np.testing.assert_allclose(m.to_trimesh().area, ref.area, rtol=1e-6)
+
+
+def test_mesh_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.obj"):
+        fm.load_mesh(tmp_path / "nope.obj")
+    (tmp_path / "x.xyz3").write_text("")
+    with pytest.raises(ValueError, match="suffix"):
+        fm.load_mesh(tmp_path / "x.xyz3")
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n")
+    with pytest.raises(fm.MeshFormatError, match="line 4"):
+        fm.load_mesh(bad)
+    bad.write_text("v 0 0 0\nv 1 0 0\n")
+    with pytest.raises(fm.MeshFormatError, match="no faces"):
+        fm.load_mesh(bad)
+    bad.write_text("v 0 zero 0\n")
+    with pytest.raises(fm.MeshFormatError, match="line 1"):
+        fm.load_mesh(bad)
+    (tmp_path / "g.ply").write_bytes(b"\x00\x01garbage" * 10)
+    with pytest.raises(fm.MeshFormatError, match="g.ply"):
+        fm.load_mesh(tmp_path / "g.ply")
+    m = _scrambled_mesh(np.float32)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        fm.save_mesh(m, tmp_path / "missing" / "m.obj")
+    with pytest.raises(ValueError, match="Mesh"):
+        fm.save_mesh(np.zeros((3, 3)), tmp_path / "m.obj")
+    with pytest.raises(ValueError, match="suffix"):
+        fm.save_mesh(m, tmp_path / "m.gltf2")
+    assert _files(tmp_path) == ["bad.obj", "g.ply", "x.xyz3"]
+
+
+def test_real_scan_ply(data_dir):
+    z = np.load(data_dir / "scans" / "lee_perry_smith_head.npz")
+    m = fm.load_mesh(data_dir / "scans" / "lee_perry_smith_head.ply")
+    assert m.n_vertices == 8838 and m.n_faces == 17672
+    np.testing.assert_array_equal(np.asarray(m.vertices), z["vertices"])
+    np.testing.assert_array_equal(np.asarray(m.faces), z["triangles"])
+
+
+# ----------------------------------------------------------------------------------------------
+# animations
+
+
+def test_animation_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    m = _scrambled_mesh(np.float32)
+    frames = rng.normal(size=(4, m.n_vertices, 3)).astype(np.float32)
+    frames[2] = np.nan
+    valid = np.array([True, True, False, True])
+    before = frames.copy()
+    fm.save_animation(tmp_path / "a.npz", frames, m.faces, rate=29.97, valid=valid)
+    np.testing.assert_array_equal(frames, before)  # input untouched
+    anim = fm.load_animation(tmp_path / "a.npz")
+    np.testing.assert_array_equal(np.asarray(anim.vertices), frames)
+    np.testing.assert_array_equal(np.asarray(anim.faces), np.asarray(m.faces))
+    np.testing.assert_array_equal(np.asarray(anim.valid), valid)
+    assert anim.rate == 29.97 and anim.vertices.dtype == np.float32
+    with np.load(tmp_path / "a.npz") as z:  # the documented on-disk layout
+        assert z["vertices"].dtype == np.float32 and z["faces"].dtype == np.int32
+        assert float(z["rate"]) == 29.97
+    with pytest.raises(ValueError, match="marked valid"):
+        fm.save_animation(tmp_path / "b.npz", frames, m.faces)
+    with pytest.raises(ValueError, match=r"\(T, V, 3\)"):
+        fm.save_animation(tmp_path / "b.npz", frames[0], m.faces)
+    with pytest.raises(ValueError, match="faces must hold indices"):
+        fm.save_animation(tmp_path / "b.npz", frames[:1], np.asarray(m.faces) + 100)
+    with pytest.raises(ValueError, match="rate"):
+        fm.save_animation(tmp_path / "b.npz", frames[:1], m.faces, rate=0)
+    assert not (tmp_path / "b.npz").exists()
+
+
+def test_obj_sequence(tmp_path, dtype):
+    m = _scrambled_mesh(dtype)
+    rng = np.random.default_rng(2)
+    frames = rng.normal(size=(3, m.n_vertices, 3)).astype(dtype)
+    paths = fm.save_obj_sequence(tmp_path, frames, m.faces)
+    assert [p.name for p in paths] == ["frame_00000.obj", "frame_00001.obj", "frame_00002.obj"]
+    for t, p in enumerate(paths):
+        back = fm.load_mesh(p)
+        np.testing.assert_array_equal(np.asarray(back.vertices), frames[t])
+        np.testing.assert_array_equal(np.asarray(back.faces), np.asarray(m.faces))
+    with pytest.raises(FileNotFoundError):
+        fm.save_obj_sequence(tmp_path / "none", frames, m.faces)
+
+
+# ----------------------------------------------------------------------------------------------
+# atomic writes
+
+
+class _Boom(RuntimeError):
+    pass
+
+
+def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
+    rng = np.random.default_rng(3)
+    take = _take(rng, 5, 3)
+    m = _scrambled_mesh(np.float32)
+    targets = {"m.obj": lambda p: fm.save_mesh(m, p), "m.glb": lambda p: fm.save_mesh(m, p),
+               "t.c3d": lambda p: fm.save_c3d(take, p), "t.trc": lambda p: fm.save_trc(take, p),
+               "t.csv": lambda p: fm.save_marker_csv(take, p),
+               "a.npz": lambda p: fm.save_animation(p, np.zeros((2, m.n_vertices, 3)), m.faces)}
+    for name in targets:
+        (tmp_path / name).write_bytes(b"old content")
+
+    real_replace = os.replace
+
+    def failing_replace(src, dst):
+        # the temp file is complete at this point; make the final step fail
+        assert Path(src).parent == tmp_path and Path(src).stat().st_size > 0
+        raise _Boom("disk full")
+
+    monkeypatch.setattr(fio.os, "replace", failing_replace)
+    for name, write in targets.items():
+        with pytest.raises(_Boom):
+            write(tmp_path / name)
+        assert (tmp_path / name).read_bytes() == b"old content"
+    monkeypatch.setattr(fio.os, "replace", real_replace)
+
+    # a failure while the data are being written (ezc3d, numpy) leaves no partial temp file
+    def half_write(self, path, *a, **k):
+        Path(path).write_bytes(b"partial")
+        raise _Boom("crash mid-write")
+
+    monkeypatch.setattr(ezc3d.c3d, "write", half_write)
+    with pytest.raises(_Boom):
+        fm.save_c3d(take, tmp_path / "new.c3d")
+
+    def half_savez(fh, **arrays):
+        fh.write(b"partial")
+        raise _Boom("crash mid-write")
+
+    monkeypatch.setattr(fio.np, "savez_compressed", half_savez)
+    with pytest.raises(_Boom):
+        fm.save_animation(tmp_path / "new.npz", np.zeros((2, m.n_vertices, 3)), m.faces)
+    assert _files(tmp_path) == sorted(targets)
+
+
+def test_write_success_replaces_and_is_readable(tmp_path):
+    rng = np.random.default_rng(4)
+    take = _take(rng, 5, 3)
+    p = tmp_path / "t.c3d"
+    p.write_bytes(b"old")
+    fm.save_c3d(take, p)
+    assert _files(tmp_path) == ["t.c3d"]
+    assert os.stat(p).st_mode & 0o444 == 0o444  # not the 0600 of a temp file
+    _assert_take_equal(fm.load_c3d(p), take)
+
+
+# ----------------------------------------------------------------------------------------------
+# marker round trips
+
+_NAME_CHARS = "abcXYZ019 _-.()"
+_names = st.lists(st.text(_NAME_CHARS, min_size=1, max_size=12).map(str.strip)
+                  .filter(bool), min_size=1, max_size=6, unique=True)
+
+
+@st.composite
+def _takes(draw):
+    names = draw(_names)
+    T = draw(st.integers(1, 12))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rate = draw(st.sampled_from([24.0, 29.97, 30.0, 59.94, 60.0, 100.0, 119.88, 120.0, 240.0]))
+    gaps = draw(st.sampled_from([0.0, 0.2, 0.6]))
+    return _take(np.random.default_rng(seed), T, len(names), names=names, gaps=gaps, rate=rate)
+
+
+@given(take=_takes())
+def test_c3d_round_trip(tmp_path_factory, take):
+    p = tmp_path_factory.mktemp("c3d") / "t.c3d"
+    fm.save_c3d(take, p)
+    back = fm.load_c3d(p)
+    _assert_take_equal(back, take)
+    assert back.rate == take.rate
+    assert back.positions.dtype == np.float32
+
+
+@given(take=_takes())
+def test_trc_round_trip(tmp_path_factory, take):
+    p = tmp_path_factory.mktemp("trc") / "t.trc"
+    fm.save_trc(take, p)
+    back = fm.load_trc(p)
+    _assert_take_equal(back, take)
+    assert back.rate == take.rate
+
+
+@given(take=_takes())
+def test_csv_round_trip(tmp_path_factory, take):
+    p = tmp_path_factory.mktemp("csv") / "t.csv"
+    fm.save_marker_csv(take, p)
+    back = fm.load_marker_csv(p, rate=None if take.n_frames > 1 else take.rate)
+    _assert_take_equal(back, take)
+    assert back.rate == take.rate
+
+
+@pytest.mark.parametrize("ext", ["c3d", "trc", "csv"])
+def test_round_trip_dtypes_and_units(tmp_path, dtype, ext):
+    rng = np.random.default_rng(5)
+    take = _take(rng, 6, 4, dtype=dtype, rate=100.0)
+    p = tmp_path / f"t.{ext}"
+    fm.save_markers(take, p)
+    back = fm.load_markers(p)
+    assert back.positions.dtype == dtype
+    want = np.asarray(take.positions)
+    if ext == "c3d":  # C3D stores float32
+        want = want.astype(np.float32).astype(dtype)
+    np.testing.assert_array_equal(np.asarray(back.positions), want)
+    # written in mm, read back in cm; and read in mm
+    fm.save_markers(take, p, units="mm")
+    kw = {"file_units": "mm"} if ext == "csv" else {}  # a CSV has no unit field
+    back_cm = np.asarray(fm.load_markers(p, **kw).positions)
+    back_mm = np.asarray(fm.load_markers(p, units="mm", **kw).positions)
+    if ext != "csv":  # the file says mm
+        assert np.nanmax(np.abs(np.asarray(fm.load_markers(p, file_units="cm").positions)
+                                - 10 * want)) < 1e-4 * np.nanmax(np.abs(want))
+    rt = 2e-7 if (ext == "c3d" or dtype == np.float32) else 1e-15
+    np.testing.assert_allclose(back_cm, want, rtol=rt)
+    np.testing.assert_allclose(back_mm, 10 * want, rtol=rt)
+
+
+def test_c3d_many_markers_labels2(tmp_path):
+    rng = np.random.default_rng(6)
+    take = _take(rng, 3, 300, names=[f"M{i:03d}" for i in range(300)])
+    p = tmp_path / "big.c3d"
+    fm.save_c3d(take, p)
+    raw = ezc3d.c3d(str(p))["parameters"]["POINT"]
+    assert len(raw["LABELS"]["value"]) == 255 and len(raw["LABELS2"]["value"]) == 45
+    _assert_take_equal(fm.load_c3d(p), take)
+
+
+def test_foreign_c3d_from_ezc3d(tmp_path):
+    """A C3D written by ezc3d directly: mm, rate 100, residual -1 gaps, analog channels."""
+    rng = np.random.default_rng(7)
+    T, M = 30, 4
+    labels = ("LFHD", "R FHD", "nose tip", "Chin")
+    xyz_mm = rng.uniform(-300, 300, size=(3, M, T))
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [100]
+    c["parameters"]["POINT"]["LABELS"]["value"] = labels
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    pts = np.ones((4, M, T))
+    pts[:3] = xyz_mm
+    res = np.full((1, M, T), 0.5)
+    gaps = [(1, 3), (1, 4), (2, 0), (3, 29)]
+    for m, t in gaps:  # VICON style: zero position, residual -1
+        pts[:3, m, t] = 0.0
+        res[0, m, t] = -1.0
+    c["data"]["points"] = pts
+    c["data"]["meta_points"] = {"residuals": res}
+    c["parameters"]["ANALOG"]["RATE"]["value"] = [1000]
+    c["parameters"]["ANALOG"]["LABELS"]["value"] = ("emg1", "emg2")
+    c["data"]["analogs"] = rng.normal(size=(1, 2, T * 10))
+    p = tmp_path / "foreign.c3d"
+    c.write(str(p))
+    take = fm.load_c3d(p)
+    assert take.names == labels and take.rate == 100.0 and take.n_frames == T
+    pos = np.asarray(take.positions)
+    want = np.transpose(xyz_mm, (2, 1, 0)).astype(np.float32).astype(np.float64) / 10.0
+    for m, t in gaps:
+        want[t, m] = np.nan
+    np.testing.assert_array_equal(np.isnan(pos), np.isnan(want))
+    np.testing.assert_allclose(pos, want, rtol=1e-7)
+    valid = np.asarray(take.valid)
+    assert valid.sum() == T * M - len(gaps) and not valid[3, 1] and not valid[29, 3]
+    assert np.asarray(fm.load_c3d(p, units="m").positions)[0, 0, 0] == pytest.approx(
+        want[0, 0, 0] / 100, rel=1e-6)
+    assert fm.load_c3d(p, file_units="cm").positions[5, 0, 0] == pytest.approx(
+        want[5, 0, 0] * 10, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# corrupt C3D files
+
+
+@pytest.fixture(scope="module")
+def c3d_bytes(tmp_path_factory):
+    rng = np.random.default_rng(8)
+    take = _take(rng, 40, 50, names=[f"m{i}" for i in range(50)])
+    p = tmp_path_factory.mktemp("c3dsrc") / "src.c3d"
+    fm.save_c3d(take, p)
+    return p.read_bytes()
+
+
+def test_c3d_garbage_empty_and_text(tmp_path):
+    rng = np.random.default_rng(9)
+    cases = {"empty.c3d": b"", "garbage.c3d": rng.bytes(5000), "short.c3d": b"\x02\x50" + b"\0" * 100,
+             "text.c3d": b"hello, this is not a c3d file\n" * 40}
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(fm.C3DFormatError, match=name):
+            fm.load_c3d(tmp_path / name)
+    with pytest.raises(FileNotFoundError, match="missing.c3d"):
+        fm.load_c3d(tmp_path / "missing.c3d")
+
+
+def test_c3d_truncated(tmp_path, c3d_bytes):
+    n = len(c3d_bytes)
+    hdr = np.frombuffer(c3d_bytes[:512], dtype="<u2")
+    data_start = (int(hdr[8]) - 1) * 512
+    frame_bytes = 50 * 4 * 4
+    # cut inside the header, the parameter section (ezc3d segfaults or hangs there), at the
+    # data start, and inside the data
+    cuts = [100, 511, 512 + 3, 700, 1500, data_start - 1, data_start, data_start + 7,
+            data_start + 10 * frame_bytes + 5, n - frame_bytes]
+    for cut in cuts:
+        p = tmp_path / f"cut{cut}.c3d"
+        p.write_bytes(c3d_bytes[:cut])
+        with pytest.raises(fm.C3DFormatError, match=f"cut{cut}.c3d") as err:
+            fm.load_c3d(p)
+        if cut >= data_start:
+            actual = (cut - data_start) // frame_bytes
+            assert f"declares 40 frames" in str(err.value)
+            assert f"only {actual} complete frames" in str(err.value)
+    # the untouched file reads
+    (tmp_path / "ok.c3d").write_bytes(c3d_bytes)
+    assert fm.load_c3d(tmp_path / "ok.c3d").n_frames == 40
+
+
+def test_c3d_corrupt_bytes_never_crash(tmp_path, c3d_bytes):
+    """Random byte changes in header and parameters: a clean error or a valid take."""
+    rng = np.random.default_rng(10)
+    outcomes = {"error": 0, "ok": 0}
+    pblocks = c3d_bytes[512 + 2]
+    for i in range(60):
+        b = bytearray(c3d_bytes)
+        for _ in range(int(rng.integers(1, 5))):
+            b[int(rng.integers(0, 512 * (1 + pblocks)))] = int(rng.integers(0, 256))
+        p = tmp_path / f"f{i}.c3d"
+        p.write_bytes(bytes(b))
+        try:
+            take = fm.load_c3d(p)
+        except fm.C3DFormatError:
+            outcomes["error"] += 1
+        else:
+            assert take.n_markers >= 1 and take.rate > 0
+            outcomes["ok"] += 1
+    assert outcomes["error"] > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# TRC and CSV from other writers, and their errors
+
+_TRC = (
+    "PathFileType\t4\t(X/Y/Z)\tforeign.trc\n"
+    "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\t"
+    "OrigNumFrames\n"
+    "120.00\t120.00\t3\t2\tmm\t120.00\t1\t3\n"
+    "Frame#\tTime\tR.ASIS\t\t\tnose tip\t\t\n"
+    "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n"
+    "1\t0.000\t10.5\t20\t-30\t1\t2\t3\n"
+    "2\t0.00833\t\t\t\t4\t5\t6\n"
+    "3\t0.01667\t11\t21\t-31\n"
+)
+
+
+def test_foreign_trc(tmp_path):
+    p = tmp_path / "foreign.trc"
+    p.write_text(_TRC)
+    take = fm.load_trc(p)
+    assert take.names == ("R.ASIS", "nose tip") and take.rate == 120.0
+    want = np.array([[[10.5, 20, -30], [1, 2, 3]],
+                     [[np.nan] * 3, [4, 5, 6]],
+                     [[11, 21, -31], [np.nan] * 3]]) / 10.0
+    np.testing.assert_allclose(np.asarray(take.positions), want.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(take.valid), ~np.isnan(want).any(-1))
+
+
+def test_trc_errors(tmp_path):
+    p = tmp_path / "e.trc"
+    p.write_text(_TRC.replace("\t3\t2\tmm", "\t4\t2\tmm"))
+    with pytest.raises(fm.MarkerFormatError, match="NumFrames is 4 but the file has 3"):
+        fm.load_trc(p)
+    p.write_text(_TRC.replace("\t3\t2\tmm", "\t3\t3\tmm"))
+    with pytest.raises(fm.MarkerFormatError, match="NumMarkers is 3"):
+        fm.load_trc(p)
+    p.write_text(_TRC.replace("\tmm\t", "\tinch\t"))
+    with pytest.raises(fm.MarkerFormatError, match="unknown units"):
+        fm.load_trc(p)
+    p.write_text(_TRC.replace("\t4\t5\t6", "\tfour\t5\t6"))
+    with pytest.raises(fm.MarkerFormatError, match="row 2"):
+        fm.load_trc(p)
+    p.write_text("not a trc\n")
+    with pytest.raises(fm.MarkerFormatError, match="not a TRC"):
+        fm.load_trc(p)
+    with pytest.raises(ValueError, match="names for TRC"):
+        fm.save_trc(fm.MarkerTake(np.zeros((1, 1, 3)), ["a\tb"], 30.0), tmp_path / "x.trc")
+    assert not (tmp_path / "x.trc").exists()
+
+
+def test_foreign_csv_and_errors(tmp_path):
+    p = tmp_path / "f.csv"
+    p.write_text('time,"a,b"_x,"a,b"_y,"a,b"_z,nose_X,nose_Y,nose_Z\n'
+                 "0.5,1,2,3,4,5,6\n0.52,,,,7,8,9\n0.54,1,NaN,3,7,8,9\n")
+    take = fm.load_marker_csv(p)
+    assert take.names == ("a,b", "nose") and take.rate == 50.0
+    v = np.asarray(take.valid)
+    np.testing.assert_array_equal(v, [[True, True], [False, True], [False, True]])
+    assert fm.load_marker_csv(p, rate=25).rate == 25.0
+    np.testing.assert_allclose(np.asarray(fm.load_marker_csv(p, file_units="mm").positions)[0],
+                               [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]], rtol=1e-6)
+    bad = {
+        "time,a_x,a_y\n0,1,2\n": "header",
+        "t,a_x,a_y,a_z\n0,1,2,3\n": "header",
+        "time,a_x,b_y,a_z\n0,1,2,3\n": "columns 2-4",
+        "time,a_x,a_y,a_z\n0,1,2,3\n0.1,1,2\n": "row 2: 3 columns",
+        "time,a_x,a_y,a_z\n0,1,2,3\n0.1,1,2,3\n0.3,1,2,3\n": "not uniform",
+        "time,a_x,a_y,a_z\n0,1,2,3\n": "one frame",
+        "time,a_x,a_y,a_z\n": "no data rows",
+        "": "empty",
+        "time,a_x,a_y,a_z\n0,1,x,3\n0.1,1,2,3\n": "row 1",
+    }
+    for text, msg in bad.items():
+        p.write_text(text)
+        with pytest.raises(fm.MarkerFormatError, match=msg):
+            fm.load_marker_csv(p)
+    with pytest.raises(FileNotFoundError, match="nope.csv"):
+        fm.load_markers(tmp_path / "nope.csv")
+    (tmp_path / "f.mat").write_text("")
+    with pytest.raises(ValueError, match="suffix"):
+        fm.load_markers(tmp_path / "f.mat")
+
+
+def test_marker_writer_errors(tmp_path):
+    take = fm.MarkerTake(np.zeros((2, 1, 3)), [" lead"], 30.0)
+    with pytest.raises(ValueError, match="C3D"):
+        fm.save_c3d(take, tmp_path / "a.c3d")
+    ok = fm.MarkerTake(np.zeros((2, 1, 3)), ["a"], 30.0)
+    with pytest.raises(ValueError, match="MarkerTake"):
+        fm.save_c3d(np.zeros((2, 1, 3)), tmp_path / "a.c3d")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        fm.save_trc(ok, tmp_path / "no" / "a.trc")
+    with pytest.raises(ValueError, match="units"):
+        fm.save_marker_csv(ok, tmp_path / "a.csv", units="inch")
+    with pytest.raises(ValueError, match="at least one frame"):
+        fm.save_c3d(fm.MarkerTake(np.zeros((0, 1, 3)), ["a"], 30.0), tmp_path / "a.c3d")
+    with pytest.raises(ValueError, match="units"):
+        fm.load_c3d(tmp_path / "a.c3d", units="inch")
+    assert _files(tmp_path) == []
+
+
+# ----------------------------------------------------------------------------------------------
+# real data
+
+
+@pytest.mark.parametrize("take_name", ["Jaw", "Eyebrows"])
+def test_animface_round_trips(tmp_path, data_dir, take_name):
+    src = data_dir / "mocap" / f"animface_{take_name}MoCap.npz"
+    z = np.load(src)
+    take = fm.load_markers(src)
+    assert take.names == tuple(str(n) for n in z["marker_names"])
+    np.testing.assert_array_equal(np.asarray(take.positions), z["markers"])
+    assert take.rate == float(z["frame_rate"])
+    # add gaps so the missing-marker paths are exercised on real data
+    pos = np.array(take.positions)
+    pos[100:130, take.index("Chin")] = np.nan
+    pos[5, :3] = np.nan
+    gappy = fm.MarkerTake(pos, take.names, take.rate)
+    for ext in ("c3d", "trc", "csv"):
+        fm.save_markers(gappy, tmp_path / f"t.{ext}")
+        back = fm.load_markers(tmp_path / f"t.{ext}")
+        _assert_take_equal(back, gappy)
+        assert back.rate == pytest.approx(gappy.rate, rel=1e-9)
