@@ -106,17 +106,22 @@ def _resolve(path, subdir: str, filenames: Sequence[str], what: str) -> Path:
 
 def _load_npz(file: Path, keys: Sequence[str], what: str) -> dict:
     try:
-        with np.load(file, allow_pickle=False) as z:
-            have = set(z.files)
-            missing = [k for k in keys if k not in have]
-            if missing:
-                raise ValueError(f"{what}: {str(file)!r} is not the expected file; it lacks the "
-                                 f"arrays {missing} (it has {sorted(have)})")
-            return {k: z[k] for k in z.files}
-    except ValueError:
-        raise
+        z = np.load(file, allow_pickle=False)
     except Exception as err:  # not a zip / not npz / truncated
         raise ValueError(f"{what}: cannot read {str(file)!r} as an .npz archive ({err})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError(f"{what}: cannot read {str(file)!r} as an .npz archive (it holds a "
+                         "single array)")
+    with z:
+        have = set(z.files)
+        missing = [k for k in keys if k not in have]
+        if missing:
+            raise ValueError(f"{what}: {str(file)!r} is not the expected file; it lacks the "
+                             f"arrays {missing} (it has {sorted(have)})")
+        try:
+            return {k: z[k] for k in z.files}
+        except Exception as err:
+            raise ValueError(f"{what}: cannot read {str(file)!r} ({err})") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,7 +247,8 @@ def load_ict(path: str | os.PathLike | None = None) -> ICTModel:
 
 @jax.jit
 def _identity_kernel(neutral, modes, coeffs):
-    return neutral + jnp.einsum("...k,kvc->...vc", coeffs, modes)
+    lead = (1,) * (coeffs.ndim - 1)
+    return neutral.reshape(lead + neutral.shape) + jnp.einsum("...k,kvc->...vc", coeffs, modes)
 
 
 def ict_identity(model: ICTModel, coeffs) -> jax.Array:
@@ -266,7 +272,7 @@ def ict_identity(model: ICTModel, coeffs) -> jax.Array:
     if c.ndim < 1 or not 1 <= c.shape[-1] <= n_modes:
         raise ValueError(f"coeffs must have shape (..., n) with 1 <= n <= {n_modes}, got "
                          f"{tuple(c.shape)}")
-    dt = jnp.promote_types(c.dtype, model.neutral.dtype)
+    dt = np.promote_types(c.dtype, model.neutral.dtype)
     return _identity_kernel(model.neutral.astype(dt),
                             model.identity_deltas[: c.shape[-1]].astype(dt), c.astype(dt))
 
@@ -541,9 +547,8 @@ class SyntheticFace(NamedTuple):
             raise ValueError(f"weights must have shape (..., {len(self.expression_names)}), got "
                              f"{tuple(w.shape)}")
         d = self.deltas
-        dt = jnp.promote_types(w.dtype, d.dtype)
-        return self.neutral.vertices.astype(dt) + jnp.einsum("...k,kvc->...vc", w.astype(dt),
-                                                             d.astype(dt))
+        dt = np.promote_types(w.dtype, d.dtype)
+        return _identity_kernel(self.neutral.vertices.astype(dt), d.astype(dt), w.astype(dt))
 
 
 # Anatomical layout in normalized front-view coordinates (X, Y) = (x / a_x, y / a_y) of the base
@@ -677,19 +682,20 @@ def _expression_fields(pts, nrm, fv, p):
     # jaw open: rotate the lower face 14 degrees about a horizontal axis behind the mouth,
     # weight rising from the upper lip to the lower lip, fading towards the ears
     y_up, y_lo = P("8.1")[1], P("8.2")[1]
-    wj = _smoothstep(y_up, y_lo, pts[:, 1]) * _smoothstep(0.95 * ax, 0.55 * ax, np.abs(pts[:, 0]))
+    wj = _smoothstep(y_up + 0.3, y_lo - 0.1 * ay, pts[:, 1]) * _smoothstep(0.95 * ax, 0.55 * ax, np.abs(pts[:, 0]))
     ang = np.deg2rad(14.0)
     piv = np.array([0.0, P("9.15")[1], 0.0])
     q = pts - piv[None]
-    rot = np.stack([q[:, 0], np.cos(ang) * q[:, 1] + np.sin(ang) * q[:, 2],
-                    -np.sin(ang) * q[:, 1] + np.cos(ang) * q[:, 2]], -1)
+    # chin down and back: (y, z) rotated by +ang about the x axis through the pivot
+    rot = np.stack([q[:, 0], np.cos(ang) * q[:, 1] - np.sin(ang) * q[:, 2],
+                    np.sin(ang) * q[:, 1] + np.cos(ang) * q[:, 2]], -1)
     out.append(wj[:, None] * (rot - q))
     # smiles: mouth corner up, out and back
     for side, s in (("8.3", 1.0), ("8.4", -1.0)):
         out.append(w(P(side), 0.33 * ax) * np.array([0.45 * s, 0.55, -0.25])[None])
     # brow raise: both brows up, fading out before the forehead top and temples
     br = 0.5 * (P("4.3") + P("4.4"))
-    wb = (_wendland(np.abs(pts[:, 0]) / (0.8 * ax))
+    wb = (_smoothstep(0.8 * ax, 0.45 * ax, np.abs(pts[:, 0]))
           * _wendland(np.abs(pts[:, 1] - br[1]) / (0.22 * ay)))
     out.append(wb[:, None] * np.array([0.0, 0.75, 0.1])[None])
     # frown: inner brows down and together
