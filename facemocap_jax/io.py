@@ -866,17 +866,21 @@ def save_c3d(take: MarkerTake, path, *, units: str = "cm") -> None:
     Notes
     -----
     Missing markers (NaN) are written as VICON does: position 0 and residual -1. Other
-    points get residual 0. ``POINT:RATE`` is the take's rate; labels beyond 255 go to
-    ``POINT:LABELS2``.
+    points get residual 0. ``POINT:RATE`` is the take's rate (stored as float32); labels
+    beyond 255 go to ``POINT:LABELS2``. At most 65535 frames (the header's 16-bit frame
+    number; ezc3d drops frames beyond it without a word).
     """
     pos, names, rate = _check_take(take)
     for n in names:
         if not n or n != n.strip() or not all(32 <= ord(ch) < 127 for ch in n) or len(n) > 255:
             raise ValueError("marker names for C3D must be 1-255 printable ASCII characters "
                              f"without leading or trailing spaces; got {n!r}")
+    T, M = pos.shape[:2]
+    if T > 65535:
+        raise ValueError(f"take has {T} frames; a C3D header (and ezc3d) holds at most 65535. "
+                         "Split the take (take.frames(...)) or use TRC/CSV")
     p = _write_path(path)
     data = _scaled_for_write(pos, units).astype(np.float64)
-    T, M = pos.shape[:2]
     miss = np.isnan(data).any(axis=-1)  # (T, M)
     if np.any(np.abs(data[~miss]) > np.finfo(np.float32).max):
         raise ValueError("take positions exceed the float32 range of a C3D file")

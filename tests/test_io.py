@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 
 import ezc3d
@@ -325,13 +326,12 @@ def test_write_success_replaces_and_is_readable(tmp_path):
 # marker round trips
 
 _NAME_CHARS = "abcXYZ019 _-.()"
-_names = st.lists(st.text(_NAME_CHARS, min_size=1, max_size=12).map(str.strip)
-                  .filter(bool), min_size=1, max_size=6, unique=True)
 
 
 @st.composite
-def _takes(draw):
-    names = draw(_names)
+def _takes(draw, chars=_NAME_CHARS):
+    names = draw(st.lists(st.text(chars, min_size=1, max_size=12).map(str.strip).filter(bool),
+                          min_size=1, max_size=6, unique=True))
     T = draw(st.integers(1, 12))
     seed = draw(st.integers(0, 2**31 - 1))
     rate = draw(st.sampled_from([24.0, 29.97, 30.0, 59.94, 60.0, 100.0, 119.88, 120.0, 240.0]))
@@ -358,7 +358,7 @@ def test_trc_round_trip(tmp_path_factory, take):
     assert back.rate == take.rate
 
 
-@given(take=_takes())
+@given(take=_takes(chars=_NAME_CHARS + ',";'))
 def test_csv_round_trip(tmp_path_factory, take):
     p = tmp_path_factory.mktemp("csv") / "t.csv"
     fm.save_marker_csv(take, p)
@@ -440,6 +440,72 @@ def test_foreign_c3d_from_ezc3d(tmp_path):
         want[0, 0, 0] / 100, rel=1e-6)
     assert fm.load_c3d(p, file_units="cm").positions[5, 0, 0] == pytest.approx(
         want[5, 0, 0] * 10, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# A minimal third-party C3D writer: integer data (positive POINT:SCALE), written byte by byte
+# from the C3D specification, so the reader is checked on a file ezc3d did not write.
+def _rec_param(name, gid, typ, dims, data: bytes, last=False):
+    nb = name.encode()
+    body = struct.pack("<bB", typ, len(dims)) + bytes(dims) + data + b"\x00"
+    off = 0 if last else 2 + len(body)
+    return struct.pack("<bb", len(nb), gid) + nb + struct.pack("<h", off) + body
+
+def _rec_group(name, gid):
+    nb = name.encode()
+    body = b"\x00"
+    return struct.pack("<bb", len(nb), -gid) + nb + struct.pack("<h", 2 + len(body)) + body
+
+def int_c3d_bytes(ints, labels, rate, scale, units="mm"):
+    """ints: (T, M, 4) int16 (x, y, z, residual word)."""
+    T, M, _ = ints.shape
+    width = max(len(s) for s in labels)
+    lab = b"".join(s.ljust(width).encode() for s in labels)
+    nparam_blocks = 1
+    data_start = 2 + nparam_blocks + 1
+    recs = [
+        _rec_group("POINT", 1),
+        _rec_param("USED", 1, 2, [], struct.pack("<h", M)),
+        _rec_param("SCALE", 1, 4, [], struct.pack("<f", scale)),
+        _rec_param("RATE", 1, 4, [], struct.pack("<f", rate)),
+        _rec_param("DATA_START", 1, 2, [], struct.pack("<h", data_start)),
+        _rec_param("FRAMES", 1, 2, [], struct.pack("<h", T)),
+        _rec_param("LABELS", 1, -1, [width, M], lab),
+        _rec_param("UNITS", 1, -1, [len(units)], units.encode()),
+        _rec_group("ANALOG", 2),
+        _rec_param("USED", 2, 2, [], struct.pack("<h", 0), last=True),
+    ]
+    params = struct.pack("<BBBB", 1, 0x50, nparam_blocks, 84) + b"".join(recs)
+    assert len(params) <= 512 * nparam_blocks
+    params = params.ljust(512 * nparam_blocks, b"\x00")
+    head = bytearray(512)
+    struct.pack_into("<BBHHHHH", head, 0, 2, 0x50, M, 0, 1, T, 0)
+    struct.pack_into("<fHHf", head, 12, scale, data_start, 0, rate)
+    gap = b"\x00" * ((data_start - 1) * 512 - 512 - len(params))
+    data = np.ascontiguousarray(ints, dtype="<i2").tobytes()
+    return bytes(head) + params + gap + data
+
+
+def test_foreign_integer_c3d(tmp_path):
+    rng = np.random.default_rng(11)
+    T, M, scale = 9, 3, 0.1
+    ints = np.zeros((T, M, 4), np.int16)
+    ints[..., :3] = rng.integers(-3000, 3000, size=(T, M, 3))
+    ints[..., 3] = 2                       # residual word: camera mask 0, residual 2
+    ints[2, 1] = [0, 0, 0, -1]             # gaps as VICON writes them
+    ints[8, 0] = [0, 0, 0, -1]
+    raw = int_c3d_bytes(ints, ["A", "Bee", "C c"], 120.0, scale)
+    p = tmp_path / "int.c3d"
+    p.write_bytes(raw)
+    take = fm.load_c3d(p)
+    assert take.names == ("A", "Bee", "C c") and take.rate == 120.0 and take.n_frames == T
+    want = ints[..., :3] * np.float64(np.float32(scale)) / 10.0   # mm -> cm
+    want[2, 1] = want[8, 0] = np.nan
+    np.testing.assert_allclose(np.asarray(take.positions), want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(np.isnan(np.asarray(take.positions)), np.isnan(want))
+    (tmp_path / "int_cut.c3d").write_bytes(raw[:-9])  # 2-byte values: 24 bytes a frame
+    with pytest.raises(fm.C3DFormatError, match="declares 9 frames .* only 8 complete"):
+        fm.load_c3d(tmp_path / "int_cut.c3d")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -605,6 +671,9 @@ def test_marker_writer_errors(tmp_path):
         fm.save_trc(ok, tmp_path / "no" / "a.trc")
     with pytest.raises(ValueError, match="units"):
         fm.save_marker_csv(ok, tmp_path / "a.csv", units="inch")
+    with pytest.raises(ValueError, match="65535"):
+        fm.save_c3d(fm.MarkerTake(np.zeros((65536, 1, 3), np.float32), ["a"], 30.0),
+                    tmp_path / "a.c3d")
     with pytest.raises(ValueError, match="at least one frame"):
         fm.save_c3d(fm.MarkerTake(np.zeros((0, 1, 3)), ["a"], 30.0), tmp_path / "a.c3d")
     with pytest.raises(ValueError, match="units"):
