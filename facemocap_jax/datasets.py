@@ -757,7 +757,8 @@ def synthetic_face(*, identity: int = 0, n_rings: int = 44, n_segments: int = 50
         :data:`SYNTHETIC_EXPRESSIONS`: jaw open, smile left/right, brow raise, brow frown, lip
         pucker, cheek puff, mouth stretch, lip corners down, nose wrinkle. Each is a smooth,
         compactly supported displacement field (Wendland C2 / smoothstep weights), at most
-        about 1-2 cm, that leaves the forehead top and temples (the head-jig vertices) fixed.
+        about 1-2 cm, that leaves the forehead top and temples (the head-jig vertices) and the
+        nose tip (9.3) fixed, so both the jig and the nose-tip rule are exact on this face.
         Arrays are float32 (float64 when x64 is enabled).
     """
     identity = check_positive(identity, "identity", integer=True, allow_zero=True)

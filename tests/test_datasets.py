@@ -114,6 +114,7 @@ def test_synthetic_face_expressions_smooth_local(face):
         # local: most of the face does not move, the head-jig points not at all
         assert (mag > 1e-6).mean() < 0.6, name
         assert mag[head].max() == 0.0, name
+        assert mag[face.feature_vertices[mpeg4.NOSE_TIP]] == 0.0, name  # nose-tip rule exact
         assert np.isin(head, face.rigid_vertices).all()
         # smooth: neighbouring vertices move alike (change per cm of edge bounded; the jaw
         # stretches the closed lips most, about 1.2)
