@@ -624,6 +624,20 @@ def _scaled_for_write(pos: np.ndarray, units: str) -> np.ndarray:
     return (pos.astype(np.float64) / _UNITS_TO_CM[units]).astype(pos.dtype)
 
 
+def _number_rows(flat: np.ndarray, rate: float, g: str, sep: str, *, frame_column: bool) -> str:
+    """Rows ``[frame,] time, values...`` with empty cells for NaN, formatted in one pass."""
+    T, n = flat.shape
+    times = [repr(t / rate) for t in range(T)]
+    lead = "%d" + sep + "%s" if frame_column else "%s"
+    row = lead + (sep + g) * n + "\n"
+    cols: list = [times] if not frame_column else [list(range(1, T + 1)), times]
+    vals = flat.tolist()
+    args = [a for t in range(T) for a in ([c[t] for c in cols] + vals[t])]
+    text = (row * T) % tuple(args)
+    # %g prints NaN as "nan"; missing cells are empty
+    return text.replace(sep + "nan", sep)
+
+
 def _check_text_names(names, fmt: str, bad_chars: str) -> None:
     for n in names:
         if not n or any(c in n for c in bad_chars) or n != n.strip():
@@ -1021,10 +1035,7 @@ def save_trc(take: MarkerTake, path, *, units: str = "cm") -> None:
     out.write(f"{r}\t{r}\t{T}\t{M}\t{units}\t{r}\t1\t{T}\n")
     out.write("Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in names) + "\n")
     out.write("\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, M + 1)) + "\n\n")
-    flat = data.reshape(T, M * 3)
-    for t in range(T):
-        cells = ["" if np.isnan(x) else g % x for x in flat[t].tolist()]
-        out.write(f"{t + 1}\t{repr(t / rate)}\t" + "\t".join(cells) + "\n")
+    out.write(_number_rows(data.reshape(T, M * 3), rate, g, "\t", frame_column=True))
     _atomic_write_bytes(p, out.getvalue().encode("utf-8"))
 
 
@@ -1140,9 +1151,7 @@ def save_marker_csv(take: MarkerTake, path, *, units: str = "cm") -> None:
     out = _pyio.StringIO()
     w = csv.writer(out, lineterminator="\n")
     w.writerow(["time"] + [f"{n}_{a}" for n in names for a in "xyz"])
-    flat = data.reshape(T, M * 3)
-    for t in range(T):
-        w.writerow([repr(t / rate)] + ["" if np.isnan(x) else g % x for x in flat[t].tolist()])
+    out.write(_number_rows(data.reshape(T, M * 3), rate, g, ",", frame_column=False))
     _atomic_write_bytes(p, out.getvalue().encode("utf-8"))
 
 

@@ -7,7 +7,6 @@ import struct
 from pathlib import Path
 
 import ezc3d
-import jax
 import numpy as np
 import pytest
 import trimesh
@@ -523,7 +522,8 @@ def c3d_bytes(tmp_path_factory):
 
 def test_c3d_garbage_empty_and_text(tmp_path):
     rng = np.random.default_rng(9)
-    cases = {"empty.c3d": b"", "garbage.c3d": rng.bytes(5000), "short.c3d": b"\x02\x50" + b"\0" * 100,
+    cases = {"empty.c3d": b"", "garbage.c3d": rng.bytes(5000),
+             "short.c3d": b"\x02\x50" + b"\0" * 100,
              "text.c3d": b"hello, this is not a c3d file\n" * 40}
     for name, data in cases.items():
         (tmp_path / name).write_bytes(data)
