@@ -1,0 +1,253 @@
+"""The ``facemocap`` command line.
+
+::
+
+    facemocap demo [--out DIR] [--frames N] [--solver ga|lsq] [--seed S]
+    facemocap info FILE...
+    facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
+    facemocap convert IN OUT
+    facemocap reconstruct TAKE --databank ict:PATH|synthetic|FOLDER --out anim.npz [...]
+
+Every command prints what it did; errors in the input are reported in one line (exit status 2),
+never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _rms(a, axis=None):
+    a = np.asarray(a, dtype=np.float64)
+    return float(np.sqrt(np.nanmean(a**2, axis=axis)))
+
+
+def _cmd_demo(args) -> int:
+    import jax
+
+    from . import datasets, mpeg4
+    from .blending import databank_from_synthetic
+    from .io import save_animation
+    from .pipeline import reconstruct
+
+    t0 = time.perf_counter()
+    face = datasets.synthetic_face(identity=0)
+    bank = databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
+    st = datasets.synthetic_take(n_frames=args.frames, noise=args.noise, head_motion=True,
+                                 seed=args.seed, face=face, missing=args.missing,
+                                 weights="convex")
+    performer_face = datasets.synthetic_face(identity=1)
+    performer = performer_face.neutral
+    # The performer's ground truth: its own face driven by the same weights.
+    truth_performer = np.asarray(performer_face.shape(st.weights))
+    print(f"databank: synthetic face, {bank.examples.shape[0]} examples, "
+          f"{bank.neutral.shape[0]} vertices, {len(bank.feature_names)} feature points")
+    print(f"take: {st.take.n_frames} frames x {st.take.n_markers} markers at {st.take.rate:g} Hz "
+          f"(noise {args.noise:g} cm, {args.missing:.0%} missing, random head motion)")
+    rows = []
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for solver in (["ga", "lsq"] if args.solver == "both" else [args.solver]):
+        rec = reconstruct(st.take, bank, solver=solver, key=jax.random.key(args.seed),
+                          reference_frame=st.reference_frame, performer_neutral=performer)
+        frames = np.asarray(rec.frames)
+        ok = np.asarray(rec.valid)
+        dense_err = np.linalg.norm(frames - np.asarray(st.dense), axis=-1)[ok]  # cm
+        fv = np.asarray(bank.feature_idx)
+        marker_err = dense_err[:, fv]
+        perf_err = np.linalg.norm(np.asarray(rec.performer_frames) - truth_performer, axis=-1)[ok]
+        naive = np.asarray(performer.vertices)[None] + frames - np.asarray(bank.neutral)[None]
+        naive_err = np.linalg.norm(naive - truth_performer, axis=-1)[ok]
+        rows.append((solver, _rms(marker_err) * 10, _rms(dense_err) * 10,
+                     float(np.max(dense_err)) * 10, _rms(perf_err) * 10, _rms(naive_err) * 10,
+                     int(ok.sum())))
+        path = out / f"demo_{solver}_databank.npz"
+        save_animation(path, frames, np.asarray(bank.faces), rate=st.take.rate,
+                       valid=np.asarray(rec.valid))
+        save_animation(out / f"demo_{solver}_performer.npz", np.asarray(rec.performer_frames),
+                       np.asarray(performer.faces), rate=st.take.rate, valid=np.asarray(rec.valid))
+    resid = _rms(rec.rigid_residual) * 10
+    print(f"head motion removed: rigid-marker residual {resid:.3g} mm RMS; scale S = {rec.scale:.4f}")
+    print("errors against the known ground truth, over valid frames:")
+    print(f"{'solver':<8}{'marker RMS mm':>15}{'dense RMS mm':>15}{'dense max mm':>15}"
+          f"{'performer RMS mm':>18}{'naive copy mm':>15}{'valid':>8}")
+    for r in rows:
+        print(f"{r[0]:<8}{r[1]:>15.3f}{r[2]:>15.3f}{r[3]:>15.3f}{r[4]:>18.3f}{r[5]:>15.3f}"
+              f"{r[6]:>8d}")
+    print("(performer = expression cloning of the blended motion onto another synthetic person, "
+          "against that person driven directly; naive copy = the same motion added unchanged)")
+    print(f"wrote {out}/demo_*_databank.npz and demo_*_performer.npz "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    from .io import load_animation, load_markers, load_mesh
+
+    for p in args.files:
+        suffix = Path(p).suffix.lower()
+        if suffix in (".c3d", ".trc", ".csv"):
+            take = load_markers(p)
+            valid = np.asarray(take.valid)
+            print(f"{p}: marker take, {take.n_frames} frames x {take.n_markers} markers at "
+                  f"{take.rate:g} Hz, {1 - valid.mean():.1%} missing; markers {', '.join(take.names)}")
+        elif suffix == ".npz":
+            try:
+                anim = load_animation(p)
+                print(f"{p}: animation, {anim.vertices.shape[0]} frames x "
+                      f"{anim.vertices.shape[1]} vertices, {anim.faces.shape[0]} faces, "
+                      f"{anim.rate:g} fps")
+            except ValueError:
+                take = load_markers(p)
+                print(f"{p}: marker take, {take.n_frames} frames x {take.n_markers} markers at "
+                      f"{take.rate:g} Hz")
+        else:
+            m = load_mesh(p)
+            v = np.asarray(m.vertices)
+            ext = v.max(0) - v.min(0)
+            print(f"{p}: mesh, {m.n_vertices} vertices, {m.n_faces} triangles, bounding box "
+                  f"{ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g}")
+    return 0
+
+
+def _cmd_normalize(args) -> int:
+    from .io import load_markers, save_markers
+    from .markers import normalize_markers, select_reference_frame
+    from .types import MarkerTake
+
+    take = load_markers(args.take)
+    ref = select_reference_frame(take, rigid=args.rigid) if args.reference == "auto" \
+        else int(args.reference)
+    norm = normalize_markers(take, rigid=args.rigid, nose=args.nose, reference_frame=ref,
+                             translation=args.translation)
+    data = norm.motion if args.motion else norm.stabilized
+    save_markers(MarkerTake(positions=np.asarray(data), names=take.names, rate=take.rate), args.out)
+    res = np.asarray(norm.residual)
+    ok = np.asarray(norm.valid)
+    print(f"normalized {take.n_frames} frames (reference frame {ref}); {int((~ok).sum())} frames "
+          f"flagged; rigid residual {np.nanmean(res) * 10:.3g} mm mean, "
+          f"{np.nanpercentile(res, 95) * 10:.3g} mm 95th percentile; wrote {args.out}")
+    return 0
+
+
+def _cmd_convert(args) -> int:
+    from .io import load_markers, save_markers
+
+    take = load_markers(args.input)
+    save_markers(take, args.output)
+    print(f"wrote {args.output}: {take.n_frames} frames x {take.n_markers} markers")
+    return 0
+
+
+def _load_databank(spec: str):
+    from . import mpeg4
+    from .blending import databank_from_ict, databank_from_meshes, databank_from_synthetic
+
+    if spec == "synthetic":
+        from . import datasets
+
+        return databank_from_synthetic(datasets.synthetic_face(), feature_names=mpeg4.DEFAULT_MARKERS)
+    if spec.startswith("ict:"):
+        rest = spec[4:]
+        path, _, bank = rest.partition("#")
+        return databank_from_ict(path or None, bank=bank or "paper25")
+    raise ValueError(f"--databank must be 'synthetic', 'ict:PATH[#paper25|#shapes53]', got {spec!r}")
+
+
+def _cmd_reconstruct(args) -> int:
+    import jax
+
+    from .io import load_markers, load_mesh, save_animation
+    from .pipeline import reconstruct
+
+    take = load_markers(args.take)
+    if args.rename == "animface":
+        from .mpeg4 import animface_to_mpeg4
+
+        take = animface_to_mpeg4(take)
+    bank = _load_databank(args.databank)
+    performer = load_mesh(args.performer) if args.performer else None
+    ref = args.reference if args.reference == "auto" else int(args.reference)
+    rec = reconstruct(take, bank, rigid=args.rigid, nose=args.nose, reference_frame=ref,
+                      translation=args.translation, solver=args.solver,
+                      constraint=args.constraint, key=jax.random.key(args.seed),
+                      generations=args.generations, performer_neutral=performer)
+    frames = rec.performer_frames if performer is not None else rec.frames
+    faces = performer.faces if performer is not None else bank.faces
+    save_animation(args.out, np.asarray(frames), np.asarray(faces), rate=take.rate,
+                   valid=np.asarray(rec.valid))
+    print(f"reconstructed {take.n_frames} frames ({int(np.asarray(rec.valid).sum())} valid), "
+          f"scale S = {rec.scale:.4f}, feature RMS {np.nanmean(np.asarray(rec.fitness)):.4g}; "
+          f"wrote {args.out}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import mpeg4
+
+    p = argparse.ArgumentParser(prog="facemocap", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="run the whole method on the embedded synthetic face and take")
+    d.add_argument("--out", default="facemocap_demo_out", help="output folder")
+    d.add_argument("--frames", type=int, default=120)
+    d.add_argument("--solver", choices=("ga", "lsq", "both"), default="both")
+    d.add_argument("--noise", type=float, default=0.02, help="marker noise, cm")
+    d.add_argument("--missing", type=float, default=0.02, help="fraction of missing markers")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=_cmd_demo)
+
+    i = sub.add_parser("info", help="describe mesh, marker and animation files")
+    i.add_argument("files", nargs="+")
+    i.set_defaults(func=_cmd_info)
+
+    for name, helptext in (("normalize", "remove head motion from a take"),
+                           ("reconstruct", "dense animation from a take")):
+        s = sub.add_parser(name, help=helptext)
+        s.add_argument("take", help=".c3d, .trc, .csv or AnimFace-style .npz")
+        s.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
+        s.add_argument("--nose", default=mpeg4.NOSE_TIP)
+        s.add_argument("--reference", default="0", help="reference frame index or 'auto'")
+        s.add_argument("--translation", choices=("nose", "rigid"), default="nose")
+        s.add_argument("--out", required=True)
+        if name == "normalize":
+            s.add_argument("--motion", action="store_true",
+                           help="write motion (frame - reference) instead of stabilized positions")
+            s.set_defaults(func=_cmd_normalize)
+        else:
+            s.add_argument("--databank", default="synthetic",
+                           help="'synthetic' or 'ict:PATH[#paper25|#shapes53]'")
+            s.add_argument("--rename", choices=("none", "animface"), default="none",
+                           help="map marker names to MPEG-4 (AnimFace takes)")
+            s.add_argument("--solver", choices=("ga", "lsq"), default="ga")
+            s.add_argument("--constraint", choices=("convex", "box", "none"), default="convex")
+            s.add_argument("--generations", type=int, default=70)
+            s.add_argument("--seed", type=int, default=0)
+            s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
+            s.set_defaults(func=_cmd_reconstruct)
+
+    c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv")
+    c.add_argument("input")
+    c.add_argument("output")
+    c.set_defaults(func=_cmd_convert)
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"facemocap {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
