@@ -76,7 +76,7 @@ _MESH_WRITE_FORMATS = ("obj", "off", "ply", "glb", "stl")
 
 
 class MeshFormatError(ValueError):
-    """A mesh file that cannot be read (bad syntax, bad indices, no triangles)."""
+    """A mesh or animation file that cannot be read (bad syntax, bad indices, no triangles)."""
 
 
 class MarkerFormatError(ValueError):
@@ -516,20 +516,20 @@ def load_animation(path) -> Animation:
     try:
         z = np.load(str(p), allow_pickle=False)
     except Exception as err:
-        raise MarkerFormatError(f"{str(p)!r} is not an npz file: {err}") from None
+        raise MeshFormatError(f"{str(p)!r} is not an npz file: {err}") from None
     with z:
         missing = [k for k in ("vertices", "faces", "rate") if k not in z.files]
         if missing:
-            raise MarkerFormatError(f"{str(p)!r} lacks the arrays {missing} (has {z.files})")
+            raise MeshFormatError(f"{str(p)!r} lacks the arrays {missing} (has {z.files})")
         v, f, rate = z["vertices"], z["faces"], z["rate"]
         ok = z["valid"] if "valid" in z.files else np.ones(v.shape[:1], dtype=bool)
     try:
         v, f = _frames_faces(v, f)
         rate = check_positive(rate, "rate")
     except ValueError as err:
-        raise MarkerFormatError(f"{str(p)!r}: {err}") from None
+        raise MeshFormatError(f"{str(p)!r}: {err}") from None
     if ok.shape != v.shape[:1] or ok.dtype != bool:
-        raise MarkerFormatError(f"{str(p)!r}: valid must be bool ({v.shape[0]},), got "
+        raise MeshFormatError(f"{str(p)!r}: valid must be bool ({v.shape[0]},), got "
                                 f"{ok.dtype} {ok.shape}")
     return Animation(jnp.asarray(v.astype(np.float32)), jnp.asarray(f.astype(np.int32)),
                      float(rate), jnp.asarray(ok))
@@ -981,8 +981,10 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
     cols = lines[3].split("\t")
     names = [cols[2 + 3 * i] if 2 + 3 * i < len(cols) else "" for i in range(nmarkers)]
     extra = [c for c in cols[2 + 3 * nmarkers:] if c.strip()]
+    found = [c for c in cols[2:] if c.strip()]
+    if (any(not n.strip() for n in names) or extra) and len(found) == nmarkers:
+        names, extra = found, []  # names not aligned on every third column
     if any(not n.strip() for n in names) or extra:
-        found = [c for c in cols[2:] if c.strip()]
         raise MarkerFormatError(f"{str(p)!r}: NumMarkers is {nmarkers} but line 4 names "
                                 f"{len(found)} markers")
     ncol = 2 + 3 * nmarkers
@@ -1048,9 +1050,11 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
     """Read markers from a plain CSV file.
 
     Layout: a header row ``time,<name>_x,<name>_y,<name>_z,...`` (the first column may also be
-    called ``time_s``; the suffixes may be upper case), then one row per frame: the time in
-    seconds and the coordinates. Empty cells and ``NaN`` are missing; a marker with any
-    missing coordinate is missing in that frame. Names may hold any character (CSV quoting).
+    called ``time_s`` or anything starting with ``time``; the suffixes may be upper case;
+    spaces after the commas are ignored), then one row per frame: the time in seconds and the
+    coordinates. Empty cells and ``NaN`` are missing; a marker with any missing coordinate is
+    missing in that frame. Names may hold commas and quotes (CSV quoting), not line breaks or
+    leading/trailing spaces.
 
     Parameters
     ----------
@@ -1075,12 +1079,13 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
     p = _read_path(path, "CSV file")
     factor = _unit_factor(file_units, units, p)
     with open(p, newline="", encoding="utf-8", errors="replace") as fh:
-        rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
+        rows = [[c.rstrip() for c in r] for r in csv.reader(fh, skipinitialspace=True)
+                if r and any(c.strip() for c in r)]
     if not rows:
         raise MarkerFormatError(f"{str(p)!r} is empty; expected a header row "
                                 "'time,<name>_x,<name>_y,<name>_z,...'")
     header = rows[0]
-    if header[0].strip().lower() not in ("time", "time_s") or (len(header) - 1) % 3 or \
+    if not header[0].strip().lower().startswith("time") or (len(header) - 1) % 3 or \
             len(header) < 4:
         raise MarkerFormatError(f"{str(p)!r}: the header must be 'time' followed by "
                                 f"<name>_x,<name>_y,<name>_z triples; got {len(header)} columns "
@@ -1131,7 +1136,8 @@ def save_marker_csv(take: MarkerTake, path, *, units: str = "cm") -> None:
     Parameters
     ----------
     take : MarkerTake
-        ``positions`` (T, M, 3) in cm. Names must not contain line breaks.
+        ``positions`` (T, M, 3) in cm. Names must not contain line breaks nor start or end
+        with whitespace.
     path : str or os.PathLike
         Destination; the folder must exist.
     units : {"cm", "mm", "m"}, default "cm"
@@ -1140,10 +1146,7 @@ def save_marker_csv(take: MarkerTake, path, *, units: str = "cm") -> None:
         markers are empty cells; ``time`` = frame / rate.
     """
     pos, names, rate = _check_take(take)
-    for n in names:
-        if not n or "\n" in n or "\r" in n:
-            raise ValueError(f"marker names for CSV must be non-empty without line breaks, "
-                             f"got {n!r}")
+    _check_text_names(names, "CSV", "\r\n")
     p = _write_path(path)
     data = _scaled_for_write(pos, units)
     T, M = pos.shape[:2]

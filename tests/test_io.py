@@ -216,6 +216,21 @@ def test_real_scan_ply(data_dir):
 # animations
 
 
+def test_animation_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="none.npz"):
+        fm.load_animation(tmp_path / "none.npz")
+    np.savez(tmp_path / "m.npz", markers=np.zeros((2, 1, 3)))
+    with pytest.raises(fm.MeshFormatError, match="lacks the arrays"):
+        fm.load_animation(tmp_path / "m.npz")
+    np.savez(tmp_path / "b.npz", vertices=np.zeros((2, 3, 3), np.float32),
+             faces=np.array([[0, 1, 5]]), rate=np.float64(30))
+    with pytest.raises(fm.MeshFormatError, match="faces must hold indices"):
+        fm.load_animation(tmp_path / "b.npz")
+    (tmp_path / "g.npz").write_bytes(b"garbage")
+    with pytest.raises(fm.MeshFormatError, match="not an npz"):
+        fm.load_animation(tmp_path / "g.npz")
+
+
 def test_animation_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     m = _scrambled_mesh(np.float32)
@@ -616,6 +631,8 @@ def test_trc_errors(tmp_path):
     p.write_text(_TRC.replace("\tmm\t", "\tinch\t"))
     with pytest.raises(fm.MarkerFormatError, match="unknown units"):
         fm.load_trc(p)
+    p.write_text(_TRC.replace("R.ASIS\t\t\tnose tip\t\t", "R.ASIS\tnose tip"))
+    assert fm.load_trc(p).names == ("R.ASIS", "nose tip")  # unaligned names line
     p.write_text(_TRC.replace("\t4\t5\t6", "\tfour\t5\t6"))
     with pytest.raises(fm.MarkerFormatError, match="row 2"):
         fm.load_trc(p)
@@ -636,6 +653,11 @@ def test_foreign_csv_and_errors(tmp_path):
     v = np.asarray(take.valid)
     np.testing.assert_array_equal(v, [[True, True], [False, True], [False, True]])
     assert fm.load_marker_csv(p, rate=25).rate == 25.0
+    sp = tmp_path / "spaced.csv"
+    sp.write_text("time_s, a_x, a_y, a_z\n0, 1, 2, 3\n0.1, 4, , 6\n")  # spaces after commas
+    spaced = fm.load_marker_csv(sp)
+    assert spaced.names == ("a",) and spaced.rate == 10.0
+    np.testing.assert_array_equal(np.asarray(spaced.valid), [[True], [False]])
     np.testing.assert_allclose(np.asarray(fm.load_marker_csv(p, file_units="mm").positions)[0],
                                [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]], rtol=1e-6)
     bad = {
@@ -665,6 +687,8 @@ def test_marker_writer_errors(tmp_path):
     with pytest.raises(ValueError, match="C3D"):
         fm.save_c3d(take, tmp_path / "a.c3d")
     ok = fm.MarkerTake(np.zeros((2, 1, 3)), ["a"], 30.0)
+    with pytest.raises(ValueError, match="CSV"):
+        fm.save_marker_csv(take, tmp_path / "a.csv")
     with pytest.raises(ValueError, match="MarkerTake"):
         fm.save_c3d(np.zeros((2, 1, 3)), tmp_path / "a.c3d")
     with pytest.raises(FileNotFoundError, match="does not exist"):
