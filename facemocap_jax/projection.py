@@ -9,10 +9,13 @@ Design: a cylindrical acceleration structure is built once in numpy (:func:`cyli
 every triangle is expressed in the axis frame ``(x, y, h)`` and registered in each ``(theta,
 height)`` cell its angular and height extent touch (triangles straddling ``theta = +-pi`` wrap
 around; triangles whose projection surrounds or touches the axis go into every angular cell of
-their height range). Cells are stored as CSR (``cell_start``, ``cell_tris``). The query
-(:func:`project_cylindrical`) is jitted: per point it finds its cell, gathers the cell's candidate
-triangles (padded to the largest cell, masked) and runs a vectorized Moller-Trumbore test of the
-ray ``(0, 0, h) + t (cos theta, sin theta, 0)``, ``t > 0``.
+their height range). A coarse grid is refined per cell (up to 32 x 32 leaves) where triangles are
+dense, and each leaf's triangles are stored contiguously (CSR, structure of arrays). The query
+(:func:`project_cylindrical`) is jitted: per point it finds its leaf, reads the leaf's candidate
+block (``k_cap`` slots, masked) and runs a vectorized Moller-Trumbore test of the ray
+``(0, 0, h) + t (cos theta, sin theta, 0)``, ``t > 0``; the few rays whose leaf holds more than
+``k_cap`` triangles (surfaces seen edge-on, e.g. the inside of the lips) are finished by a second
+pass (a ``lax.while_loop`` over batches of them).
 """
 
 from __future__ import annotations
@@ -33,11 +36,18 @@ __all__ = ["CylIndex", "ProjectionInfo", "cylindrical_index", "project_cylindric
            "project_cylindrical_info", "snap_to_surface"]
 
 _DEFAULT_CHUNK = 4096
-_TARGET_PER_CELL = 4.0  # mean triangles per occupied cell for the automatic bin count
+_COARSE_PER_CELL = 64.0  # triangles per coarse cell for the automatic bin count
+_LEAF_TARGET = 8.0  # coarse cells are split until a leaf holds about this many triangles
+_MAX_SUB = 32  # at most 32 x 32 leaves per coarse cell
+_BARY_TOL = {"float32": 1e-5, "float64": 1e-6}  # shared edges: accepted by both triangles
 
 
 class CylIndex(eqx.Module):
     """Cylindrical acceleration structure of a scan (a pytree; build with :func:`cylindrical_index`).
+
+    A coarse ``(n_h, n_theta)`` grid over (height, angle); each coarse cell ``c`` is split into
+    ``sub[c] x sub[c]`` leaves (1 where sparse, up to 32 where triangles are dense), and each leaf
+    lists the triangles that touch it (CSR).
 
     Attributes
     ----------
@@ -46,38 +56,52 @@ class CylIndex(eqx.Module):
     frame : (3, 3) float
         Orthonormal rows ``(e1, e2, axis)``; local coordinates are ``(p - origin) @ frame.T`` and
         ``theta = atan2(y, x)`` in ``[-pi, pi)``.
-    tris : (F, 9) float
-        Per triangle, in local coordinates: ``v0``, ``v1 - v0``, ``v2 - v0`` (vertex order of
-        ``faces``).
-    cell_start : (C + 1,) int32
-        CSR offsets into ``cell_tris``; cell ``c = height_bin * n_theta + theta_bin``.
-    cell_tris : (P,) int32
-        Triangle ids, grouped by cell.
+    leaf_geom : (9, P + k_max) float
+        Per (leaf, triangle) pair, grouped by leaf (structure of arrays, so a ray reads one
+        contiguous block per row): the triangle in local coordinates, ``v0``, ``v1 - v0``,
+        ``v2 - v0`` (vertex order of ``faces``); zero padding at the end.
+    leaf_base : (C,) int32
+        First leaf of each coarse cell ``c = height_bin * n_theta + theta_bin``.
+    sub : (C,) int32
+        Subdivision of each coarse cell (leaves ``sub x sub``, row-major in height).
+    leaf_start : (n_leaves + 1,) int32
+        CSR offsets into ``leaf_tris``.
+    leaf_tris : (P + k_max,) int32
+        Triangle id of each pair (padding: 0).
     h0, dh : () float
-        Height of the first height bin's lower edge and the bin height.
+        Height of the lowest coarse edge and the coarse bin height.
     faces : (F, 3) int32
-        The scan's faces (kept so barycentric coordinates can be turned into positions).
+        The scan's faces.
     n_theta, n_h : int (static)
-        Number of angular and height bins.
-    max_per_cell : int (static)
-        Largest number of triangles in a cell (the padded candidate count per ray).
+        Coarse angular and height bins.
+    k_cap : int (static)
+        Candidates tested per ray in the main pass.
+    k_max : int (static)
+        Largest leaf; rays in leaves longer than ``k_cap`` are finished in a second pass.
     """
 
     origin: Float[Array, " 3"]
     frame: Float[Array, "3 3"]
-    tris: Float[Array, "F 9"]
-    cell_start: Int[Array, " C1"]
-    cell_tris: Int[Array, " P"]
+    leaf_geom: Float[Array, "9 P"]
+    leaf_base: Int[Array, " C"]
+    sub: Int[Array, " C"]
+    leaf_start: Int[Array, " L1"]
+    leaf_tris: Int[Array, " P"]
     h0: Float[Array, ""]
     dh: Float[Array, ""]
     faces: Int[Array, "F 3"]
     n_theta: int = eqx.field(static=True)
     n_h: int = eqx.field(static=True)
-    max_per_cell: int = eqx.field(static=True)
+    k_cap: int = eqx.field(static=True)
+    k_max: int = eqx.field(static=True)
 
     @property
     def n_faces(self) -> int:
-        return int(self.tris.shape[0])
+        return int(self.faces.shape[0])
+
+    @property
+    def n_leaves(self) -> int:
+        return int(self.leaf_start.shape[0]) - 1
 
     @property
     def axis_direction(self):
@@ -154,7 +178,7 @@ def _check_axis(axis_origin, axis_direction, lo, hi):
 
 
 def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
-                      bins=None) -> CylIndex:
+                      bins=None, k_cap=None) -> CylIndex:
     """Build the cylindrical acceleration structure of a scan (numpy, once per scan).
 
     Parameters
@@ -167,8 +191,13 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     axis_direction : (3,) float, optional
         Direction of the axis (normalized here), default +y (up).
     bins : (int, int), optional
-        ``(n_theta, n_h)`` angular and height bins. Default: about one cell per 4 triangles,
-        with cells roughly square on the surface.
+        ``(n_theta, n_h)`` coarse angular and height bins. Default: about one coarse cell per 64
+        triangles, cells roughly square on the surface. Coarse cells are then split into up to
+        32 x 32 leaves so that a leaf holds about 4 triangles where the mesh is dense.
+    k_cap : int, optional
+        Candidates tested per ray in the main (vectorized) pass; rays whose leaf holds more
+        are finished by a second pass. Default: enough for the leaves holding 99% of the
+        triangle references.
 
     Returns
     -------
@@ -194,9 +223,9 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     if bins is None:
         height = max(h_hi - h_lo, 1e-6 * extent)
         circ = 2 * np.pi * max(float(np.median(r)), 1e-6 * extent)
-        cells = max(n_f / _TARGET_PER_CELL, 1.0)
-        n_theta = int(np.clip(round(math.sqrt(cells * circ / height)), 8, 4096))
-        n_h = int(np.clip(round(cells / n_theta), 1, 4096))
+        cells = max(n_f / _COARSE_PER_CELL, 1.0)
+        n_theta = int(np.clip(round(math.sqrt(cells * circ / height)), 8, 2048))
+        n_h = int(np.clip(round(cells / n_theta), 1, 2048))
     else:
         try:
             n_theta, n_h = (int(b) for b in bins)
@@ -211,48 +240,104 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     # angular extent of each triangle: offsets of corners 1, 2 from corner 0, wrapped to (-pi, pi]
     th = np.arctan2(tv[:, :, 1], tv[:, :, 0])
     off = np.remainder(th[:, 1:] - th[:, :1] + np.pi, 2 * np.pi) - np.pi
-    t_lo = th[:, 0] + np.minimum(0.0, off.min(axis=1))
-    t_hi = th[:, 0] + np.maximum(0.0, off.max(axis=1))
+    m_th = 2e-5  # margins (radians, length) absorb float32 rounding of the query
+    m_h = 2e-6 * extent
+    t_lo = th[:, 0] + np.minimum(0.0, off.min(axis=1)) - m_th
+    t_hi = th[:, 0] + np.maximum(0.0, off.max(axis=1)) + m_th
     near_axis = r.min(axis=1) <= 1e-7 * extent
     full = (t_hi - t_lo >= np.pi - 1e-6) | near_axis
-    m_th = 1e-5 + 1e-3 * dth
-    m_h = 1e-6 * extent + 1e-3 * dh
-    i0 = np.floor((t_lo - m_th + np.pi) / dth).astype(np.int64)
-    i1 = np.floor((t_hi + m_th + np.pi) / dth).astype(np.int64)
-    n_t = np.minimum(i1 - i0 + 1, n_theta)
-    i0 = np.where(full | (n_t >= n_theta), 0, i0)
+    hmin, hmax = hmin - m_h, hmax + m_h
+    # unwrapped coarse angular range [i0, i0 + n_t) and height range [j0, j0 + n_j)
+    i0 = np.floor((t_lo + np.pi) / dth).astype(np.int64)
+    i1 = np.floor((t_hi + np.pi) / dth).astype(np.int64)
+    n_t = i1 - i0 + 1
+    full |= n_t >= n_theta
+    i0 = np.where(full, 0, i0)
     n_t = np.where(full, n_theta, n_t)
-    j0 = np.clip(np.floor((hmin - m_h - h_lo) / dh).astype(np.int64), 0, n_h - 1)
-    j1 = np.clip(np.floor((hmax + m_h - h_lo) / dh).astype(np.int64), 0, n_h - 1)
-    n_j = j1 - j0 + 1
-    counts = n_t * n_j
-    total = int(counts.sum())
-    tri = np.repeat(np.arange(n_f, dtype=np.int64), counts)
-    first = np.repeat(np.cumsum(counts) - counts, counts)
-    k = np.arange(total, dtype=np.int64) - first
-    nt_rep = n_t[tri]
-    ti = np.remainder(i0[tri] + k % nt_rep, n_theta)
-    hj = j0[tri] + k // nt_rep
-    cell = hj * n_theta + ti
+    j0 = np.clip(np.floor((hmin - h_lo) / dh).astype(np.int64), 0, n_h - 1)
+    j1 = np.clip(np.floor((hmax - h_lo) / dh).astype(np.int64), 0, n_h - 1)
+    tri, (k_t, k_h) = _expand(n_t, j1 - j0 + 1)
+    ti_unw = i0[tri] + k_t
+    hj = j0[tri] + k_h
+    cell = hj * n_theta + np.remainder(ti_unw, n_theta)
     n_cells = n_theta * n_h
-    order = np.argsort(cell, kind="stable")
     per_cell = np.bincount(cell, minlength=n_cells)
-    cell_start = np.concatenate([[0], np.cumsum(per_cell)]).astype(np.int32)
-    cell_tris = tri[order].astype(np.int32)
+    sub = np.clip(2 ** np.ceil(np.log2(np.sqrt(np.maximum(per_cell, 1) / _LEAF_TARGET))),
+                  1, _MAX_SUB).astype(np.int64)
+    leaf_base = np.concatenate([[0], np.cumsum(sub * sub)[:-1]])
+    n_leaves = int((sub * sub).sum())
 
-    dt = mesh.vertices.dtype
-    tris = np.concatenate([tv[:, 0], tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]], axis=1)
+    # sub-cell ranges of each (triangle, coarse cell) pair
+    sp = sub[cell]
+    ft = np.where(full[tri], 0.0, (t_lo[tri] + np.pi) / dth - ti_unw)
+    gt = np.where(full[tri], 1.0, (t_hi[tri] + np.pi) / dth - ti_unw)
+    fh = (hmin[tri] - h_lo) / dh - hj
+    gh = (hmax[tri] - h_lo) / dh - hj
+    st0 = np.clip(np.floor(ft * sp), 0, sp - 1).astype(np.int64)
+    st1 = np.clip(np.floor(gt * sp), 0, sp - 1).astype(np.int64)
+    sh0 = np.clip(np.floor(fh * sp), 0, sp - 1).astype(np.int64)
+    sh1 = np.clip(np.floor(gh * sp), 0, sp - 1).astype(np.int64)
+    pair, (q_t, q_h) = _expand(st1 - st0 + 1, sh1 - sh0 + 1)
+    leaf = leaf_base[cell[pair]] + (sh0[pair] + q_h) * sp[pair] + st0[pair] + q_t
+    order = np.argsort(leaf, kind="stable")
+    per_leaf = np.bincount(leaf, minlength=n_leaves)
+    leaf_start = np.concatenate([[0], np.cumsum(per_leaf)]).astype(np.int32)
+    leaf_tris = tri[pair[order]].astype(np.int32)
+    k_max = max(int(per_leaf.max()), 1)
+    if k_cap is None:
+        # enough for the leaves that hold 99% of the triangle references, as a multiple of 8
+        srt = np.sort(per_leaf)
+        cum = np.cumsum(srt)
+        q = srt[min(int(np.searchsorted(cum, 0.99 * cum[-1])), srt.size - 1)]
+        k_cap = int(min(k_max, max(8, -(-int(q) // 8) * 8)))
+    else:
+        k_cap = int(min(check_positive(k_cap, "k_cap", integer=True), k_max))
+
+    dt = np.dtype(mesh.vertices.dtype)
+    tris = np.concatenate([tv[:, 0], tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]], axis=1).astype(dt)
+    geom = np.zeros((9, leaf_tris.size + k_max), dt)
+    geom[:, :leaf_tris.size] = tris[leaf_tris].T
+    leaf_tris = np.concatenate([leaf_tris, np.zeros(k_max, np.int32)])
     return CylIndex(origin=jnp.asarray(origin, dt), frame=jnp.asarray(frame, dt),
-                    tris=jnp.asarray(tris, dt), cell_start=jnp.asarray(cell_start),
-                    cell_tris=jnp.asarray(cell_tris), h0=jnp.asarray(h_lo, dt),
+                    leaf_geom=jnp.asarray(geom), leaf_base=jnp.asarray(leaf_base, jnp.int32),
+                    sub=jnp.asarray(sub, jnp.int32), leaf_start=jnp.asarray(leaf_start),
+                    leaf_tris=jnp.asarray(leaf_tris), h0=jnp.asarray(h_lo, dt),
                     dh=jnp.asarray(dh, dt), faces=mesh.faces, n_theta=n_theta, n_h=n_h,
-                    max_per_cell=max(int(per_cell.max()), 1))
+                    k_cap=k_cap, k_max=k_max)
+
+
+def _expand(n_a: np.ndarray, n_b: np.ndarray):
+    """Enumerate the ``n_a[i] * n_b[i]`` grid points of every item ``i`` (item ids, offsets)."""
+    counts = n_a * n_b
+    total = int(counts.sum())
+    item = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+    k = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+    na = n_a[item]
+    return item, (k % na, k // na)
 
 
 # --- query (jitted) -----------------------------------------------------------------------------
 
-def _query_one(index: CylIndex, p):
-    """One point (3,) -> (projected, hit, face, bary (3,), radius)."""
+class _Ray(NamedTuple):
+    ok: Array      # () bool: finite, off the axis, inside the height range
+    r: Array       # () radius of the point (1 where not ok)
+    dx: Array      # () local unit direction
+    dy: Array
+    h: Array       # () height
+    start: Array   # () int32 first candidate slot of its leaf
+    stop: Array    # () int32 one past the last
+
+
+class _Best(NamedTuple):
+    score: Array   # () |t - r| of the best hit, inf if none
+    t: Array
+    u: Array
+    v: Array
+    slot: Array    # () int32 pair slot of the best hit
+
+
+def _ray(index: CylIndex, p) -> _Ray:
+    """The ray of one point (3,) and its leaf's candidate range."""
     dt = p.dtype
     zero, one = jnp.zeros((), dt), jnp.ones((), dt)
     fr = index.frame.astype(dt)
@@ -265,68 +350,110 @@ def _query_one(index: CylIndex, p):
     rs = jnp.where(ok, r, one)
     dx, dy = jnp.where(ok, x / rs, one), jnp.where(ok, y / rs, zero)
     hs = jnp.where(ok, h, zero)
-    theta = jnp.arctan2(dy, dx)
     n_theta, n_h = index.n_theta, index.n_h
-    dth = jnp.asarray(2 * np.pi / n_theta, dt)
-    ti = jnp.clip(jnp.floor((theta + jnp.asarray(np.pi, dt)) / dth).astype(jnp.int32), 0,
-                  n_theta - 1)
-    hj_f = jnp.floor((hs - index.h0.astype(dt)) / index.dh.astype(dt))
-    inside = (hj_f >= 0) & (hj_f < n_h)
-    hj = jnp.clip(hj_f, 0, n_h - 1).astype(jnp.int32)
-    cell = hj * n_theta + ti
-    start = index.cell_start[cell]
-    stop = index.cell_start[cell + 1]
-    slot = start + jnp.arange(index.max_per_cell, dtype=jnp.int32)
-    valid = (slot < stop) & ok & inside
-    n_pairs = index.cell_tris.shape[0]
-    tid = index.cell_tris[jnp.clip(slot, 0, n_pairs - 1)]
-    tri = index.tris[tid].astype(dt)  # (K, 9)
-    v0x, v0y, v0z = tri[:, 0], tri[:, 1], tri[:, 2]
-    e1x, e1y, e1z = tri[:, 3], tri[:, 4], tri[:, 5]
-    e2x, e2y, e2z = tri[:, 6], tri[:, 7], tri[:, 8]
-    # Moller-Trumbore with origin (0, 0, h) and direction (dx, dy, 0)
+    tf = (jnp.arctan2(dy, dx) + jnp.asarray(np.pi, dt)) * jnp.asarray(n_theta / (2 * np.pi), dt)
+    hf = (hs - index.h0.astype(dt)) / index.dh.astype(dt)
+    ok = ok & (hf >= 0) & (hf <= n_h)
+    ti = jnp.clip(jnp.floor(tf), 0, n_theta - 1)
+    hj = jnp.clip(jnp.floor(hf), 0, n_h - 1)
+    cell = hj.astype(jnp.int32) * n_theta + ti.astype(jnp.int32)
+    sp = index.sub[cell]
+    spf = sp.astype(dt)
+    st = jnp.clip(jnp.floor((tf - ti) * spf), 0, spf - 1).astype(jnp.int32)
+    sh = jnp.clip(jnp.floor((hf - hj) * spf), 0, spf - 1).astype(jnp.int32)
+    leaf = index.leaf_base[cell] + sh * sp + st
+    start = index.leaf_start[leaf]
+    stop = jnp.where(ok, index.leaf_start[leaf + 1], start)
+    return _Ray(ok, rs, dx, dy, hs, start, stop)
+
+
+def _best(index: CylIndex, ray: _Ray, k: int) -> _Best:
+    """Moller-Trumbore of one ray against the first ``k`` candidates of its leaf."""
+    dt = ray.r.dtype
+    zero, one = jnp.zeros((), dt), jnp.ones((), dt)
+    dx, dy, hs = ray.dx, ray.dy, ray.h
+    valid = jnp.arange(k, dtype=jnp.int32) < ray.stop - ray.start
+    tri = jax.lax.dynamic_slice_in_dim(index.leaf_geom, ray.start, k, axis=1).astype(dt)
+    v0x, v0y, v0z = tri[0], tri[1], tri[2]
+    e1x, e1y, e1z = tri[3], tri[4], tri[5]
+    e2x, e2y, e2z = tri[6], tri[7], tri[8]
+    # origin (0, 0, h), direction (dx, dy, 0)
     px, py, pz = dy * e2z, -dx * e2z, dx * e2y - dy * e2x
     det = e1x * px + e1y * py + e1z * pz
     sx, sy, sz = -v0x, -v0y, hs - v0z
     qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
-    scale = (jnp.abs(e1x) + jnp.abs(e1y) + jnp.abs(e1z)) * (jnp.abs(e2x) + jnp.abs(e2y)
-                                                            + jnp.abs(e2z))
-    good = jnp.abs(det) > jnp.asarray(np.finfo(dt).eps * 16, dt) * scale
+    size = (jnp.abs(e1x) + jnp.abs(e1y) + jnp.abs(e1z)) * (jnp.abs(e2x) + jnp.abs(e2y)
+                                                           + jnp.abs(e2z))
+    good = jnp.abs(det) > jnp.asarray(np.finfo(dt).eps * 16, dt) * size
     inv = one / jnp.where(good, det, one)
     u = (sx * px + sy * py + sz * pz) * inv
     v = (dx * qx + dy * qy) * inv
     t = (e2x * qx + e2y * qy + e2z * qz) * inv
-    tol = jnp.asarray(1e-6 if dt == jnp.float64 else 1e-5, dt)
-    hit_k = valid & good & (u >= -tol) & (v >= -tol) & (u + v <= one + tol) & (t > 0)
-    score = jnp.where(hit_k, jnp.abs(t - rs), jnp.asarray(np.inf, dt))
-    k = jnp.argmin(score)
-    hit = hit_k[k]
-    tk = jnp.where(hit, t[k], zero)
-    uk, vk = jnp.where(hit, u[k], zero), jnp.where(hit, v[k], zero)
-    bary = jnp.stack([jnp.where(hit, one - uk - vk, zero), uk, vk])
-    # move along the radial direction: p + (t - r) * d_world (keeps precision near p)
-    step = jnp.where(hit, tk - rs, zero)
-    dwx = dx * fr[0, 0] + dy * fr[1, 0]
-    dwy = dx * fr[0, 1] + dy * fr[1, 1]
-    dwz = dx * fr[0, 2] + dy * fr[1, 2]
-    proj = p + step * jnp.stack([dwx, dwy, dwz])
-    face = jnp.where(hit, tid[k], -1)
-    return proj, hit, face, bary, tk
+    tol = jnp.asarray(_BARY_TOL[np.dtype(dt).name], dt)
+    hit = valid & good & (u >= -tol) & (v >= -tol) & (u + v <= one + tol) & (t > 0)
+    score = jnp.where(hit, jnp.abs(t - ray.r), jnp.asarray(np.inf, dt))
+    j = jnp.argmin(score).astype(jnp.int32)
+    return _Best(score[j], t[j], u[j], v[j], ray.start + j)
+
+
+def _chunked(fn, xs, chunk_size: int):
+    """Apply a per-item vmapped ``fn`` to a pytree of (N, ...) arrays in chunks via lax.map."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if n <= chunk_size:
+        return jax.vmap(fn)(xs)
+    n_chunks = -(-n // chunk_size)
+    pad = n_chunks * chunk_size - n
+
+    def prep(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+        return a.reshape((n_chunks, chunk_size) + a.shape[1:])
+
+    out = jax.lax.map(jax.vmap(fn), jax.tree_util.tree_map(prep, xs))
+    return jax.tree_util.tree_map(
+        lambda a: a.reshape((n_chunks * chunk_size,) + a.shape[2:])[:n], out)
 
 
 @jax.jit(static_argnames=("chunk_size",))
 def _query(index: CylIndex, points, chunk_size: int):
     n = points.shape[0]
-    f = jax.vmap(_query_one, in_axes=(None, 0))
-    if n <= chunk_size:
-        return f(index, points)
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-    padded = jnp.concatenate([points, jnp.zeros((pad, 3), points.dtype)], axis=0) \
-        if pad else points
-    outs = jax.lax.map(lambda c: f(index, c), padded.reshape(n_chunks, chunk_size, 3))
-    return jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * chunk_size,) + a.shape[2:])[:n],
-                                  outs)
+    dt = points.dtype
+    rays = jax.vmap(_ray, in_axes=(None, 0))(index, points)
+    # visit rays in leaf order: neighbouring rays read neighbouring candidate blocks
+    order = jnp.argsort(rays.start)
+    best = _chunked(lambda ray: _best(index, ray, index.k_cap),
+                    jax.tree_util.tree_map(lambda a: a[order], rays), chunk_size)
+    best = jax.tree_util.tree_map(lambda a: jnp.zeros_like(a).at[order].set(a), best)
+    if index.k_max > index.k_cap:
+        # rays whose leaf holds more than k_cap triangles: redo them with every candidate,
+        # a batch of `hb` at a time
+        hb = int(max(16, min(n, (1 << 19) // index.k_max)))
+        todo0 = (rays.stop - rays.start) > index.k_cap
+
+        def body(state):
+            todo, acc = state
+            ids = jnp.nonzero(todo, size=hb, fill_value=0)[0]
+            live = jnp.arange(hb) < jnp.sum(todo)
+            ids = jnp.where(live, ids, n)  # n: dropped by the scatters below
+            sub = jax.tree_util.tree_map(lambda a: a[jnp.clip(ids, 0, n - 1)], rays)
+            new = jax.vmap(lambda ray: _best(index, ray, index.k_max))(sub)
+            acc = jax.tree_util.tree_map(lambda a, b: a.at[ids].set(b, mode="drop"), acc, new)
+            return todo.at[ids].set(False, mode="drop"), acc
+
+        _, best = jax.lax.while_loop(lambda s: jnp.any(s[0]), body, (todo0, best))
+    zero, one = jnp.zeros((), dt), jnp.ones((), dt)
+    hit = jnp.isfinite(best.score)
+    t = jnp.where(hit, best.t, zero)
+    u = jnp.where(hit, best.u, zero)
+    v = jnp.where(hit, best.v, zero)
+    bary = jnp.stack([jnp.where(hit, one - u - v, zero), u, v], axis=1)
+    # move along the radial direction: p + (t - r) * d_world (keeps precision near p)
+    fr = index.frame.astype(dt)
+    step = jnp.where(hit, t - rays.r, zero)
+    dworld = rays.dx[:, None] * fr[0][None] + rays.dy[:, None] * fr[1][None]
+    proj = points + step[:, None] * dworld
+    face = jnp.where(hit, index.leaf_tris[best.slot], -1)
+    return proj, hit, face, bary, t
 
 
 def _resolve_index(scan_or_index, axis_origin, axis_direction, bins) -> CylIndex:
