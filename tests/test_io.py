@@ -175,6 +175,17 @@ def test_glb_scene_concatenated_in_order(tmp_path):
     np.testing.assert_allclose(m.to_trimesh().area, ref.area, rtol=1e-6)
 
 
+def test_glb_instanced_geometry_rejected(tmp_path):
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box(), geom_name="a", node_name="n1")
+    shift = np.eye(4)
+    shift[0, 3] = 3.0
+    scene.graph.update(frame_to="n2", geometry="a", matrix=shift)
+    (tmp_path / "inst.glb").write_bytes(scene.export(file_type="glb"))
+    with pytest.raises(fm.MeshFormatError, match="instanced 2 times"):
+        fm.load_mesh(tmp_path / "inst.glb")
+
+
 def test_mesh_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.obj"):
         fm.load_mesh(tmp_path / "nope.obj")
