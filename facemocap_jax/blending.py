@@ -270,6 +270,22 @@ def blend_fitness(databank: Databank, weights, targets) -> Float[Array, "..."]:
 # genetic algorithm
 
 
+def _maybe_nonzero(value, arr, name) -> bool:
+    """Static switch for an optional term: False only when the value is known to be 0.
+
+    Python numbers and concrete arrays are checked (>= 0, finite); a traced value turns the
+    term on (it may be non-zero)."""
+    if isinstance(value, (int, float, np.number)) or (is_concrete(arr) and not
+                                                      isinstance(arr, jax.core.Tracer)):
+        try:
+            v = float(value) if isinstance(value, (int, float, np.number)) else float(arr)
+        except Exception:  # concrete-looking but not convertible: treat as traced
+            return True
+        check_positive(v, name, allow_zero=True)
+        return v != 0.0
+    return True
+
+
 def _distinct(u, p):
     """Map uniforms u (..., J) to J distinct ints in [0, p) (sequential draw without replacement)."""
     j_total = u.shape[-1]
@@ -463,7 +479,7 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
     ms = float_array(mutation_scale, "mutation_scale")
     if ms.ndim != 0:
         raise ValueError(f"mutation_scale must be a scalar, got shape {tuple(ms.shape)}")
-    mutation = (not is_concrete(ms)) or float(ms) != 0.0
+    mutation = _maybe_nonzero(mutation_scale, ms, "mutation_scale")
     out = _ga_impl(databank, t, pop0, keys, ms.astype(dtype), jnp.asarray(min_markers, jnp.int32),
                    generations=generations, tournament_size=tournament_size,
                    offspring_per_generation=offspring_per_generation, constraint=constraint,
@@ -626,19 +642,20 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
         dmax = jnp.max(diag, axis=1, keepdims=True)
         tiny = jnp.finfo(dtype).eps * dmax
         s = jnp.where(diag > tiny, 1.0 / jnp.sqrt(jnp.where(diag > tiny, diag, one)), one)
-        hs = s[:, :, None] * h * s[:, None, :] + (jnp.sqrt(jnp.finfo(dtype).eps) * 1e-2) * \
+        hs = s[:, :, None] * h * s[:, None, :] + (30 * jnp.finfo(dtype).eps) * \
             jnp.eye(k, dtype=dtype)[None]
         gs = s * g
         lo = jnp.zeros((tt, k), dtype)
         # warm start: the unconstrained (box) / affine (convex) solution projected onto the
         # feasible set; bounds active where the projection put a weight on them.
-        if constraint == "box":
-            hi = 1.0 / s
+        if constraint in ("box", "nonneg"):
+            box = constraint == "box"
+            hi = 1.0 / s if box else jnp.full((tt, k), jnp.inf, dtype)
             wu = jax.vmap(lambda hh, gg: jax.scipy.linalg.cho_solve(
                 jax.scipy.linalg.cho_factor(hh, lower=True), gg[:, None])[:, 0])(hs, gs) * s
-            wst = jnp.clip(wu, zero, one)
+            wst = jnp.clip(wu, zero, one) if box else jnp.maximum(wu, zero)
             atlo0 = wst <= zero
-            athi0 = wst >= one
+            athi0 = (wst >= one) if box else jnp.zeros((tt, k), bool)
             v0 = jnp.where(atlo0, zero, jnp.where(athi0, hi, wst / s))
             av = jnp.zeros((tt, k), dtype)
             use_eq = False
@@ -656,6 +673,8 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
         w = v * s
         if constraint == "box":
             w = jnp.clip(w, zero, one)
+        elif constraint == "nonneg":
+            w = jnp.maximum(w, zero)
         else:
             w = jnp.maximum(w, zero)
             w = w / w.sum(axis=1, keepdims=True)
@@ -677,10 +696,11 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     * ``"none"``: affine, ``sum w = 1`` (closed form: a pseudo-inverse in the null space of the
       sum constraint, computed once per call; per frame when markers are missing);
     * ``"convex"``: simplex, ``w >= 0``, ``sum w = 1`` (whole-face bank);
-    * ``"box"``: each ``w_k`` in [0, 1], no sum constraint (delta bank).
+    * ``"box"``: each ``w_k`` in [0, 1], no sum constraint (delta bank);
+    * ``"nonneg"``: ``w >= 0`` only (non-negative least squares, as ``scipy.optimize.nnls``).
 
-    ``"convex"`` and ``"box"`` are solved exactly per frame by a primal active-set method
-    (Lawson-Hanson style, KKT solves of size K+1 with Jacobi column scaling) in a
+    ``"convex"``, ``"box"`` and ``"nonneg"`` are solved exactly per frame by a primal active-set
+    method (Lawson-Hanson style, KKT solves of size K+1 with Jacobi column scaling) in a
     ``lax.while_loop`` with an iteration cap, vmapped over frames; ``status`` reports frames
     that hit the cap. Accuracy follows the conditioning of the bank: the normal equations square
     it, so use float64 (x64) or a ridge for badly conditioned banks in float32.
@@ -690,7 +710,7 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     databank : Databank
     targets : (M, 3) or (T, M, 3) float
         Target feature points in databank space; NaN = missing marker (left out of the fit).
-    constraint : {"none", "convex", "box"}
+    constraint : {"none", "convex", "box", "nonneg"}
     ridge : float >= 0
         Tikhonov weight on ``|w|^2`` (for ``"none"``: on the deviation from uniform weights).
     smoothness : float >= 0
@@ -708,7 +728,7 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         ``iterations (...)``.
     """
     t, single, dtype = _targets(databank, targets)
-    check_option(constraint, "constraint", ("none", "convex", "box"))
+    check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
     min_markers = check_positive(min_markers, "min_markers", integer=True, allow_zero=True)
     k = databank.n_examples
     if max_iter is None:
@@ -719,10 +739,9 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         arr = float_array(val, name)
         if arr.ndim != 0:
             raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
-        if is_concrete(arr):
-            check_positive(float(arr), name, allow_zero=True)
         vals[name] = arr.astype(dtype)
-    smooth = (not is_concrete(vals["smoothness"])) or float(vals["smoothness"]) != 0.0
+        _maybe_nonzero(val, arr, name)
+    smooth = _maybe_nonzero(smoothness, vals["smoothness"], "smoothness")
     if smooth and single:
         raise ValueError("smoothness needs a take: targets of shape (T, M, 3), got (M, 3)")
     if smooth and constraint != "none":

@@ -1,0 +1,558 @@
+"""Tests for facemocap_jax.blending: Databank, blend, ga_blend, lsq_blend, builders."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize as so
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import facemocap_jax as fm
+from conftest import tol
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def make_bank(seed=0, k=8, v=60, m=10, dtype=np.float32, scale=0.3):
+    rng = np.random.default_rng(seed)
+    neutral = rng.normal(size=(v, 3))
+    ex = neutral[None] + scale * rng.normal(size=(k, v, 3))
+    faces = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]])
+    idx = rng.choice(v, m, replace=False)
+    return fm.Databank(jnp.asarray(neutral.astype(dtype)), jnp.asarray(ex.astype(dtype)), faces,
+                       idx, [f"m{i}" for i in range(m)], [f"e{i}" for i in range(k)])
+
+
+def feature_matrix(db):
+    """(3M, K) float64 map from weights to feature displacement, and (3M,) neutral features."""
+    idx = np.asarray(db.feature_idx)
+    n0 = np.asarray(db.neutral, np.float64)[idx]
+    b = np.asarray(db.examples, np.float64)[:, idx] - n0[None]
+    return b.reshape(db.n_examples, -1).T, n0.reshape(-1)
+
+
+def rms_fit(db, w, target):
+    a, n0 = feature_matrix(db)
+    r = a @ np.asarray(w, np.float64) + n0 - np.asarray(target, np.float64).reshape(-1)
+    return np.sqrt((r ** 2).sum() / db.n_features)
+
+
+def convex_ref(a, d):
+    """Convex QP reference: scipy SLSQP (w >= 0, sum w = 1), tightly converged."""
+    k = a.shape[1]
+    res = so.minimize(lambda w: 0.5 * np.sum((a @ w - d) ** 2), np.full(k, 1.0 / k),
+                      jac=lambda w: a.T @ (a @ w - d), method="SLSQP",
+                      bounds=[(0.0, None)] * k,
+                      constraints=[{"type": "eq", "fun": lambda w: w.sum() - 1.0,
+                                    "jac": lambda w: np.ones_like(w)}],
+                      options={"ftol": 1e-16, "maxiter": 2000})
+    return res.x
+
+
+# ----------------------------------------------------------------------------------------------
+# Databank and blend
+
+
+def test_databank_validation():
+    db = make_bank()
+    assert (db.n_examples, db.n_vertices, db.n_features) == (8, 60, 10)
+    n, e = np.asarray(db.neutral), np.asarray(db.examples)
+    with pytest.raises(ValueError, match="examples"):
+        fm.Databank(n, e[:, :50], db.faces, db.feature_idx, db.feature_names, db.example_names)
+    with pytest.raises(ValueError, match="K >= 1"):
+        fm.Databank(n, e[:0], db.faces, db.feature_idx, db.feature_names, ())
+    with pytest.raises(ValueError, match="feature_idx"):
+        fm.Databank(n, e, db.faces, np.array([0, 60]), ("a", "b"), db.example_names)
+    with pytest.raises(ValueError, match="feature_names"):
+        fm.Databank(n, e, db.faces, db.feature_idx, ("a",), db.example_names)
+    with pytest.raises(ValueError, match="example_names"):
+        fm.Databank(n, e, db.faces, db.feature_idx, db.feature_names, ("a",))
+    with pytest.raises(ValueError, match="dtype"):
+        fm.Databank(n, e.astype(np.float16), db.faces, db.feature_idx, db.feature_names,
+                    db.example_names)
+
+
+def test_blend_formula_and_features(dtype):
+    db = make_bank(dtype=dtype)
+    rng = np.random.default_rng(1)
+    w = rng.uniform(size=(4, 3, db.n_examples)).astype(dtype)
+    out = fm.blend(db, w)
+    assert out.shape == (4, 3, 60, 3) and out.dtype == dtype
+    n, e = np.asarray(db.neutral, np.float64), np.asarray(db.examples, np.float64)
+    ref = n + np.einsum("abk,kvc->abvc", w.astype(np.float64), e - n[None])
+    np.testing.assert_allclose(out, ref, atol=tol(dtype, 1e-5, 1e-12))
+    feats = fm.blend_features(db, w)
+    np.testing.assert_allclose(feats, np.asarray(out)[..., np.asarray(db.feature_idx), :],
+                               atol=tol(dtype, 1e-5, 1e-12))
+    # with sum w = 1 the formula is the plain convex combination of the examples
+    wc = w / w.sum(-1, keepdims=True)
+    np.testing.assert_allclose(fm.blend(db, wc), np.einsum("abk,kvc->abvc", wc, e),
+                               atol=tol(dtype, 1e-5, 1e-12))
+    np.testing.assert_allclose(jax.jit(fm.blend)(db, w), out, atol=tol(dtype, 1e-6, 1e-14))
+    with pytest.raises(ValueError, match="weights"):
+        fm.blend(db, w[..., :3])
+
+
+# ----------------------------------------------------------------------------------------------
+# lsq_blend against scipy
+
+
+# shapes are fixed (K=8, M=12, T=5) so that hypothesis varies values, not compilations
+@given(seed=st.integers(0, 10_000), noise=st.floats(0.0, 0.3), spread=st.floats(0.0, 1.0))
+@settings(max_examples=15)
+def test_lsq_box_matches_scipy_bvls(seed, noise, spread, x64):
+    k = 8
+    db = make_bank(seed, k=k, m=12, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(seed + 1)
+    w_true = rng.uniform(-spread, 1 + spread, size=(5, k))
+    d = w_true @ a.T + noise * rng.normal(size=(5, a.shape[0]))
+    res = fm.lsq_blend(db, (d + n0).reshape(5, -1, 3), constraint="box")
+    assert np.all(np.asarray(res.status) == 0)
+    for i in range(5):
+        ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
+        f_ref = np.sqrt(2 * ref.cost / db.n_features)
+        f = float(res.fitness[i])
+        assert abs(f - f_ref) <= 1e-6 * max(f_ref, 1e-3)
+        # a (3M=36) x (K<=12) random matrix has full column rank: the solution is unique
+        np.testing.assert_allclose(res.weights[i], ref.x, atol=1e-6)
+        assert np.all(np.asarray(res.weights[i]) >= 0) and np.all(np.asarray(res.weights[i]) <= 1)
+
+
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 2.0))
+@settings(max_examples=15)
+def test_lsq_nonneg_matches_scipy_nnls(seed, scale, x64):
+    db = make_bank(seed, k=8, m=12, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(seed + 2)
+    d = rng.normal(size=(5, a.shape[0])) * scale
+    res = fm.lsq_blend(db, (d + n0).reshape(5, -1, 3), constraint="nonneg")
+    for i in range(5):
+        x, rnorm = so.nnls(a, d[i])
+        f_ref = rnorm / np.sqrt(db.n_features)
+        assert abs(float(res.fitness[i]) - f_ref) <= 1e-6 * max(f_ref, 1e-3)
+        np.testing.assert_allclose(res.weights[i], x, atol=1e-6)
+
+
+@given(seed=st.integers(0, 10_000), noise=st.floats(0.0, 0.5))
+@settings(max_examples=12)
+def test_lsq_convex_matches_slsqp(seed, noise, x64):
+    k = 8
+    db = make_bank(seed, k=k, m=12, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(seed + 3)
+    w_true = rng.normal(size=(5, k))
+    w_true /= w_true.sum(-1, keepdims=True)
+    d = w_true @ a.T + noise * rng.normal(size=(5, a.shape[0]))
+    res = fm.lsq_blend(db, (d + n0).reshape(5, -1, 3), constraint="convex")
+    w = np.asarray(res.weights)
+    np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-12)
+    assert w.min() >= 0
+    for i in range(5):
+        x = convex_ref(a, d[i])
+        obj = np.sum((a @ w[i] - d[i]) ** 2)
+        obj_ref = np.sum((a @ x - d[i]) ** 2)
+        # ours is never worse than SLSQP's (to 1e-6 relative), and they agree
+        assert obj <= obj_ref * (1 + 1e-6) + 1e-14
+        assert abs(obj - obj_ref) <= 1e-5 * max(obj_ref, 1e-8)
+        np.testing.assert_allclose(w[i], x, atol=1e-4)
+
+
+def test_lsq_affine_matches_kkt(x64):
+    db = make_bank(3, k=9, m=12, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(6, a.shape[0]))
+    res = fm.lsq_blend(db, (d + n0).reshape(6, -1, 3), constraint="none", ridge=0.01)
+    k = db.n_examples
+    kkt = np.block([[a.T @ a + 0.01 * np.eye(k), np.ones((k, 1))], [np.ones((1, k)), 0.0]])
+    # ridge acts on the deviation from uniform weights: |w - 1/K|^2 (= |w|^2 - 1/K on sum w=1)
+    for i in range(6):
+        sol = np.linalg.solve(kkt, np.concatenate([a.T @ d[i], [1.0]]))
+        np.testing.assert_allclose(res.weights[i], sol[:k], atol=1e-9)
+
+
+@pytest.mark.parametrize("constraint", ["none", "convex", "box", "nonneg"])
+def test_lsq_recovers_in_span_weights(constraint, dtype):
+    db = make_bank(5, k=10, m=16, dtype=dtype, scale=1.0)
+    rng = np.random.default_rng(6)
+    w = rng.dirichlet(np.full(10, 0.5), size=20)
+    if constraint == "none":
+        w = w * 2.0 - 0.1  # affine: sum 1, some negative
+        w = w / w.sum(-1, keepdims=True)
+    t = fm.blend_features(db, w.astype(dtype))
+    res = fm.lsq_blend(db, t, constraint=constraint)
+    assert res.weights.dtype == dtype and res.fitness.dtype == dtype
+    np.testing.assert_allclose(res.weights, w, atol=tol(dtype, 2e-4, 1e-5 * 1e-3))
+    assert float(jnp.max(res.fitness)) < tol(dtype, 1e-4, 1e-10)
+
+
+def test_lsq_ill_conditioned_float32_objective():
+    """float32 on a badly conditioned bank: weights may differ, the objective stays optimal."""
+    rng = np.random.default_rng(7)
+    db = make_bank(7, k=12, m=12)
+    n, e = np.asarray(db.neutral), np.asarray(db.examples).copy()
+    e[1] = e[0] + 1e-3 * (e[1] - e[0])  # two nearly equal examples: cond ~ 1e3-1e4
+    db = fm.Databank(n, e, db.faces, db.feature_idx, db.feature_names, db.example_names)
+    a, n0 = feature_matrix(db)
+    d = rng.normal(size=(8, a.shape[0])) * 0.2 + a @ rng.uniform(0, 1, 12) * 0.5
+    res = fm.lsq_blend(db, (d + n0).reshape(8, -1, 3).astype(np.float32), constraint="box")
+    for i in range(8):
+        ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
+        f_ref = np.sqrt(2 * ref.cost / db.n_features)
+        assert rms_fit(db, res.weights[i], d[i] + n0) <= f_ref * (1 + 1e-3) + 1e-5
+
+
+def test_lsq_smoothness_matches_dense_reference(x64):
+    db = make_bank(8, k=6, m=8, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(9)
+    tt, k, s = 12, db.n_examples, 0.7
+    d = rng.normal(size=(tt, a.shape[0]))
+    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none", smoothness=s)
+    # reference: dense KKT over the whole take, one sum-to-one constraint per frame
+    d2 = np.zeros((tt - 2, tt))
+    for i in range(tt - 2):
+        d2[i, i:i + 3] = (1, -2, 1)
+    h = np.kron(np.eye(tt), a.T @ a) + s * np.kron(d2.T @ d2, np.eye(k))
+    c = np.kron(np.eye(tt), np.ones((1, k)))
+    kkt = np.block([[h, c.T], [c, np.zeros((tt, tt))]])
+    rhs = np.concatenate([(d @ a).reshape(-1), np.ones(tt)])
+    ref = np.linalg.solve(kkt, rhs)[: tt * k].reshape(tt, k)
+    np.testing.assert_allclose(res.weights, ref, atol=1e-8)
+    plain = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none")
+    rough = lambda w: np.sum(np.diff(np.asarray(w), 2, axis=0) ** 2)  # noqa: E731
+    assert rough(res.weights) < 0.5 * rough(plain.weights)
+    with pytest.raises(ValueError, match="smoothness"):
+        fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="box", smoothness=1.0)
+
+
+@pytest.mark.slow
+def test_lsq_vmap_equals_loop_and_jit(dtype):
+    db = make_bank(10, k=12, m=10, dtype=dtype)
+    rng = np.random.default_rng(11)
+    t = (np.asarray(db.neutral)[np.asarray(db.feature_idx)][None]
+         + 0.3 * rng.normal(size=(5, 10, 3))).astype(dtype)
+    for c in ("none", "convex", "box"):
+        full = fm.lsq_blend(db, t, constraint=c)
+        for i in range(5):
+            one = fm.lsq_blend(db, t[i], constraint=c)
+            np.testing.assert_allclose(one.weights, full.weights[i], atol=tol(dtype, 1e-5, 1e-12))
+        if dtype == np.float64:
+            continue  # jit checked in float32 (each check is another compilation)
+        jitted = jax.jit(lambda d, x, c=c: fm.lsq_blend(d, x, constraint=c))(db, t)
+        np.testing.assert_allclose(jitted.weights, full.weights, atol=tol(dtype, 1e-5, 1e-12))
+
+
+# ----------------------------------------------------------------------------------------------
+# NaN targets
+
+
+@pytest.mark.slow
+def test_nan_markers_are_left_out():
+    db = make_bank(12, k=12, m=10)
+    rng = np.random.default_rng(13)
+    t = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
+    t = np.asarray(t) + 0.05 * rng.normal(size=t.shape).astype(np.float32)
+    t_nan = t.copy()
+    t_nan[:, 3] = np.nan
+    keep = [i for i in range(10) if i != 3]
+    sub = fm.Databank(db.neutral, db.examples, db.faces, np.asarray(db.feature_idx)[keep],
+                      [db.feature_names[i] for i in keep], db.example_names)
+    for c in ("none", "convex", "box"):
+        a = fm.lsq_blend(db, t_nan, constraint=c)
+        b = fm.lsq_blend(sub, t[:, keep], constraint=c)
+        np.testing.assert_allclose(a.weights, b.weights, atol=2e-5)
+        np.testing.assert_allclose(a.fitness, b.fitness, rtol=1e-4)
+    key = jax.random.key(0)
+    ga = fm.ga_blend(db, t_nan, key=key)
+    gb = fm.ga_blend(sub, t[:, keep], key=key)
+    np.testing.assert_allclose(ga.weights, gb.weights, atol=1e-5)
+    np.testing.assert_allclose(ga.fitness, gb.fitness, rtol=1e-4)
+    assert np.all(np.isfinite(np.asarray(ga.weights)))
+
+
+def test_too_few_markers_flagged():
+    db = make_bank(14, k=12, m=10)
+    t = np.array(fm.blend_features(db, np.full((5, 12), 1 / 12, np.float32)))
+    t[1, :8] = np.nan  # 2 markers left < 3
+    t[2, :] = np.nan
+    for c in ("none", "convex", "box"):
+        r = fm.lsq_blend(db, t, constraint=c)
+        np.testing.assert_array_equal(r.valid, [True, False, False, True, True])
+        np.testing.assert_array_equal(r.status, [0, 2, 2, 0, 0])
+        assert np.all(np.asarray(r.weights[1:3]) == 0)
+        assert np.isnan(np.asarray(r.fitness[1:3])).all()
+        assert np.isfinite(np.asarray(r.fitness)[[0, 3, 4]]).all()
+    g = fm.ga_blend(db, t, key=jax.random.key(0))
+    np.testing.assert_array_equal(g.valid, [True, False, False, True, True])
+    assert np.all(np.asarray(g.weights[1:3]) == 0) and np.isnan(np.asarray(g.fitness[1:3])).all()
+    assert np.isnan(np.asarray(g.history[1:3])).all() and np.isfinite(np.asarray(g.history[0])).all()
+    r = fm.lsq_blend(db, t, min_markers=2)
+    assert bool(r.valid[1])
+
+
+# ----------------------------------------------------------------------------------------------
+# ga_blend
+
+
+@pytest.mark.slow
+def test_ga_paper_mode_basic(dtype):
+    db = make_bank(15, k=25, m=32, dtype=dtype)
+    rng = np.random.default_rng(16)
+    w = rng.dirichlet(np.ones(25), size=200).astype(dtype)
+    t = fm.blend_features(db, w)
+    key = jax.random.key(0)
+    g = fm.ga_blend(db, t, key=key)
+    assert g.weights.shape == (200, 25) and g.history.shape == (200, 70)
+    assert g.weights.dtype == dtype
+    wg = np.asarray(g.weights, np.float64)
+    # individuals stay convex combinations
+    np.testing.assert_allclose(wg.sum(-1), 1.0, atol=tol(dtype, 1e-5, 1e-12))
+    assert wg.min() >= 0
+    # history: best so far, non-increasing, ends at the returned fitness
+    h = np.asarray(g.history)
+    assert np.all(np.diff(h, axis=1) <= 1e-6)
+    np.testing.assert_allclose(h[:, -1], g.fitness, rtol=1e-5)
+    # returned fitness is the fitness of the returned weights
+    np.testing.assert_allclose(fm.blend_fitness(db, g.weights, t), g.fitness, rtol=1e-4)
+    # within a stated factor of the convex least-squares optimum, never better than it
+    lsq = fm.lsq_blend(db, t, constraint="convex")
+    ratio = np.asarray(g.fitness) / np.maximum(np.asarray(lsq.fitness), 1e-12)
+    # targets are exact convex blends (LSQ fitness ~ 0), so compare with the neutral's error
+    start = np.asarray(fm.blend_fitness(db, np.eye(25, dtype=dtype)[np.zeros(200, int)], t))
+    assert np.all(np.asarray(g.fitness) <= start + 1e-6)
+    assert np.all(ratio >= 1 - 1e-3) or float(jnp.max(lsq.fitness)) < 1e-3
+
+
+@pytest.mark.slow
+def test_ga_vs_lsq_factor():
+    """Noisy convex targets: GA (paper / parallel) against the exact convex optimum."""
+    db = make_bank(17, k=25, m=32)
+    rng = np.random.default_rng(18)
+    w = rng.dirichlet(np.ones(25), size=200).astype(np.float32)
+    t = np.asarray(fm.blend_features(db, w)) + 0.05 * rng.normal(size=(200, 32, 3)).astype(
+        np.float32)
+    opt = np.asarray(fm.lsq_blend(db, t, constraint="convex").fitness)
+    key = jax.random.key(0)
+    paper = np.asarray(fm.ga_blend(db, t, key=key).fitness)
+    par = np.asarray(fm.ga_blend(db, t, key=key, offspring_per_generation=8).fitness)
+    strong = np.asarray(fm.ga_blend(db, t, key=key, offspring_per_generation=4, generations=500,
+                                    mutation_scale=0.01).fitness)
+    for f in (paper, par, strong):
+        assert np.all(f >= opt * (1 - 1e-4))  # nothing beats the exact convex optimum
+    r_paper, r_par, r_strong = (np.median(f / opt) for f in (paper, par, strong))
+    # measured (median GA / optimum): paper 2.30, parallel x8 1.80, x4 + mutation 0.01 with
+    # 500 generations 1.03; the best single example is 5.8 (random bank, K=25, M=32)
+    assert r_paper < 2.6
+    assert r_par < 2.0 and r_par < r_paper
+    assert r_strong < 1.1
+
+
+def test_ga_reproduces_an_example_and_keys():
+    db = make_bank(19, k=12, m=10)
+    t = db.examples[7][db.feature_idx]
+    g = fm.ga_blend(db, t, key=jax.random.key(0))
+    assert float(g.fitness) < 1e-6
+    np.testing.assert_allclose(g.weights, np.eye(12)[7], atol=1e-6)
+    rng = np.random.default_rng(20)
+    tt = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
+    a = fm.ga_blend(db, tt, key=jax.random.key(0))
+    b = fm.ga_blend(db, tt, key=jax.random.key(0))
+    c = fm.ga_blend(db, tt, key=jax.random.key(1))
+    np.testing.assert_array_equal(a.weights, b.weights)
+    assert not np.allclose(a.weights, c.weights)
+
+
+BOX_MUTATION = {"constraint": "box", "mutation_scale": 0.05, "offspring_per_generation": 3,
+                "generations": 300}
+
+
+@pytest.mark.slow
+def test_ga_vmap_equals_loop_and_jit():
+    db = make_bank(21, k=12, m=10)
+    rng = np.random.default_rng(22)
+    t = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
+    key = jax.random.key(0)
+    for kw in ({}, {"offspring_per_generation": 3}, BOX_MUTATION):
+        full = fm.ga_blend(db, t, key=key, **kw)
+        keys = jax.random.split(key, 5)
+        for i in range(5):
+            one = fm.ga_blend(db, t[i], key=keys[i], **kw)
+            np.testing.assert_allclose(one.weights, full.weights[i], atol=1e-6)
+            np.testing.assert_allclose(one.history, full.history[i], rtol=1e-5)
+        if kw:
+            continue
+        jitted = jax.jit(lambda d, x, k, kw=kw: fm.ga_blend(d, x, key=k, **kw))(db, t, key)
+        # inlined into an outer jit XLA may fuse differently: a last-bit change of a fitness
+        # can flip a tournament, so compare the outcome, not the trajectory
+        np.testing.assert_allclose(jitted.fitness, full.fitness, rtol=1e-2, atol=1e-6)
+
+
+def test_ga_box_mutation_and_seeds():
+    db = make_bank(23, k=12, m=10)
+    rng = np.random.default_rng(24)
+    w = rng.uniform(0, 1, size=(5, 12)).astype(np.float32)
+    t = fm.blend_features(db, w)
+    key = jax.random.key(0)
+    g = fm.ga_blend(db, t, key=key, **BOX_MUTATION)
+    wg = np.asarray(g.weights)
+    assert wg.min() >= 0 and wg.max() <= 1
+    plain = fm.ga_blend(db, t, key=key, constraint="box")
+    assert np.median(np.asarray(g.fitness)) < 0.7 * np.median(np.asarray(plain.fitness))
+    # seeding the population with the least-squares solution: the GA cannot do worse than it
+    lsq = fm.lsq_blend(db, t, constraint="box")
+    s = fm.ga_blend(db, t, key=key, constraint="box", extra_individuals=lsq.weights[:, None])
+    assert np.all(np.asarray(s.fitness) <= np.asarray(lsq.fitness) * (1 + 1e-5) + 1e-7)
+
+
+def test_ga_compiles_once():
+    db = make_bank(25, k=8, m=10)
+    rng = np.random.default_rng(26)
+    t = fm.blend_features(db, rng.dirichlet(np.ones(8), size=4).astype(np.float32))
+    from facemocap_jax import blending
+
+    before = blending._ga_impl._cache_size()
+    fm.ga_blend(db, t, key=jax.random.key(3), generations=17)
+    fm.ga_blend(db, t + 0.01, key=jax.random.key(4), generations=17)
+    assert blending._ga_impl._cache_size() == before + 1
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input
+
+
+def test_bad_inputs():
+    db = make_bank(27, k=6, m=5)
+    t = np.zeros((5, 3), np.float32)
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="M = 5"):
+        fm.lsq_blend(db, np.zeros((4, 3), np.float32))
+    with pytest.raises(ValueError, match="M = 5"):
+        fm.ga_blend(db, np.zeros((2, 6, 3), np.float32), key=key)
+    with pytest.raises(ValueError, match="constraint"):
+        fm.lsq_blend(db, t, constraint="simplex")
+    with pytest.raises(ValueError, match="constraint"):
+        fm.ga_blend(db, t, key=key, constraint="none")
+    with pytest.raises(ValueError, match="tournament_size"):
+        fm.ga_blend(db, t, key=key, tournament_size=2)
+    with pytest.raises(ValueError, match="offspring_per_generation"):
+        fm.ga_blend(db, t, key=key, offspring_per_generation=3)
+    with pytest.raises(ValueError, match="generations"):
+        fm.ga_blend(db, t, key=key, generations=0)
+    with pytest.raises(ValueError, match="ridge"):
+        fm.lsq_blend(db, t, ridge=-1.0)
+    with pytest.raises(ValueError, match="databank"):
+        fm.lsq_blend("bank", t)
+    with pytest.raises(ValueError, match="targets"):
+        fm.lsq_blend(db, np.full((5, 3), np.inf, np.float32))
+    with pytest.raises(TypeError):
+        fm.ga_blend(db, t)  # key is required and keyword-only
+    t0 = np.asarray(t).copy()
+    fm.lsq_blend(db, t0)
+    np.testing.assert_array_equal(t0, t)  # inputs are not modified
+
+
+# ----------------------------------------------------------------------------------------------
+# builders
+
+
+def test_databank_from_meshes(tmp_path):
+    db = make_bank(28, k=3, v=20, m=4, dtype=np.float64)
+    faces = np.array([[i, i + 1, i + 2] for i in range(18)])
+    trimesh.Trimesh(np.asarray(db.neutral), faces, process=False).export(tmp_path / "neutral.obj")
+    for i in range(3):
+        trimesh.Trimesh(np.asarray(db.examples[i]), faces, process=False).export(
+            tmp_path / f"expr{i}.obj")
+    bank = fm.databank_from_meshes(tmp_path, feature_idx=[0, 5, 9])
+    assert bank.example_names == ("neutral", "expr0", "expr1", "expr2")
+    np.testing.assert_allclose(bank.examples[1], db.examples[0], atol=1e-6)
+    np.testing.assert_allclose(bank.neutral, db.neutral, atol=1e-6)
+    np.testing.assert_array_equal(bank.faces, faces)
+    bank2 = fm.databank_from_meshes(sorted(tmp_path.glob("expr*.obj")),
+                                    neutral=tmp_path / "neutral.obj", feature_idx=[1],
+                                    include_neutral=False)
+    assert bank2.n_examples == 3
+    trimesh.Trimesh(np.asarray(db.examples[0])[:19], faces[:17], process=False).export(
+        tmp_path / "zbad.obj")
+    with pytest.raises(ValueError, match="zbad.obj"):
+        fm.databank_from_meshes(tmp_path, feature_idx=[0])
+    with pytest.raises(ValueError, match="neutral"):
+        fm.databank_from_meshes(sorted(tmp_path.glob("expr*.obj")), feature_idx=[0])
+
+
+def test_databank_from_synthetic():
+    from facemocap_jax import datasets
+
+    if not hasattr(datasets, "synthetic_face"):
+        pytest.skip("datasets.synthetic_face not available yet")
+    bank = fm.databank_from_synthetic()
+    assert bank.n_examples >= 2
+    w = np.zeros(bank.n_examples, np.float32)
+    w[1] = 1.0
+    np.testing.assert_allclose(fm.blend(bank, w), bank.examples[1], atol=1e-5)
+
+
+def test_databank_from_ict(data_dir):
+    path = data_dir / "ict" / "ict_facekit_face.npz"
+    z = np.load(path)
+    b25 = fm.databank_from_ict(path, bank="paper25")
+    b53 = fm.databank_from_ict(path, bank="shapes53", identity_coeffs=[1.0, -0.5])
+    assert b25.n_examples == 25 and b53.n_examples == 53
+    assert b25.n_vertices == 9409 and b25.faces.shape == (18460, 3)
+    assert b25.feature_names == fm.mpeg4.DEFAULT_MARKERS
+    names = list(z["expression_names"])
+    smile = (z["neutral"][:9409] + 0.8 * z["expression_deltas"][names.index("mouthSmile_L"), :9409]
+             + 0.8 * z["expression_deltas"][names.index("mouthSmile_R"), :9409]
+             + 0.5 * z["expression_deltas"][names.index("cheekSquint_L"), :9409]
+             + 0.5 * z["expression_deltas"][names.index("cheekSquint_R"), :9409])
+    np.testing.assert_allclose(b25.examples[b25.example_names.index("smile")], smile, atol=1e-5)
+    ident = z["neutral"][:9409] + z["identity_deltas"][0, :9409] - 0.5 * z["identity_deltas"][
+        1, :9409]
+    np.testing.assert_allclose(b53.neutral, ident, atol=1e-5)
+    np.testing.assert_allclose(b53.examples[names.index("jawOpen")],
+                               ident + z["expression_deltas"][names.index("jawOpen"), :9409],
+                               atol=1e-5)
+    full = fm.databank_from_ict(path, bank="shapes53", region="full")
+    assert full.n_vertices == 11248
+    with pytest.raises(ValueError, match="bank"):
+        fm.databank_from_ict(path, bank="paper11")
+
+
+# ----------------------------------------------------------------------------------------------
+# real-driven ground truth (small version of benchmarks/accuracy_blending.py)
+
+
+@pytest.mark.slow
+def test_accuracy_real_facecap(data_dir):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import accuracy_blending as ab
+
+    b25, b53, dense, markers = ab.ground_truth(data_dir, frames=None)
+    sel = np.arange(0, dense.shape[0], 6)  # 40 frames spread over the take
+    dense, markers = dense[sel], markers[sel]
+
+    def dense_rms_mm(db, w):
+        return float(np.sqrt(((np.asarray(fm.blend(db, w)) - dense) ** 2).sum(-1).mean()) * 10)
+
+    key = jax.random.key(0)
+    got = {
+        "ga25": dense_rms_mm(b25, fm.ga_blend(b25, markers, key=key).weights),
+        "convex25": dense_rms_mm(b25, fm.lsq_blend(b25, markers, constraint="convex").weights),
+        "none25": dense_rms_mm(b25, fm.lsq_blend(b25, markers, constraint="none").weights),
+        "box53": dense_rms_mm(b53, fm.lsq_blend(b53, markers, constraint="box").weights),
+    }
+    # measured on all 235 frames: GA paper 3.29, lsq convex 3.15, lsq none 1.72, box-53 0.001 mm
+    assert got["box53"] < 0.05  # ground truth is in the span of the 53 shapes
+    assert got["none25"] < 2.5
+    assert got["convex25"] < 4.0
+    assert got["convex25"] <= got["ga25"] * 1.001 + 1e-3  # the exact convex optimum is better
+    assert got["ga25"] < 4.5
