@@ -47,7 +47,8 @@ STATUS_COLLINEAR = 2      # the present rigid markers are (nearly) collinear
 STATUS_NO_NOSE = 3        # translation="nose" and the nose tip is missing in this frame
 STATUS_BAD_REFERENCE = 4  # the reference frame itself is invalid (only seen under a user's jit)
 
-_MAX_SWEEPS = 10
+_SWEEPS = 6
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 class NormalizedTake(NamedTuple):
@@ -157,29 +158,16 @@ def _jacobi_sweep(A, V):
     return tuple(map(tuple, A)), tuple(map(tuple, V))
 
 
-def _off2(A):
-    return sum(A[i][j] * A[i][j] for i in range(4) for j in range(4) if i != j)
-
-
 def _top_eigvec4(A):
-    """Unit eigenvector of the largest eigenvalue of a symmetric 4x4 (nested tuples)."""
+    """Unit eigenvector of the largest eigenvalue of a symmetric 4x4 (nested tuples).
+
+    A fixed number of cyclic Jacobi sweeps (quadratic convergence: 5 reach float64 precision
+    on random symmetric 4x4 matrices; a fixed count avoids a batched while loop under vmap).
+    """
     one = jnp.ones_like(A[0][0])
     zero = jnp.zeros_like(one)
     V = tuple(tuple(one if i == j else zero for j in range(4)) for i in range(4))
-    fro2 = sum(A[i][j] * A[i][j] for i in range(4) for j in range(4))
-    eps = jnp.finfo(one.dtype).eps
-    stop = (eps * eps) * fro2
-
-    def cond(c):
-        k, A_, _ = c
-        return (k < _MAX_SWEEPS) & (_off2(A_) > stop)
-
-    def body(c):
-        k, A_, V_ = c
-        A_, V_ = _jacobi_sweep(A_, V_)
-        return k + 1, A_, V_
-
-    _, A, V = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), A, V))
+    A, V = jax.lax.fori_loop(0, _SWEEPS, lambda i, c: _jacobi_sweep(*c), (A, V))
     d = [A[i][i] for i in range(4)]
     # argmax over the diagonal with explicit selects (first index wins ties)
     best = d[0]
@@ -197,15 +185,21 @@ def _fit_components(a, b, w, collinear_tol):
 
     Returns (R as 3x3 nested list, ca, cb as 3-lists, wsum, planarity ratio).
     """
-    wsum = jnp.sum(w)
+    # Two stacked reductions over K (one for the centroids, one for all second moments)
+    # instead of ~30 separate ones: less to compile, same numbers as a two-pass sum.
+    m1 = jnp.sum(jnp.concatenate([w[:, None], w[:, None] * a, w[:, None] * b], axis=1), axis=0)
+    wsum = m1[0]
     inv = 1 / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum))
-    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
-    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
-    ca = [jnp.sum(w * ax) * inv, jnp.sum(w * ay) * inv, jnp.sum(w * az) * inv]
-    cb = [jnp.sum(w * bx) * inv, jnp.sum(w * by) * inv, jnp.sum(w * bz) * inv]
-    pa = [ax - ca[0], ay - ca[1], az - ca[2]]
-    pb = [bx - cb[0], by - cb[1], bz - cb[2]]
-    S = [[jnp.sum(w * pa[i] * pb[j]) for j in range(3)] for i in range(3)]
+    ca = [m1[1] * inv, m1[2] * inv, m1[3] * inv]
+    cb = [m1[4] * inv, m1[5] * inv, m1[6] * inv]
+    pa = [a[:, 0] - ca[0], a[:, 1] - ca[1], a[:, 2] - ca[2]]
+    pb = [b[:, 0] - cb[0], b[:, 1] - cb[1], b[:, 2] - cb[2]]
+    prods = ([pa[i] * pb[j] for i in range(3) for j in range(3)]
+             + [pa[i] * pa[j] for i, j in _UPPER] + [pb[i] * pb[j] for i, j in _UPPER])
+    m2 = jnp.sum(w[:, None] * jnp.stack(prods, axis=1), axis=0)
+    S = [[m2[3 * i + j] for j in range(3)] for i in range(3)]
+    caa = {ij: m2[9 + k] for k, ij in enumerate(_UPPER)}
+    cbb = {ij: m2[15 + k] for k, ij in enumerate(_UPPER)}
     (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = S
     # Horn (1987): the unit quaternion maximizing sum w b.(R a) is the top eigenvector of N.
     N = ((sxx + syy + szz, syz - szy, szx - sxz, sxy - syx),
@@ -217,14 +211,13 @@ def _fit_components(a, b, w, collinear_tol):
          [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
          [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)]]
 
-    def flatness(p):
-        c = [[jnp.sum(w * p[i] * p[j]) for j in range(3)] for i in range(3)]
-        tr = c[0][0] + c[1][1] + c[2][2]
-        i2 = (c[0][0] * c[1][1] + c[0][0] * c[2][2] + c[1][1] * c[2][2]
-              - c[0][1] * c[0][1] - c[0][2] * c[0][2] - c[1][2] * c[1][2])
+    def flatness(c):
+        tr = c[0, 0] + c[1, 1] + c[2, 2]
+        i2 = (c[0, 0] * c[1, 1] + c[0, 0] * c[2, 2] + c[1, 1] * c[2, 2]
+              - c[0, 1] * c[0, 1] - c[0, 2] * c[0, 2] - c[1, 2] * c[1, 2])
         return i2 / jnp.where(tr > 0, tr * tr, jnp.ones_like(tr))
 
-    ratio = jnp.minimum(flatness(pa), flatness(pb))
+    ratio = jnp.minimum(flatness(caa), flatness(cbb))
     ok = (jnp.sum((w > 0).astype(jnp.int32)) >= 3) & (ratio > collinear_tol)
     return R, ca, cb, wsum, ratio, ok
 
@@ -319,7 +312,7 @@ def fit_rigid(source, target, weights=None, *, collinear_tol=1e-6) -> RigidFit:
 
 
 def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol,
-                     translation):
+                     use_nose):
     a = x[rigid_idx]
     present = ~jnp.isnan(a).any(-1) & ~jnp.isnan(ref_rigid).any(-1)
     w = present.astype(x.dtype)
@@ -329,15 +322,16 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
     n_present = jnp.sum(present.astype(jnp.int32))
     status = jnp.where(n_present < 3, STATUS_TOO_FEW,
                        jnp.where(ratio <= collinear_tol, STATUS_COLLINEAR, STATUS_OK))
-    if translation == "nose":
-        nose = x[nose_idx]
-        has_nose = ~jnp.isnan(nose).any()
-        nose0 = jnp.where(has_nose, nose, jnp.zeros_like(nose))
-        t = [ref_nose[i] - (R[i][0] * nose0[0] + R[i][1] * nose0[1] + R[i][2] * nose0[2])
-             for i in range(3)]
-        status = jnp.where((status == STATUS_OK) & ~has_nose, STATUS_NO_NOSE, status)
-    else:
-        t = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
+    # Both translation rules are computed (a few flops) and one is selected by a traced flag,
+    # so switching rules does not recompile.
+    nose = x[nose_idx]
+    has_nose = ~jnp.isnan(nose).any()
+    nose0 = jnp.where(has_nose, nose, jnp.zeros_like(nose))
+    t_nose = [ref_nose[i] - (R[i][0] * nose0[0] + R[i][1] * nose0[1] + R[i][2] * nose0[2])
+              for i in range(3)]
+    t_rigid = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
+    t = [jnp.where(use_nose, t_nose[i], t_rigid[i]) for i in range(3)]
+    status = jnp.where((status == STATUS_OK) & use_nose & ~has_nose, STATUS_NO_NOSE, status)
     status = jnp.where(ref_ok, status, STATUS_BAD_REFERENCE).astype(jnp.int32)
     ok = status == STATUS_OK
     R, t = _identity_where(ok, R, t)
@@ -351,27 +345,39 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
 
 
 def _reference_ok(ref_rigid, collinear_tol):
+    """>= 3 present rigid markers in the reference frame, not collinear (no rotation fit)."""
     present = ~jnp.isnan(ref_rigid).any(-1)
     w = present.astype(ref_rigid.dtype)
-    b0 = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
-    *_, ok = _fit_components(b0, b0, w, collinear_tol)
-    return ok
+    b = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
+    n = jnp.sum(w)
+    c = jnp.sum(w[:, None] * b, axis=0) / jnp.maximum(n, jnp.ones_like(n))
+    p = (b - c[None]) * w[:, None]
+    cov = p.T @ p
+    tr = jnp.trace(cov)
+    i2 = (tr * tr - jnp.sum(cov * cov)) / 2
+    ratio = i2 / jnp.where(tr > 0, tr * tr, jnp.ones_like(tr))
+    return (n >= 3) & (ratio > collinear_tol)
 
 
-@jax.jit(static_argnames=("translation",))
-def _normalize_kernel(positions, rigid_idx, nose_idx, reference_frame, collinear_tol, *,
-                      translation):
+@jax.jit
+def _normalize_kernel(positions, rigid_idx, nose_idx, reference_frame, collinear_tol, use_nose):
     ref = positions[reference_frame]
     ref_rigid = ref[rigid_idx]
     ref_nose = ref[nose_idx]
-    ref_ok = _reference_ok(ref_rigid, collinear_tol)
-    if translation == "nose":
-        ref_ok = ref_ok & ~jnp.isnan(ref_nose).any()
+    ref_ok = _reference_ok(ref_rigid, collinear_tol) & (~use_nose | ~jnp.isnan(ref_nose).any())
     y, R, t, ok, res, status = jax.vmap(
         _normalize_frame, in_axes=(0, None, None, None, None, None, None, None))(
-        positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol, translation)
+        positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol, use_nose)
     motion = y - y[reference_frame][None]
     return y, motion, R, t, ok, res, status
+
+
+def _bucket(n: int) -> int:
+    """Frame count padded up to one of 4 sizes per octave (<= 25% padding), at least 16."""
+    if n <= 16:
+        return 16
+    step = 1 << max(0, (n - 1).bit_length() - 3)
+    return -(-n // step) * step
 
 
 def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
@@ -434,7 +440,9 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     nose tip are invalid: ``valid=False``, ``status`` says why, ``rotation`` is the identity,
     ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
     missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
-    is traced (changing it does not recompile).
+    and ``translation`` are traced (changing them does not recompile), and the frame count is
+    padded internally to one of 4 sizes per octave, so takes of similar length share one
+    compilation.
 
     Parameters
     ----------
@@ -489,9 +497,14 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         if translation == "nose" and np.isnan(ref_pts[nose_idx]).any():
             raise ValueError(f"reference_frame {ref} is not valid: the nose tip {nose!r} is "
                              "missing there; pick another frame")
+    Tb = _bucket(T)
+    if Tb > T:  # pad with missing frames so that nearby take lengths share one compilation
+        pos = jnp.concatenate([pos, jnp.full((Tb - T,) + pos.shape[1:], jnp.nan, pos.dtype)])
     out = _normalize_kernel(pos, jnp.asarray(rigid_idx), jnp.asarray(nose_idx, jnp.int32),
                             jnp.asarray(ref, jnp.int32), jnp.asarray(tol, pos.dtype),
-                            translation=translation)
+                            jnp.asarray(translation == "nose"))
+    if Tb > T:
+        out = tuple(o[:T] for o in out)
     return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref)
 
 
