@@ -13,9 +13,10 @@ their height range). A coarse grid is refined per cell (up to 32 x 32 leaves) wh
 dense, and each leaf's triangles are stored contiguously (CSR, structure of arrays). The query
 (:func:`project_cylindrical`) is jitted: per point it finds its leaf, reads the leaf's candidate
 block (``k_cap`` slots, masked) and runs a vectorized Moller-Trumbore test of the ray
-``(0, 0, h) + t (cos theta, sin theta, 0)``, ``t > 0``; the few rays whose leaf holds more than
-``k_cap`` triangles (surfaces seen edge-on, e.g. the inside of the lips) are finished by a second
-pass (a ``lax.while_loop`` over batches of them).
+``(0, 0, h) + t (cos theta, sin theta, 0)``, ``t > 0``; the rays whose leaf holds more
+triangles (dense areas, surfaces seen edge-on such as the inside of the lips) are redone in
+further passes with more slots (``lax.while_loop`` over compacted batches), so the work follows
+each ray's own leaf size.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ _DEFAULT_CHUNK = 4096
 _COARSE_PER_CELL = 64.0  # triangles per coarse cell for the automatic bin count
 _LEAF_TARGET = 8.0  # coarse cells are split until a leaf holds about this many triangles
 _MAX_SUB = 32  # at most 32 x 32 leaves per coarse cell
+_TIER_QUANTILES = (0.6, 0.95)
+_SLOTS_PER_BATCH = 1 << 18  # rays per batch in the crowded-leaf passes: this many / k
 _BARY_TOL = {"float32": 1e-5, "float64": 1e-6}  # shared edges: accepted by both triangles
 
 
@@ -74,10 +77,10 @@ class CylIndex(eqx.Module):
         The scan's faces.
     n_theta, n_h : int (static)
         Coarse angular and height bins.
-    k_cap : int (static)
-        Candidates tested per ray in the main pass.
-    k_max : int (static)
-        Largest leaf; rays in leaves longer than ``k_cap`` are finished in a second pass.
+    k_tiers : tuple of int (static)
+        Candidate counts of the passes: every ray tests ``k_tiers[0]`` slots of its leaf; rays
+        whose leaf holds more are redone with ``k_tiers[1]`` slots, and so on up to the largest
+        leaf ``k_tiers[-1]``.
     """
 
     origin: Float[Array, " 3"]
@@ -92,8 +95,15 @@ class CylIndex(eqx.Module):
     faces: Int[Array, "F 3"]
     n_theta: int = eqx.field(static=True)
     n_h: int = eqx.field(static=True)
-    k_cap: int = eqx.field(static=True)
-    k_max: int = eqx.field(static=True)
+    k_tiers: tuple[int, ...] = eqx.field(static=True)
+
+    @property
+    def k_cap(self) -> int:
+        return self.k_tiers[0]
+
+    @property
+    def k_max(self) -> int:
+        return self.k_tiers[-1]
 
     @property
     def n_faces(self) -> int:
@@ -193,11 +203,11 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     bins : (int, int), optional
         ``(n_theta, n_h)`` coarse angular and height bins. Default: about one coarse cell per 64
         triangles, cells roughly square on the surface. Coarse cells are then split into up to
-        32 x 32 leaves so that a leaf holds about 4 triangles where the mesh is dense.
+        32 x 32 leaves so that a leaf holds about 8 triangles where the mesh is dense.
     k_cap : int, optional
-        Candidates tested per ray in the main (vectorized) pass; rays whose leaf holds more
-        are finished by a second pass. Default: enough for the leaves holding 99% of the
-        triangle references.
+        Candidates tested per ray in the first (vectorized) pass; rays whose leaf holds more
+        are redone with all the candidates of the largest leaf. Default: three passes, sized
+        for the leaves holding 60% and 95% of the triangle references, then the largest leaf.
 
     Returns
     -------
@@ -210,15 +220,16 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     origin, direction = _check_axis(axis_origin, axis_direction, lo, hi)
     frame = _axis_frame(direction)
-    local = (verts - origin[None]) @ frame.T
-    tv = local[faces]  # (F, 3 corners, 3)
+    local_t = np.ascontiguousarray(((verts - origin[None]) @ frame.T).T)  # (3, V)
     n_f = faces.shape[0]
+    fc = np.ascontiguousarray(faces.T)
+    cx, cy, ch = (np.stack([local_t[k, fc[c]] for c in range(3)]) for k in range(3))  # (3, F)
 
-    h = tv[:, :, 2]
-    hmin, hmax = h.min(axis=1), h.max(axis=1)
+    hmin = np.minimum(np.minimum(ch[0], ch[1]), ch[2])
+    hmax = np.maximum(np.maximum(ch[0], ch[1]), ch[2])
     h_lo, h_hi = float(hmin.min()), float(hmax.max())
     extent = max(float(np.max(hi - lo)), 1e-30)
-    r = np.hypot(tv[:, :, 0], tv[:, :, 1])
+    r = np.hypot(cx, cy)  # (3, F)
 
     if bins is None:
         height = max(h_hi - h_lo, 1e-6 * extent)
@@ -238,13 +249,14 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     dh = max(h_hi - h_lo, 1e-9 * extent) / n_h
 
     # angular extent of each triangle: offsets of corners 1, 2 from corner 0, wrapped to (-pi, pi]
-    th = np.arctan2(tv[:, :, 1], tv[:, :, 0])
-    off = np.remainder(th[:, 1:] - th[:, :1] + np.pi, 2 * np.pi) - np.pi
+    th = np.arctan2(cy, cx)
+    off1 = np.remainder(th[1] - th[0] + np.pi, 2 * np.pi) - np.pi
+    off2 = np.remainder(th[2] - th[0] + np.pi, 2 * np.pi) - np.pi
     m_th = 2e-5  # margins (radians, length) absorb float32 rounding of the query
     m_h = 2e-6 * extent
-    t_lo = th[:, 0] + np.minimum(0.0, off.min(axis=1)) - m_th
-    t_hi = th[:, 0] + np.maximum(0.0, off.max(axis=1)) + m_th
-    near_axis = r.min(axis=1) <= 1e-7 * extent
+    t_lo = th[0] + np.minimum(0.0, np.minimum(off1, off2)) - m_th
+    t_hi = th[0] + np.maximum(0.0, np.maximum(off1, off2)) + m_th
+    near_axis = np.minimum(np.minimum(r[0], r[1]), r[2]) <= 1e-7 * extent
     full = (t_hi - t_lo >= np.pi - 1e-6) | near_axis
     hmin, hmax = hmin - m_h, hmax + m_h
     # unwrapped coarse angular range [i0, i0 + n_t) and height range [j0, j0 + n_j)
@@ -278,42 +290,49 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     sh0 = np.clip(np.floor(fh * sp), 0, sp - 1).astype(np.int64)
     sh1 = np.clip(np.floor(gh * sp), 0, sp - 1).astype(np.int64)
     pair, (q_t, q_h) = _expand(st1 - st0 + 1, sh1 - sh0 + 1)
-    leaf = leaf_base[cell[pair]] + (sh0[pair] + q_h) * sp[pair] + st0[pair] + q_t
-    order = np.argsort(leaf, kind="stable")
+    leaf = (leaf_base[cell[pair]] + (sh0[pair] + q_h) * sp[pair] + st0[pair] + q_t)
+    leaf = leaf.astype(np.int32 if n_leaves < 2**31 else np.int64)
+    order = np.argsort(leaf)  # the order inside a leaf does not matter
     per_leaf = np.bincount(leaf, minlength=n_leaves)
     leaf_start = np.concatenate([[0], np.cumsum(per_leaf)]).astype(np.int32)
     leaf_tris = tri[pair[order]].astype(np.int32)
     k_max = max(int(per_leaf.max()), 1)
     if k_cap is None:
-        # enough for the leaves that hold 99% of the triangle references, as a multiple of 8
+        # tiers: enough for the leaves holding 80% and 98% of the triangle references (points
+        # sample the surface about as densely as its triangles do), multiples of 8, then all
         srt = np.sort(per_leaf)
         cum = np.cumsum(srt)
-        q = srt[min(int(np.searchsorted(cum, 0.99 * cum[-1])), srt.size - 1)]
-        k_cap = int(min(k_max, max(8, -(-int(q) // 8) * 8)))
+        qs = [int(srt[min(int(np.searchsorted(cum, q * cum[-1])), srt.size - 1)])
+              for q in _TIER_QUANTILES]
+        tiers = sorted({min(k_max, max(8, -(-q // 8) * 8)) for q in qs} | {k_max})
     else:
-        k_cap = int(min(check_positive(k_cap, "k_cap", integer=True), k_max))
+        tiers = sorted({min(check_positive(k_cap, "k_cap", integer=True), k_max), k_max})
 
     dt = np.dtype(mesh.vertices.dtype)
-    tris = np.concatenate([tv[:, 0], tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]], axis=1).astype(dt)
+    tris = np.stack([cx[0], cy[0], ch[0], cx[1] - cx[0], cy[1] - cy[0], ch[1] - ch[0],
+                     cx[2] - cx[0], cy[2] - cy[0], ch[2] - ch[0]]).astype(dt)  # (9, F)
     geom = np.zeros((9, leaf_tris.size + k_max), dt)
-    geom[:, :leaf_tris.size] = tris[leaf_tris].T
+    for row in range(9):
+        np.take(tris[row], leaf_tris, out=geom[row, :leaf_tris.size])
     leaf_tris = np.concatenate([leaf_tris, np.zeros(k_max, np.int32)])
     return CylIndex(origin=jnp.asarray(origin, dt), frame=jnp.asarray(frame, dt),
                     leaf_geom=jnp.asarray(geom), leaf_base=jnp.asarray(leaf_base, jnp.int32),
                     sub=jnp.asarray(sub, jnp.int32), leaf_start=jnp.asarray(leaf_start),
                     leaf_tris=jnp.asarray(leaf_tris), h0=jnp.asarray(h_lo, dt),
                     dh=jnp.asarray(dh, dt), faces=mesh.faces, n_theta=n_theta, n_h=n_h,
-                    k_cap=k_cap, k_max=k_max)
+                    k_tiers=tuple(int(k) for k in tiers))
 
 
 def _expand(n_a: np.ndarray, n_b: np.ndarray):
     """Enumerate the ``n_a[i] * n_b[i]`` grid points of every item ``i`` (item ids, offsets)."""
     counts = n_a * n_b
     total = int(counts.sum())
-    item = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
-    k = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
-    na = n_a[item]
-    return item, (k % na, k // na)
+    it = np.int32 if total < 2**31 else np.int64
+    item = np.repeat(np.arange(counts.size, dtype=it), counts)
+    k = np.arange(total, dtype=it) - np.repeat((np.cumsum(counts) - counts).astype(it), counts)
+    na = n_a.astype(it)[item]
+    q = k // na
+    return item, (k - q * na, q)
 
 
 # --- query (jitted) -----------------------------------------------------------------------------
@@ -414,33 +433,42 @@ def _chunked(fn, xs, chunk_size: int):
         lambda a: a.reshape((n_chunks * chunk_size,) + a.shape[2:])[:n], out)
 
 
+def _redo_crowded(index: CylIndex, rays: _Ray, best: _Best, k_prev: int, k: int) -> _Best:
+    """Redo the rays whose leaf holds more than ``k_prev`` candidates with ``k`` slots.
+
+    The rays are compacted (``jnp.nonzero`` with a static size) and handled a batch at a time in
+    a ``lax.while_loop``, so the cost follows the number of crowded rays, not ``N * k``.
+    """
+    n = rays.r.shape[0]
+    hb = int(max(16, min(n, _SLOTS_PER_BATCH // k)))
+    todo0 = (rays.stop - rays.start) > k_prev
+
+    def body(state):
+        todo, acc = state
+        ids = jnp.nonzero(todo, size=hb, fill_value=0)[0]
+        live = jnp.arange(hb) < jnp.sum(todo)
+        ids = jnp.where(live, ids, n)  # n: dropped by the scatters below
+        sub = jax.tree_util.tree_map(lambda a: a[jnp.clip(ids, 0, n - 1)], rays)
+        new = jax.vmap(lambda ray: _best(index, ray, k))(sub)
+        acc = jax.tree_util.tree_map(lambda a, b: a.at[ids].set(b, mode="drop"), acc, new)
+        return todo.at[ids].set(False, mode="drop"), acc
+
+    return jax.lax.while_loop(lambda st: jnp.any(st[0]), body, (todo0, best))[1]
+
+
 @jax.jit(static_argnames=("chunk_size",))
 def _query(index: CylIndex, points, chunk_size: int):
-    n = points.shape[0]
     dt = points.dtype
     rays = jax.vmap(_ray, in_axes=(None, 0))(index, points)
     # visit rays in leaf order: neighbouring rays read neighbouring candidate blocks
     order = jnp.argsort(rays.start)
-    best = _chunked(lambda ray: _best(index, ray, index.k_cap),
-                    jax.tree_util.tree_map(lambda a: a[order], rays), chunk_size)
-    best = jax.tree_util.tree_map(lambda a: jnp.zeros_like(a).at[order].set(a), best)
-    if index.k_max > index.k_cap:
-        # rays whose leaf holds more than k_cap triangles: redo them with every candidate,
-        # a batch of `hb` at a time
-        hb = int(max(16, min(n, (1 << 19) // index.k_max)))
-        todo0 = (rays.stop - rays.start) > index.k_cap
-
-        def body(state):
-            todo, acc = state
-            ids = jnp.nonzero(todo, size=hb, fill_value=0)[0]
-            live = jnp.arange(hb) < jnp.sum(todo)
-            ids = jnp.where(live, ids, n)  # n: dropped by the scatters below
-            sub = jax.tree_util.tree_map(lambda a: a[jnp.clip(ids, 0, n - 1)], rays)
-            new = jax.vmap(lambda ray: _best(index, ray, index.k_max))(sub)
-            acc = jax.tree_util.tree_map(lambda a, b: a.at[ids].set(b, mode="drop"), acc, new)
-            return todo.at[ids].set(False, mode="drop"), acc
-
-        _, best = jax.lax.while_loop(lambda s: jnp.any(s[0]), body, (todo0, best))
+    inv = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0], dtype=order.dtype))
+    srays = jax.tree_util.tree_map(lambda a: a[order], rays)
+    tiers = index.k_tiers
+    best = _chunked(lambda ray: _best(index, ray, tiers[0]), srays, chunk_size)
+    for k_prev, k in zip(tiers[:-1], tiers[1:]):
+        best = _redo_crowded(index, srays, best, k_prev, k)
+    best = jax.tree_util.tree_map(lambda a: a[inv], best)
     zero, one = jnp.zeros((), dt), jnp.ones((), dt)
     hit = jnp.isfinite(best.score)
     t = jnp.where(hit, best.t, zero)

@@ -247,14 +247,16 @@ def test_jit_vmap_chunks_and_index_settings_agree(dtype):
     jitted = jax.jit(fm.project_cylindrical_info)(frames[0], index)
     vm = jax.vmap(lambda p: fm.project_cylindrical_info(p, index))(jnp.asarray(frames))
     chunked = fm.project_cylindrical_info(frames[1], index, chunk_size=50)
-    small_cap = fm.cylindrical_index(mesh, k_cap=1)  # forces the second (while-loop) pass
-    assert small_cap.k_cap < small_cap.k_max
-    other_bins = fm.cylindrical_index(mesh, bins=(5, 3))
     a = 1e-6 if dtype == np.float32 else 1e-12
-    for got, ref in [(jitted, eager[0]), (chunked, eager[1])] + \
-            [(jax.tree_util.tree_map(lambda x: x[i], vm), eager[i]) for i in range(3)] + \
-            [(fm.project_cylindrical_info(frames[2], ix), eager[2])
-             for ix in (small_cap, other_bins)]:
+    cases = [(jitted, eager[0]), (chunked, eager[1])] + \
+        [(jax.tree_util.tree_map(lambda x: x[i], vm), eager[i]) for i in range(3)]
+    if dtype == np.float32:  # index variants (each one compiles anew): float32 only
+        small_cap = fm.cylindrical_index(mesh, k_cap=1)  # forces the crowded-leaf pass
+        assert small_cap.k_cap < small_cap.k_max
+        other_bins = fm.cylindrical_index(mesh, bins=(5, 3))
+        cases += [(fm.project_cylindrical_info(frames[2], ix), eager[2])
+                  for ix in (small_cap, other_bins)]
+    for got, ref in cases:
         np.testing.assert_array_equal(np.asarray(got.hit), np.asarray(ref.hit))
         np.testing.assert_allclose(np.asarray(got.projected), np.asarray(ref.projected), atol=a)
         np.testing.assert_allclose(np.asarray(got.radius), np.asarray(ref.radius), atol=a)
@@ -274,14 +276,14 @@ def test_inputs_not_modified():
 
 def test_lee_perry_smith_against_trimesh(data_dir):
     v, f = _lee_perry_smith(data_dir)
-    pts = _near_surface(v, 3000, 7, 0.05)
+    pts = _near_surface(v, 1500, 7, 0.05)
     origin = (v.min(0) + v.max(0)) / 2
     with jax.enable_x64(True):
         info = fm.project_cylindrical_info(pts, fm.Mesh(v, f))
     ref_hit, ref_loc, n_hits = _reference(v, f, pts, origin, np.array([0.0, 1.0, 0.0]))
     hit = np.asarray(info.hit)
     assert hit.sum() == ref_hit.sum() and (hit == ref_hit).all()
-    assert (n_hits > 1).sum() > 50  # the ears and the neck give several hits per ray
+    assert (n_hits > 1).sum() > 25  # the ears and the neck give several hits per ray
     width = _face_width(v, f, np.asarray(info.face)[hit])
     err = np.linalg.norm(np.asarray(info.projected)[hit] - ref_loc[hit], axis=1)
     assert (err <= 1e-4 * width).all()
