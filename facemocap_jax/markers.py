@@ -32,13 +32,9 @@ from .types import MarkerTake
 __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_frame",
            "fit_rigid", "scale_factor"]
 
-# Constants from mpeg4.py (literals until that module defines them).
-HEAD_MARKERS: tuple[str, ...] = tuple(getattr(_mpeg4, "HEAD_MARKERS",
-                                              ("jig_top", "jig_left", "jig_right")))
-NOSE_TIP: str = getattr(_mpeg4, "NOSE_TIP", "9.3")
-SCALE_PAIRS: tuple[tuple[str, str], ...] = tuple(
-    tuple(p) for p in getattr(_mpeg4, "SCALE_PAIRS",
-                              (("3.7", "3.8"), ("8.3", "8.4"), ("9.15", "9.3"), ("9.3", "2.1"))))
+HEAD_MARKERS: tuple[str, ...] = tuple(_mpeg4.HEAD_MARKERS)
+NOSE_TIP: str = _mpeg4.NOSE_TIP
+SCALE_PAIRS: tuple[tuple[str, str], ...] = tuple(tuple(p) for p in _mpeg4.SCALE_PAIRS)
 
 #: Per-frame status codes of :class:`NormalizedTake`.
 STATUS_OK = 0

@@ -149,6 +149,7 @@ def test_jit_equals_nojit(dtype):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=tol(dtype, 1e-5, 1e-12))
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(x64):
     rng = np.random.default_rng(12)
     takes = np.stack([_rigid_take(rng, drop=False)[0] for _ in range(3)])
@@ -402,9 +403,8 @@ def test_scale_factor_bad_input():
 # real data: AnimFace takes
 
 
-ANIMFACE_RIGID = tuple(getattr(fm.mpeg4, "ANIMFACE_RIGID", ("ForeHead_L", "ForeHead_R",
-                                                             "NoseTop")))
-ANIMFACE_NOSE = getattr(fm.mpeg4, "ANIMFACE_NOSE", "NoseHead")
+ANIMFACE_RIGID = fm.mpeg4.ANIMFACE_RIGID
+ANIMFACE_NOSE = fm.mpeg4.ANIMFACE_NOSE
 
 
 ANIMFACE_TAKES = ("Cheeks", "Eyebrows", "Jaw")
@@ -433,6 +433,7 @@ def animface_results(data_dir):
     return results
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ANIMFACE_TAKES)
 def test_animface_residuals(animface_results, name):
     take, n, ref, outs = animface_results[name]
@@ -452,3 +453,31 @@ def test_animface_residuals(animface_results, name):
     assert 0.1 < res["rigid"][0] < 2.5
     assert 0.8 < res["nose"][0] < 5.0
     assert res["nose"][0] > res["rigid"][0]
+
+
+def test_synthetic_take_head_motion():
+    """fm.datasets.synthetic_take: known head motion on a jig, expressions on the face."""
+    syn = fm.datasets.synthetic_take(n_frames=T, seed=5, missing=0.1)
+    take = syn.take
+    out = fm.normalize_markers(take, translation="rigid")  # default rigid = HEAD_MARKERS
+    R_true = np.asarray(syn.rotations, np.float64)
+    jig = np.asarray(take.valid)[:, [take.index(n) for n in fm.mpeg4.HEAD_MARKERS]].all(1)
+    assert 0 < jig.sum() < T  # some frames lost a jig marker
+    np.testing.assert_array_equal(np.asarray(out.valid), jig)
+    np.testing.assert_array_equal(np.asarray(out.status)[~jig], mk.STATUS_TOO_FEW)
+    v = jig
+    np.testing.assert_allclose(np.einsum("tij,tjk->tik", np.asarray(out.rotation, np.float64),
+                                         R_true)[v], np.broadcast_to(np.eye(3), (v.sum(), 3, 3)),
+                               atol=1e-5)
+    idx = np.asarray([syn.face.feature_vertices[n] for n in take.names])
+    truth = np.asarray(syn.dense, np.float64)[:, idx][v]
+    st_ = np.asarray(out.stabilized, np.float64)[v]
+    ok = ~np.isnan(st_)
+    assert np.array_equal(ok, ~np.isnan(np.asarray(take.positions)[v]))
+    assert np.all(np.isnan(np.asarray(out.stabilized)[~v]))
+    np.testing.assert_allclose(st_[ok], truth[ok], atol=2e-4)
+    assert float(np.nanmax(out.residual)) < 1e-4
+    # the nose rule rotates the same way; it differs only by the nose tip's own motion
+    out_n = fm.normalize_markers(take)  # defaults: HEAD_MARKERS, NOSE_TIP, translation="nose"
+    np.testing.assert_allclose(out_n.rotation[out_n.valid], out.rotation[out_n.valid],
+                               atol=1e-6)
