@@ -573,29 +573,44 @@ def _interp_frame_inputs(src_verts, src_nrm, src_nok, ids, w):
     return pts, nrm, ok & jnp.all(src_nok[ids], axis=1)
 
 
-def _apply_one(matrix, src_neutral, tgt_neutral, ids, w, frame):
-    """One frame (V, 3) -> (V', 3) target frame and finite flag (explicit components)."""
-    d = frame - src_neutral
+def _apply_batch(matrix, src_neutral, tgt_neutral, ids, w, frames):
+    """Frames (T, V, 3) -> (T, V', 3) target frames and a per-frame finite flag (T,).
+
+    Written for the whole batch with explicit broadcasting (batch axis first): XLA on the CPU
+    runs this several times faster than a vmapped per-frame 3x3 product. Per component:
+    ``out = tn + M[:, :, 0] * dx + M[:, :, 1] * dy + M[:, :, 2] * dz`` (columns of M).
+    """
+    d = frames - src_neutral[None]
+    # cheap exact-enough flag: a float sum is non-finite iff a value is NaN/inf (or, for
+    # values > ~1e33, overflows; apply_clone re-checks flagged frames exactly on the host)
+    ok = jnp.isfinite(jnp.sum(d.reshape(d.shape[0], -1), axis=1))
     if ids is not None:
-        d = (d[ids[:, 0]] * w[:, 0:1] + d[ids[:, 1]] * w[:, 1:2] + d[ids[:, 2]] * w[:, 2:3])
-    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-    fin = jnp.isfinite(dx) & jnp.isfinite(dy) & jnp.isfinite(dz)
-    dx = jnp.where(fin, dx, 0.0)
-    dy = jnp.where(fin, dy, 0.0)
-    dz = jnp.where(fin, dz, 0.0)
-    out = jnp.stack([
-        tgt_neutral[:, 0] + matrix[:, 0, 0] * dx + matrix[:, 0, 1] * dy + matrix[:, 0, 2] * dz,
-        tgt_neutral[:, 1] + matrix[:, 1, 0] * dx + matrix[:, 1, 1] * dy + matrix[:, 1, 2] * dz,
-        tgt_neutral[:, 2] + matrix[:, 2, 0] * dx + matrix[:, 2, 1] * dy + matrix[:, 2, 2] * dz,
-    ], axis=-1)
-    return out, jnp.all(fin)
+        # planar gathers (T, V) per component; the barriers keep XLA from fusing (and
+        # recomputing) the gathers inside their consumers, which is ~5-10x slower on the CPU
+        planes = []
+        for c in range(3):
+            x = jax.lax.optimization_barrier(d[:, :, c])
+            g = [x.at[:, ids[:, k]].get(mode="promise_in_bounds") for k in range(3)]
+            planes.append(g[0] * w[None, :, 0] + g[1] * w[None, :, 1] + g[2] * w[None, :, 2])
+        dx, dy, dz = jax.lax.optimization_barrier(planes)
+        fin = jnp.isfinite(dx) & jnp.isfinite(dy) & jnp.isfinite(dz)
+        dx, dy, dz = (jnp.where(fin, x, 0.0) for x in (dx, dy, dz))
+        m = matrix
+        out = jnp.stack([tgt_neutral[None, :, i] + m[None, :, i, 0] * dx + m[None, :, i, 1] * dy
+                         + m[None, :, i, 2] * dz for i in range(3)], axis=-1)
+        return out, ok
+    fin = (jnp.isfinite(d[:, :, 0:1]) & jnp.isfinite(d[:, :, 1:2]) & jnp.isfinite(d[:, :, 2:3]))
+    d = jnp.where(fin, d, 0.0)
+    out = tgt_neutral[None] + (matrix[None, :, :, 0] * d[:, :, 0:1]
+                               + matrix[None, :, :, 1] * d[:, :, 1:2]
+                               + matrix[None, :, :, 2] * d[:, :, 2:3])
+    return out, ok
 
 
 @jax.jit
 def _apply(cmap: CloneMap, frames):
-    fn = lambda f: _apply_one(cmap.matrix, cmap.source_neutral, cmap.target_neutral,
-                              cmap.source_ids, cmap.weights, f)
-    return jax.vmap(fn)(frames)
+    return _apply_batch(cmap.matrix, cmap.source_neutral, cmap.target_neutral, cmap.source_ids,
+                        cmap.weights, frames)
 
 
 def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
@@ -635,6 +650,13 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
     out, ok = _apply(cmap, f[None] if single else f)
     if single:
         out, ok = out[0], ok[0]
+    if is_concrete(ok) and not bool(np.all(np.asarray(ok))):
+        # the kernel's flag is a sum test: confirm the flagged frames exactly
+        okn = np.atleast_1d(np.asarray(ok)).copy()
+        fr = np.asarray(f).reshape((-1, nv, 3))
+        for i in np.flatnonzero(~okn):
+            okn[i] = bool(np.isfinite(fr[i]).all())
+        ok = jnp.asarray(okn[0] if single else okn)
     if on_invalid == "raise" and is_concrete(ok):
         okn = np.atleast_1d(np.asarray(ok))
         if not okn.all():

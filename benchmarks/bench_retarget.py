@@ -1,0 +1,168 @@
+"""Benchmark: expression cloning (fm.clone_map precompute + fm.apply_clone per-frame kernel).
+
+    python benchmarks/bench_retarget.py [--frames 1000] [--side 155]
+
+A 155 x 155 grid face (24,025 vertices) and 1,000 frames, float32. Rows:
+- clone_map (same topology): precompute of the per-vertex transfer matrices (first call =
+  compile + run, then the median of warm runs);
+- apply_clone (same topology): the jitted kernel, against a numpy einsum reference
+  ``tn + einsum("vij,tvj->tvi", M, frames - sn)``; frames per second in the shape column;
+- apply_clone (different topology): barycentric gather of three source vertices per target
+  vertex, then the transfer; numpy reference = fancy-index gather + einsum.
+With the real data folder present it also prints the ICT identity-transfer errors (mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+from _harness import data_dir, header, row, time_jax, time_ref
+
+import jax
+import jax.numpy as jnp
+
+import facemocap_jax as fm
+
+
+def grid(side, jitter=0.25, seed=0):
+    u, v = np.meshgrid(np.linspace(-9, 9, side), np.linspace(-11, 11, side))
+    rng = np.random.default_rng(seed)
+    u = u + rng.uniform(-jitter, jitter, u.shape) * (18 / side)
+    v = v + rng.uniform(-jitter, jitter, v.shape) * (22 / side)
+    z = 4.0 * np.exp(-(u ** 2 + v ** 2) / 40.0) + 0.6 * np.sin(u / 2) * np.cos(v / 3)
+    verts = np.stack([u.ravel(), v.ravel(), z.ravel()], 1)
+    idx = np.arange(side * side).reshape(side, side)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return verts.astype(np.float32), faces.astype(np.int32)
+
+
+def ict_accuracy(root):
+    z = np.load(root / "ict" / "ict_facekit_face.npz")
+    nf = 9409
+    neu = z["neutral"][:nf].astype(np.float64)
+    ex = z["expression_deltas"][:, :nf].astype(np.float64)
+    idd = z["identity_deltas"][:, :nf].astype(np.float64)
+    faces = z["face_tris"]
+    perf = np.load(root / "performance" / "facecap_performance.npz")
+    names = list(perf["blendshape_names"])
+    mapping = json.loads((root / "ict" / "arkit_to_ict.json").read_text())["mapping"]
+    a = np.zeros((len(names), ex.shape[0]))
+    for m in mapping:
+        for j in m["ict_index"]:
+            a[names.index(m["arkit"]), j] = 1.0
+    motion = np.einsum("tk,kvc->tvc", perf["weights"].astype(np.float64) @ a, ex)
+    n_a = neu + np.einsum("k,kvc->vc", np.array([1.0, -0.5, 0.3, 0, 0, 0, 0, 0]), idd)
+    n_b = neu + np.einsum("k,kvc->vc", np.array([-1.0, 1.0, 0.5, -0.5, 0.8, 0, 0, 0]), idd)
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_euler("xyz", [10, 25, -5], degrees=True).as_matrix()
+    t = np.array([3.0, -2.0, 1.0])
+    stretch = np.array([1.3, 1.0, 1.1])
+    cases = {
+        "B (ICT additive truth)": (n_b, n_b + motion),
+        "A x1.2 + rotation": (1.2 * n_a @ r.T + t, 1.2 * (n_a + motion) @ r.T + t),
+        "B x1.2 + rotation": (1.2 * n_b @ r.T + t, 1.2 * (n_b + motion) @ r.T + t),
+        "A stretched (1.3,1,1.1)": (n_a * stretch, (n_a + motion) * stretch),
+    }
+    f32 = np.float32
+    src = fm.Mesh(n_a.astype(f32), faces)
+    fa = (n_a + motion).astype(f32)
+    print(f"\n# ICT face region (9,409 v), Face Cap performance ({len(fa)} frames); identity A -> "
+          "target; errors in mm against the target driven directly")
+    print(f"# motion itself: RMS {np.sqrt((np.linalg.norm(motion, axis=-1) ** 2).mean()) * 10:.2f}"
+          f" mm, p95 {np.percentile(np.linalg.norm(motion, axis=-1), 95) * 10:.2f} mm")
+    print(f"{'target':<26} {'clone RMS':>10} {'clone p95':>10} {'naive RMS':>10} {'naive p95':>10}")
+    for name, (tn, gt) in cases.items():
+        out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(tn.astype(f32), faces), warn=False),
+                         np.float64)
+        naive = tn + fa - n_a
+
+        def err(p):
+            e = np.linalg.norm(p - gt, axis=-1) * 10.0
+            return np.sqrt((e ** 2).mean()), np.percentile(e, 95)
+
+        (cr, cp), (nr, npp) = err(out), err(naive)
+        print(f"{name:<26} {cr:>10.3f} {cp:>10.3f} {nr:>10.3f} {npp:>10.3f}")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--side", type=int, default=155)
+    args = ap.parse_args()
+    header()
+    verts, faces = grid(args.side)
+    nv = len(verts)
+    rng = np.random.default_rng(1)
+    src = fm.Mesh(verts, faces)
+    tv = (verts * np.array([1.15, 0.95, 1.05], np.float32)[None]).astype(np.float32)
+    tv[:, 2] += (0.02 * tv[:, 0] ** 2).astype(np.float32)
+    tgt = fm.Mesh(tv, faces)
+    # smooth per-frame motion: a few random modes
+    modes = (0.3 * rng.standard_normal((6, nv, 3))).astype(np.float32)
+    w = rng.uniform(0, 1, (args.frames, 6)).astype(np.float32)
+    frames = (verts[None] + np.einsum("tk,kvc->tvc", w, modes)).astype(np.float32)
+    frames_j = jnp.asarray(frames)
+    shape = f"T={args.frames} V={nv}"
+
+    # precompute
+    t0 = time.perf_counter()
+    cmap = jax.block_until_ready(fm.clone_map(src, tgt, warn=False))
+    first = time.perf_counter() - t0
+    pre_ms, _ = time_ref(lambda: jax.block_until_ready(fm.clone_map(src, tgt, warn=False)),
+                         repeat=3, warmup=0)
+    row("clone_map same-topo", f"V={nv}", first, pre_ms)
+
+    m = np.asarray(cmap.matrix)
+
+    def ref_same(fr):
+        return tv[None] + np.einsum("vij,tvj->tvi", m, fr - verts[None])
+
+    # the memory floor: one elementwise pass over the frames into a fresh output
+    comp, floor_ms, _ = time_jax(jax.jit(lambda x: x + 1.0), frames_j)
+    row("floor: jnp x + 1", shape, comp, floor_ms)
+    comp, run_ms, out = time_jax(fm.apply_clone, cmap, frames_j)
+    ref_ms, ref = time_ref(ref_same, frames, repeat=3)
+    err = float(np.abs(np.asarray(out) - ref).max())
+    row("apply_clone same-topo", shape, comp, run_ms, "numpy einsum", ref_ms, err)
+    print(f"#   {args.frames / run_ms * 1e3:,.0f} frames/s (jax)  vs  "
+          f"{args.frames / ref_ms * 1e3:,.0f} frames/s (numpy einsum)")
+
+    # different topology: a second grid (same vertex count, other sampling) as the target
+    v2, f2 = grid(args.side, jitter=0.35, seed=7)
+    v2 = (v2 * np.float32(0.97)).astype(np.float32)
+    tgt2 = fm.Mesh(v2, f2)
+    lm = np.array([0, args.side - 1, nv - args.side, nv - 1, nv // 2, nv // 3, 2 * nv // 3])
+    t0 = time.perf_counter()
+    corr = fm.build_correspondence(src, tgt2, source_landmarks=v2[lm], target_landmarks=lm)
+    corr_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cmap2 = jax.block_until_ready(fm.clone_map(src, tgt2, correspondence=corr, warn=False))
+    row("build_correspondence", f"V={nv} -> V'={nv}", corr_s, float("nan"))
+    row("clone_map diff-topo", f"V={nv} -> V'={nv}", time.perf_counter() - t0, float("nan"))
+    ids, wts, m2 = np.asarray(cmap2.source_ids), np.asarray(cmap2.weights), np.asarray(cmap2.matrix)
+
+    def ref_diff(fr):
+        d = fr - verts[None]
+        d = (d[:, ids[:, 0]] * wts[None, :, 0:1] + d[:, ids[:, 1]] * wts[None, :, 1:2]
+             + d[:, ids[:, 2]] * wts[None, :, 2:3])
+        return v2[None] + np.einsum("vij,tvj->tvi", m2, d)
+
+    comp, run_ms, out = time_jax(fm.apply_clone, cmap2, frames_j)
+    ref_ms, ref = time_ref(ref_diff, frames, repeat=3)
+    err = float(np.abs(np.asarray(out) - ref).max())
+    row("apply_clone diff-topo", shape, comp, run_ms, "numpy gather+einsum", ref_ms, err)
+    print(f"#   {args.frames / run_ms * 1e3:,.0f} frames/s (jax)  vs  "
+          f"{args.frames / ref_ms * 1e3:,.0f} frames/s (numpy)")
+
+    root = data_dir()
+    if root is not None and (root / "ict" / "ict_facekit_face.npz").is_file():
+        ict_accuracy(root)
+
+
+if __name__ == "__main__":
+    main()
