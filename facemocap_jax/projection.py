@@ -311,9 +311,11 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     dt = np.dtype(mesh.vertices.dtype)
     tris = np.stack([cx[0], cy[0], ch[0], cx[1] - cx[0], cy[1] - cy[0], ch[1] - ch[0],
                      cx[2] - cx[0], cy[2] - cy[0], ch[2] - ch[0]]).astype(dt)  # (9, F)
-    geom = np.zeros((9, leaf_tris.size + k_max), dt)
+    geom = np.empty((9, leaf_tris.size + k_max), dt)
+    geom[:, leaf_tris.size:] = 0
+    take = leaf_tris.astype(np.intp)
     for row in range(9):
-        np.take(tris[row], leaf_tris, out=geom[row, :leaf_tris.size])
+        np.take(tris[row], take, out=geom[row, :leaf_tris.size])
     leaf_tris = np.concatenate([leaf_tris, np.zeros(k_max, np.int32)])
     return CylIndex(origin=jnp.asarray(origin, dt), frame=jnp.asarray(frame, dt),
                     leaf_geom=jnp.asarray(geom), leaf_base=jnp.asarray(leaf_base, jnp.int32),
