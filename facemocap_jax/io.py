@@ -136,6 +136,13 @@ def _write_path(path) -> Path:
 
 
 def _umask() -> int:
+    try:  # Linux: read it without changing it (os.umask is process-wide, racy under threads)
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
     old = os.umask(0o022)
     os.umask(old)
     return old
