@@ -368,10 +368,19 @@ def _normalize_kernel(positions, rigid_idx, nose_idx, reference_frame, collinear
     return y, motion, R, t, ok, res, status
 
 
+_BUCKET_MAX = 4096
+
+
 def _bucket(n: int) -> int:
-    """Frame count padded up to one of 4 sizes per octave (<= 25% padding), at least 16."""
+    """Frame count padded up to one of 4 sizes per octave (<= 25% padding), at least 16.
+
+    Only up to ``_BUCKET_MAX`` frames: beyond, the pad and the output slices cost more than a
+    compilation is worth (about 10 ms at 10,000 frames x 41 markers), so the count is kept.
+    """
     if n <= 16:
         return 16
+    if n > _BUCKET_MAX:
+        return n
     step = 1 << max(0, (n - 1).bit_length() - 3)
     return -(-n // step) * step
 
@@ -436,9 +445,9 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     nose tip are invalid: ``valid=False``, ``status`` says why, ``rotation`` is the identity,
     ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
     missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
-    and ``translation`` are traced (changing them does not recompile), and the frame count is
-    padded internally to one of 4 sizes per octave, so takes of similar length share one
-    compilation.
+    and ``translation`` are traced (changing them does not recompile), and a frame count up
+    to 4096 is padded internally (with missing frames) to one of 4 sizes per octave, so takes
+    of similar length share one compilation.
 
     Parameters
     ----------
