@@ -227,11 +227,12 @@ HEAD_MARKERS: tuple[str, ...] = ("jig_top", "jig_left", "jig_right")
 NOSE_TIP: str = "9.3"
 
 #: The marker pairs of the paper's eq. 1 scale factors between a performer and the databank face:
-#: two horizontal spans, (3.7, 3.8) across the eyes (left eye outer corner to right eye inner
+#: two horizontal spans, (3.7, 3.12) across the eyes (left outer eye corner to right outer eye
 #: corner, in the standard's numbering) and (8.3, 8.4) mouth corner to mouth corner, and two
 #: vertical spans, (9.15, 9.3) nose bottom to nose tip and (9.3, 2.1) nose tip to chin.
+#: A take that lacks some of these (AnimFace has no 9.15) uses the pairs it has.
 SCALE_PAIRS: tuple[tuple[str, str], ...] = (
-    ("3.7", "3.8"), ("8.3", "8.4"), ("9.15", "9.3"), ("9.3", "2.1"),
+    ("3.7", "3.12"), ("8.3", "8.4"), ("9.15", "9.3"), ("9.3", "2.1"),
 )
 
 #: AnimFace marker name -> MPEG-4 feature point, for the markers with a reasonable match. Checked

@@ -357,7 +357,7 @@ def test_scale_factor_hand_computation(dtype):
 
 def test_scale_factor_properties(x64):
     rng = np.random.default_rng(42)
-    names = ("3.7", "3.8", "8.3", "8.4", "9.15", "9.3", "2.1", "x")
+    names = ("3.7", "3.12", "8.3", "8.4", "9.15", "9.3", "2.1", "x")
     mocap = rng.normal(scale=4.0, size=(8, 3))
     s_true = 1.7
     model = s_true * mocap

@@ -156,7 +156,7 @@ def test_default_markers():
     dm = mpeg4.DEFAULT_MARKERS
     assert len(dm) == 32 and len(set(dm)) == 32
     assert set(dm) <= set(mpeg4.FEATURE_POINTS)
-    for n in ("3.7", "3.8", "8.3", "8.4", "9.15", "9.3", "2.1"):
+    for n in ("3.7", "3.12", "8.3", "8.4", "9.15", "9.3", "2.1"):
         assert n in dm
     excluded = {f"3.{i}" for i in (1, 2, 3, 4, 5, 6, 9, 10, 13, 14)} | {f"2.{i}" for i in
                                                                          range(2, 10)}
@@ -167,7 +167,10 @@ def test_default_markers():
     # the default set is mirror-closed
     assert {mpeg4.mirror_of(n) for n in dm} == set(dm)
     assert mpeg4.HEAD_MARKERS == ("jig_top", "jig_left", "jig_right")
-    assert mpeg4.SCALE_PAIRS == (("3.7", "3.8"), ("8.3", "8.4"), ("9.15", "9.3"), ("9.3", "2.1"))
+    assert mpeg4.SCALE_PAIRS == (("3.7", "3.12"), ("8.3", "8.4"), ("9.15", "9.3"), ("9.3", "2.1"))
+    # the horizontal eye span joins the two outer corners
+    for n in mpeg4.SCALE_PAIRS[0]:
+        assert "outer" in mpeg4.FEATURE_POINTS[n].lower()
 
 
 @pytest.mark.parametrize("bad", ["1.1", "3.15", "nose", 3.7, None, "jig_top"])
