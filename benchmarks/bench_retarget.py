@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 from _harness import data_dir, header, row, time_jax, time_ref
@@ -93,7 +94,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--side", type=int, default=155)
+    ap.add_argument("--render", default=None, help="write the Lee Perry-Smith figure (PNG) only")
     args = ap.parse_args()
+    if args.render:
+        render(data_dir(), args.render)
+        return
     header()
     verts, faces = grid(args.side)
     nv = len(verts)
@@ -162,6 +167,111 @@ def main():
     root = data_dir()
     if root is not None and (root / "ict" / "ict_facekit_face.npz").is_file():
         ict_accuracy(root)
+
+
+# ----------------------------------------------------------------------------------------------
+# figure: ICT expressions cloned onto the Lee Perry-Smith head (different topology)
+# ----------------------------------------------------------------------------------------------
+
+def lps_clone(root, landmarks_json):
+    """ICT generic face -> Lee Perry-Smith head (shoulders cut at y > -1): (cmap, frames...)."""
+    z = np.load(root / "ict" / "ict_facekit_face.npz")
+    nf = 9409
+    neu = z["neutral"][:nf].astype(np.float32)
+    names = list(z["expression_names"])
+    ex = z["expression_deltas"][:, :nf]
+
+    def expr(**w):
+        return neu + sum(np.float32(v) * ex[names.index(k)] for k, v in w.items())
+
+    poses = {
+        "neutral": neu,
+        "jawOpen": expr(jawOpen=0.8),
+        "smile": expr(mouthSmile_L=1.0, mouthSmile_R=1.0, cheekSquint_L=0.5, cheekSquint_R=0.5),
+        "pucker + brows up": expr(mouthPucker=1.0, browInnerUp_L=1.0, browInnerUp_R=1.0,
+                                  browOuterUp_L=0.8, browOuterUp_R=0.8),
+        "blink L, sneer": expr(eyeBlink_L=1.0, noseSneer_L=0.8, noseSneer_R=0.8,
+                               mouthLeft=0.5),
+    }
+    s = np.load(root / "scans" / "lee_perry_smith_head.npz")
+    v, f = s["vertices"].astype(np.float32), s["triangles"].astype(np.int64)
+    keep = v[:, 1] > -1.0
+    fk = f[keep[f].all(1)]
+    used = np.unique(fk)
+    remap = -np.ones(len(v), np.int64)
+    remap[used] = np.arange(len(used))
+    v, fk = v[used], remap[fk]
+    lm = json.loads(landmarks_json.read_text())
+    ict_ids, scan_ids = np.asarray(lm["ict_vertex_ids"]), np.asarray(lm["scan_vertex_ids"])
+    ok = remap[scan_ids] >= 0
+    src, tgt = fm.Mesh(neu, z["face_tris"]), fm.Mesh(v, fk)
+    t0 = time.perf_counter()
+    cmap = fm.clone_map(src, tgt, source_landmarks=ict_ids[ok],
+                        target_landmarks=remap[scan_ids[ok]], warn=False)
+    jax.block_until_ready(cmap)
+    map_s = time.perf_counter() - t0
+    src_frames = np.stack(list(poses.values()))
+    out = np.asarray(fm.apply_clone(cmap, src_frames))
+    return src, tgt, cmap, list(poses), src_frames, out, map_s
+
+
+def _draw(ax, verts, faces, disp, vmax, light=(0.3, 0.4, 1.0)):
+    from matplotlib.collections import PolyCollection
+    import matplotlib.cm as mcm
+
+    p = verts[faces]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    front = n[:, 2] > 0
+    lt = np.asarray(light) / np.linalg.norm(light)
+    shade = np.clip(n @ lt, 0, 1)[front]
+    order = np.argsort(p[front][:, :, 2].mean(1))
+    tri = p[front][order]
+    d = disp[faces][front][order].mean(1) / vmax
+    col = mcm.magma_r(np.clip(d, 0, 1) * 0.75)[:, :3]
+    base = 0.35 + 0.65 * shade[order][:, None]
+    rgb = np.clip(base * (0.55 * col + 0.45), 0, 1)
+    ax.add_collection(PolyCollection(tri[:, :, :2], facecolors=rgb, edgecolors="none"))
+    ax.set_xlim(verts[:, 0].min(), verts[:, 0].max())
+    ax.set_ylim(verts[:, 1].min(), verts[:, 1].max())
+    ax.set_aspect("equal")
+    ax.axis("off")
+
+
+def render(root, path):
+    import os
+    import tempfile
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lm = Path(__file__).resolve().parents[1] / "tests" / "data" / "lee_perry_smith_landmarks.json"
+    src, tgt, cmap, names, sf, out, map_s = lps_clone(root, lm)
+    print(f"# Lee Perry-Smith: clone_map {map_s:.2f} s, V={src.n_vertices} -> V'={tgt.n_vertices}, "
+          f"median scale {float(np.median(np.asarray(cmap.scales)[:, 0])):.3f} scan units/cm, "
+          f"{int((~np.asarray(cmap.valid)).sum())} fallback vertices")
+    sv, tv = np.asarray(src.vertices), np.asarray(tgt.vertices)
+    sfaces, tfaces = np.asarray(src.faces), np.asarray(tgt.faces)
+    fig, axes = plt.subplots(2, len(names), figsize=(3.0 * len(names), 7.0))
+    for i, name in enumerate(names):
+        ds = np.linalg.norm(sf[i] - sv, axis=1)
+        dt = np.linalg.norm(out[i] - tv, axis=1)
+        g = float(np.median(np.asarray(cmap.scales)[:, 0]))
+        _draw(axes[0, i], sf[i], sfaces, ds, 1.5)
+        _draw(axes[1, i], out[i], tfaces, dt, 1.5 * g)
+        axes[0, i].set_title(f"{name}\nICT source, max {ds.max() * 10:.1f} mm", fontsize=9)
+        axes[1, i].set_title(f"cloned, max {dt.max() / g * 10:.1f} mm-equiv.", fontsize=9)
+    fig.suptitle("Expression cloning: ICT-FaceKit generic face -> Lee Perry-Smith head "
+                 "(different topology, 22 landmarks); colour = displacement", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
+    os.close(fd)
+    fig.savefig(tmp, dpi=90)
+    os.replace(tmp, path)
+    print(f"# wrote {path}")
 
 
 if __name__ == "__main__":

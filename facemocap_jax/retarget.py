@@ -294,6 +294,17 @@ def _build_matrices(tgt_pts, tgt_nrm, tgt_nok, src_pts, src_nrm, src_nok, table,
     return m, scales, valid
 
 
+@jax.jit(static_argnames=("passes",))
+def _smooth_matrices(m, valid, table, mask, passes):
+    """Average each valid vertex's matrix with its valid one-ring neighbours', ``passes`` times."""
+    w = (mask & valid[table]).astype(m.dtype)                            # (V, K)
+    cnt = 1.0 + jnp.sum(w, axis=1)
+    for _ in range(passes):
+        nb = jnp.sum(m[table] * w[:, :, None, None], axis=1)
+        m = jnp.where(valid[:, None, None], (m + nb) / cnt[:, None, None], m)
+    return m
+
+
 def local_frames(mesh: Mesh, *, rings: int = 2):
     """Per-vertex local frames of a mesh (the frames :func:`clone_map` uses on the target).
 
@@ -469,7 +480,8 @@ def _same_faces(a: Mesh, b: Mesh) -> bool:
 
 def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None,
               source_landmarks=None, target_landmarks=None, rings: int = 2,
-              normal_scale: str = "tangent", max_scale_ratio: float = 3.0,
+              normal_scale: str = "tangent", max_scale_ratio: float = 2.0,
+              smooth: int = 3,
               kernel: str = "thin_plate_spline", smoothing: float = 0.0,
               projection: str = "closest", warn: bool = True) -> CloneMap:
     """Precompute the expression-cloning map from a source face to a target face.
@@ -495,6 +507,10 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         Clamp: every scale lies in ``[g / r, g * r]`` with ``g`` the median tangential scale.
     kernel, smoothing, projection
         Passed to :func:`build_correspondence` when it is built here.
+    smooth : int
+        Passes of neighbourhood averaging of the transfer matrices over the target's one-ring
+        (valid vertices only; 0 = none). Averaging keeps a constant field (identity,
+        similarity) exact and removes per-vertex noise of the bounding-box scales.
     warn : bool
         Warn about isolated vertices, degenerate triangles and fallback frames.
 
@@ -553,9 +569,14 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         w = corr.weights.astype(dt)
         src_pts, s_nrm, s_nok = _interp_frame_inputs(source_neutral.vertices, src_nrm,
                                                      src_nok, ids, w)
+    smooth = check_positive(smooth, "smooth", integer=True, allow_zero=True)
     m, scales, valid = _build_matrices(
         target_neutral.vertices, tgt_nrm, tgt_nok, src_pts, s_nrm, s_nok, table, mask,
         jnp.asarray(ratio, dt), jnp.asarray(normal_scale == "extent"))
+    if smooth:
+        t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in _ring_table(
+            np.asarray(target_neutral.faces), target_neutral.n_vertices, 1))
+        m = _smooth_matrices(m, valid, t1, k1, smooth)
     if warn and is_concrete(valid):
         n_bad = int(np.size(valid) - np.count_nonzero(np.asarray(valid)))
         if n_bad:

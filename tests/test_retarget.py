@@ -164,7 +164,7 @@ def test_matrices_match_numpy_reference(x64):
     # a non-similar target: anisotropic stretch + bend
     v_t = v_s * np.array([1.3, 0.9, 1.1])[None]
     v_t[:, 2] += 0.2 * v_t[:, 0] ** 2
-    cmap = fm.clone_map(fm.Mesh(v_s, f), fm.Mesh(v_t, f), max_scale_ratio=100.0)
+    cmap = fm.clone_map(fm.Mesh(v_s, f), fm.Mesh(v_t, f), max_scale_ratio=100.0, smooth=0)
     ref = _numpy_reference_map(v_s, v_t, f)
     np.testing.assert_allclose(np.asarray(cmap.matrix), ref, atol=1e-12)
 
@@ -511,7 +511,7 @@ def test_lee_perry_smith_transfer(data_dir):
     g = float(np.median(np.asarray(cmap.scales)[:, 0]))
     assert 0.12 < g < 0.4, g
     src_disp = np.linalg.norm(jaw - neu, axis=1)
-    assert 0.5 * g * src_disp.max() < disp.max() < 2.0 * g * src_disp.max()
+    assert 0.5 * g * src_disp.max() < disp.max() < 1.5 * g * src_disp.max()  # no spikes
     # the chin moves down, the forehead stays
     chin = np.argmin(v[:, 1] + 10 * (np.abs(v[:, 0]) > 0.3) + 10 * (v[:, 2] < 1.0))
     assert out[1][chin, 1] < v[chin, 1] - 0.2 * g * src_disp.max()
