@@ -45,7 +45,10 @@ def _pick(foot, dirs, r, loc, ray_id, n):
 
 
 def main():
-    header(("jax", "numpy", "trimesh", "embreex", "igl"))
+    header(("jax", "numpy", "trimesh", "embreex"))
+    from importlib.metadata import version
+
+    print(f"# libigl {version('libigl')}")
     root = data_dir()
     if root is None:
         print("# data folder not found (set FACEMOCAP_DATA)")

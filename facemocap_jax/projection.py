@@ -46,7 +46,7 @@ _BARY_TOL = {"float32": 1e-5, "float64": 1e-6}  # shared edges: accepted by both
 
 
 class CylIndex(eqx.Module):
-    """Cylindrical acceleration structure of a scan (a pytree; build with :func:`cylindrical_index`).
+    """Cylindrical acceleration structure of a scan (a pytree; see :func:`cylindrical_index`).
 
     A coarse ``(n_h, n_theta)`` grid over (height, angle); each coarse cell ``c`` is split into
     ``sub[c] x sub[c]`` leaves (1 where sparse, up to 32 where triangles are dense), and each leaf

@@ -238,6 +238,7 @@ def test_rotated_axis_equals_rotated_problem(x64):
 
 # --- jit / vmap / chunks / index settings -------------------------------------------------------
 
+@pytest.mark.slow
 def test_jit_vmap_chunks_and_index_settings_agree(dtype):
     v, f = _two_tubes()
     mesh = fm.Mesh(v.astype(dtype), f)

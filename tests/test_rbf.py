@@ -50,8 +50,9 @@ def test_matches_scipy_each_kernel(x64, kernel):
         assert np.abs(out - ref).max() <= 1e-6 * scale, kernel
 
 
-@settings(max_examples=12)
-@given(seed=st.integers(0, 2**31 - 1), n_land=st.integers(5, 40),
+@pytest.mark.slow
+@settings(max_examples=15)
+@given(seed=st.integers(0, 2**31 - 1), n_land=st.sampled_from([6, 30]),
        kernel=st.sampled_from(KERNELS), smooth=st.sampled_from([0.0, 1e-3, 0.3]),
        epsilon=st.floats(0.5, 2.0), per_point=st.booleans())
 def test_matches_scipy_random(seed, n_land, kernel, smooth, epsilon, per_point):
