@@ -287,29 +287,57 @@ def _maybe_nonzero(value, arr, name) -> bool:
 
 
 def _distinct(u, p):
-    """Map uniforms u (..., J) to J distinct ints in [0, p) (sequential draw without replacement)."""
+    """Map uniforms u (..., J) to J distinct ints in [0, p) (sequential draw without replacement).
+
+    Draw j picks r uniformly among the p - j unused ids: r is shifted past every already chosen
+    id <= it, scanning them in increasing order; the chosen ids are kept sorted by an insertion
+    network of min/max (no sort op: XLA CPU sorts are slow on many tiny rows).
+    """
     j_total = u.shape[-1]
-    chosen = []
+    chosen, srt = [], []
     for j in range(j_total):
         r = jnp.floor(u[..., j] * (p - j)).astype(jnp.int32)
         r = jnp.minimum(r, p - j - 1)
-        if chosen:
-            s = jnp.sort(jnp.stack(chosen, axis=-1), axis=-1)
-            for i in range(j):
-                r = r + (r >= s[..., i]).astype(jnp.int32)
+        for c in srt:
+            r = r + (r >= c).astype(jnp.int32)
         chosen.append(r)
+        if not srt:
+            srt = [r]
+        else:
+            new = [jnp.minimum(srt[0], r)]
+            for i in range(1, len(srt)):
+                new.append(jnp.maximum(srt[i - 1], jnp.minimum(srt[i], r)))
+            new.append(jnp.maximum(srt[-1], r))
+            srt = new
     return jnp.stack(chosen, axis=-1)
 
 
-def _project_simplex(v):
-    """Euclidean projection of rows of v (..., K) onto the probability simplex."""
-    k = v.shape[-1]
-    u = -jnp.sort(-v, axis=-1)
-    css = jnp.cumsum(u, axis=-1) - jnp.ones((), v.dtype)
-    ind = jnp.arange(1, k + 1, dtype=v.dtype)
-    cond = (u - css / ind.reshape((1,) * (v.ndim - 1) + (k,))) > 0
-    rho = jnp.sum(cond, axis=-1, keepdims=True)
-    theta = jnp.take_along_axis(css, rho - 1, axis=-1) / rho.astype(v.dtype)
+def _distinct_perm(u):
+    """J distinct ints in [0, P) from uniforms u (..., P): the first J of their argsort."""
+    return jnp.argsort(u, axis=-1).astype(jnp.int32)
+
+
+def _project_simplex(v, iterations: int = 40):
+    """Euclidean projection of rows of v (..., K) onto the probability simplex.
+
+    ``max(v - theta, 0)`` with ``theta`` found by bisection on ``sum = 1`` (no sort op), then
+    made exact on the support found: ``theta = (sum_{v > theta} v - 1) / |support|``.
+    """
+    one = jnp.ones((), v.dtype)
+    lo = jnp.min(v, axis=-1, keepdims=True) - one
+    hi = jnp.max(v, axis=-1, keepdims=True)
+
+    def body(_, lh):
+        lo, hi = lh
+        mid = 0.5 * (lo + hi)
+        s = jnp.maximum(v - mid, jnp.zeros((), v.dtype)).sum(-1, keepdims=True)
+        big = s > one
+        return jnp.where(big, mid, lo), jnp.where(big, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, iterations, body, (lo, hi))
+    sup = v > lo
+    cnt = jnp.maximum(sup.sum(-1, keepdims=True), 1).astype(v.dtype)
+    theta = (jnp.where(sup, v, jnp.zeros((), v.dtype)).sum(-1, keepdims=True) - one) / cnt
     return jnp.maximum(v - theta, jnp.zeros((), v.dtype))
 
 
@@ -354,15 +382,22 @@ def _ga_impl(databank, t, pop0, keys, mutation_scale, min_markers, *, generation
         pop, fit, best_w, best_f = carry
         ix, a, zz = xs  # (T, n, ts), (T, n), (T, n, K|0)
         fsel = jnp.take_along_axis(fit, ix.reshape(tt, n * ts), axis=1).reshape(tt, n, ts)
-        order = jnp.argsort(fsel, axis=-1)
-        ranked = jnp.take_along_axis(ix, order, axis=-1)
-        w1 = jnp.take_along_axis(pop, ranked[..., 0][..., None], axis=1)
-        w2 = jnp.take_along_axis(pop, ranked[..., 1][..., None], axis=1)
+        # rank by reductions (no sort op): best, second best, worst of each tournament
+        inf = jnp.full((), jnp.inf, dtype)
+        pos = jnp.arange(ts, dtype=jnp.int32)[None, None]
+        i1 = jnp.argmin(fsel, axis=-1).astype(jnp.int32)
+        i2 = jnp.argmin(jnp.where(pos == i1[..., None], inf, fsel), axis=-1).astype(jnp.int32)
+        i3 = jnp.argmax(jnp.where((pos == i1[..., None]) | (pos == i2[..., None]), -inf, fsel),
+                        axis=-1).astype(jnp.int32)
+        pick = lambda i: jnp.take_along_axis(ix, i[..., None], axis=-1)[..., 0]  # noqa: E731
+        ranked = (pick(i1), pick(i2), pick(i3))
+        w1 = jnp.take_along_axis(pop, ranked[0][..., None], axis=1)
+        w2 = jnp.take_along_axis(pop, ranked[1][..., None], axis=1)
         child = a[..., None] * w1 + (jnp.ones((), dtype) - a[..., None]) * w2
         if mutation:
             child = _project(child + mutation_scale * zz, constraint)
         cf = sse(child)  # (T, n)
-        loser = ranked[..., -1]  # (T, n)
+        loser = ranked[2]  # (T, n)
         onehot = loser[..., None] == jnp.arange(p, dtype=jnp.int32)[None, None]  # (T, n, P)
         hit = onehot.any(axis=1)  # (T, P)
         src = jnp.argmax(onehot, axis=1)  # (T, P) which child goes there
@@ -505,7 +540,7 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     dtype = h.dtype
     eps = jnp.finfo(dtype).eps
     scale = jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(jnp.diagonal(h))) + jnp.ones((), dtype)
-    tol = jnp.sqrt(eps) * scale
+    tol = 100 * eps * scale
     eye = jnp.eye(k, dtype=dtype)
     zero = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
@@ -567,8 +602,8 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         return w_new, atlo_n, athi_n, it + 1, done
 
     state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    w, _, _, it, done = jax.lax.while_loop(cond, body, state)
-    return w, it, done
+    w, atlo, athi, it, done = jax.lax.while_loop(cond, body, state)
+    return w, it, done, atlo, athi
 
 
 def _eq_solve(h, g, a):
@@ -669,7 +704,7 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             av = s
             use_eq = True
         solve = jax.vmap(partial(_active_set, use_eq=use_eq, max_iter=max_iter))
-        v, iters, conv = solve(hs, gs, lo, hi, av, w0=v0, atlo0=atlo0, athi0=athi0)
+        v, iters, conv, _, _ = solve(hs, gs, lo, hi, av, w0=v0, atlo0=atlo0, athi0=athi0)
         w = v * s
         if constraint == "box":
             w = jnp.clip(w, zero, one)
