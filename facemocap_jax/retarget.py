@@ -448,20 +448,20 @@ def build_correspondence(source_neutral: Mesh, target_neutral: Mesh, *, source_l
     tri, bc, dist = _closest(tv, dverts, sf)
     hit = np.ones(len(tv), dtype=bool)
     if projection == "cylindrical":
-        from . import projection as _proj
+        from .projection import project_cylindrical_info
 
-        if not hasattr(_proj, "project_cylindrical_barycentric"):
-            raise ValueError("projection='cylindrical' needs fm.project_cylindrical_barycentric, "
-                             "which this install lacks; use projection='closest'")
         origin = tv.mean(axis=0) if axis_origin is None else np.asarray(axis_origin, np.float64)
-        res = _proj.project_cylindrical_barycentric(
+        info = project_cylindrical_info(
             jnp.asarray(tv, dt), Mesh(jnp.asarray(dverts, dt), source_neutral.faces),
-            axis_origin=jnp.asarray(origin, dt), axis_direction=jnp.asarray(axis_direction, dt))
-        pts, h, ctri, cbc = (np.asarray(r) for r in res[:4])
-        h = h.astype(bool)
-        tri = np.where(h, ctri.astype(np.int64), tri)
-        bc = np.where(h[:, None], cbc.astype(np.float64), bc)
-        dist = np.where(h, np.linalg.norm(pts.astype(np.float64) - tv, axis=1), dist)
+            axis_origin=origin, axis_direction=np.asarray(axis_direction, np.float64))
+        h = np.asarray(info.hit).astype(bool)
+        ctri = np.asarray(info.face).astype(np.int64)
+        cbc = np.clip(np.asarray(info.barycentric, np.float64), 0.0, None)
+        cbc = cbc / np.maximum(cbc.sum(axis=1, keepdims=True), 1e-300)
+        tri = np.where(h, np.maximum(ctri, 0), tri)
+        bc = np.where(h[:, None], cbc, bc)
+        dist = np.where(h, np.linalg.norm(np.asarray(info.projected, np.float64) - tv, axis=1),
+                        dist)
         hit = h
     fdt = target_neutral.vertices.dtype
     return Correspondence(jnp.asarray(sf[tri], jnp.int32), jnp.asarray(bc, fdt),
@@ -481,7 +481,7 @@ def _same_faces(a: Mesh, b: Mesh) -> bool:
 def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None,
               source_landmarks=None, target_landmarks=None, rings: int = 2,
               normal_scale: str = "tangent", max_scale_ratio: float = 2.0,
-              smooth: int = 3,
+              smooth: int = 3, max_distance=None,
               kernel: str = "thin_plate_spline", smoothing: float = 0.0,
               projection: str = "closest", warn: bool = True) -> CloneMap:
     """Precompute the expression-cloning map from a source face to a target face.
@@ -511,6 +511,11 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         Passes of neighbourhood averaging of the transfer matrices over the target's one-ring
         (valid vertices only; 0 = none). Averaging keeps a constant field (identity,
         similarity) exact and removes per-vertex noise of the bounding-box scales.
+    max_distance : float, optional
+        Target vertices farther than this from their corresponding point on the deformed source
+        (``Correspondence.distance``, target units) get a zero matrix: they keep the target
+        neutral (e.g. the back of a scanned head when the source is a face mask). Different
+        topology only; default None = no cut.
     warn : bool
         Warn about isolated vertices, degenerate triangles and fallback frames.
 
@@ -577,6 +582,11 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in _ring_table(
             np.asarray(target_neutral.faces), target_neutral.n_vertices, 1))
         m = _smooth_matrices(m, valid, t1, k1, smooth)
+    if max_distance is not None:
+        cut = check_positive(max_distance, "max_distance")
+        if corr is not None:
+            near = corr.distance <= jnp.asarray(cut, corr.distance.dtype)
+            m = jnp.where(near[:, None, None], m, jnp.zeros((), m.dtype))
     if warn and is_concrete(valid):
         n_bad = int(np.size(valid) - np.count_nonzero(np.asarray(valid)))
         if n_bad:

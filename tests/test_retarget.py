@@ -282,6 +282,33 @@ def test_different_topology_interpolates_motion(dtype):
     assert err < 0.12 * motion, (err, motion)
 
 
+def test_cylindrical_projection_and_max_distance(x64):
+    v_s, f_s, v_t, f_t, lm_pts, lm_t = _two_resolutions()
+    src, tgt = fm.Mesh(v_s, f_s), fm.Mesh(v_t, f_t)
+    corr = fm.build_correspondence(src, tgt, source_landmarks=lm_pts, target_landmarks=lm_t,
+                                   projection="cylindrical", axis_origin=(0.0, 0.0, 0.0))
+    assert bool(np.all(np.asarray(corr.hit)))
+    pts = np.einsum("vk,vkc->vc", np.asarray(corr.weights), v_s[np.asarray(corr.source_ids)])
+    # each point lies on the source surface (trimesh) and on the ray from the vertical axis
+    # through the target vertex
+    _, dist, _ = trimesh.proximity.closest_point(trimesh.Trimesh(v_s, f_s, process=False), pts)
+    assert dist.max() < 1e-6
+    foot = np.stack([np.zeros(len(v_t)), v_t[:, 1], np.zeros(len(v_t))], 1)
+    a, b = v_t - foot, pts - foot
+    np.testing.assert_allclose(np.cross(a, b), 0.0, atol=1e-6)
+    assert (np.einsum("ij,ij->i", a, b) > 0).all()
+    # far vertices keep the neutral with max_distance
+    v_far = v_t.copy()
+    v_far[:5, 2] += 1.0
+    far = fm.Mesh(v_far, f_t)
+    frames = _frames(v_s, 2)
+    cmap = fm.clone_map(src, far, source_landmarks=lm_pts[2:], target_landmarks=lm_t[2:],
+                        max_distance=0.5)
+    out = np.asarray(fm.apply_clone(cmap, frames))
+    np.testing.assert_allclose(out[:, :5], np.broadcast_to(v_far[:5], (2, 5, 3)), atol=1e-12)
+    assert np.abs(out[:, 5:] - v_far[None, 5:]).max() > 1e-3
+
+
 def test_different_topology_is_similarity_covariant(x64):
     v_s, f_s, v_t, f_t, lm_pts, lm_t = _two_resolutions()
     r, s, t = _similarity(7), 2.5, np.array([1.0, -3.0, 0.5])
