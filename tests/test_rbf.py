@@ -235,3 +235,12 @@ def test_bad_inputs():
         fm.rbf_deform(pts, src, tgt, chunk_size=0)
     with pytest.raises(ValueError, match="warp"):
         fm.rbf_apply(src, pts)
+
+
+def test_float64_log_matches_numpy(x64):
+    from facemocap_jax.rbf import _log
+
+    x = np.exp(np.random.default_rng(18).uniform(-60, 60, 20_000))
+    x = np.concatenate([x, [1.0, 2.0, 0.5, np.sqrt(0.5), 1e-300, 1e300]])
+    got = np.asarray(jax.jit(_log)(jnp.asarray(x)))
+    np.testing.assert_allclose(got, np.log(x), rtol=1e-15, atol=1e-15)
