@@ -14,9 +14,9 @@ dense, and each leaf's triangles are stored contiguously (CSR, structure of arra
 (:func:`project_cylindrical`) is jitted: per point it finds its leaf, reads the leaf's candidate
 block (``k_cap`` slots, masked) and runs a vectorized Moller-Trumbore test of the ray
 ``(0, 0, h) + t (cos theta, sin theta, 0)``, ``t > 0``; the rays whose leaf holds more
-triangles (dense areas, surfaces seen edge-on such as the inside of the lips) are redone in
-further passes with more slots (``lax.while_loop`` over compacted batches), so the work follows
-each ray's own leaf size.
+triangles (dense areas, surfaces seen edge-on such as the inside of the lips) go on ``k_cap``
+slots at a time (a ``lax.while_loop`` over compacted batches), so the work follows each ray's own
+leaf size.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ _DEFAULT_CHUNK = 4096
 _COARSE_PER_CELL = 64.0  # triangles per coarse cell for the automatic bin count
 _LEAF_TARGET = 8.0  # coarse cells are split until a leaf holds about this many triangles
 _MAX_SUB = 32  # at most 32 x 32 leaves per coarse cell
-_TIER_QUANTILES = (0.6, 0.95)
-_SLOTS_PER_BATCH = 1 << 18  # rays per batch in the crowded-leaf passes: this many / k
+_CAP_QUANTILE = 0.6
+_CROWDED_BATCH = 2048  # rays per step when finishing crowded leaves
 _BARY_TOL = {"float32": 1e-5, "float64": 1e-6}  # shared edges: accepted by both triangles
 
 
@@ -77,10 +77,11 @@ class CylIndex(eqx.Module):
         The scan's faces.
     n_theta, n_h : int (static)
         Coarse angular and height bins.
-    k_tiers : tuple of int (static)
-        Candidate counts of the passes: every ray tests ``k_tiers[0]`` slots of its leaf; rays
-        whose leaf holds more are redone with ``k_tiers[1]`` slots, and so on up to the largest
-        leaf ``k_tiers[-1]``.
+    k_cap : int (static)
+        Candidate slots a ray tests per step: every ray tests the first ``k_cap`` slots of its
+        leaf; rays whose leaf holds more go on, ``k_cap`` slots at a time.
+    k_max : int (static)
+        The largest leaf (the padding at the end of ``leaf_geom``).
     """
 
     origin: Float[Array, " 3"]
@@ -95,15 +96,8 @@ class CylIndex(eqx.Module):
     faces: Int[Array, "F 3"]
     n_theta: int = eqx.field(static=True)
     n_h: int = eqx.field(static=True)
-    k_tiers: tuple[int, ...] = eqx.field(static=True)
-
-    @property
-    def k_cap(self) -> int:
-        return self.k_tiers[0]
-
-    @property
-    def k_max(self) -> int:
-        return self.k_tiers[-1]
+    k_cap: int = eqx.field(static=True)
+    k_max: int = eqx.field(static=True)
 
     @property
     def n_faces(self) -> int:
@@ -205,9 +199,9 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
         triangles, cells roughly square on the surface. Coarse cells are then split into up to
         32 x 32 leaves so that a leaf holds about 8 triangles where the mesh is dense.
     k_cap : int, optional
-        Candidates tested per ray in the first (vectorized) pass; rays whose leaf holds more
-        are redone with all the candidates of the largest leaf. Default: three passes, sized
-        for the leaves holding 60% and 95% of the triangle references, then the largest leaf.
+        Candidate slots tested per ray and step (static in the query); rays whose leaf holds
+        more continue ``k_cap`` slots at a time. Default: the size of the leaves holding 60%
+        of the triangle references, rounded up to a multiple of 8.
 
     Returns
     -------
@@ -298,15 +292,14 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
     leaf_tris = tri[pair[order]].astype(np.int32)
     k_max = max(int(per_leaf.max()), 1)
     if k_cap is None:
-        # tiers: enough for the leaves holding 80% and 98% of the triangle references (points
-        # sample the surface about as densely as its triangles do), multiples of 8, then all
+        # enough for the leaves holding 60% of the triangle references (points sample the
+        # surface about as densely as its triangles do), a multiple of 8
         srt = np.sort(per_leaf)
         cum = np.cumsum(srt)
-        qs = [int(srt[min(int(np.searchsorted(cum, q * cum[-1])), srt.size - 1)])
-              for q in _TIER_QUANTILES]
-        tiers = sorted({min(k_max, max(8, -(-q // 8) * 8)) for q in qs} | {k_max})
+        q = int(srt[min(int(np.searchsorted(cum, _CAP_QUANTILE * cum[-1])), srt.size - 1)])
+        k_cap = min(k_max, max(8, -(-q // 8) * 8))
     else:
-        tiers = sorted({min(check_positive(k_cap, "k_cap", integer=True), k_max), k_max})
+        k_cap = min(check_positive(k_cap, "k_cap", integer=True), k_max)
 
     dt = np.dtype(mesh.vertices.dtype)
     tris = np.stack([cx[0], cy[0], ch[0], cx[1] - cx[0], cy[1] - cy[0], ch[1] - ch[0],
@@ -322,7 +315,7 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
                     sub=jnp.asarray(sub, jnp.int32), leaf_start=jnp.asarray(leaf_start),
                     leaf_tris=jnp.asarray(leaf_tris), h0=jnp.asarray(h_lo, dt),
                     dh=jnp.asarray(dh, dt), faces=mesh.faces, n_theta=n_theta, n_h=n_h,
-                    k_tiers=tuple(int(k) for k in tiers))
+                    k_cap=int(k_cap), k_max=int(k_max))
 
 
 def _expand(n_a: np.ndarray, n_b: np.ndarray):
@@ -435,27 +428,36 @@ def _chunked(fn, xs, chunk_size: int):
         lambda a: a.reshape((n_chunks * chunk_size,) + a.shape[2:])[:n], out)
 
 
-def _redo_crowded(index: CylIndex, rays: _Ray, best: _Best, k_prev: int, k: int) -> _Best:
-    """Redo the rays whose leaf holds more than ``k_prev`` candidates with ``k`` slots.
+def _crowded_blocks(index: CylIndex, rays: _Ray, best: _Best, k: int) -> _Best:
+    """Finish the rays whose leaf holds more than ``k`` candidates, ``k`` slots at a time.
 
-    The rays are compacted (``jnp.nonzero`` with a static size) and handled a batch at a time in
-    a ``lax.while_loop``, so the cost follows the number of crowded rays, not ``N * k``.
+    Each step of a ``lax.while_loop`` takes up to ``_CROWDED_BATCH`` unfinished rays
+    (``jnp.nonzero`` with a static size), tests their next block of ``k`` slots and keeps the
+    better hit, so the work follows each ray's own leaf size and one kernel shape serves all.
     """
     n = rays.r.shape[0]
-    hb = int(max(16, min(n, _SLOTS_PER_BATCH // k)))
-    todo0 = (rays.stop - rays.start) > k_prev
+    hb = int(min(n, _CROWDED_BATCH))
+    todo0 = (rays.stop - rays.start) > k
+    off0 = jnp.full((n,), k, jnp.int32)
 
     def body(state):
-        todo, acc = state
+        todo, off, acc = state
         ids = jnp.nonzero(todo, size=hb, fill_value=0)[0]
         live = jnp.arange(hb) < jnp.sum(todo)
-        ids = jnp.where(live, ids, n)  # n: dropped by the scatters below
-        sub = jax.tree_util.tree_map(lambda a: a[jnp.clip(ids, 0, n - 1)], rays)
-        new = jax.vmap(lambda ray: _best(index, ray, k))(sub)
-        acc = jax.tree_util.tree_map(lambda a, b: a.at[ids].set(b, mode="drop"), acc, new)
-        return todo.at[ids].set(False, mode="drop"), acc
+        write = jnp.where(live, ids, n)  # n: dropped by the scatters below
+        sub = jax.tree_util.tree_map(lambda a: a[ids], rays)
+        o = off[ids]
+        new = jax.vmap(lambda ray: _best(index, ray, k))(sub._replace(start=sub.start + o))
+        old = jax.tree_util.tree_map(lambda a: a[ids], acc)
+        better = new.score < old.score  # strict: ties keep the earlier slot, like argmin
+        merged = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, old)
+        acc = jax.tree_util.tree_map(lambda a, b: a.at[write].set(b, mode="drop"), acc, merged)
+        nxt = o + k
+        off = off.at[write].set(nxt, mode="drop")
+        todo = todo.at[write].set(sub.start + nxt < sub.stop, mode="drop")
+        return todo, off, acc
 
-    return jax.lax.while_loop(lambda st: jnp.any(st[0]), body, (todo0, best))[1]
+    return jax.lax.while_loop(lambda st: jnp.any(st[0]), body, (todo0, off0, best))[2]
 
 
 @jax.jit(static_argnames=("chunk_size",))
@@ -466,10 +468,10 @@ def _query(index: CylIndex, points, chunk_size: int):
     order = jnp.argsort(rays.start)
     inv = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0], dtype=order.dtype))
     srays = jax.tree_util.tree_map(lambda a: a[order], rays)
-    tiers = index.k_tiers
-    best = _chunked(lambda ray: _best(index, ray, tiers[0]), srays, chunk_size)
-    for k_prev, k in zip(tiers[:-1], tiers[1:]):
-        best = _redo_crowded(index, srays, best, k_prev, k)
+    k = index.k_cap
+    best = _chunked(lambda ray: _best(index, ray, k), srays, chunk_size)
+    if index.k_max > k:
+        best = _crowded_blocks(index, srays, best, k)
     best = jax.tree_util.tree_map(lambda a: a[inv], best)
     zero, one = jnp.zeros((), dt), jnp.ones((), dt)
     hit = jnp.isfinite(best.score)
