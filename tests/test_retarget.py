@@ -268,6 +268,7 @@ def test_correspondence_matches_trimesh_closest_point(x64):
     assert (w >= 0).all() and np.allclose(w.sum(1), 1.0)
 
 
+@pytest.mark.slow
 def test_different_topology_interpolates_motion(dtype):
     v_s, f_s, v_t, f_t, lm_pts, lm_t = _two_resolutions()
     src, tgt = _mesh(v_s, f_s, dtype), _mesh(v_t, f_t, dtype)
@@ -282,6 +283,7 @@ def test_different_topology_interpolates_motion(dtype):
     assert err < 0.12 * motion, (err, motion)
 
 
+@pytest.mark.slow
 def test_cylindrical_projection_and_max_distance(x64):
     v_s, f_s, v_t, f_t, lm_pts, lm_t = _two_resolutions()
     src, tgt = fm.Mesh(v_s, f_s), fm.Mesh(v_t, f_t)
