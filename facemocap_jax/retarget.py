@@ -36,7 +36,11 @@ Local frames
   neighbourhood has a tiny, meaningless extent along the normal. ``normal_scale="extent"`` uses
   the bounding-box ratio along the normal as in the paper. Every scale is clamped to
   ``[g / max_scale_ratio, g * max_scale_ratio]`` where ``g`` is the median of ``sqrt(s_t s_b)``
-  over the valid vertices (so the clamp follows the global size ratio and works in any unit).
+  over the valid vertices (so the clamp follows the global size ratio and works in any unit);
+  default ``max_scale_ratio=2``.
+- smoothing: the matrices are then averaged over the target's one-ring ``smooth`` times (default
+  3, valid vertices only): a constant field (identity, similarity) stays exact, the per-vertex
+  noise of the bounding boxes goes (ICT identity transfer: 1.11 -> 1.00 mm RMS).
 
 Degenerate input
 ----------------
