@@ -546,3 +546,17 @@ def test_lee_perry_smith_transfer(data_dir):
     assert out[1][chin, 1] < v[chin, 1] - 0.2 * g * src_disp.max()
     top = v[:, 1] > 2.0
     assert disp[top].max() < 0.05 * disp.max()
+
+
+def test_fit_neutral_from_markers_ict(data_dir):
+    """No-scan option: the generic ICT neutral bent onto identity B's 32 default markers."""
+    z = np.load(data_dir / "ict" / "ict_facekit_face.npz")
+    neu = z["neutral"][:NF]
+    c_b = np.array([-1.0, 1.0, 0.5, -0.5, 0.8, 0, 0, 0], np.float32)
+    n_b = neu + np.einsum("k,kvc->vc", c_b, z["identity_deltas"][:, :NF])
+    idx = np.array([fm.mpeg4.ICT_FEATURE_VERTICES[n] for n in fm.mpeg4.DEFAULT_MARKERS])
+    fitted = fm.fit_neutral_from_markers(fm.Mesh(neu, z["face_tris"]), idx, n_b[idx])
+    np.testing.assert_allclose(np.asarray(fitted.vertices[idx]), n_b[idx], atol=1e-4)
+    rms = lambda a: float(np.sqrt((np.linalg.norm(a - n_b, axis=1) ** 2).mean())) * 10.0
+    # measured: 1.79 mm fitted vs 5.37 mm for the generic neutral
+    assert rms(np.asarray(fitted.vertices)) < 0.45 * rms(neu)
