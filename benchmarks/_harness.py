@@ -10,6 +10,7 @@ Every benchmark prints a header (library versions, device) and rows of::
 from __future__ import annotations
 
 import importlib
+from importlib import metadata
 import os
 import platform
 import statistics
@@ -60,9 +61,12 @@ def time_ref(fn, *args, repeat: int = 5, warmup: int = 1, **kwargs):
 
 def header(modules=("jax", "numpy", "scipy")):
     vers = []
+    dists = {"igl": "libigl", "sklearn": "scikit-learn"}
     for m in modules:
         try:
-            vers.append(f"{m} {importlib.import_module(m).__version__}")
+            mod = importlib.import_module(m)
+            v = getattr(mod, "__version__", None) or metadata.version(dists.get(m, m))
+            vers.append(f"{m} {v}")
         except Exception:
             vers.append(f"{m} (missing)")
     dev = jax.devices()[0]
