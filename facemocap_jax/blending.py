@@ -606,6 +606,92 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     return w, it, done, atlo, athi
 
 
+def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
+    """The same active-set iteration with O(K^2) updates of the free-set inverse.
+
+    ``minv`` is ``inv(H_FF)`` embedded in a K x K zero matrix. Fixing variable j on a bound is a
+    rank-one downdate, freeing variable r a bordering update through its Schur complement, so
+    one iteration costs a few matrix-vector products instead of a Cholesky factorisation. The
+    inverse can drift in float32 on badly conditioned banks, so the result only seeds the exact
+    (re-factorising) ``_active_set``, which then usually confirms it in one or two iterations.
+    """
+    k = h.shape[0]
+    dtype = h.dtype
+    eps = jnp.finfo(dtype).eps
+    scale = jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(jnp.diagonal(h))) + jnp.ones((), dtype)
+    tol = 100 * eps * scale
+    eye = jnp.eye(k, dtype=dtype)
+    zero = jnp.zeros((), dtype)
+    one = jnp.ones((), dtype)
+    inf = jnp.full((), jnp.inf, dtype)
+    ar = jnp.arange(k)
+    free0 = ~(atlo0 | athi0)
+    ff = free0[:, None] & free0[None, :]
+    hk = jnp.where(ff, h, eye)
+    minv0 = jnp.where(ff, jax.scipy.linalg.cho_solve(
+        jax.scipy.linalg.cho_factor(hk, lower=True), eye), zero)
+
+    def cond(state):
+        return (~state[4]) & (state[3] < max_iter)
+
+    def body(state):
+        w, atlo, athi, it, _, minv = state
+        free = ~(atlo | athi)
+        gr = h @ w - g
+        x1 = minv @ jnp.where(free, -gr, zero)
+        if use_eq:
+            af = jnp.where(free, a, zero)
+            x2 = minv @ af
+            den = af @ x2
+            nu = jnp.where(den > zero, (af @ x1) / jnp.where(den > zero, den, one), zero)
+            p = jnp.where(free, x1 - nu * x2, zero)
+        else:
+            nu = zero
+            p = jnp.where(free, x1, zero)
+        neg = free & (p < zero)
+        pos = free & (p > zero)
+        alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
+        ahi = jnp.where(pos, (hi - w) / jnp.where(pos, p, one), inf)
+        amin = jnp.minimum(alo, ahi)
+        j = jnp.argmin(amin)
+        alpha = jnp.clip(amin[j], zero, one)
+        blocked = amin[j] < one
+        w_new = w + alpha * p
+        to_lo = blocked & (alo[j] <= ahi[j])
+        to_hi = blocked & ~(alo[j] <= ahi[j])
+        onej = ar == j
+        w_new = jnp.where(onej & to_lo, lo, jnp.where(onej & to_hi, hi, w_new))
+        w_new = jnp.clip(w_new, lo, hi)
+        atlo_n = atlo | (onej & to_lo)
+        athi_n = athi | (onej & to_hi)
+        grn = h @ w_new - g + nu * a
+        viol = jnp.where(atlo, -grn, jnp.where(athi, grn, -inf))
+        r = jnp.argmax(viol)
+        opt = viol[r] <= tol
+        release = (~blocked) & (~opt)
+        onr = ar == r
+        atlo_n = jnp.where(release & onr, False, atlo_n)
+        athi_n = jnp.where(release & onr, False, athi_n)
+        # downdate (j fixed): minv - minv[:, j] minv[j, :] / minv[j, j]
+        mj = minv[:, j]
+        mjj = jnp.where(mj[j] != zero, mj[j], one)
+        # update (r freed): minv + v v' / schur, v = minv h[:, r] - e_r
+        u = minv @ h[:, r]
+        schur = h[r, r] - h[r] @ u
+        schur = jnp.where(schur > eps * h[r, r], schur, eps * h[r, r] + eps)
+        v = u - onr.astype(dtype)
+        # one rank-one change per iteration (or none)
+        x = jnp.where(blocked, mj, v)
+        c = jnp.where(blocked, -one / mjj, jnp.where(release, one / schur, zero))
+        minv = minv + c * jnp.outer(x, x)
+        done = (~blocked) & opt
+        return w_new, atlo_n, athi_n, it + 1, done, minv
+
+    state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), minv0)
+    w, atlo, athi, it, _, _ = jax.lax.while_loop(cond, body, state)
+    return w, atlo, athi, it
+
+
 def _eq_solve(h, g, a):
     """argmin 0.5 w'Hw - g'w subject to a'w = 1 (H SPD), by one Cholesky with two RHS."""
     x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h, lower=True),
@@ -703,8 +789,11 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             v0 = jnp.where(atlo0, zero, wst / s)
             av = s
             use_eq = True
+        fast = jax.vmap(partial(_active_set_fast, use_eq=use_eq, max_iter=max_iter))
+        v1, atlo1, athi1, it1 = fast(hs, gs, lo, hi, av, w0=v0, atlo0=atlo0, athi0=athi0)
         solve = jax.vmap(partial(_active_set, use_eq=use_eq, max_iter=max_iter))
-        v, iters, conv, _, _ = solve(hs, gs, lo, hi, av, w0=v0, atlo0=atlo0, athi0=athi0)
+        v, it2, conv, _, _ = solve(hs, gs, lo, hi, av, w0=v1, atlo0=atlo1, athi0=athi1)
+        iters = it1 + it2
         w = v * s
         if constraint == "box":
             w = jnp.clip(w, zero, one)
