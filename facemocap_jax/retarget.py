@@ -615,10 +615,12 @@ def _apply_batch(matrix, src_neutral, tgt_neutral, ids, w, frames):
     runs this several times faster than a vmapped per-frame 3x3 product. Per component:
     ``out = tn + M[:, :, 0] * dx + M[:, :, 1] * dy + M[:, :, 2] * dz`` (columns of M).
     """
-    d = frames - src_neutral[None]
     # cheap exact-enough flag: a float sum is non-finite iff a value is NaN/inf (or, for
-    # values > ~1e33, overflows; apply_clone re-checks flagged frames exactly on the host)
-    ok = jnp.isfinite(jnp.sum(d.reshape(d.shape[0], -1), axis=1))
+    # values > ~1e33, overflows; apply_clone re-checks flagged frames exactly on the host).
+    # Taken on the raw frames (the neutral is finite): reducing ``frames - neutral`` instead
+    # made XLA-CPU run the whole kernel ~1.7x slower.
+    ok = jnp.isfinite(jnp.sum(frames.reshape(frames.shape[0], -1), axis=1))
+    d = frames - src_neutral[None]
     if ids is not None:
         # planar gathers (T, V) per component; the barriers keep XLA from fusing (and
         # recomputing) the gathers inside their consumers, which is ~5-10x slower on the CPU
