@@ -70,9 +70,10 @@ def _cmd_demo(args) -> int:
                      int(ok.sum())))
         path = out / f"demo_{solver}_databank.npz"
         save_animation(path, frames, np.asarray(bank.faces), rate=st.take.rate,
-                       valid=np.asarray(rec.valid))
+                       valid=np.asarray(rec.valid), compress=False)
         save_animation(out / f"demo_{solver}_performer.npz", np.asarray(rec.performer_frames),
-                       np.asarray(performer.faces), rate=st.take.rate, valid=np.asarray(rec.valid))
+                       np.asarray(performer.faces), rate=st.take.rate,
+                       valid=np.asarray(rec.valid), compress=False)
     resid = _rms(rec.rigid_residual) * 10
     print(f"head motion removed: rigid-marker residual {resid:.3g} mm RMS; scale S = {rec.scale:.4f}")
     print("errors against the known ground truth, over valid frames:")
@@ -182,7 +183,7 @@ def _cmd_reconstruct(args) -> int:
     frames = rec.performer_frames if performer is not None else rec.frames
     faces = performer.faces if performer is not None else bank.faces
     save_animation(args.out, np.asarray(frames), np.asarray(faces), rate=take.rate,
-                   valid=np.asarray(rec.valid))
+                   valid=np.asarray(rec.valid), compress=False)
     print(f"reconstructed {take.n_frames} frames ({int(np.asarray(rec.valid).sum())} valid), "
           f"scale S = {rec.scale:.4f}, feature RMS {np.nanmean(np.asarray(rec.fitness)):.4g}; "
           f"wrote {args.out}")
