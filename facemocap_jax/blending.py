@@ -871,6 +871,10 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     if smooth and constraint != "none":
         raise ValueError(f"smoothness > 0 is implemented for constraint='none' only, got "
                          f"constraint={constraint!r}")
+    if smooth and t.shape[0] * (k - 1) > 12_000:
+        raise ValueError(f"smoothness solves one dense system of T * (K - 1) unknowns; "
+                         f"T={t.shape[0]}, K={k} gives {t.shape[0] * (k - 1)} > 12000: "
+                         "split the take into overlapping chunks")
     if constraint == "none" and k < 2:
         raise ValueError("constraint='none' needs at least 2 examples (K >= 2), got K = 1")
     masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
@@ -941,10 +945,13 @@ def _load_ict(model):
             raise ValueError(f"ict model path {str(path)!r} does not exist")
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
+    if hasattr(model, "_asdict"):  # datasets.ICTModel
+        z = dict(model._asdict())
+        if "face_tris" not in z and "faces" in z:
+            z["face_tris"] = z["faces"]
+        return z
     if isinstance(model, Mapping):
         return model
-    if hasattr(model, "_asdict"):
-        return model._asdict()
     if hasattr(model, "__dict__"):
         return {k: getattr(model, k) for k in dir(model) if not k.startswith("_")}
     raise ValueError(f"ict_model must be a path to ict_facekit_face.npz or a mapping of its "
@@ -979,10 +986,10 @@ def databank_from_ict(ict_model, *, bank: str = "paper25", identity_coeffs=None,
 
     Parameters
     ----------
-    ict_model : path or mapping
-        Path to ``ict_facekit_face.npz`` or a mapping with its arrays (``neutral``,
-        ``expression_names``, ``expression_deltas``, ``identity_deltas``, ``face_tris``,
-        ``headneck_tris``).
+    ict_model : path, ``datasets.ICTModel`` or mapping
+        Path to ``ict_facekit_face.npz``, the result of ``datasets.load_ict``, or a mapping with
+        the npz arrays (``neutral``, ``expression_names``, ``expression_deltas``,
+        ``identity_deltas``, ``face_tris``, ``headneck_tris``).
     bank : {"paper25", "shapes53"}
         ``"paper25"``: 25 whole-face examples (neutral, 10 expressions, 14 visemes) made from
         the ICT shapes by ``PAPER25_RECIPES`` (use ``constraint="convex"``/``"none"``).
@@ -1063,7 +1070,10 @@ def databank_from_ict(ict_model, *, bank: str = "paper25", identity_coeffs=None,
         faces = np.asarray(z["face_tris"])
     else:
         nv = neutral.shape[0]
-        faces = np.concatenate([np.asarray(z["face_tris"]), np.asarray(z["headneck_tris"])])
+        if "headneck_tris" in z:
+            faces = np.concatenate([np.asarray(z["face_tris"]), np.asarray(z["headneck_tris"])])
+        else:  # datasets.ICTModel: head_faces = face + head-and-neck triangles
+            faces = np.asarray(z["head_faces"])
     neutral = neutral[:nv]
     deltas = deltas[:, :nv]
     if bank == "shapes53":
@@ -1189,7 +1199,8 @@ def databank_from_synthetic(face=None, *, feature_names: Sequence[str] | None = 
         (``neutral``, ``expressions``, ``feature_vertices``, optional ``expression_names``) or
         as a 3-tuple in that order.
     feature_names : sequence of str, optional
-        Subset/order of the feature points (default: all, in mapping order).
+        Subset/order of the feature points (default ``mpeg4.DEFAULT_MARKERS`` when the face has
+        them all, else every feature vertex in mapping order).
     include_neutral : bool
         Put the neutral face first in the examples.
 
@@ -1226,7 +1237,13 @@ def databank_from_synthetic(face=None, *, feature_names: Sequence[str] | None = 
         enames = [f"expression{i}" for i in range(expr.shape[0])]
     enames = [str(e) for e in enames]
     if feature_names is None:
-        feature_names = list(fv.keys())
+        from . import mpeg4
+
+        default = tuple(getattr(mpeg4, "DEFAULT_MARKERS", ()))
+        feature_names = default if default and all(n in fv for n in default) else list(fv)
+    missing = [n for n in feature_names if n not in fv]
+    if missing:
+        raise ValueError(f"feature_names {missing} are not feature vertices of the face")
     idx = [int(fv[n]) for n in feature_names]
     ex = expr.astype(nverts.dtype)
     if include_neutral:

@@ -494,11 +494,18 @@ def test_databank_from_synthetic():
 
     if not hasattr(datasets, "synthetic_face"):
         pytest.skip("datasets.synthetic_face not available yet")
-    bank = fm.databank_from_synthetic()
-    assert bank.n_examples >= 2
-    w = np.zeros(bank.n_examples, np.float32)
-    w[1] = 1.0
-    np.testing.assert_allclose(fm.blend(bank, w), bank.examples[1], atol=1e-5)
+    face = datasets.synthetic_face()
+    bank = fm.databank_from_synthetic(face)
+    assert bank.n_examples == len(face.expression_names) + 1
+    assert bank.example_names[0] == "neutral" and bank.feature_names == fm.mpeg4.DEFAULT_MARKERS
+    np.testing.assert_allclose(bank.examples[3], face.expressions[2], atol=1e-6)
+    np.testing.assert_array_equal(bank.feature_idx,
+                                  [face.feature_vertices[n] for n in fm.mpeg4.DEFAULT_MARKERS])
+    # a synthetic convex take is recovered by convex least squares on this bank
+    rng = np.random.default_rng(29)
+    w = rng.dirichlet(np.ones(bank.n_examples), size=5).astype(np.float32)
+    res = fm.lsq_blend(bank, fm.blend_features(bank, w), constraint="convex")
+    np.testing.assert_allclose(fm.blend(bank, res.weights), fm.blend(bank, w), atol=1e-3)
 
 
 def test_databank_from_ict(data_dir):
@@ -523,6 +530,12 @@ def test_databank_from_ict(data_dir):
                                atol=1e-5)
     full = fm.databank_from_ict(path, bank="shapes53", region="full")
     assert full.n_vertices == 11248
+    model = fm.datasets.load_ict(path)
+    again = fm.databank_from_ict(model, bank="paper25")
+    np.testing.assert_allclose(again.examples, b25.examples, atol=1e-6)
+    np.testing.assert_array_equal(again.faces, b25.faces)
+    assert fm.databank_from_ict(model, bank="shapes53", region="full").faces.shape[0] == \
+        full.faces.shape[0]
     with pytest.raises(ValueError, match="bank"):
         fm.databank_from_ict(path, bank="paper11")
 
