@@ -108,6 +108,13 @@ def test_parameterize_lee_perry_smith(data_dir):
     assert d.mean() < 1.6 and np.percentile(d, 95) < 9.0    # incl. the neck below the cut
     le = 100 * np.asarray(res.landmark_error) / width
     assert np.median(le) < 1.6 and le.max() < 4.0
+    # chord error: points on the fitted triangles (not only their vertices) lie near the scan
+    F = np.asarray(res.mesh.faces)
+    sub = trimesh.Trimesh(V.astype(np.float64), F[hit[F].all(1)], process=False)
+    pts, _ = trimesh.sample.sample_surface(sub, 5000, seed=0)
+    _, chord, _ = trimesh.proximity.closest_point(scan.to_trimesh(), pts)
+    chord = 100 * chord / width
+    assert chord.mean() < 0.35 and np.percentile(chord, 95) < 1.0   # measured 0.20% / 0.66%
     # only misses differ from the plain projection
     res2 = fm.parameterize(generic, kept, scan, sl, smooth_misses=False)
     V2 = np.asarray(res2.mesh.vertices)
