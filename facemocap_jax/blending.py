@@ -708,9 +708,52 @@ def _second_diff(t, dtype):
     return jnp.asarray(d, dtype)
 
 
-@partial(jax.jit, static_argnames=("constraint", "masked", "max_iter", "smooth"))
+def _smooth_admm(h, g, smoothness, constraint, iterations):
+    """Constrained least squares with temporal smoothness over the whole take, by ADMM.
+
+    W-step: one dense joint system ``(blockdiag(H_t) + s D2'D2 (x) I + rho I)``, factorised once;
+    Z-step: per-frame projection on the constraint set; ``iterations`` fixed. Returns the
+    feasible iterate Z, the iteration count and a per-frame convergence flag (primal and dual
+    residuals small relative to the weights).
+    """
+    tt, k = g.shape
+    dtype = g.dtype
+    dd = _second_diff(tt, dtype)
+    lap = smoothness * (dd.T @ dd)
+    rho = jnp.maximum(jnp.mean(jnp.diagonal(h, axis1=1, axis2=2)), jnp.finfo(dtype).tiny)
+    big = (jnp.einsum("tkl,ts->tksl", h, jnp.eye(tt, dtype=dtype))
+           + jnp.einsum("ts,kl->tksl", lap + rho * jnp.eye(tt, dtype=dtype),
+                        jnp.eye(k, dtype=dtype)))
+    n = tt * k
+    chol = jax.scipy.linalg.cho_factor(big.reshape(n, n), lower=True)
+
+    def proj(x):
+        if constraint == "convex":
+            return _project_simplex(x)
+        if constraint == "box":
+            return jnp.clip(x, jnp.zeros((), dtype), jnp.ones((), dtype))
+        return jnp.maximum(x, jnp.zeros((), dtype))
+
+    def body(_, state):
+        z, u, _, _ = state
+        w = jax.scipy.linalg.cho_solve(chol, (g + rho * (z - u)).reshape(n)).reshape(tt, k)
+        z_new = proj(w + u)
+        return z_new, u + w - z_new, w, z
+
+    z0 = proj(jnp.zeros((tt, k), dtype) + jnp.full((), 1.0 / k, dtype))
+    z, u, w, z_prev = jax.lax.fori_loop(0, iterations, body,
+                                        (z0, jnp.zeros_like(z0), z0, z0))
+    tol = jnp.sqrt(jnp.finfo(dtype).eps)
+    scale = jnp.maximum(jnp.max(jnp.abs(z), axis=1), jnp.ones((), dtype))
+    conv = (jnp.max(jnp.abs(w - z), axis=1) <= tol * scale) & \
+        (jnp.max(jnp.abs(z - z_prev), axis=1) <= tol * scale)
+    return z, jnp.full((tt,), iterations, jnp.int32), conv
+
+
+@partial(jax.jit, static_argnames=("constraint", "masked", "max_iter", "smooth",
+                                   "admm_iterations"))
 def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked, max_iter,
-              smooth):
+              smooth, admm_iterations):
     dtype = t.dtype
     b, d, m3, count = _prepare(databank, t, dtype)
     tt = t.shape[0]
@@ -752,12 +795,13 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             z = rhs @ pinv.T
         w = w0[None] + z @ nb.T
     else:
-        if smooth:
-            raise NotImplementedError  # guarded in the wrapper
         bm = m3[:, None, :] * b[None]  # (T, K, 3M)
         h = jnp.einsum("tkc,tlc->tkl", bm, b[None] * m3[:, None, :]) \
             + ridge * jnp.eye(k, dtype=dtype)[None]
         g = jnp.einsum("tkc,tc->tk", bm, d)
+    if constraint != "none" and smooth:
+        w, iters, conv = _smooth_admm(h, g, smoothness, constraint, admm_iterations)
+    elif constraint != "none":
         # Jacobi scaling w = s * v for conditioning
         diag = jnp.diagonal(h, axis1=1, axis2=2)
         dmax = jnp.max(diag, axis=1, keepdims=True)
@@ -811,7 +855,8 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
 
 
 def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
-              smoothness=0.0, min_markers: int = 3, max_iter: int | None = None) -> LSQResult:
+              smoothness=0.0, min_markers: int = 3, max_iter: int | None = None,
+              admm_iterations: int = 2000) -> LSQResult:
     """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
 
     Minimises ``sum_{present m} |blend_features(w)[m] - target[m]|^2 + ridge |w|^2`` per frame
@@ -838,12 +883,16 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     ridge : float >= 0
         Tikhonov weight on ``|w|^2`` (for ``"none"``: on the deviation from uniform weights).
     smoothness : float >= 0
-        Weight of the second-difference penalty over frames (needs (T, M, 3) targets; supported
-        for ``constraint="none"``, solved as one dense joint system: keep T * K moderate).
+        Weight of the second-difference penalty over frames (needs (T, M, 3) targets), solved
+        jointly over the take with one dense system (keep T * K <= 12000): exactly for
+        ``"none"``; for the bounded constraints by ADMM (``admm_iterations`` fixed iterations,
+        the result is feasible; ``status`` 1 where it has not converged to sqrt(eps)).
     min_markers : int
         Frames with fewer present markers are flagged invalid (weights 0, fitness NaN).
     max_iter : int, optional
         Active-set iteration cap (default ``3 K + 10``).
+    admm_iterations : int
+        ADMM iterations for ``smoothness > 0`` with ``"convex"``, ``"box"``, ``"nonneg"``.
 
     Returns
     -------
@@ -868,19 +917,17 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     smooth = _maybe_nonzero(smoothness, vals["smoothness"], "smoothness")
     if smooth and single:
         raise ValueError("smoothness needs a take: targets of shape (T, M, 3), got (M, 3)")
-    if smooth and constraint != "none":
-        raise ValueError(f"smoothness > 0 is implemented for constraint='none' only, got "
-                         f"constraint={constraint!r}")
-    if smooth and t.shape[0] * (k - 1) > 12_000:
-        raise ValueError(f"smoothness solves one dense system of T * (K - 1) unknowns; "
-                         f"T={t.shape[0]}, K={k} gives {t.shape[0] * (k - 1)} > 12000: "
+    admm_iterations = check_positive(admm_iterations, "admm_iterations", integer=True)
+    if smooth and t.shape[0] * k > 12_000:
+        raise ValueError(f"smoothness solves one dense system of T * K unknowns; "
+                         f"T={t.shape[0]}, K={k} gives {t.shape[0] * k} > 12000: "
                          "split the take into overlapping chunks")
     if constraint == "none" and k < 2:
         raise ValueError("constraint='none' needs at least 2 examples (K >= 2), got K = 1")
     masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
     out = _lsq_impl(databank, t, vals["ridge"], vals["smoothness"],
                     jnp.asarray(min_markers, jnp.int32), constraint=constraint, masked=masked,
-                    max_iter=max_iter, smooth=smooth)
+                    max_iter=max_iter, smooth=smooth, admm_iterations=admm_iterations)
     if single:
         out = LSQResult(*(x[0] for x in out))
     return out

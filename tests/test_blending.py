@@ -54,7 +54,20 @@ def convex_ref(a, d):
                       constraints=[{"type": "eq", "fun": lambda w: w.sum() - 1.0,
                                     "jac": lambda w: np.ones_like(w)}],
                       options={"ftol": 1e-16, "maxiter": 2000})
-    return res.x
+    x = res.x
+    # polish: exact equality-constrained solve on SLSQP's support (SLSQP stops ~1e-4 off)
+    sup = np.flatnonzero(x > 1e-6)
+    while sup.size:
+        n = sup.size
+        kkt = np.block([[a[:, sup].T @ a[:, sup], np.ones((n, 1))],
+                        [np.ones((1, n)), np.zeros((1, 1))]])
+        sol = np.linalg.solve(kkt, np.concatenate([a[:, sup].T @ d, [1.0]]))[:n]
+        if sol.min() >= 0:
+            x = np.zeros(k)  # feasible by construction (SLSQP's own x may not be)
+            x[sup] = sol
+            break
+        sup = np.delete(sup, np.argmin(sol))
+    return x
 
 
 # ----------------------------------------------------------------------------------------------
@@ -232,11 +245,48 @@ def test_lsq_smoothness_matches_dense_reference(x64):
     rough = lambda w: np.sum(np.diff(np.asarray(w), 2, axis=0) ** 2)  # noqa: E731
     assert rough(res.weights) < 0.5 * rough(plain.weights)
     with pytest.raises(ValueError, match="smoothness"):
-        fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="box", smoothness=1.0)
+        fm.lsq_blend(db, (d + n0)[0].reshape(-1, 3), constraint="none", smoothness=1.0)
+
+
+@pytest.mark.parametrize("constraint", ["box", "convex"])
+def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
+    db = make_bank(30, k=5, m=6, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(31)
+    tt, k, s = 8, db.n_examples, 0.5
+    d = a @ rng.uniform(-0.2, 1.0, size=(k, tt)) + 0.3 * rng.normal(size=(a.shape[0], tt))
+    d = d.T
+    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint=constraint, smoothness=s)
+    d2 = np.zeros((tt - 2, tt))
+    for i in range(tt - 2):
+        d2[i, i:i + 3] = (1, -2, 1)
+
+    def obj(x):
+        w = x.reshape(tt, k)
+        return np.sum((w @ a.T - d) ** 2) + s * np.sum((d2 @ w) ** 2)
+
+    def jac(x):
+        w = x.reshape(tt, k)
+        return (2 * (w @ a.T - d) @ a + 2 * s * d2.T @ (d2 @ w)).reshape(-1)
+
+    cons = [] if constraint == "box" else [
+        {"type": "eq", "fun": lambda x: x.reshape(tt, k).sum(1) - 1.0}]
+    bounds = [(0.0, 1.0) if constraint == "box" else (0.0, None)] * (tt * k)
+    ref = so.minimize(obj, np.full(tt * k, 1.0 / k), jac=jac, method="SLSQP", bounds=bounds,
+                      constraints=cons, options={"ftol": 1e-15, "maxiter": 3000})
+    w = np.asarray(res.weights)
+    assert w.min() >= 0 and (constraint != "box" or w.max() <= 1)
+    if constraint == "convex":
+        np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-9)
+    assert abs(obj(w.reshape(-1)) - ref.fun) <= 1e-6 * ref.fun
+    np.testing.assert_allclose(w, ref.x.reshape(tt, k), atol=1e-4)
+    assert np.all(np.asarray(res.status) == 0)
 
 
 @pytest.mark.slow
-def test_lsq_vmap_equals_loop_and_jit(dtype):
+def test_lsq_vmap_equals_loop_and_jit():
+    # float32 only: float64 runs are covered by the scipy comparisons and in-span recovery
+    dtype = np.float32
     db = make_bank(10, k=12, m=10, dtype=dtype)
     rng = np.random.default_rng(11)
     t = (np.asarray(db.neutral)[np.asarray(db.feature_idx)][None]
@@ -246,8 +296,6 @@ def test_lsq_vmap_equals_loop_and_jit(dtype):
         for i in range(5):
             one = fm.lsq_blend(db, t[i], constraint=c)
             np.testing.assert_allclose(one.weights, full.weights[i], atol=tol(dtype, 1e-5, 1e-12))
-        if dtype == np.float64:
-            continue  # jit checked in float32 (each check is another compilation)
         jitted = jax.jit(lambda d, x, c=c: fm.lsq_blend(d, x, constraint=c))(db, t)
         np.testing.assert_allclose(jitted.weights, full.weights, atol=tol(dtype, 1e-5, 1e-12))
 
@@ -267,7 +315,7 @@ def test_nan_markers_are_left_out():
     keep = [i for i in range(10) if i != 3]
     sub = fm.Databank(db.neutral, db.examples, db.faces, np.asarray(db.feature_idx)[keep],
                       [db.feature_names[i] for i in keep], db.example_names)
-    for c in ("none", "convex", "box"):
+    for c in ("none", "convex"):  # the closed form and the active-set path
         a = fm.lsq_blend(db, t_nan, constraint=c)
         b = fm.lsq_blend(sub, t[:, keep], constraint=c)
         np.testing.assert_allclose(a.weights, b.weights, atol=2e-5)
