@@ -31,20 +31,18 @@ dot product; ``ga_blend`` evaluates whole generations of a whole take as one GEM
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float
 
-from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from ._checks import check_option, check_positive, float_array, is_concrete
 from .types import Databank, Mesh
 
 __all__ = [
@@ -120,7 +118,8 @@ class LSQResult(NamedTuple):
 
 def _check_databank(databank):
     if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got {type(databank).__name__}")
+        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
+                         f"{type(databank).__name__}")
 
 
 def _feature_map(databank: Databank, dtype):

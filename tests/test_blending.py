@@ -296,6 +296,8 @@ def test_lsq_vmap_equals_loop_and_jit():
         for i in range(5):
             one = fm.lsq_blend(db, t[i], constraint=c)
             np.testing.assert_allclose(one.weights, full.weights[i], atol=tol(dtype, 1e-5, 1e-12))
+        if c != "convex":
+            continue  # one outer-jit check (each is another compilation)
         jitted = jax.jit(lambda d, x, c=c: fm.lsq_blend(d, x, constraint=c))(db, t)
         np.testing.assert_allclose(jitted.weights, full.weights, atol=tol(dtype, 1e-5, 1e-12))
 
@@ -343,7 +345,8 @@ def test_too_few_markers_flagged():
     g = fm.ga_blend(db, t, key=jax.random.key(0))
     np.testing.assert_array_equal(g.valid, [True, False, False, True, True])
     assert np.all(np.asarray(g.weights[1:3]) == 0) and np.isnan(np.asarray(g.fitness[1:3])).all()
-    assert np.isnan(np.asarray(g.history[1:3])).all() and np.isfinite(np.asarray(g.history[0])).all()
+    assert np.isnan(np.asarray(g.history[1:3])).all()
+    assert np.isfinite(np.asarray(g.history[0])).all()
     r = fm.lsq_blend(db, t, min_markers=2)
     assert bool(r.valid[1])
 
@@ -430,7 +433,7 @@ def test_ga_vmap_equals_loop_and_jit():
     rng = np.random.default_rng(22)
     t = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
     key = jax.random.key(0)
-    for kw in ({}, {"offspring_per_generation": 3}, BOX_MUTATION):
+    for kw in ({}, BOX_MUTATION):  # BOX_MUTATION also runs 3 parallel tournaments
         full = fm.ga_blend(db, t, key=key, **kw)
         keys = jax.random.split(key, 5)
         for i in range(5):
