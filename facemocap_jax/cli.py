@@ -75,7 +75,8 @@ def _cmd_demo(args) -> int:
                        np.asarray(performer.faces), rate=st.take.rate,
                        valid=np.asarray(rec.valid), compress=False)
     resid = _rms(rec.rigid_residual) * 10
-    print(f"head motion removed: rigid-marker residual {resid:.3g} mm RMS; scale S = {rec.scale:.4f}")
+    print(f"head motion removed (jig rotation, nose-tip translation): rigid-marker residual "
+          f"{resid:.3g} mm RMS; scale S = {rec.scale:.4f}")
     print("errors against the known ground truth, over valid frames:")
     print(f"{'solver':<8}{'marker RMS mm':>15}{'dense RMS mm':>15}{'dense max mm':>15}"
           f"{'performer RMS mm':>18}{'naive copy mm':>15}{'valid':>8}")
