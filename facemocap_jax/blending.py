@@ -985,6 +985,10 @@ PAPER25_RECIPES: dict[str, dict[str, float]] = {
 
 
 def _load_ict(model):
+    if model is None or (isinstance(model, (str, os.PathLike)) and Path(model).is_dir()):
+        from . import datasets
+
+        model = datasets.load_ict(model)  # the data folder / an ict folder
     if isinstance(model, (str, os.PathLike)):
         path = Path(model)
         if not path.is_file():
@@ -1032,9 +1036,10 @@ def databank_from_ict(ict_model, *, bank: str = "paper25", identity_coeffs=None,
 
     Parameters
     ----------
-    ict_model : path, ``datasets.ICTModel`` or mapping
-        Path to ``ict_facekit_face.npz``, the result of ``datasets.load_ict``, or a mapping with
-        the npz arrays (``neutral``, ``expression_names``, ``expression_deltas``,
+    ict_model : path, ``datasets.ICTModel``, mapping or None
+        Path to ``ict_facekit_face.npz`` (or a folder / None: resolved by
+        ``datasets.load_ict``), the result of ``datasets.load_ict``, or a mapping with the npz
+        arrays (``neutral``, ``expression_names``, ``expression_deltas``,
         ``identity_deltas``, ``face_tris``, ``headneck_tris``).
     bank : {"paper25", "shapes53"}
         ``"paper25"``: 25 whole-face examples (neutral, 10 expressions, 14 visemes) made from

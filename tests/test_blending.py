@@ -583,6 +583,8 @@ def test_databank_from_ict(data_dir):
     assert full.n_vertices == 11248
     model = fm.datasets.load_ict(path)
     again = fm.databank_from_ict(model, bank="paper25")
+    np.testing.assert_allclose(fm.databank_from_ict(data_dir, bank="paper25").examples,
+                               b25.examples, atol=1e-6)
     np.testing.assert_allclose(again.examples, b25.examples, atol=1e-6)
     np.testing.assert_array_equal(again.faces, b25.faces)
     assert fm.databank_from_ict(model, bank="shapes53", region="full").faces.shape[0] == \
