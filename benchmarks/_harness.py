@@ -10,12 +10,12 @@ Every benchmark prints a header (library versions, device) and rows of::
 from __future__ import annotations
 
 import importlib
-from importlib import metadata
 import os
 import platform
 import statistics
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import jax

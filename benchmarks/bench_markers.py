@@ -9,10 +9,9 @@ translation rule). ``max_abs_err`` is the largest difference of the stabilized p
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 from _harness import header, row, time_jax, time_ref
-
-import jax
 
 T, M, RIGID = 10_000, 41, (0, 1, 2)
 

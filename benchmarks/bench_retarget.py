@@ -19,11 +19,10 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-from _harness import data_dir, header, row, time_jax, time_ref
-
 import jax
 import jax.numpy as jnp
+import numpy as np
+from _harness import data_dir, header, row, time_jax, time_ref
 
 import facemocap_jax as fm
 
@@ -48,14 +47,10 @@ def ict_accuracy(root):
     ex = z["expression_deltas"][:, :nf].astype(np.float64)
     idd = z["identity_deltas"][:, :nf].astype(np.float64)
     faces = z["face_tris"]
-    perf = np.load(root / "performance" / "facecap_performance.npz")
-    names = list(perf["blendshape_names"])
-    mapping = json.loads((root / "ict" / "arkit_to_ict.json").read_text())["mapping"]
-    a = np.zeros((len(names), ex.shape[0]))
-    for m in mapping:
-        for j in m["ict_index"]:
-            a[names.index(m["arkit"]), j] = 1.0
-    motion = np.einsum("tk,kvc->tvc", perf["weights"].astype(np.float64) @ a, ex)
+    w = np.asarray(fm.datasets.facecap_to_ict_weights(
+        fm.datasets.load_facecap(root), [str(n) for n in z["expression_names"]],
+        root / "ict" / "arkit_to_ict.json"), np.float64)
+    motion = np.einsum("tk,kvc->tvc", w, ex)
     n_a = neu + np.einsum("k,kvc->vc", np.array([1.0, -0.5, 0.3, 0, 0, 0, 0, 0]), idd)
     n_b = neu + np.einsum("k,kvc->vc", np.array([-1.0, 1.0, 0.5, -0.5, 0.8, 0, 0, 0]), idd)
     from scipy.spatial.transform import Rotation
@@ -216,8 +211,8 @@ def lps_clone(root, landmarks_json):
 
 
 def _draw(ax, verts, faces, disp, vmax, light=(0.3, 0.4, 1.0)):
-    from matplotlib.collections import PolyCollection
     import matplotlib.cm as mcm
+    from matplotlib.collections import PolyCollection
 
     p = verts[faces]
     n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])

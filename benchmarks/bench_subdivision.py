@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
-from _harness import data_dir, header, row, time_jax, time_ref
-
 import igl  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np
 import trimesh  # noqa: E402
+from _harness import data_dir, header, row, time_jax, time_ref
 
 import facemocap_jax as fm  # noqa: E402
 from facemocap_jax.subdivision import loop_reference_permutation  # noqa: E402

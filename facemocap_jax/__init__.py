@@ -9,50 +9,57 @@ per pipeline stage; their public names are re-exported here::
 
 from . import datasets as datasets
 from . import mpeg4 as mpeg4
-from .types import Databank as Databank
-from .types import MarkerTake as MarkerTake
-from .types import Mesh as Mesh
+from .blending import PAPER25_RECIPES as PAPER25_RECIPES
+
+# blending
+from .blending import GAResult as GAResult
+from .blending import LSQResult as LSQResult
+from .blending import blend as blend
+from .blending import blend_features as blend_features
+from .blending import blend_fitness as blend_fitness
+from .blending import databank_from_ict as databank_from_ict
+from .blending import databank_from_meshes as databank_from_meshes
+from .blending import databank_from_synthetic as databank_from_synthetic
+from .blending import ga_blend as ga_blend
+from .blending import lsq_blend as lsq_blend
+from .io import Animation as Animation
+from .io import C3DFormatError as C3DFormatError
+from .io import MarkerFormatError as MarkerFormatError
 
 # io
 from .io import MeshFormatError as MeshFormatError
-from .io import MarkerFormatError as MarkerFormatError
-from .io import C3DFormatError as C3DFormatError
-from .io import Animation as Animation
-from .io import load_mesh as load_mesh
-from .io import save_mesh as save_mesh
-from .io import save_animation as save_animation
 from .io import load_animation as load_animation
-from .io import save_obj_sequence as save_obj_sequence
 from .io import load_c3d as load_c3d
-from .io import save_c3d as save_c3d
-from .io import load_trc as load_trc
-from .io import save_trc as save_trc
 from .io import load_marker_csv as load_marker_csv
-from .io import save_marker_csv as save_marker_csv
 from .io import load_markers as load_markers
+from .io import load_mesh as load_mesh
+from .io import load_trc as load_trc
+from .io import save_animation as save_animation
+from .io import save_c3d as save_c3d
+from .io import save_marker_csv as save_marker_csv
 from .io import save_markers as save_markers
+from .io import save_mesh as save_mesh
+from .io import save_obj_sequence as save_obj_sequence
+from .io import save_trc as save_trc
 
 # markers
 from .markers import NormalizedTake as NormalizedTake
 from .markers import RigidFit as RigidFit
-from .markers import normalize_markers as normalize_markers
-from .markers import select_reference_frame as select_reference_frame
 from .markers import fit_rigid as fit_rigid
+from .markers import normalize_markers as normalize_markers
 from .markers import scale_factor as scale_factor
+from .markers import select_reference_frame as select_reference_frame
 
-# rbf
-from .rbf import RBFWarp as RBFWarp
-from .rbf import rbf_fit as rbf_fit
-from .rbf import rbf_apply as rbf_apply
-from .rbf import rbf_deform as rbf_deform
-from .rbf import RBF_KERNELS as RBF_KERNELS
+# parameterize
+from .parameterize import ParameterizeResult as ParameterizeResult
+from .parameterize import decimate_face as decimate_face
+from .parameterize import parameterize as parameterize
+from .parameterize import snap_landmarks as snap_landmarks
 
-# subdivision
-from .subdivision import LoopOperator as LoopOperator
-from .subdivision import loop_subdivision_operator as loop_subdivision_operator
-from .subdivision import loop_subdivide as loop_subdivide
-from .subdivision import apply_loop_operator as apply_loop_operator
-from .subdivision import loop_reference_permutation as loop_reference_permutation
+# pipeline
+from .pipeline import Reconstruction as Reconstruction
+from .pipeline import align_to_databank as align_to_databank
+from .pipeline import reconstruct as reconstruct
 
 # projection
 from .projection import CylIndex as CylIndex
@@ -61,40 +68,33 @@ from .projection import cylindrical_index as cylindrical_index
 from .projection import project_cylindrical as project_cylindrical
 from .projection import project_cylindrical_info as project_cylindrical_info
 from .projection import snap_to_surface as snap_to_surface
+from .rbf import RBF_KERNELS as RBF_KERNELS
 
-# parameterize
-from .parameterize import ParameterizeResult as ParameterizeResult
-from .parameterize import decimate_face as decimate_face
-from .parameterize import parameterize as parameterize
-from .parameterize import snap_landmarks as snap_landmarks
-
-# blending
-from .blending import GAResult as GAResult
-from .blending import LSQResult as LSQResult
-from .blending import blend as blend
-from .blending import blend_features as blend_features
-from .blending import ga_blend as ga_blend
-from .blending import lsq_blend as lsq_blend
-from .blending import blend_fitness as blend_fitness
-from .blending import databank_from_meshes as databank_from_meshes
-from .blending import databank_from_ict as databank_from_ict
-from .blending import databank_from_synthetic as databank_from_synthetic
-from .blending import PAPER25_RECIPES as PAPER25_RECIPES
+# rbf
+from .rbf import RBFWarp as RBFWarp
+from .rbf import rbf_apply as rbf_apply
+from .rbf import rbf_deform as rbf_deform
+from .rbf import rbf_fit as rbf_fit
 
 # retarget
 from .retarget import CloneMap as CloneMap
 from .retarget import Correspondence as Correspondence
+from .retarget import apply_clone as apply_clone
 from .retarget import build_correspondence as build_correspondence
 from .retarget import clone_map as clone_map
-from .retarget import apply_clone as apply_clone
 from .retarget import clone_motion as clone_motion
 from .retarget import fit_neutral_from_markers as fit_neutral_from_markers
 from .retarget import local_frames as local_frames
 
-# pipeline
-from .pipeline import Reconstruction as Reconstruction
-from .pipeline import reconstruct as reconstruct
-from .pipeline import align_to_databank as align_to_databank
+# subdivision
+from .subdivision import LoopOperator as LoopOperator
+from .subdivision import apply_loop_operator as apply_loop_operator
+from .subdivision import loop_reference_permutation as loop_reference_permutation
+from .subdivision import loop_subdivide as loop_subdivide
+from .subdivision import loop_subdivision_operator as loop_subdivision_operator
+from .types import Databank as Databank
+from .types import MarkerTake as MarkerTake
+from .types import Mesh as Mesh
 
 __version__ = "0.1.0"
 

@@ -150,7 +150,7 @@ def _cmd_convert(args) -> int:
 
 def _load_databank(spec: str):
     from . import mpeg4
-    from .blending import databank_from_ict, databank_from_meshes, databank_from_synthetic
+    from .blending import databank_from_ict, databank_from_synthetic
 
     if spec == "synthetic":
         from . import datasets

@@ -308,8 +308,8 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
         Landmark counts differ, ids out of range or repeated, fewer than 4 landmarks, scan
         landmarks off the scan, non-manifold generic.
     """
-    from .rbf import rbf_deform
     from .projection import project_cylindrical
+    from .rbf import rbf_deform
 
     generic = _check_mesh(generic, "generic")
     scan = _check_mesh(scan, "scan")

@@ -384,7 +384,7 @@ def _ray(index: CylIndex, p) -> _Ray:
 def _best(index: CylIndex, ray: _Ray, k: int) -> _Best:
     """Moller-Trumbore of one ray against the first ``k`` candidates of its leaf."""
     dt = ray.r.dtype
-    zero, one = jnp.zeros((), dt), jnp.ones((), dt)
+    one = jnp.ones((), dt)
     dx, dy, hs = ray.dx, ray.dy, ray.h
     valid = jnp.arange(k, dtype=jnp.int32) < ray.stop - ray.start
     tri = jax.lax.dynamic_slice_in_dim(index.leaf_geom, ray.start, k, axis=1).astype(dt)

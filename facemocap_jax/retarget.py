@@ -55,7 +55,6 @@ per-frame flag with ``on_invalid="flag"``).
 from __future__ import annotations
 
 import warnings
-from typing import NamedTuple
 
 import equinox as eqx
 import jax

@@ -95,7 +95,6 @@ def _subdivide_level(faces: np.ndarray, n_vertices: int, beta: str) -> _Level:
         raise ValueError(f"faces must not repeat a vertex within a triangle; face {i} is "
                          f"{faces[i].tolist()} ({int(degenerate.sum())} such faces)")
     edges, face_edge, counts = _unique_edges(faces, V)
-    E = edges.shape[0]
     if counts.max(initial=0) > 2:
         bad = np.flatnonzero(counts > 2)
         raise ValueError(

@@ -63,7 +63,7 @@ class Mesh(eqx.Module):
     def n_faces(self) -> int:
         return int(self.faces.shape[-2])
 
-    def with_vertices(self, vertices) -> "Mesh":
+    def with_vertices(self, vertices) -> Mesh:
         """The same topology with new vertex positions (no copy of ``faces``)."""
         return eqx.tree_at(lambda m: m.vertices, self,
                            float_array(vertices, "vertices", self.vertices.shape))
@@ -133,13 +133,13 @@ class MarkerTake(eqx.Module):
             raise ValueError(f"marker {name!r} is not in this take; it has {list(self.names)}") \
                 from None
 
-    def select(self, names: Sequence[str]) -> "MarkerTake":
+    def select(self, names: Sequence[str]) -> MarkerTake:
         """A take with only the named markers, in the given order."""
         idx = self.index(list(names))
         return MarkerTake(self.positions[:, np.asarray(idx, dtype=np.int64)], tuple(names),
                           self.rate)
 
-    def frames(self, start: int = 0, stop: int | None = None) -> "MarkerTake":
+    def frames(self, start: int = 0, stop: int | None = None) -> MarkerTake:
         """A take with frames ``[start, stop)``."""
         return MarkerTake(self.positions[start:stop], self.names, self.rate)
 

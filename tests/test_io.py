@@ -575,7 +575,7 @@ def test_c3d_truncated(tmp_path, c3d_bytes):
             fm.load_c3d(p)
         if cut >= data_start:
             actual = (cut - data_start) // frame_bytes
-            assert f"declares 40 frames" in str(err.value)
+            assert "declares 40 frames" in str(err.value)
             assert f"only {actual} complete frames" in str(err.value)
     # the untouched file reads
     (tmp_path / "ok.c3d").write_bytes(c3d_bytes)

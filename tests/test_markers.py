@@ -6,14 +6,13 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from conftest import tol
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import facemocap_jax as fm
 from facemocap_jax import markers as mk
-
-from conftest import tol
 
 # Fixed shapes keep the number of compilations small.
 T, M = 16, 10

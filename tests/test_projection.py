@@ -14,7 +14,6 @@ from scipy.spatial.transform import Rotation
 
 import facemocap_jax as fm
 
-
 # --- helpers ------------------------------------------------------------------------------------
 
 def _tube(radius=1.0, height=2.0, n_theta=24, n_h=6, phase=0.0, y0=-1.0):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from conftest import REPO, tol
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.interpolate import RBFInterpolator
@@ -18,9 +19,6 @@ from scipy.spatial.transform import Rotation
 
 import facemocap_jax as fm
 from facemocap_jax import retarget as rt
-
-from conftest import REPO, tol
-
 
 # ---------------------------------------------------------------------------------------------
 # helpers
@@ -444,15 +442,11 @@ def _ict(data_dir, n_frames=60):
     neu = z["neutral"][:NF].astype(np.float64)
     ex = z["expression_deltas"][:, :NF].astype(np.float64)
     idd = z["identity_deltas"][:, :NF].astype(np.float64)
-    perf = np.load(data_dir / "performance" / "facecap_performance.npz")
-    names = list(perf["blendshape_names"])
-    mapping = json.loads((data_dir / "ict" / "arkit_to_ict.json").read_text())["mapping"]
-    a = np.zeros((len(names), ex.shape[0]))
-    for m in mapping:
-        for j in m["ict_index"]:
-            a[names.index(m["arkit"]), j] = 1.0
-    w = perf["weights"][::max(1, len(perf["weights"]) // n_frames)][:n_frames].astype(np.float64)
-    motion = np.einsum("tk,kvc->tvc", w @ a, ex)
+    w = np.asarray(fm.datasets.facecap_to_ict_weights(
+        fm.datasets.load_facecap(data_dir), [str(n) for n in z["expression_names"]],
+        data_dir / "ict" / "arkit_to_ict.json"), np.float64)
+    w = w[::max(1, len(w) // n_frames)][:n_frames]
+    motion = np.einsum("tk,kvc->tvc", w, ex)
     c_a = np.array([1.0, -0.5, 0.3, 0, 0, 0, 0, 0])
     c_b = np.array([-1.0, 1.0, 0.5, -0.5, 0.8, 0, 0, 0])
     n_a = neu + np.einsum("k,kvc->vc", c_a, idd)
@@ -557,6 +551,7 @@ def test_fit_neutral_from_markers_ict(data_dir):
     idx = np.array([fm.mpeg4.ICT_FEATURE_VERTICES[n] for n in fm.mpeg4.DEFAULT_MARKERS])
     fitted = fm.fit_neutral_from_markers(fm.Mesh(neu, z["face_tris"]), idx, n_b[idx])
     np.testing.assert_allclose(np.asarray(fitted.vertices[idx]), n_b[idx], atol=1e-4)
-    rms = lambda a: float(np.sqrt((np.linalg.norm(a - n_b, axis=1) ** 2).mean())) * 10.0
+    def rms(a):
+        return float(np.sqrt((np.linalg.norm(a - n_b, axis=1) ** 2).mean())) * 10.0
     # measured: 1.79 mm fitted vs 5.37 mm for the generic neutral
     assert rms(np.asarray(fitted.vertices)) < 0.45 * rms(neu)

@@ -9,15 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from conftest import tol
 from hypothesis import given
 from hypothesis import strategies as st
 
 import facemocap_jax as fm
 from facemocap_jax import subdivision as sd
 from facemocap_jax.subdivision import loop_reference_permutation
-
-from conftest import tol
-
 
 # ---------------------------------------------------------------------------------------------
 # meshes
