@@ -11,7 +11,6 @@ reconstructed by each solver on the 25-example bank and on the 53-shape bank. Er
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -29,17 +28,12 @@ IDENTITY = (1.0, -0.8, 0.6, -0.4, 0.3, 0.0, 0.0, 0.0)
 
 
 def facecap_ict_weights(data: Path) -> np.ndarray:
-    """(T, 53) ICT expression weights from the Face Cap take (numpy only)."""
-    perf = np.load(data / "performance" / "facecap_performance.npz")
-    names = [str(n) for n in perf["blendshape_names"]]
-    mapping = json.loads((data / "ict" / "arkit_to_ict.json").read_text())["mapping"]
-    w = np.zeros((perf["weights"].shape[0], 53), np.float64)
-    for entry in mapping:
-        if entry["arkit"] in names:
-            col = perf["weights"][:, names.index(entry["arkit"])].astype(np.float64)
-            for j in entry["ict_index"]:
-                w[:, j] = col
-    return w
+    """(T, 53) ICT expression weights from the Face Cap take, in the ICT npz's order."""
+    fc = fm.datasets.load_facecap(data)
+    names = [str(n) for n in np.load(data / "ict" / "ict_facekit_face.npz")["expression_names"]]
+    return np.asarray(fm.datasets.facecap_to_ict_weights(fc, names,
+                                                         data / "ict" / "arkit_to_ict.json"),
+                      np.float64)
 
 
 def ground_truth(data: Path, frames: int | None = None, dtype=np.float32):
