@@ -1,0 +1,136 @@
+"""docs/quickstart.ipynb: it is what docs/make_quickstart.py writes, and it runs.
+
+The code cells are executed in order in one namespace with plain ``exec`` (matplotlib on the Agg
+backend, so ``plt.show`` is harmless); the error variables the notebook computes against the
+synthetic ground truth are then checked.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+import os
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+import facemocap_jax as fm  # noqa: E402
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+NOTEBOOK = DOCS / "quickstart.ipynb"
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location("make_quickstart", DOCS / "make_quickstart.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _load():
+    with open(NOTEBOOK, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def _code_cells(nb):
+    return ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
+
+
+@pytest.fixture(scope="module")
+def namespace():
+    """Run every code cell of the notebook, in order, in one namespace."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    ns: dict = {"__name__": "__quickstart__"}
+    for i, src in enumerate(_code_cells(_load())):
+        exec(compile(src, f"quickstart.ipynb code cell {i}", "exec"), ns)
+    plt.close("all")
+    return ns
+
+
+def test_notebook_is_generated_and_clean(tmp_path):
+    nb = _load()
+    assert nb["nbformat"] == 4 and nb["nbformat_minor"] >= 4
+    assert nb["metadata"]["kernelspec"]["language"] == "python"
+    kinds = [c["cell_type"] for c in nb["cells"]]
+    assert set(kinds) == {"markdown", "code"}
+    assert kinds.count("code") >= 8 and kinds.count("markdown") >= 8
+    ids = [c["id"] for c in nb["cells"]]
+    assert len(set(ids)) == len(ids)
+    for c in nb["cells"]:
+        assert isinstance(c["source"], list) and all(isinstance(s, str) for s in c["source"])
+        if c["cell_type"] == "code":
+            assert c["outputs"] == [] and c["execution_count"] is None
+            ast.parse("".join(c["source"]))            # plain Python, no IPython magics
+    # the committed notebook is exactly what the generator writes (and the write is atomic)
+    out = _generator().write(tmp_path / "nb.ipynb")
+    assert out.read_text(encoding="utf-8") == NOTEBOOK.read_text(encoding="utf-8")
+    assert [p.name for p in tmp_path.iterdir()] == ["nb.ipynb"]
+
+
+def test_notebook_uses_the_whole_method():
+    code = "\n".join(_code_cells(_load()))
+    for call in ("fm.datasets.synthetic_face(", "synthetic_take(", "fm.normalize_markers(",
+                 "fm.scale_factor(", "fm.databank_from_synthetic(", "fm.ga_blend(",
+                 "fm.lsq_blend(", "fm.blend(", "fm.clone_motion(", "fm.reconstruct(",
+                 "fm.datasets.data_dir()", "fm.datasets.load_animface(",
+                 "fm.mpeg4.animface_to_mpeg4(", 'translation="rigid"'):
+        assert call in code, call
+    assert 'weights="convex"' in code and "noise=0.02" in code and "missing=0.02" in code
+    assert "identity=1" in code
+
+
+def test_notebook_errors_against_ground_truth(namespace):
+    ns = namespace
+    ok = ns["ok"]
+    # most frames survive 2 % missing markers; the flagged ones are the ones normalization flags
+    assert ok.shape == (120,) and 0.8 * ok.size <= ok.sum() < ok.size
+    assert np.array_equal(ok, ns["ok_norm"])
+    # head motion up to ~15 degrees; 0.2 mm noise on the jig leaves ~0.35 degrees (median)
+    assert ns["rotation_err_deg"] < 0.6 and ns["angle_deg"].max() < 1.5
+    assert abs(ns["S"] - 1.0) < 0.02                           # take made from the bank's face
+    # exact least squares on 0.2 mm noise: well under a millimetre everywhere on the face
+    assert 0.05 < ns["lsq_marker_rms_mm"] < 0.5
+    assert 0.05 < ns["lsq_dense_rms_mm"] < 1.0
+    assert ns["lsq_weight_err"] < 0.5
+    # the paper's GA (70 evaluations) is a weaker search of the same objective
+    assert ns["lsq_dense_rms_mm"] < ns["ga_dense_rms_mm"] < 3.0
+    assert ns["lsq_marker_rms_mm"] < ns["ga_marker_rms_mm"]
+    assert np.all(np.isfinite(ns["ga_frames"][ok])) and np.all(np.isfinite(ns["lsq_frames"][ok]))
+    # retargeting: cloning beats copying the motion unchanged onto the other person
+    assert ns["performer_rms_mm"] < 1.0
+    assert ns["performer_rms_mm"] < 0.8 * ns["naive_rms_mm"]
+    # the one-call pipeline reproduces the step-by-step result
+    assert np.array_equal(np.asarray(ns["rec"].valid), ok)
+    assert abs(ns["rec_dense_rms_mm"] - ns["lsq_dense_rms_mm"]) < 0.05
+    assert abs(ns["rec_performer_rms_mm"] - ns["performer_rms_mm"]) < 0.05
+    assert abs(ns["rec"].scale - ns["S"]) < 1e-4
+
+
+def test_notebook_real_data_section(namespace, data_dir):
+    # data_dir (the fixture) skips locally without the data; the notebook found it by itself
+    ns = namespace
+    assert ns["data"] is not None
+    # docs/normalization.md: Jaw take, rigid rule, picked reference: 0.25 mm RMS
+    assert 0.05 < ns["real_residual_rms_mm"] < 0.6
+    assert ns["real_ref"] == fm.select_reference_frame(ns["real"], rigid=fm.mpeg4.ANIMFACE_RIGID)
+    assert np.asarray(ns["real_rec"].valid).all()
+    # the synthetic bank explains part of the real motion: fit error below the motion itself
+    assert 0.0 < ns["real_fit_rms_mm"] < 0.8 * ns["real_motion_rms_mm"]
+
+
+def test_notebook_skips_real_data_without_folder(namespace, monkeypatch, capsys):
+    def missing(path=None):
+        raise FileNotFoundError("no data folder (test)")
+
+    monkeypatch.setattr(fm.datasets, "data_dir", missing)
+    ns = dict(namespace)
+    exec(compile(_code_cells(_load())[-1], "quickstart.ipynb last cell", "exec"), ns)
+    assert ns["data"] is None and ns["real_residual_rms_mm"] is None
+    assert ns["real_fit_rms_mm"] is None and ns["real_motion_rms_mm"] is None
+    assert "skipped" in capsys.readouterr().out
