@@ -563,11 +563,15 @@ def save_obj_sequence(folder, frames, faces, *, prefix: str = "frame_") -> list[
         The files written, in frame order. Each is written atomically.
     """
     fr, fa = _frames_faces(frames, faces)
+    if isinstance(folder, (bytes, bytearray)) or not isinstance(folder, (str, os.PathLike)):
+        raise ValueError(f"folder must be a str or os.PathLike, got {type(folder).__name__}")
     d = Path(folder)
     if not d.is_dir():
         raise FileNotFoundError(f"folder does not exist: {str(d)!r}")
     if not np.all(np.isfinite(fr)):
         raise ValueError("frames must be finite for an OBJ sequence; found NaN/inf")
+    if not isinstance(prefix, str):
+        raise ValueError(f"prefix must be a str, got {type(prefix).__name__}")
     if os.sep in prefix or (os.altsep and os.altsep in prefix):
         raise ValueError(f"prefix must be a file name prefix without separators, got {prefix!r}")
     width = max(5, len(str(fr.shape[0] - 1)))

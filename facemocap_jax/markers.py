@@ -288,6 +288,9 @@ def fit_rigid(source, target, weights=None, *, collinear_tol=1e-6) -> RigidFit:
     s = float_array(source, "source", None)
     if s.ndim < 2 or s.shape[-1] != 3:
         raise ValueError(f"source must have shape (..., K, 3), got {tuple(s.shape)}")
+    if s.shape[-2] == 0:
+        raise ValueError(f"source must hold at least one point (K >= 1), got shape "
+                         f"{tuple(s.shape)}")
     g = float_array(target, "target", None)
     check_shape(g, "target", s.shape, what=f"{tuple(s.shape)} (like source)")
     if g.dtype != s.dtype:

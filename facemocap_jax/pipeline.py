@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._checks import check_option
+from ._checks import check_option, float_array
 from .blending import blend, ga_blend, lsq_blend
 from .markers import normalize_markers, scale_factor, select_reference_frame
 from .retarget import clone_motion
@@ -86,6 +86,9 @@ def align_to_databank(mocap_neutral, model_neutral):
     rotation : (3, 3) float64 numpy array
         ``model - mean(model) ~ S * R @ (mocap - mean(mocap))``.
     """
+    a_chk = float_array(mocap_neutral, "mocap_neutral", (None, 3), what="(M, 3)")
+    float_array(model_neutral, "model_neutral", (a_chk.shape[0], 3),
+                what=f"({a_chk.shape[0]}, 3) (like mocap_neutral)")
     a = np.asarray(mocap_neutral, dtype=np.float64)
     b = np.asarray(model_neutral, dtype=np.float64)
     ok = np.isfinite(a).all(1) & np.isfinite(b).all(1)

@@ -150,19 +150,27 @@ def _axis_frame(direction: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, a])
 
 
-def _as_mesh(scan, name="scan") -> Mesh:
+def _as_mesh(scan, name="scan", index_ok=True) -> Mesh:
     if isinstance(scan, Mesh):
         return scan
     if isinstance(scan, tuple) and len(scan) == 2:
         return Mesh(*scan)
     if hasattr(scan, "vertices") and hasattr(scan, "faces"):  # trimesh.Trimesh and the like
         return Mesh(np.asarray(scan.vertices), np.asarray(scan.faces))
-    raise ValueError(f"{name} must be a Mesh, a (vertices, faces) tuple or a CylIndex, got "
-                     f"{type(scan).__name__}")
+    kinds = "a Mesh, a (vertices, faces) tuple or a CylIndex" if index_ok else \
+        "a Mesh or a (vertices, faces) tuple"
+    raise ValueError(f"{name} must be {kinds}, got {type(scan).__name__}")
+
+
+def _vec(x, name: str) -> np.ndarray:
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite 3-vector, got {x!r}") from None
 
 
 def _check_axis(axis_origin, axis_direction, lo, hi):
-    d = np.asarray(axis_direction, dtype=np.float64)
+    d = _vec(axis_direction, "axis_direction")
     if d.shape != (3,) or not np.all(np.isfinite(d)):
         raise ValueError(f"axis_direction must be a finite 3-vector, got {axis_direction!r}")
     if np.linalg.norm(d) <= 1e-12:
@@ -170,7 +178,7 @@ def _check_axis(axis_origin, axis_direction, lo, hi):
     if axis_origin is None:
         o = (lo + hi) / 2
     else:
-        o = np.asarray(axis_origin, dtype=np.float64)
+        o = _vec(axis_origin, "axis_origin")
         if o.shape != (3,) or not np.all(np.isfinite(o)):
             raise ValueError(f"axis_origin must be a finite 3-vector, got {axis_origin!r}")
         slack = 1e-9 * max(float(np.max(hi - lo)), 1e-300)
@@ -209,6 +217,10 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
         Pytree reusable over many point sets / frames; float dtype of the scan's vertices.
     """
     mesh = _as_mesh(scan)
+    if not (is_concrete(mesh.vertices) and is_concrete(mesh.faces)):
+        raise ValueError("scan must be concrete (the index is built in numpy): build "
+                         "cylindrical_index outside jit and pass the CylIndex into the jitted "
+                         "function")
     verts = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -493,7 +505,7 @@ def _resolve_index(scan_or_index, axis_origin, axis_direction, bins) -> CylIndex
         if axis_origin is not None or bins is not None:
             raise ValueError("axis_origin and bins are fixed by the CylIndex; pass a Mesh to "
                              "build a new index, or leave them unset")
-        d = np.asarray(axis_direction, dtype=np.float64)
+        d = _vec(axis_direction, "axis_direction")
         if is_concrete(scan_or_index.frame) and d.shape == (3,) and np.linalg.norm(d) > 0:
             have = np.asarray(scan_or_index.frame[2], dtype=np.float64)
             if not np.allclose(d / np.linalg.norm(d), have, atol=1e-6):
@@ -601,7 +613,7 @@ def snap_to_surface(points, scan):
     """
     import igl
 
-    mesh = _as_mesh(scan)
+    mesh = _as_mesh(scan, index_ok=False)
     pts = float_array(points, "points", (None, 3), what="(N, 3)", finite=True, allow_nan=False)
     if not is_concrete(pts):
         raise ValueError("snap_to_surface needs concrete points (it runs libigl on the host); "

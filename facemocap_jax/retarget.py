@@ -63,6 +63,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from .rbf import RBF_KERNELS
 from .types import Mesh
 
 __all__ = [
@@ -330,6 +331,9 @@ def local_frames(mesh: Mesh, *, rings: int = 2):
     if not isinstance(mesh, Mesh):
         raise ValueError(f"mesh must be a facemocap_jax.Mesh, got {type(mesh).__name__}")
     rings = check_positive(rings, "rings", integer=True)
+    if not is_concrete(mesh.faces):
+        raise ValueError("mesh.faces must be concrete (the k-ring table is built in numpy): "
+                         "call local_frames outside jit")
     table, mask = _ring_table(np.asarray(mesh.faces), mesh.n_vertices, rings)
     return _local_frames(mesh.vertices, mesh.faces, jnp.asarray(table), jnp.asarray(mask))
 
@@ -536,6 +540,8 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
                          f"{target_neutral.vertices.dtype}")
     rings = check_positive(rings, "rings", integer=True)
     check_option(normal_scale, "normal_scale", _NORMAL_SCALES)
+    check_option(projection, "projection", _PROJECTIONS)
+    check_option(kernel, "kernel", RBF_KERNELS)
     ratio = check_positive(max_scale_ratio, "max_scale_ratio")
     if ratio < 1.0:
         raise ValueError(f"max_scale_ratio must be >= 1, got {max_scale_ratio!r}")
@@ -618,7 +624,8 @@ def _apply_batch(matrix, src_neutral, tgt_neutral, ids, w, frames):
     # values > ~1e33, overflows; apply_clone re-checks flagged frames exactly on the host).
     # Taken on the raw frames (the neutral is finite): reducing ``frames - neutral`` instead
     # made XLA-CPU run the whole kernel ~1.7x slower.
-    ok = jnp.isfinite(jnp.sum(frames.reshape(frames.shape[0], -1), axis=1))
+    ok = jnp.isfinite(jnp.sum(frames.reshape(frames.shape[0], -1 if frames.shape[0] else 0),
+                              axis=1))
     d = frames - src_neutral[None]
     if ids is not None:
         # planar gathers (T, V) per component; the barriers keep XLA from fusing (and

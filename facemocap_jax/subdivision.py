@@ -42,7 +42,14 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
-from ._checks import check_option, check_positive, default_float, float_array, index_array
+from ._checks import (
+    check_option,
+    check_positive,
+    default_float,
+    float_array,
+    index_array,
+    is_concrete,
+)
 from .types import Mesh
 
 __all__ = ["LoopOperator", "loop_subdivision_operator", "loop_subdivide",
@@ -332,11 +339,11 @@ def apply_loop_operator(op: LoopOperator, vertices) -> Float[Array, "... Vp 3"]:
         Subdivided positions, same dtype as ``vertices``; original vertices first, then one per
         edge (see the module docstring for the order).
     """
+    if not isinstance(op, LoopOperator):
+        raise ValueError(f"op must be a LoopOperator, got {type(op).__name__}")
     x = float_array(vertices, "vertices")
     if x.ndim < 2 or x.shape[-1] != 3 or x.shape[-2] != op.n_vertices:
         raise ValueError(f"vertices must have shape (..., {op.n_vertices}, 3), got {x.shape}")
-    if not isinstance(op, LoopOperator):
-        raise ValueError(f"op must be a LoopOperator, got {type(op).__name__}")
     if op.iterations == 0:
         return x
     return _apply(op, x)
@@ -361,6 +368,10 @@ def loop_subdivide(mesh: Mesh, *, iterations: int = 1, beta: str = "warren") -> 
     """
     if not isinstance(mesh, Mesh):
         raise ValueError(f"mesh must be a facemocap_jax.Mesh, got {type(mesh).__name__}")
+    if not is_concrete(mesh.faces):
+        raise ValueError("mesh.faces must be concrete (connectivity is built in numpy): call "
+                         "loop_subdivide outside jit, or build loop_subdivision_operator once and "
+                         "jit the operator's application to the vertices")
     op = loop_subdivision_operator(np.asarray(mesh.faces), mesh.n_vertices,
                                    iterations=iterations, beta=beta)
     return Mesh(op(mesh.vertices), op.faces)
@@ -413,12 +424,21 @@ def loop_reference_permutation(faces, n_vertices: int, ref_faces, *, iterations:
         ``ours[perm]`` is in the reference's order: reference vertex ``j`` is our vertex
         ``perm[j]``.
     """
-    f = np.asarray(faces, dtype=np.int64)
+    n_vertices = check_positive(n_vertices, "n_vertices", integer=True)
+    iterations = check_positive(iterations, "iterations", integer=True, allow_zero=True)
+    f = np.asarray(index_array(faces, "faces", (None, 3), upper=n_vertices, what="(F, 3)"),
+                   dtype=np.int64)
+    if f.shape[0] == 0:
+        raise ValueError("faces must hold at least one triangle, got shape (0, 3)")
     levels = _levels(f, n_vertices, iterations, "warren")
     sizes = [n_vertices]
     for lev in levels:
         sizes.append(sizes[-1] + lev.edges.shape[0])
-    ref = np.asarray(ref_faces, dtype=np.int64)
+    ref = np.asarray(index_array(ref_faces, "ref_faces", (None, 3), what="(F', 3)"),
+                     dtype=np.int64)
+    if ref.size == 0:
+        raise ValueError(f"ref_faces must have shape ({f.shape[0] * 4 ** iterations}, 3), "
+                         f"got {ref.shape}")
     if ref.shape != (f.shape[0] * 4 ** iterations, 3) or ref.max() + 1 != sizes[-1]:
         raise ValueError(f"ref_faces must have shape ({f.shape[0] * 4 ** iterations}, 3) over "
                          f"{sizes[-1]} vertices, got {ref.shape} over {int(ref.max()) + 1}")

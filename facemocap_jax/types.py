@@ -7,7 +7,7 @@ cost nothing inside traced code.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import equinox as eqx
 import jax
@@ -99,6 +99,9 @@ class MarkerTake(eqx.Module):
                         allow_nan=True)
         if isinstance(names, str):
             raise ValueError(f"names must be a sequence of marker names, got the string {names!r}")
+        if not isinstance(names, Iterable):
+            raise ValueError(f"names must be a sequence of marker names, got "
+                             f"{type(names).__name__}")
         names = tuple(str(n) for n in names)
         if len(names) != p.shape[1]:
             raise ValueError(f"names must have one entry per marker (M={p.shape[1]}), "
@@ -204,6 +207,9 @@ class Databank(eqx.Module):
                                     ("example_names", example_names, e.shape[0])):
             if isinstance(names, str):
                 raise ValueError(f"{label} must be a sequence of names, got the string {names!r}")
+            if not isinstance(names, Iterable):
+                raise ValueError(f"{label} must be a sequence of names, got "
+                                 f"{type(names).__name__}")
             if len(tuple(names)) != count:
                 raise ValueError(f"{label} must have {count} entries, got {len(tuple(names))}")
         self.neutral = n
