@@ -67,6 +67,7 @@ def data_dir(path: str | os.PathLike | None = None) -> Path:
     """
     tried: list[str] = []
     candidates: list[tuple[str, Path]] = []
+    _check_path(path)
     if path is not None:
         candidates.append(("path", Path(path)))
     else:
@@ -86,9 +87,17 @@ def data_dir(path: str | os.PathLike | None = None) -> Path:
           "set FACEMOCAP_DATA.")
 
 
+def _check_path(path, what: str = "path") -> None:
+    if path is not None and (isinstance(path, (bytes, bytearray))
+                             or not isinstance(path, (str, os.PathLike))):
+        raise ValueError(f"{what} must be None, a str or an os.PathLike, got "
+                         f"{type(path).__name__}")
+
+
 def _resolve(path, subdir: str, filenames: Sequence[str], what: str) -> Path:
     """The data file for a loader: ``path`` itself, or ``path/<file>``, or ``path/subdir/<file>``
     (``path=None``: the :func:`data_dir` folder)."""
+    _check_path(path, f"{what}: path")
     base = data_dir() if path is None else Path(path)
     if base.is_file():
         return base
@@ -307,6 +316,7 @@ def load_animface(path: str | os.PathLike | None = None, *, take: str = "Jaw") -
         (``ForeHead_M``, ...), rate from the file (60 Hz). Map the names with
         :func:`facemocap_jax.mpeg4.animface_to_mpeg4`.
     """
+    _check_path(path, "load_animface: path")
     if path is None or not Path(path).is_file():
         check_option(take, "take", ANIMFACE_TAKES)
     file = _resolve(path, "mocap", (f"animface_{take}MoCap.npz",), "load_animface")
@@ -884,7 +894,13 @@ def synthetic_take(*, n_frames: int = 120, rate: float = 60.0, noise: float = 0.
     elif not isinstance(face, SyntheticFace):
         raise ValueError(f"face must be a SyntheticFace, got {type(face).__name__}")
     if key is not None:
+        if not (hasattr(key, "dtype") and (jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+                                           or (key.dtype == np.uint32 and key.shape == (2,)))):
+            raise ValueError(f"key must be a JAX PRNG key (jax.random.key(0)), got "
+                             f"{type(key).__name__} {getattr(key, 'dtype', '')}".rstrip())
         seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+    else:
+        seed = check_positive(seed, "seed", integer=True, allow_zero=True)
     rng = np.random.default_rng(seed)
     T, K = n_frames, len(face.expression_names)
     t = np.arange(T, dtype=np.float64)

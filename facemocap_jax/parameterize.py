@@ -125,8 +125,9 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
     target_faces = check_positive(target_faces, "target_faces", integer=True)
     if not 4 <= target_faces < n_f:
         raise ValueError(f"target_faces must be in [4, {n_f}) for this mesh, got {target_faces}")
-    keep = np.asarray(index_array(np.asarray(keep_vertices, dtype=np.int64).reshape(-1),
+    keep = np.asarray(index_array(np.asarray(keep_vertices).reshape(-1),
                                   "keep_vertices", (None,), upper=mesh.n_vertices))
+    aggressiveness = check_positive(aggressiveness, "aggressiveness", integer=True)
     used, inv = np.unique(faces.reshape(-1), return_inverse=True)
     f = inv.reshape(-1, 3)
     v = verts[used]

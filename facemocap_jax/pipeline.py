@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._checks import check_option, float_array
+from ._checks import check_option, check_positive, float_array
 from .blending import blend, ga_blend, lsq_blend
 from .markers import normalize_markers, scale_factor, select_reference_frame
 from .retarget import clone_motion
@@ -144,7 +144,20 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     -------
     Reconstruction
     """
+    if not isinstance(take, MarkerTake):
+        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    if not isinstance(databank, Databank):
+        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
+                         f"{type(databank).__name__}")
+    if performer_neutral is not None and not isinstance(performer_neutral, Mesh):
+        raise ValueError(f"performer_neutral must be a facemocap_jax.Mesh or None, got "
+                         f"{type(performer_neutral).__name__}")
     check_option(solver, "solver", ("ga", "lsq"))
+    check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
+    if not isinstance(align, (bool, np.bool_)):
+        raise ValueError(f"align must be a bool, got {type(align).__name__}: {align!r}")
+    if scale is not None:
+        scale = check_positive(scale, "scale")
     if solver == "ga" and key is None:
         raise ValueError("key must be a jax PRNG key when solver='ga', got None")
     missing = [n for n in databank.feature_names if n not in take.names]
@@ -163,6 +176,11 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
 
     if scale is None:
         pairs = mpeg4.SCALE_PAIRS if scale_pairs is None else scale_pairs
+        if isinstance(pairs, str) or not isinstance(pairs, Sequence) or any(
+                isinstance(p, str) or not isinstance(p, Sequence) or len(p) != 2
+                for p in pairs):
+            raise ValueError(f"scale_pairs must be a sequence of (name, name) pairs, got "
+                             f"{scale_pairs!r}")
         pairs = [p for p in pairs if p[0] in databank.feature_names and p[1] in databank.feature_names]
         if not pairs:
             raise ValueError("no scale pair has both markers in the databank's feature_names; "

@@ -1,0 +1,287 @@
+"""Bad-input regressions across the public API (a fresh-eyes review).
+
+Every case here used to crash deep inside (TypeError / AttributeError / ZeroDivisionError /
+TracerArrayConversionError), or to accept a bad value silently. Each must now raise a
+``ValueError`` (or ``FileNotFoundError``) whose message names the argument, before any heavy
+work; a few cases check that an edge case (0 frames) now works. Small inputs only: fast.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import facemocap_jax as fm
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = trimesh.creation.icosphere(1)
+    return fm.Mesh(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64))
+
+
+@pytest.fixture(scope="module")
+def faces_pair():
+    f0 = fm.datasets.synthetic_face(n_rings=16, n_segments=16)
+    f1 = fm.datasets.synthetic_face(identity=1, n_rings=16, n_segments=16)
+    return f0, f1
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return fm.databank_from_synthetic(feature_names=fm.mpeg4.DEFAULT_MARKERS)
+
+
+@pytest.fixture(scope="module")
+def take():
+    return fm.datasets.synthetic_take(n_frames=4).take
+
+
+def _raises(fn, match, exc=ValueError):
+    with pytest.raises(exc, match=match):
+        fn()
+
+
+# ----------------------------------------------------------------------------------------------
+# subdivision
+
+
+def test_apply_loop_operator_rejects_a_non_operator(sphere):
+    _raises(lambda: fm.apply_loop_operator("x", sphere.vertices), r"op must be a LoopOperator")
+    _raises(lambda: fm.apply_loop_operator(None, sphere.vertices), r"op must be a LoopOperator")
+
+
+def test_loop_subdivide_under_jit_says_to_build_the_operator_outside(sphere):
+    _raises(lambda: jax.jit(fm.loop_subdivide)(sphere), r"mesh\.faces must be concrete")
+    # the documented jittable path works
+    op = fm.loop_subdivision_operator(sphere.faces, sphere.n_vertices)
+    out = jax.jit(fm.apply_loop_operator)(op, sphere.vertices)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(fm.loop_subdivide(sphere).vertices),
+                               rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("ref, match", [
+    ("x", r"ref_faces must be an integer array"),
+    (np.zeros((0, 3), np.int64), r"ref_faces must have shape"),
+    (np.zeros((4, 2), np.int64), r"ref_faces must have shape"),
+])
+def test_loop_reference_permutation_checks_ref_faces(sphere, ref, match):
+    _raises(lambda: fm.loop_reference_permutation(sphere.faces, sphere.n_vertices, ref), match)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(faces="x"), r"faces must be an integer array"),
+    (dict(n_vertices=0), r"n_vertices must be"),
+    (dict(iterations=-1), r"iterations must be"),
+])
+def test_loop_reference_permutation_checks_coarse_inputs(sphere, kw, match):
+    args = dict(faces=sphere.faces, n_vertices=sphere.n_vertices, iterations=1)
+    args.update(kw)
+    ref = fm.loop_subdivide(sphere).faces
+    _raises(lambda: fm.loop_reference_permutation(args["faces"], args["n_vertices"], ref,
+                                                  iterations=args["iterations"]), match)
+
+
+# ----------------------------------------------------------------------------------------------
+# projection
+
+
+def test_axis_strings_name_the_argument(sphere):
+    _raises(lambda: fm.cylindrical_index(sphere, axis_direction="y"), r"axis_direction must be")
+    _raises(lambda: fm.cylindrical_index(sphere, axis_origin="c"), r"axis_origin must be")
+    idx = fm.cylindrical_index(sphere)
+    pts = np.zeros((2, 3), np.float32) + np.float32(0.5)
+    _raises(lambda: fm.project_cylindrical(pts, idx, axis_direction="y"),
+            r"axis_direction must be")
+
+
+def test_index_building_under_jit_is_a_clear_error(sphere):
+    pts = np.full((3, 3), 0.3, np.float32)
+    _raises(lambda: jax.jit(fm.cylindrical_index)(sphere), r"scan must be concrete")
+    _raises(lambda: jax.jit(fm.project_cylindrical)(pts, sphere), r"scan must be concrete")
+    idx = fm.cylindrical_index(sphere)
+    a = jax.jit(fm.project_cylindrical)(pts, idx)
+    b = fm.project_cylindrical(pts, idx)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_snap_to_surface_does_not_offer_a_cylindex(sphere):
+    idx = fm.cylindrical_index(sphere)
+    with pytest.raises(ValueError, match=r"scan must be a Mesh or a \(vertices, faces\) tuple, "
+                                         r"got CylIndex"):
+        fm.snap_to_surface(np.zeros((2, 3), np.float32), idx)
+
+
+# ----------------------------------------------------------------------------------------------
+# markers, pipeline helpers, types
+
+
+def test_fit_rigid_zero_points():
+    z = np.zeros((0, 3), np.float32)
+    _raises(lambda: fm.fit_rigid(z, z), r"source must hold at least one point")
+    _raises(lambda: fm.fit_rigid(z[None], z[None]), r"source must hold at least one point")
+
+
+def test_align_to_databank_shapes_and_types():
+    a = np.random.default_rng(0).normal(size=(6, 3))
+    _raises(lambda: fm.align_to_databank(a, a[:5]), r"model_neutral must have shape \(6, 3\)")
+    _raises(lambda: fm.align_to_databank("x", a), r"mocap_neutral must be a float array")
+    _raises(lambda: fm.align_to_databank(a[:, :2], a[:, :2]), r"mocap_neutral must have shape")
+    r = fm.align_to_databank(a, a)
+    np.testing.assert_allclose(r, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("names", [None, 3, 1.5])
+def test_marker_take_names_not_a_sequence(names):
+    _raises(lambda: fm.MarkerTake(np.zeros((2, 1, 3), np.float32), names, 30.0),
+            r"names must be a sequence of marker names")
+
+
+@pytest.mark.parametrize("which", ["feature_names", "example_names"])
+def test_databank_names_not_a_sequence(which):
+    v = np.eye(3, dtype=np.float32)
+    args = dict(neutral=v, examples=v[None], faces=np.array([[0, 1, 2]]),
+                feature_idx=np.array([0]), feature_names=("a",), example_names=("e",))
+    args[which] = None
+    _raises(lambda: fm.Databank(**args), rf"{which} must be a sequence of names")
+
+
+# ----------------------------------------------------------------------------------------------
+# io
+
+
+def test_save_obj_sequence_argument_types(tmp_path, sphere):
+    frames = np.stack([np.asarray(sphere.vertices)] * 2)
+    _raises(lambda: fm.save_obj_sequence(tmp_path, frames, sphere.faces, prefix=3),
+            r"prefix must be a str, got int")
+    _raises(lambda: fm.save_obj_sequence(None, frames, sphere.faces), r"folder must be a str")
+    assert list(tmp_path.iterdir()) == []          # nothing half-written
+    paths = fm.save_obj_sequence(tmp_path, frames, sphere.faces, prefix="f")
+    assert [p.name for p in paths] == ["f00000.obj", "f00001.obj"]
+
+
+# ----------------------------------------------------------------------------------------------
+# retarget
+
+
+def test_apply_clone_zero_frames(faces_pair):
+    f0, f1 = faces_pair
+    cmap = fm.clone_map(f0.neutral, f1.neutral, warn=False)
+    empty = np.zeros((0, f0.neutral.n_vertices, 3), np.float32)
+    out = fm.apply_clone(cmap, empty)
+    assert out.shape == (0, f1.neutral.n_vertices, 3)
+    out, ok = fm.apply_clone(cmap, empty, on_invalid="flag")
+    assert out.shape == (0, f1.neutral.n_vertices, 3) and ok.shape == (0,)
+    # and one frame still matches the batch path
+    one = np.asarray(f0.expressions[:1])
+    np.testing.assert_allclose(np.asarray(fm.apply_clone(cmap, one[0])),
+                               np.asarray(fm.apply_clone(cmap, one))[0], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(projection="x"), r"projection must be one of"),
+    (dict(kernel="x"), r"kernel must be one of"),
+])
+def test_clone_map_same_topology_still_checks_options(faces_pair, kw, match):
+    f0, f1 = faces_pair
+    _raises(lambda: fm.clone_map(f0.neutral, f1.neutral, warn=False, **kw), match)
+
+
+def test_local_frames_under_jit(faces_pair):
+    _raises(lambda: jax.jit(fm.local_frames)(faces_pair[0].neutral), r"mesh\.faces must be concrete")
+
+
+# ----------------------------------------------------------------------------------------------
+# datasets, parameterize
+
+
+@pytest.mark.parametrize("fn", ["load_ict", "load_animface", "load_facecap",
+                                "load_lee_perry_smith", "data_dir"])
+@pytest.mark.parametrize("path", [3, b"/tmp", 1.5])
+def test_dataset_paths_of_the_wrong_type(fn, path):
+    _raises(lambda: getattr(fm.datasets, fn)(path), r"path must be None, a str or an os\.PathLike")
+
+
+def test_dataset_missing_folder_is_file_not_found(tmp_path):
+    for fn in ("load_ict", "load_animface", "load_facecap", "load_lee_perry_smith", "data_dir"):
+        with pytest.raises(FileNotFoundError):
+            getattr(fm.datasets, fn)(tmp_path / "nope")
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(key="x"), r"key must be a JAX PRNG key"),
+    (dict(key=np.zeros(3)), r"key must be a JAX PRNG key"),
+    (dict(seed=-1), r"seed must be finite and >= 0"),
+    (dict(seed=1.5), r"seed must be an integer"),
+])
+def test_synthetic_take_key_and_seed(kw, match):
+    _raises(lambda: fm.datasets.synthetic_take(n_frames=3, **kw), match)
+
+
+def test_synthetic_take_keys_agree():
+    a = fm.datasets.synthetic_take(n_frames=3, key=jax.random.key(0)).take.positions
+    b = fm.datasets.synthetic_take(n_frames=3, key=jax.random.PRNGKey(0)).take.positions
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(keep_vertices="a"), r"keep_vertices must be an integer array"),
+    (dict(keep_vertices=[0.5]), r"keep_vertices must hold integer indices"),
+    (dict(aggressiveness=-1), r"aggressiveness must be finite and > 0"),
+    (dict(aggressiveness="a"), r"aggressiveness must be a number"),
+])
+def test_decimate_face_arguments(sphere, kw, match):
+    _raises(lambda: fm.decimate_face(fm.loop_subdivide(sphere), target_faces=100, **kw), match)
+
+
+# ----------------------------------------------------------------------------------------------
+# reconstruct: checked before any work
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(take="x"), r"take must be a facemocap_jax\.MarkerTake"),
+    (dict(databank="x"), r"databank must be a facemocap_jax\.Databank"),
+    (dict(performer_neutral="x"), r"performer_neutral must be a facemocap_jax\.Mesh"),
+    (dict(align="no"), r"align must be a bool"),
+    (dict(scale=0.0), r"scale must be finite and > 0"),
+    (dict(scale=float("nan")), r"scale must be finite and > 0"),
+    (dict(scale="a"), r"scale must be a number"),
+    (dict(constraint="x"), r"constraint must be one of"),
+    (dict(scale_pairs=[1, 2]), r"scale_pairs must be a sequence of \(name, name\) pairs"),
+    (dict(scale_pairs="ab"), r"scale_pairs must be a sequence of \(name, name\) pairs"),
+])
+def test_reconstruct_arguments(take, bank, kw, match):
+    args = dict(take=take, databank=bank, solver="ga", key=jax.random.key(0), generations=1)
+    args.update(kw)
+    t, b = args.pop("take"), args.pop("databank")
+    _raises(lambda: fm.reconstruct(t, b, **args), match)
+
+
+# ----------------------------------------------------------------------------------------------
+# read-only inputs are accepted and never modified
+
+
+def test_read_only_inputs_are_not_modified(sphere, faces_pair):
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(8, 3)).astype(np.float32)
+    tgt = (src + np.float32(0.1)).astype(np.float32)
+    pts = rng.normal(size=(5, 3)).astype(np.float32)
+    f0, f1 = faces_pair
+    frames = np.asarray(f0.expressions[:2])
+    arrays = [src, tgt, pts, frames, np.asarray(sphere.vertices).copy()]
+    for a in arrays:
+        a.setflags(write=False)
+    before = [a.copy() for a in arrays]
+    fm.rbf_deform(pts, src, tgt)
+    fm.fit_rigid(src, tgt)
+    op = fm.loop_subdivision_operator(sphere.faces, sphere.n_vertices)
+    op(arrays[4])
+    fm.project_cylindrical(pts, sphere)
+    fm.apply_clone(fm.clone_map(f0.neutral, f1.neutral, warn=False), frames)
+    for a, b in zip(arrays, before):
+        np.testing.assert_array_equal(a, b)
+    assert isinstance(fm.rbf_deform(jnp.asarray(pts), src, tgt), jax.Array)
