@@ -527,6 +527,25 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
 # least squares
 
 
+#: Multiplier tolerance (in eps) of the screening acceptance and of the fast phase; the exact
+#: phase confirms at 100 eps. A tighter target than the confirmation makes the fast phase
+#: release bounds whose multipliers are small but above the rounding level.
+_TIGHT = 10
+
+
+def _kkt_tol(habs, w, g, nua, factor=100):
+    """Per-variable tolerance of a bound multiplier: ``factor`` eps times the smaller of the frame's
+    scale and the magnitude of the terms summed into the gradient ``H w - g + nu a`` (its
+    rounding error scale)."""
+    eps = jnp.finfo(w.dtype).eps
+    one = jnp.ones((), w.dtype)
+    # the frame's scale: max |g| + max diag(H) + 1 (the test of the first implementation)
+    scale = (jnp.max(jnp.abs(g), axis=-1)
+             + jnp.max(jnp.diagonal(habs, axis1=-2, axis2=-1), axis=-1) + one)[..., None]
+    terms = _mv(habs, jnp.abs(w)) + jnp.abs(g) + jnp.abs(nua)
+    return factor * eps * jnp.minimum(terms, scale) + jnp.finfo(w.dtype).tiny
+
+
 def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     """Primal active-set QP for one frame: min 0.5 w'Hw - g'w, lo <= w <= hi, (a'w = 1).
 
@@ -537,9 +556,7 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     """
     k = h.shape[0]
     dtype = h.dtype
-    eps = jnp.finfo(dtype).eps
-    scale = jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(jnp.diagonal(h))) + jnp.ones((), dtype)
-    tol = 100 * eps * scale
+    habs = jnp.abs(h)
     eye = jnp.eye(k, dtype=dtype)
     zero = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
@@ -570,6 +587,8 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     def body(state):
         w, atlo, athi, it, _ = state
         free, gr, p, nu = kkt(w, atlo, athi)
+        bad = ~jnp.isfinite(p).all()  # the free block's Cholesky broke down (not PD in float)
+        p = jnp.where(bad, zero, p)
         # largest feasible step along p
         neg = free & (p < zero)
         pos = free & (p > zero)
@@ -590,15 +609,16 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         athi_n = athi | (onej & to_hi)
         # stationary: multipliers of active bounds at the new point
         grn = h @ w_new - g + nu * a
-        viol = jnp.where(atlo, -grn, jnp.where(athi, grn, -inf))  # > tol: release it
+        tol = _kkt_tol(habs, w_new, g, nu * a)
+        viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))  # > 0: release
         r = jnp.argmax(viol)
-        opt = viol[r] <= tol
+        opt = viol[r] <= zero
         release = (~blocked) & (~opt)
         onr = jnp.arange(k) == r
         atlo_n = jnp.where(release & onr, False, atlo_n)
         athi_n = jnp.where(release & onr, False, athi_n)
-        done = (~blocked) & opt
-        return w_new, atlo_n, athi_n, it + 1, done
+        done = (~blocked) & opt & ~bad
+        return w_new, atlo_n, athi_n, jnp.where(bad, max_iter, it + 1), done
 
     state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
     w, atlo, athi, it, done = jax.lax.while_loop(cond, body, state)
@@ -616,9 +636,8 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     """
     k = h.shape[0]
     dtype = h.dtype
+    habs = jnp.abs(h)
     eps = jnp.finfo(dtype).eps
-    scale = jnp.max(jnp.abs(g)) + jnp.max(jnp.abs(jnp.diagonal(h))) + jnp.ones((), dtype)
-    tol = 100 * eps * scale
     eye = jnp.eye(k, dtype=dtype)
     zero = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
@@ -647,6 +666,9 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         else:
             nu = zero
             p = jnp.where(free, x1, zero)
+        bad = ~(jnp.isfinite(p).all() & jnp.isfinite(nu))  # drifted inverse: stop here
+        p = jnp.where(bad, zero, p)
+        nu = jnp.where(bad, zero, nu)
         neg = free & (p < zero)
         pos = free & (p > zero)
         alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
@@ -664,9 +686,10 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         atlo_n = atlo | (onej & to_lo)
         athi_n = athi | (onej & to_hi)
         grn = h @ w_new - g + nu * a
-        viol = jnp.where(atlo, -grn, jnp.where(athi, grn, -inf))
+        tol = _kkt_tol(habs, w_new, g, nu * a, _TIGHT)
+        viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))
         r = jnp.argmax(viol)
-        opt = viol[r] <= tol
+        opt = viol[r] <= zero
         release = (~blocked) & (~opt)
         onr = ar == r
         atlo_n = jnp.where(release & onr, False, atlo_n)
@@ -683,12 +706,141 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         x = jnp.where(blocked, mj, v)
         c = jnp.where(blocked, -one / mjj, jnp.where(release, one / schur, zero))
         minv = minv + c * jnp.outer(x, x)
-        done = (~blocked) & opt
-        return w_new, atlo_n, athi_n, it + 1, done, minv
+        done = ((~blocked) & opt) | bad
+        keep = lambda old, new: jnp.where(bad, old, new)  # noqa: E731
+        return (keep(w, w_new), keep(atlo, atlo_n), keep(athi, athi_n), it + 1, done,
+                minv)
 
     state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), minv0)
     w, atlo, athi, it, _, _ = jax.lax.while_loop(cond, body, state)
     return w, atlo, athi, it
+
+
+#: Frames per batch of the exact active-set fallback in ``_bounded_qp`` (compacted).
+_FALLBACK_CHUNK = 64
+#: ADMM penalty of the screening phase, relative to the unit diagonal of the scaled Hessian.
+_SCREEN_RHO = {False: 0.1, True: 1.0}
+
+
+def _mv(m, x):
+    """Rows of x (T, K) times the symmetric m: (K, K) shared (one GEMM) or (T, K, K) per frame."""
+    if m.ndim == 2:
+        return x @ m
+    return jnp.einsum("tkl,tl->tk", m, x)
+
+
+def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
+    """Exact bounded QPs for all frames: min 0.5 v'Hv - g'v, lo <= v <= hi (, a'v = 1).
+
+    ``h`` is (K, K) when shared by all frames (no marker missing), else (T, K, K).
+
+    1. Screening (``screen`` > 0 iterations): ADMM on all frames at once, the linear step with
+       the one factorised ``(H + rho I)^-1`` (a GEMM per iteration when H is shared), the
+       projection a clip; its bounds at the end are a guess of each frame's active set.
+    2. One exact solve per frame on the guessed free set (batched masked Cholesky, a Newton
+       step from the screened point) and a KKT check: primal feasibility and the sign of the
+       bound multipliers to ``100 eps`` (the same test as ``_active_set``). Frames that pass
+       are exact optima.
+    3. The other frames (all of them when ``screen == 0``) continue from a feasible point in
+       the exact primal active-set method (``_active_set_fast`` then ``_active_set``),
+       compacted into batches of ``_FALLBACK_CHUNK`` frames so that the loop runs only as long
+       as the slowest frame of each batch.
+
+    Returns v (T, K), iterations (T,) int32 (exact factorising solves + active-set
+    iterations; the screening iterations are the same for every frame and not counted) and
+    converged (T,) bool.
+    """
+    tt, k = g.shape
+    dtype = g.dtype
+    zero = jnp.zeros((), dtype)
+    one = jnp.ones((), dtype)
+    eps = jnp.finfo(dtype).eps
+    eye = jnp.eye(k, dtype=dtype)
+    shared = h.ndim == 2
+    if screen > 0:
+        rho = jnp.asarray(_SCREEN_RHO[use_eq], dtype)
+        if shared:
+            minv = jax.scipy.linalg.cho_solve(
+                jax.scipy.linalg.cho_factor(h + rho * eye, lower=True), eye)
+        else:
+            minv = jax.vmap(lambda hh: jax.scipy.linalg.cho_solve(
+                jax.scipy.linalg.cho_factor(hh + rho * eye, lower=True), eye))(h)
+        if use_eq:
+            mia = _mv(minv, a)  # (T, K)
+            den = (a * mia).sum(1, keepdims=True)
+        relax = jnp.asarray(1.6, dtype)  # over-relaxation
+
+        def admm(_, zu):
+            z, u = zu
+            x = _mv(minv, g + rho * (z - u))
+            if use_eq:
+                x = x - (((a * x).sum(1, keepdims=True) - one) / den) * mia
+            xr = relax * x + (one - relax) * z
+            zn = jnp.clip(xr + u, lo, hi)
+            return zn, u + xr - zn
+
+        z, _ = jax.lax.fori_loop(0, screen, admm, (v0, jnp.zeros_like(v0)))
+        if use_eq:  # onto {v >= 0, a'v = 1}: the simplex in the unscaled weights w = a * v
+            z = _project_simplex(z * a) / a
+            z = jnp.where(z > zero, z, zero)
+        atlo = z <= lo
+        athi = z >= hi
+        free = ~(atlo | athi)
+        ff = free[:, :, None] & free[:, None, :]
+        hb = jnp.broadcast_to(h, (tt, k, k))
+        hk = jnp.where(ff, hb, eye[None])  # (T, K, K): the free block of H, identity elsewhere
+        rhs = jnp.where(free, g - _mv(h, z), zero)
+        chol = jax.scipy.linalg.cho_factor(hk, lower=True)
+        if use_eq:
+            af = jnp.where(free, a, zero)
+            x = jax.scipy.linalg.cho_solve(chol, jnp.stack([rhs, af], axis=2))
+            r0 = one - (a * z).sum(1)
+            d2 = (af * x[:, :, 1]).sum(1)
+            ok_d = d2 > zero
+            nu = jnp.where(ok_d, ((af * x[:, :, 0]).sum(1) - r0) / jnp.where(ok_d, d2, one),
+                           zero)
+            p = x[:, :, 0] - nu[:, None] * x[:, :, 1]
+        else:
+            p = jax.scipy.linalg.cho_solve(chol, rhs[:, :, None])[:, :, 0]
+            nu = jnp.zeros((tt,), dtype)
+        v = z + jnp.where(free, p, zero)
+        feas = ((v >= lo) & (v <= hi)).all(1) & jnp.isfinite(v).all(1)
+        grn = _mv(h, v) - g + nu[:, None] * a
+        tol = _kkt_tol(jnp.abs(h), v, g, nu[:, None] * a, _TIGHT)
+        viol = jnp.max(jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -jnp.inf)),
+                       axis=1)
+        ok = feas & (viol <= zero)
+        # fallback start: the exact free-set solution where feasible, else the screened point
+        start = jnp.where(feas[:, None], v, z)
+        v_out = jnp.where(ok[:, None], v, z)
+        iters = jnp.ones((tt,), jnp.int32)
+        remaining = ~ok
+    else:
+        start, atlo, athi = v0, atlo0, athi0
+        v_out = v0
+        iters = jnp.zeros((tt,), jnp.int32)
+        remaining = jnp.ones((tt,), bool)
+    conv = ~remaining
+    c = min(tt, _FALLBACK_CHUNK)
+    fast = jax.vmap(partial(_active_set_fast, use_eq=use_eq, max_iter=max_iter))
+    exact = jax.vmap(partial(_active_set, use_eq=use_eq, max_iter=max_iter))
+
+    def chunk(state):
+        rem, vv, it, cv = state
+        idx = jnp.nonzero(rem, size=c, fill_value=tt)[0]
+        gi = jnp.minimum(idx, tt - 1)
+        hc = jnp.broadcast_to(h, (c, k, k)) if shared else h[gi]
+        args = (hc, g[gi], lo[gi], hi[gi], a[gi])
+        v1, lo1, hi1, it1 = fast(*args, w0=start[gi], atlo0=atlo[gi], athi0=athi[gi])
+        v2, it2, cv2, _, _ = exact(*args, w0=v1, atlo0=lo1, athi0=hi1)
+        vv = vv.at[idx].set(v2, mode="drop")
+        it = it.at[idx].set(it[gi] + it1 + it2, mode="drop")
+        cv = cv.at[idx].set(cv2, mode="drop")
+        return rem.at[idx].set(False, mode="drop"), vv, it, cv
+
+    _, v_out, iters, conv = jax.lax.while_loop(lambda st: st[0].any(), chunk,
+                                               (remaining, v_out, iters, conv))
+    return v_out, iters, conv
 
 
 def _eq_solve(h, g, a):
@@ -750,9 +902,9 @@ def _smooth_admm(h, g, smoothness, constraint, iterations):
 
 
 @partial(jax.jit, static_argnames=("constraint", "masked", "max_iter", "smooth",
-                                   "admm_iterations"))
+                                   "admm_iterations", "screen_iterations"))
 def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked, max_iter,
-              smooth, admm_iterations):
+              smooth, admm_iterations, screen_iterations):
     dtype = t.dtype
     b, d, m3, count = _prepare(databank, t, dtype)
     tt = t.shape[0]
@@ -793,30 +945,42 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             pinv = jnp.linalg.pinv(jnp.concatenate([a, reg], axis=0))[:, : a.shape[0]]
             z = rhs @ pinv.T
         w = w0[None] + z @ nb.T
-    else:
+    elif masked or smooth:
         bm = m3[:, None, :] * b[None]  # (T, K, 3M)
         h = jnp.einsum("tkc,tlc->tkl", bm, b[None] * m3[:, None, :]) \
             + ridge * jnp.eye(k, dtype=dtype)[None]
         g = jnp.einsum("tkc,tc->tk", bm, d)
+    else:  # no marker missing: one Hessian shared by every frame, gradients by one GEMM
+        h = b @ b.T + ridge * jnp.eye(k, dtype=dtype)
+        g = d @ b.T
     if constraint != "none" and smooth:
         w, iters, conv = _smooth_admm(h, g, smoothness, constraint, admm_iterations)
     elif constraint != "none":
-        # Jacobi scaling w = s * v for conditioning
-        diag = jnp.diagonal(h, axis1=1, axis2=2)
-        dmax = jnp.max(diag, axis=1, keepdims=True)
+        # Jacobi scaling w = s * v for conditioning; h is (K, K) when shared by all frames
+        shared = h.ndim == 2
+        diag = jnp.diagonal(h, axis1=-2, axis2=-1)
+        dmax = jnp.max(diag, axis=-1, keepdims=True)
         tiny = jnp.finfo(dtype).eps * dmax
         s = jnp.where(diag > tiny, 1.0 / jnp.sqrt(jnp.where(diag > tiny, diag, one)), one)
-        hs = s[:, :, None] * h * s[:, None, :] + (30 * jnp.finfo(dtype).eps) * \
-            jnp.eye(k, dtype=dtype)[None]
+        hs = s[..., :, None] * h * s[..., None, :] + (30 * jnp.finfo(dtype).eps) * \
+            (jnp.eye(k, dtype=dtype)[None] if h.ndim == 3 else jnp.eye(k, dtype=dtype))
+        s = jnp.broadcast_to(s, (tt, k))
         gs = s * g
         lo = jnp.zeros((tt, k), dtype)
+        def unc(rhs):  # rhs (T, n, K) -> hs^-1 rhs per frame
+            if shared:
+                chol = jax.scipy.linalg.cho_factor(hs, lower=True)
+                return jax.scipy.linalg.cho_solve(chol, rhs.reshape(-1, k).T).T.reshape(
+                    rhs.shape)
+            return jax.vmap(lambda hh, rr: jax.scipy.linalg.cho_solve(
+                jax.scipy.linalg.cho_factor(hh, lower=True), rr.T).T)(hs, rhs)
+
         # warm start: the unconstrained (box) / affine (convex) solution projected onto the
         # feasible set; bounds active where the projection put a weight on them.
         if constraint in ("box", "nonneg"):
             box = constraint == "box"
             hi = 1.0 / s if box else jnp.full((tt, k), jnp.inf, dtype)
-            wu = jax.vmap(lambda hh, gg: jax.scipy.linalg.cho_solve(
-                jax.scipy.linalg.cho_factor(hh, lower=True), gg[:, None])[:, 0])(hs, gs) * s
+            wu = unc(gs[:, None])[:, 0] * s
             wst = jnp.clip(wu, zero, one) if box else jnp.maximum(wu, zero)
             atlo0 = wst <= zero
             athi0 = (wst >= one) if box else jnp.zeros((tt, k), bool)
@@ -825,18 +989,17 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             use_eq = False
         else:
             hi = jnp.full((tt, k), jnp.inf, dtype)
-            wu = jax.vmap(lambda hh, gg, aa: _eq_solve(hh, gg, aa))(hs, gs, s) * s
+            x = unc(jnp.stack([gs, s], axis=1))
+            nu = ((s * x[:, 0]).sum(1) - one) / (s * x[:, 1]).sum(1)
+            wu = (x[:, 0] - nu[:, None] * x[:, 1]) * s
             wst = _project_simplex(wu)
             atlo0 = wst <= zero
             athi0 = jnp.zeros((tt, k), bool)
             v0 = jnp.where(atlo0, zero, wst / s)
             av = s
             use_eq = True
-        fast = jax.vmap(partial(_active_set_fast, use_eq=use_eq, max_iter=max_iter))
-        v1, atlo1, athi1, it1 = fast(hs, gs, lo, hi, av, w0=v0, atlo0=atlo0, athi0=athi0)
-        solve = jax.vmap(partial(_active_set, use_eq=use_eq, max_iter=max_iter))
-        v, it2, conv, _, _ = solve(hs, gs, lo, hi, av, w0=v1, atlo0=atlo1, athi0=athi1)
-        iters = it1 + it2
+        v, iters, conv = _bounded_qp(hs, gs, lo, hi, av, v0, atlo0, athi0, use_eq=use_eq,
+                                     max_iter=max_iter, screen=screen_iterations)
         w = v * s
         if constraint == "box":
             w = jnp.clip(w, zero, one)
@@ -855,7 +1018,7 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
 
 def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
               smoothness=0.0, min_markers: int = 3, max_iter: int | None = None,
-              admm_iterations: int = 2000) -> LSQResult:
+              admm_iterations: int = 2000, screen_iterations: int = 100) -> LSQResult:
     """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
 
     Minimises ``sum_{present m} |blend_features(w)[m] - target[m]|^2 + ridge |w|^2`` per frame
@@ -917,6 +1080,8 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     if smooth and single:
         raise ValueError("smoothness needs a take: targets of shape (T, M, 3), got (M, 3)")
     admm_iterations = check_positive(admm_iterations, "admm_iterations", integer=True)
+    screen_iterations = check_positive(screen_iterations, "screen_iterations", integer=True,
+                                       allow_zero=True)
     if smooth and t.shape[0] * k > 12_000:
         raise ValueError(f"smoothness solves one dense system of T * K unknowns; "
                          f"T={t.shape[0]}, K={k} gives {t.shape[0] * k} > 12000: "
@@ -926,7 +1091,8 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
     out = _lsq_impl(databank, t, vals["ridge"], vals["smoothness"],
                     jnp.asarray(min_markers, jnp.int32), constraint=constraint, masked=masked,
-                    max_iter=max_iter, smooth=smooth, admm_iterations=admm_iterations)
+                    max_iter=max_iter, smooth=smooth, admm_iterations=admm_iterations,
+                    screen_iterations=screen_iterations)
     if single:
         out = LSQResult(*(x[0] for x in out))
     return out
