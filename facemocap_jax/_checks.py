@@ -108,6 +108,8 @@ def check_option(value, name: str, allowed: Sequence[str]) -> str:
 
 def check_positive(value, name: str, *, integer: bool = False, allow_zero: bool = False):
     """Raise ``ValueError`` unless ``value`` is a positive (or non-negative) finite number."""
+    if isinstance(value, (str, bytes)):
+        raise ValueError(f"{name} must be a number, got the string {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError):

@@ -285,3 +285,12 @@ def test_read_only_inputs_are_not_modified(sphere, faces_pair):
     for a, b in zip(arrays, before):
         np.testing.assert_array_equal(a, b)
     assert isinstance(fm.rbf_deform(jnp.asarray(pts), src, tgt), jax.Array)
+
+
+def test_numeric_strings_are_not_numbers():
+    from facemocap_jax._checks import check_positive
+
+    with pytest.raises(ValueError, match="iterations must be a number, got the string '2'"):
+        check_positive("2", "iterations", integer=True)
+    with pytest.raises(ValueError, match="rate"):
+        fm.MarkerTake(positions=np.zeros((2, 1, 3)), names=["a"], rate="60")
