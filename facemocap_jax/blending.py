@@ -719,7 +719,7 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
 #: Frames per batch of the exact active-set fallback in ``_bounded_qp`` (compacted).
 _FALLBACK_CHUNK = 64
 #: ADMM penalty of the screening phase, relative to the unit diagonal of the scaled Hessian.
-_SCREEN_RHO = {False: 0.1, True: 1.0}
+_SCREEN_RHO = {False: 0.1, True: 3.0}
 
 
 def _mv(m, x):
@@ -780,9 +780,6 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
             return zn, u + xr - zn
 
         z, _ = jax.lax.fori_loop(0, screen, admm, (v0, jnp.zeros_like(v0)))
-        if use_eq:  # onto {v >= 0, a'v = 1}: the simplex in the unscaled weights w = a * v
-            z = _project_simplex(z * a) / a
-            z = jnp.where(z > zero, z, zero)
         atlo = z <= lo
         athi = z >= hi
         free = ~(atlo | athi)
@@ -811,6 +808,12 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
                        axis=1)
         ok = feas & (viol <= zero)
         # fallback start: the exact free-set solution where feasible, else the screened point
+        # (for a'v = 1 projected onto the simplex of the unscaled weights w = a * v)
+        if use_eq:
+            zp = _project_simplex(z * a) / a
+            zp = jnp.where(zp > zero, zp, zero)
+            atlo = jnp.where(feas[:, None], atlo, zp <= zero)
+            z = zp
         start = jnp.where(feas[:, None], v, z)
         v_out = jnp.where(ok[:, None], v, z)
         iters = jnp.ones((tt,), jnp.int32)

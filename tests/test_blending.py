@@ -19,6 +19,12 @@ from conftest import tol
 
 # ----------------------------------------------------------------------------------------------
 # helpers
+#
+# Most tests use one small bank shape (K=8 examples, M=12 markers, V=60 vertices, T=5 frames)
+# so that the jit caches of lsq_blend / ga_blend are shared between tests: the file's run time
+# is almost all XLA compilation.
+
+K, M, T = 8, 12, 5
 
 
 def make_bank(seed=0, k=8, v=60, m=10, dtype=np.float32, scale=0.3):
@@ -179,25 +185,58 @@ def test_lsq_convex_matches_slsqp(seed, noise, x64):
         np.testing.assert_allclose(w[i], x, atol=1e-4)
 
 
+@pytest.mark.parametrize("constraint", ["box", "convex"])
+def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
+    """Screened path (ADMM guess + one exact solve + KKT check) and the exact active-set
+    fallback alone (screen_iterations=0), on 150 frames: more than two fallback batches of
+    _FALLBACK_CHUNK frames, so the compaction loop runs several rounds."""
+    from facemocap_jax import blending
+
+    tt = 150
+    assert tt > 2 * blending._FALLBACK_CHUNK
+    db = make_bank(40, k=K, m=M, dtype=np.float64)
+    a, n0 = feature_matrix(db)
+    rng = np.random.default_rng(41)
+    w_true = rng.uniform(-0.5, 1.5, size=(tt, K))
+    if constraint == "convex":
+        w_true /= w_true.sum(-1, keepdims=True)
+    d = w_true @ a.T + 0.2 * rng.normal(size=(tt, a.shape[0]))
+    t = (d + n0).reshape(tt, -1, 3)
+    screened = fm.lsq_blend(db, t, constraint=constraint)
+    exact = fm.lsq_blend(db, t, constraint=constraint, screen_iterations=0)
+    for r in (screened, exact):
+        assert np.all(np.asarray(r.status) == 0)
+        w = np.asarray(r.weights)
+        assert w.min() >= 0 and (constraint != "box" or w.max() <= 1)
+    it_s, it_e = np.asarray(screened.iterations), np.asarray(exact.iterations)
+    assert np.all(it_s >= 1) and np.mean(it_s) < np.mean(it_e)  # screening saves iterations
+    np.testing.assert_allclose(screened.weights, exact.weights, atol=1e-8)
+    np.testing.assert_allclose(screened.fitness, exact.fitness, rtol=1e-10)
+    if constraint == "box":  # and both are the scipy optimum
+        for i in range(0, tt, 7):
+            ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
+            np.testing.assert_allclose(screened.weights[i], ref.x, atol=1e-6)
+
+
 def test_lsq_affine_matches_kkt(x64):
-    db = make_bank(3, k=9, m=12, dtype=np.float64)
+    db = make_bank(3, k=K, m=M, dtype=np.float64)
     a, n0 = feature_matrix(db)
     rng = np.random.default_rng(4)
-    d = rng.normal(size=(6, a.shape[0]))
-    res = fm.lsq_blend(db, (d + n0).reshape(6, -1, 3), constraint="none", ridge=0.01)
+    d = rng.normal(size=(T, a.shape[0]))
+    res = fm.lsq_blend(db, (d + n0).reshape(T, -1, 3), constraint="none", ridge=0.01)
     k = db.n_examples
     kkt = np.block([[a.T @ a + 0.01 * np.eye(k), np.ones((k, 1))], [np.ones((1, k)), 0.0]])
     # ridge acts on the deviation from uniform weights: |w - 1/K|^2 (= |w|^2 - 1/K on sum w=1)
-    for i in range(6):
+    for i in range(T):
         sol = np.linalg.solve(kkt, np.concatenate([a.T @ d[i], [1.0]]))
         np.testing.assert_allclose(res.weights[i], sol[:k], atol=1e-9)
 
 
 @pytest.mark.parametrize("constraint", ["none", "convex", "box", "nonneg"])
 def test_lsq_recovers_in_span_weights(constraint, dtype):
-    db = make_bank(5, k=10, m=16, dtype=dtype, scale=1.0)
+    db = make_bank(5, k=K, m=M, dtype=dtype, scale=1.0)
     rng = np.random.default_rng(6)
-    w = rng.dirichlet(np.full(10, 0.5), size=20)
+    w = rng.dirichlet(np.full(K, 0.5), size=T)
     if constraint == "none":
         w = w * 2.0 - 0.1  # affine: sum 1, some negative
         w = w / w.sum(-1, keepdims=True)
@@ -211,14 +250,14 @@ def test_lsq_recovers_in_span_weights(constraint, dtype):
 def test_lsq_ill_conditioned_float32_objective():
     """float32 on a badly conditioned bank: weights may differ, the objective stays optimal."""
     rng = np.random.default_rng(7)
-    db = make_bank(7, k=12, m=12)
+    db = make_bank(7, k=K, m=M)
     n, e = np.asarray(db.neutral), np.asarray(db.examples).copy()
     e[1] = e[0] + 1e-3 * (e[1] - e[0])  # two nearly equal examples: cond ~ 1e3-1e4
     db = fm.Databank(n, e, db.faces, db.feature_idx, db.feature_names, db.example_names)
     a, n0 = feature_matrix(db)
-    d = rng.normal(size=(8, a.shape[0])) * 0.2 + a @ rng.uniform(0, 1, 12) * 0.5
-    res = fm.lsq_blend(db, (d + n0).reshape(8, -1, 3).astype(np.float32), constraint="box")
-    for i in range(8):
+    d = rng.normal(size=(T, a.shape[0])) * 0.2 + a @ rng.uniform(0, 1, K) * 0.5
+    res = fm.lsq_blend(db, (d + n0).reshape(T, -1, 3).astype(np.float32), constraint="box")
+    for i in range(T):
         ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
         f_ref = np.sqrt(2 * ref.cost / db.n_features)
         assert rms_fit(db, res.weights[i], d[i] + n0) <= f_ref * (1 + 1e-3) + 1e-5
@@ -287,13 +326,13 @@ def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
 def test_lsq_vmap_equals_loop_and_jit():
     # float32 only: float64 runs are covered by the scipy comparisons and in-span recovery
     dtype = np.float32
-    db = make_bank(10, k=12, m=10, dtype=dtype)
+    db = make_bank(10, k=K, m=M, dtype=dtype)
     rng = np.random.default_rng(11)
     t = (np.asarray(db.neutral)[np.asarray(db.feature_idx)][None]
-         + 0.3 * rng.normal(size=(5, 10, 3))).astype(dtype)
+         + 0.3 * rng.normal(size=(T, M, 3))).astype(dtype)
     for c in ("none", "convex", "box"):
         full = fm.lsq_blend(db, t, constraint=c)
-        for i in range(5):
+        for i in range(T):
             one = fm.lsq_blend(db, t[i], constraint=c)
             np.testing.assert_allclose(one.weights, full.weights[i], atol=tol(dtype, 1e-5, 1e-12))
         if c != "convex":
@@ -308,32 +347,39 @@ def test_lsq_vmap_equals_loop_and_jit():
 
 @pytest.mark.slow
 def test_nan_markers_are_left_out():
-    db = make_bank(12, k=12, m=10)
-    rng = np.random.default_rng(13)
-    t = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
-    t = np.asarray(t) + 0.05 * rng.normal(size=t.shape).astype(np.float32)
-    t_nan = t.copy()
-    t_nan[:, 3] = np.nan
-    keep = [i for i in range(10) if i != 3]
-    sub = fm.Databank(db.neutral, db.examples, db.faces, np.asarray(db.feature_idx)[keep],
-                      [db.feature_names[i] for i in keep], db.example_names)
+    def banks(k, m, seed=12):
+        db = make_bank(seed, k=k, m=m)
+        rng = np.random.default_rng(13)
+        t = fm.blend_features(db, rng.dirichlet(np.ones(k), size=T).astype(np.float32))
+        t = np.asarray(t) + 0.05 * rng.normal(size=t.shape).astype(np.float32)
+        t_nan = t.copy()
+        t_nan[:, 3] = np.nan
+        keep = [i for i in range(m) if i != 3]
+        sub = fm.Databank(db.neutral, db.examples, db.faces, np.asarray(db.feature_idx)[keep],
+                          [db.feature_names[i] for i in keep], db.example_names)
+        return db, sub, t[:, keep], t_nan
+
+    db, sub, t_keep, t_nan = banks(K, M)  # the shared shape (the masked compile is reused)
     for c in ("none", "convex"):  # the closed form and the active-set path
         a = fm.lsq_blend(db, t_nan, constraint=c)
-        b = fm.lsq_blend(sub, t[:, keep], constraint=c)
+        b = fm.lsq_blend(sub, t_keep, constraint=c)
         np.testing.assert_allclose(a.weights, b.weights, atol=2e-5)
         np.testing.assert_allclose(a.fitness, b.fitness, rtol=1e-4)
+    # GA: two feature layouts round differently, and a last-bit change of a fitness can flip
+    # a tournament; this bank (the original test's) has no near-tie
+    db, sub, t_keep, t_nan = banks(12, 10)
     key = jax.random.key(0)
     ga = fm.ga_blend(db, t_nan, key=key)
-    gb = fm.ga_blend(sub, t[:, keep], key=key)
+    gb = fm.ga_blend(sub, t_keep, key=key)
     np.testing.assert_allclose(ga.weights, gb.weights, atol=1e-5)
     np.testing.assert_allclose(ga.fitness, gb.fitness, rtol=1e-4)
     assert np.all(np.isfinite(np.asarray(ga.weights)))
 
 
 def test_too_few_markers_flagged():
-    db = make_bank(14, k=12, m=10)
-    t = np.array(fm.blend_features(db, np.full((5, 12), 1 / 12, np.float32)))
-    t[1, :8] = np.nan  # 2 markers left < 3
+    db = make_bank(14, k=K, m=M)
+    t = np.array(fm.blend_features(db, np.full((T, K), 1 / K, np.float32)))
+    t[1, :M - 2] = np.nan  # 2 markers left < 3
     t[2, :] = np.nan
     for c in ("none", "convex", "box"):
         r = fm.lsq_blend(db, t, constraint=c)
@@ -409,13 +455,13 @@ def test_ga_vs_lsq_factor():
 
 
 def test_ga_reproduces_an_example_and_keys():
-    db = make_bank(19, k=12, m=10)
-    t = db.examples[7][db.feature_idx]
+    db = make_bank(19, k=K, m=M)
+    t = db.examples[5][db.feature_idx]
     g = fm.ga_blend(db, t, key=jax.random.key(0))
     assert float(g.fitness) < 1e-6
-    np.testing.assert_allclose(g.weights, np.eye(12)[7], atol=1e-6)
+    np.testing.assert_allclose(g.weights, np.eye(K)[5], atol=1e-6)
     rng = np.random.default_rng(20)
-    tt = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
+    tt = fm.blend_features(db, rng.dirichlet(np.ones(K), size=T).astype(np.float32))
     a = fm.ga_blend(db, tt, key=jax.random.key(0))
     b = fm.ga_blend(db, tt, key=jax.random.key(0))
     c = fm.ga_blend(db, tt, key=jax.random.key(1))
@@ -429,14 +475,14 @@ BOX_MUTATION = {"constraint": "box", "mutation_scale": 0.05, "offspring_per_gene
 
 @pytest.mark.slow
 def test_ga_vmap_equals_loop_and_jit():
-    db = make_bank(21, k=12, m=10)
+    db = make_bank(21, k=K, m=M)
     rng = np.random.default_rng(22)
-    t = fm.blend_features(db, rng.dirichlet(np.ones(12), size=5).astype(np.float32))
+    t = fm.blend_features(db, rng.dirichlet(np.ones(K), size=T).astype(np.float32))
     key = jax.random.key(0)
     for kw in ({}, BOX_MUTATION):  # BOX_MUTATION also runs 3 parallel tournaments
         full = fm.ga_blend(db, t, key=key, **kw)
-        keys = jax.random.split(key, 5)
-        for i in range(5):
+        keys = jax.random.split(key, T)
+        for i in range(T):
             one = fm.ga_blend(db, t[i], key=keys[i], **kw)
             np.testing.assert_allclose(one.weights, full.weights[i], atol=1e-6)
             np.testing.assert_allclose(one.history, full.history[i], rtol=1e-5)
@@ -449,9 +495,9 @@ def test_ga_vmap_equals_loop_and_jit():
 
 
 def test_ga_box_mutation_and_seeds():
-    db = make_bank(23, k=12, m=10)
+    db = make_bank(23, k=K, m=M)
     rng = np.random.default_rng(24)
-    w = rng.uniform(0, 1, size=(5, 12)).astype(np.float32)
+    w = rng.uniform(0, 1, size=(T, K)).astype(np.float32)
     t = fm.blend_features(db, w)
     key = jax.random.key(0)
     g = fm.ga_blend(db, t, key=key, **BOX_MUTATION)
@@ -466,7 +512,7 @@ def test_ga_box_mutation_and_seeds():
 
 
 def test_ga_compiles_once():
-    db = make_bank(25, k=8, m=10)
+    db = make_bank(25, k=K, m=M)
     rng = np.random.default_rng(26)
     t = fm.blend_features(db, rng.dirichlet(np.ones(8), size=4).astype(np.float32))
     from facemocap_jax import blending
@@ -482,12 +528,12 @@ def test_ga_compiles_once():
 
 
 def test_bad_inputs():
-    db = make_bank(27, k=6, m=5)
-    t = np.zeros((5, 3), np.float32)
+    db = make_bank(27, k=K, m=M)
+    t = np.zeros((M, 3), np.float32)
     key = jax.random.key(0)
-    with pytest.raises(ValueError, match="M = 5"):
+    with pytest.raises(ValueError, match=f"M = {M}"):
         fm.lsq_blend(db, np.zeros((4, 3), np.float32))
-    with pytest.raises(ValueError, match="M = 5"):
+    with pytest.raises(ValueError, match=f"M = {M}"):
         fm.ga_blend(db, np.zeros((2, 6, 3), np.float32), key=key)
     with pytest.raises(ValueError, match="constraint"):
         fm.lsq_blend(db, t, constraint="simplex")
@@ -501,10 +547,12 @@ def test_bad_inputs():
         fm.ga_blend(db, t, key=key, generations=0)
     with pytest.raises(ValueError, match="ridge"):
         fm.lsq_blend(db, t, ridge=-1.0)
+    with pytest.raises(ValueError, match="screen_iterations"):
+        fm.lsq_blend(db, t, screen_iterations=-1)
     with pytest.raises(ValueError, match="databank"):
         fm.lsq_blend("bank", t)
     with pytest.raises(ValueError, match="targets"):
-        fm.lsq_blend(db, np.full((5, 3), np.inf, np.float32))
+        fm.lsq_blend(db, np.full((M, 3), np.inf, np.float32))
     with pytest.raises(TypeError):
         fm.ga_blend(db, t)  # key is required and keyword-only
     t0 = np.asarray(t).copy()
