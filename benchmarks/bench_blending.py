@@ -179,6 +179,9 @@ def main():
     ref_ms, ref = time_ref(lambda: np.stack([so.nnls(b.T, d[i])[0] for i in range(n)]))
     c, ms, res = time_jax(lambda x: fm.lsq_blend(db, x, constraint="nonneg"), t)
     row("lsq_blend nonneg", shape, c, ms, "scipy nnls", ref_ms, excess(res.weights, ref))
+    print(f"# lsq nonneg: {n / ms * 1e3:,.0f} frames/s, iterations max "
+          f"{int(np.max(res.iterations))} mean {float(np.mean(res.iterations)):.2f}, frames past "
+          f"the screening {int(np.sum(np.asarray(res.iterations) > 1))}")
     ns = min(args.slsqp_frames, n)
     k = db.n_examples
 
@@ -197,6 +200,10 @@ def main():
     ref_fit = np.sqrt(((ref @ b - d[:ns]) ** 2).sum(-1) / db.n_features)
     row("lsq_blend convex", shape, c, ms, f"SLSQP x{n}/{ns}", sl_ms,
         float(np.max(ours - ref_fit)))
+    print(f"# lsq convex: {n / ms * 1e3:,.0f} frames/s, iterations max "
+          f"{int(np.max(res.iterations))} mean {float(np.mean(res.iterations)):.2f}, frames past "
+          f"the screening {int(np.sum(np.asarray(res.iterations) > 1))}, status "
+          f"{np.bincount(np.asarray(res.status))}")
     kk = np.ones((k, 1))
     kkt_ref = np.linalg.pinv(np.block([[b @ b.T, kk], [kk.T, np.zeros((1, 1))]]))
 

@@ -102,7 +102,8 @@ class LSQResult(NamedTuple):
         0 converged (exact KKT point), 1 iteration cap reached (weights feasible, maybe not
         optimal), 2 invalid frame (too few markers).
     iterations : (...,) int32
-        Active-set iterations used (0 for the closed forms).
+        Exact (factorising) solves plus active-set iterations used (0 for the closed forms;
+        1 for a frame confirmed right after the screening).
     """
 
     weights: Array
@@ -754,7 +755,6 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
     dtype = g.dtype
     zero = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
-    eps = jnp.finfo(dtype).eps
     eye = jnp.eye(k, dtype=dtype)
     shared = h.ndim == 2
     if screen > 0:
@@ -1033,10 +1033,12 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     * ``"box"``: each ``w_k`` in [0, 1], no sum constraint (delta bank);
     * ``"nonneg"``: ``w >= 0`` only (non-negative least squares, as ``scipy.optimize.nnls``).
 
-    ``"convex"``, ``"box"`` and ``"nonneg"`` are solved exactly per frame by a primal active-set
-    method (Lawson-Hanson style, KKT solves of size K+1 with Jacobi column scaling) in a
-    ``lax.while_loop`` with an iteration cap, vmapped over frames; ``status`` reports frames
-    that hit the cap. Accuracy follows the conditioning of the bank: the normal equations square
+    ``"convex"``, ``"box"`` and ``"nonneg"`` are solved exactly per frame (Jacobi column
+    scaling): an ADMM screening of all frames at once guesses the active sets (GEMMs with one
+    shared Hessian when no marker is missing), one batched exact solve on each guessed free set
+    is checked against the KKT conditions, and the frames that fail continue in a primal
+    active-set method (Lawson-Hanson style) in a ``lax.while_loop`` with an iteration cap,
+    compacted into batches of frames; ``status`` reports frames that hit the cap. Accuracy follows the conditioning of the bank: the normal equations square
     it, so use float64 (x64) or a ridge for badly conditioned banks in float32.
 
     Parameters
@@ -1058,6 +1060,9 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         Active-set iteration cap (default ``3 K + 10``).
     admm_iterations : int
         ADMM iterations for ``smoothness > 0`` with ``"convex"``, ``"box"``, ``"nonneg"``.
+    screen_iterations : int >= 0
+        ADMM screening iterations of the bounded solvers (speed only: every frame's result is
+        an exact KKT point either way); 0 runs the exact active-set method alone.
 
     Returns
     -------

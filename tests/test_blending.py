@@ -192,7 +192,7 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
     _FALLBACK_CHUNK frames, so the compaction loop runs several rounds."""
     from facemocap_jax import blending
 
-    tt = 150
+    tt = 30 * T
     assert tt > 2 * blending._FALLBACK_CHUNK
     db = make_bank(40, k=K, m=M, dtype=np.float64)
     a, n0 = feature_matrix(db)
@@ -202,7 +202,9 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
         w_true /= w_true.sum(-1, keepdims=True)
     d = w_true @ a.T + 0.2 * rng.normal(size=(tt, a.shape[0]))
     t = (d + n0).reshape(tt, -1, 3)
-    screened = fm.lsq_blend(db, t, constraint=constraint)
+    # the screened path in slices of T frames (reuses the compilation of the tests above)
+    parts = [fm.lsq_blend(db, t[i:i + T], constraint=constraint) for i in range(0, tt, T)]
+    screened = fm.LSQResult(*(np.concatenate(x) for x in zip(*parts)))
     exact = fm.lsq_blend(db, t, constraint=constraint, screen_iterations=0)
     for r in (screened, exact):
         assert np.all(np.asarray(r.status) == 0)
