@@ -24,10 +24,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _harness import data_dir, header, row, time_jax, time_ref  # noqa: E402
-
 import jax  # noqa: E402
 import scipy.optimize as so  # noqa: E402
+from _harness import data_dir, header, row, time_jax, time_ref  # noqa: E402
 
 import facemocap_jax as fm  # noqa: E402
 

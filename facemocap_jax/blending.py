@@ -117,6 +117,19 @@ class LSQResult(NamedTuple):
 # helpers
 
 
+def _common_float(a, b):
+    """The wider of two float dtypes (explicit, so it holds under strict dtype promotion)."""
+    return jnp.dtype(np.promote_types(a, b))
+
+
+def _check_weights(databank, weights):
+    w = float_array(weights, "weights", finite=True, allow_nan=False)
+    if w.ndim < 1 or w.shape[-1] != databank.n_examples:
+        raise ValueError(f"weights must have shape (..., K) with K = {databank.n_examples}, "
+                         f"got {tuple(w.shape)}")
+    return w
+
+
 def _check_databank(databank):
     if not isinstance(databank, Databank):
         raise ValueError(f"databank must be a facemocap_jax.Databank, got "
@@ -144,7 +157,7 @@ def _targets(databank, targets, name="targets"):
     single = t.ndim == 2
     if single:
         t = t[None]
-    dtype = jnp.result_type(t.dtype, databank.neutral.dtype)
+    dtype = _common_float(t.dtype, databank.neutral.dtype)
     return t.astype(dtype), single, dtype
 
 
@@ -170,7 +183,7 @@ def _rms(sse, count, dtype):
 
 @jax.jit
 def _blend_impl(databank, w):
-    dtype = jnp.result_type(w.dtype, databank.neutral.dtype)
+    dtype = _common_float(w.dtype, databank.neutral.dtype)
     k, v = databank.examples.shape[0], databank.neutral.shape[0]
     n = databank.neutral.astype(dtype)
     deltas = (databank.examples.astype(dtype) - n[None]).reshape(k, 3 * v)
@@ -196,16 +209,12 @@ def blend(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, ".
         Blended faces; dtype is the common float type of ``weights`` and the databank.
     """
     _check_databank(databank)
-    w = float_array(weights, "weights")
-    if w.ndim < 1 or w.shape[-1] != databank.n_examples:
-        raise ValueError(f"weights must have shape (..., K) with K = {databank.n_examples}, "
-                         f"got {tuple(w.shape)}")
-    return _blend_impl(databank, w)
+    return _blend_impl(databank, _check_weights(databank, weights))
 
 
 @jax.jit
 def _blend_features_impl(databank, w):
-    dtype = jnp.result_type(w.dtype, databank.neutral.dtype)
+    dtype = _common_float(w.dtype, databank.neutral.dtype)
     b, n0 = _feature_map(databank, dtype)
     k, m = b.shape[0], databank.feature_idx.shape[0]
     lead = w.shape[:-1]
@@ -227,11 +236,7 @@ def blend_features(databank: Databank, weights: Float[Array, "... K"]) -> Float[
         ``blend(databank, weights)[..., feature_idx, :]``.
     """
     _check_databank(databank)
-    w = float_array(weights, "weights")
-    if w.ndim < 1 or w.shape[-1] != databank.n_examples:
-        raise ValueError(f"weights must have shape (..., K) with K = {databank.n_examples}, "
-                         f"got {tuple(w.shape)}")
-    return _blend_features_impl(databank, w)
+    return _blend_features_impl(databank, _check_weights(databank, weights))
 
 
 @jax.jit
@@ -242,7 +247,7 @@ def _fitness_impl(databank, w, t):
     return _rms((r * r).sum(-1), count, dtype)
 
 
-def blend_fitness(databank: Databank, weights, targets) -> Float[Array, "..."]:
+def blend_fitness(databank: Databank, weights, targets) -> Float[Array, ...]:
     """The solvers' fitness: RMS feature-point distance over present (non-NaN) markers.
 
     Parameters
@@ -1166,7 +1171,7 @@ def _load_ict(model):
     if isinstance(model, (str, os.PathLike)):
         path = Path(model)
         if not path.is_file():
-            raise ValueError(f"ict model path {str(path)!r} does not exist")
+            raise FileNotFoundError(f"ict model path {str(path)!r} does not exist")
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
     if hasattr(model, "_asdict"):  # datasets.ICTModel
@@ -1461,6 +1466,9 @@ def databank_from_synthetic(face=None, *, feature_names: Sequence[str] | None = 
     if enames is None:
         enames = [f"expression{i}" for i in range(expr.shape[0])]
     enames = [str(e) for e in enames]
+    if isinstance(feature_names, str):
+        raise ValueError(f"feature_names must be a sequence of names, got the string "
+                         f"{feature_names!r}")
     if feature_names is None:
         from . import mpeg4
 

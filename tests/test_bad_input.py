@@ -294,3 +294,26 @@ def test_numeric_strings_are_not_numbers():
         check_positive("2", "iterations", integer=True)
     with pytest.raises(ValueError, match="rate"):
         fm.MarkerTake(positions=np.zeros((2, 1, 3)), names=["a"], rate="60")
+
+
+def test_blend_rejects_nan_weights_and_promotes_dtypes():
+    bank = fm.databank_from_synthetic(fm.datasets.synthetic_face(n_rings=16, n_segments=16),
+                                      feature_names=fm.mpeg4.DEFAULT_MARKERS)
+    w = np.zeros((2, bank.n_examples), np.float32)
+    w[1, 0] = np.nan
+    for f in (fm.blend, fm.blend_features):
+        with pytest.raises(ValueError, match="weights must not contain NaN"):
+            f(bank, w)
+    with jax.enable_x64(True):
+        out = fm.blend(bank, np.full((1, bank.n_examples), 1.0 / bank.n_examples))
+        assert out.dtype == np.float64  # float32 bank, float64 weights: the wider type
+        t = np.asarray(bank.neutral)[np.asarray(bank.feature_idx)].astype(np.float64)
+        res = fm.lsq_blend(bank, t, constraint="convex")
+        assert bool(res.valid) and float(res.fitness) < 1e-6
+
+
+def test_databank_builders_reject_bad_names_and_paths(tmp_path):
+    with pytest.raises(ValueError, match="feature_names must be a sequence"):
+        fm.databank_from_synthetic(feature_names="4.1")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        fm.databank_from_ict(tmp_path / "nope.npz")

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import scipy.optimize as so
 import trimesh
+from conftest import tol
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import facemocap_jax as fm
-from conftest import tol
 
 # ----------------------------------------------------------------------------------------------
 # helpers
