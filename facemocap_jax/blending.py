@@ -539,6 +539,49 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
 _TIGHT = 10
 
 
+def _step_and_release(w, p, free, lo, hi, atlo, athi, h, habs, g, nua, factor):
+    """One primal active-set move shared by both phases.
+
+    Takes the largest feasible step along ``p`` (the free block's Newton direction); if a bound
+    blocks it, that variable j goes onto the bound. Otherwise, at the new point, the active bound
+    whose multiplier most violates the KKT sign condition (beyond ``_kkt_tol(..., factor)``) is
+    released (variable r). Returns ``(w_new, atlo_new, athi_new, j, r, blocked, optimal,
+    release)``.
+    """
+    dtype = w.dtype
+    zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+    inf = jnp.full((), jnp.inf, dtype)
+    idx = jnp.arange(w.shape[0])
+    neg = free & (p < zero)
+    pos = free & (p > zero)
+    alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
+    ahi = jnp.where(pos, (hi - w) / jnp.where(pos, p, one), inf)
+    amin = jnp.minimum(alo, ahi)
+    j = jnp.argmin(amin)
+    alpha = jnp.clip(amin[j], zero, one)
+    blocked = amin[j] < one
+    w_new = w + alpha * p
+    # blocked: put variable j on its bound
+    to_lo = blocked & (alo[j] <= ahi[j])
+    to_hi = blocked & ~(alo[j] <= ahi[j])
+    onej = idx == j
+    w_new = jnp.where(onej & to_lo, lo, jnp.where(onej & to_hi, hi, w_new))
+    w_new = jnp.clip(w_new, lo, hi)
+    atlo_n = atlo | (onej & to_lo)
+    athi_n = athi | (onej & to_hi)
+    # stationary: multipliers of active bounds at the new point; > 0 means release
+    grn = h @ w_new - g + nua
+    tol = _kkt_tol(habs, w_new, g, nua, factor)
+    viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))
+    r = jnp.argmax(viol)
+    opt = viol[r] <= zero
+    release = (~blocked) & (~opt)
+    onr = idx == r
+    atlo_n = jnp.where(release & onr, False, atlo_n)
+    athi_n = jnp.where(release & onr, False, athi_n)
+    return w_new, atlo_n, athi_n, j, r, blocked, opt, release
+
+
 def _kkt_tol(habs, w, g, nua, factor=100):
     """Per-variable tolerance of a bound multiplier: ``factor`` eps times the smaller of the frame's
     scale and the magnitude of the terms summed into the gradient ``H w - g + nu a`` (its
@@ -566,7 +609,6 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     eye = jnp.eye(k, dtype=dtype)
     zero = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
-    inf = jnp.full((), jnp.inf, dtype)
 
     def kkt(w, atlo, athi):
         free = ~(atlo | athi)
@@ -596,33 +638,8 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         bad = ~jnp.isfinite(p).all()  # the free block's Cholesky broke down (not PD in float)
         p = jnp.where(bad, zero, p)
         # largest feasible step along p
-        neg = free & (p < zero)
-        pos = free & (p > zero)
-        alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
-        ahi = jnp.where(pos, (hi - w) / jnp.where(pos, p, one), inf)
-        amin = jnp.minimum(alo, ahi)
-        j = jnp.argmin(amin)
-        alpha = jnp.clip(amin[j], zero, one)
-        blocked = amin[j] < one
-        w_new = w + alpha * p
-        # blocked: put variable j on its bound
-        to_lo = blocked & (alo[j] <= ahi[j])
-        to_hi = blocked & ~(alo[j] <= ahi[j])
-        onej = jnp.arange(k) == j
-        w_new = jnp.where(onej & to_lo, lo, jnp.where(onej & to_hi, hi, w_new))
-        w_new = jnp.clip(w_new, lo, hi)
-        atlo_n = atlo | (onej & to_lo)
-        athi_n = athi | (onej & to_hi)
-        # stationary: multipliers of active bounds at the new point
-        grn = h @ w_new - g + nu * a
-        tol = _kkt_tol(habs, w_new, g, nu * a)
-        viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))  # > 0: release
-        r = jnp.argmax(viol)
-        opt = viol[r] <= zero
-        release = (~blocked) & (~opt)
-        onr = jnp.arange(k) == r
-        atlo_n = jnp.where(release & onr, False, atlo_n)
-        athi_n = jnp.where(release & onr, False, athi_n)
+        w_new, atlo_n, athi_n, j, r, blocked, opt, release = _step_and_release(
+            w, p, free, lo, hi, atlo, athi, h, habs, g, nu * a, 100)
         done = (~blocked) & opt & ~bad
         return w_new, atlo_n, athi_n, jnp.where(bad, max_iter, it + 1), done
 
@@ -647,7 +664,6 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     eye = jnp.eye(k, dtype=dtype)
     zero = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
-    inf = jnp.full((), jnp.inf, dtype)
     ar = jnp.arange(k)
     free0 = ~(atlo0 | athi0)
     ff = free0[:, None] & free0[None, :]
@@ -675,31 +691,9 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         bad = ~(jnp.isfinite(p).all() & jnp.isfinite(nu))  # drifted inverse: stop here
         p = jnp.where(bad, zero, p)
         nu = jnp.where(bad, zero, nu)
-        neg = free & (p < zero)
-        pos = free & (p > zero)
-        alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
-        ahi = jnp.where(pos, (hi - w) / jnp.where(pos, p, one), inf)
-        amin = jnp.minimum(alo, ahi)
-        j = jnp.argmin(amin)
-        alpha = jnp.clip(amin[j], zero, one)
-        blocked = amin[j] < one
-        w_new = w + alpha * p
-        to_lo = blocked & (alo[j] <= ahi[j])
-        to_hi = blocked & ~(alo[j] <= ahi[j])
-        onej = ar == j
-        w_new = jnp.where(onej & to_lo, lo, jnp.where(onej & to_hi, hi, w_new))
-        w_new = jnp.clip(w_new, lo, hi)
-        atlo_n = atlo | (onej & to_lo)
-        athi_n = athi | (onej & to_hi)
-        grn = h @ w_new - g + nu * a
-        tol = _kkt_tol(habs, w_new, g, nu * a, _TIGHT)
-        viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))
-        r = jnp.argmax(viol)
-        opt = viol[r] <= zero
-        release = (~blocked) & (~opt)
+        w_new, atlo_n, athi_n, j, r, blocked, opt, release = _step_and_release(
+            w, p, free, lo, hi, atlo, athi, h, habs, g, nu * a, _TIGHT)
         onr = ar == r
-        atlo_n = jnp.where(release & onr, False, atlo_n)
-        athi_n = jnp.where(release & onr, False, athi_n)
         # downdate (j fixed): minv - minv[:, j] minv[j, :] / minv[j, j]
         mj = minv[:, j]
         mjj = jnp.where(mj[j] != zero, mj[j], one)
