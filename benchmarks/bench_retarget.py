@@ -242,7 +242,7 @@ def render(root, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lm = Path(__file__).resolve().parents[1] / "tests" / "data" / "lee_perry_smith_landmarks.json"
+    lm = Path(__file__).resolve().parents[1] / "tests" / "data" / "scan_landmarks_lps.json"
     src, tgt, cmap, names, sf, out, map_s = lps_clone(root, lm)
     print(f"# Lee Perry-Smith: clone_map {map_s:.2f} s, V={src.n_vertices} -> V'={tgt.n_vertices}, "
           f"median scale {float(np.median(np.asarray(cmap.scales)[:, 0])):.3f} scan units/cm, "
