@@ -12,7 +12,7 @@ import trimesh
 import facemocap_jax as fm
 from facemocap_jax import subdivision as sd
 
-LANDMARKS = Path(__file__).parent / "data" / "lee_perry_smith_landmarks.json"
+LANDMARKS = Path(__file__).parent / "data" / "scan_landmarks_lps.json"
 
 
 def _ict(data_dir):

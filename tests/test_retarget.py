@@ -495,7 +495,7 @@ def test_ict_identity_transfer(data_dir):
 # ---------------------------------------------------------------------------------------------
 
 def _lps_landmarks():
-    path = REPO / "tests" / "data" / "lee_perry_smith_landmarks.json"
+    path = REPO / "tests" / "data" / "scan_landmarks_lps.json"
     if not path.is_file():
         pytest.skip(f"{path} not written yet")
     d = json.loads(path.read_text())
