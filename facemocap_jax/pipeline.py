@@ -112,7 +112,9 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     Parameters
     ----------
     take : MarkerTake
-        The capture; must hold the rigid markers and the databank's feature markers (by name).
+        The capture; must hold the rigid markers and at least 3 of the databank's feature
+        markers (by name). Feature points with no marker in the take are left out of the fit
+        (NaN targets), so a smaller marker set (e.g. AnimFace's 26 mapped markers) works.
     databank : Databank
         Consistent-topology examples; ``databank.feature_names`` are looked up in ``take.names``.
     rigid : sequence of str
@@ -160,17 +162,22 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         scale = check_positive(scale, "scale")
     if solver == "ga" and key is None:
         raise ValueError("key must be a jax PRNG key when solver='ga', got None")
-    missing = [n for n in databank.feature_names if n not in take.names]
-    if missing:
-        raise ValueError(f"take must hold every databank feature marker; missing {missing} "
-                         f"(take has {list(take.names)})")
+    present = [n for n in databank.feature_names if n in take.names]
+    if len(present) < 3:
+        missing = [n for n in databank.feature_names if n not in take.names]
+        raise ValueError(f"take must hold at least 3 of the databank's feature markers; missing "
+                         f"{missing} (take has {list(take.names)})")
     if reference_frame == "auto":
         reference_frame = select_reference_frame(take, rigid=rigid)
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
                              translation=translation)
-    cols = np.asarray(take.index(list(databank.feature_names)), dtype=np.int64)
-    stab = np.asarray(norm.stabilized)[:, cols]
-    motion = np.asarray(norm.motion)[:, cols]
+    # Databank feature points the take has no marker for are NaN targets: the solvers leave them
+    # out of every frame's fitness (a marker set smaller than the databank's, e.g. AnimFace).
+    have = np.asarray([n in take.names for n in databank.feature_names])
+    cols = np.asarray([take.index(n) if n in take.names else 0 for n in databank.feature_names],
+                      dtype=np.int64)
+    stab = np.where(have[None, :, None], np.asarray(norm.stabilized)[:, cols], np.nan)
+    motion = np.where(have[None, :, None], np.asarray(norm.motion)[:, cols], np.nan)
     model = np.asarray(databank.neutral)[np.asarray(databank.feature_idx)]
     mocap_neutral = stab[reference_frame]
 
@@ -181,21 +188,30 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                 for p in pairs):
             raise ValueError(f"scale_pairs must be a sequence of (name, name) pairs, got "
                              f"{scale_pairs!r}")
-        pairs = [p for p in pairs if p[0] in databank.feature_names and p[1] in databank.feature_names]
+        pairs = [p for p in pairs if p[0] in present and p[1] in present]
         if not pairs:
-            raise ValueError("no scale pair has both markers in the databank's feature_names; "
-                             "pass scale= or scale_pairs=")
+            raise ValueError("no scale pair has both markers in the take and in the databank's "
+                             "feature_names; pass scale= or scale_pairs=")
         scale = float(scale_factor(mocap_neutral, model, pairs, names=databank.feature_names))
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     dt = np.asarray(databank.neutral).dtype
     targets = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, motion)).astype(dt)
     targets = jnp.asarray(targets)
 
+    # Solve on the feature points the take has (the solvers' unmasked fast path); the result's
+    # targets keep NaN for the others.
+    solve_bank = databank
+    if not have.all():
+        solve_bank = Databank(neutral=databank.neutral, examples=databank.examples,
+                              faces=databank.faces,
+                              feature_idx=np.asarray(databank.feature_idx)[have],
+                              feature_names=tuple(present), example_names=databank.example_names)
+    solve_targets = targets[:, np.flatnonzero(have)]
     if solver == "ga":
-        res = ga_blend(databank, targets, key=key, generations=generations,
+        res = ga_blend(solve_bank, solve_targets, key=key, generations=generations,
                        offspring_per_generation=offspring_per_generation)
     else:
-        res = lsq_blend(databank, targets, constraint=constraint)
+        res = lsq_blend(solve_bank, solve_targets, constraint=constraint)
     valid = jnp.asarray(norm.valid) & jnp.asarray(res.valid)
     frames = blend(databank, res.weights)
     performer = None

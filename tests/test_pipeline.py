@@ -101,6 +101,49 @@ def test_bad_input(face, bank):
         fm.reconstruct(st.take, bank, solver="ga")
     with pytest.raises(ValueError, match="solver"):
         fm.reconstruct(st.take, bank, solver="simplex")
-    small = st.take.select(st.take.names[:10] + mpeg4.HEAD_MARKERS)
-    with pytest.raises(ValueError, match="missing"):
+    small = st.take.select(st.take.names[:2] + mpeg4.HEAD_MARKERS)
+    with pytest.raises(ValueError, match="at least 3"):
         fm.reconstruct(small, bank, solver="lsq")
+
+
+def test_take_with_fewer_markers_than_the_databank(face, bank):
+    """Feature points without a marker are left out of the fit, not an error."""
+    st = _take(face)
+    keep = [n for n in st.take.names if n not in ("5.1", "5.2", "5.3", "5.4", "2.13", "2.14")]
+    rec = fm.reconstruct(st.take.select(keep), bank, solver="lsq", reference_frame=0)
+    missing = [bank.feature_names.index(n) for n in ("5.1", "5.2", "2.13")]
+    assert np.isnan(np.asarray(rec.targets)[:, missing]).all()
+    assert np.asarray(rec.valid).all()
+    # the same as a databank that only has the markers the take has
+    sub = [n for n in mpeg4.DEFAULT_MARKERS if n in keep]
+    small = fm.databank_from_synthetic(face, feature_names=sub)
+    ref = fm.reconstruct(st.take.select(keep), small, solver="lsq", reference_frame=0)
+    cols = [bank.feature_names.index(n) for n in sub]
+    np.testing.assert_allclose(np.asarray(rec.targets)[:, cols], np.asarray(ref.targets),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rec.fitness), np.asarray(ref.fitness), atol=1e-5)
+    # float32, weakly determined directions: the blends agree to 10 micrometres
+    np.testing.assert_allclose(np.asarray(rec.frames), np.asarray(ref.frames), atol=1e-3)
+    assert rec.scale == pytest.approx(ref.scale, rel=1e-6)
+
+
+def test_real_animface_take_on_the_ict_bank(data_dir):
+    """AnimFace Jaw take (real markers, no jig) -> ICT 53-shape bank, end to end."""
+    take = fm.datasets.load_animface(data_dir, take="Jaw").frames(0, 600)
+    take = mpeg4.animface_to_mpeg4(take, keep=mpeg4.ANIMFACE_RIGID)
+    bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="shapes53")
+    rec = fm.reconstruct(take, bank, rigid=mpeg4.ANIMFACE_RIGID, translation="rigid",
+                         reference_frame="auto", solver="lsq", constraint="box")
+    valid = np.asarray(rec.valid)
+    assert valid.all()
+    assert 0.5 < rec.scale < 1.0  # AnimFace's face is larger than ICT's (eye ring 11.6 cm vs 8.9)
+    fit = np.asarray(rec.fitness)[valid]           # cm, over the markers the take has
+    motion = np.asarray(rec.targets) - np.asarray(rec.targets)[rec.reference_frame][None]
+    motion_rms = np.sqrt(np.nanmean(np.sum(motion ** 2, -1), axis=1))
+    open_mouth = motion_rms > 0.5                  # frames with the jaw clearly open
+    assert open_mouth.sum() > 50
+    # the blend follows the real jaw motion: fit error well below the motion it explains
+    assert np.median(fit[open_mouth] / motion_rms[open_mouth]) < 0.5
+    w = np.asarray(rec.weights)
+    jaw = bank.example_names.index("jawOpen")
+    assert w[open_mouth, jaw].mean() > 3 * w[~open_mouth, jaw].mean()
