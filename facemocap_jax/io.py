@@ -461,6 +461,19 @@ def _frames_faces(frames, faces) -> tuple[np.ndarray, np.ndarray]:
     return fr, fa
 
 
+def _read_npz(p: Path, keys, error, *, optional=()) -> dict:
+    """The named arrays of an ``.npz`` file (no pickles); ``error`` names what is wrong."""
+    try:
+        z = np.load(str(p), allow_pickle=False)
+    except Exception as err:
+        raise error(f"{str(p)!r} is not an npz file: {err}") from None
+    with z:
+        missing = [k for k in keys if k not in z.files]
+        if missing:
+            raise error(f"{str(p)!r} lacks the arrays {missing} (has {z.files})")
+        return {k: z[k] for k in (*keys, *optional) if k in z.files}
+
+
 def save_animation(path, frames, faces, *, rate: float = 30.0, valid=None,
                    compress: bool = True) -> None:
     """Write a dense animation as an ``.npz`` file (the command line's output format).
@@ -520,16 +533,9 @@ def load_animation(path) -> Animation:
         (T,) bool.
     """
     p = _read_path(path, "animation file")
-    try:
-        z = np.load(str(p), allow_pickle=False)
-    except Exception as err:
-        raise MeshFormatError(f"{str(p)!r} is not an npz file: {err}") from None
-    with z:
-        missing = [k for k in ("vertices", "faces", "rate") if k not in z.files]
-        if missing:
-            raise MeshFormatError(f"{str(p)!r} lacks the arrays {missing} (has {z.files})")
-        v, f, rate = z["vertices"], z["faces"], z["rate"]
-        ok = z["valid"] if "valid" in z.files else np.ones(v.shape[:1], dtype=bool)
+    z = _read_npz(p, ("vertices", "faces", "rate"), MeshFormatError, optional=("valid",))
+    v, f, rate = z["vertices"], z["faces"], z["rate"]
+    ok = z["valid"] if "valid" in z else np.ones(v.shape[:1], dtype=bool)
     try:
         v, f = _frames_faces(v, f)
         rate = check_positive(rate, "rate")
@@ -1176,17 +1182,10 @@ def save_marker_csv(take: MarkerTake, path, *, units: str = "cm") -> None:
 def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
     check_option(units, "units", tuple(_UNITS_TO_CM))
     factor = _unit_factor(file_units, units, p)
-    try:
-        z = np.load(str(p), allow_pickle=False)
-    except Exception as err:
-        raise MarkerFormatError(f"{str(p)!r} is not an npz file: {err}") from None
-    with z:
-        missing = [k for k in ("markers", "marker_names", "frame_rate") if k not in z.files]
-        if missing:
-            raise MarkerFormatError(f"{str(p)!r} lacks the arrays {missing} (has {z.files})")
-        pos = np.array(z["markers"], dtype=np.float64)
-        names = [str(n) for n in z["marker_names"]]
-        rate = float(np.ravel(z["frame_rate"])[0])
+    z = _read_npz(p, ("markers", "marker_names", "frame_rate"), MarkerFormatError)
+    pos = np.array(z["markers"], dtype=np.float64)
+    names = [str(n) for n in z["marker_names"]]
+    rate = float(np.ravel(z["frame_rate"])[0])
     if pos.ndim != 3 or pos.shape[-1] != 3 or pos.shape[1] != len(names):
         raise MarkerFormatError(f"{str(p)!r}: markers must be (T, M, 3) with M = "
                                 f"{len(names)} names, got {pos.shape}")

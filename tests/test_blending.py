@@ -593,8 +593,6 @@ def test_databank_from_meshes(tmp_path):
 def test_databank_from_synthetic():
     from facemocap_jax import datasets
 
-    if not hasattr(datasets, "synthetic_face"):
-        pytest.skip("datasets.synthetic_face not available yet")
     face = datasets.synthetic_face()
     bank = fm.databank_from_synthetic(face)
     assert bank.n_examples == len(face.expression_names) + 1

@@ -496,8 +496,6 @@ def test_ict_identity_transfer(data_dir):
 
 def _lps_landmarks():
     path = REPO / "tests" / "data" / "scan_landmarks_lps.json"
-    if not path.is_file():
-        pytest.skip(f"{path} not written yet")
     d = json.loads(path.read_text())
     return np.asarray(d["ict_vertex_ids"]), np.asarray(d["scan_vertex_ids"])
 
