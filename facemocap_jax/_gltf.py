@@ -1,0 +1,339 @@
+"""glTF 2.0 export and import of :class:`~facemocap_jax.Animation` (through pygltflib).
+
+Layout written (one binary buffer):
+
+* one mesh, one primitive: ``POSITION`` and ``NORMAL`` of the neutral (metres, float32),
+  ``indices`` (uint32), one morph target per basis element (``POSITION`` deltas), named in
+  ``mesh.extras.targetNames`` (what Blender turns into shape-key names and three.js into
+  ``morphTargetDictionary``);
+* one animation ``"facemocap"``: the ``weights`` of the mesh node sampled at every frame of the
+  take (``LINEAR``; times ``t / rate`` seconds);
+* optionally, the take's markers as animated empty nodes under a ``"markers"`` node: captured
+  markers ``marker:<name>`` and solved surface points ``solved:<name>`` (``translation``
+  ``LINEAR``; a missing sample holds the last position and the node's ``scale`` drops to 0 over
+  the gap, ``STEP``);
+* ``scenes[0].extras.facemocap``: ``rate``, ``n_frames``, the source ``units``, the ranges of
+  invalid frames and the library version, so :func:`read_gltf` restores the animation.
+
+glTF's unit is the metre: positions are scaled from the animation's ``units``.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pygltflib
+
+from .animation import Animation
+
+__all__: list[str] = []
+
+_TO_METRES = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+_FLOAT, _UINT = 5126, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (float64); an isolated vertex gets +z."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(n, f[:, c], fn)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    out = np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0)
+    out[length[:, 0] == 0] = (0.0, 0.0, 1.0)
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[list[int]]:
+    """[start, stop) ranges where ``mask`` is True."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    d = np.flatnonzero(m[1:] != m[:-1])
+    return [[int(a), int(b)] for a, b in zip(d[::2], d[1::2])]
+
+
+def _hold(x: np.ndarray) -> np.ndarray:
+    """Fill NaN rows of a (T, 3) track with the last present row (the first present before it);
+    all-missing tracks become zeros."""
+    ok = np.isfinite(x).all(axis=1)
+    if not ok.any():
+        return np.zeros_like(x)
+    idx = np.where(ok, np.arange(len(x)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    idx[: int(np.argmax(ok))] = int(np.argmax(ok))
+    return x[idx]
+
+
+class _Blob:
+    """The binary buffer under construction: 4-byte aligned views."""
+
+    def __init__(self):
+        self.parts: list[bytes] = []
+        self.size = 0
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def view(self, data: np.ndarray, target: int | None = None) -> int:
+        raw = np.ascontiguousarray(data).tobytes()
+        pad = (-self.size) % 4
+        if pad:
+            self.parts.append(b"\0" * pad)
+            self.size += pad
+        v = {"buffer": 0, "byteOffset": self.size, "byteLength": len(raw)}
+        if target is not None:
+            v["target"] = target
+        self.parts.append(raw)
+        self.size += len(raw)
+        self.views.append(v)
+        return len(self.views) - 1
+
+    def accessor(self, view: int, count: int, kind: str, component: int = _FLOAT, *,
+                 offset: int = 0, minmax: np.ndarray | None = None) -> int:
+        a = {"bufferView": view, "componentType": component, "count": int(count), "type": kind}
+        if offset:
+            a["byteOffset"] = int(offset)
+        if minmax is not None:
+            mm = np.asarray(minmax, np.float32).reshape(count, -1)
+            a["min"] = [float(x) for x in mm.min(axis=0)]
+            a["max"] = [float(x) for x in mm.max(axis=0)]
+        self.accessors.append(a)
+        return len(self.accessors) - 1
+
+    def data(self) -> bytes:
+        out = b"".join(self.parts)
+        return out + b"\0" * ((-len(out)) % 4)
+
+
+def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
+                  ) -> tuple[dict, bytes]:
+    """The glTF JSON (as a dict) and binary buffer of ``anim``."""
+    from . import __version__
+
+    if anim.n_basis == 0:
+        raise ValueError("anim must be a linear animation (J >= 1 basis elements) for glTF "
+                         "morph targets; a dense animation (J = 0) can be saved as .npz or "
+                         "an OBJ folder")
+    s = _TO_METRES[anim.units]
+    t, j = anim.n_frames, anim.n_basis
+    blob = _Blob()
+    neutral = (np.asarray(anim.neutral, np.float64) * s).astype(np.float32)
+    faces = np.asarray(anim.faces, np.uint32)
+    v = neutral.shape[0]
+    idx = blob.accessor(blob.view(faces.reshape(-1), _ELEMENT_ARRAY_BUFFER), faces.size,
+                        "SCALAR", _UINT)
+    idx_acc = blob.accessors[idx]
+    idx_acc["min"], idx_acc["max"] = [int(faces.min())], [int(faces.max())]
+    pos = blob.accessor(blob.view(neutral, _ARRAY_BUFFER), v, "VEC3", minmax=neutral)
+    nrm = vertex_normals(neutral, faces).astype(np.float32)
+    nor = blob.accessor(blob.view(nrm, _ARRAY_BUFFER), v, "VEC3")
+    basis = (np.asarray(anim.basis, np.float64) * s).astype(np.float32)
+    targets = [{"POSITION": blob.accessor(blob.view(basis[k], _ARRAY_BUFFER), v, "VEC3",
+                                          minmax=basis[k])} for k in range(j)]
+    times = (np.arange(t, dtype=np.float64) / anim.rate).astype(np.float32)
+    tacc = blob.accessor(blob.view(times), t, "SCALAR", minmax=times)
+    coeff = np.asarray(anim.coefficients, np.float32)
+    wacc = blob.accessor(blob.view(coeff), t * j, "SCALAR")
+    nodes = [{"name": name, "mesh": 0}]
+    samplers = [{"input": tacc, "output": wacc, "interpolation": "LINEAR"}]
+    channels = [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]
+    if markers:
+        tracks = [("marker", anim.markers), ("solved", anim.solved_markers)]
+        children = []
+        for prefix, arr in tracks:
+            if arr is None:
+                continue
+            a = np.asarray(arr, np.float64) * s
+            for m, mname in enumerate(anim.marker_names):
+                x = a[:, m]
+                ok = np.isfinite(x).all(axis=1)
+                held = _hold(x).astype(np.float32)
+                node = {"name": f"{prefix}:{mname}", "translation": [float(c) for c in held[0]]}
+                nodes.append(node)
+                ni = len(nodes) - 1
+                children.append(ni)
+                out = blob.accessor(blob.view(held), t, "VEC3")
+                samplers.append({"input": tacc, "output": out, "interpolation": "LINEAR"})
+                channels.append({"sampler": len(samplers) - 1,
+                                 "target": {"node": ni, "path": "translation"}})
+                if not ok.all():  # visibility by scale, keyed only where it changes
+                    change = np.flatnonzero(np.concatenate([[True], ok[1:] != ok[:-1]]))
+                    kt = times[change]
+                    ks = np.repeat(ok[change].astype(np.float32)[:, None], 3, axis=1)
+                    kin = blob.accessor(blob.view(kt), len(kt), "SCALAR", minmax=kt)
+                    kout = blob.accessor(blob.view(ks), len(kt), "VEC3")
+                    samplers.append({"input": kin, "output": kout, "interpolation": "STEP"})
+                    channels.append({"sampler": len(samplers) - 1,
+                                     "target": {"node": ni, "path": "scale"}})
+        if children:
+            nodes.append({"name": "markers", "children": children})
+    roots = [0] + ([len(nodes) - 1] if len(nodes) > 1 else [])
+    info = {"rate": float(anim.rate), "n_frames": t, "units": anim.units,
+            "invalid": _runs(~np.asarray(anim.valid)), "basis_names": list(anim.basis_names),
+            "marker_names": list(anim.marker_names), "generator": f"facemocap_jax {__version__}"}
+    doc = {
+        "asset": {"version": "2.0", "generator": f"facemocap_jax {__version__}"},
+        "scene": 0,
+        "scenes": [{"nodes": roots, "extras": {"facemocap": info}}],
+        "nodes": nodes,
+        "meshes": [{"name": name, "primitives": [{
+            "attributes": {"POSITION": pos, "NORMAL": nor}, "indices": idx, "mode": 4,
+            "targets": targets}], "weights": [0.0] * j,
+            "extras": {"targetNames": list(anim.basis_names)}}],
+        "animations": [{"name": "facemocap", "samplers": samplers, "channels": channels}],
+        "accessors": blob.accessors,
+        "bufferViews": blob.views,
+        "buffers": [{"byteLength": 0}],
+    }
+    data = blob.data()
+    doc["buffers"][0]["byteLength"] = len(data)
+    return doc, data
+
+
+def glb_bytes(doc: dict, data: bytes) -> bytes:
+    """Pack a glTF JSON dict and its buffer into GLB container bytes (pygltflib)."""
+    g = pygltflib.GLTF2.from_dict(doc)
+    g.set_binary_blob(data)
+    return b"".join(g.save_to_bytes())
+
+
+def write_gltf(anim: Animation, path: Path, write_bytes, *, markers: bool = True) -> None:
+    """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``), atomically each."""
+    doc, data = gltf_document(anim, markers=markers)
+    if path.suffix.lower() == ".glb":
+        write_bytes(path, glb_bytes(doc, data))
+        return
+    bin_path = path.with_suffix(".bin")
+    doc["buffers"][0]["uri"] = bin_path.name
+    write_bytes(bin_path, data)
+    write_bytes(path, pygltflib.GLTF2.from_dict(doc).to_json(indent=1).encode())
+
+
+# ----------------------------------------------------------------------------------------------
+# reading back
+
+
+def _parse(path: Path, error) -> tuple[dict, bytes]:
+    """JSON dict and binary buffer of a .glb or .gltf file (pygltflib parses the container)."""
+    raw = path.read_bytes()
+    try:
+        if raw[:4] == b"glTF":
+            g = pygltflib.GLTF2.load_from_bytes(raw)
+            data = g.binary_blob() or b""
+        else:
+            g = pygltflib.GLTF2.from_json(raw.decode("utf-8"))
+            data = b""
+    except Exception as err:
+        raise error(f"{str(path)!r} is not a glTF/GLB file: {type(err).__name__}: {err}") \
+            from None
+    doc = json.loads(g.to_json())
+    uri = (doc.get("buffers") or [{}])[0].get("uri")
+    if not data and uri:
+        if uri.startswith("data:"):
+            data = g.decode_data_uri(uri)
+        else:
+            bin_path = path.parent / uri
+            if "/" in uri or "\\" in uri or not bin_path.is_file():
+                raise error(f"{str(path)!r}: its buffer {uri!r} is not a file next to it")
+            data = bin_path.read_bytes()
+    return doc, data
+
+
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+_DTYPE = {5126: np.float32, 5125: np.uint32, 5123: np.uint16, 5121: np.uint8}
+
+
+def _accessor(doc: dict, data: bytes, i: int) -> np.ndarray:
+    a = doc["accessors"][i]
+    bv = doc["bufferViews"][a["bufferView"]]
+    dt = np.dtype(_DTYPE[a["componentType"]])
+    n = _NCOMP[a["type"]]
+    start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
+    stride = bv.get("byteStride", n * dt.itemsize)
+    count = a["count"]
+    if stride == n * dt.itemsize:
+        out = np.frombuffer(data, dt, count * n, start)
+    else:
+        rows = np.frombuffer(data, np.uint8, (count - 1) * stride + n * dt.itemsize, start)
+        out = np.lib.stride_tricks.as_strided(rows, (count, n * dt.itemsize), (stride, 1))
+        out = np.ascontiguousarray(out).view(dt)
+    return out.reshape(count, n) if n > 1 else out.reshape(count)
+
+
+def read_gltf(path: Path, error) -> Animation:
+    """An :class:`Animation` from a glTF/GLB written by :func:`write_gltf` (or any glTF whose
+    first mesh has morph targets and whose first animation drives their weights)."""
+    try:
+        doc, data = _parse(path, error)
+        mesh = doc["meshes"][0]
+        prim = mesh["primitives"][0]
+        info = doc.get("scenes", [{}])[doc.get("scene", 0)].get("extras", {}).get("facemocap", {})
+        units = info.get("units", "m")
+        s = 1.0 / _TO_METRES.get(units, 1.0)
+        neutral = _accessor(doc, data, prim["attributes"]["POSITION"]).astype(np.float64) * s
+        if "indices" in prim:
+            faces = _accessor(doc, data, prim["indices"]).astype(np.int64).reshape(-1, 3)
+        else:
+            faces = np.arange(neutral.shape[0]).reshape(-1, 3)
+        basis = np.stack([_accessor(doc, data, tg["POSITION"]) for tg in prim.get("targets", [])]
+                         ).astype(np.float64) * s
+        j = basis.shape[0]
+        node = next(i for i, n in enumerate(doc["nodes"]) if n.get("mesh") == 0)
+        anims = doc.get("animations", [])
+        ch = next(c for a in anims for c in a["channels"]
+                  if c["target"].get("node") == node and c["target"]["path"] == "weights")
+        owner = next(a for a in anims if ch in a["channels"])
+        sampler = owner["samplers"][ch["sampler"]]
+        times = _accessor(doc, data, sampler["input"]).astype(np.float64)
+        coeff = _accessor(doc, data, sampler["output"]).reshape(len(times), j)
+        rate = float(info.get("rate") or (1.0 / np.median(np.diff(times)) if len(times) > 1
+                                          else 30.0))
+        valid = np.ones(len(times), bool)
+        for a, b in info.get("invalid", []):
+            valid[a:b] = False
+        names = mesh.get("extras", {}).get("targetNames")
+        markers = solved = None
+        mnames = info.get("marker_names") or None
+        if mnames:
+            tracks = {"marker": {}, "solved": {}}
+            for c in (c for a in anims for c in a["channels"]):
+                nm = doc["nodes"][c["target"].get("node", 0)].get("name", "")
+                pre, _, mk = nm.partition(":")
+                if pre in tracks and c["target"]["path"] in ("translation", "scale"):
+                    smp = next(a for a in anims if c in a["channels"])["samplers"][c["sampler"]]
+                    tracks[pre].setdefault(mk, {})[c["target"]["path"]] = (
+                        _accessor(doc, data, smp["input"]), _accessor(doc, data, smp["output"]))
+            arrays = {}
+            for pre, tr in tracks.items():
+                if not tr:
+                    continue
+                arr = np.full((len(times), len(mnames), 3), np.nan)
+                for m, mk in enumerate(mnames):
+                    if "translation" not in tr.get(mk, {}):
+                        continue
+                    arr[:, m] = tr[mk]["translation"][1] * s
+                    if "scale" in tr[mk]:
+                        kt, ks = tr[mk]["scale"]
+                        key = np.searchsorted(kt, times.astype(np.float32), side="right") - 1
+                        hidden = ks[np.maximum(key, 0), 0] == 0
+                        arr[hidden, m] = np.nan
+                arrays[pre] = arr
+            markers, solved = arrays.get("marker"), arrays.get("solved")
+        dt = np.float32
+        return Animation(neutral.astype(dt), faces, basis.astype(dt), coeff.astype(dt), rate,
+                         basis_names=names, valid=valid,
+                         markers=None if markers is None else markers.astype(dt),
+                         solved_markers=None if solved is None else solved.astype(dt),
+                         marker_names=mnames if (markers is not None or solved is not None)
+                         else None, units=units if units in _TO_METRES else "m")
+    except error:
+        raise
+    except (KeyError, IndexError, StopIteration, ValueError, TypeError, json.JSONDecodeError,
+            struct.error) as err:
+        raise error(f"{str(path)!r} is not a glTF animation this library can read "
+                    f"(a mesh with morph targets and a weights animation): "
+                    f"{type(err).__name__}: {err}") from None
