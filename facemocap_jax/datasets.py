@@ -114,23 +114,9 @@ def _resolve(path, subdir: str, filenames: Sequence[str], what: str) -> Path:
 
 
 def _load_npz(file: Path, keys: Sequence[str], what: str) -> dict:
-    try:
-        z = np.load(file, allow_pickle=False)
-    except Exception as err:  # not a zip / not npz / truncated
-        raise ValueError(f"{what}: cannot read {str(file)!r} as an .npz archive ({err})") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ValueError(f"{what}: cannot read {str(file)!r} as an .npz archive (it holds a "
-                         "single array)")
-    with z:
-        have = set(z.files)
-        missing = [k for k in keys if k not in have]
-        if missing:
-            raise ValueError(f"{what}: {str(file)!r} is not the expected file; it lacks the "
-                             f"arrays {missing} (it has {sorted(have)})")
-        try:
-            return {k: z[k] for k in z.files}
-        except Exception as err:
-            raise ValueError(f"{what}: cannot read {str(file)!r} ({err})") from None
+    from .io._common import read_npz  # the one npz reader
+
+    return read_npz(file, keys, ValueError, optional="*", what=what)
 
 
 # --------------------------------------------------------------------------------------------

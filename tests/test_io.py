@@ -14,7 +14,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import facemocap_jax as fm
-from facemocap_jax import io as fio
 
 # ----------------------------------------------------------------------------------------------
 # helpers
@@ -310,12 +309,12 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
         assert Path(src).parent == tmp_path and Path(src).stat().st_size > 0
         raise _Boom("disk full")
 
-    monkeypatch.setattr(fio.os, "replace", failing_replace)
+    monkeypatch.setattr(os, "replace", failing_replace)
     for name, write in targets.items():
         with pytest.raises(_Boom):
             write(tmp_path / name)
         assert (tmp_path / name).read_bytes() == b"old content"
-    monkeypatch.setattr(fio.os, "replace", real_replace)
+    monkeypatch.setattr(os, "replace", real_replace)
 
     # a failure while the data are being written (ezc3d, numpy) leaves no partial temp file
     def half_write(self, path, *a, **k):
@@ -330,7 +329,7 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
         fh.write(b"partial")
         raise _Boom("crash mid-write")
 
-    monkeypatch.setattr(fio.np, "savez_compressed", half_savez)
+    monkeypatch.setattr(np, "savez_compressed", half_savez)
     with pytest.raises(_Boom):
         fm.save_animation(tmp_path / "new.npz", np.zeros((2, m.n_vertices, 3)), m.faces)
     assert _files(tmp_path) == sorted(targets)

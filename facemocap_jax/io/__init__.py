@@ -1,0 +1,79 @@
+"""Mesh, animation and marker I/O.
+
+Units
+-----
+The library's unit for marker positions is the **centimetre** (ICT-FaceKit and AnimFace are in
+cm). Every marker loader converts the file's units (C3D ``POINT:UNITS``, TRC ``Units``) to cm,
+unless ``units=`` asks for ``"mm"`` or ``"m"``. The writers store centimetres by default
+(``units="cm"``), so that a float32 take reads back bit for bit; pass ``units="mm"`` for tools that
+expect millimetres. Meshes are stored in whatever units their vertices are in (no scaling).
+
+dtypes
+------
+Loaders return float32 positions unless the user enabled x64 (then float64; a C3D file only
+holds float32 values, a text file as many digits as were written). Faces are int32.
+Writers never modify their inputs, and every file write is atomic: the data go to a temporary
+file in the destination folder, which then replaces the destination with ``os.replace``. On
+error nothing is left behind and an existing file is unchanged. The destination folder must
+exist.
+
+Formats
+-------
+Meshes: OBJ and OFF (own readers/writers, so the vertex count and order are exactly the file's
+``v`` lines; polygons are fan-triangulated ``(0, 1, 2), (0, 2, 3), ...``), PLY, GLB/glTF and STL
+through trimesh with ``process=False`` (STL stores no shared vertices: bit-identical corner
+positions are merged in order of first appearance).
+
+Markers: C3D (ezc3d), TRC (OpenSim / Motion Analysis), CSV (layout in :func:`load_marker_csv`)
+and AnimFace-style ``.npz`` (``markers``, ``marker_names``, ``frame_rate``, cm).
+
+Dense animations: compressed ``.npz`` with ``vertices`` (T, V, 3) float32, ``faces`` (F, 3)
+int32, ``rate`` float64 and ``valid`` (T,) bool (see :func:`save_animation`).
+
+Files
+-----
+One format per file, like trimesh's ``exchange/``: ``_mesh.py`` (OBJ, OFF, PLY, GLB, STL),
+``_c3d.py``, ``_text.py`` (TRC and CSV), ``_animation.py`` (dense animations), ``_markers.py``
+(marker files by suffix, npz takes) and ``_common.py`` (errors, paths, atomic writes, units, the
+one npz reader). This module only re-exports.
+"""
+
+from __future__ import annotations
+
+from ._animation import Animation as Animation
+from ._animation import load_animation as load_animation
+from ._animation import save_animation as save_animation
+from ._animation import save_obj_sequence as save_obj_sequence
+from ._c3d import load_c3d as load_c3d
+from ._c3d import save_c3d as save_c3d
+from ._common import C3DFormatError as C3DFormatError
+from ._common import MarkerFormatError as MarkerFormatError
+from ._common import MeshFormatError as MeshFormatError
+from ._markers import load_markers as load_markers
+from ._markers import save_markers as save_markers
+from ._mesh import load_mesh as load_mesh
+from ._mesh import save_mesh as save_mesh
+from ._text import load_marker_csv as load_marker_csv
+from ._text import load_trc as load_trc
+from ._text import save_marker_csv as save_marker_csv
+from ._text import save_trc as save_trc
+
+__all__ = [
+    "MeshFormatError",
+    "MarkerFormatError",
+    "C3DFormatError",
+    "Animation",
+    "load_mesh",
+    "save_mesh",
+    "save_animation",
+    "load_animation",
+    "save_obj_sequence",
+    "load_c3d",
+    "save_c3d",
+    "load_trc",
+    "save_trc",
+    "load_marker_csv",
+    "save_marker_csv",
+    "load_markers",
+    "save_markers",
+]

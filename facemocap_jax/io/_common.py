@@ -1,0 +1,205 @@
+"""Shared pieces of the readers and writers: errors, path checks, atomic writes, units, npz."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from .._checks import check_option, default_float
+from ..types import MarkerTake
+
+_UNITS_TO_CM = {"mm": 0.1, "cm": 1.0, "m": 100.0}
+
+
+class MeshFormatError(ValueError):
+    """A mesh or animation file that cannot be read (bad syntax, bad indices, no triangles)."""
+
+
+class MarkerFormatError(ValueError):
+    """A marker file (TRC, CSV, npz) whose content does not match its format."""
+
+
+class C3DFormatError(MarkerFormatError):
+    """A C3D file that is not a C3D file, is corrupt, or is truncated."""
+
+
+
+# ----------------------------------------------------------------------------------------------
+# paths and atomic writes
+
+
+def _read_path(path, what: str = "file") -> Path:
+    if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{what} not found: {str(p)!r}")
+    if p.is_dir():
+        raise IsADirectoryError(f"{what} path is a directory, expected a file: {str(p)!r}")
+    return p
+
+
+def _write_path(path) -> Path:
+    if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise FileNotFoundError(f"the folder of {str(p)!r} does not exist: {str(parent)!r}")
+    if p.is_dir():
+        raise IsADirectoryError(f"path is a directory, expected a file name: {str(p)!r}")
+    return p
+
+
+def _umask() -> int:
+    try:  # Linux: read it without changing it (os.umask is process-wide, racy under threads)
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+@contextmanager
+def _atomic_target(path: Path) -> Iterator[str]:
+    """Yield a temporary file name next to ``path``; move it onto ``path`` on success."""
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent) if str(path.parent) else ".",
+                               prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    with _atomic_target(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _suffix(path: Path, allowed: Sequence[str], what: str) -> str:
+    ext = path.suffix.lower().lstrip(".")
+    if ext not in allowed:
+        raise ValueError(f"{what} format is chosen by the file suffix, one of "
+                         f"{tuple('.' + a for a in allowed)}; got {path.suffix!r} in {str(path)!r}")
+    return ext
+
+
+def _fmt_for(dtype) -> str:
+    return "%.17g" if np.dtype(dtype) == np.float64 else "%.9g"
+
+
+
+# ----------------------------------------------------------------------------------------------
+# npz
+
+
+def read_npz(p: Path, keys: Sequence[str], error=ValueError, *, optional: Sequence[str] = (),
+             what: str = "") -> dict:
+    """The named arrays of an ``.npz`` file (no pickles), read once.
+
+    Parameters
+    ----------
+    p : pathlib.Path
+        The file.
+    keys : sequence of str
+        Arrays that must be present.
+    error : type, default ValueError
+        The exception raised (with the file name and what is wrong).
+    optional : sequence of str
+        Arrays returned when present. With neither ``keys`` nor ``optional`` naming an array it
+        is not returned, unless ``optional`` is ``"*"`` (every array).
+    what : str
+        A prefix for the messages (the calling function's name).
+    """
+    pre = f"{what}: " if what else ""
+    try:
+        z = np.load(str(p), allow_pickle=False)
+    except Exception as err:  # not a zip / not npz / truncated
+        raise error(f"{pre}{str(p)!r} is not an npz file (cannot read it as an .npz archive: "
+                    f"{err})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise error(f"{pre}{str(p)!r} is not an npz file (cannot read it as an .npz archive: "
+                    "it holds a single array)")
+    with z:
+        missing = [k for k in keys if k not in z.files]
+        if missing:
+            raise error(f"{pre}{str(p)!r} is not the expected file; it lacks the arrays "
+                        f"{missing} (it has {sorted(z.files)})")
+        names = z.files if optional == "*" else [k for k in (*keys, *optional) if k in z.files]
+        try:
+            return {k: z[k] for k in names}
+        except Exception as err:
+            raise error(f"{pre}cannot read {str(p)!r} ({err})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# markers: shared helpers
+
+
+def _check_take(take) -> tuple[np.ndarray, tuple[str, ...], float]:
+    if not isinstance(take, MarkerTake):
+        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    pos = np.asarray(take.positions)
+    if pos.shape[0] == 0 or pos.shape[1] == 0:
+        raise ValueError(f"take must hold at least one frame and one marker, got positions "
+                         f"of shape {pos.shape}")
+    return pos, take.names, float(take.rate)
+
+
+def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError) -> float:
+    check_option(units, "units", tuple(_UNITS_TO_CM))
+    fu = str(file_units).strip().lower()
+    aliases = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm",
+               "centimetres": "cm", "meters": "m", "metres": "m"}
+    fu = aliases.get(fu, fu)
+    if fu not in _UNITS_TO_CM:
+        raise err(f"{str(path)!r}: unknown units {file_units!r}; expected one of "
+                  f"{tuple(_UNITS_TO_CM)} (pass file_units= to override)")
+    return _UNITS_TO_CM[fu] / _UNITS_TO_CM[units]
+
+
+def _finish(pos64: np.ndarray, names, rate, factor: float) -> MarkerTake:
+    pos = pos64 * factor
+    pos[np.isnan(pos).any(axis=-1)] = np.nan
+    return MarkerTake(pos.astype(default_float()), tuple(names), rate)
+
+
+def _unique_names(labels: Sequence[str]) -> list[str]:
+    out: list[str] = []
+    seen: set[str] = set()
+    for i, lab in enumerate(labels):
+        base = lab if lab else f"M{i + 1:03d}"
+        name, k = base, 2
+        while name in seen:
+            name, k = f"{base}_{k}", k + 1
+        seen.add(name)
+        out.append(name)
+    return out
+
+
+def _scaled_for_write(pos: np.ndarray, units: str) -> np.ndarray:
+    check_option(units, "units", tuple(_UNITS_TO_CM))
+    if units == "cm":
+        return pos
+    return (pos.astype(np.float64) / _UNITS_TO_CM[units]).astype(pos.dtype)
+
+
