@@ -1,0 +1,255 @@
+"""A self-contained browser viewer for the GLB files facemocap_jax writes.
+
+``viewer_html(glb)`` returns one HTML page that needs no network: three.js (vendored from its npm
+package into ``facemocap_jax/_vendor/three`` with its licence, see ``tools/vendor_js.py``) is
+inlined as ``data:`` URLs behind an import map, the viewer's own module is inlined, and the GLB is
+inlined as base64. The page works from a ``file://`` URL and inside a Jupyter output cell
+(``show`` wraps it in an ``<iframe srcdoc=...>``)::
+
+    fm.save_viewer("take.glb", "take.html")    # open take.html in any browser
+    fm.show("take.glb")                         # inline in Jupyter
+
+What the page does: orbit camera (drag, wheel, right-drag); play/pause (space), scrub bar with the
+frame number and time (arrow keys step); the GLB's morph-target weights animation, played by a
+three.js ``AnimationMixer`` at the take's rate (``{"facemocap": {"rate", "n_frames"}}`` in
+``asset.extras`` or the scene's ``extras``, else from the weights track); nodes named
+``marker:...`` (captured markers, orange) and ``solved:...`` (solved surface points, cyan) drawn
+as small spheres, with a toggle; per-vertex colour by displacement magnitude from the neutral,
+or by a per-vertex error from the report (``report["vertex_error_mm"]``: ``V`` values, or ``T``
+rows of ``V``). ``window.facemocap`` lets a script drive it: ``setFrame(i)``, ``play()``,
+``pause()``, ``setMarkers(bool)``, ``setColourMode("none" | "displacement" | "error")``,
+``ready``, ``nFrames``, ``rate``, ``frame``, ``markerCount``, ``influences()``, ``errors``.
+
+``screenshot`` renders a page in headless Chromium (the system browser, driven over the DevTools
+protocol) and writes a PNG, e.g. for docs.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import html
+import json
+import os
+import webbrowser
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .io._common import _atomic_write_bytes
+
+__all__ = ["viewer_html", "save_viewer", "show", "view_main", "screenshot"]
+
+_GLB_MAGIC = b"glTF"
+
+
+@functools.cache
+def _asset(*parts: str) -> bytes:
+    return resources.files("facemocap_jax").joinpath(*parts).read_bytes()
+
+
+@functools.cache
+def _import_map() -> str:
+    def data_url(*parts: str) -> str:
+        return "data:text/javascript;base64," + base64.b64encode(_asset(*parts)).decode("ascii")
+
+    imports = {
+        "three": data_url("_vendor", "three", "three.module.min.js"),
+        "facemocap/addons": data_url("_vendor", "three", "addons.min.js"),
+    }
+    return json.dumps({"imports": imports})
+
+
+def _script_text(text: str) -> str:
+    """Text safe inside a <script> element (no ``</script``, no ``<!--``)."""
+    return text.replace("</", "<\\/").replace("<!--", "<\\!--")
+
+
+_PAGE = """<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{title}</title>
+<style>
+html, body {{ margin: 0; height: 100%; background: #1e2226; color: #dde3e8;
+  font: 13px/1.3 system-ui, -apple-system, "Segoe UI", sans-serif; overflow: hidden; }}
+#fm-root {{ display: flex; flex-direction: column; height: 100%; }}
+#fm-view {{ flex: 1 1 auto; min-height: 0; position: relative; }}
+#fm-view canvas {{ display: block; width: 100%; height: 100%; }}
+#fm-bar {{ flex: 0 0 auto; display: flex; align-items: center; gap: 10px; padding: 6px 10px;
+  background: #2a2f35; flex-wrap: wrap; }}
+#fm-bar button {{ width: 38px; }}
+#fm-scrub {{ flex: 1 1 200px; min-width: 120px; }}
+#fm-label {{ white-space: pre; font-variant-numeric: tabular-nums; min-width: 17ch; }}
+#fm-title {{ position: absolute; left: 10px; top: 8px; opacity: .8; pointer-events: none; }}
+#fm-legend {{ display: none; padding: 1px 8px; border-radius: 3px; color: #fff;
+  background: linear-gradient(90deg, #440154, #3b528b, #21918c, #5ec962, #fde725); }}
+#fm-error {{ display: none; position: absolute; left: 10px; right: 10px; bottom: 10px;
+  padding: 8px; background: #7a1f1f; white-space: pre-wrap; }}
+#fm-report-box {{ position: absolute; right: 10px; top: 8px; max-width: 45%; max-height: 80%;
+  overflow: auto; background: rgba(42,47,53,.9); padding: 2px 8px; }}
+#fm-report-text {{ font-size: 11px; }}
+.fm-cap {{ color: #ff8c00; }} .fm-sol {{ color: #00c8ff; }}
+</style>
+<script>
+window.facemocap = {{ ready: false, errors: [] }};
+window.addEventListener("error", function (e) {{
+  window.facemocap.errors.push(String(e.message || e.error || e));
+}});
+window.addEventListener("unhandledrejection", function (e) {{
+  window.facemocap.errors.push("unhandled rejection: " + String(e.reason && (e.reason.stack || e.reason)));
+}});
+</script>
+<script type="importmap">{import_map}</script>
+</head>
+<body>
+<div id="fm-root">
+  <div id="fm-view">
+    <div id="fm-title">{title}</div>
+    <details id="fm-report-box"><summary>report</summary><pre id="fm-report-text"></pre></details>
+    <div id="fm-error"></div>
+  </div>
+  <div id="fm-bar">
+    <button id="fm-play" title="play / pause (space)">&#9654;</button>
+    <input id="fm-scrub" type="range" min="0" max="0" step="1" value="0"
+      title="frame (arrow keys step)">
+    <span id="fm-label">frame 0 / 0  0.000 s</span>
+    <label id="fm-markers-label"><input id="fm-markers" type="checkbox" checked> markers</label>
+    <span id="fm-marker-count"></span>
+    <label>colour <select id="fm-colour">
+      <option value="none">shaded</option>
+      <option value="displacement">displacement</option>
+    </select></label>
+    <span id="fm-legend"></span>
+  </div>
+</div>
+<script type="application/json" id="fm-report">{report}</script>
+<script type="application/octet-stream" id="fm-glb">{glb}</script>
+<script type="module">
+{viewer_js}
+</script>
+</body>
+</html>
+"""
+
+
+def viewer_html(glb_bytes: bytes, *, title: str = "facemocap",
+                report: dict[str, Any] | None = None) -> str:
+    """One self-contained HTML page that plays ``glb_bytes`` (a binary glTF) in the browser.
+
+    ``report``, when given, is embedded as JSON: shown in a collapsible panel, and its
+    ``vertex_error_mm`` (``V`` values or ``T`` rows of ``V``, millimetres) adds an "error" colour
+    mode. Raises ``ValueError`` when the bytes are not a GLB.
+    """
+    glb_bytes = bytes(glb_bytes)
+    if glb_bytes[:4] != _GLB_MAGIC:
+        raise ValueError("viewer_html needs a binary glTF (.glb): the bytes do not start with "
+                         f"'glTF' (got {glb_bytes[:4]!r})")
+    report_json = "" if report is None else json.dumps(report, default=_json_default,
+                                                      allow_nan=False)
+    return _PAGE.format(
+        title=html.escape(str(title)),
+        import_map=_script_text(_import_map()),
+        report=_script_text(report_json),
+        glb=base64.b64encode(glb_bytes).decode("ascii"),
+        viewer_js=_script_text(_asset("_viewer", "viewer.js").decode("utf-8")),
+    )
+
+
+def _json_default(obj: Any) -> Any:
+    """numpy / jax arrays and scalars in a report -> JSON lists and numbers."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    raise TypeError(f"report value of type {type(obj).__name__} is not JSON serialisable")
+
+
+def _glb_and_name(source: Any) -> tuple[bytes, str]:
+    """GLB bytes and a display name from a path, bytes, or an object with ``to_glb_bytes()``."""
+    if isinstance(source, bytes | bytearray | memoryview):
+        return bytes(source), "facemocap"
+    if isinstance(source, str | os.PathLike):
+        path = Path(source)
+        if path.suffix.lower() != ".glb":
+            raise ValueError(f"the viewer reads .glb files, got {path.name!r}")
+        return path.read_bytes(), path.stem
+    to_glb = getattr(source, "to_glb_bytes", None)
+    if callable(to_glb):
+        return bytes(to_glb()), "facemocap"
+    raise TypeError("expected GLB bytes, a path to a .glb file, or an object with a "
+                    f".to_glb_bytes() method; got {type(source).__name__}")
+
+
+def save_viewer(glb_path_or_bytes: Any, html_path: str | os.PathLike, *,
+                title: str | None = None, report: dict[str, Any] | None = None) -> Path:
+    """Write the viewer page for a GLB (path, bytes, or ``.to_glb_bytes()`` object) atomically."""
+    glb, name = _glb_and_name(glb_path_or_bytes)
+    html_path = Path(html_path)
+    page = viewer_html(glb, title=name if title is None else title, report=report)
+    _atomic_write_bytes(html_path, page.encode("utf-8"))
+    return html_path
+
+
+def show(glb_path_or_bytes_or_anim: Any, *, height: int = 480,
+         report: dict[str, Any] | None = None, title: str | None = None) -> Any:
+    """The viewer inline in Jupyter: an ``IPython.display.HTML`` holding an ``<iframe srcdoc>``.
+
+    Accepts GLB bytes, a path to a ``.glb``, or an object with a ``.to_glb_bytes()`` method (an
+    ``Animation``). The page is self-contained (about 1 MB plus the GLB), so it is saved in the
+    notebook with the output.
+    """
+    try:
+        from IPython.display import HTML
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("fm.show needs IPython (pip install ipython, or run it in Jupyter); "
+                          "fm.save_viewer(glb, 'page.html') writes the same page without it"
+                          ) from err
+    glb, name = _glb_and_name(glb_path_or_bytes_or_anim)
+    page = viewer_html(glb, title=name if title is None else title, report=report)
+    # in a <div>: IPython warns about bare <iframe> HTML (IFrame needs a URL; this has none)
+    return HTML(f'<div class="facemocap-viewer"><iframe srcdoc="{html.escape(page, quote=True)}" '
+                f'style="width: 100%; height: {int(height)}px; border: 0;" '
+                'allow="fullscreen"></iframe></div>')
+
+
+def view_main(path: str | os.PathLike, *, out: str | os.PathLike | None = None,
+              open_browser: bool = True) -> Path:
+    """``facemocap view take.glb``: write ``take.html`` next to it (or ``out``) and open it."""
+    path = Path(path)
+    if path.suffix.lower() != ".glb":
+        raise ValueError(f"facemocap view reads .glb files, got {path.name!r}")
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    html_path = Path(out) if out is not None else path.with_suffix(".html")
+    save_viewer(path, html_path)
+    if open_browser:
+        webbrowser.open(html_path.resolve().as_uri())
+    return html_path
+
+
+def screenshot(glb_path_or_bytes: Any, png_path: str | os.PathLike, *, frame: int = 0,
+               size: tuple[int, int] = (800, 600), colour: str = "none", markers: bool = True,
+               chromium: str | None = None, timeout: float = 60.0) -> Path:
+    """Render the viewer at ``frame`` in headless Chromium and write a PNG (atomically).
+
+    Needs a Chromium or Chrome binary (``chromium``: the path, else $FACEMOCAP_CHROMIUM, else
+    ``chromium`` / ``google-chrome`` on PATH); raises ``RuntimeError`` with the browser's errors
+    when the page does not load cleanly.
+    """
+    from ._chromium import Chromium
+
+    glb, name = _glb_and_name(glb_path_or_bytes)
+    page = viewer_html(glb, title=name)
+    with Chromium(chromium, timeout=timeout) as browser:
+        tab = browser.open_html(page, size=size)
+        tab.wait_ready()
+        tab.evaluate(f"window.facemocap.setMarkers({json.dumps(bool(markers))});"
+                     f"window.facemocap.setColourMode({json.dumps(colour)});"
+                     f"window.facemocap.setFrame({int(frame)})")
+        png = tab.screenshot()
+        tab.raise_errors()
+    png_path = Path(png_path)
+    _atomic_write_bytes(png_path, png)
+    return png_path

@@ -1,0 +1,335 @@
+"""The browser viewer: page structure without a browser, and the real page in headless Chromium.
+
+The Chromium tests build a small GLB here with pygltflib (a grid "face" with a "mouth" and a
+"brow" morph target, a LINEAR weights animation of 60 frames at 30 Hz, two animated ``marker:``
+nodes and one ``solved:`` node), load the viewer page from a file:// URL in the system Chromium
+(driven over the DevTools pipe by ``facemocap_jax._chromium``; WebGL on SwiftShader), and compare
+screenshots with numpy. They skip only when no Chromium is installed.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+
+import numpy as np
+import pytest
+
+from facemocap_jax import viewer
+from facemocap_jax._chromium import Chromium, find_chromium
+
+RATE, N_FRAMES = 30.0, 60
+MOUTH = np.array([0.0, -0.055, 0.03])  # centre of the mouth target (metres)
+BROW = np.array([0.0, 0.07, 0.03])
+# name: (position at weight 0, the target it rides on)
+MARKERS = {"marker:mouth": (MOUTH + [0.012, 0, 0.002], 0),
+           "marker:brow": (BROW + [0.03, 0, 0.0], 1),
+           "solved:mouth": (MOUTH + [-0.012, 0, -0.001], 0)}
+CAPTURED_RGB, SOLVED_RGB = (255, 140, 0), (0, 200, 255)
+SIZE = (640, 480)
+
+
+def _grid_face(n: int = 25):
+    xs, ys = np.linspace(-0.08, 0.08, n), np.linspace(-0.1, 0.1, n)
+    X, Y = np.meshgrid(xs, ys)
+    Z = 0.03 * (1 - (X / 0.1) ** 2 - (Y / 0.12) ** 2)
+    pos = np.stack([X, Y, Z], -1).reshape(-1, 3).astype(np.float32)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                            np.stack([a, d, c], -1).reshape(-1, 3)]).astype(np.uint16)
+    fn = np.cross(pos[faces[:, 1]] - pos[faces[:, 0]], pos[faces[:, 2]] - pos[faces[:, 0]])
+    nrm = np.zeros_like(pos)
+    for k in range(3):
+        np.add.at(nrm, faces[:, k], fn)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+
+    def bump(centre, rx, ry):
+        return np.exp(-(((pos[:, 0] - centre[0]) / rx) ** 2 + ((pos[:, 1] - centre[1]) / ry) ** 2))
+
+    g_mouth, g_brow = bump(MOUTH, 0.025, 0.015), bump(BROW, 0.05, 0.015)
+    mouth = (g_mouth[:, None] * [0.0, -0.02, 0.02]).astype(np.float32)
+    brow = (g_brow[:, None] * [0.0, 0.01, 0.004]).astype(np.float32)
+    return pos, nrm.astype(np.float32), faces, [mouth, brow]
+
+
+def _weights() -> np.ndarray:
+    """(60, 2): mouth 0 -> 1 (frame 30) -> 0; brow 0 at frames 0 and 30, 1 at frame 15."""
+    i = np.arange(N_FRAMES)
+    mouth = np.interp(i, [0, 30, N_FRAMES - 1], [0.0, 1.0, 0.0])
+    brow = 0.5 * (1 - np.cos(2 * np.pi * i / 30))
+    return np.stack([mouth, brow], -1).astype(np.float32)
+
+
+def build_test_glb() -> bytes:
+    import pygltflib as g
+
+    pos, nrm, faces, targets = _grid_face()
+    weights = _weights()
+    times = (np.arange(N_FRAMES) / RATE).astype(np.float32)
+    blob, views, accessors = bytearray(), [], []
+
+    def accessor(arr, type_, ctype, target=None, minmax=False):
+        arr = np.ascontiguousarray(arr)
+        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=arr.nbytes,
+                                  target=target))
+        blob.extend(arr.tobytes() + b"\0" * (-arr.nbytes % 4))
+        acc = g.Accessor(bufferView=len(views) - 1, componentType=ctype, count=len(arr),
+                         type=type_)
+        if minmax:
+            flat = arr.reshape(len(arr), -1)
+            acc.min, acc.max = flat.min(0).tolist(), flat.max(0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    vec3 = dict(type_=g.VEC3, ctype=g.FLOAT)
+    a_pos = accessor(pos, **vec3, target=g.ARRAY_BUFFER, minmax=True)
+    a_nrm = accessor(nrm, **vec3, target=g.ARRAY_BUFFER)
+    a_idx = accessor(faces.reshape(-1), g.SCALAR, g.UNSIGNED_SHORT, g.ELEMENT_ARRAY_BUFFER)
+    a_targets = [accessor(t, **vec3, target=g.ARRAY_BUFFER, minmax=True) for t in targets]
+    a_time = accessor(times, g.SCALAR, g.FLOAT, minmax=True)
+    a_w = accessor(weights.reshape(-1), g.SCALAR, g.FLOAT)
+
+    nodes = [g.Node(name="face", mesh=0)]
+    samplers = [g.AnimationSampler(input=a_time, output=a_w, interpolation="LINEAR")]
+    channels = [g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=0,
+                                                                              path="weights"))]
+    # markers ride on their target's displacement at the target's centre
+    peak = [targets[k][np.argmax(np.linalg.norm(targets[k], axis=1))] for k in range(2)]
+    for name, (p0, k) in MARKERS.items():
+        track = (p0[None] + weights[:, k:k + 1] * peak[k][None]).astype(np.float32)
+        nodes.append(g.Node(name=name, translation=p0.tolist()))
+        samplers.append(g.AnimationSampler(input=a_time, output=accessor(track, **vec3),
+                                           interpolation="LINEAR"))
+        channels.append(g.AnimationChannel(
+            sampler=len(samplers) - 1,
+            target=g.AnimationChannelTarget(node=len(nodes) - 1, path="translation")))
+
+    gltf = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="facemocap_jax tests",
+                      extras={"facemocap": {"rate": RATE, "n_frames": N_FRAMES}}),
+        scene=0, scenes=[g.Scene(nodes=list(range(len(nodes))))], nodes=nodes,
+        meshes=[g.Mesh(primitives=[g.Primitive(
+            attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm), indices=a_idx, material=0,
+            targets=[{"POSITION": a} for a in a_targets])],
+            weights=[0.0, 0.0], extras={"targetNames": ["mouth", "brow"]})],
+        materials=[g.Material(pbrMetallicRoughness=g.PbrMetallicRoughness(
+            baseColorFactor=[0.85, 0.7, 0.62, 1.0], metallicFactor=0.0, roughnessFactor=0.7))],
+        accessors=accessors, bufferViews=views, buffers=[g.Buffer(byteLength=len(blob))],
+        animations=[g.Animation(name="take", samplers=samplers, channels=channels)],
+    )
+    gltf.set_binary_blob(bytes(blob))
+    return b"".join(gltf.save_to_bytes())
+
+
+@pytest.fixture(scope="module")
+def glb() -> bytes:
+    return build_test_glb()
+
+
+# ---------------------------------------------------------------- without a browser
+
+
+def test_page_is_self_contained(glb):
+    page = viewer.viewer_html(glb, title="a <take>", report={"rms_mm": np.float32(1.5)})
+    assert "<title>a &lt;take&gt;</title>" in page
+    # nothing is fetched at run time: no element refers to anything but a data: URL
+    assert not re.search(r"""\b(src|href)\s*=\s*["']?(?!data:)""", page)
+    assert "<link" not in page and "<img" not in page
+    imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', page, re.S)[1])
+    assert set(imports["imports"]) == {"three", "facemocap/addons"}
+    assert all(u.startswith("data:text/javascript;base64,") for u in imports["imports"].values())
+    assert '{"rms_mm": 1.5}' in page
+    # every <script> element closes where it should: the inlined code holds no "</script"
+    assert page.count("<script") == page.count("</script>")
+
+
+def test_viewer_rejects_non_glb(tmp_path):
+    with pytest.raises(ValueError, match="glTF"):
+        viewer.viewer_html(b'{"asset": {}}')
+    with pytest.raises(ValueError, match=".glb"):
+        viewer.save_viewer(tmp_path / "take.npz", tmp_path / "x.html")
+    with pytest.raises(TypeError, match="to_glb_bytes"):
+        viewer.show(3.0)
+
+
+def test_save_viewer_and_view_main(glb, tmp_path, monkeypatch):
+    path = tmp_path / "take.glb"
+    path.write_bytes(glb)
+    opened = []
+    monkeypatch.setattr(viewer.webbrowser, "open", opened.append)
+    out = viewer.view_main(path)
+    assert out == tmp_path / "take.html" and opened == [out.resolve().as_uri()]
+    assert "<title>take</title>" in out.read_text()
+    custom = viewer.view_main(path, out=tmp_path / "sub.html", open_browser=False)
+    assert custom.is_file() and len(opened) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sub.html", "take.glb", "take.html"]
+
+    class Anim:  # anything with .to_glb_bytes()
+        def to_glb_bytes(self):
+            return glb
+
+    viewer.save_viewer(Anim(), tmp_path / "anim.html")
+    assert (tmp_path / "anim.html").read_text() == viewer.viewer_html(glb)
+
+
+def test_show_returns_an_iframe(glb):
+    pytest.importorskip("IPython")
+    shown = viewer.show(glb, height=300)
+    text = shown.data
+    assert '<iframe srcdoc="' in text and "height: 300px" in text
+    assert "<script" not in text  # all of the page is escaped into the attribute
+
+
+# ---------------------------------------------------------------- in headless Chromium
+
+requires_chromium = pytest.mark.skipif(
+    find_chromium() is None,
+    reason="no Chromium installed (Debian package `chromium`, or set FACEMOCAP_CHROMIUM)")
+
+
+def _png(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")).astype(np.int16)
+
+
+def _near(img: np.ndarray, rgb, tol: int = 40) -> np.ndarray:
+    return (np.abs(img - np.array(rgb)) <= tol).all(-1)
+
+
+def _box(centre, half: int, shape) -> tuple[slice, slice]:
+    x, y = (int(round(c)) for c in centre)
+    return (slice(max(y - half, 0), min(y + half, shape[0])),
+            slice(max(x - half, 0), min(x + half, shape[1])))
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with Chromium(timeout=60) as browser:
+        yield browser
+
+
+@pytest.fixture(scope="module")
+def tab(browser, glb):
+    tab = browser.open_html(viewer.viewer_html(glb, title="test take"), size=SIZE)
+    tab.wait_ready()
+    return tab
+
+
+@requires_chromium
+def test_chromium_loads_the_glb_cleanly(tab):
+    fm = tab.evaluate("({n: facemocap.nFrames, rate: facemocap.rate,"
+                      " markers: facemocap.markerCount, ready: facemocap.ready})")
+    assert fm == {"n": N_FRAMES, "rate": RATE, "ready": True,
+                  "markers": {"captured": 2, "solved": 1}}
+    assert tab.errors() == []
+    # setFrame drives the AnimationMixer: the morph weights are the file's keys at that frame
+    w = _weights()
+    for frame in (0, 15, 30, 59):
+        assert tab.evaluate(f"facemocap.setFrame({frame})") == frame
+        np.testing.assert_allclose(tab.evaluate("facemocap.influences()")[0], w[frame],
+                                   atol=1e-5)
+    assert tab.evaluate("facemocap.setFrame(1000)") == N_FRAMES - 1  # clamped
+    tab.evaluate("facemocap.setFrame(12)")
+    assert tab.evaluate("document.getElementById('fm-label').textContent") == \
+        "frame 12 / 60  0.400 s"
+    tab.evaluate("facemocap.play()")
+    tab.evaluate("new Promise(r => setTimeout(r, 300))")
+    assert tab.evaluate("facemocap.playing") and tab.evaluate("facemocap.frame") != 12
+    tab.evaluate("facemocap.pause()")
+    assert not tab.evaluate("facemocap.playing")
+    assert tab.errors() == []
+
+
+@requires_chromium
+@pytest.mark.parametrize("colour", ["none", "displacement"])
+def test_chromium_frames_differ_around_the_mouth_only(tab, colour):
+    tab.evaluate(f"facemocap.pause(); facemocap.setMarkers(false);"
+                 f" facemocap.setColourMode('{colour}')")
+    tab.evaluate("facemocap.setFrame(0)")
+    a = _png(tab.screenshot())
+    tab.evaluate("facemocap.setFrame(30)")
+    b = _png(tab.screenshot())
+    assert a.shape == b.shape == (SIZE[1], SIZE[0], 3)
+    # the 3D view only: the control bar below it shows the frame number and the slider
+    canvas = tab.evaluate("document.querySelector('#fm-view canvas').getBoundingClientRect()"
+                          ".bottom")
+    changed = (np.abs(a - b).max(-1) > 6)[: int(canvas)]
+    mouth = _box(tab.evaluate(f"facemocap.project({MOUTH[0]}, {MOUTH[1]}, {MOUTH[2]})"),
+                 90, changed.shape)
+    assert changed[mouth].mean() > 0.03, changed[mouth].mean()
+    far = changed.copy()
+    far[mouth] = False
+    assert far.mean() < 1e-3, far.mean()  # the rest of the face is unchanged
+    brow = _box(tab.evaluate(f"facemocap.project({BROW[0]}, {BROW[1]}, {BROW[2]})"), 40,
+                changed.shape)
+    assert not changed[brow].any()
+    assert tab.errors() == []
+
+
+@requires_chromium
+def test_chromium_draws_markers(tab):
+    tab.evaluate("facemocap.setColourMode('none'); facemocap.setFrame(30);"
+                 " facemocap.setMarkers(true)")
+    on = _png(tab.screenshot())
+    tab.evaluate("facemocap.setMarkers(false)")
+    off = _png(tab.screenshot())
+    bar = SIZE[1] - 80  # the control bar shows coloured legend dots: look above it
+    for rgb, name in ((CAPTURED_RGB, "marker:mouth"), (SOLVED_RGB, "solved:mouth")):
+        assert _near(on[:bar], rgb).sum() > 10, name
+        assert _near(off[:bar], rgb).sum() == 0, name
+    # the captured mouth marker is drawn where its node is at frame 30 (weight 1)
+    mouth = _grid_face()[3][0]
+    at = MARKERS["marker:mouth"][0] + mouth[np.argmax(np.linalg.norm(mouth, axis=1))]
+    box = _box(tab.evaluate(f"facemocap.project({at[0]}, {at[1]}, {at[2]})"), 8, on.shape)
+    assert _near(on[box], CAPTURED_RGB).sum() > 10
+    assert tab.errors() == []
+
+
+@requires_chromium
+def test_chromium_colours_by_the_reports_vertex_error(browser, glb):
+    pos = _grid_face()[0]
+    error_mm = np.exp(-np.sum(((pos[:, :2] - BROW[:2]) / 0.03) ** 2, axis=1))  # (V,)
+    error_mm *= 10 / error_mm.max()
+    page = viewer.viewer_html(glb, report={"vertex_error_mm": error_mm, "rms_mm": 1.0})
+    tab = browser.open_html(page, size=SIZE, name="report.html")
+    tab.wait_ready()
+    assert tab.evaluate("[...document.querySelectorAll('#fm-colour option')].map(o => o.value)"
+                        ) == ["none", "displacement", "error"]
+    tab.evaluate("facemocap.setMarkers(false); facemocap.setFrame(0)")
+    plain = _png(tab.screenshot())
+    tab.evaluate("facemocap.setColourMode('error')")
+    assert tab.evaluate("document.getElementById('fm-legend').textContent") == "0 \u2013 10.0 mm"
+    coloured = _png(tab.screenshot())
+    changed = np.abs(plain - coloured).max(-1) > 6
+    brow = _box(tab.evaluate(f"facemocap.project({BROW[0]}, {BROW[1]}, {BROW[2]})"), 20,
+                changed.shape)
+    assert changed[brow].mean() > 0.5
+    assert tab.errors() == []
+
+
+@requires_chromium
+def test_chromium_runs_the_notebook_iframe(glb, tmp_path):
+    pytest.importorskip("IPython")
+    outer = "<!doctype html><html><body>" + viewer.show(glb, height=400).data + "</body></html>"
+    with Chromium(timeout=60) as browser:
+        tab = browser.open_html(outer, size=SIZE)
+        inner = "document.querySelector('iframe').contentWindow.facemocap"
+        for _ in range(400):
+            if tab.evaluate(f"!!({inner} && {inner}.ready)"):
+                break
+            tab.evaluate("new Promise(r => setTimeout(r, 50))")
+        assert tab.evaluate(f"{inner}.ready")
+        assert tab.evaluate(f"{inner}.setFrame(30)") == 30
+        assert tab.evaluate(f"{inner}.errors") == []
+        assert tab.console_errors() == []
+
+
+@requires_chromium
+def test_screenshot_writes_a_png(glb, tmp_path):
+    png = viewer.screenshot(glb, tmp_path / "shot.png", frame=30, size=(320, 240),
+                            colour="displacement")
+    img = _png(png.read_bytes())
+    assert img.shape == (240, 320, 3) and img.std() > 5
