@@ -22,7 +22,6 @@ from .blending import databank_from_meshes as databank_from_meshes
 from .blending import databank_from_synthetic as databank_from_synthetic
 from .blending import ga_blend as ga_blend
 from .blending import lsq_blend as lsq_blend
-from .io import Animation as Animation
 from .io import C3DFormatError as C3DFormatError
 from .io import MarkerFormatError as MarkerFormatError
 
@@ -76,6 +75,10 @@ from .rbf import rbf_apply as rbf_apply
 from .rbf import rbf_deform as rbf_deform
 from .rbf import rbf_fit as rbf_fit
 
+# report
+from .report import save_report as save_report
+from .report import save_report_png as save_report_png
+from .report import take_report as take_report
 # retarget
 from .retarget import CloneMap as CloneMap
 from .retarget import Correspondence as Correspondence
@@ -92,6 +95,7 @@ from .subdivision import apply_loop_operator as apply_loop_operator
 from .subdivision import loop_reference_permutation as loop_reference_permutation
 from .subdivision import loop_subdivide as loop_subdivide
 from .subdivision import loop_subdivision_operator as loop_subdivision_operator
+from .types import Animation as Animation
 from .types import Databank as Databank
 from .types import MarkerTake as MarkerTake
 from .types import Mesh as Mesh
@@ -113,5 +117,5 @@ __all__ = [
     "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap",
     "Correspondence", "build_correspondence", "clone_map", "apply_clone", "clone_motion",
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
-    "align_to_databank",
+    "align_to_databank", "take_report", "save_report", "save_report_png",
 ]

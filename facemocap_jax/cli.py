@@ -6,7 +6,8 @@
     facemocap info FILE...
     facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
     facemocap convert IN OUT
-    facemocap reconstruct TAKE --databank ict:PATH|synthetic|FOLDER --out anim.npz [...]
+    facemocap reconstruct TAKE... --databank ict:PATH|synthetic -o anim.glb|FOLDER [...]
+    facemocap view anim.glb|anim.npz
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
 never as a traceback.
@@ -36,6 +37,7 @@ def _cmd_demo(args) -> int:
     from .blending import databank_from_synthetic
     from .io import save_animation
     from .pipeline import reconstruct
+    from .report import save_report
 
     t0 = time.perf_counter()
     face = datasets.synthetic_face(identity=0)
@@ -68,12 +70,10 @@ def _cmd_demo(args) -> int:
         rows.append((solver, _rms(marker_err) * 10, _rms(dense_err) * 10,
                      float(np.max(dense_err)) * 10, _rms(perf_err) * 10, _rms(naive_err) * 10,
                      int(ok.sum())))
-        path = out / f"demo_{solver}_databank.npz"
-        save_animation(path, frames, np.asarray(bank.faces), rate=st.take.rate,
-                       valid=np.asarray(rec.valid), compress=False)
-        save_animation(out / f"demo_{solver}_performer.npz", np.asarray(rec.performer_frames),
-                       np.asarray(performer.faces), rate=st.take.rate,
-                       valid=np.asarray(rec.valid), compress=False)
+        for kind, anim in (("databank", rec.animation), ("performer", rec.performer)):
+            save_animation(anim, out / f"demo_{solver}_{kind}.npz")
+            save_animation(anim, out / f"demo_{solver}_{kind}.glb")
+        save_report(rec.report(), out / f"demo_{solver}_report.json")
     resid = _rms(rec.rigid_residual) * 10
     print(f"head motion removed (jig rotation, nose-tip translation): rigid-marker residual "
           f"{resid:.3g} mm RMS; scale S = {rec.scale:.4f}")
@@ -85,8 +85,10 @@ def _cmd_demo(args) -> int:
               f"{r[6]:>8d}")
     print("(performer = expression cloning of the blended motion onto another synthetic person, "
           "against that person driven directly; naive copy = the same motion added unchanged)")
-    print(f"wrote {out}/demo_*_databank.npz and demo_*_performer.npz "
-          f"({time.perf_counter() - t0:.1f} s)")
+    print(f"wrote {out}/demo_*_databank.npz/.glb, demo_*_performer.npz/.glb and "
+          f"demo_*_report.json ({time.perf_counter() - t0:.1f} s)")
+    print(f"view them: facemocap view {out}/demo_{solver}_performer.glb  (a self-contained HTML "
+          "page), or open the .glb in Blender (File > Import > glTF 2.0)")
     return 0
 
 
@@ -103,8 +105,8 @@ def _cmd_info(args) -> int:
         elif suffix == ".npz":
             try:
                 anim = load_animation(p)
-                print(f"{p}: animation, {anim.vertices.shape[0]} frames x "
-                      f"{anim.vertices.shape[1]} vertices, {anim.faces.shape[0]} faces, "
+                print(f"{p}: animation, {anim.n_frames} frames x {anim.n_vertices} vertices, "
+                      f"{anim.faces.shape[0]} faces, {anim.n_basis} basis shapes, "
                       f"{anim.rate:g} fps")
             except ValueError:
                 take = load_markers(p)
@@ -163,31 +165,118 @@ def _load_databank(spec: str):
     raise ValueError(f"--databank must be 'synthetic', 'ict:PATH[#paper25|#shapes53]', got {spec!r}")
 
 
+def _outputs(takes: list[str], out: str, fmt: str) -> list[Path]:
+    """One output path per take: OUT is a file for one take, else a folder."""
+    o = Path(out)
+    if len(takes) == 1 and o.suffix and not o.is_dir():
+        return [o]
+    if o.exists() and not o.is_dir():
+        raise ValueError(f"--out must be a folder for {len(takes)} takes, got the file {out!r}")
+    o.mkdir(parents=True, exist_ok=True)
+    stems = [Path(t).stem for t in takes]
+    dup = sorted({x for x in stems if stems.count(x) > 1})
+    if dup:
+        raise ValueError(f"takes share the file names {dup}; give them different names")
+    return [o / f"{st}.{fmt}" for st in stems]
+
+
+def _progress(total: int, desc: str):
+    """A tqdm bar on an interactive terminal, else a no-op with the same interface."""
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+    if tqdm is None or not sys.stderr.isatty():
+        class _Quiet:
+            def update(self, n=1):
+                pass
+
+            def close(self):
+                pass
+
+        return _Quiet()
+    return tqdm(total=total, desc=desc, unit="take", leave=False)
+
+
 def _cmd_reconstruct(args) -> int:
     import jax
 
     from .io import load_markers, load_mesh, save_animation
     from .pipeline import reconstruct
+    from .report import save_report, save_report_png
 
-    take = load_markers(args.take)
-    if args.rename == "animface":
-        from .mpeg4 import animface_to_mpeg4
-
-        take = animface_to_mpeg4(take)
+    outs = _outputs(args.take, args.out, args.format)
     bank = _load_databank(args.databank)
     performer = load_mesh(args.performer) if args.performer else None
-    ref = args.reference if args.reference == "auto" else int(args.reference)
-    rec = reconstruct(take, bank, rigid=args.rigid, nose=args.nose, reference_frame=ref,
-                      translation=args.translation, solver=args.solver,
-                      constraint=args.constraint, key=jax.random.key(args.seed),
-                      generations=args.generations, performer_neutral=performer)
-    frames = rec.performer_frames if performer is not None else rec.frames
-    faces = performer.faces if performer is not None else bank.faces
-    save_animation(args.out, np.asarray(frames), np.asarray(faces), rate=take.rate,
-                   valid=np.asarray(rec.valid), compress=False)
-    print(f"reconstructed {take.n_frames} frames ({int(np.asarray(rec.valid).sum())} valid), "
-          f"scale S = {rec.scale:.4f}, feature RMS {np.nanmean(np.asarray(rec.fitness)):.4g}; "
-          f"wrote {args.out}")
+    ref = args.reference if args.reference == "auto" else _int_arg(args.reference, "--reference")
+    rows, failed = [], 0
+    bar = _progress(len(args.take), "takes")
+    for path, out in zip(args.take, outs):
+        t0 = time.perf_counter()
+        try:
+            take = load_markers(path)
+            if args.rename == "animface":
+                from .mpeg4 import animface_to_mpeg4
+
+                take = animface_to_mpeg4(take)
+            rec = reconstruct(take, bank, rigid=args.rigid, nose=args.nose, reference_frame=ref,
+                              translation=args.translation, solver=args.solver,
+                              constraint=args.constraint, key=jax.random.key(args.seed),
+                              generations=args.generations, performer_neutral=performer)
+            anim = rec.performer if performer is not None else rec.animation
+            save_animation(anim, out)
+            report = rec.report()
+            if args.report:
+                save_report(report, _side(args.report, out, len(args.take), ".json"))
+            if args.report_png:
+                save_report_png(rec, _side(args.report_png, out, len(args.take), ".png"),
+                                report=report)
+            rows.append((path, "ok", take.n_frames, float(np.asarray(rec.valid).mean()),
+                         report["residual_mm"]["rms"], time.perf_counter() - t0, str(out)))
+        except (ValueError, OSError) as err:
+            failed += 1
+            print(f"facemocap reconstruct: {path}: error: {err}", file=sys.stderr)
+            rows.append((path, "FAILED", 0, 0.0, None, time.perf_counter() - t0, ""))
+        bar.update(1)
+    bar.close()
+    print(f"{'take':<32}{'status':>8}{'frames':>8}{'valid':>8}{'resid mm':>10}{'s':>7}  output")
+    for r in rows:
+        res = "-" if r[4] is None else f"{r[4]:.3g}"
+        print(f"{Path(r[0]).name[:31]:<32}{r[1]:>8}{r[2]:>8}{r[3]:>8.1%}{res:>10}{r[5]:>7.1f}"
+              f"  {r[6]}")
+    print(f"{len(rows) - failed} of {len(rows)} takes reconstructed")
+    return 1 if failed else 0
+
+
+def _side(arg: str, out: Path, n: int, suffix: str) -> Path:
+    """A report path: ARG itself for one take, else next to each output."""
+    return Path(arg) if n == 1 else out.with_name(out.stem + "_report" + suffix)
+
+
+def _int_arg(value: str, name: str) -> int:
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"{name} must be a frame index or 'auto', got {value!r}") from None
+
+
+def _cmd_view(args) -> int:
+    from .io import load_animation, save_animation
+    from .viewer import view_main
+
+    p = Path(args.file)
+    if p.suffix.lower() == ".npz":
+        import tempfile
+
+        anim = load_animation(p)
+        with tempfile.TemporaryDirectory() as d:
+            glb = Path(d) / (p.stem + ".glb")
+            save_animation(anim, glb)
+            html = view_main(glb, out=args.out or p.with_suffix(".html"),
+                             open_browser=not args.no_browser)
+    else:
+        html = view_main(p, out=args.out, open_browser=not args.no_browser)
+    print(f"wrote {html}")
     return 0
 
 
@@ -213,12 +302,19 @@ def _parser() -> argparse.ArgumentParser:
     for name, helptext in (("normalize", "remove head motion from a take"),
                            ("reconstruct", "dense animation from a take")):
         s = sub.add_parser(name, help=helptext)
-        s.add_argument("take", help=".c3d, .trc, .csv or AnimFace-style .npz")
+        if name == "normalize":
+            s.add_argument("take", help=".c3d, .trc, .csv or AnimFace-style .npz")
+        else:
+            s.add_argument("take", nargs="+", help="takes: .c3d, .trc, .csv or AnimFace .npz")
         s.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
         s.add_argument("--nose", default=mpeg4.NOSE_TIP)
-        s.add_argument("--reference", default="0", help="reference frame index or 'auto'")
-        s.add_argument("--translation", choices=("nose", "rigid"), default="nose")
-        s.add_argument("--out", required=True)
+        s.add_argument("--reference", default="auto", help="reference frame index or 'auto' "
+                       "(picked from the data)")
+        s.add_argument("--translation", choices=("nose", "rigid"), default="rigid",
+                       help="head translation from the rigid markers (default) or the paper's "
+                       "nose-tip rule")
+        s.add_argument("-o", "--out", required=True,
+                       help="output file (one take) or folder (many takes)")
         if name == "normalize":
             s.add_argument("--motion", action="store_true",
                            help="write motion (frame - reference) instead of stabilized positions")
@@ -233,12 +329,22 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--generations", type=int, default=70)
             s.add_argument("--seed", type=int, default=0)
             s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
+            s.add_argument("--format", default="glb", choices=("glb", "gltf", "npz", "csv", "c3d"),
+                           help="output format when --out is a folder")
+            s.add_argument("--report", help="write the take report (JSON) here")
+            s.add_argument("--report-png", help="write a summary figure (PNG) here")
             s.set_defaults(func=_cmd_reconstruct)
 
     c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv")
     c.add_argument("input")
     c.add_argument("output")
     c.set_defaults(func=_cmd_convert)
+
+    v = sub.add_parser("view", help="open an animation (.glb or .npz) in a browser viewer")
+    v.add_argument("file")
+    v.add_argument("--out", help="HTML page to write (default next to the file)")
+    v.add_argument("--no-browser", action="store_true", help="only write the page")
+    v.set_defaults(func=_cmd_view)
     return p
 
 
@@ -246,9 +352,14 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"facemocap {args.command}: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        msg = err.strerror + (f": {err.filename!r}" if err.filename else "") \
+            if isinstance(err, OSError) and err.strerror else str(err)
+        print(f"facemocap {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"facemocap {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -22,23 +23,27 @@ import numpy as np
 
 from . import mpeg4
 from ._checks import check_option, check_positive, float_array
-from .blending import blend, ga_blend, lsq_blend
+from .blending import blend_features, ga_blend, lsq_blend
 from .markers import normalize_markers, scale_factor, select_reference_frame
 from .retarget import clone_motion
-from .types import Databank, MarkerTake, Mesh
+from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
 
 
 class Reconstruction(NamedTuple):
-    """Result of :func:`reconstruct`.
+    """Result of :func:`reconstruct`: the animation(s) in linear form plus the solve's record.
 
     Attributes
     ----------
-    frames : (T, V, 3) float
-        Dense blended faces in databank space.
-    weights : (T, K) float
-        Blending weights per frame.
+    animation : Animation
+        The motion on the databank face: ``neutral``, ``basis = examples - neutral``,
+        ``coefficients`` = the blending weights, ``markers`` = the targets and
+        ``solved_markers`` = the blend at the feature points (databank space), ``fitness``,
+        ``status`` and ``valid`` per frame.
+    performer : Animation or None
+        The same coefficients on the performer's cloned basis (``clone(ex_k - neutral)``),
+        when ``performer_neutral`` was given.
     fitness : (T,) float
         Feature-point RMS distance of the blend to the targets (databank units).
     valid : (T,) bool
@@ -53,12 +58,17 @@ class Reconstruction(NamedTuple):
         The take frame used as the neutral.
     rigid_residual : (T,) float
         RMS of the rigid markers after stabilization (mocap units).
-    performer_frames : (T, V', 3) float or None
-        The motion cloned onto ``performer_neutral`` when one was given.
+    normalize_status : (T,) int32
+        :func:`~facemocap_jax.normalize_markers`' per-frame status.
+    timings : dict
+        Seconds spent per stage (``normalize``, ``solve``, ``retarget``).
+
+    ``frames``, ``performer_frames`` (dense, materialised on access: prefer
+    ``animation.iter_frames`` for long takes) and ``weights`` are kept as properties.
     """
 
-    frames: jax.Array
-    weights: jax.Array
+    animation: Animation
+    performer: Animation | None
     fitness: jax.Array
     valid: jax.Array
     targets: jax.Array
@@ -66,7 +76,29 @@ class Reconstruction(NamedTuple):
     rotation: jax.Array
     reference_frame: int
     rigid_residual: jax.Array
-    performer_frames: jax.Array | None
+    normalize_status: jax.Array
+    timings: dict
+
+    @property
+    def weights(self) -> jax.Array:
+        """(T, K) blending weights (``animation.coefficients``)."""
+        return self.animation.coefficients
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(T, V, 3) dense blended faces in databank space (computed in chunks)."""
+        return self.animation.frames()
+
+    @property
+    def performer_frames(self) -> np.ndarray | None:
+        """(T, V', 3) dense performer faces, or None."""
+        return None if self.performer is None else self.performer.frames()
+
+    def report(self) -> dict:
+        """Per-take diagnostics as a JSON-ready dict (see :func:`take_report`)."""
+        from .report import take_report
+
+        return take_report(self)
 
 
 def align_to_databank(mocap_neutral, model_neutral):
@@ -169,8 +201,11 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                          f"{missing} (take has {list(take.names)})")
     if reference_frame == "auto":
         reference_frame = select_reference_frame(take, rigid=rigid)
+    t0 = time.perf_counter()
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
                              translation=translation)
+    jax.block_until_ready(norm.motion)
+    t_norm = time.perf_counter()
     # Databank feature points the take has no marker for are NaN targets: the solvers leave them
     # out of every frame's fitness (a marker set smaller than the databank's, e.g. AnimFace).
     have = np.asarray([n in take.names for n in databank.feature_names])
@@ -213,12 +248,31 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     else:
         res = lsq_blend(solve_bank, solve_targets, constraint=constraint)
     valid = jnp.asarray(norm.valid) & jnp.asarray(res.valid)
-    frames = blend(databank, res.weights)
+    weights = jnp.where(valid[:, None], res.weights, jnp.zeros((), res.weights.dtype))
+    jax.block_until_ready(weights)
+    t_solve = time.perf_counter()
+    status = jnp.asarray(res.status, jnp.int32) if hasattr(res, "status") else jnp.where(
+        res.valid, 0, 2).astype(jnp.int32)
+    basis = databank.examples - databank.neutral[None]
+    anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
+                     basis_names=databank.example_names, valid=valid, markers=targets,
+                     solved_markers=blend_features(databank, weights),
+                     marker_names=databank.feature_names,
+                     fitness=jnp.where(valid, res.fitness, jnp.nan), status=status)
     performer = None
     if performer_neutral is not None:
+        # cloning is linear in the displacement at every vertex: clone the K example deltas
+        # once, not the T frames
         source = Mesh(databank.neutral, databank.faces)
-        performer = clone_motion(source, frames, performer_neutral)
-    return Reconstruction(frames=frames, weights=res.weights, fitness=res.fitness, valid=valid,
-                          targets=targets, scale=scale, rotation=jnp.asarray(rot.astype(dt)),
+        cloned = jnp.asarray(clone_motion(source, databank.examples, performer_neutral))
+        performer = anim.with_basis(performer_neutral.vertices,
+                                    cloned - performer_neutral.vertices[None],
+                                    faces=performer_neutral.faces)
+    t_end = time.perf_counter()
+    timings = {"normalize": t_norm - t0, "solve": t_solve - t_norm,
+               "retarget": t_end - t_solve}
+    return Reconstruction(animation=anim, performer=performer, fitness=anim.fitness,
+                          valid=valid, targets=targets, scale=scale,
+                          rotation=jnp.asarray(rot.astype(dt)),
                           reference_frame=int(reference_frame), rigid_residual=norm.residual,
-                          performer_frames=performer)
+                          normalize_status=jnp.asarray(norm.status), timings=timings)

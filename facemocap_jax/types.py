@@ -3,20 +3,29 @@
 ``Mesh`` and ``MarkerTake`` validate their arguments when built from concrete values. Under
 ``jax.jit``/``vmap`` equinox rebuilds them from leaves without calling ``__init__``, so the checks
 cost nothing inside traced code.
+
+``Animation`` is the one linear result type: ``frames(t) = neutral + coefficients[t] @ basis``.
+Every reconstruction the library makes is linear in a small basis (blend deltas ``ex_k -
+neutral``; expression cloning is linear in the source displacement at every vertex, so a
+performer's motion is the same coefficients on the cloned deltas). A take of any length costs
+``T * J`` coefficients, not ``T * V * 3`` vertices; dense frames are made on demand, in fixed-size
+chunks (one compilation for every length). A dense animation read from a file has ``J = 0`` and
+keeps its frames as per-frame ``offsets`` from the neutral.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._checks import check_positive, float_array, index_array
 
-__all__ = ["Mesh", "MarkerTake", "Databank"]
+__all__ = ["Mesh", "MarkerTake", "Databank", "Animation"]
 
 
 class Mesh(eqx.Module):
@@ -238,3 +247,275 @@ class Databank(eqx.Module):
     def neutral_mesh(self) -> Mesh:
         """The neutral face as a ``Mesh``."""
         return Mesh(self.neutral, self.faces)
+
+
+#: Frames per chunk of :meth:`Animation.frames` / :meth:`Animation.iter_frames`: every chunk is
+#: padded to this length, so dense output compiles once whatever the take's length.
+DEFAULT_CHUNK = 256
+
+
+@jax.jit
+def _dense_chunk(neutral, basis, coefficients):
+    """(n, J) coefficients -> (n, V, 3) vertices; one GEMM over the flattened basis."""
+    v = neutral.shape[0]
+    j = basis.shape[0]
+    if j == 0:
+        return jnp.broadcast_to(neutral, (coefficients.shape[0], v, 3))
+    flat = coefficients.astype(basis.dtype) @ basis.reshape(j, 3 * v)
+    return flat.reshape(-1, v, 3) + neutral[None]
+
+
+def _names(names, n: int, what: str) -> tuple[str, ...]:
+    if isinstance(names, str):
+        raise ValueError(f"{what} must be a sequence of names, got the string {names!r}")
+    out = tuple(str(x) for x in names)
+    if len(out) != n:
+        raise ValueError(f"{what} must have {n} entries, got {len(out)}")
+    dup = sorted({x for x in out if out.count(x) > 1})
+    if dup:
+        raise ValueError(f"{what} must be unique, got duplicates {dup}")
+    return out
+
+
+class Animation(eqx.Module):
+    """A facial animation ``frames(t) = neutral + coefficients[t] @ basis (+ offsets[t])``.
+
+    Parameters
+    ----------
+    neutral : (V, 3) float
+        Rest shape.
+    faces : (F, 3) int
+        Triangles.
+    basis : (J, V, 3) float
+        Displacement basis (blend deltas ``ex_k - neutral``, or their clones on a performer).
+    coefficients : (T, J) float
+        Per-frame coefficients (blending weights).
+    rate : float
+        Frames per second.
+    basis_names : sequence of str, length J, optional
+        Channel names (``"shape_00"``... when omitted).
+    valid : (T,) bool, optional
+        Frames that were solved (all True when omitted). Invalid frames hold zero coefficients.
+    markers : (T, M, 3) float, optional
+        The captured marker targets in this animation's space (NaN where missing).
+    solved_markers : (T, M, 3) float, optional
+        The reconstructed surface at the marker points.
+    marker_names : sequence of str, length M, optional
+    fitness : (T,) float, optional
+        Per-frame RMS marker distance of the solve (units of the animation).
+    status : (T,) int32, optional
+        Per-frame status code of the solve (0 = ok).
+    offsets : (T, V, 3) float, optional
+        Per-frame dense offsets added to the linear part (dense animations read from files).
+    units : str
+        Length unit of the positions (``"cm"``, the library's unit).
+    """
+
+    neutral: Float[Array, "V 3"]
+    faces: Int[Array, "F 3"]
+    basis: Float[Array, "J V 3"]
+    coefficients: Float[Array, "T J"]
+    valid: Bool[Array, " T"]
+    markers: Float[Array, "T M 3"] | None
+    solved_markers: Float[Array, "T M 3"] | None
+    fitness: Float[Array, " T"] | None
+    status: Int[Array, " T"] | None
+    offsets: Float[Array, "T V 3"] | None
+    rate: float = eqx.field(static=True)
+    basis_names: tuple[str, ...] = eqx.field(static=True)
+    marker_names: tuple[str, ...] = eqx.field(static=True)
+    units: str = eqx.field(static=True)
+
+    def __init__(self, neutral, faces, basis, coefficients, rate, *, basis_names=None,
+                 valid=None, markers=None, solved_markers=None, marker_names=None,
+                 fitness=None, status=None, offsets=None, units: str = "cm"):
+        n = float_array(neutral, "neutral", (None, 3), what="(V, 3)", finite=True,
+                        allow_nan=False)
+        v = n.shape[0]
+        if v == 0:
+            raise ValueError("neutral must hold at least one vertex, got shape (0, 3)")
+        f = index_array(faces, "faces", (None, 3), upper=v, what="(F, 3)")
+        b = float_array(basis, "basis", (None, v, 3), what=f"(J, {v}, 3)", finite=True,
+                        allow_nan=False)
+        j = b.shape[0]
+        c = float_array(coefficients, "coefficients", (None, j), what=f"(T, {j})",
+                        finite=True, allow_nan=False)
+        t = c.shape[0]
+        if t == 0:
+            raise ValueError("coefficients must hold at least one frame, got shape (0, J)")
+        self.neutral = n
+        self.faces = f
+        self.basis = b.astype(n.dtype)
+        self.coefficients = c
+        self.rate = check_positive(rate, "rate")
+        self.basis_names = (tuple(f"shape_{i:02d}" for i in range(j)) if basis_names is None
+                            else _names(basis_names, j, "basis_names"))
+        if valid is None:
+            self.valid = jnp.ones((t,), bool)
+        else:
+            ok = jnp.asarray(valid)
+            if ok.shape != (t,) or ok.dtype != bool:
+                raise ValueError(f"valid must be a bool array of shape ({t},), got {ok.dtype} "
+                                 f"{tuple(ok.shape)}")
+            self.valid = ok
+        mk = None if markers is None else float_array(markers, "markers", (t, None, 3),
+                                                       what=f"({t}, M, 3)")
+        sm = None if solved_markers is None else float_array(
+            solved_markers, "solved_markers", (t, None, 3), what=f"({t}, M, 3)")
+        m = next((x.shape[1] for x in (mk, sm) if x is not None), 0)
+        for x, name in ((mk, "markers"), (sm, "solved_markers")):
+            if x is not None and x.shape[1] != m:
+                raise ValueError(f"{name} must have shape ({t}, {m}, 3), got {tuple(x.shape)}")
+        self.markers, self.solved_markers = mk, sm
+        if marker_names is None:
+            self.marker_names = tuple(f"m{i:02d}" for i in range(m))
+        else:
+            self.marker_names = _names(marker_names, m, "marker_names")
+        self.fitness = None if fitness is None else float_array(fitness, "fitness", (t,))
+        if status is None:
+            self.status = None
+        else:
+            s = np.asarray(status)
+            if s.shape != (t,) or not np.issubdtype(s.dtype, np.integer):
+                raise ValueError(f"status must be an int array of shape ({t},), got "
+                                 f"{s.dtype} {s.shape}")
+            self.status = jnp.asarray(s, jnp.int32)
+        self.offsets = None if offsets is None else float_array(
+            offsets, "offsets", (t, v, 3), what=f"({t}, {v}, 3)", finite=True, allow_nan=False)
+        if not isinstance(units, str) or units not in ("mm", "cm", "m"):
+            raise ValueError(f"units must be one of 'mm', 'cm', 'm', got {units!r}")
+        self.units = units
+
+    # -- sizes ------------------------------------------------------------------------------
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.coefficients.shape[0])
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.neutral.shape[0])
+
+    @property
+    def n_basis(self) -> int:
+        return int(self.basis.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return (self.n_frames - 1) / self.rate
+
+    # -- dense frames on demand ---------------------------------------------------------------
+
+    def _range(self, start, stop) -> tuple[int, int]:
+        t = self.n_frames
+        start = 0 if start is None else int(start)
+        stop = t if stop is None else int(stop)
+        if start < 0:
+            start += t
+        if stop < 0:
+            stop += t
+        if not 0 <= start <= stop <= t:
+            raise ValueError(f"frame range must satisfy 0 <= start <= stop <= {t}, got "
+                             f"start={start}, stop={stop}")
+        return start, stop
+
+    def iter_frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK
+                    ) -> Iterator[tuple[int, np.ndarray]]:
+        """Dense vertices in chunks: yields ``(first_frame, (n, V, 3) numpy array)``.
+
+        Every chunk is computed at the fixed length ``chunk`` (the last one padded), so one
+        compilation serves any take; memory is bounded by one chunk.
+        """
+        chunk = check_positive(chunk, "chunk", integer=True)
+        start, stop = self._range(start, stop)
+        j = self.n_basis
+        for a in range(start, stop, chunk):
+            b = min(a + chunk, stop)
+            c = self.coefficients[a:b]
+            if b - a < chunk:
+                c = jnp.concatenate([c, jnp.zeros((chunk - (b - a), j), c.dtype)])
+            out = np.asarray(_dense_chunk(self.neutral, self.basis, c))[: b - a]
+            if self.offsets is not None:
+                out = out + np.asarray(self.offsets[a:b])
+            yield a, out
+
+    def frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+        """Dense vertices of frames ``[start, stop)``, (n, V, 3), computed chunk by chunk."""
+        start, stop = self._range(start, stop)
+        out = np.empty((stop - start, self.n_vertices, 3), np.dtype(self.neutral.dtype))
+        for a, block in self.iter_frames(start, stop, chunk=chunk):
+            out[a - start: a - start + block.shape[0]] = block
+        return out
+
+    def frame(self, t: int) -> np.ndarray:
+        """Dense vertices of one frame, (V, 3)."""
+        t = int(t) + (self.n_frames if int(t) < 0 else 0)
+        if not 0 <= t < self.n_frames:
+            raise ValueError(f"t must be in [0, {self.n_frames}), got {t}")
+        return self.frames(t, t + 1)[0]
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """All dense frames, (T, V, 3). Materialises ``T * V * 3`` floats: prefer
+        :meth:`iter_frames` for long takes."""
+        return self.frames()
+
+    def to_glb_bytes(self, *, markers: bool = True) -> bytes:
+        """This animation as GLB bytes (what :func:`~facemocap_jax.save_animation` writes to
+        ``.glb``; the viewer and ``fm.show`` take it)."""
+        from .io._gltf import glb_bytes, gltf_document
+
+        return glb_bytes(*gltf_document(self, markers=markers))
+
+    # -- construction helpers ---------------------------------------------------------------
+
+    @classmethod
+    def from_frames(cls, frames, faces, rate, *, valid=None, **kwargs) -> Animation:
+        """A dense animation: ``neutral`` is the first valid frame, ``offsets`` the rest."""
+        fr = float_array(frames, "frames", (None, None, 3), what="(T, V, 3)")
+        if fr.shape[0] == 0 or fr.shape[1] == 0:
+            raise ValueError(f"frames must have shape (T, V, 3) with T, V >= 1, got "
+                             f"{tuple(fr.shape)}")
+        ok = (np.ones(fr.shape[0], bool) if valid is None else np.asarray(valid))
+        if ok.shape != (fr.shape[0],) or ok.dtype != bool:
+            raise ValueError(f"valid must be a bool array of shape ({fr.shape[0]},), got "
+                             f"{ok.dtype} {ok.shape}")
+        good = np.flatnonzero(ok)
+        neutral = fr[int(good[0]) if good.size else 0]
+        neutral = jnp.where(jnp.isfinite(neutral), neutral, 0.0).astype(fr.dtype)
+        off = jnp.where(jnp.asarray(ok)[:, None, None], fr - neutral[None], 0.0)
+        off = jnp.where(jnp.isfinite(off), off, 0.0).astype(fr.dtype)
+        v = fr.shape[1]
+        return cls(neutral, faces, jnp.zeros((0, v, 3), fr.dtype),
+                   jnp.zeros((fr.shape[0], 0), fr.dtype), rate, valid=jnp.asarray(ok),
+                   offsets=off, **kwargs)
+
+    def with_basis(self, neutral, basis, *, faces=None) -> Animation:
+        """The same coefficients and diagnostics on another neutral/basis (e.g. the performer's
+        cloned basis). Markers are dropped: they live in the source's space."""
+        b = float_array(basis, "basis", (self.n_basis, None, 3),
+                        what=f"({self.n_basis}, V, 3)")
+        return Animation(neutral, self.faces if faces is None else faces, b, self.coefficients,
+                         self.rate, basis_names=self.basis_names, valid=self.valid,
+                         fitness=self.fitness, status=self.status, units=self.units)
+
+    def slice(self, start=None, stop=None) -> Animation:
+        """Frames ``[start, stop)`` as a new Animation (the basis is shared)."""
+        a, b = self._range(start, stop)
+        if a == b:
+            raise ValueError(f"slice must hold at least one frame, got [{a}, {b})")
+        cut = lambda x: None if x is None else x[a:b]  # noqa: E731
+        return Animation(self.neutral, self.faces, self.basis, self.coefficients[a:b], self.rate,
+                         basis_names=self.basis_names, valid=self.valid[a:b],
+                         markers=cut(self.markers), solved_markers=cut(self.solved_markers),
+                         marker_names=self.marker_names if self.markers is not None
+                         or self.solved_markers is not None else None,
+                         fitness=cut(self.fitness), status=cut(self.status),
+                         offsets=cut(self.offsets), units=self.units)
+
+
+def _check_animation(anim, name: str = "anim") -> Animation:
+    if not isinstance(anim, Animation):
+        raise ValueError(f"{name} must be a facemocap_jax.Animation, got {type(anim).__name__}")
+    return anim

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -27,9 +28,14 @@ def test_demo_writes_animations_and_reports_errors(tmp_path, capsys):
     assert rc == 0
     for solver in ("ga", "lsq"):
         db = fm.load_animation(tmp_path / f"demo_{solver}_databank.npz")
-        perf = fm.load_animation(tmp_path / f"demo_{solver}_performer.npz")
-        assert db.vertices.shape[0] == perf.vertices.shape[0] == 24
-        assert np.isfinite(np.asarray(db.vertices)).all()
+        perf = fm.load_animation(tmp_path / f"demo_{solver}_performer.glb")
+        assert db.n_frames == perf.n_frames == 24
+        assert np.isfinite(db.frames()).all()
+        rep = json.loads((tmp_path / f"demo_{solver}_report.json").read_text())
+        # 0.2 mm noise; the paper's GA (70 evaluations) stays further off than least squares
+        assert rep["n_frames"] == 24 and rep["residual_mm"]["rms"] < (1.0 if solver == "lsq"
+                                                                     else 3.0)
+    assert "facemocap view" in out
     lsq_row = next(line for line in out.splitlines() if line.startswith("lsq"))
     marker_mm, dense_mm = (float(x) for x in lsq_row.split()[1:3])
     assert dense_mm < 1.0 and marker_mm < 1.0  # 0.2 mm noise, known ground truth
@@ -45,10 +51,11 @@ def test_info_convert_normalize(tmp_path, take_csv, capsys):
     assert main(["info", str(c3d)]) == 0
     assert "30 frames x 35 markers" in capsys.readouterr().out
     out = tmp_path / "motion.trc"
-    assert main(["normalize", str(c3d), "--out", str(out), "--motion", "--translation",
-                 "rigid"]) == 0
+    assert main(["normalize", str(c3d), "--out", str(out), "--motion"]) == 0
     motion = fm.load_trc(out)
-    norm = fm.normalize_markers(back, translation="rigid")
+    # the command's defaults are the ones real takes need: rigid translation, reference "auto"
+    norm = fm.normalize_markers(back, translation="rigid",
+                                reference_frame=fm.select_reference_frame(back))
     np.testing.assert_allclose(np.asarray(motion.positions), np.asarray(norm.motion), atol=1e-4,
                                equal_nan=True)
 
@@ -56,11 +63,12 @@ def test_info_convert_normalize(tmp_path, take_csv, capsys):
 def test_reconstruct_command(tmp_path, take_csv, capsys):
     path, st = take_csv
     out = tmp_path / "anim.npz"
-    assert main(["reconstruct", str(path), "--out", str(out), "--solver", "lsq"]) == 0
+    assert main(["reconstruct", str(path), "--out", str(out), "--solver", "lsq", "--reference",
+                 str(st.reference_frame)]) == 0
     anim = fm.load_animation(out)
-    err = np.linalg.norm(np.asarray(anim.vertices) - np.asarray(st.dense), axis=-1)
+    err = np.linalg.norm(anim.frames() - np.asarray(st.dense), axis=-1)
     assert np.sqrt(np.mean(err**2)) < 0.05  # cm
-    assert "wrote" in capsys.readouterr().out
+    assert "1 of 1 takes reconstructed" in capsys.readouterr().out
 
 
 def test_bad_input_is_one_line_exit_2(tmp_path, capsys):

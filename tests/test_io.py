@@ -242,30 +242,34 @@ def test_animation_errors(tmp_path):
 
 
 def test_animation_round_trip(tmp_path):
+    """A dense animation (frames + faces) through fm.Animation.from_frames and .npz."""
     rng = np.random.default_rng(1)
     m = _scrambled_mesh(np.float32)
     frames = rng.normal(size=(4, m.n_vertices, 3)).astype(np.float32)
     frames[2] = np.nan
     valid = np.array([True, True, False, True])
     before = frames.copy()
-    fm.save_animation(tmp_path / "a.npz", frames, m.faces, rate=29.97, valid=valid)
+    anim = fm.Animation.from_frames(frames, m.faces, 29.97, valid=valid)
     np.testing.assert_array_equal(frames, before)  # input untouched
-    anim = fm.load_animation(tmp_path / "a.npz")
-    np.testing.assert_array_equal(np.asarray(anim.vertices), frames)
-    np.testing.assert_array_equal(np.asarray(anim.faces), np.asarray(m.faces))
-    np.testing.assert_array_equal(np.asarray(anim.valid), valid)
-    assert anim.rate == 29.97 and anim.vertices.dtype == np.float32
+    fm.save_animation(anim, tmp_path / "a.npz", dense=True)
+    back = fm.load_animation(tmp_path / "a.npz")
+    # neutral + offsets: float32 rounding of one add and one subtract
+    np.testing.assert_allclose(back.frames()[valid], frames[valid], rtol=0, atol=4e-7)
+    np.testing.assert_array_equal(np.asarray(back.faces), np.asarray(m.faces))
+    np.testing.assert_array_equal(np.asarray(back.valid), valid)
+    assert back.rate == 29.97 and back.frames().dtype == np.float32
     with np.load(tmp_path / "a.npz") as z:  # the documented on-disk layout
         assert z["vertices"].dtype == np.float32 and z["faces"].dtype == np.int32
         assert float(z["rate"]) == 29.97
-    with pytest.raises(ValueError, match="marked valid"):
-        fm.save_animation(tmp_path / "b.npz", frames, m.faces)
-    with pytest.raises(ValueError, match=r"\(T, V, 3\)"):
-        fm.save_animation(tmp_path / "b.npz", frames[0], m.faces)
+        assert np.isnan(z["vertices"][2]).all()
+    with pytest.raises(ValueError, match="frames must have shape"):
+        fm.Animation.from_frames(frames[0], m.faces, 30.0)
     with pytest.raises(ValueError, match="faces must hold indices"):
-        fm.save_animation(tmp_path / "b.npz", frames[:1], np.asarray(m.faces) + 100)
+        fm.Animation.from_frames(frames[:1], np.asarray(m.faces) + 100, 30.0)
     with pytest.raises(ValueError, match="rate"):
-        fm.save_animation(tmp_path / "b.npz", frames[:1], m.faces, rate=0)
+        fm.Animation.from_frames(frames[:1], m.faces, 0)
+    with pytest.raises(ValueError, match="anim must be a facemocap_jax.Animation"):
+        fm.save_animation(frames, tmp_path / "b.npz")
     assert not (tmp_path / "b.npz").exists()
 
 
@@ -298,7 +302,8 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
     targets = {"m.obj": lambda p: fm.save_mesh(m, p), "m.glb": lambda p: fm.save_mesh(m, p),
                "t.c3d": lambda p: fm.save_c3d(take, p), "t.trc": lambda p: fm.save_trc(take, p),
                "t.csv": lambda p: fm.save_marker_csv(take, p),
-               "a.npz": lambda p: fm.save_animation(p, np.zeros((2, m.n_vertices, 3)), m.faces)}
+               "a.npz": lambda p: fm.save_animation(
+                   fm.Animation.from_frames(np.zeros((2, m.n_vertices, 3)), m.faces, 30.0), p)}
     for name in targets:
         (tmp_path / name).write_bytes(b"old content")
 
@@ -329,9 +334,10 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
         fh.write(b"partial")
         raise _Boom("crash mid-write")
 
-    monkeypatch.setattr(np, "savez_compressed", half_savez)
+    monkeypatch.setattr(np, "savez", half_savez)
+    lin = fm.Animation(m.vertices, m.faces, np.zeros((1, m.n_vertices, 3)), np.zeros((2, 1)), 30.0)
     with pytest.raises(_Boom):
-        fm.save_animation(tmp_path / "new.npz", np.zeros((2, m.n_vertices, 3)), m.faces)
+        fm.save_animation(lin, tmp_path / "new.npz")
     assert _files(tmp_path) == sorted(targets)
 
 

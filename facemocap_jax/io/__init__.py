@@ -27,20 +27,21 @@ positions are merged in order of first appearance).
 Markers: C3D (ezc3d), TRC (OpenSim / Motion Analysis), CSV (layout in :func:`load_marker_csv`)
 and AnimFace-style ``.npz`` (``markers``, ``marker_names``, ``frame_rate``, cm).
 
-Dense animations: compressed ``.npz`` with ``vertices`` (T, V, 3) float32, ``faces`` (F, 3)
-int32, ``rate`` float64 and ``valid`` (T,) bool (see :func:`save_animation`).
+Animations (:class:`~facemocap_jax.Animation`): ``.glb``/``.gltf`` (glTF 2.0 morph targets and a
+weights animation, ``_gltf.py``), ``.npz`` (linear, or dense ``vertices`` streamed in chunks),
+``.csv`` (named coefficients per frame), ``.c3d`` (virtual markers) and OBJ folders, chosen by
+suffix in :func:`save_animation`.
 
 Files
 -----
 One format per file, like trimesh's ``exchange/``: ``_mesh.py`` (OBJ, OFF, PLY, GLB, STL),
-``_c3d.py``, ``_text.py`` (TRC and CSV), ``_animation.py`` (dense animations), ``_markers.py``
+``_c3d.py``, ``_text.py`` (TRC and CSV), ``_animation.py`` (animations by suffix), ``_gltf.py``, ``_markers.py``
 (marker files by suffix, npz takes) and ``_common.py`` (errors, paths, atomic writes, units, the
 one npz reader). This module only re-exports.
 """
 
 from __future__ import annotations
 
-from ._animation import Animation as Animation
 from ._animation import load_animation as load_animation
 from ._animation import save_animation as save_animation
 from ._animation import save_obj_sequence as save_obj_sequence
@@ -62,7 +63,6 @@ __all__ = [
     "MeshFormatError",
     "MarkerFormatError",
     "C3DFormatError",
-    "Animation",
     "load_mesh",
     "save_mesh",
     "save_animation",

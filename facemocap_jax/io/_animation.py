@@ -1,16 +1,32 @@
-"""Dense animations: the ``.npz`` layout of the command line and OBJ sequences."""
+"""Saving and loading :class:`~facemocap_jax.Animation` in every format (by suffix).
+
+=================  ===========================================================================
+``.glb``/``.gltf``  glTF 2.0: neutral mesh + one morph target per basis element + a weights
+                    animation at the take's rate (+ marker nodes); metres (see ``_gltf``).
+``.npz``            linear (``neutral``, ``faces``, ``basis``, ``coefficients``, names, rate,
+                    valid, markers, diagnostics) or, with ``dense=True``, ``vertices`` (T, V, 3)
+                    streamed chunk by chunk into the archive (never all frames in memory).
+``.csv``            the named coefficients per frame: ``frame,time,valid,<basis names>``.
+``.c3d``            virtual markers: the solved surface at the marker points, same names and
+                    rate as the take (needs ``solved_markers``).
+a folder            one OBJ per frame (streamed in chunks).
+=================  ===========================================================================
+
+Every file is written atomically (a temporary file in the destination folder replaces the
+destination only when complete).
+"""
 
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
-from typing import NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
 
 from .._checks import check_positive
+from ..types import DEFAULT_CHUNK, Animation, MarkerTake, _check_animation
+from ._c3d import save_c3d
 from ._common import (
     MeshFormatError,
     _atomic_target,
@@ -19,29 +35,197 @@ from ._common import (
     _write_path,
     read_npz,
 )
+from ._gltf import read_gltf, write_gltf
 from ._mesh import _obj_bytes
 
+__all__ = ["save_animation", "load_animation", "save_obj_sequence", "ANIMATION_FORMATS"]
 
-class Animation(NamedTuple):
-    """A dense animation read by :func:`load_animation`.
+ANIMATION_FORMATS = (".glb", ".gltf", ".npz", ".csv", ".c3d", "<folder>")
+_LINEAR_KEYS = ("neutral", "faces", "basis", "coefficients", "rate")
 
-    Attributes
+
+def _npz_linear(anim: Animation, fh) -> None:
+    arrays = {"format": np.array("facemocap-linear-1"),
+              "neutral": np.asarray(anim.neutral, np.float32),
+              "faces": np.asarray(anim.faces, np.int32),
+              "basis": np.asarray(anim.basis, np.float32),
+              "coefficients": np.asarray(anim.coefficients, np.float32),
+              "basis_names": np.asarray(anim.basis_names, dtype=str),
+              "rate": np.float64(anim.rate), "valid": np.asarray(anim.valid, bool),
+              "units": np.array(anim.units)}
+    for name in ("markers", "solved_markers", "fitness", "status", "offsets"):
+        x = getattr(anim, name)
+        if x is not None:
+            arrays[name] = np.asarray(x)
+    if anim.markers is not None or anim.solved_markers is not None:
+        arrays["marker_names"] = np.asarray(anim.marker_names, dtype=str)
+    np.savez(fh, **arrays)
+
+
+def _npz_dense(anim: Animation, fh, chunk: int, progress) -> None:
+    """``vertices`` streamed into the zip entry chunk by chunk (ZIP64 for > 4 GB)."""
+    t, v = anim.n_frames, anim.n_vertices
+    small = {"faces": np.asarray(anim.faces, np.int32), "rate": np.float64(anim.rate),
+             "valid": np.asarray(anim.valid, bool), "units": np.array(anim.units)}
+    with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        with zf.open("vertices.npy", "w", force_zip64=True) as ent:
+            np.lib.format.write_array_header_1_0(
+                ent, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
+                      "fortran_order": False, "shape": (t, v, 3)})
+            for a, block in anim.iter_frames(chunk=chunk):
+                ok = np.asarray(anim.valid[a:a + block.shape[0]])
+                block = np.where(ok[:, None, None], block, np.nan).astype(np.float32)
+                ent.write(np.ascontiguousarray(block).tobytes())
+                if progress is not None:
+                    progress(block.shape[0])
+        for name, arr in small.items():
+            with zf.open(f"{name}.npy", "w") as ent:
+                np.lib.format.write_array(ent, arr, allow_pickle=False)
+
+
+def _csv_bytes(anim: Animation) -> bytes:
+    names = anim.basis_names
+    bad = [n for n in names if any(c in n for c in ',"\n\r')]
+    if bad:
+        raise ValueError(f"basis_names must not hold commas, quotes or newlines for CSV, got {bad}")
+    t = anim.n_frames
+    c = np.asarray(anim.coefficients, np.float64)
+    cols = [np.arange(t).astype(str), np.char.mod("%.6f", np.arange(t) / anim.rate),
+            np.asarray(anim.valid).astype(int).astype(str)]
+    cols += [np.char.mod("%.9g", c[:, k]) for k in range(c.shape[1])]
+    rows = [",".join(r) for r in zip(*cols)]
+    header = ",".join(("frame", "time", "valid", *names))
+    return ("\n".join([header, *rows]) + "\n").encode()
+
+
+def _write_objs(d: Path, block: np.ndarray, faces: np.ndarray, prefix: str, first: int,
+                width: int) -> list[Path]:
+    """One OBJ per frame of ``block``, numbered from ``first``, each written atomically."""
+    paths = []
+    for i in range(block.shape[0]):
+        p = d / f"{prefix}{first + i:0{width}d}.obj"
+        _atomic_write_bytes(p, _obj_bytes(block[i], faces))
+        paths.append(p)
+    return paths
+
+
+def _obj_folder(anim: Animation, d: Path, chunk: int, progress) -> list[Path]:
+    faces = np.asarray(anim.faces)
+    width = max(5, len(str(anim.n_frames - 1)))
+    paths = []
+    for a, block in anim.iter_frames(chunk=chunk):
+        paths += _write_objs(d, block, faces, "frame_", a, width)
+        if progress is not None:
+            progress(block.shape[0])
+    return paths
+
+
+def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool = False,
+                   chunk: int = DEFAULT_CHUNK, progress=None):
+    """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix.
+
+    Parameters
     ----------
-    vertices : (T, V, 3) float32
-        Vertex positions per frame.
-    faces : (F, 3) int32
-        Triangles shared by all frames.
-    rate : float
-        Frames per second.
-    valid : (T,) bool
-        False for frames that the writer marked as failed (their vertices may be NaN).
+    anim : Animation
+    path : str or os.PathLike
+        ``.glb``, ``.gltf`` (+ ``<stem>.bin``), ``.npz``, ``.csv``, ``.c3d``, or an existing
+        folder (one OBJ per frame). The folder of a file must exist.
+    markers : bool, default True
+        glTF: include the captured / solved markers as animated empty nodes.
+    dense : bool, default False
+        ``.npz``: write dense ``vertices`` (T, V, 3) float32 (NaN on invalid frames), streamed
+        in chunks, instead of the linear form.
+    chunk : int
+        Frames per chunk for the dense outputs (bounded memory).
+    progress : callable, optional
+        Called with the number of frames written after each chunk (e.g. ``tqdm.update``).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written.
     """
+    anim = _check_animation(anim)
+    chunk = check_positive(chunk, "chunk", integer=True)
+    if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
+    p = Path(path)
+    if p.is_dir():
+        return _obj_folder(anim, p, chunk, progress)
+    ext = p.suffix.lower()
+    if ext not in (".glb", ".gltf", ".npz", ".csv", ".c3d"):
+        raise ValueError(f"path must end in one of .glb, .gltf, .npz, .csv, .c3d or name an "
+                         f"existing folder (OBJ frames), got {str(p)!r}")
+    p = _write_path(p)
+    if ext in (".glb", ".gltf"):
+        write_gltf(anim, p, _atomic_write_bytes, markers=markers)
+        return [p] if ext == ".glb" else [p.with_suffix(".bin"), p]
+    if ext == ".npz":
+        with _atomic_target(p) as tmp:
+            with open(tmp, "wb") as fh:
+                if dense:
+                    _npz_dense(anim, fh, chunk, progress)
+                else:
+                    _npz_linear(anim, fh)
+                fh.flush()
+                os.fsync(fh.fileno())
+        return [p]
+    if ext == ".csv":
+        _atomic_write_bytes(p, _csv_bytes(anim))
+        return [p]
+    if anim.solved_markers is None:
+        raise ValueError("anim has no solved_markers: a .c3d of virtual markers needs the solved "
+                         "surface at the marker points (animations from fm.reconstruct have it)")
+    units = {"mm": 0.1, "cm": 1.0, "m": 100.0}[anim.units]
+    take = MarkerTake(np.asarray(anim.solved_markers, np.float64) * units, anim.marker_names,
+                      anim.rate)
+    save_c3d(take, p)
+    return [p]
 
-    vertices: Float[Array, "T V 3"]
-    faces: Int[Array, "F 3"]
-    rate: float
-    valid: Bool[Array, " T"]
 
+def load_animation(path) -> Animation:
+    """Read an animation written by :func:`save_animation` (``.glb``, ``.gltf``, ``.npz``).
+
+    A dense ``.npz`` (``vertices``) gives an Animation with no basis and per-frame ``offsets``;
+    a glTF gives the neutral, morph targets, weights and markers back (units from the file's
+    ``facemocap`` extras; metres for a foreign glTF).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``.glb``, ``.gltf`` or ``.npz`` (linear or dense).
+
+    Returns
+    -------
+    Animation
+    """
+    p = _read_path(path, "animation file")
+    ext = p.suffix.lower()
+    if ext in (".glb", ".gltf"):
+        return read_gltf(p, MeshFormatError)
+    z = read_npz(p, ("faces", "rate"), MeshFormatError,
+                  optional=("vertices", "neutral", "basis", "coefficients", "basis_names",
+                            "valid", "units", "markers", "solved_markers", "marker_names",
+                            "fitness", "status", "offsets"))
+    try:
+        rate = check_positive(float(np.asarray(z["rate"]).reshape(-1)[0]), "rate")
+        units = str(z["units"]) if "units" in z else "cm"
+        valid = z.get("valid")
+        if "vertices" in z:
+            v = z["vertices"]
+            return Animation.from_frames(v, z["faces"], rate, valid=valid, units=units)
+        missing = [k for k in _LINEAR_KEYS if k not in z]
+        if missing:
+            raise ValueError(f"it has neither 'vertices' nor the linear arrays {missing}")
+        opt = {k: z[k] for k in ("markers", "solved_markers", "fitness", "status", "offsets")
+               if k in z}
+        return Animation(z["neutral"], z["faces"], z["basis"], z["coefficients"], rate,
+                         basis_names=[str(x) for x in z["basis_names"]] if "basis_names" in z
+                         else None, valid=valid,
+                         marker_names=[str(x) for x in z["marker_names"]]
+                         if "marker_names" in z else None, units=units, **opt)
+    except (ValueError, IndexError, TypeError) as err:
+        raise MeshFormatError(f"{str(p)!r}: {err}") from None
 
 
 def _frames_faces(frames, faces) -> tuple[np.ndarray, np.ndarray]:
@@ -59,81 +243,6 @@ def _frames_faces(frames, faces) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"faces must hold indices in [0, {fr.shape[1]}), got values in "
                          f"[{fa.min()}, {fa.max()}]")
     return fr, fa
-
-
-
-def save_animation(path, frames, faces, *, rate: float = 30.0, valid=None,
-                   compress: bool = True) -> None:
-    """Write a dense animation as an ``.npz`` file (the command line's output format).
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Destination; ``.npz`` is the expected suffix (not enforced). The folder must exist.
-    frames : (T, V, 3) float
-        Vertex positions per frame; stored as float32 ``vertices``.
-    faces : (F, 3) int
-        Triangles; stored as int32 ``faces``.
-    rate : float, default 30.0
-        Frames per second, > 0; stored as float64 ``rate``.
-    valid : (T,) bool, optional
-        Per-frame success flags (stored as ``valid``; all True when omitted). Frames whose
-        flag is False may hold NaN; NaN or inf in a valid frame raises ``ValueError``.
-    compress : bool, default True
-        ``np.savez_compressed`` (True) or ``np.savez``.
-    """
-    fr, fa = _frames_faces(frames, faces)
-    rate = check_positive(rate, "rate")
-    T = fr.shape[0]
-    if valid is None:
-        ok = np.ones(T, dtype=bool)
-    else:
-        ok = np.asarray(valid)
-        if ok.shape != (T,) or ok.dtype != bool:
-            raise ValueError(f"valid must be a bool array of shape ({T},), got {ok.dtype} "
-                             f"{ok.shape}")
-    v32 = fr.astype(np.float32)
-    bad = ~np.isfinite(v32).reshape(T, -1).all(axis=1) & ok
-    if bad.any():
-        raise ValueError(f"frames holds NaN/inf (or values beyond float32) in {int(bad.sum())} "
-                         f"frames marked valid, first frame {int(np.argmax(bad))}; pass "
-                         "valid=... to flag failed frames")
-    p = _write_path(path)
-    save = np.savez_compressed if compress else np.savez
-    with _atomic_target(p) as tmp:
-        with open(tmp, "wb") as fh:
-            save(fh, vertices=v32, faces=fa.astype(np.int32), rate=np.float64(rate), valid=ok)
-
-
-def load_animation(path) -> Animation:
-    """Read an animation written by :func:`save_animation`.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        An ``.npz`` file with ``vertices`` (T, V, 3), ``faces`` (F, 3), ``rate`` and optionally
-        ``valid`` (T,).
-
-    Returns
-    -------
-    Animation
-        ``vertices`` (T, V, 3) float32, ``faces`` (F, 3) int32, ``rate`` float, ``valid``
-        (T,) bool.
-    """
-    p = _read_path(path, "animation file")
-    z = read_npz(p, ("vertices", "faces", "rate"), MeshFormatError, optional=("valid",))
-    v, f, rate = z["vertices"], z["faces"], z["rate"]
-    ok = z["valid"] if "valid" in z else np.ones(v.shape[:1], dtype=bool)
-    try:
-        v, f = _frames_faces(v, f)
-        rate = check_positive(rate, "rate")
-    except ValueError as err:
-        raise MeshFormatError(f"{str(p)!r}: {err}") from None
-    if ok.shape != v.shape[:1] or ok.dtype != bool:
-        raise MeshFormatError(f"{str(p)!r}: valid must be bool ({v.shape[0]},), got "
-                                f"{ok.dtype} {ok.shape}")
-    return Animation(jnp.asarray(v.astype(np.float32)), jnp.asarray(f.astype(np.int32)),
-                     float(rate), jnp.asarray(ok))
 
 
 def save_obj_sequence(folder, frames, faces, *, prefix: str = "frame_") -> list[Path]:
@@ -169,11 +278,6 @@ def save_obj_sequence(folder, frames, faces, *, prefix: str = "frame_") -> list[
     if os.sep in prefix or (os.altsep and os.altsep in prefix):
         raise ValueError(f"prefix must be a file name prefix without separators, got {prefix!r}")
     width = max(5, len(str(fr.shape[0] - 1)))
-    paths = []
-    for t in range(fr.shape[0]):
-        p = d / f"{prefix}{t:0{width}d}.obj"
-        _atomic_write_bytes(p, _obj_bytes(fr[t], fa))
-        paths.append(p)
-    return paths
+    return _write_objs(d, fr, fa, prefix, 0, width)
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
-from .animation import Animation
+from ..types import Animation
 
 __all__: list[str] = []
 
@@ -112,7 +112,7 @@ class _Blob:
 def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
                   ) -> tuple[dict, bytes]:
     """The glTF JSON (as a dict) and binary buffer of ``anim``."""
-    from . import __version__
+    from .. import __version__
 
     if anim.n_basis == 0:
         raise ValueError("anim must be a linear animation (J >= 1 basis elements) for glTF "
@@ -222,11 +222,17 @@ def _parse(path: Path, error) -> tuple[dict, bytes]:
     raw = path.read_bytes()
     try:
         if raw[:4] == b"glTF":
+            version, total = struct.unpack_from("<II", raw, 4) if len(raw) >= 12 else (0, 0)
+            if version != 2 or total != len(raw):
+                raise error(f"{str(path)!r} is not a GLB 2.0 file (header says version "
+                            f"{version}, {total} bytes; the file has {len(raw)})")
             g = pygltflib.GLTF2.load_from_bytes(raw)
             data = g.binary_blob() or b""
         else:
             g = pygltflib.GLTF2.from_json(raw.decode("utf-8"))
             data = b""
+    except error:
+        raise
     except Exception as err:
         raise error(f"{str(path)!r} is not a glTF/GLB file: {type(err).__name__}: {err}") \
             from None

@@ -1,0 +1,170 @@
+"""Per-take reports: what a solve did and how well, as JSON and as a one-page figure.
+
+``take_report(rec)`` (also ``rec.report()``) measures a :class:`~facemocap_jax.Reconstruction`:
+
+* ``markers``: per-marker RMS residual of the solved surface against the captured marker (mm
+  of the performer: databank units divided by the scale ``S``, centimetres to mm), over valid
+  frames, and the fraction of frames each marker was present;
+* ``frames``: per-frame fitness (databank units), rigid-marker residual (mm), active shapes
+  (coefficients above ``active_threshold``), and the invalid frames with their reason;
+* ``jitter_mm``: RMS of the second difference of the vertex positions over valid runs of
+  frames (mm/frame^2, databank face; performer face too when there is one), computed exactly
+  from the coefficients through the basis Gram matrix (no dense frames);
+* the scale, the reference frame, seconds per stage, library and dependency versions.
+
+``save_report_png`` draws residual over time, per-marker bars and a weights heat map.
+"""
+
+from __future__ import annotations
+
+import platform
+from importlib import metadata
+
+import numpy as np
+
+from .io._common import _atomic_target, _write_path
+from .markers import STATUS_BAD_REFERENCE, STATUS_COLLINEAR, STATUS_NO_NOSE, STATUS_TOO_FEW
+
+__all__ = ["take_report", "save_report", "save_report_png"]
+
+_NORMALIZE_REASON = {STATUS_TOO_FEW: "fewer than 3 rigid markers",
+                     STATUS_COLLINEAR: "rigid markers collinear",
+                     STATUS_NO_NOSE: "nose tip missing",
+                     STATUS_BAD_REFERENCE: "reference frame invalid"}
+_SOLVER_REASON = {1: "solver iteration cap", 2: "too few face markers", 3: "solver failed"}
+_CM_TO_MM = 10.0
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in ("facemocap_jax", "jax", "jaxlib", "equinox", "numpy", "scipy", "ezc3d",
+                 "pygltflib"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _jitter(anim, valid: np.ndarray) -> float:
+    """RMS over vertices and valid interior frames of ``x[t+1] - 2 x[t] + x[t-1]``."""
+    c = np.asarray(anim.coefficients, np.float64)
+    if c.shape[0] < 3:
+        return float("nan")
+    d2 = c[2:] - 2 * c[1:-1] + c[:-2]
+    ok = valid[2:] & valid[1:-1] & valid[:-2]
+    if not ok.any():
+        return float("nan")
+    b = np.asarray(anim.basis, np.float64).reshape(anim.n_basis, -1)
+    gram = b @ b.T
+    d = d2[ok]
+    sse = float(np.einsum("tj,jk,tk->", d, gram, d))
+    return float(np.sqrt(max(sse, 0.0) / (d.shape[0] * anim.n_vertices)))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    m = np.concatenate([[False], mask, [False]])
+    d = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b)) for a, b in zip(d[::2], d[1::2])]
+
+
+def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
+    """A JSON-ready dict describing a reconstruction (module docstring)."""
+    anim = rec.animation
+    valid = np.asarray(rec.valid, bool)
+    s = float(rec.scale)
+    mm = _CM_TO_MM / s  # databank units -> performer mm
+    tgt = np.asarray(anim.markers, np.float64)
+    sol = np.asarray(anim.solved_markers, np.float64)
+    err = np.linalg.norm(sol - tgt, axis=-1)  # (T, M), NaN where missing
+    err = np.where(valid[:, None], err, np.nan)
+    present = np.isfinite(err)
+    with np.errstate(invalid="ignore"):
+        per_marker = np.sqrt(np.nanmean(err ** 2, axis=0)) * mm
+    markers = {n: {"rms_mm": None if not np.isfinite(r) else float(r),
+                   "present": float(present[:, m].mean())}
+               for m, (n, r) in enumerate(zip(anim.marker_names, per_marker))}
+    nstat = np.asarray(rec.normalize_status)
+    sstat = np.asarray(anim.status) if anim.status is not None else np.zeros(len(valid), int)
+    invalid = []
+    for a, b in _runs(~valid):
+        for t in range(a, b):
+            if nstat[t] != 0:
+                reason = _NORMALIZE_REASON.get(int(nstat[t]), f"normalize status {nstat[t]}")
+            else:
+                reason = _SOLVER_REASON.get(int(sstat[t]), f"solver status {sstat[t]}")
+            if invalid and invalid[-1]["reason"] == reason and invalid[-1]["stop"] == t:
+                invalid[-1]["stop"] = t + 1
+            else:
+                invalid.append({"start": t, "stop": t + 1, "reason": reason})
+    coeff = np.asarray(anim.coefficients)
+    active = (np.abs(coeff) > active_threshold).sum(axis=1)
+    fit = np.asarray(rec.fitness, np.float64)
+    rigid = np.asarray(rec.rigid_residual, np.float64) * _CM_TO_MM
+    fin = lambda x: [None if not np.isfinite(v) else float(v) for v in x]  # noqa: E731
+    all_err = err[present] * mm
+    out = {
+        "n_frames": int(anim.n_frames), "rate": float(anim.rate),
+        "valid_fraction": float(valid.mean()),
+        "scale": s, "reference_frame": int(rec.reference_frame),
+        "residual_mm": {"rms": float(np.sqrt(np.mean(all_err ** 2))) if all_err.size else None,
+                        "median": float(np.median(all_err)) if all_err.size else None,
+                        "p95": float(np.percentile(all_err, 95)) if all_err.size else None},
+        "markers": markers,
+        "rigid_residual_mm": {"rms": float(np.sqrt(np.nanmean(rigid[valid] ** 2)))
+                              if valid.any() else None},
+        "jitter_mm": {"databank": _jitter(anim, valid) * _CM_TO_MM},
+        "active_shapes": {"mean": float(active[valid].mean()) if valid.any() else 0.0,
+                          "max": int(active.max()), "threshold": active_threshold},
+        "invalid": invalid,
+        "timings_s": dict(rec.timings),
+        "versions": _versions(),
+        "frames": {"fitness": fin(fit), "rigid_residual_mm": fin(rigid),
+                   "active_shapes": [int(x) for x in active], "valid": valid.tolist()},
+    }
+    if rec.performer is not None:
+        out["jitter_mm"]["performer"] = _jitter(rec.performer, valid) * _CM_TO_MM
+    return out
+
+
+def save_report(report: dict, path) -> None:
+    """Write a report dict as JSON, atomically."""
+    import json
+
+    p = _write_path(path)
+    with _atomic_target(p) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(report, fh, indent=1, allow_nan=False)
+
+
+def save_report_png(rec, path, *, report: dict | None = None) -> None:
+    """A one-page summary figure: residual over time, per-marker bars, weights heat map."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    rep = take_report(rec) if report is None else report
+    anim = rec.animation
+    t = np.arange(anim.n_frames) / anim.rate
+    fig, ax = plt.subplots(3, 1, figsize=(10, 10), constrained_layout=True)
+    fit = np.asarray(rec.fitness, np.float64) * _CM_TO_MM / float(rec.scale)
+    ax[0].plot(t, fit, lw=0.8, label="marker RMS residual")
+    ax[0].plot(t, np.asarray(rep["frames"]["rigid_residual_mm"], dtype=float), lw=0.8,
+               label="rigid-marker residual")
+    ax[0].set(xlabel="time (s)", ylabel="mm", title="Residual over time")
+    ax[0].legend(loc="upper right")
+    names = list(rep["markers"])
+    vals = [rep["markers"][n]["rms_mm"] or 0.0 for n in names]
+    ax[1].bar(range(len(names)), vals)
+    ax[1].set_xticks(range(len(names)), names, rotation=90, fontsize=7)
+    ax[1].set(ylabel="RMS mm", title="Per-marker residual (valid frames)")
+    im = ax[2].imshow(np.asarray(anim.coefficients).T, aspect="auto", interpolation="nearest",
+                      extent=(t[0], t[-1] if len(t) > 1 else 1.0, anim.n_basis, 0),
+                      cmap="viridis")
+    ax[2].set(xlabel="time (s)", ylabel="basis", title="Weights")
+    fig.colorbar(im, ax=ax[2])
+    p = _write_path(path)
+    with _atomic_target(p) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
