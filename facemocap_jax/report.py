@@ -69,7 +69,20 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
-    """A JSON-ready dict describing a reconstruction (module docstring)."""
+    """A JSON-ready dict describing a reconstruction (fields in the module docstring).
+
+    Parameters
+    ----------
+    rec : Reconstruction
+        The result of :func:`~facemocap_jax.reconstruct`.
+    active_threshold : float
+        A basis element counts as active in a frame when ``|coefficient|`` exceeds this.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable (no NaN: missing values are ``None``).
+    """
     anim = rec.animation
     valid = np.asarray(rec.valid, bool)
     s = float(rec.scale)
@@ -128,7 +141,15 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
 
 
 def save_report(report: dict, path) -> None:
-    """Write a report dict as JSON, atomically."""
+    """Write a report dict as JSON, atomically.
+
+    Parameters
+    ----------
+    report : dict
+        From :func:`take_report`.
+    path : str or os.PathLike
+        Destination ``.json``; the folder must exist.
+    """
     import json
 
     p = _write_path(path)
@@ -138,7 +159,16 @@ def save_report(report: dict, path) -> None:
 
 
 def save_report_png(rec, path, *, report: dict | None = None) -> None:
-    """A one-page summary figure: residual over time, per-marker bars, weights heat map."""
+    """A one-page summary figure: residual over time, per-marker bars, weights heat map.
+
+    Parameters
+    ----------
+    rec : Reconstruction
+    path : str or os.PathLike
+        Destination ``.png`` (written atomically; needs matplotlib).
+    report : dict, optional
+        A report already computed for ``rec``.
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
