@@ -16,6 +16,7 @@ import os
 import queue
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -58,31 +59,38 @@ class Chromium:
                                "path / set FACEMOCAP_CHROMIUM")
         self.timeout = timeout
         self._dir = tempfile.mkdtemp(prefix="facemocap-chromium-")
+        # The browser talks on fds 3 (commands in) and 4 (replies out). Without a preexec_fn
+        # (which forces a fork(), unsafe in a multithreaded process such as one running JAX), a
+        # small Python trampoline moves the pipe ends there and execs the browser; the ends are
+        # first lifted to fds >= 10 so that neither move clobbers the other.
         to_child_r, self._to_child = os.pipe()
         self._from_child, from_child_w = os.pipe()
-
-        def child_fds() -> None:  # runs in the child between fork and exec
-            a = fcntl.fcntl(to_child_r, fcntl.F_DUPFD, 10)
-            b = fcntl.fcntl(from_child_w, fcntl.F_DUPFD, 10)
-            os.dup2(a, 3)
-            os.dup2(b, 4)
-
+        hi_r = fcntl.fcntl(to_child_r, fcntl.F_DUPFD_CLOEXEC, 10)
+        hi_w = fcntl.fcntl(from_child_w, fcntl.F_DUPFD_CLOEXEC, 10)
+        for fd in (to_child_r, from_child_w):
+            os.close(fd)
         argv = [exe, *_FLAGS, *flags, f"--user-data-dir={self._dir}/profile", "about:blank"]
+        trampoline = (f"import os, sys; os.dup2({hi_r}, 3); os.dup2({hi_w}, 4); "
+                      f"os.close({hi_r}); os.close({hi_w}); os.execv(sys.argv[1], sys.argv[1:])")
         self._log = open(os.path.join(self._dir, "stderr.log"), "wb")  # noqa: SIM115
         try:
-            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log,
-                                         stderr=self._log, pass_fds=(3, 4),
-                                         preexec_fn=child_fds)
+            self.proc = subprocess.Popen([sys.executable, "-S", "-c", trampoline, *argv],
+                                         stdin=subprocess.DEVNULL, stdout=self._log,
+                                         stderr=self._log, pass_fds=(hi_r, hi_w))
         finally:
-            os.close(to_child_r)
-            os.close(from_child_w)
+            os.close(hi_r)
+            os.close(hi_w)
         self._ids = itertools.count(1)
         self._replies: dict[int, queue.Queue] = {}
         self._events: list[dict] = []
         self._lock = threading.Lock()
         self._reader = threading.Thread(target=self._read_loop, daemon=True)
         self._reader.start()
-        self.send("Target.setDiscoverTargets", {"discover": True})
+        try:
+            self.send("Target.setDiscoverTargets", {"discover": True})
+        except BaseException:
+            self.close()
+            raise
 
     # ------------------------------------------------------------ protocol
     def _read_loop(self) -> None:

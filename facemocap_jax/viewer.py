@@ -136,11 +136,29 @@ window.addEventListener("unhandledrejection", function (e) {{
 
 def viewer_html(glb_bytes: bytes, *, title: str = "facemocap",
                 report: dict[str, Any] | None = None) -> str:
-    """One self-contained HTML page that plays ``glb_bytes`` (a binary glTF) in the browser.
+    """One self-contained HTML page that plays a binary glTF in the browser.
 
-    ``report``, when given, is embedded as JSON: shown in a collapsible panel, and its
-    ``vertex_error_mm`` (``V`` values or ``T`` rows of ``V``, millimetres) adds an "error" colour
-    mode. Raises ``ValueError`` when the bytes are not a GLB.
+    Parameters
+    ----------
+    glb_bytes : bytes
+        A GLB (``glTF`` magic), e.g. from ``save_animation(anim, "take.glb")``: a mesh with morph
+        targets, its weights animation, optional ``marker:``/``solved:`` nodes.
+    title : str
+        Shown in the page's title and top-left corner.
+    report : dict, optional
+        Embedded as JSON (numpy values become lists) and shown in a collapsible panel. Its
+        ``vertex_error_mm`` (``V`` values, or ``T`` rows of ``V``, millimetres; the scale is
+        ``vertex_error_max_mm`` or the largest value) adds an "error" colour mode.
+
+    Returns
+    -------
+    page : str
+        The HTML, about 1 MB plus 4/3 of the GLB; it loads nothing from the network.
+
+    Raises
+    ------
+    ValueError
+        When the bytes are not a GLB.
     """
     glb_bytes = bytes(glb_bytes)
     if glb_bytes[:4] != _GLB_MAGIC:
@@ -184,7 +202,24 @@ def _glb_and_name(source: Any) -> tuple[bytes, str]:
 
 def save_viewer(glb_path_or_bytes: Any, html_path: str | os.PathLike, *,
                 title: str | None = None, report: dict[str, Any] | None = None) -> Path:
-    """Write the viewer page for a GLB (path, bytes, or ``.to_glb_bytes()`` object) atomically."""
+    """Write the viewer page for a GLB to ``html_path`` (a temporary file, then ``os.replace``).
+
+    Parameters
+    ----------
+    glb_path_or_bytes : str, os.PathLike, bytes or object with ``to_glb_bytes()``
+        The take: a ``.glb`` path, GLB bytes, or an animation that writes itself as GLB.
+    html_path : str or os.PathLike
+        The page to write; its folder must exist.
+    title : str, optional
+        Default: the GLB's file stem (``"facemocap"`` for bytes).
+    report : dict, optional
+        As for :func:`viewer_html`.
+
+    Returns
+    -------
+    path : pathlib.Path
+        ``html_path``.
+    """
     glb, name = _glb_and_name(glb_path_or_bytes)
     html_path = Path(html_path)
     page = viewer_html(glb, title=name if title is None else title, report=report)
@@ -196,9 +231,27 @@ def show(glb_path_or_bytes_or_anim: Any, *, height: int = 480,
          report: dict[str, Any] | None = None, title: str | None = None) -> Any:
     """The viewer inline in Jupyter: an ``IPython.display.HTML`` holding an ``<iframe srcdoc>``.
 
-    Accepts GLB bytes, a path to a ``.glb``, or an object with a ``.to_glb_bytes()`` method (an
-    ``Animation``). The page is self-contained (about 1 MB plus the GLB), so it is saved in the
-    notebook with the output.
+    Parameters
+    ----------
+    glb_path_or_bytes_or_anim : str, os.PathLike, bytes or object with ``to_glb_bytes()``
+        A ``.glb`` path, GLB bytes, or an animation that writes itself as GLB.
+    height : int
+        Height of the frame in pixels (its width follows the output cell).
+    report : dict, optional
+        As for :func:`viewer_html`.
+    title : str, optional
+        Default: the GLB's file stem (``"facemocap"`` otherwise).
+
+    Returns
+    -------
+    html : IPython.display.HTML
+        Display it (or leave it last in a cell). The page is self-contained (about 1 MB plus
+        the GLB), so the notebook keeps it with the output.
+
+    Raises
+    ------
+    ImportError
+        When IPython is not installed.
     """
     try:
         from IPython.display import HTML
@@ -216,7 +269,22 @@ def show(glb_path_or_bytes_or_anim: Any, *, height: int = 480,
 
 def view_main(path: str | os.PathLike, *, out: str | os.PathLike | None = None,
               open_browser: bool = True) -> Path:
-    """``facemocap view take.glb``: write ``take.html`` next to it (or ``out``) and open it."""
+    """Write the viewer page of a ``.glb`` next to it and open it in the default browser.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The ``.glb`` take.
+    out : str or os.PathLike, optional
+        The page to write; default ``<stem>.html`` next to ``path``.
+    open_browser : bool
+        Open the page with :mod:`webbrowser`.
+
+    Returns
+    -------
+    html_path : pathlib.Path
+        The page written.
+    """
     path = Path(path)
     if path.suffix.lower() != ".glb":
         raise ValueError(f"facemocap view reads .glb files, got {path.name!r}")
@@ -232,11 +300,37 @@ def view_main(path: str | os.PathLike, *, out: str | os.PathLike | None = None,
 def screenshot(glb_path_or_bytes: Any, png_path: str | os.PathLike, *, frame: int = 0,
                size: tuple[int, int] = (800, 600), colour: str = "none", markers: bool = True,
                chromium: str | None = None, timeout: float = 60.0) -> Path:
-    """Render the viewer at ``frame`` in headless Chromium and write a PNG (atomically).
+    """Render the viewer at one frame in headless Chromium and write a PNG (atomically).
 
-    Needs a Chromium or Chrome binary (``chromium``: the path, else $FACEMOCAP_CHROMIUM, else
-    ``chromium`` / ``google-chrome`` on PATH); raises ``RuntimeError`` with the browser's errors
-    when the page does not load cleanly.
+    Parameters
+    ----------
+    glb_path_or_bytes : str, os.PathLike, bytes or object with ``to_glb_bytes()``
+        The take, as for :func:`save_viewer`.
+    png_path : str or os.PathLike
+        The image to write.
+    frame : int
+        Frame index (clamped to the take).
+    size : (int, int)
+        Page width and height in pixels (the control bar takes the bottom ~60).
+    colour : {"none", "displacement", "error"}
+        Vertex colour mode.
+    markers : bool
+        Draw the marker spheres.
+    chromium : str, optional
+        The browser binary; default ``$FACEMOCAP_CHROMIUM``, else ``chromium`` /
+        ``google-chrome`` on PATH. WebGL runs on SwiftShader, so no GPU or display is needed.
+    timeout : float
+        Seconds to wait for the browser and the page.
+
+    Returns
+    -------
+    path : pathlib.Path
+        ``png_path``.
+
+    Raises
+    ------
+    RuntimeError
+        (``BrowserError``) when no browser is found, or the page reports errors.
     """
     from ._chromium import Chromium
 
