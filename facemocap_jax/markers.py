@@ -42,6 +42,10 @@ STATUS_TOO_FEW = 1        # fewer than 3 rigid markers present (in this frame an
 STATUS_COLLINEAR = 2      # the present rigid markers are (nearly) collinear
 STATUS_NO_NOSE = 3        # translation="nose" and the nose tip is missing in this frame
 STATUS_BAD_REFERENCE = 4  # the reference frame itself is invalid (only seen under a user's jit)
+STATUS_INTERPOLATED = 5   # valid: head pose interpolated across a short gap of the rigid markers
+
+#: Longest gap of the rigid markers (seconds) bridged by interpolating the head pose.
+MAX_GAP_SECONDS = 0.25
 
 _SWEEPS = 6
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -64,13 +68,14 @@ class NormalizedTake(NamedTuple):
     translation : (T, 3) float
         Translation per frame; zero for invalid frames.
     valid : (T,) bool
-        ``status == 0``.
+        ``status`` 0 (fitted) or 5 (head pose interpolated across a short gap).
     residual : (T,) float
         RMS distance of the rigid markers (present in the frame and the reference) to their
-        reference positions after stabilization, in the input's unit; NaN for invalid frames.
+        reference positions after stabilization, in the input's unit; NaN for invalid frames
+        (and for interpolated frames where no rigid marker is present).
     status : (T,) int32
         0 ok, 1 fewer than 3 rigid markers, 2 collinear rigid markers, 3 nose tip missing
-        (``translation="nose"``), 4 invalid reference frame.
+        (``translation="nose"``), 4 invalid reference frame, 5 interpolated (valid).
     names : tuple of str, length M
         Marker names (as in the take).
     rate : float
@@ -427,9 +432,50 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
     return rigid, rigid_idx, nose_idx
 
 
+def _bridge_gaps(out, pos, rigid_idx, ref: int, rate: float, max_gap: float):
+    """Interpolate the head pose across short runs of frames that lack rigid markers.
+
+    A run of frames with status 1 (too few rigid markers) or 3 (nose tip missing), at most
+    ``max_gap`` seconds long and with a fitted frame on both sides, gets the slerp of the two
+    rotations and the linear blend of the two translations; its markers are stabilized with that
+    pose and the frames get status 5 (valid). Runs touching the take's ends are not extrapolated.
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    y, motion, R, t, ok, res, status = (np.array(o) for o in out)
+    longest = int(np.floor(max_gap * rate + 1e-9))
+    gap = np.isin(status, (STATUS_TOO_FEW, STATUS_NO_NOSE))
+    if longest < 1 or not gap.any():
+        return out
+    m = np.concatenate([[False], gap, [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    p = np.asarray(pos, np.float64)
+    ref_rigid = y[ref][rigid_idx]
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a > longest or a == 0 or b == len(status) or not (ok[a - 1] and ok[b]):
+            continue
+        key = Rotation.from_matrix(np.stack([R[a - 1], R[b]]).astype(np.float64))
+        frac = (np.arange(a, b) - (a - 1)) / (b - (a - 1))
+        rot = Slerp([0.0, 1.0], key)(frac).as_matrix()
+        tr = (1 - frac)[:, None] * t[a - 1] + frac[:, None] * t[b]
+        yy = np.einsum("tij,tmj->tmi", rot, p[a:b]) + tr[:, None]
+        y[a:b] = yy
+        R[a:b], t[a:b], ok[a:b], status[a:b] = rot, tr, True, STATUS_INTERPOLATED
+        d = np.linalg.norm(yy[:, rigid_idx] - ref_rigid[None], axis=-1)
+        cnt = np.isfinite(d).sum(axis=1)
+        sq = np.where(np.isfinite(d), d * d, 0.0).sum(axis=1)
+        res[a:b] = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
+    motion = y - y[ref][None]
+    dt = np.asarray(out[0]).dtype
+    return (jnp.asarray(y.astype(dt)), jnp.asarray(motion.astype(dt)), jnp.asarray(R.astype(dt)),
+            jnp.asarray(t.astype(dt)), jnp.asarray(ok), jnp.asarray(res.astype(dt)),
+            jnp.asarray(status.astype(np.int32)))
+
+
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                       nose: str | None = NOSE_TIP, reference_frame: int = 0,
-                      translation: str = "nose", collinear_tol: float = 1e-6) -> NormalizedTake:
+                      translation: str = "nose", collinear_tol: float = 1e-6,
+                      max_gap: float = MAX_GAP_SECONDS) -> NormalizedTake:
     """Remove rigid head motion from a take (paper section 3).
 
     Per frame ``t``, the rotation ``R[t]`` is the weighted least-squares proper rotation of
@@ -470,6 +516,11 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     collinear_tol : float
         Collinearity threshold on ``I2 / tr^2`` of the rigid markers' scatter (see
         :func:`fit_rigid`).
+    max_gap : float, default 0.25
+        Longest run of frames (seconds) lacking rigid markers (or the nose tip) across which
+        the head pose is interpolated (slerp of the rotation, linear translation between the
+        fitted frames on both sides); those frames are valid with status 5. 0 turns it off.
+        Done on concrete input only (after the jitted kernel).
 
     Returns
     -------
@@ -513,6 +564,9 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                             jnp.asarray(translation == "nose"))
     if Tb > T:
         out = tuple(o[:T] for o in out)
+    max_gap = check_positive(max_gap, "max_gap", allow_zero=True)
+    if max_gap > 0 and is_concrete(pos):
+        out = _bridge_gaps(out, take.positions, rigid_idx, ref, take.rate, max_gap)
     return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref)
 
 

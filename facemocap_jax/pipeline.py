@@ -24,7 +24,7 @@ import numpy as np
 from . import mpeg4
 from ._checks import check_option, check_positive, float_array
 from .blending import blend_features, ga_blend, lsq_blend
-from .markers import normalize_markers, scale_factor, select_reference_frame
+from .markers import MAX_GAP_SECONDS, normalize_markers, scale_factor, select_reference_frame
 from .retarget import clone_motion
 from .types import Animation, Databank, MarkerTake, Mesh
 
@@ -138,7 +138,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                 translation: str = "nose", solver: str = "ga", constraint: str = "convex",
                 key=None, generations: int = 70, offspring_per_generation: int = 1,
                 scale: float | None = None, align: bool = True, scale_pairs=None,
-                performer_neutral: Mesh | None = None) -> Reconstruction:
+                performer_neutral: Mesh | None = None,
+                max_gap: float = MAX_GAP_SECONDS) -> Reconstruction:
     """Reconstruct dense facial animation from a marker take.
 
     Parameters
@@ -173,6 +174,9 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         ``False`` the take's axes are assumed to be the databank's (as in the paper).
     performer_neutral : Mesh, optional
         The performer's neutral face; when given, the motion is cloned onto it.
+    max_gap : float
+        Seconds of missing rigid markers bridged by interpolating the head pose (see
+        :func:`~facemocap_jax.normalize_markers`; 0 turns it off).
 
     Returns
     -------
@@ -203,7 +207,7 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         reference_frame = select_reference_frame(take, rigid=rigid)
     t0 = time.perf_counter()
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
-                             translation=translation)
+                             translation=translation, max_gap=max_gap)
     jax.block_until_ready(norm.motion)
     t_norm = time.perf_counter()
     # Databank feature points the take has no marker for are NaN targets: the solvers leave them

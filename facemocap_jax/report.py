@@ -5,6 +5,8 @@
 * ``markers``: per-marker RMS residual of the solved surface against the captured marker (mm
   of the performer: databank units divided by the scale ``S``, centimetres to mm), over valid
   frames, and the fraction of frames each marker was present;
+* ``head_pose_interpolated``: frames whose head pose was interpolated across a short gap of
+  the rigid markers (valid);
 * ``frames``: per-frame fitness (databank units), rigid-marker residual (mm), active shapes
   (coefficients above ``active_threshold``), and the invalid frames with their reason;
 * ``jitter_mm``: RMS of the second difference of the vertex positions over valid runs of
@@ -23,7 +25,13 @@ from importlib import metadata
 import numpy as np
 
 from .io._common import _atomic_target, _write_path
-from .markers import STATUS_BAD_REFERENCE, STATUS_COLLINEAR, STATUS_NO_NOSE, STATUS_TOO_FEW
+from .markers import (
+    STATUS_BAD_REFERENCE,
+    STATUS_COLLINEAR,
+    STATUS_INTERPOLATED,
+    STATUS_NO_NOSE,
+    STATUS_TOO_FEW,
+)
 
 __all__ = ["take_report", "save_report", "save_report_png"]
 
@@ -119,6 +127,7 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     out = {
         "n_frames": int(anim.n_frames), "rate": float(anim.rate),
         "valid_fraction": float(valid.mean()),
+        "head_pose_interpolated": int((nstat == STATUS_INTERPOLATED).sum()),
         "scale": s, "reference_frame": int(rec.reference_frame),
         "residual_mm": {"rms": float(np.sqrt(np.mean(all_err ** 2))) if all_err.size else None,
                         "median": float(np.median(all_err)) if all_err.size else None,

@@ -188,15 +188,16 @@ def test_report_measures_the_solve(rec):
 
 
 def test_report_names_invalid_frames(bank):
-    st_ = datasets.synthetic_take(n_frames=30, seed=5, weights="convex")
+    st_ = datasets.synthetic_take(n_frames=60, seed=5, weights="convex")
     pos = np.asarray(st_.take.positions).copy()
     rigid = [st_.take.index(n) for n in fm.mpeg4.HEAD_MARKERS]
-    pos[10:13, rigid[0]] = np.nan  # two rigid markers left: frames 10-12 cannot be stabilized
-    pos[10:13, rigid[1]] = np.nan
+    pos[10:30, rigid[0]] = np.nan  # one rigid marker lost for 20 frames (1/3 s): too long to
+    pos[40:43, rigid[1]] = np.nan  # bridge; 3 frames: head pose interpolated
     take = fm.MarkerTake(pos, st_.take.names, st_.take.rate)
     r = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
     rep = r.report()
-    assert rep["invalid"] == [{"start": 10, "stop": 13, "reason": "fewer than 3 rigid markers"}]
+    assert rep["invalid"] == [{"start": 10, "stop": 30, "reason": "fewer than 3 rigid markers"}]
+    assert rep["head_pose_interpolated"] == 3
     from facemocap_jax.report import save_report_png
 
     save_report_png(r, Path(os.environ.get("TMPDIR", "/tmp")) / "facemocap_report_test.png")

@@ -140,7 +140,9 @@ def test_jit_equals_nojit(dtype):
     take = fm.MarkerTake(pos.astype(dtype), NAMES, 60.0)
 
     def f(tk):
-        return tuple(fm.normalize_markers(tk, rigid=RIGID, nose=NOSE, reference_frame=2)[:7])
+        # max_gap=0: the gap bridging runs on concrete input only (after the kernel)
+        return tuple(fm.normalize_markers(tk, rigid=RIGID, nose=NOSE, reference_frame=2,
+                                          max_gap=0)[:7])
 
     eager = f(take)
     jitted = jax.jit(f)(take)
@@ -215,7 +217,7 @@ def test_invalid_frames_flagged():
     pos[6, 4] = np.nan               # nose tip missing
     before = pos.copy()
     take = fm.MarkerTake(pos, NAMES, 60.0)
-    out = fm.normalize_markers(take, rigid=RIGID, nose=NOSE)
+    out = fm.normalize_markers(take, rigid=RIGID, nose=NOSE, max_gap=0)
     np.testing.assert_array_equal(pos, before)  # input untouched
     status = np.asarray(out.status)
     assert status[3] == mk.STATUS_TOO_FEW and status[4] == mk.STATUS_TOO_FEW
@@ -234,7 +236,7 @@ def test_invalid_frames_flagged():
     assert not np.isnan(st_).any()
     np.testing.assert_allclose(st_, truth[good], atol=2e-4)
     # with the rigid rule the missing nose tip does not matter
-    out_r = fm.normalize_markers(take, rigid=RIGID, nose=NOSE, translation="rigid")
+    out_r = fm.normalize_markers(take, rigid=RIGID, nose=NOSE, translation="rigid", max_gap=0)
     assert bool(out_r.valid[6]) and int(out_r.status[6]) == 0
     # 3 of 4 rigid markers are enough
     pos2 = before.copy()
@@ -458,7 +460,7 @@ def test_synthetic_take_head_motion():
     """fm.datasets.synthetic_take: known head motion on a jig, expressions on the face."""
     syn = fm.datasets.synthetic_take(n_frames=T, seed=5, missing=0.1)
     take = syn.take
-    out = fm.normalize_markers(take, translation="rigid")  # default rigid = HEAD_MARKERS
+    out = fm.normalize_markers(take, translation="rigid", max_gap=0)  # rigid = HEAD_MARKERS
     R_true = np.asarray(syn.rotations, np.float64)
     jig = np.asarray(take.valid)[:, [take.index(n) for n in fm.mpeg4.HEAD_MARKERS]].all(1)
     assert 0 < jig.sum() < T  # some frames lost a jig marker
@@ -477,6 +479,36 @@ def test_synthetic_take_head_motion():
     np.testing.assert_allclose(st_[ok], truth[ok], atol=2e-4)
     assert float(np.nanmax(out.residual)) < 1e-4
     # the nose rule rotates the same way; it differs only by the nose tip's own motion
-    out_n = fm.normalize_markers(take)  # defaults: HEAD_MARKERS, NOSE_TIP, translation="nose"
+    out_n = fm.normalize_markers(take, max_gap=0)  # HEAD_MARKERS, NOSE_TIP, translation="nose"
     np.testing.assert_allclose(out_n.rotation[out_n.valid], out.rotation[out_n.valid],
                                atol=1e-6)
+
+
+def test_head_pose_interpolated_across_short_gaps():
+    """Short gaps of the rigid markers: slerp/linear head pose, status 5, valid; long gaps and
+    gaps at the ends stay invalid."""
+    syn = fm.datasets.synthetic_take(n_frames=200, seed=7, noise=0.0)
+    pos = np.asarray(syn.take.positions).copy()
+    jig = [syn.take.index(n) for n in fm.mpeg4.HEAD_MARKERS]
+    pos[50:56, jig[0]] = np.nan        # 6 frames = 0.1 s at 60 Hz: bridged
+    pos[100:130, jig[1]] = np.nan      # 30 frames = 0.5 s: too long
+    pos[195:, jig[2]] = np.nan         # at the end: never extrapolated
+    take = fm.MarkerTake(pos, syn.take.names, syn.take.rate)
+    out = fm.normalize_markers(take, translation="rigid")
+    status = np.asarray(out.status)
+    np.testing.assert_array_equal(status[50:56], mk.STATUS_INTERPOLATED)
+    assert np.asarray(out.valid)[50:56].all()
+    assert (status[100:130] == mk.STATUS_TOO_FEW).all() and (status[195:] == mk.STATUS_TOO_FEW).all()
+    # the interpolated pose is close to the truth (the synthetic head moves smoothly)
+    R_true = np.asarray(syn.rotations, np.float64)[50:56]
+    err = np.einsum("tij,tjk->tik", np.asarray(out.rotation, np.float64)[50:56], R_true)
+    ang = np.degrees(np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert ang.max() < 0.5, ang
+    full = fm.normalize_markers(syn.take, translation="rigid")
+    e = np.linalg.norm(np.asarray(out.stabilized)[50:56] - np.asarray(full.stabilized)[50:56],
+                       axis=-1)
+    assert np.nanmax(e) < 0.05  # cm
+    off = fm.normalize_markers(take, translation="rigid", max_gap=0)
+    assert (np.asarray(off.status)[50:56] == mk.STATUS_TOO_FEW).all()
+    with pytest.raises(ValueError, match="max_gap"):
+        fm.normalize_markers(take, translation="rigid", max_gap=-1)
