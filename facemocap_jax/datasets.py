@@ -29,6 +29,7 @@ import numpy as np
 
 from . import mpeg4
 from ._checks import check_option, check_positive, default_float, float_array
+from ._topology import vertex_normals
 from .types import MarkerTake, Mesh
 
 __all__ = [
@@ -662,14 +663,6 @@ def _base_surface(u, v, p):
     return pts
 
 
-def _vertex_normals(v, f):
-    n = np.zeros_like(v)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
 def _feature_ids(u, v) -> dict:
     """Grid vertex nearest to each layout point, in normalized (X, Y) of the base ellipsoid."""
     X, Y, Z = _unit_surface(u, v)
@@ -783,7 +776,8 @@ def synthetic_face(*, identity: int = 0, n_rings: int = 44, n_segments: int = 50
     fn = np.cross(pts[faces[:, 1]] - pts[faces[:, 0]], pts[faces[:, 2]] - pts[faces[:, 0]])
     if np.mean(np.sum(fn * pts[faces].mean(1), axis=1)) < 0:  # make the winding outward
         faces = faces[:, ::-1].copy()
-    nrm = _vertex_normals(pts, faces)
+    nrm = vertex_normals(pts, faces)
+    nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
     fv = _feature_ids(u, v)
     disp = _expression_fields(pts, nrm, fv, p)
     moving = np.abs(disp).max(axis=(0, 2)) > 0

@@ -29,7 +29,10 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from ._checks import check_positive, float_array, index_array
-from .subdivision import _unique_edges, loop_subdivision_operator
+from ._topology import n_boundary_loops, ring_table, unique_edges
+from .projection import project_cylindrical, snap_to_surface
+from .rbf import rbf_deform
+from .subdivision import loop_subdivision_operator
 from .types import Mesh
 
 __all__ = ["ParameterizeResult", "decimate_face", "parameterize", "snap_landmarks"]
@@ -60,25 +63,6 @@ def _check_mesh(mesh, name: str) -> Mesh:
     if not isinstance(mesh, Mesh):
         raise ValueError(f"{name} must be a facemocap_jax.Mesh, got {type(mesh).__name__}")
     return mesh
-
-
-def _edge_manifold_report(faces: np.ndarray, n_vertices: int):
-    edges, _, counts = _unique_edges(faces, n_vertices)
-    return edges, counts
-
-
-def _boundary_loops(edges: np.ndarray, counts: np.ndarray) -> int:
-    """Number of boundary loops (connected components of the boundary edge graph)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    b = edges[counts == 1]
-    if b.size == 0:
-        return 0
-    ids, inv = np.unique(b.reshape(-1), return_inverse=True)
-    inv = inv.reshape(-1, 2)
-    g = sp.coo_matrix((np.ones(len(inv)), (inv[:, 0], inv[:, 1])), shape=(ids.size, ids.size))
-    return int(connected_components(g, directed=False)[0])
 
 
 def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), aggressiveness=7):
@@ -131,10 +115,10 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
     used, inv = np.unique(faces.reshape(-1), return_inverse=True)
     f = inv.reshape(-1, 3)
     v = verts[used]
-    e0, c0 = _edge_manifold_report(f, v.shape[0])
+    e0, _, c0 = unique_edges(f, v.shape[0])
     if c0.max() > 2:
         raise ValueError("mesh must be edge-manifold (an edge is shared by 3+ triangles)")
-    loops0 = _boundary_loops(e0, c0)
+    loops0 = n_boundary_loops(e0, c0)
     pts, tri = fast_simplification.simplify(v.astype(np.float32), f.astype(np.int32),
                                             target_count=int(target_faces),
                                             agg=int(aggressiveness))
@@ -142,11 +126,11 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
     u2, inv2 = np.unique(tri.reshape(-1), return_inverse=True)
     tri = inv2.reshape(-1, 3)
     pts = np.asarray(pts, dtype=np.float64)[u2]
-    e1, c1 = _edge_manifold_report(tri, pts.shape[0])
+    e1, _, c1 = unique_edges(tri, pts.shape[0])
     if c1.max() > 2:
         raise ValueError("decimation produced non-manifold edges; try another target_faces "
                          "or aggressiveness")
-    loops1 = _boundary_loops(e1, c1)
+    loops1 = n_boundary_loops(e1, c1)
     if loops1 != loops0:
         raise ValueError(f"decimation changed the number of boundary loops ({loops0} -> "
                          f"{loops1}); try another target_faces or aggressiveness")
@@ -176,20 +160,10 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
     return coarse, jnp.asarray(kept, dtype=jnp.int32)
 
 
-def _closest_points(points: np.ndarray, scan: Mesh):
-    """Closest points on ``scan`` (uses :func:`facemocap_jax.snap_to_surface` when present)."""
-    try:
-        from .projection import snap_to_surface
-    except ImportError:  # pragma: no cover - projection stage not installed
-        snap_to_surface = None
-    if snap_to_surface is not None:
-        snapped, dist = snap_to_surface(jnp.asarray(points, dtype=scan.vertices.dtype), scan)
-        return np.asarray(snapped, dtype=np.float64), np.asarray(dist, dtype=np.float64)
-    import trimesh
-
-    tm = scan.to_trimesh()
-    snapped, dist, _ = trimesh.proximity.closest_point(tm, np.asarray(points, dtype=np.float64))
-    return snapped, dist
+def _snap(points, scan: Mesh):
+    """Closest points on ``scan`` (float64 numpy), the points taken in the scan's dtype."""
+    snapped, dist = snap_to_surface(jnp.asarray(points, dtype=scan.vertices.dtype), scan)
+    return np.asarray(snapped, dtype=np.float64), np.asarray(dist, dtype=np.float64)
 
 
 def _bbox_diagonal(mesh: Mesh) -> float:
@@ -224,27 +198,9 @@ def snap_landmarks(scan: Mesh, rough, *, max_move=None):
         raise ValueError("rough must hold at least one landmark, got shape (0, 3)")
     limit = 0.02 * _bbox_diagonal(scan) if max_move is None else \
         check_positive(max_move, "max_move")
-    snapped, dist = _closest_points(np.asarray(r, dtype=np.float64), scan)
+    snapped, dist = _snap(r, scan)
     return (jnp.asarray(snapped, dtype=r.dtype), jnp.asarray(dist > limit),
             jnp.asarray(dist, dtype=r.dtype))
-
-
-def _neighbour_table(faces: np.ndarray, n_vertices: int):
-    """Padded one-ring table (V, W) int32 and a validity mask, for the miss fill."""
-    edges, _, _ = _unique_edges(faces, n_vertices)
-    src = np.concatenate([edges[:, 0], edges[:, 1]])
-    dst = np.concatenate([edges[:, 1], edges[:, 0]])
-    order = np.lexsort((dst, src))
-    src, dst = src[order], dst[order]
-    val = np.bincount(src, minlength=n_vertices)
-    start = np.concatenate([[0], np.cumsum(val)[:-1]])
-    slot = np.arange(src.size) - start[src]
-    w = max(int(val.max(initial=0)), 1)
-    idx = np.repeat(np.arange(n_vertices)[:, None], w, axis=1)
-    mask = np.zeros((n_vertices, w), dtype=bool)
-    idx[src, slot] = dst
-    mask[src, slot] = True
-    return jnp.asarray(idx, dtype=jnp.int32), jnp.asarray(mask)
 
 
 @partial(jax.jit, static_argnames=("iterations",))
@@ -309,9 +265,6 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
         Landmark counts differ, ids out of range or repeated, fewer than 4 landmarks, scan
         landmarks off the scan, non-manifold generic.
     """
-    from .projection import project_cylindrical
-    from .rbf import rbf_deform
-
     generic = _check_mesh(generic, "generic")
     scan = _check_mesh(scan, "scan")
     gl = np.asarray(index_array(generic_landmarks, "generic_landmarks", (None,),
@@ -330,7 +283,7 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
                                      allow_zero=True)
     limit = 0.02 * _bbox_diagonal(scan) if max_landmark_distance is None else \
         check_positive(max_landmark_distance, "max_landmark_distance")
-    _, dist = _closest_points(np.asarray(sl, dtype=np.float64), scan)
+    _, dist = _snap(sl, scan)
     far = np.flatnonzero(dist > limit)
     if far.size:
         raise ValueError(f"scan_landmarks must lie on the scan (within {limit:.4g}); landmarks "
@@ -347,7 +300,7 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
     projected = jnp.asarray(projected, dtype=dt)
     hit = jnp.asarray(hit, dtype=bool)
     if smooth_misses and fill_iterations > 0:
-        nbr, mask = _neighbour_table(np.asarray(op.faces), op.n_out)
+        nbr, mask = (jnp.asarray(a) for a in ring_table(np.asarray(op.faces), op.n_out))
         fitted = _fill_misses(projected, deformed, hit, nbr, mask, iterations=fill_iterations)
     else:
         fitted = jnp.where(hit[:, None], projected, deformed)

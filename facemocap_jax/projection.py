@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._checks import check_positive, float_array, is_concrete
+from ._topology import closest_points
 from .types import Mesh
 
 __all__ = ["CylIndex", "ProjectionInfo", "cylindrical_index", "project_cylindrical",
@@ -611,8 +612,6 @@ def snap_to_surface(points, scan):
     distance : (N,) float
         Euclidean distance from each point to its snapped point.
     """
-    import igl
-
     mesh = _as_mesh(scan, index_ok=False)
     pts = float_array(points, "points", (None, 3), what="(N, 3)", finite=True, allow_nan=False)
     if not is_concrete(pts):
@@ -621,8 +620,5 @@ def snap_to_surface(points, scan):
     dt = pts.dtype
     if pts.shape[0] == 0:
         return pts, jnp.zeros((0,), dt)
-    p64 = np.ascontiguousarray(np.asarray(pts, dtype=np.float64))
-    v64 = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
-    f64 = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
-    sq, _, closest = igl.point_mesh_squared_distance(p64, v64, f64)
-    return jnp.asarray(closest, dt), jnp.asarray(np.sqrt(np.maximum(sq, 0.0)), dt)
+    closest, _, dist = closest_points(pts, mesh.vertices, mesh.faces)
+    return jnp.asarray(closest, dt), jnp.asarray(dist, dt)

@@ -63,6 +63,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
 from .rbf import RBF_KERNELS
 from .types import Mesh
 
@@ -149,37 +150,6 @@ class CloneMap(eqx.Module):
 # topology (numpy, once)
 # ----------------------------------------------------------------------------------------------
 
-def _ring_table(faces: np.ndarray, n_vertices: int, rings: int):
-    """Padded k-ring neighbour table (V, K) int32 (self-padded) and its mask (V, K) bool."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    e = e[e[:, 0] != e[:, 1]]
-    e = np.unique(e, axis=0)
-    import scipy.sparse as sp
-
-    a = sp.csr_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
-                      shape=(n_vertices, n_vertices))
-    reach = a.copy()
-    frontier = a.copy()
-    for _ in range(rings - 1):
-        frontier = (frontier @ a).astype(bool).astype(np.int8)
-        reach = (reach + frontier).astype(bool).astype(np.int8)
-    reach.setdiag(0)
-    reach.eliminate_zeros()
-    reach = reach.tocsr()
-    reach.sort_indices()
-    deg = np.diff(reach.indptr)
-    k = max(int(deg.max()) if deg.size else 0, 1)
-    table = np.repeat(np.arange(n_vertices, dtype=np.int64)[:, None], k, axis=1)
-    mask = np.zeros((n_vertices, k), dtype=bool)
-    rows = np.repeat(np.arange(n_vertices), deg)
-    cols = np.arange(len(reach.indices)) - np.repeat(reach.indptr[:-1], deg)
-    table[rows, cols] = reach.indices
-    mask[rows, cols] = True
-    return table.astype(np.int32), mask
-
-
 def _face_checks(mesh: Mesh, name: str):
     """Count isolated vertices and degenerate triangles (numpy; for warnings)."""
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -197,24 +167,8 @@ def _face_checks(mesh: Mesh, name: str):
 # numerics (jitted)
 # ----------------------------------------------------------------------------------------------
 
-def _cross(a, b):
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
-
-
 def _dot(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _vertex_normals_raw(vertices, faces):
-    """Area-weighted vertex normals, unnormalised (V, 3)."""
-    p = vertices[faces]                                     # (F, 3, 3)
-    fn = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])       # 2 * area * unit normal
-    n = jnp.zeros_like(vertices)
-    for c in range(3):
-        n = n.at[faces[:, c]].add(fn)
-    return n
 
 
 def _normalize(x, eps):
@@ -225,7 +179,7 @@ def _normalize(x, eps):
 
 @jax.jit
 def _normals(vertices, faces):
-    n = _vertex_normals_raw(vertices, faces)
+    n = vertex_normals(vertices, faces)
     size = jnp.max(jnp.max(vertices, axis=0) - jnp.min(vertices, axis=0))
     eps = jnp.asarray(jnp.finfo(vertices.dtype).eps, vertices.dtype) * 10.0 * size * size
     return _normalize(n, eps)
@@ -240,7 +194,7 @@ def _frames(points, normals, table, mask, pick, eps):
     nb = off[jnp.arange(points.shape[0]), pick]                           # (V, 3)
     t = nb - _dot(nb, normals)[:, None] * normals
     t, ok_t = _normalize(t, eps)
-    b = _cross(normals, t)
+    b = cross(normals, t)
     fr = jnp.stack([t, b, normals], axis=1)                              # (V, 3, 3)
     loc = jnp.stack([_dot(off, t[:, None, :]), _dot(off, b[:, None, :]),
                      _dot(off, normals[:, None, :])], axis=-1)           # (V, K, 3)
@@ -334,7 +288,7 @@ def local_frames(mesh: Mesh, *, rings: int = 2):
     if not is_concrete(mesh.faces):
         raise ValueError("mesh.faces must be concrete (the k-ring table is built in numpy): "
                          "call local_frames outside jit")
-    table, mask = _ring_table(np.asarray(mesh.faces), mesh.n_vertices, rings)
+    table, mask = ring_table(np.asarray(mesh.faces), mesh.n_vertices, rings)
     return _local_frames(mesh.vertices, mesh.faces, jnp.asarray(table), jnp.asarray(mask))
 
 
@@ -365,37 +319,6 @@ def _landmark_points(lm, mesh: Mesh, name: str):
     pts = float_array(arr, name, (None, 3), what="(L,) vertex ids or (L, 3) points",
                       finite=True, allow_nan=False)
     return np.asarray(pts, dtype=np.float64)
-
-
-def _barycentric(p, a, b, c):
-    """Barycentric coordinates of points p (N,3) in triangles (a,b,c) (N,3 each), clipped >=0."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00 = np.einsum("ij,ij->i", v0, v0)
-    d01 = np.einsum("ij,ij->i", v0, v1)
-    d11 = np.einsum("ij,ij->i", v1, v1)
-    d20 = np.einsum("ij,ij->i", v2, v0)
-    d21 = np.einsum("ij,ij->i", v2, v1)
-    den = d00 * d11 - d01 * d01
-    good = np.abs(den) > 1e-300
-    den = np.where(good, den, 1.0)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    bc = np.stack([1.0 - v - w, v, w], axis=1)
-    bc = np.where(good[:, None], bc, 1.0 / 3.0)
-    bc = np.clip(bc, 0.0, None)
-    return bc / bc.sum(axis=1, keepdims=True)
-
-
-def _closest(points, verts, faces):
-    import igl
-
-    v = np.ascontiguousarray(verts, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    p = np.ascontiguousarray(points, dtype=np.float64)
-    sqd, tri, cp = igl.point_mesh_squared_distance(p, v, f)
-    tri = np.asarray(tri, dtype=np.int64).ravel()
-    bc = _barycentric(np.asarray(cp), v[f[tri, 0]], v[f[tri, 1]], v[f[tri, 2]])
-    return tri, bc, np.sqrt(np.maximum(np.asarray(sqd).ravel(), 0.0))
 
 
 def build_correspondence(source_neutral: Mesh, target_neutral: Mesh, *, source_landmarks,
@@ -452,7 +375,8 @@ def build_correspondence(source_neutral: Mesh, target_neutral: Mesh, *, source_l
     dverts = np.asarray(deformed, dtype=np.float64)
     sf = np.asarray(source_neutral.faces, dtype=np.int64)
     tv = np.asarray(target_neutral.vertices, dtype=np.float64)
-    tri, bc, dist = _closest(tv, dverts, sf)
+    cp, tri, dist = closest_points(tv, dverts, sf)
+    bc = barycentric(cp, dverts[sf[tri, 0]], dverts[sf[tri, 1]], dverts[sf[tri, 2]])
     hit = np.ones(len(tv), dtype=bool)
     if projection == "cylindrical":
         from .projection import project_cylindrical_info
@@ -571,7 +495,7 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
                 warnings.warn(f"{nm} has {iso} isolated vertices and {deg} degenerate "
                               "triangles; their local frames fall back to neighbours' "
                               "(or identity) transfer", UserWarning, stacklevel=2)
-    table, mask = _ring_table(np.asarray(target_neutral.faces), target_neutral.n_vertices, rings)
+    table, mask = ring_table(np.asarray(target_neutral.faces), target_neutral.n_vertices, rings)
     table, mask = jnp.asarray(table), jnp.asarray(mask)
     src_nrm, src_nok = _normals(source_neutral.vertices, source_neutral.faces)
     tgt_nrm, tgt_nok = _normals(target_neutral.vertices, target_neutral.faces)
@@ -588,7 +512,7 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         target_neutral.vertices, tgt_nrm, tgt_nok, src_pts, s_nrm, s_nok, table, mask,
         jnp.asarray(ratio, dt), jnp.asarray(normal_scale == "extent"))
     if smooth:
-        t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in _ring_table(
+        t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in ring_table(
             np.asarray(target_neutral.faces), target_neutral.n_vertices, 1))
         m = _smooth_matrices(m, valid, t1, k1, smooth)
     if max_distance is not None:

@@ -50,6 +50,7 @@ from ._checks import (
     index_array,
     is_concrete,
 )
+from ._topology import one_ring, unique_edges
 from .types import Mesh
 
 __all__ = ["LoopOperator", "loop_subdivision_operator", "loop_subdivide",
@@ -81,17 +82,6 @@ def _beta(n: np.ndarray, beta: str) -> np.ndarray:
     return (5.0 / 8.0 - (3.0 / 8.0 + 0.25 * np.cos(2.0 * np.pi / safe)) ** 2) / safe
 
 
-def _unique_edges(faces: np.ndarray, n_vertices: int):
-    """Unique undirected edges, the edge id of each face side, and the face count per edge."""
-    half = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
-    lo = half.min(axis=1)
-    hi = half.max(axis=1)
-    key = lo * n_vertices + hi
-    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    edges = np.stack([uniq // n_vertices, uniq % n_vertices], axis=1)
-    return edges, inverse.reshape(-1, 3), counts
-
-
 def _subdivide_level(faces: np.ndarray, n_vertices: int, beta: str) -> _Level:
     faces = np.asarray(faces, dtype=np.int64)
     V = int(n_vertices)
@@ -101,7 +91,7 @@ def _subdivide_level(faces: np.ndarray, n_vertices: int, beta: str) -> _Level:
         i = int(np.flatnonzero(degenerate)[0])
         raise ValueError(f"faces must not repeat a vertex within a triangle; face {i} is "
                          f"{faces[i].tolist()} ({int(degenerate.sum())} such faces)")
-    edges, face_edge, counts = _unique_edges(faces, V)
+    edges, face_edge, counts = unique_edges(faces, V)
     if counts.max(initial=0) > 2:
         bad = np.flatnonzero(counts > 2)
         raise ValueError(
@@ -122,15 +112,11 @@ def _subdivide_level(faces: np.ndarray, n_vertices: int, beta: str) -> _Level:
                      np.array([[0.5, 0.5, 0.0, 0.0]]))
 
     # one-ring neighbours (CSR over both edge directions), boundary-edge neighbours
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    bnd = np.concatenate([~interior, ~interior])
-    order = np.lexsort((dst, src))
-    src, dst, bnd = src[order], dst[order], bnd[order]
-    valence = np.bincount(src, minlength=V)
+    ring = one_ring(edges, V)
+    src, dst, slot = ring.src, ring.dst, ring.slot          # slot: position in the vertex's ring
+    valence, rowstart = ring.valence, ring.rowstart
+    bnd = ~interior[ring.edge]
     nbnd = np.bincount(src, weights=bnd, minlength=V).astype(np.int64)
-    rowstart = np.concatenate([[0], np.cumsum(valence)[:-1]])
-    slot = np.arange(src.size) - rowstart[src]              # position within the vertex's ring
     width = 1 + int(valence.max(initial=0))
     width = max(width, 3)
     verts = np.arange(V)

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 import facemocap_jax as fm
-from facemocap_jax import subdivision as sd
+from facemocap_jax._topology import unique_edges
 
 LANDMARKS = Path(__file__).parent / "data" / "scan_landmarks_lps.json"
 
@@ -59,7 +59,7 @@ def test_decimate_face_ict(data_dir):
     # manifold with the same 4 boundary loops (outer rim, 2 eyes, mouth) as the dense face
     tm = coarse.to_trimesh()
     assert tm.euler_number == dense.to_trimesh().euler_number
-    edges, _, counts = sd._unique_edges(np.asarray(coarse.faces), coarse.n_vertices)
+    edges, _, counts = unique_edges(np.asarray(coarse.faces), coarse.n_vertices)
     assert counts.max() == 2
     # the coarse surface stays close to the dense one (cm)
     _, d, _ = trimesh.proximity.closest_point(dense.to_trimesh(), np.asarray(coarse.vertices))

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 import facemocap_jax as fm
 from facemocap_jax import subdivision as sd
+from facemocap_jax._topology import unique_edges
 from facemocap_jax.subdivision import loop_reference_permutation
 
 # ---------------------------------------------------------------------------------------------
@@ -111,7 +112,7 @@ def test_crease_rule_boundary_vertex_touching_third_boundary_vertex(x64):
     """
     v, f = grid(5, 4)
     n = len(v)
-    edges, _, counts = sd._unique_edges(f, n)
+    edges, _, counts = unique_edges(f, n)
     bverts = np.unique(edges[counts == 1])
     isb = np.zeros(n, bool)
     isb[bverts] = True
@@ -252,7 +253,7 @@ def test_edge_order_documented():
     v, f = icosphere()
     op = fm.loop_subdivision_operator(f, len(v))
     out = np.asarray(op(v.astype(np.float32)))
-    edges, _, _ = sd._unique_edges(f, len(v))
+    edges, _, _ = unique_edges(f, len(v))
     assert np.all(np.diff(edges[:, 0] * len(v) + edges[:, 1]) > 0)   # lexicographic (a < b)
     # on a sphere odd vertices lie near their edge midpoints (pushed outwards, not sideways)
     mid = 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])
