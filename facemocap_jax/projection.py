@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._batching import chunked_map
 from ._checks import check_positive, float_array, is_concrete
 from ._topology import closest_points
 from .types import Mesh
@@ -423,24 +424,6 @@ def _best(index: CylIndex, ray: _Ray, k: int) -> _Best:
     return _Best(score[j], t[j], u[j], v[j], ray.start + j)
 
 
-def _chunked(fn, xs, chunk_size: int):
-    """Apply a per-item vmapped ``fn`` to a pytree of (N, ...) arrays in chunks via lax.map."""
-    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
-    if n <= chunk_size:
-        return jax.vmap(fn)(xs)
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-
-    def prep(a):
-        if pad:
-            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
-        return a.reshape((n_chunks, chunk_size) + a.shape[1:])
-
-    out = jax.lax.map(jax.vmap(fn), jax.tree_util.tree_map(prep, xs))
-    return jax.tree_util.tree_map(
-        lambda a: a.reshape((n_chunks * chunk_size,) + a.shape[2:])[:n], out)
-
-
 def _crowded_blocks(index: CylIndex, rays: _Ray, best: _Best, k: int) -> _Best:
     """Finish the rays whose leaf holds more than ``k`` candidates, ``k`` slots at a time.
 
@@ -482,7 +465,7 @@ def _query(index: CylIndex, points, chunk_size: int):
     inv = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0], dtype=order.dtype))
     srays = jax.tree_util.tree_map(lambda a: a[order], rays)
     k = index.k_cap
-    best = _chunked(lambda ray: _best(index, ray, k), srays, chunk_size)
+    best = chunked_map(lambda ray: _best(index, ray, k), srays, chunk_size)
     if index.k_max > k:
         best = _crowded_blocks(index, srays, best, k)
     best = jax.tree_util.tree_map(lambda a: a[inv], best)

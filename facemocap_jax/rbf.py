@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._batching import chunked_map
 from ._checks import check_option, check_positive, float_array, is_concrete
 
 __all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS"]
@@ -193,19 +194,11 @@ def _eval_chunk(warp: RBFWarp, x):
 
 @jax.jit(static_argnames=("chunk_size",))
 def _apply(warp: RBFWarp, points, chunk_size: int):
-    n = points.shape[0]
     dt = points.dtype
     warp = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating)
                                   else a, warp)
-    if n <= chunk_size:
-        return points + _eval_chunk(warp, points)
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))], axis=0) \
-        if pad else points
-    chunks = padded.reshape(n_chunks, chunk_size, 3)
-    disp = jax.lax.map(lambda c: _eval_chunk(warp, c), chunks)
-    return points + disp.reshape(n_chunks * chunk_size, 3)[:n]
+    return points + chunked_map(lambda c: _eval_chunk(warp, c), points, chunk_size,
+                                batched=True)
 
 
 def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray, kernel: str) -> None:
