@@ -75,6 +75,10 @@ from .rbf import rbf_apply as rbf_apply
 from .rbf import rbf_deform as rbf_deform
 from .rbf import rbf_fit as rbf_fit
 
+# viewer
+from .viewer import save_viewer as save_viewer
+from .viewer import show as show
+from .viewer import viewer_html as viewer_html
 # report
 from .report import save_report as save_report
 from .report import save_report_png as save_report_png
@@ -117,5 +121,6 @@ __all__ = [
     "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap",
     "Correspondence", "build_correspondence", "clone_map", "apply_clone", "clone_motion",
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
-    "align_to_databank", "take_report", "save_report", "save_report_png",
+    "align_to_databank", "take_report", "save_report", "save_report_png", "save_viewer", "show",
+    "viewer_html",
 ]

@@ -38,7 +38,7 @@ from typing import Any
 
 from .io._common import _atomic_write_bytes
 
-__all__ = ["viewer_html", "save_viewer", "show", "view_main", "screenshot"]
+__all__ = ["viewer_html", "save_viewer", "show"]  # view_main, screenshot: fm.viewer.*
 
 _GLB_MAGIC = b"glTF"
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
+from .._topology import vertex_normals
 from ..types import Animation
 
 __all__: list[str] = []
@@ -36,16 +37,11 @@ _FLOAT, _UINT = 5126, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (float64); an isolated vertex gets +z."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, f[:, c], fn)
+def _unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals (float64); a vertex on no face gets +z."""
+    n = vertex_normals(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     length = np.linalg.norm(n, axis=1, keepdims=True)
-    out = np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0)
+    out = n / np.where(length > 0, length, 1.0)
     out[length[:, 0] == 0] = (0.0, 0.0, 1.0)
     return out
 
@@ -129,7 +125,7 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
     idx_acc = blob.accessors[idx]
     idx_acc["min"], idx_acc["max"] = [int(faces.min())], [int(faces.max())]
     pos = blob.accessor(blob.view(neutral, _ARRAY_BUFFER), v, "VEC3", minmax=neutral)
-    nrm = vertex_normals(neutral, faces).astype(np.float32)
+    nrm = _unit_normals(neutral, faces).astype(np.float32)
     nor = blob.accessor(blob.view(nrm, _ARRAY_BUFFER), v, "VEC3")
     basis = (np.asarray(anim.basis, np.float64) * s).astype(np.float32)
     targets = [{"POSITION": blob.accessor(blob.view(basis[k], _ARRAY_BUFFER), v, "VEC3",
