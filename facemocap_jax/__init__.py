@@ -75,14 +75,11 @@ from .rbf import rbf_apply as rbf_apply
 from .rbf import rbf_deform as rbf_deform
 from .rbf import rbf_fit as rbf_fit
 
-# viewer
-from .viewer import save_viewer as save_viewer
-from .viewer import show as show
-from .viewer import viewer_html as viewer_html
 # report
 from .report import save_report as save_report
 from .report import save_report_png as save_report_png
 from .report import take_report as take_report
+
 # retarget
 from .retarget import CloneMap as CloneMap
 from .retarget import Correspondence as Correspondence
@@ -103,6 +100,11 @@ from .types import Animation as Animation
 from .types import Databank as Databank
 from .types import MarkerTake as MarkerTake
 from .types import Mesh as Mesh
+
+# viewer
+from .viewer import save_viewer as save_viewer
+from .viewer import show as show
+from .viewer import viewer_html as viewer_html
 
 __version__ = "0.1.0"
 
