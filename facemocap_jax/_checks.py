@@ -46,8 +46,8 @@ def float_array(x, name: str, shape: Sequence | None = None, *, what: str | None
                 finite: bool = False, allow_nan: bool = True):
     """Convert ``x`` to a floating JAX array, checking shape and (when concrete) values.
 
-    Floating input keeps its dtype (float64 becomes float32 unless x64 is enabled); integer or
-    boolean input becomes the default float. ``finite=True`` rejects inf (and NaN unless
+    Floating input keeps its dtype (float64 becomes float32 unless x64 is enabled); integer,
+    boolean and half-precision (float16, bfloat16) input becomes the default float. ``finite=True`` rejects inf (and NaN unless
     ``allow_nan``).
     """
     if isinstance(x, (str, bytes)) or x is None:
@@ -63,9 +63,9 @@ def float_array(x, name: str, shape: Sequence | None = None, *, what: str | None
         raise ValueError(f"{name} must be a real float array, got dtype {x.dtype}")
     if shape is not None:
         check_shape(x, name, shape, what=what)
-    if jnp.issubdtype(x.dtype, jnp.floating):
+    if jnp.issubdtype(x.dtype, jnp.floating) and jnp.dtype(x.dtype).itemsize >= 4:
         out = jnp.asarray(x)
-    else:
+    else:  # integers, booleans and half precision (float16, bfloat16) -> the default float
         out = jnp.asarray(x, dtype=default_float())
     if finite and is_concrete(out) and out.size:
         arr = np.asarray(out)

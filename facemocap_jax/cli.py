@@ -55,6 +55,8 @@ def _cmd_demo(args) -> int:
           f"(noise {args.noise:g} cm, {args.missing:.0%} missing, random head motion)")
     rows = []
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
     out.mkdir(parents=True, exist_ok=True)
     for solver in (["ga", "lsq"] if args.solver == "both" else [args.solver]):
         rec = reconstruct(st.take, bank, solver=solver, key=jax.random.key(args.seed),
@@ -128,7 +130,7 @@ def _cmd_normalize(args) -> int:
 
     take = load_markers(args.take)
     ref = select_reference_frame(take, rigid=args.rigid) if args.reference == "auto" \
-        else int(args.reference)
+        else _int_arg(args.reference, "--reference")
     norm = normalize_markers(take, rigid=args.rigid, nose=args.nose, reference_frame=ref,
                              translation=args.translation)
     data = norm.motion if args.motion else norm.stabilized

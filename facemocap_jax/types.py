@@ -23,9 +23,24 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._checks import check_positive, float_array, index_array
+from ._checks import check_positive, float_array, index_array, is_concrete
 
 __all__ = ["Mesh", "MarkerTake", "Databank", "Animation"]
+
+
+def _names(names, n: int, label: str) -> tuple[str, ...]:
+    """``n`` unique names as a tuple of str, or a ValueError naming ``label``."""
+    if isinstance(names, str):
+        raise ValueError(f"{label} must be a sequence of names, got the string {names!r}")
+    if not isinstance(names, Iterable):
+        raise ValueError(f"{label} must be a sequence of names, got {type(names).__name__}")
+    out = tuple(str(x) for x in names)
+    if len(out) != n:
+        raise ValueError(f"{label} must have {n} entries, got {len(out)}")
+    dup = sorted({x for x in out if out.count(x) > 1})
+    if dup:
+        raise ValueError(f"{label} must be unique, got duplicates {dup}")
+    return out
 
 
 class Mesh(eqx.Module):
@@ -106,18 +121,10 @@ class MarkerTake(eqx.Module):
     def __init__(self, positions, names: Sequence[str], rate: float):
         p = float_array(positions, "positions", (None, None, 3), what="(T, M, 3)", finite=True,
                         allow_nan=True)
-        if isinstance(names, str):
-            raise ValueError(f"names must be a sequence of marker names, got the string {names!r}")
-        if not isinstance(names, Iterable):
-            raise ValueError(f"names must be a sequence of marker names, got "
-                             f"{type(names).__name__}")
-        names = tuple(str(n) for n in names)
-        if len(names) != p.shape[1]:
-            raise ValueError(f"names must have one entry per marker (M={p.shape[1]}), "
-                             f"got {len(names)}")
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            raise ValueError(f"names must be unique, got duplicates {dup}")
+        if p.shape[0] == 0 or p.shape[1] == 0:
+            raise ValueError(f"positions must hold at least one frame and one marker, got shape "
+                             f"{tuple(p.shape)}")
+        names = _names(names, p.shape[1], "names")
         self.positions = p
         self.names = names
         self.rate = check_positive(rate, "rate")
@@ -212,21 +219,20 @@ class Databank(eqx.Module):
         idx = index_array(feature_idx, "feature_idx", (None,), upper=n.shape[0], what="(M,)")
         if idx.shape[0] == 0:
             raise ValueError("feature_idx must hold at least one feature point, got M = 0")
-        for label, names, count in (("feature_names", feature_names, idx.shape[0]),
-                                    ("example_names", example_names, e.shape[0])):
-            if isinstance(names, str):
-                raise ValueError(f"{label} must be a sequence of names, got the string {names!r}")
-            if not isinstance(names, Iterable):
-                raise ValueError(f"{label} must be a sequence of names, got "
-                                 f"{type(names).__name__}")
-            if len(tuple(names)) != count:
-                raise ValueError(f"{label} must have {count} entries, got {len(tuple(names))}")
+        feature_names = _names(feature_names, idx.shape[0], "feature_names")
+        example_names = _names(example_names, e.shape[0], "example_names")
+        if is_concrete(idx):
+            ii = np.asarray(idx)
+            dup = sorted({int(x) for x in ii if (ii == x).sum() > 1})
+            if dup:
+                raise ValueError(f"feature_idx must name distinct vertices, got vertices {dup} "
+                                 "more than once")
         self.neutral = n
         self.examples = e
         self.faces = f
         self.feature_idx = idx
-        self.feature_names = tuple(str(x) for x in feature_names)
-        self.example_names = tuple(str(x) for x in example_names)
+        self.feature_names = feature_names
+        self.example_names = example_names
 
     @property
     def n_examples(self) -> int:
@@ -263,18 +269,6 @@ def _dense_chunk(neutral, basis, coefficients):
         return jnp.broadcast_to(neutral, (coefficients.shape[0], v, 3))
     flat = coefficients.astype(basis.dtype) @ basis.reshape(j, 3 * v)
     return flat.reshape(-1, v, 3) + neutral[None]
-
-
-def _names(names, n: int, what: str) -> tuple[str, ...]:
-    if isinstance(names, str):
-        raise ValueError(f"{what} must be a sequence of names, got the string {names!r}")
-    out = tuple(str(x) for x in names)
-    if len(out) != n:
-        raise ValueError(f"{what} must have {n} entries, got {len(out)}")
-    dup = sorted({x for x in out if out.count(x) > 1})
-    if dup:
-        raise ValueError(f"{what} must be unique, got duplicates {dup}")
-    return out
 
 
 class Animation(eqx.Module):
