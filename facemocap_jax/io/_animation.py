@@ -15,6 +15,7 @@ from ._common import (
     MeshFormatError,
     _atomic_target,
     _atomic_write_bytes,
+    _check_size,
     _read_path,
     _write_path,
     read_npz,
@@ -100,9 +101,26 @@ def save_animation(path, frames, faces, *, rate: float = 30.0, valid=None,
                          "valid=... to flag failed frames")
     p = _write_path(path)
     save = np.savez_compressed if compress else np.savez
-    with _atomic_target(p) as tmp:
+    arrays = {"vertices": v32, "faces": fa.astype(np.int32), "rate": np.float64(rate), "valid": ok}
+    with _atomic_target(p, lambda tmp: _verify_npz(tmp, p, arrays)) as tmp:
         with open(tmp, "wb") as fh:
-            save(fh, vertices=v32, faces=fa.astype(np.int32), rate=np.float64(rate), valid=ok)
+            save(fh, **arrays)
+            size = fh.tell()
+        _check_size(tmp, p, size)
+
+
+def _verify_npz(tmp: str, path: Path, arrays: dict) -> None:
+    """The temp file is a whole npz archive holding the arrays' names and shapes."""
+    try:
+        with np.load(tmp, allow_pickle=False) as z:
+            ok = sorted(z.files) == sorted(arrays) and all(
+                z[k].shape == np.shape(v) for k, v in arrays.items() if k != "vertices")
+    except Exception as err:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file does not read back "
+                      f"({err}); the destination is unchanged") from None
+    if not ok:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file does not hold the "
+                      "arrays written; the destination is unchanged")
 
 
 def load_animation(path) -> Animation:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import tempfile
-from collections.abc import Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -69,30 +71,91 @@ def _umask() -> int:
     return old
 
 
+class _Terminated(BaseException):
+    """SIGTERM arrived while a file was being written (private: turned into a re-delivery)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated(signum)
+
+
 @contextmanager
-def _atomic_target(path: Path) -> Iterator[str]:
-    """Yield a temporary file name next to ``path``; move it onto ``path`` on success."""
-    fd, tmp = tempfile.mkstemp(dir=str(path.parent) if str(path.parent) else ".",
-                               prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
+def _term_guard() -> Iterator[None]:
+    """While a write runs, SIGTERM raises instead of killing the process, so that the ``except``
+    of :func:`_atomic_target` removes the temp file. Only in the main thread (Python delivers
+    signals there), never when SIGTERM is ignored; the previous handler is restored."""
+    prev = None
+    if threading.current_thread() is threading.main_thread():
         try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+            if signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN:
+                prev = signal.signal(signal.SIGTERM, _raise_terminated)
+                prev = signal.SIG_DFL if prev is None else prev
+        except (ValueError, OSError):  # no signals here (embedded interpreter)
+            prev = None
+    try:
+        yield
+    finally:
+        if prev is not None:
+            signal.signal(signal.SIGTERM, prev)
+
+
+def _fsync(tmp: str) -> None:
+    fd = os.open(tmp, os.O_RDWR)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _check_size(tmp: str, path: Path, expected: int) -> None:
+    got = os.path.getsize(tmp)
+    if got != expected:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file holds {got} bytes, "
+                      f"expected {expected} (disk full?); the destination is unchanged")
+
+
+@contextmanager
+def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> Iterator[str]:
+    """Yield a temporary file name next to ``path``; move it onto ``path`` on success.
+
+    After the body the temp file is flushed to disk and ``verify(tmp)`` (when given) checks it;
+    only then does it replace ``path``. On any error, KeyboardInterrupt or SIGTERM the temp file
+    is removed and ``path`` is unchanged; a SIGTERM is then passed on to the handler that was
+    installed before (by default it ends the process).
+    """
+    tmp = None
+    try:
+        with _term_guard():
+            fd, tmp = tempfile.mkstemp(dir=str(path.parent) if str(path.parent) else ".",
+                                       prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+            os.close(fd)
+            yield tmp
+            _fsync(tmp)
+            if verify is not None:
+                verify(tmp)
+            os.chmod(tmp, 0o666 & ~_umask())
+            os.replace(tmp, path)
+    except BaseException as err:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+        if isinstance(err, _Terminated):
+            signal.raise_signal(err.signum)  # the previous handler runs (default: terminate)
+            raise InterruptedError(f"writing {str(path)!r} was interrupted by signal "
+                                   f"{err.signum}; the destination is unchanged") from None
         raise
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with _atomic_target(path) as tmp:
+    with _atomic_target(path, lambda tmp: _check_size(tmp, path, len(data))) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
 
 
 def _suffix(path: Path, allowed: Sequence[str], what: str) -> str:
@@ -165,15 +228,23 @@ def _check_take(take) -> tuple[np.ndarray, tuple[str, ...], float]:
     return pos, take.names, float(take.rate)
 
 
+_UNIT_WORDS = {"millimeters": "mm", "millimetres": "mm", "millimeter": "mm", "millimetre": "mm",
+               "centimeters": "cm", "centimetres": "cm", "centimeter": "cm", "centimetre": "cm",
+               "meters": "m", "metres": "m", "meter": "m", "metre": "m"}
+
+
 def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError) -> float:
+    """Factor from ``file_units`` to ``units``. Unit words may be cut short (C3D writers store
+    ``'mete'`` or ``'mill'``): three or more letters that start exactly one unit's name read as
+    that unit."""
     check_option(units, "units", tuple(_UNITS_TO_CM))
     fu = str(file_units).strip().lower()
-    aliases = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm",
-               "centimetres": "cm", "meters": "m", "metres": "m"}
-    fu = aliases.get(fu, fu)
     if fu not in _UNITS_TO_CM:
-        raise err(f"{str(path)!r}: unknown units {file_units!r}; expected one of "
-                  f"{tuple(_UNITS_TO_CM)} (pass file_units= to override)")
+        hits = {u for w, u in _UNIT_WORDS.items() if len(fu) >= 3 and w.startswith(fu)}
+        if len(hits) != 1:
+            raise err(f"{str(path)!r}: unknown units {file_units!r}; expected one of "
+                      f"{tuple(_UNITS_TO_CM)} (pass file_units= to override)")
+        fu = hits.pop()
     return _UNITS_TO_CM[fu] / _UNITS_TO_CM[units]
 
 

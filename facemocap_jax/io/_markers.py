@@ -27,7 +27,11 @@ def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
     z = read_npz(p, ("markers", "marker_names", "frame_rate"), MarkerFormatError)
     pos = np.array(z["markers"], dtype=np.float64)
     names = [str(n) for n in z["marker_names"]]
-    rate = float(np.ravel(z["frame_rate"])[0])
+    rate = np.ravel(z["frame_rate"])
+    if rate.size == 0 or not np.issubdtype(rate.dtype, np.number):
+        raise MarkerFormatError(f"{str(p)!r}: frame_rate must hold a number, got "
+                                f"{rate.dtype} of shape {z['frame_rate'].shape}")
+    rate = float(rate[0])
     if pos.ndim != 3 or pos.shape[-1] != 3 or pos.shape[1] != len(names):
         raise MarkerFormatError(f"{str(p)!r}: markers must be (T, M, 3) with M = "
                                 f"{len(names)} names, got {pos.shape}")
