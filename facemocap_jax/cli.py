@@ -93,13 +93,17 @@ def _cmd_demo(args) -> int:
 def _cmd_info(args) -> int:
     from .io import load_animation, load_markers, load_mesh
 
+    def describe(p, take) -> None:
+        missing = 1 - np.asarray(take.valid).mean(axis=0)  # per marker
+        print(f"{p}: marker take, {take.n_frames} frames x {take.n_markers} markers at "
+              f"{take.rate:g} Hz, {missing.mean():.1%} missing")
+        print("  missing per marker: " + ", ".join(f"{n} {f:.1%}"
+                                                    for n, f in zip(take.names, missing)))
+
     for p in args.files:
         suffix = Path(p).suffix.lower()
         if suffix in (".c3d", ".trc", ".csv"):
-            take = load_markers(p)
-            valid = np.asarray(take.valid)
-            print(f"{p}: marker take, {take.n_frames} frames x {take.n_markers} markers at "
-                  f"{take.rate:g} Hz, {1 - valid.mean():.1%} missing; markers {', '.join(take.names)}")
+            describe(p, load_markers(p))
         elif suffix == ".npz":
             try:
                 anim = load_animation(p)
@@ -107,9 +111,7 @@ def _cmd_info(args) -> int:
                       f"{anim.vertices.shape[1]} vertices, {anim.faces.shape[0]} faces, "
                       f"{anim.rate:g} fps")
             except ValueError:
-                take = load_markers(p)
-                print(f"{p}: marker take, {take.n_frames} frames x {take.n_markers} markers at "
-                      f"{take.rate:g} Hz")
+                describe(p, load_markers(p))
         else:
             m = load_mesh(p)
             v = np.asarray(m.vertices)

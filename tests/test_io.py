@@ -14,6 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import facemocap_jax as fm
+from facemocap_jax.io import _c3d as fio_c3d
 
 # ----------------------------------------------------------------------------------------------
 # helpers
@@ -316,12 +317,13 @@ def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
         assert (tmp_path / name).read_bytes() == b"old content"
     monkeypatch.setattr(os, "replace", real_replace)
 
-    # a failure while the data are being written (ezc3d, numpy) leaves no partial temp file
-    def half_write(self, path, *a, **k):
-        Path(path).write_bytes(b"partial")
+    # a failure while the data are being written (C3D point block, numpy) leaves no partial
+    # temp file
+    def half_write(fh, *a, **k):
+        fh.write(b"partial")
         raise _Boom("crash mid-write")
 
-    monkeypatch.setattr(ezc3d.c3d, "write", half_write)
+    monkeypatch.setattr(fio_c3d, "_write_c3d", half_write)
     with pytest.raises(_Boom):
         fm.save_c3d(take, tmp_path / "new.c3d")
 
@@ -705,9 +707,7 @@ def test_marker_writer_errors(tmp_path):
         fm.save_trc(ok, tmp_path / "no" / "a.trc")
     with pytest.raises(ValueError, match="units"):
         fm.save_marker_csv(ok, tmp_path / "a.csv", units="inch")
-    with pytest.raises(ValueError, match="65535"):
-        fm.save_c3d(fm.MarkerTake(np.zeros((65536, 1, 3), np.float32), ["a"], 30.0),
-                    tmp_path / "a.c3d")
+    # takes past 65535 frames are written whole now: tests/test_c3d_corpus.py
     with pytest.raises(ValueError, match="at least one frame"):
         fm.save_c3d(fm.MarkerTake(np.zeros((0, 1, 3)), ["a"], 30.0), tmp_path / "a.c3d")
     with pytest.raises(ValueError, match="units"):

@@ -13,8 +13,9 @@ dtypes
 Loaders return float32 positions unless the user enabled x64 (then float64; a C3D file only
 holds float32 values, a text file as many digits as were written). Faces are int32.
 Writers never modify their inputs, and every file write is atomic: the data go to a temporary
-file in the destination folder, which then replaces the destination with ``os.replace``. On
-error nothing is left behind and an existing file is unchanged. The destination folder must
+file in the destination folder, which is flushed, checked (its size; a C3D file's header and
+parameters, an npz archive's arrays) and then replaces the destination with ``os.replace``. On
+error, KeyboardInterrupt or SIGTERM nothing is left behind and an existing file is unchanged. The destination folder must
 exist.
 
 Formats
@@ -24,7 +25,8 @@ Meshes: OBJ and OFF (own readers/writers, so the vertex count and order are exac
 through trimesh with ``process=False`` (STL stores no shared vertices: bit-identical corner
 positions are merged in order of first appearance).
 
-Markers: C3D (ezc3d), TRC (OpenSim / Motion Analysis), CSV (layout in :func:`load_marker_csv`)
+Markers: C3D (own reader and writer, tested against ezc3d; Intel, DEC and MIPS files, takes
+longer than 65,535 frames), TRC (OpenSim / Motion Analysis), CSV (layout in :func:`load_marker_csv`)
 and AnimFace-style ``.npz`` (``markers``, ``marker_names``, ``frame_rate``, cm).
 
 Dense animations: compressed ``.npz`` with ``vertices`` (T, V, 3) float32, ``faces`` (F, 3)
