@@ -179,8 +179,10 @@ def _count(value) -> int | None:
 
 
 def _count32(value) -> int | None:
-    """TRIAL:ACTUAL_*_FIELD: two 16-bit words, low first."""
-    if value is None or isinstance(value, list) or np.size(value) < 2:
+    """A 32-bit count stored as two 16-bit words, low first (TRIAL:ACTUAL_*_FIELD), else as
+    :func:`_count` reads it."""
+    if value is None or isinstance(value, list) or np.size(value) < 2 or \
+            not np.issubdtype(np.asarray(value).dtype, np.integer):
         return _count(value)
     lo, hi = (int(x) & 0xFFFF for x in np.ravel(value)[:2])
     return lo + 65536 * hi
