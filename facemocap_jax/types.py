@@ -28,12 +28,12 @@ from ._checks import check_positive, float_array, index_array, is_concrete
 __all__ = ["Mesh", "MarkerTake", "Databank", "Animation"]
 
 
-def _names(names, n: int, label: str) -> tuple[str, ...]:
+def _names(names, n: int, label: str, what: str = "names") -> tuple[str, ...]:
     """``n`` unique names as a tuple of str, or a ValueError naming ``label``."""
     if isinstance(names, str):
-        raise ValueError(f"{label} must be a sequence of names, got the string {names!r}")
+        raise ValueError(f"{label} must be a sequence of {what}, got the string {names!r}")
     if not isinstance(names, Iterable):
-        raise ValueError(f"{label} must be a sequence of names, got {type(names).__name__}")
+        raise ValueError(f"{label} must be a sequence of {what}, got {type(names).__name__}")
     out = tuple(str(x) for x in names)
     if len(out) != n:
         raise ValueError(f"{label} must have {n} entries, got {len(out)}")
@@ -124,7 +124,7 @@ class MarkerTake(eqx.Module):
         if p.shape[0] == 0 or p.shape[1] == 0:
             raise ValueError(f"positions must hold at least one frame and one marker, got shape "
                              f"{tuple(p.shape)}")
-        names = _names(names, p.shape[1], "names")
+        names = _names(names, p.shape[1], "names", "marker names")
         self.positions = p
         self.names = names
         self.rate = check_positive(rate, "rate")

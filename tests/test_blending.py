@@ -94,9 +94,14 @@ def test_databank_validation():
         fm.Databank(n, e, db.faces, db.feature_idx, ("a",), db.example_names)
     with pytest.raises(ValueError, match="example_names"):
         fm.Databank(n, e, db.faces, db.feature_idx, db.feature_names, ("a",))
-    with pytest.raises(ValueError, match="dtype"):
-        fm.Databank(n, e.astype(np.float16), db.faces, db.feature_idx, db.feature_names,
-                    db.example_names)
+    # half precision is upcast to the default float (the kernels do not run in float16)
+    half = fm.Databank(n, e.astype(np.float16), db.faces, db.feature_idx, db.feature_names,
+                       db.example_names)
+    assert half.examples.dtype == jnp.float32 == half.neutral.dtype
+    with pytest.raises(ValueError, match="feature_names must be unique"):
+        fm.Databank(n, e, db.faces, db.feature_idx[:2], ("a", "a"), db.example_names)
+    with pytest.raises(ValueError, match="feature_idx must name distinct vertices"):
+        fm.Databank(n, e, db.faces, np.array([3, 3]), ("a", "b"), db.example_names)
 
 
 def test_blend_formula_and_features(dtype):

@@ -31,6 +31,7 @@ from ._common import (
     MeshFormatError,
     _atomic_target,
     _atomic_write_bytes,
+    _check_size,
     _read_path,
     _write_path,
     read_npz,
@@ -120,6 +121,19 @@ def _obj_folder(anim: Animation, d: Path, chunk: int, progress) -> list[Path]:
     return paths
 
 
+def _verify_npz(tmp: str, path: Path, names) -> None:
+    """The temp file is a whole npz archive listing the arrays written (read before the rename)."""
+    try:
+        with zipfile.ZipFile(tmp) as zf:
+            files = {n.removesuffix(".npy") for n in zf.namelist()}
+    except Exception as err:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file does not read back "
+                      f"({err}); the destination is unchanged") from None
+    if not set(names) <= files:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file lacks "
+                      f"{sorted(set(names) - files)}; the destination is unchanged")
+
+
 def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool = False,
                    chunk: int = DEFAULT_CHUNK, progress=None):
     """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix.
@@ -161,14 +175,15 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
         write_gltf(anim, p, _atomic_write_bytes, markers=markers)
         return [p] if ext == ".glb" else [p.with_suffix(".bin"), p]
     if ext == ".npz":
-        with _atomic_target(p) as tmp:
+        need = ("vertices", "faces", "rate") if dense else ("neutral", "basis", "coefficients")
+        with _atomic_target(p, lambda tmp: _verify_npz(tmp, p, need)) as tmp:
             with open(tmp, "wb") as fh:
                 if dense:
                     _npz_dense(anim, fh, chunk, progress)
                 else:
                     _npz_linear(anim, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
+                size = fh.tell()
+            _check_size(tmp, p, size)
         return [p]
     if ext == ".csv":
         _atomic_write_bytes(p, _csv_bytes(anim))
