@@ -100,8 +100,9 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     err = np.linalg.norm(sol - tgt, axis=-1)  # (T, M), NaN where missing
     err = np.where(valid[:, None], err, np.nan)
     present = np.isfinite(err)
-    with np.errstate(invalid="ignore"):
-        per_marker = np.sqrt(np.nanmean(err ** 2, axis=0)) * mm
+    cnt = present.sum(axis=0)
+    sq = np.where(present, err * err, 0.0).sum(axis=0)
+    per_marker = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan) * mm
     markers = {n: {"rms_mm": None if not np.isfinite(r) else float(r),
                    "present": float(present[:, m].mean())}
                for m, (n, r) in enumerate(zip(anim.marker_names, per_marker))}
