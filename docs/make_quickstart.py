@@ -94,8 +94,10 @@ The markers move with the head as well as with the expression. Per frame,
 head jig) onto their position in the neutral reference frame, and the paper's translation rule
 puts the nose tip (`fm.mpeg4.NOSE_TIP`, MPEG-4 point 9.3) back on its reference position.
 `stabilized` is the take without head motion, `motion = stabilized - stabilized[reference]` the
-expression alone. Frames that cannot be stabilized (fewer than 3 rigid markers, or the nose tip
-missing) are flagged in `valid`, never filled with garbage."""),
+expression alone. Short gaps of the rigid markers or the nose tip (up to `max_gap=0.25` s with a
+stabilized frame on both sides) are bridged by interpolating the head pose (status 5); frames
+that still cannot be stabilized (fewer than 3 rigid markers, or the nose tip missing, for
+longer) are flagged in `valid`, never filled with garbage."""),
     ("code", """\
 ref = st.reference_frame               # the neutral frame (fm.select_reference_frame finds one)
 norm = fm.normalize_markers(take, rigid=fm.mpeg4.HEAD_MARKERS, nose=fm.mpeg4.NOSE_TIP,
@@ -107,9 +109,11 @@ r_found = np.asarray(norm.rotation, dtype=np.float64)
 cos = (np.trace(r_found @ r_true, axis1=1, axis2=2) - 1.0) / 2.0
 angle_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))[ok_norm]
 rotation_err_deg = float(np.median(angle_deg))
-print(f"{ok_norm.sum()} of {take.n_frames} frames stabilized; flagged frames: "
-      f"{np.flatnonzero(~ok_norm).tolist()} (status {np.asarray(norm.status)[~ok_norm].tolist()}: "
-      "1 = fewer than 3 rigid markers, 3 = nose tip missing)")
+n_interp = int((np.asarray(norm.status) == 5).sum())
+print(f"{ok_norm.sum()} of {take.n_frames} frames stabilized ({n_interp} by interpolating the head "
+      f"pose across a short gap); flagged frames: {np.flatnonzero(~ok_norm).tolist()} (status "
+      f"{np.asarray(norm.status)[~ok_norm].tolist()}: 1 = fewer than 3 rigid markers, 3 = nose "
+      "tip missing)")
 print(f"head-rotation error {rotation_err_deg:.2f} degrees median, {angle_deg.max():.2f} max "
       "(0.2 mm noise on a jig a few cm across)")
 print(f"rigid-marker residual {10 * rms(np.asarray(norm.residual)[ok_norm]):.2f} mm RMS (the nose "
@@ -234,6 +238,31 @@ print(f"reconstruct: S = {rec.scale:.4f}, {rec_ok.sum()} valid frames, dense RMS
       f"{rec_dense_rms_mm:.3f} mm, performer RMS {rec_performer_rms_mm:.3f} mm")
 print(f"step by step above: dense RMS {lsq_dense_rms_mm:.3f} mm, performer RMS "
       f"{performer_rms_mm:.3f} mm")"""),
+    ("markdown", """\
+## The result: `fm.Animation`, files and a viewer
+
+`rec.animation` (databank face) and `rec.performer` are `fm.Animation`s: `neutral +
+coefficients[t] @ basis` with the K example deltas (cloned once onto the performer) as the basis,
+so nothing dense is kept unless asked (`anim.frames(a, b)`, `anim.iter_frames(chunk=...)`).
+`fm.save_animation` picks the format by suffix: `.glb` (glTF morph targets + a weights animation:
+Blender, three.js, game engines), `.npz`, `.csv` (channel curves), `.c3d` (virtual markers), or a
+folder of OBJs. `rec.report()` measures the solve; `fm.show(anim)` plays it right here (a
+self-contained three.js page in an iframe)."""),
+    ("code", """\
+import tempfile
+from pathlib import Path
+
+anim = rec.performer
+print(anim.n_frames, "frames,", anim.n_basis, "basis shapes,", anim.n_vertices, "vertices")
+out = Path(tempfile.mkdtemp())
+fm.save_animation(anim, out / "take.glb")
+back = fm.load_animation(out / "take.glb")
+print("GLB", (out / "take.glb").stat().st_size // 1024, "kB; coefficients back to",
+      float(np.abs(np.asarray(back.coefficients) - np.asarray(anim.coefficients)).max()))
+report = rec.report()
+print("marker residual RMS", round(report["residual_mm"]["rms"], 3), "mm; jitter",
+      round(report["jitter_mm"]["databank"], 4), "mm/frame^2; invalid frames:", report["invalid"])
+fm.show(anim, height=360)"""),
     ("markdown", """\
 ## Optional: a real take (AnimFace, needs the public data folder)
 

@@ -88,8 +88,10 @@ def test_notebook_uses_the_whole_method():
 def test_notebook_errors_against_ground_truth(namespace):
     ns = namespace
     ok = ns["ok"]
-    # most frames survive 2 % missing markers; the flagged ones are the ones normalization flags
-    assert ok.shape == (120,) and 0.8 * ok.size <= ok.sum() < ok.size
+    # 2 % missing markers: the short gaps of the jig / nose tip are bridged (head pose
+    # interpolated), so (nearly) every frame is stabilized; flagged ones are normalization's
+    assert ok.shape == (120,) and 0.8 * ok.size <= ok.sum() <= ok.size
+    assert ns["n_interp"] > 0
     assert np.array_equal(ok, ns["ok_norm"])
     # head motion up to ~15 degrees; 0.2 mm noise on the jig leaves ~0.35 degrees (median)
     assert ns["rotation_err_deg"] < 0.6 and ns["angle_deg"].max() < 1.5
