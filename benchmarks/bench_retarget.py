@@ -73,8 +73,8 @@ def ict_accuracy(root):
           f" mm, p95 {np.percentile(np.linalg.norm(motion, axis=-1), 95) * 10:.2f} mm")
     print(f"{'target':<26} {'clone RMS':>10} {'clone p95':>10} {'naive RMS':>10} {'naive p95':>10}")
     for name, (tn, gt) in cases.items():
-        out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(tn.astype(f32), faces), warn=False),
-                         np.float64)
+        out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(tn.astype(f32), faces),
+                                         warn=False).frames, np.float64)
         naive = tn + fa - n_a
 
         def err(p):
@@ -127,7 +127,7 @@ def main():
     row("floor: jnp x + 1", shape, comp, floor_ms)
     comp, run_ms, out = time_jax(fm.apply_clone, cmap, frames_j)
     ref_ms, ref = time_ref(ref_same, frames, repeat=3)
-    err = float(np.abs(np.asarray(out) - ref).max())
+    err = float(np.abs(np.asarray(out.frames) - ref).max())
     row("apply_clone same-topo", shape, comp, run_ms, "numpy einsum", ref_ms, err)
     print(f"#   {args.frames / run_ms * 1e3:,.0f} frames/s (jax)  vs  "
           f"{args.frames / ref_ms * 1e3:,.0f} frames/s (numpy einsum)")
@@ -154,7 +154,7 @@ def main():
 
     comp, run_ms, out = time_jax(fm.apply_clone, cmap2, frames_j)
     ref_ms, ref = time_ref(ref_diff, frames, repeat=3)
-    err = float(np.abs(np.asarray(out) - ref).max())
+    err = float(np.abs(np.asarray(out.frames) - ref).max())
     row("apply_clone diff-topo", shape, comp, run_ms, "numpy gather+einsum", ref_ms, err)
     print(f"#   {args.frames / run_ms * 1e3:,.0f} frames/s (jax)  vs  "
           f"{args.frames / ref_ms * 1e3:,.0f} frames/s (numpy)")
@@ -206,7 +206,7 @@ def lps_clone(root, landmarks_json):
     jax.block_until_ready(cmap)
     map_s = time.perf_counter() - t0
     src_frames = np.stack(list(poses.values()))
-    out = np.asarray(fm.apply_clone(cmap, src_frames))
+    out = np.asarray(fm.apply_clone(cmap, src_frames).frames)
     return src, tgt, cmap, list(poses), src_frames, out, map_s
 
 

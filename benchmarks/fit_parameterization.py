@@ -21,7 +21,7 @@ def fit(data):
     z = np.load(data / "ict" / "ict_facekit_face.npz")
     dense = fm.Mesh(z["neutral"][:9409], z["face_tris"])
     lm = json.loads((REPO / "tests" / "data" / "scan_landmarks_lps.json").read_text())
-    generic, kept = fm.decimate_face(dense, keep_vertices=lm["ict_vertex_ids"])
+    generic, kept = fm.decimate_face(dense, feature_idx=lm["ict_vertex_ids"])
     s = np.load(data / "scans" / "lee_perry_smith_head.npz")
     v, t = s["vertices"], s["triangles"]
     keep = (v[t][:, :, 1] > -1).all(axis=1)

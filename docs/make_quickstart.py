@@ -95,9 +95,10 @@ head jig) onto their position in the neutral reference frame, and the paper's tr
 puts the nose tip (`fm.mpeg4.NOSE_TIP`, MPEG-4 point 9.3) back on its reference position.
 `stabilized` is the take without head motion, `motion = stabilized - stabilized[reference]` the
 expression alone. Short gaps of the rigid markers or the nose tip (up to `max_gap=0.25` s with a
-stabilized frame on both sides) are bridged by interpolating the head pose (status 5); frames
-that still cannot be stabilized (fewer than 3 rigid markers, or the nose tip missing, for
-longer) are flagged in `valid`, never filled with garbage."""),
+stabilized frame on both sides) are bridged by interpolating the head pose (status
+`fm.Status.interpolated`); frames that still cannot be stabilized (fewer than 3 rigid markers, or
+the nose tip missing, for longer) are flagged in `valid` with a `status` that names the reason
+(`fm.Status`), never filled with garbage."""),
     ("code", """\
 ref = st.reference_frame               # the neutral frame (fm.select_reference_frame finds one)
 norm = fm.normalize_markers(take, rigid=fm.mpeg4.HEAD_MARKERS, nose=fm.mpeg4.NOSE_TIP,
@@ -109,11 +110,10 @@ r_found = np.asarray(norm.rotation, dtype=np.float64)
 cos = (np.trace(r_found @ r_true, axis1=1, axis2=2) - 1.0) / 2.0
 angle_deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))[ok_norm]
 rotation_err_deg = float(np.median(angle_deg))
-n_interp = int((np.asarray(norm.status) == 5).sum())
+n_interp = int((np.asarray(norm.status) == fm.Status.interpolated).sum())
 print(f"{ok_norm.sum()} of {take.n_frames} frames stabilized ({n_interp} by interpolating the head "
       f"pose across a short gap); flagged frames: {np.flatnonzero(~ok_norm).tolist()} (status "
-      f"{np.asarray(norm.status)[~ok_norm].tolist()}: 1 = fewer than 3 rigid markers, 3 = nose "
-      "tip missing)")
+      f"{[fm.Status(s).name for s in np.asarray(norm.status)[~ok_norm]]})")
 print(f"head-rotation error {rotation_err_deg:.2f} degrees median, {angle_deg.max():.2f} max "
       "(0.2 mm noise on a jig a few cm across)")
 print(f"rigid-marker residual {10 * rms(np.asarray(norm.residual)[ok_norm]):.2f} mm RMS (the nose "
@@ -212,7 +212,7 @@ the true weights is the ground truth; "naive copy" adds the databank motion unch
     ("code", """\
 performer = fm.datasets.synthetic_face(identity=1)
 source = fm.Mesh(bank.neutral, bank.faces)
-perf_frames = np.asarray(fm.clone_motion(source, lsq_frames, performer.neutral))
+perf_frames = np.asarray(fm.clone_motion(source, lsq_frames, performer.neutral).frames)
 perf_truth = np.asarray(performer.shape(st.weights))
 naive = np.asarray(performer.neutral.vertices)[None] + lsq_frames - np.asarray(bank.neutral)[None]
 performer_rms_mm = 10 * rms(np.linalg.norm(perf_frames - perf_truth, axis=-1)[ok])

@@ -82,6 +82,7 @@ from .report import take_report as take_report
 
 # retarget
 from .retarget import CloneMap as CloneMap
+from .retarget import CloneResult as CloneResult
 from .retarget import Correspondence as Correspondence
 from .retarget import apply_clone as apply_clone
 from .retarget import build_correspondence as build_correspondence
@@ -100,6 +101,7 @@ from .types import Animation as Animation
 from .types import Databank as Databank
 from .types import MarkerTake as MarkerTake
 from .types import Mesh as Mesh
+from .types import Status as Status
 
 # viewer
 from .viewer import save_viewer as save_viewer
@@ -120,9 +122,9 @@ __all__ = [
     "project_cylindrical", "project_cylindrical_info", "snap_to_surface", "ParameterizeResult",
     "decimate_face", "parameterize", "snap_landmarks", "GAResult", "LSQResult", "blend",
     "blend_features", "ga_blend", "lsq_blend", "blend_fitness", "databank_from_meshes",
-    "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap",
+    "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap", "CloneResult",
     "Correspondence", "build_correspondence", "clone_map", "apply_clone", "clone_motion",
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
     "align_to_databank", "take_report", "save_report", "save_report_png", "save_viewer", "show",
-    "viewer_html",
+    "viewer_html", "Status",
 ]

@@ -27,7 +27,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import mpeg4 as _mpeg4
 from ._checks import check_option, check_positive, check_shape, float_array, is_concrete
-from .types import MarkerTake
+from .types import MarkerTake, Status
 
 __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_frame",
            "fit_rigid", "scale_factor"]
@@ -35,14 +35,6 @@ __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_
 HEAD_MARKERS: tuple[str, ...] = tuple(_mpeg4.HEAD_MARKERS)
 NOSE_TIP: str = _mpeg4.NOSE_TIP
 SCALE_PAIRS: tuple[tuple[str, str], ...] = tuple(tuple(p) for p in _mpeg4.SCALE_PAIRS)
-
-#: Per-frame status codes of :class:`NormalizedTake`.
-STATUS_OK = 0
-STATUS_TOO_FEW = 1        # fewer than 3 rigid markers present (in this frame and the reference)
-STATUS_COLLINEAR = 2      # the present rigid markers are (nearly) collinear
-STATUS_NO_NOSE = 3        # translation="nose" and the nose tip is missing in this frame
-STATUS_BAD_REFERENCE = 4  # the reference frame itself is invalid (only seen under a user's jit)
-STATUS_INTERPOLATED = 5   # valid: head pose interpolated across a short gap of the rigid markers
 
 #: Longest gap of the rigid markers (seconds) bridged by interpolating the head pose.
 MAX_GAP_SECONDS = 0.25
@@ -68,14 +60,15 @@ class NormalizedTake(NamedTuple):
     translation : (T, 3) float
         Translation per frame; zero for invalid frames.
     valid : (T,) bool
-        ``status`` 0 (fitted) or 5 (head pose interpolated across a short gap).
+        ``status`` is ``Status.ok`` (fitted) or ``Status.interpolated`` (head pose
+        interpolated across a short gap).
     residual : (T,) float
         RMS distance of the rigid markers (present in the frame and the reference) to their
         reference positions after stabilization, in the input's unit; NaN for invalid frames
         (and for interpolated frames where no rigid marker is present).
     status : (T,) int32
-        0 ok, 1 fewer than 3 rigid markers, 2 collinear rigid markers, 3 nose tip missing
-        (``translation="nose"``), 4 invalid reference frame, 5 interpolated (valid).
+        :class:`~facemocap_jax.Status` code: ``ok``, ``too_few_rigid``, ``collinear_rigid``,
+        ``no_nose`` (``translation="nose"``), ``bad_reference`` or ``interpolated`` (valid).
     names : tuple of str, length M
         Marker names (as in the take).
     rate : float
@@ -324,8 +317,8 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
     b0 = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
     R, ca, cb, wsum, ratio, ok = _fit_components(a0, b0, w, collinear_tol)
     n_present = jnp.sum(present.astype(jnp.int32))
-    status = jnp.where(n_present < 3, STATUS_TOO_FEW,
-                       jnp.where(ratio <= collinear_tol, STATUS_COLLINEAR, STATUS_OK))
+    status = jnp.where(n_present < 3, Status.too_few_rigid,
+                       jnp.where(ratio <= collinear_tol, Status.collinear_rigid, Status.ok))
     # Both translation rules are computed (a few flops) and one is selected by a traced flag,
     # so switching rules does not recompile.
     nose = x[nose_idx]
@@ -335,9 +328,9 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
               for i in range(3)]
     t_rigid = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
     t = [jnp.where(use_nose, t_nose[i], t_rigid[i]) for i in range(3)]
-    status = jnp.where((status == STATUS_OK) & use_nose & ~has_nose, STATUS_NO_NOSE, status)
-    status = jnp.where(ref_ok, status, STATUS_BAD_REFERENCE).astype(jnp.int32)
-    ok = status == STATUS_OK
+    status = jnp.where((status == Status.ok) & use_nose & ~has_nose, Status.no_nose, status)
+    status = jnp.where(ref_ok, status, Status.bad_reference).astype(jnp.int32)
+    ok = status == Status.ok
     R, t = _identity_where(ok, R, t)
     y = _apply(R, t, x)
     y = jnp.where(ok, y, jnp.full_like(y, jnp.nan))
@@ -435,16 +428,17 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
 def _bridge_gaps(out, pos, rigid_idx, ref: int, rate: float, max_gap: float):
     """Interpolate the head pose across short runs of frames that lack rigid markers.
 
-    A run of frames with status 1 (too few rigid markers) or 3 (nose tip missing), at most
+    A run of frames with status ``too_few_rigid`` or ``no_nose``, at most
     ``max_gap`` seconds long and with a fitted frame on both sides, gets the slerp of the two
     rotations and the linear blend of the two translations; its markers are stabilized with that
-    pose and the frames get status 5 (valid). Runs touching the take's ends are not extrapolated.
+    pose and the frames get status ``interpolated`` (valid). Runs touching the take's ends are
+    not extrapolated.
     """
     from scipy.spatial.transform import Rotation, Slerp
 
     y, motion, R, t, ok, res, status = (np.array(o) for o in out)
     longest = int(np.floor(max_gap * rate + 1e-9))
-    gap = np.isin(status, (STATUS_TOO_FEW, STATUS_NO_NOSE))
+    gap = np.isin(status, (Status.too_few_rigid, Status.no_nose))
     if longest < 1 or not gap.any():
         return out
     m = np.concatenate([[False], gap, [False]])
@@ -460,7 +454,7 @@ def _bridge_gaps(out, pos, rigid_idx, ref: int, rate: float, max_gap: float):
         tr = (1 - frac)[:, None] * t[a - 1] + frac[:, None] * t[b]
         yy = np.einsum("tij,tmj->tmi", rot, p[a:b]) + tr[:, None]
         y[a:b] = yy
-        R[a:b], t[a:b], ok[a:b], status[a:b] = rot, tr, True, STATUS_INTERPOLATED
+        R[a:b], t[a:b], ok[a:b], status[a:b] = rot, tr, True, Status.interpolated
         d = np.linalg.norm(yy[:, rigid_idx] - ref_rigid[None], axis=-1)
         cnt = np.isfinite(d).sum(axis=1)
         sq = np.where(np.isfinite(d), d * d, 0.0).sum(axis=1)
@@ -519,7 +513,8 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     max_gap : float, default 0.25
         Longest run of frames (seconds) lacking rigid markers (or the nose tip) across which
         the head pose is interpolated (slerp of the rotation, linear translation between the
-        fitted frames on both sides); those frames are valid with status 5. 0 turns it off.
+        fitted frames on both sides); those frames are valid with status
+        ``Status.interpolated``. 0 turns it off.
         Done on concrete input only (after the jitted kernel).
 
     Returns

@@ -4,8 +4,8 @@ A coarse *generic* face is fitted to every scan so that all scans share one topo
 
 1. :func:`facemocap_jax.rbf_deform` carries the generic's landmark vertices onto the scan's
    landmarks and moves every other vertex smoothly with them;
-2. :func:`facemocap_jax.loop_subdivision_operator` subdivides the deformed generic (``subdivisions``
-   Loop steps, ``F * 4**subdivisions`` faces; original vertices first, so the landmark ids stay
+2. :func:`facemocap_jax.loop_subdivision_operator` subdivides the deformed generic (``iterations``
+   Loop steps, ``F * 4**iterations`` faces; original vertices first, so the landmark ids stay
    valid);
 3. :func:`facemocap_jax.project_cylindrical` moves each vertex along the ray from a vertical axis
    through it onto the scan;
@@ -65,11 +65,11 @@ def _check_mesh(mesh, name: str) -> Mesh:
     return mesh
 
 
-def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), aggressiveness=7):
+def decimate_face(mesh: Mesh, *, target_faces: int = 1485, feature_idx=(), aggressiveness=7):
     """Coarse generic face from a dense face mesh by quadric decimation.
 
     Unused vertices are dropped first. Decimation uses ``fast_simplification.simplify``
-    (Fast-Quadric-Mesh-Simplification). Each feature vertex in ``keep_vertices`` is then mapped to
+    (Fast-Quadric-Mesh-Simplification). Each feature vertex in ``feature_idx`` is then mapped to
     the nearest coarse vertex (distinct vertices, nearest first) and that coarse vertex is moved
     onto the feature's exact position, so landmarks stay where they were.
     "generic = ICT face region decimated to ~1,485 triangles": on ICT-FaceKit's face region
@@ -81,7 +81,7 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
         Dense edge-manifold face mesh (V, F).
     target_faces : int, default 1485
         Wanted number of triangles (the result is within a few of it).
-    keep_vertices : (K,) int, optional
+    feature_idx : (K,) int, optional
         Feature vertex ids of ``mesh`` (e.g. ICT ``landmarks68``) to keep.
     aggressiveness : int, default 7
         ``agg`` of ``fast_simplification`` (higher: closer to ``target_faces``).
@@ -109,8 +109,8 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
     target_faces = check_positive(target_faces, "target_faces", integer=True)
     if not 4 <= target_faces < n_f:
         raise ValueError(f"target_faces must be in [4, {n_f}) for this mesh, got {target_faces}")
-    keep = np.asarray(index_array(np.asarray(keep_vertices).reshape(-1),
-                                  "keep_vertices", (None,), upper=mesh.n_vertices))
+    keep = np.asarray(index_array(np.asarray(feature_idx).reshape(-1),
+                                  "feature_idx", (None,), upper=mesh.n_vertices))
     aggressiveness = check_positive(aggressiveness, "aggressiveness", integer=True)
     used, inv = np.unique(faces.reshape(-1), return_inverse=True)
     f = inv.reshape(-1, 3)
@@ -135,7 +135,7 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
         raise ValueError(f"decimation changed the number of boundary loops ({loops0} -> "
                          f"{loops1}); try another target_faces or aggressiveness")
     if keep.size > pts.shape[0]:
-        raise ValueError(f"keep_vertices has {keep.size} entries but the coarse mesh has only "
+        raise ValueError(f"feature_idx has {keep.size} entries but the coarse mesh has only "
                          f"{pts.shape[0]} vertices")
     kept = np.empty(keep.size, dtype=np.int64)
     if keep.size:
@@ -153,7 +153,7 @@ def decimate_face(mesh: Mesh, *, target_faces: int = 1485, keep_vertices=(), agg
                     taken.add(int(c))
                     break
             else:
-                raise ValueError(f"keep_vertices: no free coarse vertex near feature {int(keep[i])}")
+                raise ValueError(f"feature_idx: no free coarse vertex near feature {int(keep[i])}")
         pts[kept] = target
     out_dtype = mesh.vertices.dtype
     coarse = Mesh(jnp.asarray(pts, dtype=out_dtype), tri.astype(np.int32))
@@ -221,10 +221,9 @@ def _fill_misses(projected, deformed, hit, nbr, nbr_mask, *, iterations: int):
 
 
 def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *,
-                 subdivisions: int = 2, kernel: str = "thin_plate_spline", smoothing=0.0,
-                 axis_origin=None, axis_direction=(0.0, 1.0, 0.0), smooth_misses: bool = True,
-                 beta: str = "warren", max_landmark_distance=None,
-                 fill_iterations: int = 50) -> ParameterizeResult:
+                 iterations: int = 2, kernel: str = "thin_plate_spline", smoothing=0.0,
+                 axis_origin=None, axis_direction=(0.0, 1.0, 0.0), beta: str = "warren",
+                 max_landmark_distance=None, fill_iterations: int = 50) -> ParameterizeResult:
     """Fit the generic face topology to a scan: RBF deform, Loop subdivide, project.
 
     Parameters
@@ -237,26 +236,25 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
         The scan (any topology), in any units; ``scan_landmarks`` use the same units.
     scan_landmarks : (L, 3) float
         Landmark positions on the scan, in the order of ``generic_landmarks``.
-    subdivisions : int, default 2
+    iterations : int, default 2
         Loop steps (2 turns 1,485 triangles into 23,760).
     kernel, smoothing
         RBF options, see :func:`facemocap_jax.rbf_deform`.
     axis_origin, axis_direction
         Cylinder axis, see :func:`facemocap_jax.project_cylindrical`.
-    smooth_misses : bool, default True
-        Fill the offsets of vertices whose ray missed the scan from their neighbours (harmonic,
-        ``fill_iterations`` Jacobi steps); if False, misses stay at their deformed position.
     beta : {"warren", "loop"}
         Loop even-vertex weights.
     max_landmark_distance : float, optional
         A scan landmark farther than this from the scan surface is an error; default 2% of
         the scan's bounding-box diagonal.
     fill_iterations : int, default 50
+        Jacobi steps of the harmonic fill that gives vertices whose ray missed the scan their
+        offset from their neighbours'; 0: misses stay at their deformed position.
 
     Returns
     -------
     ParameterizeResult
-        ``mesh`` (V', 3) with faces ``F * 4**subdivisions``, ``hit`` (V',) bool, ``deformed``
+        ``mesh`` (V', 3) with faces ``F * 4**iterations``, ``hit`` (V',) bool, ``deformed``
         (V', 3), ``landmark_error`` (L,). Float dtype follows ``generic.vertices``.
 
     Raises
@@ -278,7 +276,7 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
         raise ValueError(f"need at least 4 landmark pairs, got {gl.shape[0]}")
     if np.unique(gl).size != gl.size:
         raise ValueError("generic_landmarks must be distinct vertex ids")
-    subdivisions = check_positive(subdivisions, "subdivisions", integer=True, allow_zero=True)
+    iterations = check_positive(iterations, "iterations", integer=True, allow_zero=True)
     fill_iterations = check_positive(fill_iterations, "fill_iterations", integer=True,
                                      allow_zero=True)
     limit = 0.02 * _bbox_diagonal(scan) if max_landmark_distance is None else \
@@ -293,13 +291,13 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
     sl = sl.astype(dt)
     coarse = rbf_deform(gv, gv[jnp.asarray(gl)], sl, kernel=kernel, smoothing=smoothing)
     op = loop_subdivision_operator(np.asarray(generic.faces), generic.n_vertices,
-                                   iterations=subdivisions, beta=beta)
+                                   iterations=iterations, beta=beta)
     deformed = op(coarse)
     projected, hit = project_cylindrical(deformed, scan, axis_origin=axis_origin,
                                          axis_direction=axis_direction)
     projected = jnp.asarray(projected, dtype=dt)
     hit = jnp.asarray(hit, dtype=bool)
-    if smooth_misses and fill_iterations > 0:
+    if fill_iterations > 0:
         nbr, mask = (jnp.asarray(a) for a in ring_table(np.asarray(op.faces), op.n_out))
         fitted = _fill_misses(projected, deformed, hit, nbr, mask, iterations=fill_iterations)
     else:

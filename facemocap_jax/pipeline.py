@@ -24,9 +24,15 @@ import numpy as np
 from . import mpeg4
 from ._checks import check_option, check_positive, float_array
 from .blending import blend_features, ga_blend, lsq_blend
-from .markers import MAX_GAP_SECONDS, normalize_markers, scale_factor, select_reference_frame
+from .markers import (
+    MAX_GAP_SECONDS,
+    fit_rigid,
+    normalize_markers,
+    scale_factor,
+    select_reference_frame,
+)
 from .retarget import clone_motion
-from .types import Animation, Databank, MarkerTake, Mesh
+from .types import Animation, Databank, MarkerTake, Mesh, Status
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
 
@@ -40,7 +46,8 @@ class Reconstruction(NamedTuple):
         The motion on the databank face: ``neutral``, ``basis = examples - neutral``,
         ``coefficients`` = the blending weights, ``markers`` = the targets and
         ``solved_markers`` = the blend at the feature points (databank space), ``fitness``,
-        ``status`` and ``valid`` per frame.
+        ``status`` and ``valid`` per frame (``status``: the normalization's
+        :class:`~facemocap_jax.Status` where that failed, else the solver's).
     performer : Animation or None
         The same coefficients on the performer's cloned basis (``clone(ex_k - neutral)``),
         when ``performer_neutral`` was given.
@@ -59,7 +66,8 @@ class Reconstruction(NamedTuple):
     rigid_residual : (T,) float
         RMS of the rigid markers after stabilization (mocap units).
     normalize_status : (T,) int32
-        :func:`~facemocap_jax.normalize_markers`' per-frame status.
+        :func:`~facemocap_jax.normalize_markers`' per-frame :class:`~facemocap_jax.Status`
+        (``interpolated`` frames are valid).
     timings : dict
         Seconds spent per stage (``normalize``, ``solve``, ``retarget``).
 
@@ -102,9 +110,10 @@ class Reconstruction(NamedTuple):
 
 
 def align_to_databank(mocap_neutral, model_neutral):
-    """Rotation ``R`` and scale-free centroids that best map mocap neutral markers onto the model's.
+    """Rotation ``R`` that best maps the mocap neutral markers onto the model's (no scale).
 
-    Kabsch on the markers present in both (rows with NaN are ignored).
+    :func:`~facemocap_jax.fit_rigid` (least-squares proper rotation about the centroids) on the
+    markers present in both (rows with NaN are ignored).
 
     Parameters
     ----------
@@ -127,10 +136,12 @@ def align_to_databank(mocap_neutral, model_neutral):
     if ok.sum() < 3:
         raise ValueError(f"need at least 3 markers present in the neutral frame to align the take to "
                          f"the databank, got {int(ok.sum())}")
-    a, b = a[ok] - a[ok].mean(0), b[ok] - b[ok].mean(0)
-    u, _, vt = np.linalg.svd(b.T @ a)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+    dt = jnp.result_type(float)  # float64 under x64, else float32
+    fit = fit_rigid(jnp.asarray(a[ok], dt), jnp.asarray(b[ok], dt))
+    if not bool(fit.valid):
+        raise ValueError("the neutral-frame markers present in both are collinear: cannot align "
+                         "the take to the databank (pass align=False)")
+    return np.asarray(fit.rotation, dtype=np.float64)
 
 
 def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
@@ -255,8 +266,11 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     weights = jnp.where(valid[:, None], res.weights, jnp.zeros((), res.weights.dtype))
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
-    status = jnp.asarray(res.status, jnp.int32) if hasattr(res, "status") else jnp.where(
-        res.valid, 0, 2).astype(jnp.int32)
+    solver_status = jnp.asarray(res.status, jnp.int32) if hasattr(res, "status") else jnp.where(
+        res.valid, Status.ok, Status.too_few_markers).astype(jnp.int32)
+    # one status per frame: why normalization failed, else what the solver did
+    status = jnp.where(jnp.asarray(norm.valid), solver_status,
+                       jnp.asarray(norm.status, jnp.int32))
     basis = databank.examples - databank.neutral[None]
     anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
                      basis_names=databank.example_names, valid=valid, markers=targets,
@@ -268,7 +282,7 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         # cloning is linear in the displacement at every vertex: clone the K example deltas
         # once, not the T frames
         source = Mesh(databank.neutral, databank.faces)
-        cloned = jnp.asarray(clone_motion(source, databank.examples, performer_neutral))
+        cloned = clone_motion(source, databank.examples, performer_neutral).frames
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)

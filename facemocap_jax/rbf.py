@@ -201,7 +201,7 @@ def _apply(warp: RBFWarp, points, chunk_size: int):
                                 batched=True)
 
 
-def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray, kernel: str) -> None:
+def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray) -> None:
     """Value checks on concrete landmarks: duplicates and coplanarity make the system singular."""
     n = src.shape[0]
     eps_dt = float(np.finfo(src.dtype).eps)
@@ -261,7 +261,7 @@ def _prepare(source, target, smoothing, epsilon, kernel):
         if not np.all(np.isfinite(smn)) or np.any(smn < 0):
             raise ValueError(f"smoothing must be finite and >= 0, got min {float(smn.min())}")
         if is_concrete(src):
-            _check_landmarks_concrete(np.asarray(src), smn, kernel)
+            _check_landmarks_concrete(np.asarray(src), smn)
     return src, tgt, sm, eps
 
 

@@ -8,7 +8,8 @@
 * ``head_pose_interpolated``: frames whose head pose was interpolated across a short gap of
   the rigid markers (valid);
 * ``frames``: per-frame fitness (databank units), rigid-marker residual (mm), active shapes
-  (coefficients above ``active_threshold``), and the invalid frames with their reason;
+  (coefficients above ``active_threshold``), and the runs of invalid frames with their
+  :class:`~facemocap_jax.Status` (``status``: the name, ``reason``: its message);
 * ``jitter_mm``: RMS of the second difference of the vertex positions over valid runs of
   frames (mm/frame^2, databank face; performer face too when there is one), computed exactly
   from the coefficients through the basis Gram matrix (no dense frames);
@@ -25,21 +26,10 @@ from importlib import metadata
 import numpy as np
 
 from .io._common import _atomic_target, _write_path
-from .markers import (
-    STATUS_BAD_REFERENCE,
-    STATUS_COLLINEAR,
-    STATUS_INTERPOLATED,
-    STATUS_NO_NOSE,
-    STATUS_TOO_FEW,
-)
+from .types import Status
 
 __all__ = ["take_report", "save_report", "save_report_png"]
 
-_NORMALIZE_REASON = {STATUS_TOO_FEW: "fewer than 3 rigid markers",
-                     STATUS_COLLINEAR: "rigid markers collinear",
-                     STATUS_NO_NOSE: "nose tip missing",
-                     STATUS_BAD_REFERENCE: "reference frame invalid"}
-_SOLVER_REASON = {1: "solver iteration cap", 2: "too few face markers", 3: "solver failed"}
 _CM_TO_MM = 10.0
 
 
@@ -68,6 +58,15 @@ def _jitter(anim, valid: np.ndarray) -> float:
     d = d2[ok]
     sse = float(np.einsum("tj,jk,tk->", d, gram, d))
     return float(np.sqrt(max(sse, 0.0) / (d.shape[0] * anim.n_vertices)))
+
+
+def _describe(code: int) -> tuple[str, str]:
+    """A status code's name and message (an unknown code, e.g. from a file, as itself)."""
+    try:
+        st = Status(code)
+    except ValueError:
+        return str(code), f"status {code}"
+    return st.name, st.message
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -107,18 +106,16 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
                    "present": float(present[:, m].mean())}
                for m, (n, r) in enumerate(zip(anim.marker_names, per_marker))}
     nstat = np.asarray(rec.normalize_status)
-    sstat = np.asarray(anim.status) if anim.status is not None else np.zeros(len(valid), int)
+    # the animation's status is the normalization's where that failed, else the solver's
+    stat = np.asarray(anim.status) if anim.status is not None else nstat
     invalid = []
     for a, b in _runs(~valid):
         for t in range(a, b):
-            if nstat[t] != 0:
-                reason = _NORMALIZE_REASON.get(int(nstat[t]), f"normalize status {nstat[t]}")
-            else:
-                reason = _SOLVER_REASON.get(int(sstat[t]), f"solver status {sstat[t]}")
-            if invalid and invalid[-1]["reason"] == reason and invalid[-1]["stop"] == t:
+            name, reason = _describe(int(stat[t]))
+            if invalid and invalid[-1]["status"] == name and invalid[-1]["stop"] == t:
                 invalid[-1]["stop"] = t + 1
             else:
-                invalid.append({"start": t, "stop": t + 1, "reason": reason})
+                invalid.append({"start": t, "stop": t + 1, "status": name, "reason": reason})
     coeff = np.asarray(anim.coefficients)
     active = (np.abs(coeff) > active_threshold).sum(axis=1)
     fit = np.asarray(rec.fitness, np.float64)
@@ -128,7 +125,7 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     out = {
         "n_frames": int(anim.n_frames), "rate": float(anim.rate),
         "valid_fraction": float(valid.mean()),
-        "head_pose_interpolated": int((nstat == STATUS_INTERPOLATED).sum()),
+        "head_pose_interpolated": int((nstat == Status.interpolated).sum()),
         "scale": s, "reference_frame": int(rec.reference_frame),
         "residual_mm": {"rms": float(np.sqrt(np.mean(all_err ** 2))) if all_err.size else None,
                         "median": float(np.median(all_err)) if all_err.size else None,

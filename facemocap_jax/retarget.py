@@ -38,8 +38,8 @@ Local frames
   ``[g / max_scale_ratio, g * max_scale_ratio]`` where ``g`` is the median of ``sqrt(s_t s_b)``
   over the valid vertices (so the clamp follows the global size ratio and works in any unit);
   default ``max_scale_ratio=2``.
-- smoothing: the matrices are then averaged over the target's one-ring ``smooth`` times (default
-  3, valid vertices only): a constant field (identity, similarity) stays exact, the per-vertex
+- averaging: the matrices are then averaged over the target's one-ring ``averaging_passes``
+  times (default 3, valid vertices only): a constant field (identity, similarity) stays exact, the per-vertex
   noise of the bounding boxes goes (ICT identity transfer: 1.11 -> 1.00 mm RMS).
 
 Degenerate input
@@ -48,13 +48,15 @@ Vertices whose frame cannot be built (isolated vertices, only degenerate triangl
 zero-length neighbourhoods) are flagged ``valid = False`` in the map: their transfer matrix is
 the mean of their valid neighbours' matrices, or ``g * I`` when no neighbour is valid. A
 ``UserWarning`` says how many vertices fell back. Non-finite frame values never spread: motion
-is set to zero where a frame is not finite and the frame is reported (error by default, or a
-per-frame flag with ``on_invalid="flag"``).
+is set to zero where a frame is not finite and the frame is flagged (``valid`` False, ``status``
+``Status.non_finite`` in the :class:`CloneResult`), never raised: one bad frame does not stop a
+take.
 """
 
 from __future__ import annotations
 
 import warnings
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -65,10 +67,11 @@ from jaxtyping import Array, Bool, Float, Int
 from ._checks import check_option, check_positive, float_array, index_array, is_concrete
 from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
 from .rbf import RBF_KERNELS
-from .types import Mesh
+from .types import Mesh, Status
 
 __all__ = [
     "CloneMap",
+    "CloneResult",
     "Correspondence",
     "build_correspondence",
     "clone_map",
@@ -80,7 +83,6 @@ __all__ = [
 
 _NORMAL_SCALES = ("tangent", "extent")
 _PROJECTIONS = ("closest", "cylindrical")
-_ON_INVALID = ("raise", "flag")
 
 
 class Correspondence(eqx.Module):
@@ -146,11 +148,30 @@ class CloneMap(eqx.Module):
         return int(self.target_neutral.shape[0])
 
 
+class CloneResult(NamedTuple):
+    """Result of :func:`apply_clone` and :func:`clone_motion`.
+
+    Attributes
+    ----------
+    frames : (T, V', 3) or (V', 3) float
+        ``target_neutral + M_j @ (interpolated source motion)``; zero motion where a source
+        value is NaN or inf.
+    valid : (T,) or () bool
+        True where the source frame was finite.
+    status : (T,) or () int32
+        :class:`~facemocap_jax.Status`: ``ok``, or ``non_finite`` (NaN or inf in the frame).
+    """
+
+    frames: Float[Array, "*T V 3"]
+    valid: Bool[Array, " *T"]
+    status: Int[Array, " *T"]
+
+
 # ----------------------------------------------------------------------------------------------
 # topology (numpy, once)
 # ----------------------------------------------------------------------------------------------
 
-def _face_checks(mesh: Mesh, name: str):
+def _face_checks(mesh: Mesh):
     """Count isolated vertices and degenerate triangles (numpy; for warnings)."""
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
@@ -412,7 +433,7 @@ def _same_faces(a: Mesh, b: Mesh) -> bool:
 def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None,
               source_landmarks=None, target_landmarks=None, rings: int = 2,
               normal_scale: str = "tangent", max_scale_ratio: float = 2.0,
-              smooth: int = 3, max_distance=None,
+              averaging_passes: int = 3, max_distance=None,
               kernel: str = "thin_plate_spline", smoothing: float = 0.0,
               projection: str = "closest", warn: bool = True) -> CloneMap:
     """Precompute the expression-cloning map from a source face to a target face.
@@ -438,7 +459,7 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         Clamp: every scale lies in ``[g / r, g * r]`` with ``g`` the median tangential scale.
     kernel, smoothing, projection
         Passed to :func:`build_correspondence` when it is built here.
-    smooth : int
+    averaging_passes : int
         Passes of neighbourhood averaging of the transfer matrices over the target's one-ring
         (valid vertices only; 0 = none). Averaging keeps a constant field (identity,
         similarity) exact and removes per-vertex noise of the bounding-box scales.
@@ -490,7 +511,7 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
                     upper=source_neutral.n_vertices)
     if warn:
         for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
-            iso, deg = _face_checks(m, nm)
+            iso, deg = _face_checks(m)
             if iso or deg:
                 warnings.warn(f"{nm} has {iso} isolated vertices and {deg} degenerate "
                               "triangles; their local frames fall back to neighbours' "
@@ -507,14 +528,15 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         w = corr.weights.astype(dt)
         src_pts, s_nrm, s_nok = _interp_frame_inputs(source_neutral.vertices, src_nrm,
                                                      src_nok, ids, w)
-    smooth = check_positive(smooth, "smooth", integer=True, allow_zero=True)
+    passes = check_positive(averaging_passes, "averaging_passes", integer=True,
+                            allow_zero=True)
     m, scales, valid = _build_matrices(
         target_neutral.vertices, tgt_nrm, tgt_nok, src_pts, s_nrm, s_nok, table, mask,
         jnp.asarray(ratio, dt), jnp.asarray(normal_scale == "extent"))
-    if smooth:
+    if passes:
         t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in ring_table(
             np.asarray(target_neutral.faces), target_neutral.n_vertices, 1))
-        m = _smooth_matrices(m, valid, t1, k1, smooth)
+        m = _smooth_matrices(m, valid, t1, k1, passes)
     if max_distance is not None:
         cut = check_positive(max_distance, "max_distance")
         if corr is not None:
@@ -580,8 +602,11 @@ def _apply(cmap: CloneMap, frames):
                         cmap.weights, frames)
 
 
-def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
+def apply_clone(cmap: CloneMap, frames) -> CloneResult:
     """Carry source frames onto the target with a precomputed :class:`CloneMap`.
+
+    Like every per-frame stage, bad frame values are flagged, not raised: a frame holding NaN or
+    inf gets zero motion there (the target neutral) and ``status`` ``Status.non_finite``.
 
     Parameters
     ----------
@@ -589,22 +614,14 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
         From :func:`clone_map`.
     frames : (T, V, 3) or (V, 3) float
         Source frames (same dtype as the map), V = ``cmap.n_source_vertices``.
-    on_invalid : {"raise", "flag"}
-        Non-finite frame values get zero motion (the target neutral there) either way.
-        ``"raise"``: raise ``ValueError`` naming the bad frames (only when the values are
-        concrete; under an outer ``jit``/``vmap`` nothing is raised). ``"flag"``: also return a
-        per-frame bool, True where the frame was finite.
 
     Returns
     -------
-    target_frames : (T, V', 3) or (V', 3) float
-        ``target_neutral + M_j @ (interpolated source motion)``.
-    frame_ok : (T,) or () bool
-        Only with ``on_invalid="flag"``.
+    CloneResult
+        ``frames (T, V', 3)`` (or ``(V', 3)``), ``valid (T,)`` and ``status (T,)`` (or ``()``).
     """
     if not isinstance(cmap, CloneMap):
         raise ValueError(f"cmap must be a CloneMap (fm.clone_map), got {type(cmap).__name__}")
-    check_option(on_invalid, "on_invalid", _ON_INVALID)
     nv = cmap.n_source_vertices
     f = float_array(frames, "frames")
     if f.ndim not in (2, 3) or f.shape[-1] != 3 or f.shape[-2] != nv:
@@ -624,21 +641,13 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
         for i in np.flatnonzero(~okn):
             okn[i] = bool(np.isfinite(fr[i]).all())
         ok = jnp.asarray(okn[0] if single else okn)
-    if on_invalid == "raise" and is_concrete(ok):
-        okn = np.atleast_1d(np.asarray(ok))
-        if not okn.all():
-            bad = np.flatnonzero(~okn)
-            raise ValueError(f"frames must be finite; frames {bad[:10].tolist()}"
-                             f"{' ...' if len(bad) > 10 else ''} ({len(bad)} in all) hold NaN "
-                             "or inf (use on_invalid='flag' to get those frames flagged, with "
-                             "zero motion where values are missing)")
-        return out
-    return (out, ok) if on_invalid == "flag" else out
+    status = jnp.where(ok, Status.ok, Status.non_finite).astype(jnp.int32)
+    return CloneResult(out, ok, status)
 
 
 def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
                  correspondence=None, source_landmarks=None, target_landmarks=None,
-                 on_invalid: str = "raise", **map_options):
+                 **map_options) -> CloneResult:
     """Expression cloning: ``apply_clone(clone_map(source_neutral, target_neutral), frames)``.
 
     Parameters
@@ -652,13 +661,11 @@ def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
         ``correspondence`` or landmark pairs).
     correspondence, source_landmarks, target_landmarks, **map_options
         See :func:`clone_map`.
-    on_invalid : {"raise", "flag"}
-        See :func:`apply_clone`.
 
     Returns
     -------
-    target_frames : (T, V', 3) or (V', 3) float
-        (plus the per-frame flags with ``on_invalid="flag"``).
+    CloneResult
+        ``frames``, ``valid``, ``status``: see :func:`apply_clone`.
     """
     if isinstance(source_neutral, Mesh):
         nv = source_neutral.n_vertices
@@ -669,7 +676,7 @@ def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
     cmap = clone_map(source_neutral, target_neutral, correspondence=correspondence,
                      source_landmarks=source_landmarks, target_landmarks=target_landmarks,
                      **map_options)
-    return apply_clone(cmap, source_frames, on_invalid=on_invalid)
+    return apply_clone(cmap, source_frames)
 
 
 def fit_neutral_from_markers(databank_neutral: Mesh, feature_idx, markers, *,

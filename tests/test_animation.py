@@ -150,7 +150,7 @@ def test_performer_from_cloned_basis_equals_cloning_dense_frames(rec, bank):
     r, _ = rec
     dense = r.frames
     perf = datasets.synthetic_face(identity=1).neutral
-    ref = np.asarray(fm.clone_motion(fm.Mesh(bank.neutral, bank.faces), dense, perf))
+    ref = np.asarray(fm.clone_motion(fm.Mesh(bank.neutral, bank.faces), dense, perf).frames)
     np.testing.assert_allclose(r.performer_frames, ref, atol=1e-5)
     assert r.performer.n_basis == bank.n_examples
     assert r.animation.basis_names == bank.example_names
@@ -196,7 +196,8 @@ def test_report_names_invalid_frames(bank):
     take = fm.MarkerTake(pos, st_.take.names, st_.take.rate)
     r = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
     rep = r.report()
-    assert rep["invalid"] == [{"start": 10, "stop": 30, "reason": "fewer than 3 rigid markers"}]
+    assert rep["invalid"] == [{"start": 10, "stop": 30, "status": "too_few_rigid",
+                              "reason": "fewer than 3 rigid markers"}]
     assert rep["head_pose_interpolated"] == 3
     from facemocap_jax.report import save_report_png
 

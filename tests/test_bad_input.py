@@ -172,14 +172,14 @@ def test_apply_clone_zero_frames(faces_pair):
     f0, f1 = faces_pair
     cmap = fm.clone_map(f0.neutral, f1.neutral, warn=False)
     empty = np.zeros((0, f0.neutral.n_vertices, 3), np.float32)
-    out = fm.apply_clone(cmap, empty)
-    assert out.shape == (0, f1.neutral.n_vertices, 3)
-    out, ok = fm.apply_clone(cmap, empty, on_invalid="flag")
+    out, ok, status = fm.apply_clone(cmap, empty)
     assert out.shape == (0, f1.neutral.n_vertices, 3) and ok.shape == (0,)
+    assert status.shape == (0,)
     # and one frame still matches the batch path
     one = np.asarray(f0.expressions[:1])
-    np.testing.assert_allclose(np.asarray(fm.apply_clone(cmap, one[0])),
-                               np.asarray(fm.apply_clone(cmap, one))[0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fm.apply_clone(cmap, one[0]).frames),
+                               np.asarray(fm.apply_clone(cmap, one).frames)[0], rtol=1e-6,
+                               atol=1e-6)
 
 
 @pytest.mark.parametrize("kw, match", [
@@ -229,8 +229,8 @@ def test_synthetic_take_keys_agree():
 
 
 @pytest.mark.parametrize("kw, match", [
-    (dict(keep_vertices="a"), r"keep_vertices must be an integer array"),
-    (dict(keep_vertices=[0.5]), r"keep_vertices must hold integer indices"),
+    (dict(feature_idx="a"), r"feature_idx must be an integer array"),
+    (dict(feature_idx=[0.5]), r"feature_idx must hold integer indices"),
     (dict(aggressiveness=-1), r"aggressiveness must be finite and > 0"),
     (dict(aggressiveness="a"), r"aggressiveness must be a number"),
 ])

@@ -220,8 +220,8 @@ def test_invalid_frames_flagged():
     out = fm.normalize_markers(take, rigid=RIGID, nose=NOSE, max_gap=0)
     np.testing.assert_array_equal(pos, before)  # input untouched
     status = np.asarray(out.status)
-    assert status[3] == mk.STATUS_TOO_FEW and status[4] == mk.STATUS_TOO_FEW
-    assert status[5] == mk.STATUS_COLLINEAR and status[6] == mk.STATUS_NO_NOSE
+    assert status[3] == fm.Status.too_few_rigid and status[4] == fm.Status.too_few_rigid
+    assert status[5] == fm.Status.collinear_rigid and status[6] == fm.Status.no_nose
     good = np.ones(T, bool)
     good[[3, 4, 5, 6]] = False
     np.testing.assert_array_equal(np.asarray(out.valid), good)
@@ -237,7 +237,7 @@ def test_invalid_frames_flagged():
     np.testing.assert_allclose(st_, truth[good], atol=2e-4)
     # with the rigid rule the missing nose tip does not matter
     out_r = fm.normalize_markers(take, rigid=RIGID, nose=NOSE, translation="rigid", max_gap=0)
-    assert bool(out_r.valid[6]) and int(out_r.status[6]) == 0
+    assert bool(out_r.valid[6]) and int(out_r.status[6]) == fm.Status.ok
     # 3 of 4 rigid markers are enough
     pos2 = before.copy()
     pos2[7, 0] = np.nan
@@ -442,7 +442,7 @@ def test_animface_residuals(animface_results, name):
     res = {}
     for rule, out in outs.items():
         assert bool(np.all(out.valid[:n])) and not bool(np.any(out.valid[n:]))
-        assert np.all(np.asarray(out.status)[n:] == mk.STATUS_TOO_FEW)
+        assert np.all(np.asarray(out.status)[n:] == fm.Status.too_few_rigid)
         r_mm = 10.0 * np.asarray(out.residual[:n], np.float64)
         res[rule] = (np.sqrt(np.mean(r_mm ** 2)), r_mm.mean(), np.percentile(r_mm, 95))
         print(f"{name} ref={ref} {rule}: rms {res[rule][0]:.2f} mm, mean {res[rule][1]:.2f}, "
@@ -465,7 +465,7 @@ def test_synthetic_take_head_motion():
     jig = np.asarray(take.valid)[:, [take.index(n) for n in fm.mpeg4.HEAD_MARKERS]].all(1)
     assert 0 < jig.sum() < T  # some frames lost a jig marker
     np.testing.assert_array_equal(np.asarray(out.valid), jig)
-    np.testing.assert_array_equal(np.asarray(out.status)[~jig], mk.STATUS_TOO_FEW)
+    np.testing.assert_array_equal(np.asarray(out.status)[~jig], fm.Status.too_few_rigid)
     v = jig
     np.testing.assert_allclose(np.einsum("tij,tjk->tik", np.asarray(out.rotation, np.float64),
                                          R_true)[v], np.broadcast_to(np.eye(3), (v.sum(), 3, 3)),
@@ -485,7 +485,7 @@ def test_synthetic_take_head_motion():
 
 
 def test_head_pose_interpolated_across_short_gaps():
-    """Short gaps of the rigid markers: slerp/linear head pose, status 5, valid; long gaps and
+    """Short gaps of the rigid markers: slerp/linear head pose, status interpolated, valid; long gaps and
     gaps at the ends stay invalid."""
     syn = fm.datasets.synthetic_take(n_frames=200, seed=7, noise=0.0)
     pos = np.asarray(syn.take.positions).copy()
@@ -496,9 +496,9 @@ def test_head_pose_interpolated_across_short_gaps():
     take = fm.MarkerTake(pos, syn.take.names, syn.take.rate)
     out = fm.normalize_markers(take, translation="rigid")
     status = np.asarray(out.status)
-    np.testing.assert_array_equal(status[50:56], mk.STATUS_INTERPOLATED)
+    np.testing.assert_array_equal(status[50:56], fm.Status.interpolated)
     assert np.asarray(out.valid)[50:56].all()
-    assert (status[100:130] == mk.STATUS_TOO_FEW).all() and (status[195:] == mk.STATUS_TOO_FEW).all()
+    assert (status[100:130] == fm.Status.too_few_rigid).all() and (status[195:] == fm.Status.too_few_rigid).all()
     # the interpolated pose is close to the truth (the synthetic head moves smoothly)
     R_true = np.asarray(syn.rotations, np.float64)[50:56]
     err = np.einsum("tij,tjk->tik", np.asarray(out.rotation, np.float64)[50:56], R_true)
@@ -509,6 +509,6 @@ def test_head_pose_interpolated_across_short_gaps():
                        axis=-1)
     assert np.nanmax(e) < 0.05  # cm
     off = fm.normalize_markers(take, translation="rigid", max_gap=0)
-    assert (np.asarray(off.status)[50:56] == mk.STATUS_TOO_FEW).all()
+    assert (np.asarray(off.status)[50:56] == fm.Status.too_few_rigid).all()
     with pytest.raises(ValueError, match="max_gap"):
         fm.normalize_markers(take, translation="rigid", max_gap=-1)

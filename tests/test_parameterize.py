@@ -51,7 +51,7 @@ def test_landmark_file_format(data_dir):
 def test_decimate_face_ict(data_dir):
     z, dense = _ict(data_dir)
     feats = z["landmarks68"]
-    coarse, kept = fm.decimate_face(dense, keep_vertices=feats)
+    coarse, kept = fm.decimate_face(dense, feature_idx=feats)
     assert abs(coarse.n_faces - 1485) <= 5 and 700 < coarse.n_vertices < 900
     kept = np.asarray(kept)
     assert np.unique(kept).size == feats.size
@@ -64,7 +64,7 @@ def test_decimate_face_ict(data_dir):
     # the coarse surface stays close to the dense one (cm)
     _, d, _ = trimesh.proximity.closest_point(dense.to_trimesh(), np.asarray(coarse.vertices))
     assert d.max() < 0.5
-    # two subdivisions: 1484 * 16 triangles
+    # two Loop iterations: 1484 * 16 triangles
     assert fm.loop_subdivide(coarse, iterations=2).n_faces == coarse.n_faces * 16
 
 
@@ -90,7 +90,7 @@ def test_parameterize_lee_perry_smith(data_dir):
     (docs/parameterization.md) with margin, in % of the fitted face width."""
     z, dense = _ict(data_dir)
     L = json.loads(LANDMARKS.read_text())
-    generic, kept = fm.decimate_face(dense, keep_vertices=L["ict_vertex_ids"])
+    generic, kept = fm.decimate_face(dense, feature_idx=L["ict_vertex_ids"])
     s, scan = _scan(data_dir)
     sl = s["vertices"][L["scan_vertex_ids"]]
     res = fm.parameterize(generic, kept, scan, sl)
@@ -116,7 +116,7 @@ def test_parameterize_lee_perry_smith(data_dir):
     chord = 100 * chord / width
     assert chord.mean() < 0.35 and np.percentile(chord, 95) < 1.0   # measured 0.20% / 0.66%
     # only misses differ from the plain projection
-    res2 = fm.parameterize(generic, kept, scan, sl, smooth_misses=False)
+    res2 = fm.parameterize(generic, kept, scan, sl, fill_iterations=0)
     V2 = np.asarray(res2.mesh.vertices)
     np.testing.assert_allclose(V2[hit], V[hit], atol=1e-5)
     np.testing.assert_allclose(V2[~hit], np.asarray(res2.deformed)[~hit], atol=1e-6)
@@ -134,7 +134,7 @@ def _small():
 
 def test_parameterize_sphere_onto_sphere():
     generic, ids, scan, target = _small()
-    res = fm.parameterize(generic, ids, scan, target, subdivisions=1, axis_origin=(0.0, 0.0, 0.0))
+    res = fm.parameterize(generic, ids, scan, target, iterations=1, axis_origin=(0.0, 0.0, 0.0))
     V = np.asarray(res.mesh.vertices)
     hit = np.asarray(res.hit)
     assert hit.mean() > 0.9
@@ -165,5 +165,5 @@ def test_bad_input():
         fm.snap_landmarks(scan, np.zeros((3, 2)))
     with pytest.raises(ValueError, match="target_faces must be in"):
         fm.decimate_face(scan, target_faces=10 ** 6)
-    with pytest.raises(ValueError, match="keep_vertices must hold indices"):
-        fm.decimate_face(scan, target_faces=100, keep_vertices=[10 ** 6])
+    with pytest.raises(ValueError, match="feature_idx must hold indices"):
+        fm.decimate_face(scan, target_faces=100, feature_idx=[10 ** 6])

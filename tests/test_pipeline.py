@@ -77,9 +77,9 @@ def test_missing_markers_flag_frames_not_nan(face, bank):
     jig = np.asarray(st.take.positions)[:, [st.take.index(n) for n in mpeg4.HEAD_MARKERS]]
     lost_jig = np.isnan(jig).any(axis=(1, 2))
     assert lost_jig.any()
-    # Frames that lost a jig marker: head pose interpolated across short gaps (status 5,
+    # Frames that lost a jig marker: head pose interpolated across short gaps (status interpolated,
     # valid), flagged otherwise.
-    interp = np.asarray(rec.normalize_status) == 5
+    interp = np.asarray(rec.normalize_status) == fm.Status.interpolated
     nose = np.isnan(np.asarray(st.take.positions)[:, st.take.index(mpeg4.NOSE_TIP)]).any(-1)
     assert interp[lost_jig].any() and not interp[~(lost_jig | nose)].any()
     assert valid[interp].all() and not valid[lost_jig & ~interp].any()

@@ -71,7 +71,7 @@ def test_identity_gives_source_motion_back(dtype):
     v, f = _grid(12, jitter=0.3)
     src = _mesh(v, f, dtype)
     frames = jnp.asarray(_frames(v, 4), dtype)
-    out = fm.clone_motion(src, frames, src)
+    out = fm.clone_motion(src, frames, src).frames
     assert out.dtype == np.dtype(dtype)
     np.testing.assert_allclose(np.asarray(out), np.asarray(frames), rtol=0,
                                atol=tol(dtype, 2e-6, 1e-14))
@@ -91,7 +91,7 @@ def test_similarity_target_rotates_and_scales_motion(x64, seed, scale, shift):
     frames = _frames(v, 3)
     src = fm.Mesh(v, f)
     tgt = fm.Mesh(scale * v @ r.T + t[None], f)
-    out = np.asarray(fm.clone_motion(src, frames, tgt))
+    out = np.asarray(fm.clone_motion(src, frames, tgt).frames)
     expected = scale * frames @ r.T + t[None, None]
     np.testing.assert_allclose(out, expected, rtol=0, atol=1e-11 * max(scale, 1.0) * 10)
     cmap = fm.clone_map(src, tgt)
@@ -162,7 +162,8 @@ def test_matrices_match_numpy_reference(x64):
     # a non-similar target: anisotropic stretch + bend
     v_t = v_s * np.array([1.3, 0.9, 1.1])[None]
     v_t[:, 2] += 0.2 * v_t[:, 0] ** 2
-    cmap = fm.clone_map(fm.Mesh(v_s, f), fm.Mesh(v_t, f), max_scale_ratio=100.0, smooth=0)
+    cmap = fm.clone_map(fm.Mesh(v_s, f), fm.Mesh(v_t, f), max_scale_ratio=100.0,
+                        averaging_passes=0)
     ref = _numpy_reference_map(v_s, v_t, f)
     np.testing.assert_allclose(np.asarray(cmap.matrix), ref, atol=1e-12)
 
@@ -173,7 +174,7 @@ def test_apply_matches_einsum_reference(dtype):
     src, tgt = _mesh(v_s, f, dtype), _mesh(v_t, f, dtype)
     frames = jnp.asarray(_frames(v_s, 5), dtype)
     cmap = fm.clone_map(src, tgt)
-    out = np.asarray(fm.apply_clone(cmap, frames))
+    out = np.asarray(fm.apply_clone(cmap, frames).frames)
     m = np.asarray(cmap.matrix, np.float64)
     ref = v_t[None] + np.einsum("vij,tvj->tvi", m, np.asarray(frames, np.float64) - v_s[None])
     np.testing.assert_allclose(out, ref, atol=tol(dtype, 5e-6, 1e-13))
@@ -186,14 +187,14 @@ def test_jit_vmap_single_frame_and_one_trace(dtype):
     src, tgt = _mesh(v_s, f, dtype), _mesh(1.5 * v_s, f, dtype)
     frames = jnp.asarray(_frames(v_s, 4), dtype)
     cmap = fm.clone_map(src, tgt)
-    eager = fm.apply_clone(cmap, frames)
-    jitted = jax.jit(lambda m, x: fm.apply_clone(m, x))(cmap, frames)
+    eager = fm.apply_clone(cmap, frames).frames
+    jitted = jax.jit(lambda m, x: fm.apply_clone(m, x).frames)(cmap, frames)
     np.testing.assert_array_equal(np.asarray(jitted), np.asarray(eager))
-    vm = jax.vmap(lambda x: fm.apply_clone(cmap, x))(frames)
-    loop = np.stack([np.asarray(fm.apply_clone(cmap, fr)) for fr in frames])
+    vm = jax.vmap(lambda x: fm.apply_clone(cmap, x).frames)(frames)
+    loop = np.stack([np.asarray(fm.apply_clone(cmap, fr).frames) for fr in frames])
     np.testing.assert_allclose(np.asarray(vm), loop, atol=tol(dtype, 1e-6, 1e-14))
     np.testing.assert_allclose(np.asarray(eager), loop, atol=tol(dtype, 1e-6, 1e-14))
-    assert fm.apply_clone(cmap, frames[0]).shape == (len(v_s), 3)
+    assert fm.apply_clone(cmap, frames[0]).frames.shape == (len(v_s), 3)
     # same shapes -> one compilation of the kernel
     before = rt._apply._cache_size()
     fm.apply_clone(cmap, frames + 1.0)
@@ -272,7 +273,7 @@ def test_different_topology_interpolates_motion(dtype):
     src, tgt = _mesh(v_s, f_s, dtype), _mesh(v_t, f_t, dtype)
     frames = jnp.asarray(_frames(v_s, 3), dtype)
     out = np.asarray(fm.clone_motion(src, frames, tgt, source_landmarks=jnp.asarray(lm_pts, dtype),
-                                     target_landmarks=lm_t))
+                                     target_landmarks=lm_t).frames)
     assert out.shape == (3, len(v_t), 3) and out.dtype == np.dtype(dtype)
     expected = np.stack([v_t + _motion_field(v_t, 0.4 * t) for t in range(3)])
     err = np.abs(out - expected).max()
@@ -304,7 +305,7 @@ def test_cylindrical_projection_and_max_distance(x64):
     frames = _frames(v_s, 2)
     cmap = fm.clone_map(src, far, source_landmarks=lm_pts[2:], target_landmarks=lm_t[2:],
                         max_distance=0.5)
-    out = np.asarray(fm.apply_clone(cmap, frames))
+    out = np.asarray(fm.apply_clone(cmap, frames).frames)
     np.testing.assert_allclose(out[:, :5], np.broadcast_to(v_far[:5], (2, 5, 3)), atol=1e-12)
     assert np.abs(out[:, 5:] - v_far[None, 5:]).max() > 1e-3
 
@@ -315,9 +316,9 @@ def test_different_topology_is_similarity_covariant(x64):
     frames = _frames(v_s, 2)
     src = fm.Mesh(v_s, f_s)
     base = np.asarray(fm.clone_motion(src, frames, fm.Mesh(v_t, f_t), source_landmarks=lm_pts,
-                                      target_landmarks=lm_t))
+                                      target_landmarks=lm_t).frames)
     moved = np.asarray(fm.clone_motion(src, frames, fm.Mesh(s * v_t @ r.T + t, f_t),
-                                       source_landmarks=lm_pts, target_landmarks=lm_t))
+                                       source_landmarks=lm_pts, target_landmarks=lm_t).frames)
     np.testing.assert_allclose(moved, s * base @ r.T + t, atol=1e-8)
 
 
@@ -337,8 +338,6 @@ def test_bad_frames_shape_and_dtype():
         fm.apply_clone(cmap, np.zeros((1, 1, len(v), 3), np.float32))
     with pytest.raises(ValueError, match="cmap must be a CloneMap"):
         fm.apply_clone("map", np.zeros((len(v), 3), np.float32))
-    with pytest.raises(ValueError, match="on_invalid must be one of"):
-        fm.apply_clone(cmap, np.zeros((len(v), 3), np.float32), on_invalid="ignore")
     with pytest.raises(ValueError, match="frames must be a float array"):
         fm.apply_clone(cmap, "frames")
 
@@ -368,21 +367,21 @@ def test_bad_options(x64):
                      target_landmarks=[0, 1, 2, 3], projection="spherical")
 
 
-def test_nan_frames_raise_or_flag(dtype):
+def test_nan_frames_are_flagged(dtype):
     v, f = _grid(8)
     src = _mesh(v, f, dtype)
     tgt = _mesh(1.3 * v, f, dtype)
     frames = np.asarray(_frames(v, 4), dtype)
     frames[2, 5] = np.nan
     cmap = fm.clone_map(src, tgt)
-    with pytest.raises(ValueError, match=r"frames must be finite; frames \[2\]"):
-        fm.apply_clone(cmap, frames)
-    out, ok = fm.apply_clone(cmap, frames, on_invalid="flag")
+    out, ok, status = fm.apply_clone(cmap, frames)
     assert np.asarray(ok).tolist() == [True, True, False, True]
+    assert np.asarray(status).tolist() == [fm.Status.ok] * 2 + [fm.Status.non_finite,
+                                                                fm.Status.ok]
     out = np.asarray(out)
     assert np.isfinite(out).all()
     np.testing.assert_allclose(out[2, 5], 1.3 * v[5], atol=tol(dtype, 1e-6, 1e-14))
-    good = np.asarray(fm.apply_clone(cmap, np.delete(frames, 2, axis=0)))
+    good = np.asarray(fm.apply_clone(cmap, np.delete(frames, 2, axis=0)).frames)
     np.testing.assert_array_equal(np.delete(out, 2, axis=0), good)
 
 
@@ -397,7 +396,7 @@ def test_degenerate_and_isolated_vertices_warn_and_stay_finite(x64):
     with pytest.warns(UserWarning, match="isolated vertices"):
         cmap = fm.clone_map(src, fm.Mesh(2.0 * v_deg, f))
     assert not bool(cmap.valid[-1])  # the isolated vertex fell back
-    out = np.asarray(fm.apply_clone(cmap, frames))
+    out = np.asarray(fm.apply_clone(cmap, frames).frames)
     assert np.isfinite(out).all()
     # the isolated vertex has no neighbours: g * identity (g = 2 here)
     np.testing.assert_allclose(np.asarray(cmap.matrix[-1]), 2.0 * np.eye(3), atol=1e-9)
@@ -468,7 +467,7 @@ def test_ict_identity_transfer(data_dir):
     # (1) additive ICT ground truth: naive delta copy is exact by construction; cloning changes
     #     the motion by the local size ratio of the identities (a few mm at most on average)
     gt_b = n_b + motion
-    out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(n_b.astype(f32), faces), warn=False))
+    out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(n_b.astype(f32), faces), warn=False).frames)
     rms, p95 = _err_mm(out, gt_b)
     naive = n_b + fa - n_a
     assert _err_mm(naive, gt_b)[0] < 1e-3
@@ -478,7 +477,7 @@ def test_ict_identity_transfer(data_dir):
     t = np.array([3.0, -2.0, 1.0])
     n_d = 1.2 * n_a @ r.T + t
     gt_d = 1.2 * (n_a + motion) @ r.T + t
-    out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(n_d.astype(f32), faces), warn=False))
+    out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(n_d.astype(f32), faces), warn=False).frames)
     rms_c, p95_c = _err_mm(out, gt_d)
     rms_n, _ = _err_mm(n_d + fa - n_a, gt_d)
     assert rms_c < 0.01 and p95_c < 0.02, (rms_c, p95_c)
@@ -486,7 +485,7 @@ def test_ict_identity_transfer(data_dir):
     # (3) identity B scaled and rotated: cloning beats the naive copy
     n_c = 1.2 * n_b @ r.T + t
     gt_c = 1.2 * gt_b @ r.T + t
-    out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(n_c.astype(f32), faces), warn=False))
+    out = np.asarray(fm.clone_motion(src, fa, fm.Mesh(n_c.astype(f32), faces), warn=False).frames)
     assert _err_mm(out, gt_c)[0] < 0.6 * _err_mm(n_c + fa - n_a, gt_c)[0]
 
 
@@ -524,7 +523,7 @@ def test_lee_perry_smith_transfer(data_dir):
     src = fm.Mesh(neu, z["face_tris"])
     cmap = fm.clone_map(src, tgt, source_landmarks=ict_ids[keep],
                         target_landmarks=remap[scan_ids[keep]], warn=False)
-    out = np.asarray(fm.apply_clone(cmap, np.stack([neu, jaw])))
+    out = np.asarray(fm.apply_clone(cmap, np.stack([neu, jaw])).frames)
     assert np.isfinite(out).all()
     np.testing.assert_allclose(out[0], v, atol=1e-5)  # neutral in, neutral out
     disp = np.linalg.norm(out[1] - v, axis=1)
