@@ -243,7 +243,7 @@ print(f"step by step above: dense RMS {lsq_dense_rms_mm:.3f} mm, performer RMS "
 
 `rec.animation` (databank face) and `rec.performer` are `fm.Animation`s: `neutral +
 coefficients[t] @ basis` with the K example deltas (cloned once onto the performer) as the basis,
-so nothing dense is kept unless asked (`anim.frames(a, b)`, `anim.iter_frames(chunk=...)`).
+so nothing dense is kept unless asked (`anim.frames(a, b)`, `anim.iter_frames(chunk_size=...)`).
 `fm.save_animation` picks the format by suffix: `.glb` (glTF morph targets + a weights animation:
 Blender, three.js, game engines), `.npz`, `.csv` (channel curves), `.c3d` (virtual markers), or a
 folder of OBJs. `rec.report()` measures the solve; `fm.show(anim)` plays it right here (a

@@ -473,14 +473,14 @@ class Animation(eqx.Module):
                              f"start={start}, stop={stop}")
         return start, stop
 
-    def iter_frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK
+    def iter_frames(self, start=None, stop=None, *, chunk_size: int = DEFAULT_CHUNK
                     ) -> Iterator[tuple[int, np.ndarray]]:
         """Dense vertices in chunks: yields ``(first_frame, (n, V, 3) numpy array)``.
 
-        Every chunk is computed at the fixed length ``chunk`` (the last one padded), so one
+        Every chunk is computed at the fixed length ``chunk_size`` (the last one padded), so one
         compilation serves any take; memory is bounded by one chunk.
         """
-        chunk = check_positive(chunk, "chunk", integer=True)
+        chunk = check_positive(chunk_size, "chunk_size", integer=True)
         start, stop = self._range(start, stop)
         j = self.n_basis
         for a in range(start, stop, chunk):
@@ -493,11 +493,11 @@ class Animation(eqx.Module):
                 out = out + np.asarray(self.offsets[a:b])
             yield a, out
 
-    def frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+    def frames(self, start=None, stop=None, *, chunk_size: int = DEFAULT_CHUNK) -> np.ndarray:
         """Dense vertices of frames ``[start, stop)``, (n, V, 3), computed chunk by chunk."""
         start, stop = self._range(start, stop)
         out = np.empty((stop - start, self.n_vertices, 3), np.dtype(self.neutral.dtype))
-        for a, block in self.iter_frames(start, stop, chunk=chunk):
+        for a, block in self.iter_frames(start, stop, chunk_size=chunk_size):
             out[a - start: a - start + block.shape[0]] = block
         return out
 

@@ -94,9 +94,9 @@ def _random_anim(rng, t=7, j=3, v=11, m=2):
 
 
 @settings(max_examples=20, deadline=None)
-@given(t=st.integers(1, 40), j=st.integers(0, 5), chunk=st.integers(1, 17),
+@given(t=st.integers(1, 40), j=st.integers(0, 5), chunk_size=st.integers(1, 17),
        start=st.integers(0, 40), seed=st.integers(0, 2**16))
-def test_frames_equal_the_linear_formula(t, j, chunk, start, seed):
+def test_frames_equal_the_linear_formula(t, j, chunk_size, start, seed):
     rng = np.random.default_rng(seed)
     v = 6
     neutral = rng.normal(size=(v, 3)).astype(np.float32)
@@ -105,10 +105,10 @@ def test_frames_equal_the_linear_formula(t, j, chunk, start, seed):
     a = fm.Animation(neutral, [[0, 1, 2], [3, 4, 5]], basis, coeff, 30.0)
     ref = neutral[None] + np.einsum("tj,jvc->tvc", coeff.astype(np.float64), basis)
     start = min(start, t)
-    got = a.frames(start, None, chunk=chunk)
+    got = a.frames(start, None, chunk_size=chunk_size)
     np.testing.assert_allclose(got, ref[start:], rtol=1e-5, atol=1e-5)
-    blocks = list(a.iter_frames(chunk=chunk))
-    assert [b[0] for b in blocks] == list(range(0, t, chunk))
+    blocks = list(a.iter_frames(chunk_size=chunk_size))
+    assert [b[0] for b in blocks] == list(range(0, t, chunk_size))
     assert sum(b[1].shape[0] for b in blocks) == t
 
 
@@ -217,7 +217,7 @@ def test_npz_round_trips_linear_and_streams_dense(tmp_path, rec):
         np.testing.assert_array_equal(np.asarray(getattr(back, name)), np.asarray(getattr(a, name)))
     assert back.basis_names == a.basis_names and back.marker_names == a.marker_names
     seen = []
-    fm.save_animation(a, tmp_path / "dense.npz", dense=True, chunk=32, progress=seen.append)
+    fm.save_animation(a, tmp_path / "dense.npz", dense=True, chunk_size=32, progress=seen.append)
     assert seen == [32, 32, 26]
     with np.load(tmp_path / "dense.npz") as z:
         v = z["vertices"]

@@ -73,7 +73,7 @@ def _npz_dense(anim: Animation, fh, chunk: int, progress) -> None:
             np.lib.format.write_array_header_1_0(
                 ent, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
                       "fortran_order": False, "shape": (t, v, 3)})
-            for a, block in anim.iter_frames(chunk=chunk):
+            for a, block in anim.iter_frames(chunk_size=chunk):
                 ok = np.asarray(anim.valid[a:a + block.shape[0]])
                 block = np.where(ok[:, None, None], block, np.nan).astype(np.float32)
                 ent.write(np.ascontiguousarray(block).tobytes())
@@ -114,7 +114,7 @@ def _obj_folder(anim: Animation, d: Path, chunk: int, progress) -> list[Path]:
     faces = np.asarray(anim.faces)
     width = max(5, len(str(anim.n_frames - 1)))
     paths = []
-    for a, block in anim.iter_frames(chunk=chunk):
+    for a, block in anim.iter_frames(chunk_size=chunk):
         paths += _write_objs(d, block, faces, "frame_", a, width)
         if progress is not None:
             progress(block.shape[0])
@@ -135,7 +135,7 @@ def _verify_npz(tmp: str, path: Path, names) -> None:
 
 
 def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool = False,
-                   chunk: int = DEFAULT_CHUNK, progress=None):
+                   chunk_size: int = DEFAULT_CHUNK, progress=None):
     """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix.
 
     Parameters
@@ -149,7 +149,7 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
     dense : bool, default False
         ``.npz``: write dense ``vertices`` (T, V, 3) float32 (NaN on invalid frames), streamed
         in chunks, instead of the linear form.
-    chunk : int
+    chunk_size : int
         Frames per chunk for the dense outputs (bounded memory).
     progress : callable, optional
         Called with the number of frames written after each chunk (e.g. ``tqdm.update``).
@@ -160,7 +160,7 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
         The files written.
     """
     anim = _check_animation(anim)
-    chunk = check_positive(chunk, "chunk", integer=True)
+    chunk = check_positive(chunk_size, "chunk_size", integer=True)
     if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     p = Path(path)
