@@ -56,6 +56,12 @@ def inputs(frames: int):
     return b25, b53, t, src
 
 
+def _status_counts(status) -> dict:
+    """Frames per fm.Status name."""
+    codes, counts = np.unique(np.asarray(status), return_counts=True)
+    return {fm.Status(int(c)).name: int(n) for c, n in zip(codes, counts)}
+
+
 def feature_matrix(db):
     idx = np.asarray(db.feature_idx)
     n0 = np.asarray(db.neutral, np.float64)[idx]
@@ -174,7 +180,7 @@ def main():
         excess(res.weights, ref))
     print(f"# lsq box: {n / ms * 1e3:,.0f} frames/s, active-set iterations max "
           f"{int(np.max(res.iterations))} mean {float(np.mean(res.iterations)):.1f}, status "
-          f"{np.bincount(np.asarray(res.status))}")
+          f"{_status_counts(res.status)}")
     ref_ms, ref = time_ref(lambda: np.stack([so.nnls(b.T, d[i])[0] for i in range(n)]))
     c, ms, res = time_jax(lambda x: fm.lsq_blend(db, x, constraint="nonneg"), t)
     row("lsq_blend nonneg", shape, c, ms, "scipy nnls", ref_ms, excess(res.weights, ref))
@@ -202,7 +208,7 @@ def main():
     print(f"# lsq convex: {n / ms * 1e3:,.0f} frames/s, iterations max "
           f"{int(np.max(res.iterations))} mean {float(np.mean(res.iterations)):.2f}, frames past "
           f"the screening {int(np.sum(np.asarray(res.iterations) > 1))}, status "
-          f"{np.bincount(np.asarray(res.status))}")
+          f"{_status_counts(res.status)}")
     kk = np.ones((k, 1))
     kkt_ref = np.linalg.pinv(np.block([[b @ b.T, kk], [kk.T, np.zeros((1, 1))]]))
 

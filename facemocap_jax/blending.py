@@ -43,7 +43,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import check_option, check_positive, float_array, is_concrete
-from .types import Databank, Mesh
+from .types import Databank, Mesh, Status
 
 __all__ = [
     "Databank",
@@ -78,12 +78,15 @@ class GAResult(NamedTuple):
         Best-so-far fitness after each generation.
     valid : (...,) bool
         False where the frame had fewer than ``min_markers`` present markers.
+    status : (...,) int32
+        :class:`~facemocap_jax.Status`: ``ok``, or ``too_few_markers`` (invalid frame).
     """
 
     weights: Array
     fitness: Array
     history: Array
     valid: Array
+    status: Array
 
 
 class LSQResult(NamedTuple):
@@ -94,13 +97,14 @@ class LSQResult(NamedTuple):
     weights : (..., K) float
         Least-squares weights.
     fitness : (...,) float
-        RMS feature-point distance over present markers (ridge/smoothness terms excluded); NaN
-        where not ``valid``.
+        RMS feature-point distance over present markers (ridge and temporal_smoothness terms
+        excluded); NaN where not ``valid``.
     valid : (...,) bool
         False where the frame had fewer than ``min_markers`` present markers.
     status : (...,) int32
-        0 converged (exact KKT point), 1 iteration cap reached (weights feasible, maybe not
-        optimal), 2 invalid frame (too few markers).
+        :class:`~facemocap_jax.Status`: ``ok`` (converged: exact KKT point), ``max_iterations``
+        (cap reached: weights feasible, maybe not optimal; valid) or ``too_few_markers``
+        (invalid frame).
     iterations : (...,) int32
         Exact (factorising) solves plus active-set iterations used (0 for the closed forms;
         1 for a frame confirmed right after the screening).
@@ -425,7 +429,8 @@ def _ga_impl(databank, t, pop0, keys, mutation_scale, min_markers, *, generation
     weights = jnp.where(valid[:, None], best_w, jnp.zeros((), dtype))
     fitness = jnp.where(valid, _rms(best_f, count, dtype), nan)
     history = jnp.where(valid[:, None], _rms(hist.T, count[:, None], dtype), nan)
-    return GAResult(weights, fitness, history, valid)
+    status = jnp.where(valid, Status.ok, Status.too_few_markers).astype(jnp.int32)
+    return GAResult(weights, fitness, history, valid, status)
 
 
 def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
@@ -478,7 +483,8 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
     Returns
     -------
     GAResult
-        ``weights (..., K)``, ``fitness (...)``, ``history (..., generations)``, ``valid (...)``;
+        ``weights (..., K)``, ``fitness (...)``, ``history (..., generations)``, ``valid (...)``,
+        ``status (...)``;
         ``...`` is ``()`` for (M, 3) targets and ``(T,)`` for (T, M, 3).
     """
     t, single, dtype = _targets(databank, targets)
@@ -1013,18 +1019,20 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
     r = (w @ b - d) * m3
     fit = _rms((r * r).sum(-1), count, dtype)
     nan = jnp.full((), jnp.nan, dtype)
-    status = jnp.where(valid, jnp.where(conv, 0, 1), 2).astype(jnp.int32)
+    status = jnp.where(valid, jnp.where(conv, Status.ok, Status.max_iterations),
+                       Status.too_few_markers).astype(jnp.int32)
     return LSQResult(jnp.where(valid[:, None], w, zero), jnp.where(valid, fit, nan), valid,
                      status, iters.astype(jnp.int32))
 
 
 def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
-              smoothness=0.0, min_markers: int = 3, max_iter: int | None = None,
+              temporal_smoothness=0.0, min_markers: int = 3, max_iterations: int | None = None,
               admm_iterations: int = 2000, screen_iterations: int = 100) -> LSQResult:
     """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
 
     Minimises ``sum_{present m} |blend_features(w)[m] - target[m]|^2 + ridge |w|^2`` per frame
-    (plus ``smoothness * sum_t |w_{t-1} - 2 w_t + w_{t+1}|^2`` jointly over the take), subject to
+    (plus ``temporal_smoothness * sum_t |w_{t-1} - 2 w_t + w_{t+1}|^2`` jointly over the take),
+    subject to
 
     * ``"none"``: affine, ``sum w = 1`` (closed form: a pseudo-inverse in the null space of the
       sum constraint, computed once per call; per frame when markers are missing);
@@ -1037,8 +1045,9 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     shared Hessian when no marker is missing), one batched exact solve on each guessed free set
     is checked against the KKT conditions, and the frames that fail continue in a primal
     active-set method (Lawson-Hanson style) in a ``lax.while_loop`` with an iteration cap,
-    compacted into batches of frames; ``status`` reports frames that hit the cap. Accuracy follows the conditioning of the bank: the normal equations square
-    it, so use float64 (x64) or a ridge for badly conditioned banks in float32.
+    compacted into batches of frames; ``status`` reports frames that hit the cap
+    (``Status.max_iterations``). Accuracy follows the conditioning of the bank: the normal
+    equations square it, so use float64 (x64) or a ridge for badly conditioned banks in float32.
 
     Parameters
     ----------
@@ -1048,17 +1057,18 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     constraint : {"none", "convex", "box", "nonneg"}
     ridge : float >= 0
         Tikhonov weight on ``|w|^2`` (for ``"none"``: on the deviation from uniform weights).
-    smoothness : float >= 0
+    temporal_smoothness : float >= 0
         Weight of the second-difference penalty over frames (needs (T, M, 3) targets), solved
         jointly over the take with one dense system (keep T * K <= 12000): exactly for
         ``"none"``; for the bounded constraints by ADMM (``admm_iterations`` fixed iterations,
-        the result is feasible; ``status`` 1 where it has not converged to sqrt(eps)).
+        the result is feasible; ``status`` ``max_iterations`` where it has not converged to
+        sqrt(eps)).
     min_markers : int
         Frames with fewer present markers are flagged invalid (weights 0, fitness NaN).
-    max_iter : int, optional
+    max_iterations : int, optional
         Active-set iteration cap (default ``3 K + 10``).
     admm_iterations : int
-        ADMM iterations for ``smoothness > 0`` with ``"convex"``, ``"box"``, ``"nonneg"``.
+        ADMM iterations for ``temporal_smoothness > 0`` with ``"convex"``, ``"box"``, ``"nonneg"``.
     screen_iterations : int >= 0
         ADMM screening iterations of the bounded solvers (speed only: every frame's result is
         an exact KKT point either way); 0 runs the exact active-set method alone.
@@ -1073,30 +1083,32 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
     min_markers = check_positive(min_markers, "min_markers", integer=True, allow_zero=True)
     k = databank.n_examples
-    if max_iter is None:
-        max_iter = 3 * k + 10
-    max_iter = check_positive(max_iter, "max_iter", integer=True)
+    if max_iterations is None:
+        max_iterations = 3 * k + 10
+    max_iter = check_positive(max_iterations, "max_iterations", integer=True)
     vals = {}
-    for name, val in (("ridge", ridge), ("smoothness", smoothness)):
+    for name, val in (("ridge", ridge), ("temporal_smoothness", temporal_smoothness)):
         arr = float_array(val, name)
         if arr.ndim != 0:
             raise ValueError(f"{name} must be a scalar, got shape {tuple(arr.shape)}")
         vals[name] = arr.astype(dtype)
         _maybe_nonzero(val, arr, name)
-    smooth = _maybe_nonzero(smoothness, vals["smoothness"], "smoothness")
+    smooth = _maybe_nonzero(temporal_smoothness, vals["temporal_smoothness"],
+                            "temporal_smoothness")
     if smooth and single:
-        raise ValueError("smoothness needs a take: targets of shape (T, M, 3), got (M, 3)")
+        raise ValueError("temporal_smoothness needs a take: targets of shape (T, M, 3), got "
+                         "(M, 3)")
     admm_iterations = check_positive(admm_iterations, "admm_iterations", integer=True)
     screen_iterations = check_positive(screen_iterations, "screen_iterations", integer=True,
                                        allow_zero=True)
     if smooth and t.shape[0] * k > 12_000:
-        raise ValueError(f"smoothness solves one dense system of T * K unknowns; "
+        raise ValueError(f"temporal_smoothness solves one dense system of T * K unknowns; "
                          f"T={t.shape[0]}, K={k} gives {t.shape[0] * k} > 12000: "
                          "split the take into overlapping chunks")
     if constraint == "none" and k < 2:
         raise ValueError("constraint='none' needs at least 2 examples (K >= 2), got K = 1")
     masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
-    out = _lsq_impl(databank, t, vals["ridge"], vals["smoothness"],
+    out = _lsq_impl(databank, t, vals["ridge"], vals["temporal_smoothness"],
                     jnp.asarray(min_markers, jnp.int32), constraint=constraint, masked=masked,
                     max_iter=max_iter, smooth=smooth, admm_iterations=admm_iterations,
                     screen_iterations=screen_iterations)

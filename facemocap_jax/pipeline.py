@@ -32,7 +32,7 @@ from .markers import (
     select_reference_frame,
 )
 from .retarget import clone_motion
-from .types import Animation, Databank, MarkerTake, Mesh, Status
+from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
 
@@ -266,11 +266,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     weights = jnp.where(valid[:, None], res.weights, jnp.zeros((), res.weights.dtype))
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
-    solver_status = jnp.asarray(res.status, jnp.int32) if hasattr(res, "status") else jnp.where(
-        res.valid, Status.ok, Status.too_few_markers).astype(jnp.int32)
     # one status per frame: why normalization failed, else what the solver did
-    status = jnp.where(jnp.asarray(norm.valid), solver_status,
-                       jnp.asarray(norm.status, jnp.int32))
+    status = jnp.where(jnp.asarray(norm.valid), res.status, jnp.asarray(norm.status, jnp.int32))
     basis = databank.examples - databank.neutral[None]
     anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
                      basis_names=databank.example_names, valid=valid, markers=targets,

@@ -140,7 +140,7 @@ def test_lsq_box_matches_scipy_bvls(seed, noise, spread, x64):
     w_true = rng.uniform(-spread, 1 + spread, size=(5, k))
     d = w_true @ a.T + noise * rng.normal(size=(5, a.shape[0]))
     res = fm.lsq_blend(db, (d + n0).reshape(5, -1, 3), constraint="box")
-    assert np.all(np.asarray(res.status) == 0)
+    assert np.all(np.asarray(res.status) == fm.Status.ok)
     for i in range(5):
         ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
         f_ref = np.sqrt(2 * ref.cost / db.n_features)
@@ -212,7 +212,7 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
     screened = fm.LSQResult(*(np.concatenate(x) for x in zip(*parts)))
     exact = fm.lsq_blend(db, t, constraint=constraint, screen_iterations=0)
     for r in (screened, exact):
-        assert np.all(np.asarray(r.status) == 0)
+        assert np.all(np.asarray(r.status) == fm.Status.ok)
         w = np.asarray(r.weights)
         assert w.min() >= 0 and (constraint != "box" or w.max() <= 1)
     it_s, it_e = np.asarray(screened.iterations), np.asarray(exact.iterations)
@@ -276,7 +276,8 @@ def test_lsq_smoothness_matches_dense_reference(x64):
     rng = np.random.default_rng(9)
     tt, k, s = 12, db.n_examples, 0.7
     d = rng.normal(size=(tt, a.shape[0]))
-    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none", smoothness=s)
+    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none",
+                       temporal_smoothness=s)
     # reference: dense KKT over the whole take, one sum-to-one constraint per frame
     d2 = np.zeros((tt - 2, tt))
     for i in range(tt - 2):
@@ -290,8 +291,8 @@ def test_lsq_smoothness_matches_dense_reference(x64):
     plain = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none")
     rough = lambda w: np.sum(np.diff(np.asarray(w), 2, axis=0) ** 2)  # noqa: E731
     assert rough(res.weights) < 0.5 * rough(plain.weights)
-    with pytest.raises(ValueError, match="smoothness"):
-        fm.lsq_blend(db, (d + n0)[0].reshape(-1, 3), constraint="none", smoothness=1.0)
+    with pytest.raises(ValueError, match="temporal_smoothness"):
+        fm.lsq_blend(db, (d + n0)[0].reshape(-1, 3), constraint="none", temporal_smoothness=1.0)
 
 
 @pytest.mark.parametrize("constraint", ["box", "convex"])
@@ -302,7 +303,8 @@ def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
     tt, k, s = 8, db.n_examples, 0.5
     d = a @ rng.uniform(-0.2, 1.0, size=(k, tt)) + 0.3 * rng.normal(size=(a.shape[0], tt))
     d = d.T
-    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint=constraint, smoothness=s)
+    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint=constraint,
+                       temporal_smoothness=s)
     d2 = np.zeros((tt - 2, tt))
     for i in range(tt - 2):
         d2[i, i:i + 3] = (1, -2, 1)
@@ -326,7 +328,7 @@ def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
         np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-9)
     assert abs(obj(w.reshape(-1)) - ref.fun) <= 1e-6 * ref.fun
     np.testing.assert_allclose(w, ref.x.reshape(tt, k), atol=1e-4)
-    assert np.all(np.asarray(res.status) == 0)
+    assert np.all(np.asarray(res.status) == fm.Status.ok)
 
 
 @pytest.mark.slow
@@ -391,7 +393,8 @@ def test_too_few_markers_flagged():
     for c in ("none", "convex", "box"):
         r = fm.lsq_blend(db, t, constraint=c)
         np.testing.assert_array_equal(r.valid, [True, False, False, True, True])
-        np.testing.assert_array_equal(r.status, [0, 2, 2, 0, 0])
+        ok, few = fm.Status.ok, fm.Status.too_few_markers
+        np.testing.assert_array_equal(r.status, [ok, few, few, ok, ok])
         assert np.all(np.asarray(r.weights[1:3]) == 0)
         assert np.isnan(np.asarray(r.fitness[1:3])).all()
         assert np.isfinite(np.asarray(r.fitness)[[0, 3, 4]]).all()
