@@ -265,10 +265,25 @@ def _int_arg(value: str, name: str) -> int:
 
 
 def _cmd_view(args) -> int:
+    import json
+
     from .io import load_animation, save_animation
-    from .viewer import view_main
+    from .viewer import save_viewer, view_main
 
     p = Path(args.file)
+    if args.report:
+        report = json.loads(Path(args.report).read_text())
+        html = Path(args.out) if args.out else p.with_suffix(".html")
+        if p.suffix.lower() == ".npz":
+            save_viewer(load_animation(p), html, title=p.stem, report=report)
+        else:
+            save_viewer(p, html, report=report)
+        if not args.no_browser:
+            import webbrowser
+
+            webbrowser.open(html.resolve().as_uri())
+        print(f"wrote {html}")
+        return 0
     if p.suffix.lower() == ".npz":
         import tempfile
 
@@ -348,6 +363,7 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("file")
     v.add_argument("--out", help="HTML page to write (default next to the file)")
     v.add_argument("--no-browser", action="store_true", help="only write the page")
+    v.add_argument("--report", help="a take report (JSON) to show in the page")
     v.set_defaults(func=_cmd_view)
     return p
 

@@ -413,3 +413,20 @@ def test_cli_batch_skips_a_corrupt_take(tmp_path, capsys):
     assert "2 of 3 takes reconstructed" in cap.out
     a = fm.load_animation(out / "take1.glb")
     assert a.n_frames == 20
+
+
+def test_cli_view_writes_a_self_contained_page(tmp_path, rec):
+    from facemocap_jax.cli import main
+
+    r, _ = rec
+    fm.save_animation(r.animation, tmp_path / "a.npz")
+    fm.save_animation(r.animation, tmp_path / "b.glb")
+    fm.save_report(r.report(), tmp_path / "r.json")
+    assert main(["view", str(tmp_path / "a.npz"), "--no-browser"]) == 0
+    assert main(["view", str(tmp_path / "b.glb"), "--no-browser", "--report",
+                 str(tmp_path / "r.json"), "--out", str(tmp_path / "page.html")]) == 0
+    for page in (tmp_path / "a.html", tmp_path / "page.html"):
+        text = page.read_text()
+        assert "<html" in text.lower() and "http://" not in text and "https://" not in text
+    assert '"residual_mm"' in (tmp_path / "page.html").read_text()
+    assert main(["view", str(tmp_path / "missing.glb"), "--no-browser"]) == 2
