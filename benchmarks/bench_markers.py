@@ -4,27 +4,30 @@ References: a per-frame scipy ``Rotation.align_vectors`` loop and a numpy batche
 with reflection correction), both followed by applying the transform to all markers (rigid
 translation rule). ``max_abs_err`` is the largest difference of the stabilized positions (cm).
 
-    python benchmarks/bench_markers.py
+    python benchmarks/bench_markers.py [--quick]
+
+Targets (issue 11): >= 100x the scipy loop in float32, >= 50x in float64.
 """
 
 from __future__ import annotations
 
 import jax
 import numpy as np
-from _harness import header, row, time_jax, time_ref
+from _harness import print_table, row, time_jax, time_ref
 
 T, M, RIGID = 10_000, 41, (0, 1, 2)
+TARGET = {"float32": 100, "float64": 50}
 
 
-def make_take(dtype, seed=0):
+def make_take(dtype, seed=0, frames=T):
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
     face = rng.normal(scale=5.0, size=(M, 3))
-    expr = 0.2 * rng.normal(size=(T, M, 3))
+    expr = 0.2 * rng.normal(size=(frames, M, 3))
     expr[:, list(RIGID)] *= 0.05
-    rot = Rotation.from_rotvec(0.2 * rng.normal(size=(T, 3))).as_matrix()
-    trans = rng.normal(scale=2.0, size=(T, 3))
+    rot = Rotation.from_rotvec(0.2 * rng.normal(size=(frames, 3))).as_matrix()
+    trans = rng.normal(scale=2.0, size=(frames, 3))
     pos = np.einsum("tij,tmj->tmi", rot, face[None] + expr) + trans[:, None]
     return pos.astype(dtype)
 
@@ -57,32 +60,46 @@ def numpy_svd(pos, ref):
     return np.einsum("tij,tmj->tmi", R, pos - ca) + cb
 
 
-def main():
+def rows(quick: bool = False) -> list[dict]:
+    """normalize_markers and fit_rigid rows, float32 and float64 (``quick``: 1,000 frames)."""
     import facemocap_jax as fm
 
-    header()
+    frames = 1_000 if quick else T
+    out = []
     names = [f"m{i}" for i in range(M)]
     rigid = [names[i] for i in RIGID]
     for dt in ("float32", "float64"):
         with jax.enable_x64(dt == "float64"):
-            pos = make_take(np.dtype(dt))
+            pos = make_take(np.dtype(dt), frames=frames)
             take = fm.MarkerTake(pos, names, 60.0)
 
             def run(tk):
                 return fm.normalize_markers(tk, rigid=rigid, translation="rigid").stabilized
 
-            c, ms, out = time_jax(run, take)
-            out = np.asarray(out, np.float64)
-            ref_s, ref_out = time_ref(scipy_loop, pos.astype(np.float64), 0, repeat=3)
-            row("normalize_markers", f"T={T} M={M} K=3", c, ms, "scipy align_vectors", ref_s,
-                float(np.abs(out - ref_out).max()), dtype=dt)
-            ref_n, ref_out2 = time_ref(numpy_svd, pos, 0)
-            row("normalize_markers", f"T={T} M={M} K=3", c, ms, "numpy batched SVD", ref_n,
-                float(np.abs(out - ref_out2).max()), dtype=dt)
+            c, ms, res = time_jax(run, take)
+            res = np.asarray(res, np.float64)
+            case = f"T={frames} M={M} K=3"
+            ref_s, ref_out = time_ref(scipy_loop, pos.astype(np.float64), 0,
+                                      repeat=1 if quick else 3, warmup=0 if quick else 1)
+            out.append(row("normalize_markers", case, c, ms, "scipy align_vectors", ref_s,
+                           float(np.abs(res - ref_out).max()), dtype=dt, target=TARGET[dt],
+                           note=f"{frames / ms * 1e3:,.0f} frames/s"))
+            ref_n, ref_out2 = time_ref(numpy_svd, pos, 0, repeat=3 if quick else 5)
+            out.append(row("normalize_markers", case, c, ms, "numpy batched SVD", ref_n,
+                           float(np.abs(res - ref_out2).max()), dtype=dt))
             a = pos[:, list(RIGID)]
             b = np.broadcast_to(pos[0][list(RIGID)], a.shape)
             c2, ms2, _ = time_jax(lambda x, y: fm.fit_rigid(x, y).rotation, a, b)
-            row("fit_rigid", f"B={T} K=3", c2, ms2, dtype=dt)
+            out.append(row("fit_rigid", f"B={frames} K=3", c2, ms2, dtype=dt))
+    return out
+
+
+def main():
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    print_table(rows(ap.parse_args().quick))
 
 
 if __name__ == "__main__":

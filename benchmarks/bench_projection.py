@@ -1,6 +1,7 @@
 """Cylindrical projection: 24k rays on a 700k-triangle scan against trimesh+embreex and igl.embree.
 
-Run: ``python benchmarks/bench_projection.py``. The scan is the ICT head (face + head/neck)
+Run: ``python benchmarks/bench_projection.py [--quick]`` (quick: the head upsampled once,
+89k triangles, and 2,400 points). The scan is the ICT head (face + head/neck)
 upsampled twice with ``igl.upsample`` and a third midpoint subdivision on the first faces, to
 700,000 triangles; the points are 24,000 scan vertices jittered by 3 mm (N(0, 0.3 cm)). Build
 (index / BVH) and query are timed apart. Every reference casts the same rays (from the axis,
@@ -17,15 +18,17 @@ import igl.embree
 import jax
 import numpy as np
 import trimesh
-from _harness import data_dir, header, row, time_jax, time_ref
+from _harness import data_dir, note, print_table, row, time_jax, time_ref
 
 import facemocap_jax as fm
 
 
-def scan_700k(root):
+def scan_700k(root, quick=False):
     d = np.load(root / "ict" / "ict_facekit_face.npz")
     v = d["neutral"].astype(np.float64)
     f = np.concatenate([d["face_tris"], d["headneck_tris"]]).astype(np.int64)
+    if quick:
+        return igl.upsample(v, f, 1)
     v2, f2 = igl.upsample(v, f, 2)
     v3, f3 = trimesh.remesh.subdivide(v2, f2, face_index=np.arange((700_000 - len(f2)) // 3))
     return np.asarray(v3), np.asarray(f3)
@@ -44,18 +47,16 @@ def _pick(foot, dirs, r, loc, ray_id, n):
     return np.isfinite(best), out
 
 
-def main():
-    header(("jax", "numpy", "trimesh", "embreex"))
-    from importlib.metadata import version
-
-    print(f"# libigl {version('libigl')}")
+def rows(quick: bool = False) -> list[dict]:
+    """Index build and 24k-point queries against trimesh+embreex and igl.embree (data folder)."""
     root = data_dir()
     if root is None:
-        print("# data folder not found (set FACEMOCAP_DATA)")
-        return
-    v, f = scan_700k(root)
+        note("project_cylindrical skipped: real data folder not found (set FACEMOCAP_DATA)")
+        return []
+    v, f = scan_700k(root, quick)
+    out = []
     rng = np.random.default_rng(0)
-    n = 24_000
+    n = 2_400 if quick else 24_000
     pts = v[rng.integers(0, len(v), n)] + rng.normal(0.0, 0.3, (n, 3))
     mesh32 = fm.Mesh(v.astype(np.float32), f)
     pts32 = pts.astype(np.float32)
@@ -98,12 +99,15 @@ def main():
         emb = igl.embree.EmbreeIntersector()
         emb.init(v32f, f32f, True)
         t_igl.append(time.perf_counter() - t0)
-    print(f"# build: cylindrical_index {build_ms:.1f} ms (bins {index.n_theta}x{index.n_h}, "
-          f"{index.n_leaves} leaves, {index.leaf_tris.shape[0]} pairs, k_cap {index.k_cap}, "
-          f"k_max {index.k_max}); trimesh+embreex {1e3 * min(t_tm):.1f} ms; "
-          f"igl.embree {1e3 * min(t_igl):.1f} ms")
-    row("cyl_index build", shape, 0.0, build_ms, "trimesh+embreex", 1e3 * min(t_tm))
-    row("cyl_index build", shape, 0.0, build_ms, "igl.embree init", 1e3 * min(t_igl))
+    note(f"projection build: cylindrical_index {build_ms:.1f} ms (bins "
+         f"{index.n_theta}x{index.n_h}, {index.n_leaves} leaves, {index.leaf_tris.shape[0]} "
+         f"pairs, k_cap {index.k_cap}, "
+         f"k_max {index.k_max}); trimesh+embreex {1e3 * min(t_tm):.1f} ms; "
+         f"igl.embree {1e3 * min(t_igl):.1f} ms")
+    out.append(row("cyl_index build", shape, 0.0, build_ms, "trimesh+embreex", 1e3 * min(t_tm),
+                   note="min of 3 builds"))
+    out.append(row("cyl_index build", shape, 0.0, build_ms, "igl.embree init", 1e3 * min(t_igl),
+                   note="min of 3 builds"))
 
     # --- query -------------------------------------------------------------------------------
     tm_ms, (loc, ray_id, _) = time_ref(tm_query, inter, repeat=5)
@@ -123,18 +127,29 @@ def main():
     hit = np.asarray(hit)
     both = hit & ref_hit
     err = float(np.abs(np.asarray(proj, np.float64)[both] - ref_loc[both]).max())
-    print(f"# hits: ours {int(hit.sum())}, trimesh {int(ref_hit.sum())} "
-          f"({int((hit != ref_hit).sum())} differ), igl {int(igl_hit.sum())}; "
-          f"max |ours - trimesh| over common hits {err:.2e} cm")
-    row("project_cylindrical", shape, c, ms, "trimesh+embreex", tm_ms, err)
-    row("project_cylindrical", shape, c, ms, "igl.embree (loop)", igl_ms, err)
+    note(f"projection hits: ours {int(hit.sum())}, trimesh {int(ref_hit.sum())} "
+         f"({int((hit != ref_hit).sum())} differ), igl {int(igl_hit.sum())}; "
+         f"max |ours - trimesh| over common hits {err:.2e} cm")
+    out.append(row("project_cylindrical", shape, c, ms, "trimesh+embreex", tm_ms, err))
+    out.append(row("project_cylindrical", shape, c, ms, "igl.embree (loop)", igl_ms, err))
     with jax.enable_x64(True):
         index64 = fm.cylindrical_index(fm.Mesh(v, f))
         c, ms, (proj, hit) = time_jax(fm.project_cylindrical, pts, index64, repeat=5)
         hit = np.asarray(hit)
         both = hit & ref_hit
         err = float(np.abs(np.asarray(proj)[both] - ref_loc[both]).max())
-        row("project_cylindrical", shape, c, ms, "trimesh+embreex", tm_ms, err, dtype="float64")
+        out.append(row("project_cylindrical", shape, c, ms, "trimesh+embreex", tm_ms, err,
+                       dtype="float64"))
+    return out
+
+
+def main():
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    print_table(rows(ap.parse_args().quick),
+                modules=("jax", "numpy", "igl", "trimesh", "embreex"))
 
 
 if __name__ == "__main__":

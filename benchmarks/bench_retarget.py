@@ -1,6 +1,6 @@
 """Benchmark: expression cloning (fm.clone_map precompute + fm.apply_clone per-frame kernel).
 
-    python benchmarks/bench_retarget.py [--frames 1000] [--side 155]
+    python benchmarks/bench_retarget.py [--quick] [--frames 1000] [--side 155]
 
 A 155 x 155 grid face (24,025 vertices) and 1,000 frames, float32. Rows:
 - clone_map (same topology): precompute of the per-vertex transfer matrices (first call =
@@ -22,7 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _harness import data_dir, header, row, time_jax, time_ref
+from _harness import data_dir, print_table, row, time_jax, time_ref
 
 import facemocap_jax as fm
 
@@ -85,17 +85,12 @@ def ict_accuracy(root):
         print(f"{name:<26} {cr:>10.3f} {cp:>10.3f} {nr:>10.3f} {npp:>10.3f}")
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=1000)
-    ap.add_argument("--side", type=int, default=155)
-    ap.add_argument("--render", default=None, help="write the Lee Perry-Smith figure (PNG) only")
-    args = ap.parse_args()
-    if args.render:
-        render(data_dir(), args.render)
-        return
-    header()
-    verts, faces = grid(args.side)
+def rows(quick: bool = False, *, frames=None, side=None) -> list[dict]:
+    """clone_map / apply_clone rows on a grid face (quick: 100 frames, 60 x 60 grid)."""
+    n = frames or (100 if quick else 1000)
+    side = side or (60 if quick else 155)
+    out = []
+    verts, faces = grid(side)
     nv = len(verts)
     rng = np.random.default_rng(1)
     src = fm.Mesh(verts, faces)
@@ -104,10 +99,10 @@ def main():
     tgt = fm.Mesh(tv, faces)
     # smooth per-frame motion: a few random modes
     modes = (0.3 * rng.standard_normal((6, nv, 3))).astype(np.float32)
-    w = rng.uniform(0, 1, (args.frames, 6)).astype(np.float32)
+    w = rng.uniform(0, 1, (n, 6)).astype(np.float32)
     frames = (verts[None] + np.einsum("tk,kvc->tvc", w, modes)).astype(np.float32)
     frames_j = jnp.asarray(frames)
-    shape = f"T={args.frames} V={nv}"
+    shape = f"T={n} V={nv}"
 
     # precompute
     t0 = time.perf_counter()
@@ -115,7 +110,7 @@ def main():
     first = time.perf_counter() - t0
     pre_ms, _ = time_ref(lambda: jax.block_until_ready(fm.clone_map(src, tgt, warn=False)),
                          repeat=3, warmup=0)
-    row("clone_map same-topo", f"V={nv}", first, pre_ms)
+    out.append(row("clone_map same-topo", f"V={nv}", first, pre_ms))
 
     m = np.asarray(cmap.matrix)
 
@@ -124,26 +119,27 @@ def main():
 
     # the memory floor: one elementwise pass over the frames into a fresh output
     comp, floor_ms, _ = time_jax(jax.jit(lambda x: x + 1.0), frames_j)
-    row("floor: jnp x + 1", shape, comp, floor_ms)
-    comp, run_ms, out = time_jax(fm.apply_clone, cmap, frames_j)
+    out.append(row("floor: jnp x + 1", shape, comp, floor_ms))
+    comp, run_ms, res = time_jax(fm.apply_clone, cmap, frames_j)
     ref_ms, ref = time_ref(ref_same, frames, repeat=3)
-    err = float(np.abs(np.asarray(out) - ref).max())
-    row("apply_clone same-topo", shape, comp, run_ms, "numpy einsum", ref_ms, err)
-    print(f"#   {args.frames / run_ms * 1e3:,.0f} frames/s (jax)  vs  "
-          f"{args.frames / ref_ms * 1e3:,.0f} frames/s (numpy einsum)")
+    err = float(np.abs(np.asarray(res) - ref).max())
+    out.append(row("apply_clone same-topo", shape, comp, run_ms, "numpy einsum", ref_ms, err,
+                   note=f"{n / run_ms * 1e3:,.0f} frames/s"))
 
     # different topology: a second grid (same vertex count, other sampling) as the target
-    v2, f2 = grid(args.side, jitter=0.35, seed=7)
+    v2, f2 = grid(side, jitter=0.35, seed=7)
     v2 = (v2 * np.float32(0.97)).astype(np.float32)
     tgt2 = fm.Mesh(v2, f2)
-    lm = np.array([0, args.side - 1, nv - args.side, nv - 1, nv // 2, nv // 3, 2 * nv // 3])
+    lm = np.array([0, side - 1, nv - side, nv - 1, nv // 2, nv // 3, 2 * nv // 3])
     t0 = time.perf_counter()
     corr = fm.build_correspondence(src, tgt2, source_landmarks=v2[lm], target_landmarks=lm)
     corr_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     cmap2 = jax.block_until_ready(fm.clone_map(src, tgt2, correspondence=corr, warn=False))
-    row("build_correspondence", f"V={nv} -> V'={nv}", corr_s, float("nan"))
-    row("clone_map diff-topo", f"V={nv} -> V'={nv}", time.perf_counter() - t0, float("nan"))
+    out.append(row("build_correspondence", f"V={nv} -> V'={nv}", corr_s, float("nan"),
+                   note="compile_s = one call"))
+    out.append(row("clone_map diff-topo", f"V={nv} -> V'={nv}", time.perf_counter() - t0,
+                   float("nan"), note="compile_s = one call"))
     ids, wts, m2 = np.asarray(cmap2.source_ids), np.asarray(cmap2.weights), np.asarray(cmap2.matrix)
 
     def ref_diff(fr):
@@ -152,13 +148,25 @@ def main():
              + d[:, ids[:, 2]] * wts[None, :, 2:3])
         return v2[None] + np.einsum("vij,tvj->tvi", m2, d)
 
-    comp, run_ms, out = time_jax(fm.apply_clone, cmap2, frames_j)
+    comp, run_ms, res = time_jax(fm.apply_clone, cmap2, frames_j)
     ref_ms, ref = time_ref(ref_diff, frames, repeat=3)
-    err = float(np.abs(np.asarray(out) - ref).max())
-    row("apply_clone diff-topo", shape, comp, run_ms, "numpy gather+einsum", ref_ms, err)
-    print(f"#   {args.frames / run_ms * 1e3:,.0f} frames/s (jax)  vs  "
-          f"{args.frames / ref_ms * 1e3:,.0f} frames/s (numpy)")
+    err = float(np.abs(np.asarray(res) - ref).max())
+    out.append(row("apply_clone diff-topo", shape, comp, run_ms, "numpy gather+einsum", ref_ms,
+                   err, note=f"{n / run_ms * 1e3:,.0f} frames/s"))
+    return out
 
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--side", type=int, default=None)
+    ap.add_argument("--render", default=None, help="write the Lee Perry-Smith figure (PNG) only")
+    args = ap.parse_args()
+    if args.render:
+        render(data_dir(), args.render)
+        return
+    print_table(rows(args.quick, frames=args.frames, side=args.side))
     root = data_dir()
     if root is not None and (root / "ict" / "ict_facekit_face.npz").is_file():
         ict_accuracy(root)

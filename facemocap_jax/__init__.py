@@ -9,6 +9,9 @@ per pipeline stage; their public names are re-exported here::
 
 from . import datasets as datasets
 from . import mpeg4 as mpeg4
+
+# batch (many takes on Dask)
+from .batch import reconstruct_many as reconstruct_many
 from .blending import PAPER25_RECIPES as PAPER25_RECIPES
 
 # blending
@@ -117,5 +120,5 @@ __all__ = [
     "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap",
     "Correspondence", "build_correspondence", "clone_map", "apply_clone", "clone_motion",
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
-    "align_to_databank", "take_report", "save_report", "save_report_png",
+    "align_to_databank", "take_report", "save_report", "save_report_png", "reconstruct_many",
 ]

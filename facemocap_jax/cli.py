@@ -7,7 +7,9 @@
     facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
     facemocap convert IN OUT
     facemocap reconstruct TAKE... --databank ict:PATH|synthetic -o anim.glb|FOLDER [...]
+        [--scheduler local|ADDRESS]
     facemocap view anim.glb|anim.npz
+    facemocap bench [--quick] [...]
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
 never as a traceback.
@@ -209,6 +211,23 @@ def _cmd_reconstruct(args) -> int:
     bank = _load_databank(args.databank)
     performer = load_mesh(args.performer) if args.performer else None
     ref = args.reference if args.reference == "auto" else _int_arg(args.reference, "--reference")
+    if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
+        from .batch import _summary_table, reconstruct_many
+
+        if args.report_png:
+            raise ValueError("--report-png is not available with --scheduler (use --report)")
+        records = reconstruct_many(
+            args.take, bank, out=outs, client=None if args.scheduler == "local" else
+            args.scheduler, n_workers=args.workers, rename=args.rename,
+            report=bool(args.report), progress=sys.stderr.isatty(), rigid=args.rigid,
+            nose=args.nose, reference_frame=ref, translation=args.translation,
+            solver=args.solver, constraint=args.constraint, key=jax.random.key(args.seed),
+            generations=args.generations, performer_neutral=performer)
+        for r in records:
+            if r["status"] != "ok":
+                print(f"facemocap reconstruct: {r['path']}: error: {r['error']}", file=sys.stderr)
+        print(_summary_table(records))
+        return 1 if any(r["status"] != "ok" for r in records) else 0
     rows, failed = [], 0
     bar = _progress(len(args.take), "takes")
     for path, out in zip(args.take, outs):
@@ -331,8 +350,15 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
             s.add_argument("--format", default="glb", choices=("glb", "gltf", "npz", "csv", "c3d"),
                            help="output format when --out is a folder")
-            s.add_argument("--report", help="write the take report (JSON) here")
+            s.add_argument("--report", help="write the take report (JSON) here (with "
+                           "--scheduler: next to each output)")
             s.add_argument("--report-png", help="write a summary figure (PNG) here")
+            s.add_argument("--scheduler", metavar="ADDRESS",
+                           help="run one task per take on a Dask cluster: 'local' (worker "
+                           "processes on this machine) or a scheduler address "
+                           "(tcp://host:8786); needs facemocap_jax[cluster]")
+            s.add_argument("--workers", type=int, default=None,
+                           help="worker processes of --scheduler local (default: one per core)")
             s.set_defaults(func=_cmd_reconstruct)
 
     c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv")
@@ -345,7 +371,36 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--out", help="HTML page to write (default next to the file)")
     v.add_argument("--no-browser", action="store_true", help="only write the page")
     v.set_defaults(func=_cmd_view)
+
+    b = sub.add_parser("bench", help="run the benchmarks: one table and a JSON file (python -m "
+                       "benchmarks in a source checkout)")
+    b.add_argument("--quick", action="store_true", help="smoke run, small sizes (< 1 minute)")
+    b.add_argument("--only", help="comma-separated stages (markers,rbf,subdivision,projection,"
+                   "blending,retarget,pipeline,memory)")
+    b.add_argument("--devices", help="also run the reconstruct rows on N host devices, e.g. 1,2,4")
+    b.add_argument("--json", help="JSON file to write (default benchmarks/results/"
+                   "<machine>-<date>.json)")
+    b.add_argument("--machine", help="machine name in the JSON file name")
+    b.set_defaults(func=_cmd_bench)
     return p
+
+
+def _cmd_bench(args) -> int:
+    folder = Path(__file__).resolve().parents[1] / "benchmarks"
+    if not (folder / "__main__.py").is_file():
+        raise ValueError(f"the benchmarks are not in this install ({folder} is missing): they "
+                         "ship with the source checkout; run facemocap bench from it")
+    sys.path.insert(0, str(folder))
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_facemocap_benchmarks", folder / "__main__.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    argv = ["--quick"] if args.quick else []
+    for opt in ("only", "devices", "json", "machine"):
+        if getattr(args, opt):
+            argv += [f"--{opt}", getattr(args, opt)]
+    return mod.run(argv)
 
 
 def main(argv=None) -> int:
