@@ -233,6 +233,8 @@ def lsq_rows(db, t, *, slsqp_frames, quick=False) -> list[dict]:
     ref_fit = np.sqrt(((ref @ b - d[:ns]) ** 2).sum(-1) / m)
     out.append(row("lsq_blend convex", shape, c, ms, f"SLSQP x{n}/{ns}", sl_ms,
                    float(np.max(ours - ref_fit))))
+    if quick:
+        return out
     # --- nonneg
     ref_ms, ref = time_ref(lambda: np.stack([so.nnls(b.T, r)[0] for r in d]), repeat=rep + 2)
     c, ms, res = time_jax(lambda x: fm.lsq_blend(db, x, constraint="nonneg"), t)
@@ -257,7 +259,7 @@ def rows(quick: bool = False, *, frames=None, deap_frames=None, pygad_frames=Non
          slsqp_frames=None) -> list[dict]:
     """GA rows on the paper25 bank, LSQ rows on paper25 and shapes53.
 
-    ``quick``: 100 frames, the paper GA only, the paper25 bank only.
+    ``quick``: 100 frames, the paper GA only, the paper25 bank only, box and convex only.
     """
     n = frames or (100 if quick else 1000)
     db, b53, t, src = inputs(n)

@@ -61,14 +61,14 @@ def numpy_svd(pos, ref):
 
 
 def rows(quick: bool = False) -> list[dict]:
-    """normalize_markers and fit_rigid rows, float32 and float64 (``quick``: 1,000 frames)."""
+    """normalize_markers and fit_rigid rows, float32 and float64 (quick: float32, 1,000 frames)."""
     import facemocap_jax as fm
 
     frames = 1_000 if quick else T
     out = []
     names = [f"m{i}" for i in range(M)]
     rigid = [names[i] for i in RIGID]
-    for dt in ("float32", "float64"):
+    for dt in ("float32",) if quick else ("float32", "float64"):
         with jax.enable_x64(dt == "float64"):
             pos = make_take(np.dtype(dt), frames=frames)
             take = fm.MarkerTake(pos, names, 60.0)

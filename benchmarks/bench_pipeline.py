@@ -8,7 +8,7 @@ examples) restricted to the narrow face region (vertices [0, 6706), the triangle
 and subdivided once by ``fm.loop_subdivision_operator``: 26,534 vertices, so the dense output
 is 1,000 x 26,534 x 3 float32 = 318 MB (the issue's "24k-vertex animation"). Without the data
 folder: the synthetic bank subdivided once (9k vertices). ``--quick``: 200 frames, the narrow
-face as is (6,706 vertices).
+face as is (6,706 vertices), ``solver="lsq"`` only.
 
 Rows and targets (issue 11):
 - ``reconstruct -> coefs``: normalize + align + solve + the Animation, ``solver="lsq"``
@@ -240,12 +240,15 @@ def rows(quick: bool = False, *, devices=None) -> list[dict]:
     take = take41(n)
     note(f"pipeline bank: {what}, K={bank.n_examples}; take {n} x {take.n_markers} markers "
          f"(synthetic, tiled)")
-    out = reconstruct_rows(bank, take, quick=quick)
+    out = reconstruct_rows(bank, take, quick=quick, solvers=("lsq",) if quick else ("lsq", "ga"))
     rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
     out += save_rows(rec.animation, quick=quick)
     out += evaluate_rows(bank, take)
     if devices:
+        t0 = time.perf_counter()
         out += device_rows(devices, quick=quick)
+        note(f"device rows ({','.join(map(str, devices))} host devices, one subprocess each): "
+             f"{time.perf_counter() - t0:.0f} s")
     return out
 
 

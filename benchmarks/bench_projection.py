@@ -132,6 +132,8 @@ def rows(quick: bool = False) -> list[dict]:
          f"max |ours - trimesh| over common hits {err:.2e} cm")
     out.append(row("project_cylindrical", shape, c, ms, "trimesh+embreex", tm_ms, err))
     out.append(row("project_cylindrical", shape, c, ms, "igl.embree (loop)", igl_ms, err))
+    if quick:
+        return out
     with jax.enable_x64(True):
         index64 = fm.cylindrical_index(fm.Mesh(v, f))
         c, ms, (proj, hit) = time_jax(fm.project_cylindrical, pts, index64, repeat=5)

@@ -15,7 +15,7 @@ import facemocap_jax as fm
 
 
 def rows(quick: bool = False) -> list[dict]:
-    """rbf_deform (fit + evaluate) and rbf_apply (reused fit), float32 and float64."""
+    """rbf_deform (fit + evaluate) and rbf_apply (reused fit), float32 and float64 (quick: 32)."""
     rng = np.random.default_rng(0)
     L, N = 100, 10_000 if quick else 100_000
     src = rng.uniform(-10, 10, (L, 3))
@@ -28,7 +28,7 @@ def rows(quick: bool = False) -> list[dict]:
 
     ref_ms, ref_out = time_ref(ref, repeat=3 if quick else 5)
     out = []
-    for dt in ("float32", "float64"):
+    for dt in ("float32",) if quick else ("float32", "float64"):
         with jax.enable_x64(dt == "float64"):
             s, t, p = (jax.numpy.asarray(a, dtype=dt) for a in (src, tgt, pts))
             c, ms, res = time_jax(fm.rbf_deform, p, s, t)
