@@ -97,7 +97,8 @@ def run(argv=None) -> int:
     import os
 
     env["loadavg_end"] = os.getloadavg()
-    _harness.note(f"{'quick' if a.quick else 'full'} run: {total:.0f} s wall ("
+    kind = ("quick" if a.quick else "full") if stages == STAGES else "partial"
+    _harness.note(f"{kind} run: {total:.0f} s wall ("
                   + ", ".join(f"{k} {v:.0f} s" for k, v in timing.items())
                   + "); medians of warm runs on a shared machine, load average "
                   f"{env['loadavg_start'][0]:.1f} at start, {env['loadavg_end'][0]:.1f} at end")

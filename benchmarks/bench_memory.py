@@ -6,9 +6,11 @@ Each length runs in a fresh subprocess (so the peak is that take's alone): a syn
 N frames x 41 markers (a 1,000-frame ``fm.datasets.synthetic_take`` tiled, see
 ``bench_pipeline.take41``), ``fm.reconstruct(solver="lsq")`` on the pipeline bank
 (``bench_pipeline.pipeline_bank``), then ``save_animation`` to npz (linear coefficients) and then
-to GLB. The peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) is read after the setup
-(imports, bank, take), after the reconstruction, after the npz and after the GLB: it is a
-high-water mark, so the GLB figure includes everything before it. Times are wall seconds in a
+to GLB. The peak RSS (``VmHWM`` of ``/proc/self/status``; ``ru_maxrss`` where there is no
+/proc: on Linux ``getrusage(RUSAGE_SELF).ru_maxrss`` carries the forking parent's peak across
+exec, see ``_peak_mb``) is read after the setup (imports, bank, take), after the
+reconstruction, after the npz and after the GLB: it is a high-water mark, so the GLB figure
+includes everything before it. Times are wall seconds in a
 fresh process (compilation included). 432,000 frames is one hour at 120 Hz; target: peak RSS
 under 2 GB. ``--quick`` runs 10,000 frames only.
 """
@@ -31,7 +33,25 @@ BUDGET_MB = 2048.0
 
 
 def _peak_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """This process's peak resident set (MB): VmHWM where Linux has it, else ru_maxrss.
+
+    On Linux ``getrusage(RUSAGE_SELF).ru_maxrss`` keeps the high-water mark of the process
+    that forked this one across ``fork``/``exec`` (the kernel copies it into the child's signal
+    struct at exec), so a worker started by a large benchmark process reports that process's
+    peak; ``VmHWM`` in ``/proc/self/status`` belongs to the address space exec created.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return _ru_maxrss_mb()
+
+
+def _ru_maxrss_mb() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 2**20 if sys.platform == "darwin" else r / 1024.0  # bytes on macOS, KiB on Linux
 
 
 def _worker(frames: int, folder: str, quick: bool) -> dict:
@@ -40,6 +60,7 @@ def _worker(frames: int, folder: str, quick: bool) -> dict:
 
     import facemocap_jax as fm
 
+    ru_start = _ru_maxrss_mb()  # inherited from the parent on Linux (see _peak_mb)
     out = {"frames": frames, "rss_imports_mb": _peak_mb()}
     bank, what = pipeline_bank(quick)
     take = take41(frames)
@@ -50,6 +71,7 @@ def _worker(frames: int, folder: str, quick: bool) -> dict:
     jax.block_until_ready(rec.animation.coefficients)
     out.update(reconstruct_s=time.perf_counter() - t0, rss_reconstruct_mb=_peak_mb(),
                valid=float(jax.numpy.mean(rec.valid)))
+    out["ru_maxrss_start_mb"] = ru_start
     for fmt in ("npz", "glb"):
         p = Path(folder) / f"take.{fmt}"
         t0 = time.perf_counter()
@@ -58,6 +80,7 @@ def _worker(frames: int, folder: str, quick: bool) -> dict:
         out[f"rss_{fmt}_mb"] = _peak_mb()
         out[f"{fmt}_mb"] = p.stat().st_size / 1e6
         p.unlink()
+    out["ru_maxrss_end_mb"] = _ru_maxrss_mb()
     return out
 
 
