@@ -147,32 +147,24 @@ def ga_rows(db, t, d, b, *, deap_frames, pygad_frames, parallel=True) -> list[di
     fps = f"{n / ms * 1e3:,.0f} frames/s"
     out.append(row("ga_blend paper", shape, c, ms, "target 50k frames/s", n / 50_000 * 1e3,
                    target=1, note=fps))
-    nd = min(deap_frames, n)
-    deap_ms = deap_fit = None
-    try:
-        t0 = time.perf_counter()
-        deap_fit = [deap_ga(b, d[i], seed=i) for i in range(nd)]
-        deap_ms = (time.perf_counter() - t0) * 1e3 * n / nd
-        out.append(row("ga_blend paper", shape, c, ms, f"DEAP x{n}/{nd}", deap_ms,
-                       abs(np.median(fit[:nd]) - np.median(deap_fit)), note=fps))
-    except ImportError as err:
-        note(f"DEAP rows skipped: {err} (pip install -e '.[bench]')")
-    npg = min(pygad_frames, n)
-    try:
-        t0 = time.perf_counter()
-        pg_fit = [pygad_ga(b, d[i], seed=i) for i in range(npg)]
-        pg_ms = (time.perf_counter() - t0) * 1e3 * n / npg
-        out.append(row("ga_blend paper", shape, c, ms, f"pygad x{n}/{npg}", pg_ms,
-                       abs(np.median(fit[:npg]) - np.median(pg_fit)), note=fps))
-        note(f"GA paper: median fitness ours {np.median(fit[:npg]):.4f} vs pygad "
-             f"{np.median(pg_fit):.4f} cm ({npg} frames)")
-    except ImportError as err:
-        note(f"pygad row skipped: {err} (pip install -e '.[bench]')")
-    if deap_fit is not None:
-        note(f"GA paper: {fps}; median fitness ours {np.median(fit[:nd]):.4f} vs DEAP "
-             f"{np.median(deap_fit):.4f} cm ({nd} frames)")
-    if not parallel or deap_fit is None:
+    refs = {}
+    for name, fn, count in (("DEAP", deap_ga, deap_frames), ("pygad", pygad_ga, pygad_frames)):
+        k = min(count, n)
+        try:
+            t0 = time.perf_counter()
+            vals = [fn(b, d[i], seed=i) for i in range(k)]
+        except ImportError as err:
+            note(f"{name} rows skipped: {err} (pip install -e '.[bench]')")
+            continue
+        ref_ms = (time.perf_counter() - t0) * 1e3 * n / k
+        refs[name] = (k, ref_ms, vals)
+        out.append(row("ga_blend paper", shape, c, ms, f"{name} x{n}/{k}", ref_ms,
+                       abs(np.median(fit[:k]) - np.median(vals)), note=fps))
+        note(f"GA paper: {fps}; median fitness ours {np.median(fit[:k]):.4f} vs {name} "
+             f"{np.median(vals):.4f} cm ({k} frames)")
+    if not parallel or "DEAP" not in refs:
         return out
+    nd, deap_ms, deap_fit = refs["DEAP"]
     c8, ms8, ga8 = time_jax(lambda x: fm.ga_blend(db, x, key=key, offspring_per_generation=8), t)
     out.append(row("ga_blend parallel x8", shape, c8, ms8, f"DEAP x{n}/{nd}", deap_ms,
                    abs(np.median(np.asarray(ga8.fitness)[:nd]) - np.median(deap_fit)),
