@@ -130,8 +130,13 @@ def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> I
     tmp = None
     try:
         with _term_guard():
-            fd, tmp = tempfile.mkstemp(dir=str(path.parent) if str(path.parent) else ".",
-                                       prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+            folder = str(path.parent) if str(path.parent) else "."
+            try:
+                fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.",
+                                           suffix=".tmp" + path.suffix)
+            except OSError as err:  # read-only folder, no space, ...: name the destination
+                raise type(err)(err.errno, f"cannot write {str(path)!r}: cannot create a file "
+                                f"in the folder {folder!r} ({err.strerror})") from None
             os.close(fd)
             yield tmp
             _fsync(tmp)
@@ -248,10 +253,24 @@ def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError)
     return _UNITS_TO_CM[fu] / _UNITS_TO_CM[units]
 
 
-def _finish(pos64: np.ndarray, names, rate, factor: float) -> MarkerTake:
-    pos = pos64 * factor
+def _finish(pos64: np.ndarray, names, rate, factor: float, path: Path) -> MarkerTake:
+    """The take of a marker file: scaled, a sample with a NaN coordinate all NaN, in the
+    default float; values beyond its range and a bad take (duplicate names, ...) are errors
+    naming the file."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        pos = (pos64 * factor).astype(default_float())
     pos[np.isnan(pos).any(axis=-1)] = np.nan
-    return MarkerTake(pos.astype(default_float()), tuple(names), rate)
+    inf = np.isinf(pos).any(axis=-1)
+    if inf.any():
+        t, m = (int(i) for i in np.argwhere(inf)[0])
+        raise MarkerFormatError(
+            f"{str(path)!r}: {int(inf.sum())} samples are infinite or beyond the {pos.dtype} "
+            f"range once scaled (first: frame {t + 1}, marker {names[m]!r}, file value "
+            f"{pos64[t, m].tolist()})")
+    try:
+        return MarkerTake(pos, tuple(names), rate)
+    except ValueError as err:
+        raise MarkerFormatError(f"{str(path)!r}: {err}") from None
 
 
 def _unique_names(labels: Sequence[str]) -> list[str]:

@@ -25,8 +25,15 @@ def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
     check_option(units, "units", tuple(_UNITS_TO_CM))
     factor = _unit_factor(file_units, units, p)
     z = read_npz(p, ("markers", "marker_names", "frame_rate"), MarkerFormatError)
-    pos = np.array(z["markers"], dtype=np.float64)
-    names = [str(n) for n in z["marker_names"]]
+    raw, nm = z["markers"], z["marker_names"]
+    if not (np.issubdtype(raw.dtype, np.floating) or np.issubdtype(raw.dtype, np.integer)):
+        raise MarkerFormatError(f"{str(p)!r}: markers must be a float array, got dtype "
+                                f"{raw.dtype}")
+    if nm.ndim != 1 or not np.issubdtype(nm.dtype, np.str_):
+        raise MarkerFormatError(f"{str(p)!r}: marker_names must be a 1-d array of strings, got "
+                                f"{nm.dtype} of shape {nm.shape}")
+    pos = np.array(raw, dtype=np.float64)
+    names = [str(n) for n in nm]
     rate = np.ravel(z["frame_rate"])
     if rate.size == 0 or not np.issubdtype(rate.dtype, np.number):
         raise MarkerFormatError(f"{str(p)!r}: frame_rate must hold a number, got "
@@ -35,10 +42,7 @@ def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
     if pos.ndim != 3 or pos.shape[-1] != 3 or pos.shape[1] != len(names):
         raise MarkerFormatError(f"{str(p)!r}: markers must be (T, M, 3) with M = "
                                 f"{len(names)} names, got {pos.shape}")
-    try:
-        return _finish(pos, names, rate, factor)
-    except ValueError as err:
-        raise MarkerFormatError(f"{str(p)!r}: {err}") from None
+    return _finish(pos, names, rate, factor, p)
 
 
 def load_markers(path, **kwargs) -> MarkerTake:

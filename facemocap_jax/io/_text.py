@@ -69,6 +69,24 @@ def _parse_float(s: str) -> float:
     return float(s)
 
 
+def _parse_row(cells, p, row: int, line: int, first_col: int) -> list[float]:
+    """The numbers of one data row; a bad or infinite cell is an error naming the file, the
+    row, the line and the column (1-based)."""
+    out = []
+    for c, cell in enumerate(cells, first_col + 1):
+        try:
+            x = _parse_float(cell)
+        except ValueError:
+            raise MarkerFormatError(f"{str(p)!r} data row {row}, column {c} (line {line}): "
+                                    f"{cell.strip()!r} is not a number") from None
+        if np.isinf(x):
+            raise MarkerFormatError(f"{str(p)!r} data row {row}, column {c} (line {line}): "
+                                    f"{cell.strip()!r} is infinite (leave the cell empty for "
+                                    "a missing sample)")
+        out.append(x)
+    return out
+
+
 def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> MarkerTake:
     """Read a TRC file (OpenSim / Motion Analysis marker trajectories).
 
@@ -133,24 +151,21 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         raise MarkerFormatError(f"{str(p)!r}: NumMarkers is {nmarkers} but line 4 names "
                                 f"{len(found)} markers")
     ncol = 2 + 3 * nmarkers
-    rows = [ln for ln in lines[5:] if ln.strip()]
+    rows = [(i, ln) for i, ln in enumerate(lines[5:], 6) if ln.strip()]
     if len(rows) != nframes:
         raise MarkerFormatError(f"{str(p)!r}: NumFrames is {nframes} but the file has "
                                 f"{len(rows)} data rows")
     pos = np.full((nframes, nmarkers * 3), np.nan)
-    for t, row in enumerate(rows):
+    for t, (line, row) in enumerate(rows):
         cells = row.split("\t")
         while len(cells) > ncol and not cells[-1].strip():
             cells.pop()
         if len(cells) > ncol:
-            raise MarkerFormatError(f"{str(p)!r} line {6 + t}: {len(cells)} columns, expected "
-                                    f"at most {ncol}")
-        try:
-            vals_row = [_parse_float(c) for c in cells[2:]]
-        except ValueError as err:
-            raise MarkerFormatError(f"{str(p)!r} data row {t + 1}: {err}") from None
+            raise MarkerFormatError(f"{str(p)!r} data row {t + 1}: {len(cells)} columns, "
+                                    f"expected at most {ncol} (line {line})")
+        vals_row = _parse_row(cells[2:], p, t + 1, line, 2)
         pos[t, :len(vals_row)] = vals_row
-    return _finish(pos.reshape(nframes, nmarkers, 3), _unique_names(names), rate, factor)
+    return _finish(pos.reshape(nframes, nmarkers, 3), _unique_names(names), rate, factor, p)
 
 
 def save_trc(take: MarkerTake, path, *, units: str = "cm") -> None:
@@ -218,9 +233,17 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
     check_option(units, "units", tuple(_UNITS_TO_CM))
     p = _read_path(path, "CSV file")
     factor = _unit_factor(file_units, units, p)
+    rows, lines = [], []
     with open(p, newline="", encoding="utf-8", errors="replace") as fh:
-        rows = [[c.rstrip() for c in r] for r in csv.reader(fh, skipinitialspace=True)
-                if r and any(c.strip() for c in r)]
+        reader = csv.reader(fh, skipinitialspace=True)
+        try:
+            for r in reader:
+                if r and any(c.strip() for c in r):
+                    rows.append([c.rstrip() for c in r])
+                    lines.append(reader.line_num)
+        except csv.Error as err:
+            raise MarkerFormatError(f"{str(p)!r} line {reader.line_num}: not valid CSV ({err})") \
+                from None
     if not rows:
         raise MarkerFormatError(f"{str(p)!r} is empty; expected a header row "
                                 "'time,<name>_x,<name>_y,<name>_z,...'")
@@ -247,11 +270,8 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
     for t, row in enumerate(data):
         if len(row) != len(header):
             raise MarkerFormatError(f"{str(p)!r} data row {t + 1}: {len(row)} columns, the "
-                                    f"header has {len(header)}")
-        try:
-            vals[t] = [_parse_float(c) for c in row]
-        except ValueError as err:
-            raise MarkerFormatError(f"{str(p)!r} data row {t + 1}: {err}") from None
+                                    f"header has {len(header)} (line {lines[t + 1]})")
+        vals[t] = _parse_row(row, p, t + 1, lines[t + 1], 0)
     times = vals[:, 0]
     if rate is None:
         if len(data) < 2:
@@ -267,7 +287,7 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
         rate = float(f"{1.0 / step:.10g}")
     else:
         rate = check_positive(rate, "rate")
-    return _finish(vals[:, 1:].reshape(len(data), M, 3), names, rate, factor)
+    return _finish(vals[:, 1:].reshape(len(data), M, 3), names, rate, factor, p)
 
 
 def save_marker_csv(take: MarkerTake, path, *, units: str = "cm") -> None:
