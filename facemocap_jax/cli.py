@@ -5,7 +5,7 @@
     facemocap demo [--out DIR] [--frames N] [--solver ga|lsq] [--seed S]
     facemocap info FILE...
     facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
-    facemocap convert IN OUT
+    facemocap convert IN OUT [--dense]
     facemocap reconstruct TAKE... --databank ict:PATH|synthetic -o anim.glb|FOLDER [...]
     facemocap view anim.glb|anim.npz
 
@@ -39,6 +39,9 @@ def _cmd_demo(args) -> int:
     from .pipeline import reconstruct
     from .report import save_report
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
     t0 = time.perf_counter()
     face = datasets.synthetic_face(identity=0)
     bank = databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
@@ -54,9 +57,6 @@ def _cmd_demo(args) -> int:
     print(f"take: {st.take.n_frames} frames x {st.take.n_markers} markers at {st.take.rate:g} Hz "
           f"(noise {args.noise:g} cm, {args.missing:.0%} missing, random head motion)")
     rows = []
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
     out.mkdir(parents=True, exist_ok=True)
     for solver in (["ga", "lsq"] if args.solver == "both" else [args.solver]):
         rec = reconstruct(st.take, bank, solver=solver, key=jax.random.key(args.seed),
@@ -105,6 +105,8 @@ def _cmd_info(args) -> int:
                                                     for n, f in zip(take.names, missing)))
 
     for p in args.files:
+        if Path(p).is_dir():
+            raise ValueError(f"{p!r} is a folder; give the files in it")
         suffix = Path(p).suffix.lower()
         if suffix in (".c3d", ".trc", ".csv"):
             describe(p, load_markers(p))
@@ -130,6 +132,7 @@ def _cmd_normalize(args) -> int:
     from .markers import normalize_markers, select_reference_frame
     from .types import MarkerTake
 
+    _file_out(args.out, "--out", ".c3d, .trc or .csv")
     take = load_markers(args.take)
     ref = select_reference_frame(take, rigid=args.rigid) if args.reference == "auto" \
         else _int_arg(args.reference, "--reference")
@@ -145,12 +148,31 @@ def _cmd_normalize(args) -> int:
     return 0
 
 
-def _cmd_convert(args) -> int:
-    from .io import load_markers, save_markers
+def _file_out(path: str, name: str, kinds: str) -> None:
+    if Path(path).is_dir():
+        raise ValueError(f"{name} names the folder {path!r}; give a file name ({kinds})")
 
-    take = load_markers(args.input)
-    save_markers(take, args.output)
-    print(f"wrote {args.output}: {take.n_frames} frames x {take.n_markers} markers")
+
+def _cmd_convert(args) -> int:
+    from .io import load_animation, load_markers, save_animation, save_markers
+
+    src, dst = Path(args.input), Path(args.output)
+    anim = None
+    if src.suffix.lower() in (".glb", ".gltf"):
+        anim = load_animation(src)
+    elif src.suffix.lower() == ".npz" and dst.suffix.lower() not in (".c3d", ".trc", ".csv"):
+        anim = load_animation(src)  # an npz take converts to .c3d/.trc/.csv only
+    if anim is None:
+        if args.dense:
+            raise ValueError("--dense is for animations written to .npz")
+        _file_out(args.output, "the output", ".c3d, .trc or .csv")
+        take = load_markers(src)
+        save_markers(take, dst)
+        print(f"wrote {args.output}: {take.n_frames} frames x {take.n_markers} markers")
+        return 0
+    files = save_animation(anim, dst, dense=args.dense)
+    where = args.output if len(files) == 1 else f"{len(files)} files in {args.output}"
+    print(f"wrote {where}: {anim.n_frames} frames x {anim.n_vertices} vertices")
     return 0
 
 
@@ -239,7 +261,7 @@ def _cmd_reconstruct(args) -> int:
                          report["residual_mm"]["rms"], time.perf_counter() - t0, str(out)))
         except (ValueError, OSError) as err:
             failed += 1
-            print(f"facemocap reconstruct: {path}: error: {err}", file=sys.stderr)
+            print(f"facemocap reconstruct: {path}: error: {_message(err)}", file=sys.stderr)
             rows.append((path, "FAILED", 0, 0.0, None, time.perf_counter() - t0, ""))
         bar.update(1)
     bar.close()
@@ -339,9 +361,13 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--report-png", help="write a summary figure (PNG) here")
             s.set_defaults(func=_cmd_reconstruct)
 
-    c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv")
+    c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv, or "
+                       "an animation (.glb, .gltf, .npz) to .glb, .gltf, .npz, .csv, .c3d or a "
+                       "folder of OBJ frames")
     c.add_argument("input")
     c.add_argument("output")
+    c.add_argument("--dense", action="store_true",
+                   help="animation to .npz: dense vertices per frame instead of the linear form")
     c.set_defaults(func=_cmd_convert)
 
     v = sub.add_parser("view", help="open an animation (.glb or .npz) in a browser viewer")
@@ -352,14 +378,19 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _message(err: Exception) -> str:
+    """One line for a ValueError or OSError (no errno prefix; the file when the OS names it)."""
+    if isinstance(err, OSError) and err.strerror:
+        return err.strerror + (f": {err.filename!r}" if err.filename else "")
+    return str(err).replace("\n", " ")
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
     except (ValueError, OSError) as err:
-        msg = err.strerror + (f": {err.filename!r}" if err.filename else "") \
-            if isinstance(err, OSError) and err.strerror else str(err)
-        print(f"facemocap {args.command}: error: {msg}", file=sys.stderr)
+        print(f"facemocap {args.command}: error: {_message(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"facemocap {args.command}: interrupted", file=sys.stderr)

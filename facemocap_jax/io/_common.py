@@ -214,9 +214,27 @@ def read_npz(p: Path, keys: Sequence[str], error=ValueError, *, optional: Sequen
                         f"{missing} (it has {sorted(z.files)})")
         names = z.files if optional == "*" else [k for k in (*keys, *optional) if k in z.files]
         try:
+            for k in names:
+                _check_npy_size(z.zip, k)
             return {k: z[k] for k in names}
         except Exception as err:
             raise error(f"{pre}cannot read {str(p)!r} ({err})") from None
+
+
+def _check_npy_size(zf, key: str) -> None:
+    """The array ``key`` of an npz archive declares no more bytes than its entry holds (so a
+    corrupt header cannot make numpy allocate terabytes before the read fails)."""
+    info = zf.getinfo(key + ".npy")
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)  # 2.0 and 3.0: the same layout
+        shape, _, dtype = read(fh)
+        head = fh.tell() if fh.seekable() else 0
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if dtype.hasobject or need > info.file_size - head:
+        raise ValueError(f"the array {key!r} declares shape {shape} of {dtype} ({need} bytes) "
+                         f"but its entry holds {info.file_size - head} bytes")
 
 
 # ----------------------------------------------------------------------------------------------
