@@ -120,3 +120,28 @@ def check_positive(value, name: str, *, integer: bool = False, allow_zero: bool 
         rel = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be finite and {rel}, got {value!r}")
     return int(v) if integer else v
+
+
+def check_surface(vertices, faces, name: str) -> None:
+    """Raise ``ValueError`` when a concrete mesh has no area: the vertices its faces use are
+    identical or collinear, or every triangle is degenerate (numpy; skipped under jit)."""
+    if not (is_concrete(vertices) and is_concrete(faces)):
+        return
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[0] == 0:
+        return
+    v = np.asarray(vertices, dtype=np.float64)[np.unique(f)]
+    if not np.all(np.isfinite(v)):
+        return  # the callers' finiteness checks say so
+    s = np.linalg.svd(v - v.mean(axis=0), compute_uv=False) if v.shape[0] > 1 else np.zeros(1)
+    if s[0] == 0 or s.size < 2 or s[1] <= 1e-6 * s[0]:
+        kind = "identical" if s[0] == 0 else "collinear"
+        raise ValueError(f"{name} has zero area: the {v.shape[0]} vertices of its faces are "
+                         f"{kind}; a surface is needed")
+    p = np.asarray(vertices, dtype=np.float64)
+    cross = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+    area = 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+    extent = float(np.ptp(v, axis=0).max())
+    if area <= 1e-9 * extent**2:
+        raise ValueError(f"{name} has zero area: all its {f.shape[0]} triangles are degenerate "
+                         f"(total area {area:.3g}, extent {extent:.3g})")

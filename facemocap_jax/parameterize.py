@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_positive, float_array, index_array
+from ._checks import check_positive, check_surface, float_array, index_array
 from ._topology import n_boundary_loops, ring_table, unique_edges
 from .projection import project_cylindrical, snap_to_surface
 from .rbf import rbf_deform
@@ -263,10 +263,13 @@ def parameterize(generic: Mesh, generic_landmarks, scan: Mesh, scan_landmarks, *
     ------
     ValueError
         Landmark counts differ, ids out of range or repeated, fewer than 4 landmarks, scan
-        landmarks off the scan, non-manifold generic.
+        landmarks off the scan, non-manifold generic, a generic or scan of zero area (its
+        vertices identical or collinear).
     """
     generic = _check_mesh(generic, "generic")
     scan = _check_mesh(scan, "scan")
+    check_surface(generic.vertices, generic.faces, "generic")
+    check_surface(scan.vertices, scan.faces, "scan")
     gl = np.asarray(index_array(generic_landmarks, "generic_landmarks", (None,),
                                 upper=generic.n_vertices, what="(L,)"))
     sl = float_array(scan_landmarks, "scan_landmarks", (None, 3), what="(L, 3)", finite=True,

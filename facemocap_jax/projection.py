@@ -31,7 +31,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import chunked_map
-from ._checks import check_positive, float_array, is_concrete
+from ._checks import check_positive, check_surface, float_array, is_concrete
 from ._topology import closest_points
 from .types import Mesh
 
@@ -223,6 +223,7 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
         raise ValueError("scan must be concrete (the index is built in numpy): build "
                          "cylindrical_index outside jit and pass the CylIndex into the jitted "
                          "function")
+    check_surface(mesh.vertices, mesh.faces, "scan")
     verts = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     lo, hi = verts.min(axis=0), verts.max(axis=0)

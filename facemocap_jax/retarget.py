@@ -62,7 +62,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from ._checks import (
+    check_option,
+    check_positive,
+    check_surface,
+    float_array,
+    index_array,
+    is_concrete,
+)
 from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
 from .rbf import RBF_KERNELS
 from .types import Mesh
@@ -462,6 +469,8 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         raise ValueError(f"target_neutral must have the dtype of source_neutral "
                          f"({source_neutral.vertices.dtype}), got "
                          f"{target_neutral.vertices.dtype}")
+    for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
+        check_surface(m.vertices, m.faces, nm)
     rings = check_positive(rings, "rings", integer=True)
     check_option(normal_scale, "normal_scale", _NORMAL_SCALES)
     check_option(projection, "projection", _PROJECTIONS)

@@ -31,6 +31,7 @@ from ._common import (
     MeshFormatError,
     _atomic_target,
     _atomic_write_bytes,
+    _atomic_write_files,
     _check_size,
     _read_path,
     _write_path,
@@ -172,7 +173,7 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
                          f"existing folder (OBJ frames), got {str(p)!r}")
     p = _write_path(p)
     if ext in (".glb", ".gltf"):
-        write_gltf(anim, p, _atomic_write_bytes, markers=markers)
+        write_gltf(anim, p, _atomic_write_files, markers=markers)
         return [p] if ext == ".glb" else [p.with_suffix(".bin"), p]
     if ext == ".npz":
         need = ("vertices", "faces", "rate") if dense else ("neutral", "basis", "coefficients")

@@ -119,48 +119,80 @@ def _check_size(tmp: str, path: Path, expected: int) -> None:
 
 
 @contextmanager
-def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> Iterator[str]:
-    """Yield a temporary file name next to ``path``; move it onto ``path`` on success.
+def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None] | None]
+                    ) -> Iterator[list[str]]:
+    """Yield one temporary file name next to each of ``paths``; when the body is done, flush
+    and ``verify`` every one, and only then move each onto its path (so files written together,
+    a .gltf and its .bin, are replaced together or not at all).
 
-    After the body the temp file is flushed to disk and ``verify(tmp)`` (when given) checks it;
-    only then does it replace ``path``. On any error, KeyboardInterrupt or SIGTERM the temp file
-    is removed and ``path`` is unchanged; a SIGTERM is then passed on to the handler that was
-    installed before (by default it ends the process).
+    On any error, KeyboardInterrupt or SIGTERM the temp files are removed and ``paths`` are
+    unchanged; an OS error (disk full, ...) names the destination. A SIGTERM is then passed on
+    to the handler that was installed before (by default it ends the process).
     """
-    tmp = None
+    tmps: list[str] = []
     try:
         with _term_guard():
-            folder = str(path.parent) if str(path.parent) else "."
+            for path in paths:
+                folder = str(path.parent) if str(path.parent) else "."
+                try:
+                    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.",
+                                               suffix=".tmp" + path.suffix)
+                except OSError as err:  # read-only folder, ...: name the destination
+                    raise type(err)(err.errno, f"cannot write {str(path)!r}: cannot create a "
+                                    f"file in the folder {folder!r} ({err.strerror})") from None
+                os.close(fd)
+                tmps.append(tmp)
             try:
-                fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.",
-                                           suffix=".tmp" + path.suffix)
-            except OSError as err:  # read-only folder, no space, ...: name the destination
-                raise type(err)(err.errno, f"cannot write {str(path)!r}: cannot create a file "
-                                f"in the folder {folder!r} ({err.strerror})") from None
-            os.close(fd)
-            yield tmp
-            _fsync(tmp)
-            if verify is not None:
-                verify(tmp)
-            os.chmod(tmp, 0o666 & ~_umask())
-            os.replace(tmp, path)
+                yield list(tmps)
+                for tmp in tmps:
+                    _fsync(tmp)
+            except OSError as err:
+                if err.errno is None or err.filename is not None and err.filename not in tmps:
+                    raise
+                raise type(err)(err.errno, f"writing {', '.join(repr(str(p)) for p in paths)} "
+                                f"failed ({err.strerror}); the destination is unchanged") \
+                    from None
+            for tmp, check in zip(tmps, verify):
+                if check is not None:
+                    check(tmp)
+            mode = 0o666 & ~_umask()
+            for tmp in tmps:
+                os.chmod(tmp, mode)
+            for tmp, path in zip(tmps, paths):
+                os.replace(tmp, path)
     except BaseException as err:
-        if tmp is not None:
+        for tmp in tmps:
             try:
                 os.unlink(tmp)
             except FileNotFoundError:
                 pass
         if isinstance(err, _Terminated):
             signal.raise_signal(err.signum)  # the previous handler runs (default: terminate)
-            raise InterruptedError(f"writing {str(path)!r} was interrupted by signal "
+            raise InterruptedError(f"writing {str(paths[0])!r} was interrupted by signal "
                                    f"{err.signum}; the destination is unchanged") from None
         raise
 
 
+@contextmanager
+def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> Iterator[str]:
+    """Yield a temporary file name next to ``path``; move it onto ``path`` on success
+    (:func:`_atomic_targets` with one file: flushed, ``verify(tmp)``, then ``os.replace``)."""
+    with _atomic_targets([path], [verify]) as tmps:
+        yield tmps[0]
+
+
+def _atomic_write_files(items: Sequence[tuple[Path, bytes]]) -> None:
+    """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked."""
+    paths = [p for p, _ in items]
+    checks = [lambda tmp, p=p, n=len(d): _check_size(tmp, p, n) for p, d in items]
+    with _atomic_targets(paths, checks) as tmps:
+        for tmp, (_, data) in zip(tmps, items):
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with _atomic_target(path, lambda tmp: _check_size(tmp, path, len(data))) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
+    _atomic_write_files([(path, data)])
 
 
 def _suffix(path: Path, allowed: Sequence[str], what: str) -> str:

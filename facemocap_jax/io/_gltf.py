@@ -197,16 +197,17 @@ def glb_bytes(doc: dict, data: bytes) -> bytes:
     return b"".join(g.save_to_bytes())
 
 
-def write_gltf(anim: Animation, path: Path, write_bytes, *, markers: bool = True) -> None:
-    """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``), atomically each."""
+def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True) -> None:
+    """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``) with
+    ``write_files([(path, bytes), ...])`` (atomic: the pair is replaced together)."""
     doc, data = gltf_document(anim, markers=markers)
     if path.suffix.lower() == ".glb":
-        write_bytes(path, glb_bytes(doc, data))
+        write_files([(path, glb_bytes(doc, data))])
         return
     bin_path = path.with_suffix(".bin")
     doc["buffers"][0]["uri"] = bin_path.name
-    write_bytes(bin_path, data)
-    write_bytes(path, pygltflib.GLTF2.from_dict(doc).to_json(indent=1).encode())
+    write_files([(bin_path, data),
+                 (path, pygltflib.GLTF2.from_dict(doc).to_json(indent=1).encode())])
 
 
 # ----------------------------------------------------------------------------------------------
