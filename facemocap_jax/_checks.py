@@ -135,6 +135,12 @@ def check_surface(vertices, faces, name: str) -> None:
         return  # the callers' finiteness checks say so
     s = np.linalg.svd(v - v.mean(axis=0), compute_uv=False) if v.shape[0] > 1 else np.zeros(1)
     if s[0] == 0 or s.size < 2 or s[1] <= 1e-6 * s[0]:
+        d = np.linalg.norm(v - np.median(v, axis=0), axis=1)
+        typical = float(np.median(d))
+        if s[0] > 0 and 0 < typical and d.max() > 1e6 * typical:
+            raise ValueError(f"{name} is numerically a line: a vertex lies {d.max():.3g} from "
+                             f"the median vertex, over 1e6 times the typical {typical:.3g} (a "
+                             "corrupt coordinate?); a surface is needed")
         kind = "identical" if s[0] == 0 else "collinear"
         raise ValueError(f"{name} has zero area: the {v.shape[0]} vertices of its faces are "
                          f"{kind}; a surface is needed")

@@ -327,11 +327,19 @@ def rbf_apply(warp: RBFWarp, points, *, chunk_size: int = _DEFAULT_CHUNK):
     if not isinstance(warp, RBFWarp):
         raise ValueError(f"warp must be an RBFWarp (from rbf_fit), got {type(warp).__name__}")
     chunk_size = check_positive(chunk_size, "chunk_size", integer=True)
-    pts = float_array(points, "points", (None, 3), what="(N, 3)")
+    pts = float_array(points, "points", (None, 3), what="(N, 3)", finite=True)
     if warp.centers.ndim != 2:
         raise ValueError(f"warp must be unbatched (centers of shape (L, 3)), got centers of "
                          f"shape {warp.centers.shape}; use jax.vmap(rbf_apply)")
-    return _apply(warp, pts, chunk_size)
+    out = _apply(warp, pts, chunk_size)
+    if is_concrete(out) and is_concrete(pts) and pts.shape[0]:
+        bad = np.isfinite(np.asarray(pts)).all(axis=1) & ~np.isfinite(np.asarray(out)).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"points {np.flatnonzero(bad)[:5].tolist()} ({int(bad.sum())} in "
+                             f"all) are too far from the landmarks: the RBF field overflows "
+                             f"{out.dtype} there (point {i} is {np.asarray(pts)[i].tolist()})")
+    return out
 
 
 def rbf_deform(points, source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,

@@ -76,6 +76,14 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(d[::2], d[1::2])]
 
 
+def _check_reconstruction(rec) -> None:
+    from .pipeline import Reconstruction
+
+    if not isinstance(rec, Reconstruction):
+        raise ValueError(f"rec must be a facemocap_jax.Reconstruction (from fm.reconstruct), got "
+                         f"{type(rec).__name__}")
+
+
 def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     """A JSON-ready dict describing a reconstruction (fields in the module docstring).
 
@@ -91,6 +99,7 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     dict
         JSON-serialisable (no NaN: missing values are ``None``).
     """
+    _check_reconstruction(rec)
     anim = rec.animation
     valid = np.asarray(rec.valid, bool)
     s = float(rec.scale)

@@ -327,7 +327,7 @@ def apply_loop_operator(op: LoopOperator, vertices) -> Float[Array, "... Vp 3"]:
     """
     if not isinstance(op, LoopOperator):
         raise ValueError(f"op must be a LoopOperator, got {type(op).__name__}")
-    x = float_array(vertices, "vertices")
+    x = float_array(vertices, "vertices", finite=True)
     if x.ndim < 2 or x.shape[-1] != 3 or x.shape[-2] != op.n_vertices:
         raise ValueError(f"vertices must have shape (..., {op.n_vertices}, 3), got {x.shape}")
     if op.iterations == 0:

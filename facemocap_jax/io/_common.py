@@ -340,6 +340,13 @@ def _scaled_for_write(pos: np.ndarray, units: str) -> np.ndarray:
     check_option(units, "units", tuple(_UNITS_TO_CM))
     if units == "cm":
         return pos
-    return (pos.astype(np.float64) / _UNITS_TO_CM[units]).astype(pos.dtype)
+    scaled = pos.astype(np.float64) / _UNITS_TO_CM[units]
+    big = np.abs(scaled) > np.finfo(pos.dtype).max
+    if big.any():
+        t, m = (int(i) for i in np.argwhere(big.any(axis=-1))[0])
+        raise ValueError(f"take positions exceed the {pos.dtype} range once converted to "
+                         f"{units} ({int(big.any(axis=-1).sum())} samples; first: frame {t}, "
+                         f"marker {m}, {pos[t, m].tolist()} cm)")
+    return scaled.astype(pos.dtype)
 
 
