@@ -26,6 +26,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import mpeg4 as _mpeg4
+from ._batching import map_frames
 from ._checks import check_option, check_positive, check_shape, float_array, is_concrete
 from .types import MarkerTake
 
@@ -364,33 +365,16 @@ def _reference_ok(ref_rigid, collinear_tol):
 
 
 @jax.jit
-def _normalize_kernel(positions, rigid_idx, nose_idx, reference_frame, collinear_tol, use_nose):
-    ref = positions[reference_frame]
+def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose, positions):
+    """One block of frames against the reference frame's markers ``ref`` (M, 3); ``offset``
+    (the block's first frame) is unused: frames are independent."""
+    del offset
     ref_rigid = ref[rigid_idx]
     ref_nose = ref[nose_idx]
     ref_ok = _reference_ok(ref_rigid, collinear_tol) & (~use_nose | ~jnp.isnan(ref_nose).any())
-    y, R, t, ok, res, status = jax.vmap(
+    return jax.vmap(
         _normalize_frame, in_axes=(0, None, None, None, None, None, None, None))(
         positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol, use_nose)
-    motion = y - y[reference_frame][None]
-    return y, motion, R, t, ok, res, status
-
-
-_BUCKET_MAX = 4096
-
-
-def _bucket(n: int) -> int:
-    """Frame count padded up to one of 4 sizes per octave (<= 25% padding), at least 16.
-
-    Only up to ``_BUCKET_MAX`` frames: beyond, the pad and the output slices cost more than a
-    compilation is worth (about 10 ms at 10,000 frames x 41 markers), so the count is kept.
-    """
-    if n <= 16:
-        return 16
-    if n > _BUCKET_MAX:
-        return n
-    step = 1 << max(0, (n - 1).bit_length() - 3)
-    return -(-n // step) * step
 
 
 def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
@@ -432,24 +416,24 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
     return rigid, rigid_idx, nose_idx
 
 
-def _bridge_gaps(out, pos, rigid_idx, ref: int, rate: float, max_gap: float):
+def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref: int, rate: float,
+                 max_gap: float) -> None:
     """Interpolate the head pose across short runs of frames that lack rigid markers.
 
     A run of frames with status 1 (too few rigid markers) or 3 (nose tip missing), at most
     ``max_gap`` seconds long and with a fitted frame on both sides, gets the slerp of the two
     rotations and the linear blend of the two translations; its markers are stabilized with that
     pose and the frames get status 5 (valid). Runs touching the take's ends are not extrapolated.
+    Works in place on the host arrays of :func:`normalize_markers` (``pos``: the positions).
     """
     from scipy.spatial.transform import Rotation, Slerp
 
-    y, motion, R, t, ok, res, status = (np.array(o) for o in out)
     longest = int(np.floor(max_gap * rate + 1e-9))
     gap = np.isin(status, (STATUS_TOO_FEW, STATUS_NO_NOSE))
     if longest < 1 or not gap.any():
-        return out
+        return
     m = np.concatenate([[False], gap, [False]])
     edges = np.flatnonzero(m[1:] != m[:-1])
-    p = np.asarray(pos, np.float64)
     ref_rigid = y[ref][rigid_idx]
     for a, b in zip(edges[::2], edges[1::2]):
         if b - a > longest or a == 0 or b == len(status) or not (ok[a - 1] and ok[b]):
@@ -458,18 +442,13 @@ def _bridge_gaps(out, pos, rigid_idx, ref: int, rate: float, max_gap: float):
         frac = (np.arange(a, b) - (a - 1)) / (b - (a - 1))
         rot = Slerp([0.0, 1.0], key)(frac).as_matrix()
         tr = (1 - frac)[:, None] * t[a - 1] + frac[:, None] * t[b]
-        yy = np.einsum("tij,tmj->tmi", rot, p[a:b]) + tr[:, None]
+        yy = np.einsum("tij,tmj->tmi", rot, pos[a:b].astype(np.float64)) + tr[:, None]
         y[a:b] = yy
         R[a:b], t[a:b], ok[a:b], status[a:b] = rot, tr, True, STATUS_INTERPOLATED
         d = np.linalg.norm(yy[:, rigid_idx] - ref_rigid[None], axis=-1)
         cnt = np.isfinite(d).sum(axis=1)
         sq = np.where(np.isfinite(d), d * d, 0.0).sum(axis=1)
         res[a:b] = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
-    motion = y - y[ref][None]
-    dt = np.asarray(out[0]).dtype
-    return (jnp.asarray(y.astype(dt)), jnp.asarray(motion.astype(dt)), jnp.asarray(R.astype(dt)),
-            jnp.asarray(t.astype(dt)), jnp.asarray(ok), jnp.asarray(res.astype(dt)),
-            jnp.asarray(status.astype(np.int32)))
 
 
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
@@ -494,9 +473,10 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     nose tip are invalid: ``valid=False``, ``status`` says why, ``rotation`` is the identity,
     ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
     missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
-    and ``translation`` are traced (changing them does not recompile), and a frame count up
-    to 4096 is padded internally (with missing frames) to one of 4 sizes per octave, so takes
-    of similar length share one compilation.
+    and ``translation`` are traced (changing them does not recompile). A take of up to 4096
+    frames is padded internally (with missing frames) to one of 4 sizes per octave and a
+    longer one runs in chunks of 4096 frames, so takes of similar length share one
+    compilation and any long take compiles nothing new.
 
     Parameters
     ----------
@@ -548,7 +528,7 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         raise ValueError(f"reference_frame must be in [0, {T}), got {ref}")
     pos = take.positions
     if is_concrete(pos):
-        ref_pts = np.asarray(pos[ref])
+        ref_pts = np.asarray(pos)[ref]
         ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
         if not ok:
             raise ValueError(f"reference_frame {ref} is not valid: {why} (rigid={list(rigid)}); "
@@ -556,17 +536,24 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         if translation == "nose" and np.isnan(ref_pts[nose_idx]).any():
             raise ValueError(f"reference_frame {ref} is not valid: the nose tip {nose!r} is "
                              "missing there; pick another frame")
-    Tb = _bucket(T)
-    if Tb > T:  # pad with missing frames so that nearby take lengths share one compilation
-        pos = jnp.concatenate([pos, jnp.full((Tb - T,) + pos.shape[1:], jnp.nan, pos.dtype)])
-    out = _normalize_kernel(pos, jnp.asarray(rigid_idx), jnp.asarray(nose_idx, jnp.int32),
-                            jnp.asarray(ref, jnp.int32), jnp.asarray(tol, pos.dtype),
-                            jnp.asarray(translation == "nose"))
-    if Tb > T:
-        out = tuple(o[:T] for o in out)
     max_gap = check_positive(max_gap, "max_gap", allow_zero=True)
-    if max_gap > 0 and is_concrete(pos):
-        out = _bridge_gaps(out, take.positions, rigid_idx, ref, take.rate, max_gap)
+    ref_pos = np.asarray(pos)[ref] if is_concrete(pos) else pos[ref]
+    # frames padded to a bucket / run in fixed chunks (_batching): NaN frames are invalid
+    y, R, t, ok, res, status = map_frames(
+        _normalize_kernel, (jnp.asarray(ref_pos), jnp.asarray(rigid_idx),
+                            jnp.asarray(nose_idx, jnp.int32), jnp.asarray(tol, pos.dtype),
+                            jnp.asarray(translation == "nose")),
+        (pos,), fill=np.nan, host=True)
+    if isinstance(y, np.ndarray):  # concrete input: bridge gaps and finish on the host
+        if max_gap > 0:
+            _bridge_gaps(y, R, t, ok, res, status, np.asarray(pos), rigid_idx, ref, take.rate,
+                         max_gap)
+        motion = y - y[ref][None]
+        out = [y, motion, R, t, ok, res, status]
+        for i in range(len(out)):  # one array at a time: each host copy is freed after it
+            out[i] = jax.device_put(out[i])
+    else:
+        out = (y, y - y[ref][None], R, t, ok, res, status)
     return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref)
 
 

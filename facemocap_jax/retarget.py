@@ -62,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._batching import DENSE_CHUNK, map_frames
 from ._checks import check_option, check_positive, float_array, index_array, is_concrete
 from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
 from .rbf import RBF_KERNELS
@@ -575,7 +576,8 @@ def _apply_batch(matrix, src_neutral, tgt_neutral, ids, w, frames):
 
 
 @jax.jit
-def _apply(cmap: CloneMap, frames):
+def _apply(offset, cmap: CloneMap, frames):
+    del offset  # frames are independent (the _batching kernel contract)
     return _apply_batch(cmap.matrix, cmap.source_neutral, cmap.target_neutral, cmap.source_ids,
                         cmap.weights, frames)
 
@@ -614,7 +616,9 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
         raise ValueError(f"frames must have the dtype of the clone map ({cmap.matrix.dtype}), "
                          f"got {f.dtype}")
     single = f.ndim == 2
-    out, ok = _apply(cmap, f[None] if single else f)
+    # padded to a bucket / fixed chunks of frames (_batching); NaN padding frames are flagged
+    out, ok = map_frames(_apply, (cmap,), (f[None] if single else f,), fill=np.nan,
+                         chunk=DENSE_CHUNK)
     if single:
         out, ok = out[0], ok[0]
     if is_concrete(ok) and not bool(np.all(np.asarray(ok))):

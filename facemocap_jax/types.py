@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._batching import DENSE_CHUNK, frame_mesh, iter_chunks
 from ._checks import check_positive, float_array, index_array, is_concrete
 
 __all__ = ["Mesh", "MarkerTake", "Databank", "Animation"]
@@ -257,12 +258,13 @@ class Databank(eqx.Module):
 
 #: Frames per chunk of :meth:`Animation.frames` / :meth:`Animation.iter_frames`: every chunk is
 #: padded to this length, so dense output compiles once whatever the take's length.
-DEFAULT_CHUNK = 256
+DEFAULT_CHUNK = DENSE_CHUNK
 
 
 @jax.jit
-def _dense_chunk(neutral, basis, coefficients):
+def _dense_chunk(offset, neutral, basis, coefficients):
     """(n, J) coefficients -> (n, V, 3) vertices; one GEMM over the flattened basis."""
+    del offset  # frames are independent (the _batching kernel contract)
     v = neutral.shape[0]
     j = basis.shape[0]
     if j == 0:
@@ -414,31 +416,32 @@ class Animation(eqx.Module):
                              f"start={start}, stop={stop}")
         return start, stop
 
-    def iter_frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK
-                    ) -> Iterator[tuple[int, np.ndarray]]:
+    def iter_frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK, devices=None,
+                    mesh=None) -> Iterator[tuple[int, np.ndarray]]:
         """Dense vertices in chunks: yields ``(first_frame, (n, V, 3) numpy array)``.
 
         Every chunk is computed at the fixed length ``chunk`` (the last one padded), so one
-        compilation serves any take; memory is bounded by one chunk.
+        compilation serves any take; memory is bounded by one chunk. ``devices`` (a count of
+        local devices or a sequence of devices) or ``mesh`` (a 1-D ``jax.sharding.Mesh``) shard
+        the frames of each step over several devices (``chunk`` frames per device), the basis
+        replicated; see docs/scaling.md.
         """
         chunk = check_positive(chunk, "chunk", integer=True)
         start, stop = self._range(start, stop)
-        j = self.n_basis
-        for a in range(start, stop, chunk):
-            b = min(a + chunk, stop)
-            c = self.coefficients[a:b]
-            if b - a < chunk:
-                c = jnp.concatenate([c, jnp.zeros((chunk - (b - a), j), c.dtype)])
-            out = np.asarray(_dense_chunk(self.neutral, self.basis, c))[: b - a]
+        coeff = np.asarray(self.coefficients)[start:stop]
+        for a, b, out in iter_chunks(_dense_chunk, (self.neutral, self.basis), (coeff,), fill=0,
+                                     chunk=chunk, fixed=True, mesh=frame_mesh(devices, mesh)):
             if self.offsets is not None:
-                out = out + np.asarray(self.offsets[a:b])
-            yield a, out
+                out = out + np.asarray(self.offsets)[start + a: start + b]
+            yield start + a, out
 
-    def frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
-        """Dense vertices of frames ``[start, stop)``, (n, V, 3), computed chunk by chunk."""
+    def frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK, devices=None,
+               mesh=None) -> np.ndarray:
+        """Dense vertices of frames ``[start, stop)``, (n, V, 3), computed chunk by chunk
+        (``devices`` / ``mesh`` as in :meth:`iter_frames`)."""
         start, stop = self._range(start, stop)
         out = np.empty((stop - start, self.n_vertices, 3), np.dtype(self.neutral.dtype))
-        for a, block in self.iter_frames(start, stop, chunk=chunk):
+        for a, block in self.iter_frames(start, stop, chunk=chunk, devices=devices, mesh=mesh):
             out[a - start: a - start + block.shape[0]] = block
         return out
 
