@@ -133,7 +133,7 @@ class _Policy(NamedTuple):
 
 
 _POLICY: contextvars.ContextVar[_Policy] = contextvars.ContextVar("facemocap_frame_policy",
-                                                                  default=_Policy())
+                                                                  default=_Policy())  # noqa: B039 (immutable)
 
 
 @contextlib.contextmanager

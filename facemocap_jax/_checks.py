@@ -63,10 +63,12 @@ def float_array(x, name: str, shape: Sequence | None = None, *, what: str | None
         raise ValueError(f"{name} must be a real float array, got dtype {x.dtype}")
     if shape is not None:
         check_shape(x, name, shape, what=what)
-    if jnp.issubdtype(x.dtype, jnp.floating) and jnp.dtype(x.dtype).itemsize >= 4:
-        out = jnp.asarray(x)
-    else:  # integers, booleans and half precision (float16, bfloat16) -> the default float
-        out = jnp.asarray(x, dtype=default_float())
+    keep = jnp.issubdtype(x.dtype, jnp.floating) and jnp.dtype(x.dtype).itemsize >= 4
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        out = jnp.asarray(x) if keep else jnp.asarray(x, dtype=default_float())
+    else:  # host data: one device_put (jnp.asarray compiles a copy per shape and copies twice)
+        # integers, booleans and half precision (float16, bfloat16) -> the default float
+        out = jax.device_put(np.asarray(x) if keep else np.asarray(x, dtype=default_float()))
     if finite and is_concrete(out) and out.size:
         arr = np.asarray(out)
         bad = ~np.isfinite(arr) if not allow_nan else np.isinf(arr)

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
+from ._batching import frame_mesh, frame_policy
 from ._checks import check_option, check_positive, float_array
 from .blending import blend_features, ga_blend, lsq_blend
 from .markers import MAX_GAP_SECONDS, normalize_markers, scale_factor, select_reference_frame
@@ -29,6 +30,9 @@ from .retarget import clone_motion
 from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
+
+#: Frames per block of the host-side glue (float64 temporaries of one block).
+_HOST_BLOCK = 65536
 
 
 class Reconstruction(NamedTuple):
@@ -139,7 +143,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                 key=None, generations: int = 70, offspring_per_generation: int = 1,
                 scale: float | None = None, align: bool = True, scale_pairs=None,
                 performer_neutral: Mesh | None = None,
-                max_gap: float = MAX_GAP_SECONDS) -> Reconstruction:
+                max_gap: float = MAX_GAP_SECONDS, progress: bool = False, devices=None,
+                mesh=None) -> Reconstruction:
     """Reconstruct dense facial animation from a marker take.
 
     Parameters
@@ -177,10 +182,29 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     max_gap : float
         Seconds of missing rigid markers bridged by interpolating the head pose (see
         :func:`~facemocap_jax.normalize_markers`; 0 turns it off).
+    progress : bool, default False
+        Show a tqdm progress bar over the frames of each stage (normalize, solve, features).
+    devices : int or sequence of jax.Device, optional
+        Shard the frame axis of every per-frame stage over these devices (a count of local
+        devices, or the devices); the databank is replicated. Results equal the single-device
+        ones (to float tolerance; the GA bit for bit). See docs/scaling.md.
+    mesh : jax.sharding.Mesh, optional
+        Instead of ``devices``: a 1-D mesh (e.g. over every host's devices after
+        ``jax.distributed.initialize()``).
 
     Returns
     -------
     Reconstruction
+
+    Notes
+    -----
+    Every per-frame stage (normalization, the solve, the solved markers) runs in fixed-size
+    chunks of frames (4096; 256 for the GA), the last one padded with missing frames: any take
+    length reuses the programs compiled for the first take (same databank and options), and
+    at most one chunk of solver intermediates is alive at a time. What is kept is linear in
+    ``T``: the targets and solved markers ``(T, M, 3)``, the coefficients ``(T, K)`` and the
+    per-frame records (a 1-hour take at 120 Hz with 41 markers stays under 2 GB; see
+    docs/scaling.md).
     """
     if not isinstance(take, MarkerTake):
         raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
@@ -205,7 +229,42 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                          f"{missing} (take has {list(take.names)})")
     if reference_frame == "auto":
         reference_frame = select_reference_frame(take, rigid=rigid)
+    mesh = frame_mesh(devices, mesh)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=take.n_frames, unit="frame", desc="normalize")
+    # Every per-frame stage runs in full fixed-size chunks (_batching): any take length reuses
+    # the same compiled programs, and one chunk of solver intermediates is alive at a time.
+    with frame_policy(fixed=True, mesh=mesh, progress=bar):
+        try:
+            return _reconstruct(take, databank, bar, rigid=rigid, nose=nose,
+                                reference_frame=reference_frame, translation=translation,
+                                solver=solver, constraint=constraint, key=key,
+                                generations=generations,
+                                offspring_per_generation=offspring_per_generation, scale=scale,
+                                align=align, scale_pairs=scale_pairs,
+                                performer_neutral=performer_neutral, max_gap=max_gap,
+                                present=present)
+        finally:
+            if bar is not None:
+                bar.close()
+
+
+def _stage(bar, name: str, total: int) -> None:
+    if bar is not None:
+        bar.reset(total=total)
+        bar.set_description(name)
+
+
+def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translation, solver,
+                 constraint, key, generations, offspring_per_generation, scale, align,
+                 scale_pairs, performer_neutral, max_gap, present) -> Reconstruction:
+    """The body of :func:`reconstruct` (arguments checked). T-sized work runs in the stages'
+    fixed-size chunks or in numpy on the host, so no program depends on the take's length."""
     t0 = time.perf_counter()
+    n_frames = take.n_frames
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
                              translation=translation, max_gap=max_gap)
     jax.block_until_ready(norm.motion)
@@ -215,10 +274,9 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     have = np.asarray([n in take.names for n in databank.feature_names])
     cols = np.asarray([take.index(n) if n in take.names else 0 for n in databank.feature_names],
                       dtype=np.int64)
-    stab = np.where(have[None, :, None], np.asarray(norm.stabilized)[:, cols], np.nan)
-    motion = np.where(have[None, :, None], np.asarray(norm.motion)[:, cols], np.nan)
     model = np.asarray(databank.neutral)[np.asarray(databank.feature_idx)]
-    mocap_neutral = stab[reference_frame]
+    mocap_neutral = np.where(have[:, None], np.asarray(norm.stabilized)[reference_frame][cols],
+                             np.nan)
 
     if scale is None:
         pairs = mpeg4.SCALE_PAIRS if scale_pairs is None else scale_pairs
@@ -234,41 +292,62 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         scale = float(scale_factor(mocap_neutral, model, pairs, names=databank.feature_names))
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     dt = np.asarray(databank.neutral).dtype
-    targets = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, motion)).astype(dt)
-    targets = jnp.asarray(targets)
+    # targets = neutral features + S R motion, on the host in blocks (float64 temporaries of
+    # one block only)
+    motion = np.asarray(norm.motion)
+    targets = np.empty((n_frames, len(have), 3), dt)
+    for a in range(0, n_frames, _HOST_BLOCK):
+        b = min(a + _HOST_BLOCK, n_frames)
+        mo = np.where(have[None, :, None], motion[a:b][:, cols], np.nan)
+        targets[a:b] = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(dt)
+    norm_valid = np.asarray(norm.valid)
+    residual, norm_status = norm.residual, jnp.asarray(norm.status)
+    del norm, motion  # the stabilized markers and the motion are not kept
 
     # Solve on the feature points the take has (the solvers' unmasked fast path); the result's
     # targets keep NaN for the others.
     solve_bank = databank
+    solve_targets = targets
     if not have.all():
         solve_bank = Databank(neutral=databank.neutral, examples=databank.examples,
                               faces=databank.faces,
                               feature_idx=np.asarray(databank.feature_idx)[have],
                               feature_names=tuple(present), example_names=databank.example_names)
-    solve_targets = targets[:, np.flatnonzero(have)]
+        solve_targets = targets[:, np.flatnonzero(have)]
+    _stage(bar, "solve", n_frames)
     if solver == "ga":
         res = ga_blend(solve_bank, solve_targets, key=key, generations=generations,
                        offspring_per_generation=offspring_per_generation)
     else:
         res = lsq_blend(solve_bank, solve_targets, constraint=constraint)
-    valid = jnp.asarray(norm.valid) & jnp.asarray(res.valid)
-    weights = jnp.where(valid[:, None], res.weights, jnp.zeros((), res.weights.dtype))
+    del solve_targets
+    ok = np.asarray(res.valid)
+    valid = norm_valid & ok
+    w = np.asarray(res.weights)
+    weights = jax.device_put(np.where(valid[:, None], w, np.zeros((), w.dtype)))
+    fit = np.asarray(res.fitness)
+    fitness = np.where(valid, fit, np.full((), np.nan, fit.dtype))
+    status = (np.asarray(res.status, np.int32) if hasattr(res, "status")
+              else np.where(ok, 0, 2).astype(np.int32))
+    del res, w
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
-    status = jnp.asarray(res.status, jnp.int32) if hasattr(res, "status") else jnp.where(
-        res.valid, 0, 2).astype(jnp.int32)
+    _stage(bar, "features", n_frames)
+    solved = blend_features(databank, weights)
+    targets = jax.device_put(targets)
+    valid = jax.device_put(valid)
     basis = databank.examples - databank.neutral[None]
     anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
                      basis_names=databank.example_names, valid=valid, markers=targets,
-                     solved_markers=blend_features(databank, weights),
-                     marker_names=databank.feature_names,
-                     fitness=jnp.where(valid, res.fitness, jnp.nan), status=status)
+                     solved_markers=solved, marker_names=databank.feature_names,
+                     fitness=jax.device_put(fitness), status=status)
     performer = None
     if performer_neutral is not None:
         # cloning is linear in the displacement at every vertex: clone the K example deltas
         # once, not the T frames
         source = Mesh(databank.neutral, databank.faces)
-        cloned = jnp.asarray(clone_motion(source, databank.examples, performer_neutral))
+        with frame_policy(fixed=False):  # K frames, not the take's: no full chunks
+            cloned = jnp.asarray(clone_motion(source, databank.examples, performer_neutral))
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)
@@ -278,5 +357,5 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     return Reconstruction(animation=anim, performer=performer, fitness=anim.fitness,
                           valid=valid, targets=targets, scale=scale,
                           rotation=jnp.asarray(rot.astype(dt)),
-                          reference_frame=int(reference_frame), rigid_residual=norm.residual,
-                          normalize_status=jnp.asarray(norm.status), timings=timings)
+                          reference_frame=int(reference_frame), rigid_residual=residual,
+                          normalize_status=norm_status, timings=timings)

@@ -4,19 +4,18 @@ Blender, npz, csv, c3d, OBJ folders), the reconstruction's linear performer basi
 from __future__ import annotations
 
 import json
-import logging
 import os
 import shutil
 import subprocess
 import sys
 import textwrap
-from contextlib import contextmanager
 from pathlib import Path
 
 import hypothesis.strategies as st
 import jax
 import numpy as np
 import pytest
+from _compile import compile_log
 from hypothesis import given, settings
 
 import facemocap_jax as fm
@@ -33,32 +32,6 @@ def _need(ok: bool, what: str):
         if REQUIRE_TOOLS:
             pytest.fail(f"{what} is required in CI (installed by .ci/run)")
         pytest.skip(f"{what} not installed")
-
-
-@contextmanager
-def compile_log():
-    """Collect the names of the functions XLA compiles inside the block (JAX's compile log)."""
-    names: list[str] = []
-
-    class _H(logging.Handler):
-        def emit(self, record):
-            msg = record.getMessage()
-            if "Finished XLA compilation of" in msg or "Compiling " in msg:
-                names.append(msg)
-
-    h = _H(level=logging.DEBUG)
-    loggers = [logging.getLogger("jax._src.dispatch"), logging.getLogger("jax._src.interpreters.pxla")]
-    old = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.addHandler(h)
-        lg.setLevel(logging.DEBUG)
-    with jax.log_compiles(True):
-        try:
-            yield names
-        finally:
-            for lg, lv in zip(loggers, old):
-                lg.removeHandler(h)
-                lg.setLevel(lv)
 
 
 @pytest.fixture(scope="module")
