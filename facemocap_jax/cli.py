@@ -5,9 +5,11 @@
     facemocap demo [--out DIR] [--frames N] [--solver ga|lsq] [--seed S]
     facemocap info FILE...
     facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
-    facemocap convert IN OUT
+    facemocap convert IN OUT [--dense]
     facemocap reconstruct TAKE... --databank ict:PATH|synthetic -o anim.glb|FOLDER [...]
+        [--scheduler local|ADDRESS]
     facemocap view anim.glb|anim.npz
+    facemocap bench [--quick] [...]
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
 never as a traceback.
@@ -39,6 +41,9 @@ def _cmd_demo(args) -> int:
     from .pipeline import reconstruct
     from .report import save_report
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
     t0 = time.perf_counter()
     face = datasets.synthetic_face(identity=0)
     bank = databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
@@ -54,9 +59,6 @@ def _cmd_demo(args) -> int:
     print(f"take: {st.take.n_frames} frames x {st.take.n_markers} markers at {st.take.rate:g} Hz "
           f"(noise {args.noise:g} cm, {args.missing:.0%} missing, random head motion)")
     rows = []
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
     out.mkdir(parents=True, exist_ok=True)
     for solver in (["ga", "lsq"] if args.solver == "both" else [args.solver]):
         rec = reconstruct(st.take, bank, solver=solver, key=jax.random.key(args.seed),
@@ -105,6 +107,8 @@ def _cmd_info(args) -> int:
                                                     for n, f in zip(take.names, missing)))
 
     for p in args.files:
+        if Path(p).is_dir():
+            raise ValueError(f"{p!r} is a folder; give the files in it")
         suffix = Path(p).suffix.lower()
         if suffix in (".c3d", ".trc", ".csv"):
             describe(p, load_markers(p))
@@ -130,6 +134,7 @@ def _cmd_normalize(args) -> int:
     from .markers import normalize_markers, select_reference_frame
     from .types import MarkerTake
 
+    _file_out(args.out, "--out", ".c3d, .trc or .csv")
     take = load_markers(args.take)
     ref = select_reference_frame(take, rigid=args.rigid) if args.reference == "auto" \
         else _int_arg(args.reference, "--reference")
@@ -145,12 +150,31 @@ def _cmd_normalize(args) -> int:
     return 0
 
 
-def _cmd_convert(args) -> int:
-    from .io import load_markers, save_markers
+def _file_out(path: str, name: str, kinds: str) -> None:
+    if Path(path).is_dir():
+        raise ValueError(f"{name} names the folder {path!r}; give a file name ({kinds})")
 
-    take = load_markers(args.input)
-    save_markers(take, args.output)
-    print(f"wrote {args.output}: {take.n_frames} frames x {take.n_markers} markers")
+
+def _cmd_convert(args) -> int:
+    from .io import load_animation, load_markers, save_animation, save_markers
+
+    src, dst = Path(args.input), Path(args.output)
+    anim = None
+    if src.suffix.lower() in (".glb", ".gltf"):
+        anim = load_animation(src)
+    elif src.suffix.lower() == ".npz" and dst.suffix.lower() not in (".c3d", ".trc", ".csv"):
+        anim = load_animation(src)  # an npz take converts to .c3d/.trc/.csv only
+    if anim is None:
+        if args.dense:
+            raise ValueError("--dense is for animations written to .npz")
+        _file_out(args.output, "the output", ".c3d, .trc or .csv")
+        take = load_markers(src)
+        save_markers(take, dst)
+        print(f"wrote {args.output}: {take.n_frames} frames x {take.n_markers} markers")
+        return 0
+    files = save_animation(anim, dst, dense=args.dense)
+    where = args.output if len(files) == 1 else f"{len(files)} files in {args.output}"
+    print(f"wrote {where}: {anim.n_frames} frames x {anim.n_vertices} vertices")
     return 0
 
 
@@ -213,6 +237,23 @@ def _cmd_reconstruct(args) -> int:
     bank = _load_databank(args.databank)
     performer = load_mesh(args.performer) if args.performer else None
     ref = args.reference if args.reference == "auto" else _int_arg(args.reference, "--reference")
+    if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
+        from .batch import _summary_table, reconstruct_many
+
+        if args.report_png:
+            raise ValueError("--report-png is not available with --scheduler (use --report)")
+        records = reconstruct_many(
+            args.take, bank, out=outs, client=None if args.scheduler == "local" else
+            args.scheduler, n_workers=args.workers, rename=args.rename,
+            report=bool(args.report), progress=sys.stderr.isatty(), rigid=args.rigid,
+            nose=args.nose, reference_frame=ref, translation=args.translation,
+            solver=args.solver, constraint=args.constraint, key=jax.random.key(args.seed),
+            generations=args.generations, performer_neutral=performer)
+        for r in records:
+            if r["status"] != "ok":
+                print(f"facemocap reconstruct: {r['path']}: error: {r['error']}", file=sys.stderr)
+        print(_summary_table(records))
+        return 1 if any(r["status"] != "ok" for r in records) else 0
     rows, failed = [], 0
     bar = _progress(len(args.take), "takes")
     for path, out in zip(args.take, outs):
@@ -239,7 +280,7 @@ def _cmd_reconstruct(args) -> int:
                          report["residual_mm"]["rms"], time.perf_counter() - t0, str(out)))
         except (ValueError, OSError) as err:
             failed += 1
-            print(f"facemocap reconstruct: {path}: error: {err}", file=sys.stderr)
+            print(f"facemocap reconstruct: {path}: error: {_message(err)}", file=sys.stderr)
             rows.append((path, "FAILED", 0, 0.0, None, time.perf_counter() - t0, ""))
         bar.update(1)
     bar.close()
@@ -265,10 +306,25 @@ def _int_arg(value: str, name: str) -> int:
 
 
 def _cmd_view(args) -> int:
+    import json
+
     from .io import load_animation, save_animation
-    from .viewer import view_main
+    from .viewer import save_viewer, view_main
 
     p = Path(args.file)
+    if args.report:
+        report = json.loads(Path(args.report).read_text())
+        html = Path(args.out) if args.out else p.with_suffix(".html")
+        if p.suffix.lower() == ".npz":
+            save_viewer(load_animation(p), html, title=p.stem, report=report)
+        else:
+            save_viewer(p, html, report=report)
+        if not args.no_browser:
+            import webbrowser
+
+            webbrowser.open(html.resolve().as_uri())
+        print(f"wrote {html}")
+        return 0
     if p.suffix.lower() == ".npz":
         import tempfile
 
@@ -335,21 +391,69 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
             s.add_argument("--format", default="glb", choices=("glb", "gltf", "npz", "csv", "c3d"),
                            help="output format when --out is a folder")
-            s.add_argument("--report", help="write the take report (JSON) here")
+            s.add_argument("--report", help="write the take report (JSON) here (with "
+                           "--scheduler: next to each output)")
             s.add_argument("--report-png", help="write a summary figure (PNG) here")
+            s.add_argument("--scheduler", metavar="ADDRESS",
+                           help="run one task per take on a Dask cluster: 'local' (worker "
+                           "processes on this machine) or a scheduler address "
+                           "(tcp://host:8786); needs facemocap_jax[cluster]")
+            s.add_argument("--workers", type=int, default=None,
+                           help="worker processes of --scheduler local (default: one per core)")
             s.set_defaults(func=_cmd_reconstruct)
 
-    c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv")
+    c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv, or "
+                       "an animation (.glb, .gltf, .npz) to .glb, .gltf, .npz, .csv, .c3d or a "
+                       "folder of OBJ frames")
     c.add_argument("input")
     c.add_argument("output")
+    c.add_argument("--dense", action="store_true",
+                   help="animation to .npz: dense vertices per frame instead of the linear form")
     c.set_defaults(func=_cmd_convert)
 
     v = sub.add_parser("view", help="open an animation (.glb or .npz) in a browser viewer")
     v.add_argument("file")
     v.add_argument("--out", help="HTML page to write (default next to the file)")
     v.add_argument("--no-browser", action="store_true", help="only write the page")
+    v.add_argument("--report", help="a take report (JSON) to show in the page")
     v.set_defaults(func=_cmd_view)
+
+    b = sub.add_parser("bench", help="run the benchmarks: one table and a JSON file (python -m "
+                       "benchmarks in a source checkout)")
+    b.add_argument("--quick", action="store_true", help="smoke run, small sizes (< 1 minute)")
+    b.add_argument("--only", help="comma-separated stages (markers,rbf,subdivision,projection,"
+                   "blending,retarget,pipeline,memory)")
+    b.add_argument("--devices", help="also run the reconstruct rows on N host devices, e.g. 1,2,4")
+    b.add_argument("--json", help="JSON file to write (default benchmarks/results/"
+                   "<machine>-<date>.json)")
+    b.add_argument("--machine", help="machine name in the JSON file name")
+    b.set_defaults(func=_cmd_bench)
     return p
+
+
+def _cmd_bench(args) -> int:
+    folder = Path(__file__).resolve().parents[1] / "benchmarks"
+    if not (folder / "__main__.py").is_file():
+        raise ValueError(f"the benchmarks are not in this install ({folder} is missing): they "
+                         "ship with the source checkout; run facemocap bench from it")
+    sys.path.insert(0, str(folder))
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_facemocap_benchmarks", folder / "__main__.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    argv = ["--quick"] if args.quick else []
+    for opt in ("only", "devices", "json", "machine"):
+        if getattr(args, opt):
+            argv += [f"--{opt}", getattr(args, opt)]
+    return mod.run(argv)
+
+
+def _message(err: Exception) -> str:
+    """One line for a ValueError or OSError (no errno prefix; the file when the OS names it)."""
+    if isinstance(err, OSError) and err.strerror:
+        return err.strerror + (f": {err.filename!r}" if err.filename else "")
+    return str(err).replace("\n", " ")
 
 
 def main(argv=None) -> int:
@@ -357,9 +461,7 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except (ValueError, OSError) as err:
-        msg = err.strerror + (f": {err.filename!r}" if err.filename else "") \
-            if isinstance(err, OSError) and err.strerror else str(err)
-        print(f"facemocap {args.command}: error: {msg}", file=sys.stderr)
+        print(f"facemocap {args.command}: error: {_message(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"facemocap {args.command}: interrupted", file=sys.stderr)

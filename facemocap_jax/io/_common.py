@@ -119,43 +119,80 @@ def _check_size(tmp: str, path: Path, expected: int) -> None:
 
 
 @contextmanager
-def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> Iterator[str]:
-    """Yield a temporary file name next to ``path``; move it onto ``path`` on success.
+def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None] | None]
+                    ) -> Iterator[list[str]]:
+    """Yield one temporary file name next to each of ``paths``; when the body is done, flush
+    and ``verify`` every one, and only then move each onto its path (so files written together,
+    a .gltf and its .bin, are replaced together or not at all).
 
-    After the body the temp file is flushed to disk and ``verify(tmp)`` (when given) checks it;
-    only then does it replace ``path``. On any error, KeyboardInterrupt or SIGTERM the temp file
-    is removed and ``path`` is unchanged; a SIGTERM is then passed on to the handler that was
-    installed before (by default it ends the process).
+    On any error, KeyboardInterrupt or SIGTERM the temp files are removed and ``paths`` are
+    unchanged; an OS error (disk full, ...) names the destination. A SIGTERM is then passed on
+    to the handler that was installed before (by default it ends the process).
     """
-    tmp = None
+    tmps: list[str] = []
     try:
         with _term_guard():
-            fd, tmp = tempfile.mkstemp(dir=str(path.parent) if str(path.parent) else ".",
-                                       prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
-            os.close(fd)
-            yield tmp
-            _fsync(tmp)
-            if verify is not None:
-                verify(tmp)
-            os.chmod(tmp, 0o666 & ~_umask())
-            os.replace(tmp, path)
+            for path in paths:
+                folder = str(path.parent) if str(path.parent) else "."
+                try:
+                    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.",
+                                               suffix=".tmp" + path.suffix)
+                except OSError as err:  # read-only folder, ...: name the destination
+                    raise type(err)(err.errno, f"cannot write {str(path)!r}: cannot create a "
+                                    f"file in the folder {folder!r} ({err.strerror})") from None
+                os.close(fd)
+                tmps.append(tmp)
+            try:
+                yield list(tmps)
+                for tmp in tmps:
+                    _fsync(tmp)
+            except OSError as err:
+                if err.errno is None or err.filename is not None and err.filename not in tmps:
+                    raise
+                raise type(err)(err.errno, f"writing {', '.join(repr(str(p)) for p in paths)} "
+                                f"failed ({err.strerror}); the destination is unchanged") \
+                    from None
+            for tmp, check in zip(tmps, verify):
+                if check is not None:
+                    check(tmp)
+            mode = 0o666 & ~_umask()
+            for tmp in tmps:
+                os.chmod(tmp, mode)
+            for tmp, path in zip(tmps, paths):
+                os.replace(tmp, path)
     except BaseException as err:
-        if tmp is not None:
+        for tmp in tmps:
             try:
                 os.unlink(tmp)
             except FileNotFoundError:
                 pass
         if isinstance(err, _Terminated):
             signal.raise_signal(err.signum)  # the previous handler runs (default: terminate)
-            raise InterruptedError(f"writing {str(path)!r} was interrupted by signal "
+            raise InterruptedError(f"writing {str(paths[0])!r} was interrupted by signal "
                                    f"{err.signum}; the destination is unchanged") from None
         raise
 
 
+@contextmanager
+def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> Iterator[str]:
+    """Yield a temporary file name next to ``path``; move it onto ``path`` on success
+    (:func:`_atomic_targets` with one file: flushed, ``verify(tmp)``, then ``os.replace``)."""
+    with _atomic_targets([path], [verify]) as tmps:
+        yield tmps[0]
+
+
+def _atomic_write_files(items: Sequence[tuple[Path, bytes]]) -> None:
+    """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked."""
+    paths = [p for p, _ in items]
+    checks = [lambda tmp, p=p, n=len(d): _check_size(tmp, p, n) for p, d in items]
+    with _atomic_targets(paths, checks) as tmps:
+        for tmp, (_, data) in zip(tmps, items):
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with _atomic_target(path, lambda tmp: _check_size(tmp, path, len(data))) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
+    _atomic_write_files([(path, data)])
 
 
 def _suffix(path: Path, allowed: Sequence[str], what: str) -> str:
@@ -209,9 +246,27 @@ def read_npz(p: Path, keys: Sequence[str], error=ValueError, *, optional: Sequen
                         f"{missing} (it has {sorted(z.files)})")
         names = z.files if optional == "*" else [k for k in (*keys, *optional) if k in z.files]
         try:
+            for k in names:
+                _check_npy_size(z.zip, k)
             return {k: z[k] for k in names}
         except Exception as err:
             raise error(f"{pre}cannot read {str(p)!r} ({err})") from None
+
+
+def _check_npy_size(zf, key: str) -> None:
+    """The array ``key`` of an npz archive declares no more bytes than its entry holds (so a
+    corrupt header cannot make numpy allocate terabytes before the read fails)."""
+    info = zf.getinfo(key + ".npy")
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)  # 2.0 and 3.0: the same layout
+        shape, _, dtype = read(fh)
+        head = fh.tell() if fh.seekable() else 0
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if dtype.hasobject or need > info.file_size - head:
+        raise ValueError(f"the array {key!r} declares shape {shape} of {dtype} ({need} bytes) "
+                         f"but its entry holds {info.file_size - head} bytes")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -248,10 +303,24 @@ def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError)
     return _UNITS_TO_CM[fu] / _UNITS_TO_CM[units]
 
 
-def _finish(pos64: np.ndarray, names, rate, factor: float) -> MarkerTake:
-    pos = pos64 * factor
+def _finish(pos64: np.ndarray, names, rate, factor: float, path: Path) -> MarkerTake:
+    """The take of a marker file: scaled, a sample with a NaN coordinate all NaN, in the
+    default float; values beyond its range and a bad take (duplicate names, ...) are errors
+    naming the file."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        pos = (pos64 * factor).astype(default_float())
     pos[np.isnan(pos).any(axis=-1)] = np.nan
-    return MarkerTake(pos.astype(default_float()), tuple(names), rate)
+    inf = np.isinf(pos).any(axis=-1)
+    if inf.any():
+        t, m = (int(i) for i in np.argwhere(inf)[0])
+        raise MarkerFormatError(
+            f"{str(path)!r}: {int(inf.sum())} samples are infinite or beyond the {pos.dtype} "
+            f"range once scaled (first: frame {t + 1}, marker {names[m]!r}, file value "
+            f"{pos64[t, m].tolist()})")
+    try:
+        return MarkerTake(pos, tuple(names), rate)
+    except ValueError as err:
+        raise MarkerFormatError(f"{str(path)!r}: {err}") from None
 
 
 def _unique_names(labels: Sequence[str]) -> list[str]:
@@ -271,6 +340,13 @@ def _scaled_for_write(pos: np.ndarray, units: str) -> np.ndarray:
     check_option(units, "units", tuple(_UNITS_TO_CM))
     if units == "cm":
         return pos
-    return (pos.astype(np.float64) / _UNITS_TO_CM[units]).astype(pos.dtype)
+    scaled = pos.astype(np.float64) / _UNITS_TO_CM[units]
+    big = np.abs(scaled) > np.finfo(pos.dtype).max
+    if big.any():
+        t, m = (int(i) for i in np.argwhere(big.any(axis=-1))[0])
+        raise ValueError(f"take positions exceed the {pos.dtype} range once converted to "
+                         f"{units} ({int(big.any(axis=-1).sum())} samples; first: frame {t}, "
+                         f"marker {m}, {pos[t, m].tolist()} cm)")
+    return scaled.astype(pos.dtype)
 
 
