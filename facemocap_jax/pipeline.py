@@ -338,13 +338,12 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     weights = jax.device_put(np.where(valid[:, None], w, np.zeros((), w.dtype)))
     fit = np.asarray(res.fitness)
     fitness = np.where(valid, fit, np.full((), np.nan, fit.dtype))
-    status = (np.asarray(res.status, np.int32) if hasattr(res, "status")
-              else np.where(ok, 0, 2).astype(np.int32))
+    # one status per frame: why normalization failed, else what the solver did
+    status = jnp.asarray(np.where(norm_valid, np.asarray(res.status, np.int32),
+                                  np.asarray(norm_status, np.int32)))
     del res, w
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
-    # one status per frame: why normalization failed, else what the solver did
-    status = jnp.where(jnp.asarray(norm.valid), res.status, jnp.asarray(norm.status, jnp.int32))
     _stage(bar, "features", n_frames)
     solved = blend_features(databank, weights)
     targets = jax.device_put(targets)

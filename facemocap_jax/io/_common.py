@@ -8,6 +8,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -184,7 +185,7 @@ def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> I
 def _atomic_write_files(items: Sequence[tuple[Path, bytes]]) -> None:
     """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked."""
     paths = [p for p, _ in items]
-    checks = [lambda tmp, p=p, n=len(d): _check_size(tmp, p, n) for p, d in items]
+    checks = [partial(_check_size, path=p, expected=len(d)) for p, d in items]
     with _atomic_targets(paths, checks) as tmps:
         for tmp, (_, data) in zip(tmps, items):
             with open(tmp, "wb") as fh:
