@@ -80,8 +80,7 @@ def case(entry: str, tried: str, fn) -> None:
 
 def _short(s: str, n: int) -> str:
     s = " ".join(s.split()).replace("|", "\\|")
-    for d in (TMP, str(TMP)):
-        s = s.replace(str(d) + "/", "")
+    s = s.replace(str(TMP) + "/", "").replace(str(TMP), "<folder>")
     return s if len(s) <= n else s[: n - 3] + "..."
 
 

@@ -93,7 +93,7 @@ def _corrupt(b: bytes, rng) -> bytes:
     elif kind == 4:  # characters a text format is made of
         for _ in range(int(rng.integers(1, 5))):
             b[rng.integers(n)] = int(rng.choice(list(b"0123456789-.e+ \n\tnaif,")))
-    else:  # 8 random bytes near the end (binary bodies, zip directories)
+    else:  # 8 consecutive random bytes (a word of a binary body, a zip header)
         i = int(rng.integers(max(1, n - 200)))
         b[i:i + 8] = rng.integers(256, size=8).astype(np.uint8).tobytes()
     return bytes(b)

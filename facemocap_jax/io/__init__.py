@@ -20,10 +20,10 @@ exist.
 
 Formats
 -------
-Meshes: OBJ and OFF (own readers/writers, so the vertex count and order are exactly the file's
-``v`` lines; polygons are fan-triangulated ``(0, 1, 2), (0, 2, 3), ...``), PLY, GLB/glTF and STL
-through trimesh with ``process=False`` (STL stores no shared vertices: bit-identical corner
-positions are merged in order of first appearance).
+Meshes: OBJ, OFF, PLY and STL (own readers, so the vertex count and order are exactly the
+file's; polygons are fan-triangulated ``(0, 1, 2), (0, 2, 3), ...``; STL stores no shared
+vertices: bit-identical corner positions are merged in order of first appearance), GLB/glTF
+through trimesh with ``process=False``. Faces that repeat a vertex are refused (STL: dropped).
 
 Markers: C3D (own reader and writer, tested against ezc3d; Intel, DEC and MIPS files, takes
 longer than 65,535 frames), TRC (OpenSim / Motion Analysis), CSV (layout in :func:`load_marker_csv`)

@@ -184,7 +184,8 @@ def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> I
 def _atomic_write_files(items: Sequence[tuple[Path, bytes]]) -> None:
     """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked."""
     paths = [p for p, _ in items]
-    checks = [lambda tmp, p=p, n=len(d): _check_size(tmp, p, n) for p, d in items]
+    sizes = [len(d) for _, d in items]
+    checks = [lambda tmp, p=p, n=n: _check_size(tmp, p, n) for p, n in zip(paths, sizes)]
     with _atomic_targets(paths, checks) as tmps:
         for tmp, (_, data) in zip(tmps, items):
             with open(tmp, "wb") as fh:

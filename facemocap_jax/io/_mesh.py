@@ -1,4 +1,4 @@
-"""Meshes: OBJ and OFF (own readers/writers), PLY (own binary writer), GLB/glTF and STL (trimesh)."""
+"""Meshes: OBJ, OFF, PLY and STL (own readers; own OBJ/OFF/PLY writers), GLB/glTF (trimesh)."""
 
 from __future__ import annotations
 
@@ -521,12 +521,14 @@ def load_mesh(path) -> Mesh:
     Parameters
     ----------
     path : str or os.PathLike
-        ``.obj``, ``.off``, ``.ply``, ``.glb``, ``.gltf`` or ``.stl``. OBJ/OFF are read by a
-        small reader of our own (``v``/``f`` lines; texture/normal indices are ignored, negative
-        indices allowed, polygons fan-triangulated); the others through
-        ``trimesh.load(..., process=False, maintain_order=True)``. A scene with several meshes
-        is concatenated in the order of its geometries, node transforms applied. STL has no
-        shared vertices: bit-identical corner positions are merged in order of first use.
+        ``.obj``, ``.off``, ``.ply``, ``.glb``, ``.gltf`` or ``.stl``. OBJ/OFF/PLY/STL are read
+        by small readers of our own (OBJ ``v``/``f`` lines: texture/normal indices are ignored,
+        negative indices allowed; PLY ASCII or binary of either byte order; polygons
+        fan-triangulated), GLB/glTF through ``trimesh.load(..., process=False,
+        maintain_order=True)``: a scene with several meshes is concatenated in the order of its
+        geometries, node transforms applied. STL has no shared vertices: bit-identical corner
+        positions are merged in order of first use, and triangles that come out degenerate (two
+        corners at one point) are dropped with a ``UserWarning``.
 
     Returns
     -------
@@ -538,7 +540,9 @@ def load_mesh(path) -> Mesh:
     FileNotFoundError
         No such file.
     MeshFormatError
-        Unreadable file, bad indices, or no triangles.
+        Unreadable file, bad indices, a face that repeats a vertex, a coordinate that is not
+        finite in float32, or no triangles; the message names the file (and the line or the
+        face).
     """
     p = _read_path(path, "mesh file")
     ext = _suffix(p, _MESH_FORMATS, "mesh")
