@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._checks import check_option, check_positive, float_array
+from ._checks import check_option, check_positive, check_surface, float_array
 from .blending import blend_features, ga_blend, lsq_blend
 from .markers import MAX_GAP_SECONDS, normalize_markers, scale_factor, select_reference_frame
 from .retarget import clone_motion
@@ -190,6 +190,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     if performer_neutral is not None and not isinstance(performer_neutral, Mesh):
         raise ValueError(f"performer_neutral must be a facemocap_jax.Mesh or None, got "
                          f"{type(performer_neutral).__name__}")
+    if performer_neutral is not None:  # before any work (clone_map checks it again)
+        check_surface(performer_neutral.vertices, performer_neutral.faces, "performer_neutral")
     check_option(solver, "solver", ("ga", "lsq"))
     check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
     if not isinstance(align, (bool, np.bool_)):

@@ -317,3 +317,67 @@ def test_databank_builders_reject_bad_names_and_paths(tmp_path):
         fm.databank_from_synthetic(feature_names="4.1")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         fm.databank_from_ict(tmp_path / "nope.npz")
+
+
+# ----------------------------------------------------------------------------------------------
+# zero-area meshes and overflowing values (issue 12, item 10 and the sweep in reliability.md)
+
+
+def _zero_area(mesh):
+    v = np.asarray(mesh.vertices)
+    line = np.stack([v[:, 0], 2 * v[:, 0], 3 * v[:, 0]], axis=1).astype(v.dtype)
+    return {"identical": fm.Mesh(np.zeros_like(v), mesh.faces), "collinear": fm.Mesh(line,
+                                                                                     mesh.faces)}
+
+
+def test_zero_area_performer_and_scan_are_refused(faces_pair, bank, take):
+    f0, f1 = faces_pair
+    frames = np.asarray(f0.expressions[:2])
+    for kind, flat in _zero_area(f1.neutral).items():
+        match = rf"target_neutral has zero area: .* are {kind}"
+        _raises(lambda flat=flat: fm.clone_map(f0.neutral, flat, warn=False), match)
+        _raises(lambda flat=flat: fm.clone_motion(f0.neutral, frames, flat), match)
+        _raises(lambda flat=flat: fm.clone_map(flat, f1.neutral, warn=False),
+                r"source_neutral has zero area")
+        _raises(lambda flat=flat: fm.cylindrical_index(flat), rf"scan has zero area: .* {kind}")
+        _raises(lambda flat=flat: fm.project_cylindrical(np.zeros((2, 3), np.float32), flat),
+                r"scan has zero area")
+        gl = np.arange(0, 40, 5)
+        sl = np.asarray(f1.neutral.vertices)[gl]
+        _raises(lambda flat=flat: fm.parameterize(f0.neutral, gl, flat, sl),
+                r"scan has zero area")
+        _raises(lambda flat=flat: fm.parameterize(flat, gl, f1.neutral, sl),
+                r"generic has zero area")
+    perf = _zero_area(fm.Mesh(bank.neutral, bank.faces))["identical"]
+    _raises(lambda: fm.reconstruct(take, bank, solver="lsq", performer_neutral=perf),
+            r"performer_neutral has zero area")
+    v = np.asarray(f1.neutral.vertices).copy()
+    v[0] = 1e30  # one corrupt coordinate: not "collinear" but named as what it is
+    _raises(lambda: fm.cylindrical_index(fm.Mesh(v, f1.neutral.faces)),
+            r"scan is numerically a line: a vertex lies 1.73e\+30 from the median vertex")
+    flat_z = np.asarray(f1.neutral.vertices).copy()
+    flat_z[:, 2] = 0  # planar is a surface
+    fm.cylindrical_index(fm.Mesh(flat_z, f1.neutral.faces))
+
+
+def test_rbf_and_subdivision_refuse_inf_and_name_overflow(sphere):
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(12, 3)).astype(np.float32)
+    warp = fm.rbf_fit(src, src + np.float32(0.1))
+    pts = rng.normal(size=(5, 3)).astype(np.float32)
+    pts[2, 0] = np.inf
+    _raises(lambda: fm.rbf_apply(warp, pts), r"points must not contain inf")
+    pts[2, 0] = 1e30  # was NaN out of finite input
+    _raises(lambda: fm.rbf_apply(warp, pts), r"points \[2\] \(1 in all\) are too far from the "
+                                             r"landmarks: the RBF field overflows float32")
+    pts[2, 0] = np.nan  # a missing point stays missing, alone
+    out = np.asarray(fm.rbf_apply(warp, pts))
+    assert np.isnan(out[2]).all() and np.isfinite(np.delete(out, 2, axis=0)).all()
+    op = fm.loop_subdivision_operator(sphere.faces, sphere.n_vertices)
+    v = np.asarray(sphere.vertices).copy()
+    v[0, 0] = np.inf
+    _raises(lambda: fm.apply_loop_operator(op, v), r"vertices must not contain inf")
+
+
+def test_take_report_checks_its_argument():
+    _raises(lambda: fm.take_report("x"), r"rec must be a facemocap_jax\.Reconstruction")

@@ -743,3 +743,134 @@ def test_animface_round_trips(tmp_path, data_dir, take_name):
         back = fm.load_markers(tmp_path / f"t.{ext}")
         _assert_take_equal(back, gappy)
         assert back.rate == pytest.approx(gappy.rate, rel=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------
+# messages with the culprit (issue 12, item 10): file, line / row / face
+
+
+def _ply_ascii_text(body: str, faces: int = 1) -> str:
+    return ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face {faces}\nproperty list uchar int vertex_indices\n"
+            "end_header\n" + body)
+
+
+def test_ply_body_errors_name_file_and_line(tmp_path):
+    cases = {
+        "word.ply": (_ply_ascii_text("0 0 0\n1 0 x\n0 1 0\n3 0 1 2\n"),
+                     r"'.*word\.ply' line 11: vertex 1 of 3: cannot read '1 0 x'"),
+        "index.ply": (_ply_ascii_text("0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"),
+                      r"'.*index\.ply' line 13 \(face 0\): vertex index 7 is out of range"),
+        "repeat.ply": (_ply_ascii_text("0 0 0\n1 0 0\n0 1 0\n3 0 1 1\n"),
+                       r"'.*repeat\.ply' line 13 \(face 0\): the face \[0, 1, 1\] repeats"),
+        "short.ply": (_ply_ascii_text("0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n", faces=2),
+                      r"'.*short\.ply': the file ends in face 1 of 2"),
+    }
+    for name, (text, match) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(fm.MeshFormatError, match=match):
+            fm.load_mesh(tmp_path / name)
+    m = _scrambled_mesh(np.float32)
+    fm.save_mesh(m, tmp_path / "b.ply")
+    raw = (tmp_path / "b.ply").read_bytes()
+    (tmp_path / "cut.ply").write_bytes(raw[:len(raw) - 20])
+    with pytest.raises(fm.MeshFormatError, match=rf"cut\.ply': the file ends in face "
+                                                 rf"{m.n_faces - 2} of {m.n_faces}"):
+        fm.load_mesh(tmp_path / "cut.ply")
+
+
+def test_ply_binary_variants_match_trimesh(tmp_path):
+    """Big-endian, mixed polygons (the row-by-row path), extra properties: as trimesh reads them."""
+    box = trimesh.creation.box()
+    quads = np.array([[0, 1, 3, 2], [4, 6, 7, 5]])
+    v = np.asarray(box.vertices, np.float64)
+    head = ("ply\nformat binary_big_endian 1.0\nelement vertex 8\nproperty double x\n"
+            "property double y\nproperty double z\nproperty uchar red\nelement face 3\n"
+            "property uchar flags\nproperty list uchar int vertex_indices\nend_header\n")
+    body = b"".join(np.asarray(r, ">f8").tobytes() + b"\x07" for r in v)
+    for poly in ([0, 1, 3], *quads):
+        body += b"\x01" + np.uint8(len(poly)).tobytes() + np.asarray(poly, ">i4").tobytes()
+    (tmp_path / "be.ply").write_bytes(head.encode() + body)
+    m = fm.load_mesh(tmp_path / "be.ply")  # (trimesh refuses lists of mixed lengths here)
+    np.testing.assert_array_equal(np.asarray(m.vertices), v.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(m.faces),
+                                  [[0, 1, 3], [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5]])
+    # triangles only, big-endian: the one-dtype path, as trimesh reads it
+    tm = trimesh.creation.icosphere(1)
+    (tmp_path / "tri.ply").write_bytes(_big_endian_ply(tm))
+    m = fm.load_mesh(tmp_path / "tri.ply")
+    ref = trimesh.load(str(tmp_path / "tri.ply"), process=False, maintain_order=True)
+    np.testing.assert_array_equal(np.asarray(m.vertices), np.asarray(ref.vertices, np.float32))
+    np.testing.assert_array_equal(np.asarray(m.faces), ref.faces)
+
+
+def _big_endian_ply(tm) -> bytes:
+    head = (f"ply\nformat binary_big_endian 1.0\nelement vertex {len(tm.vertices)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            f"element face {len(tm.faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    rows = np.empty(len(tm.faces), dtype=[("n", "u1"), ("i", ">i4", (3,))])
+    rows["n"], rows["i"] = 3, tm.faces
+    return head.encode() + np.asarray(tm.vertices, ">f4").tobytes() + rows.tobytes()
+
+
+def test_stl_garbage_and_degenerate_triangles(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "charset_normalizer", None)  # as where it is not installed
+    (tmp_path / "g.stl").write_bytes(np.random.default_rng(0).integers(
+        256, size=300).astype(np.uint8).tobytes())
+    with pytest.raises(fm.MeshFormatError, match=r"'.*g\.stl' is not an STL file"):
+        fm.load_mesh(tmp_path / "g.stl")
+    (tmp_path / "w.stl").write_text("solid x\n  facet normal 0 0 1\n    outer loop\n"
+                                    "      vertex 0 0 zero\n")
+    with pytest.raises(fm.MeshFormatError, match=r"w\.stl' line 4: a 'vertex' line needs 3"):
+        fm.load_mesh(tmp_path / "w.stl")
+    ico = trimesh.creation.icosphere(1)
+    tri = np.asarray(ico.vertices)[np.asarray(ico.faces)]
+    tri = np.concatenate([tri, tri[:1]])
+    tri[-1, 2] = tri[-1, 1]  # two corners at one point
+    (tmp_path / "d.stl").write_bytes(trimesh.Trimesh(**trimesh.triangles.to_kwargs(tri)).export(
+        file_type="stl"))
+    with pytest.warns(UserWarning, match=r"d\.stl': dropped 1 of 81 triangles"):
+        m = fm.load_mesh(tmp_path / "d.stl")
+    assert m.n_faces == 80 and m.n_vertices == 42
+
+
+def test_obj_off_degenerate_faces_and_huge_values_name_the_line(tmp_path):
+    for name, text, match in (
+            ("f.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 1 1\n",
+             r"f\.obj' line 5: the face \[1, 1, 1\] repeats a vertex"),
+            ("q.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3 2\n", r"q\.obj' line 4"),
+            ("f.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 0 1\n",
+             r"f\.off' line 6 \(face 0\): the face \[0, 0, 1\] repeats"),
+            ("big.obj", "v 1e39 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+             r"big\.obj' has 1 vertices with NaN or inf coordinates or beyond the float32")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(fm.MeshFormatError, match=match):
+            fm.load_mesh(tmp_path / name)
+
+
+def test_text_takes_name_the_culprit(tmp_path):
+    cases = {
+        "inf.csv": ("time,a_x,a_y,a_z\n0,1,2,3\n\n0.1,inf,2,3\n",
+                    r"inf\.csv' data row 2, column 2 \(line 4\): 'inf' is infinite"),
+        "word.csv": ("time,a_x,a_y,a_z\n0,1,2,3\n0.1,1,two,3\n",
+                     r"word\.csv' data row 2, column 3 \(line 3\): 'two' is not a number"),
+        "huge.csv": ("time,a_x,a_y,a_z\n0,1,2,3\n0.1,1e39,2,3\n",
+                     r"huge\.csv': 1 samples are infinite or beyond the float32 range .*frame 2, "
+                     r"marker 'a'"),
+        "dup.csv": ("time,a_x,a_y,a_z,a_x,a_y,a_z\n0,1,2,3,1,2,3\n0.1,1,2,3,1,2,3\n",
+                    r"dup\.csv': names must be unique"),
+        "inf.trc": ("PathFileType\t4\t(X/Y/Z)\tx\nDataRate\tCameraRate\tNumFrames\tNumMarkers\t"
+                    "Units\n10\t10\t2\t1\tmm\nFrame#\tTime\ta\t\t\n\t\tX1\tY1\tZ1\n\n"
+                    "1\t0\t1\t2\t3\n2\t0.1\t-inf\t2\t3\n",
+                    r"inf\.trc' data row 2, column 3 \(line 8\): '-inf' is infinite"),
+    }
+    for name, (text, match) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(fm.MarkerFormatError, match=match):
+            fm.load_markers(tmp_path / name)
+    take = fm.MarkerTake(np.full((2, 1, 3), 1e38, np.float32), ["a"], 30.0)
+    with pytest.raises(ValueError, match="exceed the float32 range once converted to mm"):
+        fm.save_c3d(take, tmp_path / "t.c3d", units="mm")  # was written as a gap
+    assert not (tmp_path / "t.c3d").exists()
