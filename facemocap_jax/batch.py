@@ -167,6 +167,9 @@ def reconstruct_many(paths, databank: Databank, *, out=None, fmt: str = "glb", c
     -----
     Workers keep their own JAX configuration: float64 (``jax_enable_x64``) must be turned on in
     the workers too (e.g. ``JAX_ENABLE_X64=1`` in their environment) to solve in float64.
+    The local cluster starts its workers with ``spawn``: a script that calls this without a
+    client must do so under ``if __name__ == "__main__":``. The first take on each worker pays
+    that worker's compilation; later takes of the same length reuse it.
     """
     if isinstance(paths, (str, os.PathLike)) or not isinstance(paths, Sequence):
         raise ValueError(f"paths must be a sequence of take paths, got {type(paths).__name__}")
