@@ -539,6 +539,54 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
 # least squares
 
 
+# ----------------------------------------------------------------------------------------------
+# small SPD solves in plain XLA ops: no LAPACK on the per-frame path
+
+
+def _cholesky1(a):
+    """Lower Cholesky factor of one SPD (K, K) matrix by a right-looking column loop.
+
+    Plain XLA ops (a ``lax.fori_loop`` of rank-one updates), never jaxlib's LAPACK kernel:
+    batched over frames, ``jax.scipy.linalg.cho_factor`` splits the batch over XLA's intra-op
+    thread pool from inside a pool thread (``ParallelBatchMap``), and in jaxlib 0.10.2 two such
+    calls can deadlock the pool (the process hangs at 0% CPU: issue 12). Where the matrix is not
+    positive definite in floating point the factor is NaN from the failing column on.
+    """
+    k = a.shape[-1]
+    idx = jnp.arange(k)
+    zero = jnp.zeros((), a.dtype)
+
+    def column(j, m):
+        d = jnp.sqrt(m[j, j])
+        below = jnp.where(idx > j, m[:, j] / d, zero)
+        m = m - below[:, None] * below[None, :]
+        col = jnp.where(idx == j, d, below)
+        return jnp.where(idx[None, :] == j, col[:, None], m)
+
+    return jnp.tril(jax.lax.fori_loop(0, k, column, a))
+
+
+def _chol_solve1(l, b):
+    """Solve ``L L' x = b`` (b (K, n)) by forward and back substitution in plain ops."""
+    k = l.shape[-1]
+
+    def forward(i, y):
+        return y.at[i].set((b[i] - l[i] @ y) / l[i, i])
+
+    y = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(b))
+
+    def backward(r, x):
+        i = k - 1 - r
+        return x.at[i].set((y[i] - l[:, i] @ x) / l[i, i])
+
+    return jax.lax.fori_loop(0, k, backward, jnp.zeros_like(b))
+
+
+#: (..., K, K) -> (..., K, K) and ((..., K, K), (..., K, n)) -> (..., K, n), any batch axes.
+_cholesky = jnp.vectorize(_cholesky1, signature="(k,k)->(k,k)")
+_chol_solve = jnp.vectorize(_chol_solve1, signature="(k,k),(k,n)->(k,n)")
+
+
 #: Multiplier tolerance (in eps) of the screening acceptance and of the fast phase; the exact
 #: phase confirms at 100 eps. A tighter target than the confirmation makes the fast phase
 #: release bounds whose multipliers are small but above the rounding level.
@@ -622,15 +670,15 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         ff = free[:, None] & free[None, :]
         hk = jnp.where(ff, h, eye)  # SPD: free block of H, identity elsewhere
         rhs = jnp.where(free, -gr, zero)
-        chol = jax.scipy.linalg.cho_factor(hk, lower=True)
+        chol = _cholesky(hk)
         if use_eq:
             af = jnp.where(free, a, zero)
-            x = jax.scipy.linalg.cho_solve(chol, jnp.stack([rhs, af], axis=1))
+            x = _chol_solve(chol, jnp.stack([rhs, af], axis=1))
             den = af @ x[:, 1]
             nu = jnp.where(den > zero, (af @ x[:, 0]) / jnp.where(den > zero, den, one), zero)
             p = x[:, 0] - nu * x[:, 1]
         else:
-            p = jax.scipy.linalg.cho_solve(chol, rhs[:, None])[:, 0]
+            p = _chol_solve(chol, rhs[:, None])[:, 0]
             nu = zero
         return free, gr, jnp.where(free, p, zero), nu
 
@@ -674,8 +722,8 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     free0 = ~(atlo0 | athi0)
     ff = free0[:, None] & free0[None, :]
     hk = jnp.where(ff, h, eye)
-    minv0 = jnp.where(ff, jax.scipy.linalg.cho_solve(
-        jax.scipy.linalg.cho_factor(hk, lower=True), eye), zero)
+    minv0 = jnp.where(ff, _chol_solve(
+        _cholesky(hk), eye), zero)
 
     def cond(state):
         return (~state[4]) & (state[3] < max_iter)
@@ -765,11 +813,11 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
     if screen > 0:
         rho = jnp.asarray(_SCREEN_RHO[use_eq], dtype)
         if shared:
-            minv = jax.scipy.linalg.cho_solve(
-                jax.scipy.linalg.cho_factor(h + rho * eye, lower=True), eye)
+            minv = _chol_solve(
+                _cholesky(h + rho * eye), eye)
         else:
-            minv = jax.vmap(lambda hh: jax.scipy.linalg.cho_solve(
-                jax.scipy.linalg.cho_factor(hh + rho * eye, lower=True), eye))(h)
+            minv = jax.vmap(lambda hh: _chol_solve(
+                _cholesky(hh + rho * eye), eye))(h)
         if use_eq:
             mia = _mv(minv, a)  # (T, K)
             den = (a * mia).sum(1, keepdims=True)
@@ -792,10 +840,10 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
         hb = jnp.broadcast_to(h, (tt, k, k))
         hk = jnp.where(ff, hb, eye[None])  # (T, K, K): the free block of H, identity elsewhere
         rhs = jnp.where(free, g - _mv(h, z), zero)
-        chol = jax.scipy.linalg.cho_factor(hk, lower=True)
+        chol = _cholesky(hk)
         if use_eq:
             af = jnp.where(free, a, zero)
-            x = jax.scipy.linalg.cho_solve(chol, jnp.stack([rhs, af], axis=2))
+            x = _chol_solve(chol, jnp.stack([rhs, af], axis=2))
             r0 = one - (a * z).sum(1)
             d2 = (af * x[:, :, 1]).sum(1)
             ok_d = d2 > zero
@@ -803,7 +851,7 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
                            zero)
             p = x[:, :, 0] - nu[:, None] * x[:, :, 1]
         else:
-            p = jax.scipy.linalg.cho_solve(chol, rhs[:, :, None])[:, :, 0]
+            p = _chol_solve(chol, rhs[:, :, None])[:, :, 0]
             nu = jnp.zeros((tt,), dtype)
         v = z + jnp.where(free, p, zero)
         feas = ((v >= lo) & (v <= hi)).all(1) & jnp.isfinite(v).all(1)
@@ -849,14 +897,6 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
     _, v_out, iters, conv = jax.lax.while_loop(lambda st: st[0].any(), chunk,
                                                (remaining, v_out, iters, conv))
     return v_out, iters, conv
-
-
-def _eq_solve(h, g, a):
-    """argmin 0.5 w'Hw - g'w subject to a'w = 1 (H SPD), by one Cholesky with two RHS."""
-    x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h, lower=True),
-                                   jnp.stack([g, a], axis=1))
-    nu = (a @ x[:, 0] - jnp.ones((), h.dtype)) / (a @ x[:, 1])
-    return x[:, 0] - nu * x[:, 1]
 
 
 def _second_diff(t, dtype):
@@ -977,11 +1017,11 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
         lo = jnp.zeros((tt, k), dtype)
         def unc(rhs):  # rhs (T, n, K) -> hs^-1 rhs per frame
             if shared:
-                chol = jax.scipy.linalg.cho_factor(hs, lower=True)
-                return jax.scipy.linalg.cho_solve(chol, rhs.reshape(-1, k).T).T.reshape(
+                chol = _cholesky(hs)
+                return _chol_solve(chol, rhs.reshape(-1, k).T).T.reshape(
                     rhs.shape)
-            return jax.vmap(lambda hh, rr: jax.scipy.linalg.cho_solve(
-                jax.scipy.linalg.cho_factor(hh, lower=True), rr.T).T)(hs, rhs)
+            return jax.vmap(lambda hh, rr: _chol_solve(
+                _cholesky(hh), rr.T).T)(hs, rhs)
 
         # warm start: the unconstrained (box) / affine (convex) solution projected onto the
         # feasible set; bounds active where the projection put a weight on them.
