@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._batching import DENSE_CHUNK, frame_mesh, map_frames
 from ._checks import check_option, check_positive, float_array, is_concrete
 from .types import Databank, Mesh
 
@@ -193,6 +194,11 @@ def _blend_impl(databank, w):
     return out.reshape(*lead, v, 3)
 
 
+def _blend_chunk(offset, databank, w):
+    del offset  # frames are independent (the _batching kernel contract)
+    return _blend_impl(databank, w)
+
+
 def blend(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, "... V 3"]:
     """Blend the databank: ``neutral + sum_k w_k (examples[k] - neutral)``.
 
@@ -209,7 +215,11 @@ def blend(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, ".
         Blended faces; dtype is the common float type of ``weights`` and the databank.
     """
     _check_databank(databank)
-    return _blend_impl(databank, _check_weights(databank, weights))
+    w = _check_weights(databank, weights)
+    lead, k = w.shape[:-1], w.shape[-1]
+    out = map_frames(_blend_chunk, (databank,), (w.reshape(-1, k),), fill=0.0,
+                     chunk=DENSE_CHUNK)  # buckets / fixed chunks of frames (_batching)
+    return out.reshape(lead + out.shape[1:])
 
 
 @jax.jit
@@ -220,6 +230,11 @@ def _blend_features_impl(databank, w):
     lead = w.shape[:-1]
     out = w.reshape(-1, k).astype(dtype) @ b + n0[None]
     return out.reshape(*lead, m, 3)
+
+
+def _blend_features_chunk(offset, databank, w):
+    del offset  # frames are independent (the _batching kernel contract)
+    return _blend_features_impl(databank, w)
 
 
 def blend_features(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, "... M 3"]:
@@ -236,7 +251,10 @@ def blend_features(databank: Databank, weights: Float[Array, "... K"]) -> Float[
         ``blend(databank, weights)[..., feature_idx, :]``.
     """
     _check_databank(databank)
-    return _blend_features_impl(databank, _check_weights(databank, weights))
+    w = _check_weights(databank, weights)
+    lead, k = w.shape[:-1], w.shape[-1]
+    out = map_frames(_blend_features_chunk, (databank,), (w.reshape(-1, k),), fill=0.0)
+    return out.reshape(lead + out.shape[1:])
 
 
 @jax.jit
@@ -273,6 +291,10 @@ def blend_fitness(databank: Databank, weights, targets) -> Float[Array, ...]:
 
 # ----------------------------------------------------------------------------------------------
 # genetic algorithm
+
+#: Frames per GA chunk: every take runs in chunks of this size (the fastest per frame on the CPU,
+#: where larger chunks fall out of cache), so padding and chunking never change a bit.
+_GA_CHUNK = 256
 
 
 def _maybe_nonzero(value, arr, name) -> bool:
@@ -353,13 +375,25 @@ def _project(w, constraint):
 
 
 @partial(jax.jit, static_argnames=("generations", "tournament_size", "offspring_per_generation",
-                                   "constraint", "mutation"))
-def _ga_impl(databank, t, pop0, keys, mutation_scale, min_markers, *, generations,
-             tournament_size, offspring_per_generation, constraint, mutation):
+                                   "constraint", "mutation", "impl", "fold"))
+def _ga_impl(offset, databank, pop0, key_data, mutation_scale, min_markers, t, pop_t=None, *,
+             generations, tournament_size, offspring_per_generation, constraint, mutation, impl,
+             fold):
+    """One chunk of frames (the _batching kernel contract): frame ``i`` of the chunk is frame
+    ``offset + i`` of the take and draws from ``fold_in(key, offset + i)`` (``fold``), or from
+    ``key`` itself (a single frame). ``pop_t``: per-frame populations (T, P, K), else ``pop0``."""
     dtype = t.dtype
     b, d, m3, count = _prepare(databank, t, dtype)
     tt = t.shape[0]
+    if pop_t is not None:
+        pop0 = pop_t
     p, k = pop0.shape[-2], pop0.shape[-1]
+    key = jax.random.wrap_key_data(key_data, impl=impl)
+    if fold:
+        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(
+            offset + jnp.arange(tt, dtype=jnp.int32))
+    else:
+        keys = jax.vmap(lambda _: key)(jnp.arange(tt))
     n, ts = offspring_per_generation, tournament_size
 
     def draws(key):
@@ -431,7 +465,7 @@ def _ga_impl(databank, t, pop0, keys, mutation_scale, min_markers, *, generation
 def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
              tournament_size: int = 3, offspring_per_generation: int = 1,
              constraint: str = "convex", mutation_scale=0.0, extra_individuals=None,
-             min_markers: int = 3) -> GAResult:
+             min_markers: int = 3, devices=None, mesh=None) -> GAResult:
     """Blend weights by the paper's steady-state genetic algorithm (Zhu & Lee, section 4.2).
 
     Paper mode (the defaults): the initial population is the K databank examples (one-hot
@@ -455,8 +489,10 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         Target feature-point positions in databank space; NaN marks a missing marker.
     key : jax.random.key
         Keyword-only PRNG key. Frame ``t`` of a (T, M, 3) call uses
-        ``jax.random.split(key, T)[t]``; a single (M, 3) frame uses ``key`` itself. The same key
-        gives the same answer.
+        ``jax.random.fold_in(key, t)``; a single (M, 3) frame uses ``key`` itself. The same key
+        gives the same answer, bit for bit, however the take is padded or chunked: frames run in
+        chunks of 256 (the last one padded with missing frames), so any take length reuses one
+        compilation.
     generations : int
         Number of generations (each evaluates ``offspring_per_generation`` children).
     tournament_size : int, >= 3
@@ -474,6 +510,12 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         Added to the initial population (e.g. least-squares solutions as seeds).
     min_markers : int
         Frames with fewer present markers are flagged invalid (weights 0, fitness NaN).
+    devices : int or sequence of jax.Device, optional
+        Shard the frames over these devices (a count of local devices, or the devices); each
+        device runs the one-device program on its own chunks, so the result is the same bit for
+        bit. See docs/scaling.md.
+    mesh : jax.sharding.Mesh, optional
+        Instead of ``devices``: a 1-D mesh.
 
     Returns
     -------
@@ -501,8 +543,8 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         if e.ndim == 2 and e.shape[1] == k:
             pop0 = jnp.concatenate([pop0, e.astype(dtype)], axis=0)
         elif e.ndim == 3 and e.shape[0] == tt and e.shape[2] == k:
-            pop0 = jnp.concatenate([jnp.broadcast_to(pop0, (tt,) + pop0.shape),
-                                    e.astype(dtype)], axis=1)
+            pop0 = np.concatenate([np.broadcast_to(np.asarray(pop0), (tt,) + pop0.shape),
+                                   np.asarray(e.astype(dtype))], axis=1)  # host: any T
         else:
             raise ValueError(f"extra_individuals must have shape (E, {k}) or ({tt}, E, {k}), "
                              f"got {tuple(e.shape)}")
@@ -512,7 +554,12 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
             f"offspring_per_generation * tournament_size must be <= the population size {p} "
             f"(disjoint tournaments), got {offspring_per_generation} * {tournament_size}")
     try:
-        keys = jax.random.split(key, tt) if not single else jnp.asarray(key)[None]
+        kk = jnp.asarray(key)
+        if not jax.dtypes.issubdtype(kk.dtype, jax.dtypes.prng_key):
+            kk = jax.random.wrap_key_data(kk)
+        if kk.shape != ():
+            raise ValueError(f"one key, got shape {kk.shape}")
+        impl, key_data = str(jax.random.key_impl(kk)), jax.random.key_data(kk)
     except Exception as err:
         raise ValueError(f"key must be a jax.random.key, got {type(key).__name__}: {err}") \
             from None
@@ -520,10 +567,16 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
     if ms.ndim != 0:
         raise ValueError(f"mutation_scale must be a scalar, got shape {tuple(ms.shape)}")
     mutation = _maybe_nonzero(mutation_scale, ms, "mutation_scale")
-    out = _ga_impl(databank, t, pop0, keys, ms.astype(dtype), jnp.asarray(min_markers, jnp.int32),
-                   generations=generations, tournament_size=tournament_size,
-                   offspring_per_generation=offspring_per_generation, constraint=constraint,
-                   mutation=mutation)
+    # fixed chunks of _GA_CHUNK frames for every take (_batching), frame keys from their index
+    per_frame = pop0.ndim == 3
+    out = map_frames(
+        _ga_impl, (databank, None if per_frame else pop0, key_data, ms.astype(dtype),
+                   jnp.asarray(min_markers, jnp.int32)),
+        (t, pop0) if per_frame else (t,), fill=(np.nan, 0.0), chunk=_GA_CHUNK, fixed=True,
+        mesh=frame_mesh(devices, mesh),
+        static=dict(generations=generations, tournament_size=tournament_size,
+                    offspring_per_generation=offspring_per_generation, constraint=constraint,
+                    mutation=mutation, impl=impl, fold=not single))
     if single:
         out = GAResult(*(x[0] for x in out))
     return out
@@ -1018,9 +1071,16 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
                      status, iters.astype(jnp.int32))
 
 
+def _lsq_chunk(offset, databank, ridge, smoothness, min_markers, t, **static):
+    """:func:`_lsq_impl` under the _batching kernel contract (frames are independent)."""
+    del offset
+    return _lsq_impl(databank, t, ridge, smoothness, min_markers, **static)
+
+
 def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
               smoothness=0.0, min_markers: int = 3, max_iter: int | None = None,
-              admm_iterations: int = 2000, screen_iterations: int = 100) -> LSQResult:
+              admm_iterations: int = 2000, screen_iterations: int = 100, devices=None,
+              mesh=None) -> LSQResult:
     """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
 
     Minimises ``sum_{present m} |blend_features(w)[m] - target[m]|^2 + ridge |w|^2`` per frame
@@ -1062,6 +1122,18 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     screen_iterations : int >= 0
         ADMM screening iterations of the bounded solvers (speed only: every frame's result is
         an exact KKT point either way); 0 runs the exact active-set method alone.
+    devices : int or sequence of jax.Device, optional
+        Shard the frames over these devices (a count of local devices, or the devices); equal
+        to the one-device result to float tolerance. Not with ``smoothness``. See
+        docs/scaling.md.
+    mesh : jax.sharding.Mesh, optional
+        Instead of ``devices``: a 1-D mesh.
+
+    Without ``smoothness`` the frames are independent: a take of up to 4096 frames is padded
+    (with missing frames) to one of 4 sizes per octave and a longer one runs in chunks of 4096
+    frames, so nearby lengths share a compilation and memory holds one chunk of solver work
+    arrays. With ``smoothness`` the frames are coupled and the whole take is one system (no
+    padding, no chunks: each length compiles its own program).
 
     Returns
     -------
@@ -1089,6 +1161,9 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     admm_iterations = check_positive(admm_iterations, "admm_iterations", integer=True)
     screen_iterations = check_positive(screen_iterations, "screen_iterations", integer=True,
                                        allow_zero=True)
+    if smooth and (devices is not None or mesh is not None):
+        raise ValueError("devices= / mesh= shard independent frames: not with smoothness > 0 "
+                         "(the frames are coupled)")
     if smooth and t.shape[0] * k > 12_000:
         raise ValueError(f"smoothness solves one dense system of T * K unknowns; "
                          f"T={t.shape[0]}, K={k} gives {t.shape[0] * k} > 12000: "
@@ -1096,10 +1171,14 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     if constraint == "none" and k < 2:
         raise ValueError("constraint='none' needs at least 2 examples (K >= 2), got K = 1")
     masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
-    out = _lsq_impl(databank, t, vals["ridge"], vals["smoothness"],
-                    jnp.asarray(min_markers, jnp.int32), constraint=constraint, masked=masked,
-                    max_iter=max_iter, smooth=smooth, admm_iterations=admm_iterations,
-                    screen_iterations=screen_iterations)
+    args = (databank, vals["ridge"], vals["smoothness"], jnp.asarray(min_markers, jnp.int32))
+    static = dict(constraint=constraint, masked=masked, max_iter=max_iter, smooth=smooth,
+                  admm_iterations=admm_iterations, screen_iterations=screen_iterations)
+    if smooth:  # frames coupled in time: the whole take in one system
+        out = _lsq_chunk(0, *args, t, **static)
+    else:  # per frame: buckets / fixed chunks of frames (_batching), NaN padding frames
+        out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static,
+                         mesh=frame_mesh(devices, mesh))
     if single:
         out = LSQResult(*(x[0] for x in out))
     return out

@@ -488,9 +488,8 @@ def test_ga_vmap_equals_loop_and_jit():
     key = jax.random.key(0)
     for kw in ({}, BOX_MUTATION):  # BOX_MUTATION also runs 3 parallel tournaments
         full = fm.ga_blend(db, t, key=key, **kw)
-        keys = jax.random.split(key, T)
-        for i in range(T):
-            one = fm.ga_blend(db, t[i], key=keys[i], **kw)
+        for i in range(T):  # frame i of a take draws from fold_in(key, i)
+            one = fm.ga_blend(db, t[i], key=jax.random.fold_in(key, i), **kw)
             np.testing.assert_allclose(one.weights, full.weights[i], atol=1e-6)
             np.testing.assert_allclose(one.history, full.history[i], rtol=1e-5)
         if kw:
