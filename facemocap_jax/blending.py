@@ -163,7 +163,39 @@ def _targets(databank, targets, name="targets"):
     if single:
         t = t[None]
     dtype = _common_float(t.dtype, databank.neutral.dtype)
-    return t.astype(dtype), single, dtype
+    t = t.astype(dtype)
+    if is_concrete(t):  # implausible samples (e.g. 1e30) are missing markers, not targets
+        far = _implausible(databank, np.asarray(t))
+        if far.any():
+            t = jnp.where(jnp.asarray(far)[..., None], jnp.full((), jnp.nan, dtype), t)
+    return t, single, dtype
+
+
+#: A target farther from the databank's feature centroid than this many times the databank's
+#: extent (largest neutral-vertex distance from that centroid) is treated as a missing marker.
+IMPLAUSIBLE_EXTENT = 100.0
+
+
+def _implausible(databank, t: np.ndarray) -> np.ndarray:
+    """(T, M) True where a target sample is beyond ``IMPLAUSIBLE_EXTENT`` databank extents."""
+    n = np.asarray(databank.neutral, np.float64)
+    c = n[np.asarray(databank.feature_idx)].mean(0)
+    extent = float(np.linalg.norm(n - c, axis=1).max()) or 1.0
+    with np.errstate(invalid="ignore", over="ignore"):
+        d = np.linalg.norm(t.astype(np.float64) - c, axis=-1)
+    return np.isfinite(d) & (d > IMPLAUSIBLE_EXTENT * extent)
+
+
+def _flag_non_finite(out):
+    """Frames whose solve came out non-finite are invalid (``Status.non_finite``), weights 0."""
+    ok = jnp.isfinite(out.weights).all(-1) & jnp.isfinite(out.fitness)
+    bad = out.valid & ~ok
+    zero = jnp.zeros((), out.weights.dtype)
+    return out._replace(
+        weights=jnp.where(bad[..., None], zero, out.weights),
+        fitness=jnp.where(bad, jnp.full((), jnp.nan, out.fitness.dtype), out.fitness),
+        valid=out.valid & ~bad,
+        status=jnp.where(bad, jnp.int32(Status.non_finite), out.status).astype(jnp.int32))
 
 
 def _prepare(databank, t, dtype):
@@ -583,6 +615,7 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         static=dict(generations=generations, tournament_size=tournament_size,
                     offspring_per_generation=offspring_per_generation, constraint=constraint,
                     mutation=mutation, impl=impl, fold=not single))
+    out = _flag_non_finite(out)
     if single:
         out = GAResult(*(x[0] for x in out))
     return out
@@ -1232,6 +1265,7 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     else:  # per frame: buckets / fixed chunks of frames (_batching), NaN padding frames
         out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static,
                          mesh=frame_mesh(devices, mesh))
+    out = _flag_non_finite(out)
     if single:
         out = LSQResult(*(x[0] for x in out))
     return out

@@ -445,6 +445,40 @@ def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref: int, rate: float
         res[a:b] = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
 
 
+#: A sample farther from the take's median position than this many times the take's extent
+#: (90th percentile of the samples' distances from that median) is treated as missing.
+IMPLAUSIBLE_EXTENT = 100.0
+
+
+def implausible_samples(positions) -> np.ndarray:
+    """(T, M) True where a marker sample is implausibly far from the rest of the take.
+
+    A sample is implausible when its distance from the take's median position exceeds
+    ``IMPLAUSIBLE_EXTENT`` times the 90th percentile of all samples' distances from it (plus
+    one unit), e.g. ``1e30`` written for a gap. :func:`normalize_markers` (and so
+    :func:`~facemocap_jax.reconstruct`) treats such samples as missing; the take report counts
+    them.
+
+    Parameters
+    ----------
+    positions : (T, M, 3) float
+        Marker positions, NaN where missing.
+
+    Returns
+    -------
+    (T, M) bool numpy array
+    """
+    x = np.asarray(positions, np.float64)
+    ok = np.isfinite(x).all(-1)
+    if not ok.any():
+        return np.zeros(x.shape[:2], bool)
+    c = np.median(x[ok], axis=0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        d = np.linalg.norm(x - c, axis=-1)
+    extent = float(np.percentile(d[ok], 90))
+    return ok & (d > IMPLAUSIBLE_EXTENT * extent + 1.0)
+
+
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                       nose: str | None = NOSE_TIP, reference_frame: int = 0,
                       translation: str = "nose", collinear_tol: float = 1e-6,
@@ -523,6 +557,9 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         raise ValueError(f"reference_frame must be in [0, {T}), got {ref}")
     pos = take.positions
     if is_concrete(pos):
+        far = implausible_samples(np.asarray(pos))
+        if far.any():  # e.g. 1e30 from a broken writer: a missing sample, never a position
+            pos = np.where(far[..., None], np.nan, np.asarray(pos)).astype(np.asarray(pos).dtype)
         ref_pts = np.asarray(pos)[ref]
         ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
         if not ok:

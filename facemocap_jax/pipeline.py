@@ -28,6 +28,7 @@ from .blending import blend_features, ga_blend, lsq_blend
 from .markers import (
     MAX_GAP_SECONDS,
     fit_rigid,
+    implausible_samples,
     normalize_markers,
     scale_factor,
     select_reference_frame,
@@ -74,6 +75,9 @@ class Reconstruction(NamedTuple):
         (``interpolated`` frames are valid).
     timings : dict
         Seconds spent per stage (``normalize``, ``solve``, ``retarget``).
+    implausible_samples : int
+        Marker samples treated as missing because they were implausibly far from the take
+        (:func:`~facemocap_jax.markers.implausible_samples`, e.g. 1e30 written for a gap).
 
     ``frames``, ``performer_frames`` (dense, materialised on access: prefer
     ``animation.iter_frames`` for long takes) and ``weights`` are kept as properties.
@@ -90,6 +94,7 @@ class Reconstruction(NamedTuple):
     rigid_residual: jax.Array
     normalize_status: jax.Array
     timings: dict
+    implausible_samples: int = 0
 
     @property
     def weights(self) -> jax.Array:
@@ -278,6 +283,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     fixed-size chunks or in numpy on the host, so no program depends on the take's length."""
     t0 = time.perf_counter()
     n_frames = take.n_frames
+    n_far = int(implausible_samples(np.asarray(take.positions)).sum())
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
                              translation=translation, max_gap=max_gap)
     jax.block_until_ready(norm.motion)
@@ -372,4 +378,5 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
                           valid=valid, targets=targets, scale=scale,
                           rotation=jnp.asarray(rot.astype(dt)),
                           reference_frame=int(reference_frame), rigid_residual=residual,
-                          normalize_status=norm_status, timings=timings)
+                          normalize_status=norm_status, timings=timings,
+                          implausible_samples=n_far)

@@ -134,6 +134,7 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     out = {
         "n_frames": int(anim.n_frames), "rate": float(anim.rate),
         "valid_fraction": float(valid.mean()),
+        "implausible_samples": int(getattr(rec, "implausible_samples", 0)),
         "head_pose_interpolated": int((nstat == Status.interpolated).sum()),
         "scale": s, "reference_frame": int(rec.reference_frame),
         "residual_mm": {"rms": float(np.sqrt(np.mean(all_err ** 2))) if all_err.size else None,

@@ -78,3 +78,33 @@ def test_convex_gap_case_finishes_in_fresh_processes(data_dir):
                 p.kill()
     for rc, out, err in outs:
         assert rc == 0 and out.startswith("OK 200"), err[-2000:]
+
+
+def test_one_bad_sample_never_sinks_a_take():
+    """1e30 on a face marker and on a jig marker: those samples are missing, every frame's
+    result is finite or flagged (issue 12 item 6)."""
+    face = fm.datasets.synthetic_face()
+    bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+    st = fm.datasets.synthetic_take(n_frames=60, seed=4, weights="convex", noise=0.01)
+    pos = np.array(st.take.positions)
+    face_m = st.take.index(fm.mpeg4.DEFAULT_MARKERS[5])
+    jig = st.take.index(fm.mpeg4.HEAD_MARKERS[0])
+    pos[20, face_m] = 1e30
+    pos[40, jig] = -1e30
+    take = fm.MarkerTake(pos, st.take.names, st.take.rate)
+    for solver in ("lsq", "ga"):
+        rec = fm.reconstruct(take, bank, solver=solver, key=jax.random.key(0), reference_frame=0)
+        valid = np.asarray(rec.valid)
+        assert valid.all()  # the 1e30 samples are missing markers; frame 40's pose is bridged
+        assert np.isfinite(np.asarray(rec.fitness)).all()
+        assert np.isfinite(np.asarray(rec.rigid_residual)[valid]).all()
+        assert np.isfinite(np.asarray(rec.weights)).all()
+        assert rec.implausible_samples == 2 and rec.report()["implausible_samples"] == 2
+    # the solvers on their own: a 1e30 target is a missing marker; a non-finite solve is flagged
+    t = np.array(fm.blend_features(bank, np.full((3, bank.n_examples), 1 / bank.n_examples,
+                                                 np.float32)))
+    t[1, 4] = 1e30
+    for res, tol in ((fm.lsq_blend(bank, t), 1e-3), (fm.ga_blend(bank, t, key=jax.random.key(1)),
+                                                     0.5)):  # the paper's GA is a weak search
+        assert np.asarray(res.valid).all() and np.isfinite(np.asarray(res.fitness)).all()
+        assert float(res.fitness[1]) < tol
