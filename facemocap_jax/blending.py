@@ -166,8 +166,8 @@ def _targets(databank, targets, name="targets"):
     t = t.astype(dtype)
     if is_concrete(t):  # implausible samples (e.g. 1e30) are missing markers, not targets
         far = _implausible(databank, np.asarray(t))
-        if far.any():
-            t = jnp.where(jnp.asarray(far)[..., None], jnp.full((), jnp.nan, dtype), t)
+        if far.any():  # on the host: no eager op compiled per take length
+            t = jnp.asarray(np.where(far[..., None], np.nan, np.asarray(t)).astype(dtype))
     return t, single, dtype
 
 
@@ -188,6 +188,15 @@ def _implausible(databank, t: np.ndarray) -> np.ndarray:
 
 def _flag_non_finite(out):
     """Frames whose solve came out non-finite are invalid (``Status.non_finite``), weights 0."""
+    if is_concrete(out.weights):  # on the host: no eager op compiled per take length
+        w, f, v = (np.asarray(x) for x in (out.weights, out.fitness, out.valid))
+        bad = v & ~(np.isfinite(w).all(-1) & np.isfinite(f))
+        if not bad.any():
+            return out
+        st = np.where(bad, int(Status.non_finite), np.asarray(out.status)).astype(np.int32)
+        return out._replace(weights=jnp.asarray(np.where(bad[..., None], 0, w).astype(w.dtype)),
+                            fitness=jnp.asarray(np.where(bad, np.nan, f).astype(f.dtype)),
+                            valid=jnp.asarray(v & ~bad), status=jnp.asarray(st))
     ok = jnp.isfinite(out.weights).all(-1) & jnp.isfinite(out.fitness)
     bad = out.valid & ~ok
     zero = jnp.zeros((), out.weights.dtype)
