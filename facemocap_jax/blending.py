@@ -688,14 +688,54 @@ _chol_solve = jnp.vectorize(_chol_solve1, signature="(k,k),(k,n)->(k,n)")
 _TIGHT = 10
 
 
-def _step_and_release(w, p, free, lo, hi, atlo, athi, h, habs, g, nua, factor):
+def _multiplier(grad, free, a, use_eq):
+    """Least-squares multiplier of ``a'v = 1`` from the free gradient: ``grad_F + nu a_F ~ 0``.
+
+    Computed from the gradient at the point itself (not from the Newton system), so the KKT
+    test below does not trust a step solved on a nearly singular free block.
+    """
+    zero = jnp.zeros((), grad.dtype)
+    if not use_eq:
+        return jnp.zeros(grad.shape[:-1], grad.dtype)
+    af = jnp.where(free, a, zero)
+    den = (af * af).sum(-1)
+    num = -(af * grad).sum(-1)
+    return jnp.where(den > zero, num / jnp.where(den > zero, den, 1), zero)
+
+
+def _kkt_violation(h, habs, v, g, a, free, atlo, athi, use_eq, factor):
+    """KKT test of a feasible point: (largest bound-multiplier violation per frame, index, free
+    block stationary). Multipliers and the stationarity residual are computed from
+    ``H v - g`` at ``v`` (to ``factor`` eps of the terms summed), with the equality multiplier
+    from :func:`_multiplier`; with ``use_eq`` "stationary" also needs ``a'v = 1`` to the same
+    tolerance. ``h`` (K, K) or (T, K, K), v (..., K)."""
+    inf = jnp.full((), jnp.inf, v.dtype)
+    gr = _mv(h, v) - g if v.ndim == 2 else h @ v - g
+    nu = _multiplier(gr, free, a, use_eq)
+    nua = nu[..., None] * a
+    grn = gr + nua
+    tol = _kkt_tol(habs, v, g, nua, factor)
+    viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))
+    stationary = jnp.all(jnp.where(free, jnp.abs(grn) <= tol, True), axis=-1)
+    if use_eq:  # primal feasibility of a'v = 1 (the bounds hold by construction)
+        av = (a * v).sum(-1)
+        eps = jnp.finfo(v.dtype).eps
+        stationary = stationary & (jnp.abs(av - 1) <= factor * eps * ((jnp.abs(a * v)).sum(-1)
+                                                                      + 1))
+    r = jnp.argmax(viol, axis=-1)
+    return jnp.max(viol, axis=-1), r, stationary
+
+
+def _step_and_release(w, p, free, lo, hi, atlo, athi, h, habs, g, a, use_eq, factor):
     """One primal active-set move shared by both phases.
 
     Takes the largest feasible step along ``p`` (the free block's Newton direction); if a bound
-    blocks it, that variable j goes onto the bound. Otherwise, at the new point, the active bound
-    whose multiplier most violates the KKT sign condition (beyond ``_kkt_tol(..., factor)``) is
-    released (variable r). Returns ``(w_new, atlo_new, athi_new, j, r, blocked, optimal,
-    release)``.
+    blocks it, that variable j goes onto the bound. Otherwise the new point is tested against
+    the KKT conditions (:func:`_kkt_violation` at ``factor`` eps): if the free block is not yet
+    stationary (the step was solved on a nearly singular block) the next iteration refines it
+    by another Newton step; if it is, the active bound whose multiplier most violates the sign
+    condition is released (variable r). Returns ``(w_new, atlo_new, athi_new, j, r, blocked,
+    optimal, release)``.
     """
     dtype = w.dtype
     zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
@@ -718,13 +758,12 @@ def _step_and_release(w, p, free, lo, hi, atlo, athi, h, habs, g, nua, factor):
     w_new = jnp.clip(w_new, lo, hi)
     atlo_n = atlo | (onej & to_lo)
     athi_n = athi | (onej & to_hi)
-    # stationary: multipliers of active bounds at the new point; > 0 means release
-    grn = h @ w_new - g + nua
-    tol = _kkt_tol(habs, w_new, g, nua, factor)
-    viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))
-    r = jnp.argmax(viol)
-    opt = viol[r] <= zero
-    release = (~blocked) & (~opt)
+    # at the new point: multipliers of the active bounds (> 0 violation means release) and the
+    # stationarity of the free block
+    viol, r, stationary = _kkt_violation(h, habs, w_new, g, a, ~(atlo_n | athi_n), atlo_n,
+                                         athi_n, use_eq, factor)
+    opt = (viol <= zero) & stationary
+    release = (~blocked) & stationary & ~opt
     onr = idx == r
     atlo_n = jnp.where(release & onr, False, atlo_n)
     athi_n = jnp.where(release & onr, False, athi_n)
@@ -766,11 +805,13 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         hk = jnp.where(ff, h, eye)  # SPD: free block of H, identity elsewhere
         rhs = jnp.where(free, -gr, zero)
         chol = _cholesky(hk)
-        if use_eq:
+        if use_eq:  # the step also restores a'(w + p) = 1 where rounding moved w off it
             af = jnp.where(free, a, zero)
             x = _chol_solve(chol, jnp.stack([rhs, af], axis=1))
             den = af @ x[:, 1]
-            nu = jnp.where(den > zero, (af @ x[:, 0]) / jnp.where(den > zero, den, one), zero)
+            r0 = one - a @ w
+            nu = jnp.where(den > zero, (af @ x[:, 0] - r0) / jnp.where(den > zero, den, one),
+                           zero)
             p = x[:, 0] - nu * x[:, 1]
         else:
             p = _chol_solve(chol, rhs[:, None])[:, 0]
@@ -788,7 +829,7 @@ def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         p = jnp.where(bad, zero, p)
         # largest feasible step along p
         w_new, atlo_n, athi_n, j, r, blocked, opt, release = _step_and_release(
-            w, p, free, lo, hi, atlo, athi, h, habs, g, nu * a, 100)
+            w, p, free, lo, hi, atlo, athi, h, habs, g, a, use_eq, 100)
         done = (~blocked) & opt & ~bad
         return w_new, atlo_n, athi_n, jnp.where(bad, max_iter, it + 1), done
 
@@ -832,7 +873,8 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
             af = jnp.where(free, a, zero)
             x2 = minv @ af
             den = af @ x2
-            nu = jnp.where(den > zero, (af @ x1) / jnp.where(den > zero, den, one), zero)
+            r0 = one - a @ w  # restore a'(w + p) = 1 (the drifting inverse moves w off it)
+            nu = jnp.where(den > zero, (af @ x1 - r0) / jnp.where(den > zero, den, one), zero)
             p = jnp.where(free, x1 - nu * x2, zero)
         else:
             nu = zero
@@ -841,7 +883,7 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         p = jnp.where(bad, zero, p)
         nu = jnp.where(bad, zero, nu)
         w_new, atlo_n, athi_n, j, r, blocked, opt, release = _step_and_release(
-            w, p, free, lo, hi, atlo, athi, h, habs, g, nu * a, _TIGHT)
+            w, p, free, lo, hi, atlo, athi, h, habs, g, a, use_eq, _TIGHT)
         onr = ar == r
         # downdate (j fixed): minv - minv[:, j] minv[j, :] / minv[j, j]
         mj = minv[:, j]
@@ -855,7 +897,9 @@ def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
         x = jnp.where(blocked, mj, v)
         c = jnp.where(blocked, -one / mjj, jnp.where(release, one / schur, zero))
         minv = minv + c * jnp.outer(x, x)
-        done = ((~blocked) & opt) | bad
+        # done at an optimum, or where the free block is not yet stationary: refining it
+        # with the drifting inverse could diverge, the exact phase does it
+        done = ((~blocked) & ~release) | bad
         keep = lambda old, new: jnp.where(bad, old, new)  # noqa: E731
         return (keep(w, w_new), keep(atlo, atlo_n), keep(athi, athi_n), it + 1, done,
                 minv)
@@ -950,11 +994,9 @@ def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
             nu = jnp.zeros((tt,), dtype)
         v = z + jnp.where(free, p, zero)
         feas = ((v >= lo) & (v <= hi)).all(1) & jnp.isfinite(v).all(1)
-        grn = _mv(h, v) - g + nu[:, None] * a
-        tol = _kkt_tol(jnp.abs(h), v, g, nu[:, None] * a, _TIGHT)
-        viol = jnp.max(jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -jnp.inf)),
-                       axis=1)
-        ok = feas & (viol <= zero)
+        viol, _, stationary = _kkt_violation(h, jnp.abs(h), v, g, a, free, atlo, athi, use_eq,
+                                             _TIGHT)
+        ok = feas & (viol <= zero) & stationary
         # fallback start: the exact free-set solution where feasible, else the screened point
         # (for a'v = 1 projected onto the simplex of the unscaled weights w = a * v)
         if use_eq:
@@ -1109,6 +1151,15 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             (jnp.eye(k, dtype=dtype)[None] if h.ndim == 3 else jnp.eye(k, dtype=dtype))
         s = jnp.broadcast_to(s, (tt, k))
         gs = s * g
+        if constraint == "convex":
+            # augmented Lagrangian term (a'v - 1)^2 / 2 with a = s: unchanged on the feasible
+            # set (same optimum, gradients and multipliers there), but H + s s' is positive
+            # definite where H is singular only along an example that no present marker sees
+            # (the neutral of a whole-face bank, whose column is zero). Without it that pivot is
+            # the 30 eps ridge and every KKT solve loses ~1/(30 eps) in float32.
+            s1 = s[0] if shared else s
+            hs = hs + s1[..., :, None] * s1[..., None, :]
+            gs = gs + s
         lo = jnp.zeros((tt, k), dtype)
         def unc(rhs):  # rhs (T, n, K) -> hs^-1 rhs per frame
             if shared:

@@ -119,7 +119,9 @@ def test_lsq_padded_and_chunked_equal_whole(bank, n):
             for a in range(0, n, 1000):  # against pieces solved on their own
                 b = min(a + 1000, n)
                 part = fm.lsq_blend(bank, x[a:b], constraint=constraint)
-                np.testing.assert_allclose(got.weights[a:b], part.weights, atol=2e-5)
+                # the same exact KKT point to float32 rounding of this bank's normal equations
+                np.testing.assert_allclose(got.fitness[a:b], part.fitness, rtol=1e-5)
+                np.testing.assert_allclose(got.weights[a:b], part.weights, atol=1e-4)
                 np.testing.assert_array_equal(got.status[a:b], part.status)
 
 

@@ -225,6 +225,45 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
             np.testing.assert_allclose(screened.weights[i], ref.x, atol=1e-6)
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_lsq_rank_deficient_real_bank_matches_scipy(data_dir, masked):
+    """The paper25 ICT bank is rank-deficient (a zero neutral column and 4 near-null directions
+    of the 24 expression columns: its recipes share ICT shapes), the float32 case that broke
+    the active set before its KKT test checked stationarity and a'w = 1 at the point itself
+    (10% of frames claimed optimal 5x off the optimum, some NaN). Every frame of a 200-frame
+    take, with and without two empty marker columns, is as good as scipy's solvers."""
+    bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="paper25")
+    a, n0 = feature_matrix(bank)
+    ev = np.linalg.eigvalsh(a.T @ a)
+    assert ev[0] < 1e-9 * ev[-1] and (ev < 1e-9 * ev[-1]).sum() >= 4  # the premise
+    rng = np.random.default_rng(1)
+    n = 200
+    wc = rng.dirichlet(np.ones(bank.n_examples), size=n)
+    wb = rng.uniform(size=(n, bank.n_examples)) * (rng.uniform(size=(n, bank.n_examples)) < 0.3)
+    for constraint, w_true in (("convex", wc), ("box", wb), ("nonneg", wb)):
+        d = w_true @ a.T + rng.normal(scale=0.03, size=(n, a.shape[0]))
+        t = (d + n0).reshape(n, -1, 3).astype(np.float32)
+        if masked:
+            t[:, :2] = np.nan
+        res = fm.lsq_blend(bank, t, constraint=constraint)
+        assert (np.asarray(res.status) == 0).all(), constraint
+        w = np.asarray(res.weights, np.float64)
+        assert np.isfinite(w).all() and w.min() >= 0
+        worst = 0.0  # float32 normal equations of a float32 bank: ~1e-3 of the optimum
+        for i in range(n):
+            m = np.isfinite(t[i].reshape(-1))
+            ai, di = a[m], t[i].reshape(-1)[m].astype(np.float64) - n0[m]
+            if constraint == "convex":
+                x = convex_ref(ai, di)
+            elif constraint == "box":
+                x = so.lsq_linear(ai, di, bounds=(0, 1), method="bvls").x
+            else:
+                x = so.nnls(ai, di)[0]
+            obj, obj_ref = (float(np.sum((ai @ y - di) ** 2)) for y in (w[i], x))
+            worst = max(worst, (obj - obj_ref) / obj_ref)
+        assert worst <= 3e-3, (constraint, worst)
+
+
 def test_lsq_affine_matches_kkt(x64):
     db = make_bank(3, k=K, m=M, dtype=np.float64)
     a, n0 = feature_matrix(db)
