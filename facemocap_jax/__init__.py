@@ -12,7 +12,6 @@ from . import mpeg4 as mpeg4
 
 # batch (many takes on Dask)
 from .batch import reconstruct_many as reconstruct_many
-from .blending import PAPER25_RECIPES as PAPER25_RECIPES
 
 # blending
 from .blending import GAResult as GAResult
@@ -20,11 +19,12 @@ from .blending import LSQResult as LSQResult
 from .blending import blend as blend
 from .blending import blend_features as blend_features
 from .blending import blend_fitness as blend_fitness
-from .blending import databank_from_ict as databank_from_ict
-from .blending import databank_from_meshes as databank_from_meshes
-from .blending import databank_from_synthetic as databank_from_synthetic
 from .blending import ga_blend as ga_blend
 from .blending import lsq_blend as lsq_blend
+from .databank import PAPER25_RECIPES as PAPER25_RECIPES
+from .databank import databank_from_ict as databank_from_ict
+from .databank import databank_from_meshes as databank_from_meshes
+from .databank import databank_from_synthetic as databank_from_synthetic
 from .io import C3DFormatError as C3DFormatError
 from .io import MarkerFormatError as MarkerFormatError
 

@@ -22,6 +22,18 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def device_array(x, dtype=None) -> jax.Array:
+    """``x`` on the default device without compiling anything.
+
+    In jax 0.10 ``jnp.asarray`` of a NumPy array binds a ``stage`` primitive that compiles once
+    per shape, so host results turned into arrays with it recompile for every take length;
+    ``jax.device_put`` copies without a program.
+    """
+    if isinstance(x, jax.Array) and (dtype is None or x.dtype == np.dtype(dtype)):
+        return x
+    return jax.device_put(np.asarray(x, dtype))
+
+
 def _shape_str(shape: Sequence) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
 

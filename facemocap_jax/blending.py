@@ -31,10 +31,7 @@ dot product; ``ga_blend`` evaluates whole generations of a whole take as one GEM
 
 from __future__ import annotations
 
-import os
-from collections.abc import Mapping, Sequence
 from functools import partial
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -42,9 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._batching import DENSE_CHUNK, frame_mesh, map_frames
-from ._checks import check_option, check_positive, float_array, is_concrete
-from .types import Databank, Mesh, Status
+from ._batching import CHUNK, DENSE_CHUNK, frame_mesh, map_frames
+from ._checks import check_option, check_positive, device_array, float_array, is_concrete
+from ._qp import bounded_lsq, project, smooth_admm, temporal_system
+from .types import Databank, Status
 
 __all__ = [
     "Databank",
@@ -55,10 +53,6 @@ __all__ = [
     "ga_blend",
     "lsq_blend",
     "blend_fitness",
-    "databank_from_meshes",
-    "databank_from_ict",
-    "databank_from_synthetic",
-    "PAPER25_RECIPES",
 ]
 
 
@@ -194,9 +188,9 @@ def _flag_non_finite(out):
         if not bad.any():
             return out
         st = np.where(bad, int(Status.non_finite), np.asarray(out.status)).astype(np.int32)
-        return out._replace(weights=jnp.asarray(np.where(bad[..., None], 0, w).astype(w.dtype)),
-                            fitness=jnp.asarray(np.where(bad, np.nan, f).astype(f.dtype)),
-                            valid=jnp.asarray(v & ~bad), status=jnp.asarray(st))
+        return out._replace(weights=device_array(np.where(bad[..., None], 0, w).astype(w.dtype)),
+                            fitness=device_array(np.where(bad, np.nan, f).astype(f.dtype)),
+                            valid=device_array(v & ~bad), status=device_array(st))
     ok = jnp.isfinite(out.weights).all(-1) & jnp.isfinite(out.fitness)
     bad = out.valid & ~ok
     zero = jnp.zeros((), out.weights.dtype)
@@ -227,21 +221,33 @@ def _rms(sse, count, dtype):
 # blend
 
 
-@jax.jit
-def _blend_impl(databank, w):
+@partial(jax.jit, static_argnames=("features",))
+def _blend_impl(databank, w, *, features=False):
+    """``neutral + w @ deltas`` of all vertices, or of the feature points only (``features``)."""
     dtype = _common_float(w.dtype, databank.neutral.dtype)
-    k, v = databank.examples.shape[0], databank.neutral.shape[0]
-    n = databank.neutral.astype(dtype)
-    deltas = (databank.examples.astype(dtype) - n[None]).reshape(k, 3 * v)
+    if features:
+        b, n0 = _feature_map(databank, dtype)
+    else:
+        n = databank.neutral.astype(dtype)
+        b = (databank.examples.astype(dtype) - n[None]).reshape(databank.examples.shape[0], -1)
+        n0 = n.reshape(-1)
     lead = w.shape[:-1]
-    flat = w.reshape(-1, k).astype(dtype)
-    out = flat @ deltas + n.reshape(1, 3 * v)
-    return out.reshape(*lead, v, 3)
+    out = w.reshape(-1, b.shape[0]).astype(dtype) @ b + n0[None]
+    return out.reshape(*lead, -1, 3)
 
 
-def _blend_chunk(offset, databank, w):
+def _blend_chunk(offset, databank, w, *, features):
     del offset  # frames are independent (the _batching kernel contract)
-    return _blend_impl(databank, w)
+    return _blend_impl(databank, w, features=features)
+
+
+def _blend_frames(databank, weights, *, features: bool, chunk: int):
+    _check_databank(databank)
+    w = _check_weights(databank, weights)
+    lead, k = w.shape[:-1], w.shape[-1]
+    out = map_frames(_blend_chunk, (databank,), (w.reshape(-1, k),), fill=0.0, chunk=chunk,
+                     static={"features": features})  # buckets / fixed chunks (_batching)
+    return out.reshape(lead + out.shape[1:])
 
 
 def blend(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, "... V 3"]:
@@ -259,27 +265,7 @@ def blend(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, ".
     vertices : (..., V, 3) float
         Blended faces; dtype is the common float type of ``weights`` and the databank.
     """
-    _check_databank(databank)
-    w = _check_weights(databank, weights)
-    lead, k = w.shape[:-1], w.shape[-1]
-    out = map_frames(_blend_chunk, (databank,), (w.reshape(-1, k),), fill=0.0,
-                     chunk=DENSE_CHUNK)  # buckets / fixed chunks of frames (_batching)
-    return out.reshape(lead + out.shape[1:])
-
-
-@jax.jit
-def _blend_features_impl(databank, w):
-    dtype = _common_float(w.dtype, databank.neutral.dtype)
-    b, n0 = _feature_map(databank, dtype)
-    k, m = b.shape[0], databank.feature_idx.shape[0]
-    lead = w.shape[:-1]
-    out = w.reshape(-1, k).astype(dtype) @ b + n0[None]
-    return out.reshape(*lead, m, 3)
-
-
-def _blend_features_chunk(offset, databank, w):
-    del offset  # frames are independent (the _batching kernel contract)
-    return _blend_features_impl(databank, w)
+    return _blend_frames(databank, weights, features=False, chunk=DENSE_CHUNK)
 
 
 def blend_features(databank: Databank, weights: Float[Array, "... K"]) -> Float[Array, "... M 3"]:
@@ -295,11 +281,7 @@ def blend_features(databank: Databank, weights: Float[Array, "... K"]) -> Float[
     features : (..., M, 3) float
         ``blend(databank, weights)[..., feature_idx, :]``.
     """
-    _check_databank(databank)
-    w = _check_weights(databank, weights)
-    lead, k = w.shape[:-1], w.shape[-1]
-    out = map_frames(_blend_features_chunk, (databank,), (w.reshape(-1, k),), fill=0.0)
-    return out.reshape(lead + out.shape[1:])
+    return _blend_frames(databank, weights, features=True, chunk=CHUNK)
 
 
 @jax.jit
@@ -384,41 +366,6 @@ def _distinct(u, p):
     return jnp.stack(chosen, axis=-1)
 
 
-def _distinct_perm(u):
-    """J distinct ints in [0, P) from uniforms u (..., P): the first J of their argsort."""
-    return jnp.argsort(u, axis=-1).astype(jnp.int32)
-
-
-def _project_simplex(v, iterations: int = 40):
-    """Euclidean projection of rows of v (..., K) onto the probability simplex.
-
-    ``max(v - theta, 0)`` with ``theta`` found by bisection on ``sum = 1`` (no sort op), then
-    made exact on the support found: ``theta = (sum_{v > theta} v - 1) / |support|``.
-    """
-    one = jnp.ones((), v.dtype)
-    lo = jnp.min(v, axis=-1, keepdims=True) - one
-    hi = jnp.max(v, axis=-1, keepdims=True)
-
-    def body(_, lh):
-        lo, hi = lh
-        mid = 0.5 * (lo + hi)
-        s = jnp.maximum(v - mid, jnp.zeros((), v.dtype)).sum(-1, keepdims=True)
-        big = s > one
-        return jnp.where(big, mid, lo), jnp.where(big, hi, mid)
-
-    lo, hi = jax.lax.fori_loop(0, iterations, body, (lo, hi))
-    sup = v > lo
-    cnt = jnp.maximum(sup.sum(-1, keepdims=True), 1).astype(v.dtype)
-    theta = (jnp.where(sup, v, jnp.zeros((), v.dtype)).sum(-1, keepdims=True) - one) / cnt
-    return jnp.maximum(v - theta, jnp.zeros((), v.dtype))
-
-
-def _project(w, constraint):
-    if constraint == "convex":
-        return _project_simplex(w)
-    return jnp.clip(w, jnp.zeros((), w.dtype), jnp.ones((), w.dtype))
-
-
 @partial(jax.jit, static_argnames=("generations", "tournament_size", "offspring_per_generation",
                                    "constraint", "mutation", "impl", "fold"))
 def _ga_impl(offset, databank, pop0, key_data, mutation_scale, min_markers, t, pop_t=None, *,
@@ -479,7 +426,7 @@ def _ga_impl(offset, databank, pop0, key_data, mutation_scale, min_markers, t, p
         w2 = jnp.take_along_axis(pop, ranked[1][..., None], axis=1)
         child = a[..., None] * w1 + (jnp.ones((), dtype) - a[..., None]) * w2
         if mutation:
-            child = _project(child + mutation_scale * zz, constraint)
+            child = project(child + mutation_scale * zz, constraint)
         cf = sse(child)  # (T, n)
         loser = ranked[2]  # (T, n)
         onehot = loser[..., None] == jnp.arange(p, dtype=jnp.int32)[None, None]  # (T, n, P)
@@ -631,459 +578,7 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
 
 
 # ----------------------------------------------------------------------------------------------
-# least squares
-
-
-# ----------------------------------------------------------------------------------------------
-# small SPD solves in plain XLA ops: no LAPACK on the per-frame path
-
-
-def _cholesky1(a):
-    """Lower Cholesky factor of one SPD (K, K) matrix by a right-looking column loop.
-
-    Plain XLA ops (a ``lax.fori_loop`` of rank-one updates), never jaxlib's LAPACK kernel:
-    batched over frames, ``jax.scipy.linalg.cho_factor`` splits the batch over XLA's intra-op
-    thread pool from inside a pool thread (``ParallelBatchMap``), and in jaxlib 0.10.2 two such
-    calls can deadlock the pool (the process hangs at 0% CPU: issue 12). Where the matrix is not
-    positive definite in floating point the factor is NaN from the failing column on.
-    """
-    k = a.shape[-1]
-    idx = jnp.arange(k)
-    zero = jnp.zeros((), a.dtype)
-
-    def column(j, m):
-        d = jnp.sqrt(m[j, j])
-        below = jnp.where(idx > j, m[:, j] / d, zero)
-        m = m - below[:, None] * below[None, :]
-        col = jnp.where(idx == j, d, below)
-        return jnp.where(idx[None, :] == j, col[:, None], m)
-
-    return jnp.tril(jax.lax.fori_loop(0, k, column, a))
-
-
-def _chol_solve1(l, b):
-    """Solve ``L L' x = b`` (b (K, n)) by forward and back substitution in plain ops."""
-    k = l.shape[-1]
-
-    def forward(i, y):
-        return y.at[i].set((b[i] - l[i] @ y) / l[i, i])
-
-    y = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(b))
-
-    def backward(r, x):
-        i = k - 1 - r
-        return x.at[i].set((y[i] - l[:, i] @ x) / l[i, i])
-
-    return jax.lax.fori_loop(0, k, backward, jnp.zeros_like(b))
-
-
-#: (..., K, K) -> (..., K, K) and ((..., K, K), (..., K, n)) -> (..., K, n), any batch axes.
-_cholesky = jnp.vectorize(_cholesky1, signature="(k,k)->(k,k)")
-_chol_solve = jnp.vectorize(_chol_solve1, signature="(k,k),(k,n)->(k,n)")
-
-
-#: Multiplier tolerance (in eps) of the screening acceptance and of the fast phase; the exact
-#: phase confirms at 100 eps. A tighter target than the confirmation makes the fast phase
-#: release bounds whose multipliers are small but above the rounding level.
-_TIGHT = 10
-
-
-def _multiplier(grad, free, a, use_eq):
-    """Least-squares multiplier of ``a'v = 1`` from the free gradient: ``grad_F + nu a_F ~ 0``.
-
-    Computed from the gradient at the point itself (not from the Newton system), so the KKT
-    test below does not trust a step solved on a nearly singular free block.
-    """
-    zero = jnp.zeros((), grad.dtype)
-    if not use_eq:
-        return jnp.zeros(grad.shape[:-1], grad.dtype)
-    af = jnp.where(free, a, zero)
-    den = (af * af).sum(-1)
-    num = -(af * grad).sum(-1)
-    return jnp.where(den > zero, num / jnp.where(den > zero, den, 1), zero)
-
-
-def _kkt_violation(h, habs, v, g, a, free, atlo, athi, use_eq, factor):
-    """KKT test of a feasible point: (largest bound-multiplier violation per frame, index, free
-    block stationary). Multipliers and the stationarity residual are computed from
-    ``H v - g`` at ``v`` (to ``factor`` eps of the terms summed), with the equality multiplier
-    from :func:`_multiplier`; with ``use_eq`` "stationary" also needs ``a'v = 1`` to the same
-    tolerance. ``h`` (K, K) or (T, K, K), v (..., K)."""
-    inf = jnp.full((), jnp.inf, v.dtype)
-    gr = _mv(h, v) - g if v.ndim == 2 else h @ v - g
-    nu = _multiplier(gr, free, a, use_eq)
-    nua = nu[..., None] * a
-    grn = gr + nua
-    tol = _kkt_tol(habs, v, g, nua, factor)
-    viol = jnp.where(atlo, -grn - tol, jnp.where(athi, grn - tol, -inf))
-    stationary = jnp.all(jnp.where(free, jnp.abs(grn) <= tol, True), axis=-1)
-    if use_eq:  # primal feasibility of a'v = 1 (the bounds hold by construction)
-        av = (a * v).sum(-1)
-        eps = jnp.finfo(v.dtype).eps
-        stationary = stationary & (jnp.abs(av - 1) <= factor * eps * ((jnp.abs(a * v)).sum(-1)
-                                                                      + 1))
-    r = jnp.argmax(viol, axis=-1)
-    return jnp.max(viol, axis=-1), r, stationary
-
-
-def _step_and_release(w, p, free, lo, hi, atlo, athi, h, habs, g, a, use_eq, factor):
-    """One primal active-set move shared by both phases.
-
-    Takes the largest feasible step along ``p`` (the free block's Newton direction); if a bound
-    blocks it, that variable j goes onto the bound. Otherwise the new point is tested against
-    the KKT conditions (:func:`_kkt_violation` at ``factor`` eps): if the free block is not yet
-    stationary (the step was solved on a nearly singular block) the next iteration refines it
-    by another Newton step; if it is, the active bound whose multiplier most violates the sign
-    condition is released (variable r). Returns ``(w_new, atlo_new, athi_new, j, r, blocked,
-    optimal, release)``.
-    """
-    dtype = w.dtype
-    zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
-    inf = jnp.full((), jnp.inf, dtype)
-    idx = jnp.arange(w.shape[0])
-    neg = free & (p < zero)
-    pos = free & (p > zero)
-    alo = jnp.where(neg, (lo - w) / jnp.where(neg, p, -one), inf)
-    ahi = jnp.where(pos, (hi - w) / jnp.where(pos, p, one), inf)
-    amin = jnp.minimum(alo, ahi)
-    j = jnp.argmin(amin)
-    alpha = jnp.clip(amin[j], zero, one)
-    blocked = amin[j] < one
-    w_new = w + alpha * p
-    # blocked: put variable j on its bound
-    to_lo = blocked & (alo[j] <= ahi[j])
-    to_hi = blocked & ~(alo[j] <= ahi[j])
-    onej = idx == j
-    w_new = jnp.where(onej & to_lo, lo, jnp.where(onej & to_hi, hi, w_new))
-    w_new = jnp.clip(w_new, lo, hi)
-    atlo_n = atlo | (onej & to_lo)
-    athi_n = athi | (onej & to_hi)
-    # at the new point: multipliers of the active bounds (> 0 violation means release) and the
-    # stationarity of the free block
-    viol, r, stationary = _kkt_violation(h, habs, w_new, g, a, ~(atlo_n | athi_n), atlo_n,
-                                         athi_n, use_eq, factor)
-    opt = (viol <= zero) & stationary
-    release = (~blocked) & stationary & ~opt
-    onr = idx == r
-    atlo_n = jnp.where(release & onr, False, atlo_n)
-    athi_n = jnp.where(release & onr, False, athi_n)
-    return w_new, atlo_n, athi_n, j, r, blocked, opt, release
-
-
-def _kkt_tol(habs, w, g, nua, factor=100):
-    """Per-variable tolerance of a bound multiplier: ``factor`` eps times the smaller of the frame's
-    scale and the magnitude of the terms summed into the gradient ``H w - g + nu a`` (its
-    rounding error scale)."""
-    eps = jnp.finfo(w.dtype).eps
-    one = jnp.ones((), w.dtype)
-    # the frame's scale: max |g| + max diag(H) + 1 (the test of the first implementation)
-    scale = (jnp.max(jnp.abs(g), axis=-1)
-             + jnp.max(jnp.diagonal(habs, axis1=-2, axis2=-1), axis=-1) + one)[..., None]
-    terms = _mv(habs, jnp.abs(w)) + jnp.abs(g) + jnp.abs(nua)
-    return factor * eps * jnp.minimum(terms, scale) + jnp.finfo(w.dtype).tiny
-
-
-def _active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
-    """Primal active-set QP for one frame: min 0.5 w'Hw - g'w, lo <= w <= hi, (a'w = 1).
-
-    Starts from a feasible ``w0`` with the bounds in ``atlo0`` active; each iteration solves the
-    equality-constrained problem on the free set by a (K+1) KKT system, steps to it or to the
-    first blocking bound (which becomes active), and at a stationary point releases the bound
-    with the most negative multiplier (Lawson-Hanson style). Returns w, iterations, converged.
-    """
-    k = h.shape[0]
-    dtype = h.dtype
-    habs = jnp.abs(h)
-    eye = jnp.eye(k, dtype=dtype)
-    zero = jnp.zeros((), dtype)
-    one = jnp.ones((), dtype)
-
-    def kkt(w, atlo, athi):
-        free = ~(atlo | athi)
-        gr = h @ w - g
-        ff = free[:, None] & free[None, :]
-        hk = jnp.where(ff, h, eye)  # SPD: free block of H, identity elsewhere
-        rhs = jnp.where(free, -gr, zero)
-        chol = _cholesky(hk)
-        if use_eq:  # the step also restores a'(w + p) = 1 where rounding moved w off it
-            af = jnp.where(free, a, zero)
-            x = _chol_solve(chol, jnp.stack([rhs, af], axis=1))
-            den = af @ x[:, 1]
-            r0 = one - a @ w
-            nu = jnp.where(den > zero, (af @ x[:, 0] - r0) / jnp.where(den > zero, den, one),
-                           zero)
-            p = x[:, 0] - nu * x[:, 1]
-        else:
-            p = _chol_solve(chol, rhs[:, None])[:, 0]
-            nu = zero
-        return free, gr, jnp.where(free, p, zero), nu
-
-    def cond(state):
-        _, _, _, it, done = state
-        return (~done) & (it < max_iter)
-
-    def body(state):
-        w, atlo, athi, it, _ = state
-        free, gr, p, nu = kkt(w, atlo, athi)
-        bad = ~jnp.isfinite(p).all()  # the free block's Cholesky broke down (not PD in float)
-        p = jnp.where(bad, zero, p)
-        # largest feasible step along p
-        w_new, atlo_n, athi_n, j, r, blocked, opt, release = _step_and_release(
-            w, p, free, lo, hi, atlo, athi, h, habs, g, a, use_eq, 100)
-        done = (~blocked) & opt & ~bad
-        return w_new, atlo_n, athi_n, jnp.where(bad, max_iter, it + 1), done
-
-    state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    w, atlo, athi, it, done = jax.lax.while_loop(cond, body, state)
-    return w, it, done, atlo, athi
-
-
-def _active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
-    """The same active-set iteration with O(K^2) updates of the free-set inverse.
-
-    ``minv`` is ``inv(H_FF)`` embedded in a K x K zero matrix. Fixing variable j on a bound is a
-    rank-one downdate, freeing variable r a bordering update through its Schur complement, so
-    one iteration costs a few matrix-vector products instead of a Cholesky factorisation. The
-    inverse can drift in float32 on badly conditioned banks, so the result only seeds the exact
-    (re-factorising) ``_active_set``, which then usually confirms it in one or two iterations.
-    """
-    k = h.shape[0]
-    dtype = h.dtype
-    habs = jnp.abs(h)
-    eps = jnp.finfo(dtype).eps
-    eye = jnp.eye(k, dtype=dtype)
-    zero = jnp.zeros((), dtype)
-    one = jnp.ones((), dtype)
-    ar = jnp.arange(k)
-    free0 = ~(atlo0 | athi0)
-    ff = free0[:, None] & free0[None, :]
-    hk = jnp.where(ff, h, eye)
-    minv0 = jnp.where(ff, _chol_solve(
-        _cholesky(hk), eye), zero)
-
-    def cond(state):
-        return (~state[4]) & (state[3] < max_iter)
-
-    def body(state):
-        w, atlo, athi, it, _, minv = state
-        free = ~(atlo | athi)
-        gr = h @ w - g
-        x1 = minv @ jnp.where(free, -gr, zero)
-        if use_eq:
-            af = jnp.where(free, a, zero)
-            x2 = minv @ af
-            den = af @ x2
-            r0 = one - a @ w  # restore a'(w + p) = 1 (the drifting inverse moves w off it)
-            nu = jnp.where(den > zero, (af @ x1 - r0) / jnp.where(den > zero, den, one), zero)
-            p = jnp.where(free, x1 - nu * x2, zero)
-        else:
-            nu = zero
-            p = jnp.where(free, x1, zero)
-        bad = ~(jnp.isfinite(p).all() & jnp.isfinite(nu))  # drifted inverse: stop here
-        p = jnp.where(bad, zero, p)
-        nu = jnp.where(bad, zero, nu)
-        w_new, atlo_n, athi_n, j, r, blocked, opt, release = _step_and_release(
-            w, p, free, lo, hi, atlo, athi, h, habs, g, a, use_eq, _TIGHT)
-        onr = ar == r
-        # downdate (j fixed): minv - minv[:, j] minv[j, :] / minv[j, j]
-        mj = minv[:, j]
-        mjj = jnp.where(mj[j] != zero, mj[j], one)
-        # update (r freed): minv + v v' / schur, v = minv h[:, r] - e_r
-        u = minv @ h[:, r]
-        schur = h[r, r] - h[r] @ u
-        schur = jnp.where(schur > eps * h[r, r], schur, eps * h[r, r] + eps)
-        v = u - onr.astype(dtype)
-        # one rank-one change per iteration (or none)
-        x = jnp.where(blocked, mj, v)
-        c = jnp.where(blocked, -one / mjj, jnp.where(release, one / schur, zero))
-        minv = minv + c * jnp.outer(x, x)
-        # done at an optimum, or where the free block is not yet stationary: refining it
-        # with the drifting inverse could diverge, the exact phase does it
-        done = ((~blocked) & ~release) | bad
-        keep = lambda old, new: jnp.where(bad, old, new)  # noqa: E731
-        return (keep(w, w_new), keep(atlo, atlo_n), keep(athi, athi_n), it + 1, done,
-                minv)
-
-    state = (w0, atlo0, athi0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), minv0)
-    w, atlo, athi, it, _, _ = jax.lax.while_loop(cond, body, state)
-    return w, atlo, athi, it
-
-
-#: Frames per batch of the exact active-set fallback in ``_bounded_qp`` (compacted).
-_FALLBACK_CHUNK = 64
-#: ADMM penalty of the screening phase, relative to the unit diagonal of the scaled Hessian.
-_SCREEN_RHO = {False: 0.1, True: 3.0}
-
-
-def _mv(m, x):
-    """Rows of x (T, K) times the symmetric m: (K, K) shared (one GEMM) or (T, K, K) per frame."""
-    if m.ndim == 2:
-        return x @ m
-    return jnp.einsum("tkl,tl->tk", m, x)
-
-
-def _bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
-    """Exact bounded QPs for all frames: min 0.5 v'Hv - g'v, lo <= v <= hi (, a'v = 1).
-
-    ``h`` is (K, K) when shared by all frames (no marker missing), else (T, K, K).
-
-    1. Screening (``screen`` > 0 iterations): ADMM on all frames at once, the linear step with
-       the one factorised ``(H + rho I)^-1`` (a GEMM per iteration when H is shared), the
-       projection a clip; its bounds at the end are a guess of each frame's active set.
-    2. One exact solve per frame on the guessed free set (batched masked Cholesky, a Newton
-       step from the screened point) and a KKT check: primal feasibility and the sign of the
-       bound multipliers to ``100 eps`` (the same test as ``_active_set``). Frames that pass
-       are exact optima.
-    3. The other frames (all of them when ``screen == 0``) continue from a feasible point in
-       the exact primal active-set method (``_active_set_fast`` then ``_active_set``),
-       compacted into batches of ``_FALLBACK_CHUNK`` frames so that the loop runs only as long
-       as the slowest frame of each batch.
-
-    Returns v (T, K), iterations (T,) int32 (exact factorising solves + active-set
-    iterations; the screening iterations are the same for every frame and not counted) and
-    converged (T,) bool.
-    """
-    tt, k = g.shape
-    dtype = g.dtype
-    zero = jnp.zeros((), dtype)
-    one = jnp.ones((), dtype)
-    eye = jnp.eye(k, dtype=dtype)
-    shared = h.ndim == 2
-    if screen > 0:
-        rho = jnp.asarray(_SCREEN_RHO[use_eq], dtype)
-        if shared:
-            minv = _chol_solve(
-                _cholesky(h + rho * eye), eye)
-        else:
-            minv = jax.vmap(lambda hh: _chol_solve(
-                _cholesky(hh + rho * eye), eye))(h)
-        if use_eq:
-            mia = _mv(minv, a)  # (T, K)
-            den = (a * mia).sum(1, keepdims=True)
-        relax = jnp.asarray(1.6, dtype)  # over-relaxation
-
-        def admm(_, zu):
-            z, u = zu
-            x = _mv(minv, g + rho * (z - u))
-            if use_eq:
-                x = x - (((a * x).sum(1, keepdims=True) - one) / den) * mia
-            xr = relax * x + (one - relax) * z
-            zn = jnp.clip(xr + u, lo, hi)
-            return zn, u + xr - zn
-
-        z, _ = jax.lax.fori_loop(0, screen, admm, (v0, jnp.zeros_like(v0)))
-        atlo = z <= lo
-        athi = z >= hi
-        free = ~(atlo | athi)
-        ff = free[:, :, None] & free[:, None, :]
-        hb = jnp.broadcast_to(h, (tt, k, k))
-        hk = jnp.where(ff, hb, eye[None])  # (T, K, K): the free block of H, identity elsewhere
-        rhs = jnp.where(free, g - _mv(h, z), zero)
-        chol = _cholesky(hk)
-        if use_eq:
-            af = jnp.where(free, a, zero)
-            x = _chol_solve(chol, jnp.stack([rhs, af], axis=2))
-            r0 = one - (a * z).sum(1)
-            d2 = (af * x[:, :, 1]).sum(1)
-            ok_d = d2 > zero
-            nu = jnp.where(ok_d, ((af * x[:, :, 0]).sum(1) - r0) / jnp.where(ok_d, d2, one),
-                           zero)
-            p = x[:, :, 0] - nu[:, None] * x[:, :, 1]
-        else:
-            p = _chol_solve(chol, rhs[:, :, None])[:, :, 0]
-            nu = jnp.zeros((tt,), dtype)
-        v = z + jnp.where(free, p, zero)
-        feas = ((v >= lo) & (v <= hi)).all(1) & jnp.isfinite(v).all(1)
-        viol, _, stationary = _kkt_violation(h, jnp.abs(h), v, g, a, free, atlo, athi, use_eq,
-                                             _TIGHT)
-        ok = feas & (viol <= zero) & stationary
-        # fallback start: the exact free-set solution where feasible, else the screened point
-        # (for a'v = 1 projected onto the simplex of the unscaled weights w = a * v)
-        if use_eq:
-            zp = _project_simplex(z * a) / a
-            zp = jnp.where(zp > zero, zp, zero)
-            atlo = jnp.where(feas[:, None], atlo, zp <= zero)
-            z = zp
-        start = jnp.where(feas[:, None], v, z)
-        v_out = jnp.where(ok[:, None], v, z)
-        iters = jnp.ones((tt,), jnp.int32)
-        remaining = ~ok
-    else:
-        start, atlo, athi = v0, atlo0, athi0
-        v_out = v0
-        iters = jnp.zeros((tt,), jnp.int32)
-        remaining = jnp.ones((tt,), bool)
-    conv = ~remaining
-    c = min(tt, _FALLBACK_CHUNK)
-    fast = jax.vmap(partial(_active_set_fast, use_eq=use_eq, max_iter=max_iter))
-    exact = jax.vmap(partial(_active_set, use_eq=use_eq, max_iter=max_iter))
-
-    def chunk(state):
-        rem, vv, it, cv = state
-        idx = jnp.nonzero(rem, size=c, fill_value=tt)[0]
-        gi = jnp.minimum(idx, tt - 1)
-        hc = jnp.broadcast_to(h, (c, k, k)) if shared else h[gi]
-        args = (hc, g[gi], lo[gi], hi[gi], a[gi])
-        v1, lo1, hi1, it1 = fast(*args, w0=start[gi], atlo0=atlo[gi], athi0=athi[gi])
-        v2, it2, cv2, _, _ = exact(*args, w0=v1, atlo0=lo1, athi0=hi1)
-        vv = vv.at[idx].set(v2, mode="drop")
-        it = it.at[idx].set(it[gi] + it1 + it2, mode="drop")
-        cv = cv.at[idx].set(cv2, mode="drop")
-        return rem.at[idx].set(False, mode="drop"), vv, it, cv
-
-    _, v_out, iters, conv = jax.lax.while_loop(lambda st: st[0].any(), chunk,
-                                               (remaining, v_out, iters, conv))
-    return v_out, iters, conv
-
-
-def _second_diff(t, dtype):
-    """(T-2, T) second-difference matrix (numpy)."""
-    d = np.zeros((max(t - 2, 0), t))
-    for i in range(t - 2):
-        d[i, i:i + 3] = (1.0, -2.0, 1.0)
-    return jnp.asarray(d, dtype)
-
-
-def _smooth_admm(h, g, smoothness, constraint, iterations):
-    """Constrained least squares with temporal smoothness over the whole take, by ADMM.
-
-    W-step: one dense joint system ``(blockdiag(H_t) + s D2'D2 (x) I + rho I)``, factorised once;
-    Z-step: per-frame projection on the constraint set; ``iterations`` fixed. Returns the
-    feasible iterate Z, the iteration count and a per-frame convergence flag (primal and dual
-    residuals small relative to the weights).
-    """
-    tt, k = g.shape
-    dtype = g.dtype
-    dd = _second_diff(tt, dtype)
-    lap = smoothness * (dd.T @ dd)
-    rho = jnp.maximum(jnp.mean(jnp.diagonal(h, axis1=1, axis2=2)), jnp.finfo(dtype).tiny)
-    big = (jnp.einsum("tkl,ts->tksl", h, jnp.eye(tt, dtype=dtype))
-           + jnp.einsum("ts,kl->tksl", lap + rho * jnp.eye(tt, dtype=dtype),
-                        jnp.eye(k, dtype=dtype)))
-    n = tt * k
-    chol = jax.scipy.linalg.cho_factor(big.reshape(n, n), lower=True)
-
-    def proj(x):
-        if constraint == "convex":
-            return _project_simplex(x)
-        if constraint == "box":
-            return jnp.clip(x, jnp.zeros((), dtype), jnp.ones((), dtype))
-        return jnp.maximum(x, jnp.zeros((), dtype))
-
-    def body(_, state):
-        z, u, _, _ = state
-        w = jax.scipy.linalg.cho_solve(chol, (g + rho * (z - u)).reshape(n)).reshape(tt, k)
-        z_new = proj(w + u)
-        return z_new, u + w - z_new, w, z
-
-    z0 = proj(jnp.zeros((tt, k), dtype) + jnp.full((), 1.0 / k, dtype))
-    z, u, w, z_prev = jax.lax.fori_loop(0, iterations, body,
-                                        (z0, jnp.zeros_like(z0), z0, z0))
-    tol = jnp.sqrt(jnp.finfo(dtype).eps)
-    scale = jnp.maximum(jnp.max(jnp.abs(z), axis=1), jnp.ones((), dtype))
-    conv = (jnp.max(jnp.abs(w - z), axis=1) <= tol * scale) & \
-        (jnp.max(jnp.abs(z - z_prev), axis=1) <= tol * scale)
-    return z, jnp.full((tt,), iterations, jnp.int32), conv
+# least squares (the bounded solvers are in _qp.py)
 
 
 @partial(jax.jit, static_argnames=("constraint", "masked", "max_iter", "smooth",
@@ -1095,7 +590,6 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
     tt = t.shape[0]
     k = b.shape[0]
     zero = jnp.zeros((), dtype)
-    one = jnp.ones((), dtype)
     valid = count >= min_markers
     iters = jnp.zeros((tt,), jnp.int32)
     conv = jnp.ones((tt,), bool)
@@ -1114,12 +608,8 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
             am = m3[:, :, None] * a[None]  # (T, 3M, K-1)
             hz = jnp.einsum("tck,tcl->tkl", am, am) + ridge * jnp.eye(k - 1, dtype=dtype)[None]
             gz = jnp.einsum("tck,tc->tk", am, rhs * m3)
-            dd = _second_diff(tt, dtype)
-            lap = smoothness * (dd.T @ dd)  # (T, T)
-            big = (jnp.einsum("tkl,ts->tksl", hz, jnp.eye(tt, dtype=dtype))
-                   + jnp.einsum("ts,kl->tksl", lap, jnp.eye(k - 1, dtype=dtype)))
-            n = tt * (k - 1)
-            z = jnp.linalg.solve(big.reshape(n, n), gz.reshape(n)).reshape(tt, k - 1)
+            z = jnp.linalg.solve(temporal_system(hz, smoothness),
+                                 gz.reshape(-1)).reshape(tt, k - 1)
         elif masked:
             def one_frame(mrow, r):
                 aa = jnp.concatenate([mrow[:, None] * a, reg], axis=0)
@@ -1139,69 +629,10 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
         h = b @ b.T + ridge * jnp.eye(k, dtype=dtype)
         g = d @ b.T
     if constraint != "none" and smooth:
-        w, iters, conv = _smooth_admm(h, g, smoothness, constraint, admm_iterations)
+        w, iters, conv = smooth_admm(h, g, smoothness, constraint, admm_iterations)
     elif constraint != "none":
-        # Jacobi scaling w = s * v for conditioning; h is (K, K) when shared by all frames
-        shared = h.ndim == 2
-        diag = jnp.diagonal(h, axis1=-2, axis2=-1)
-        dmax = jnp.max(diag, axis=-1, keepdims=True)
-        tiny = jnp.finfo(dtype).eps * dmax
-        s = jnp.where(diag > tiny, 1.0 / jnp.sqrt(jnp.where(diag > tiny, diag, one)), one)
-        hs = s[..., :, None] * h * s[..., None, :] + (30 * jnp.finfo(dtype).eps) * \
-            (jnp.eye(k, dtype=dtype)[None] if h.ndim == 3 else jnp.eye(k, dtype=dtype))
-        s = jnp.broadcast_to(s, (tt, k))
-        gs = s * g
-        if constraint == "convex":
-            # augmented Lagrangian term (a'v - 1)^2 / 2 with a = s: unchanged on the feasible
-            # set (same optimum, gradients and multipliers there), but H + s s' is positive
-            # definite where H is singular only along an example that no present marker sees
-            # (the neutral of a whole-face bank, whose column is zero). Without it that pivot is
-            # the 30 eps ridge and every KKT solve loses ~1/(30 eps) in float32.
-            s1 = s[0] if shared else s
-            hs = hs + s1[..., :, None] * s1[..., None, :]
-            gs = gs + s
-        lo = jnp.zeros((tt, k), dtype)
-        def unc(rhs):  # rhs (T, n, K) -> hs^-1 rhs per frame
-            if shared:
-                chol = _cholesky(hs)
-                return _chol_solve(chol, rhs.reshape(-1, k).T).T.reshape(
-                    rhs.shape)
-            return jax.vmap(lambda hh, rr: _chol_solve(
-                _cholesky(hh), rr.T).T)(hs, rhs)
-
-        # warm start: the unconstrained (box) / affine (convex) solution projected onto the
-        # feasible set; bounds active where the projection put a weight on them.
-        if constraint in ("box", "nonneg"):
-            box = constraint == "box"
-            hi = 1.0 / s if box else jnp.full((tt, k), jnp.inf, dtype)
-            wu = unc(gs[:, None])[:, 0] * s
-            wst = jnp.clip(wu, zero, one) if box else jnp.maximum(wu, zero)
-            atlo0 = wst <= zero
-            athi0 = (wst >= one) if box else jnp.zeros((tt, k), bool)
-            v0 = jnp.where(atlo0, zero, jnp.where(athi0, hi, wst / s))
-            av = jnp.zeros((tt, k), dtype)
-            use_eq = False
-        else:
-            hi = jnp.full((tt, k), jnp.inf, dtype)
-            x = unc(jnp.stack([gs, s], axis=1))
-            nu = ((s * x[:, 0]).sum(1) - one) / (s * x[:, 1]).sum(1)
-            wu = (x[:, 0] - nu[:, None] * x[:, 1]) * s
-            wst = _project_simplex(wu)
-            atlo0 = wst <= zero
-            athi0 = jnp.zeros((tt, k), bool)
-            v0 = jnp.where(atlo0, zero, wst / s)
-            av = s
-            use_eq = True
-        v, iters, conv = _bounded_qp(hs, gs, lo, hi, av, v0, atlo0, athi0, use_eq=use_eq,
-                                     max_iter=max_iter, screen=screen_iterations)
-        w = v * s
-        if constraint == "box":
-            w = jnp.clip(w, zero, one)
-        elif constraint == "nonneg":
-            w = jnp.maximum(w, zero)
-        else:
-            w = jnp.maximum(w, zero)
-            w = w / w.sum(axis=1, keepdims=True)
+        w, iters, conv = bounded_lsq(h, g, constraint, max_iter=max_iter,
+                                     screen=screen_iterations)
     r = (w @ b - d) * m3
     fit = _rms((r * r).sum(-1), count, dtype)
     nan = jnp.full((), jnp.nan, dtype)
@@ -1329,378 +760,3 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     if single:
         out = LSQResult(*(x[0] for x in out))
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# builders
-
-#: The 25-example whole-face bank of ``databank_from_ict(bank="paper25")``: neutral, 10
-#: expressions and 14 visemes (the MPEG-4 viseme classes), each a combination of ICT shapes
-#: (ICT name -> weight). The paper used 11 expressions and 14 visemes of one person; ICT has no
-#: tongue shape, so tongue visemes (TH, T/D, N/L) differ only by jaw and lip shapes.
-PAPER25_RECIPES: dict[str, dict[str, float]] = {
-    "neutral": {},
-    "smile": {"mouthSmile_L": 0.8, "mouthSmile_R": 0.8, "cheekSquint_L": 0.5,
-              "cheekSquint_R": 0.5},
-    "laugh": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "jawOpen": 0.4, "cheekSquint_L": 0.7,
-              "cheekSquint_R": 0.7, "eyeSquint_L": 0.4, "eyeSquint_R": 0.4},
-    "sad": {"mouthFrown_L": 0.8, "mouthFrown_R": 0.8, "browInnerUp_L": 0.7,
-            "browInnerUp_R": 0.7, "mouthShrugLower": 0.3},
-    "angry": {"browDown_L": 1.0, "browDown_R": 1.0, "noseSneer_L": 0.6, "noseSneer_R": 0.6,
-              "mouthPress_L": 0.5, "mouthPress_R": 0.5, "eyeSquint_L": 0.4, "eyeSquint_R": 0.4},
-    "surprise": {"browInnerUp_L": 1.0, "browInnerUp_R": 1.0, "browOuterUp_L": 1.0,
-                 "browOuterUp_R": 1.0, "eyeWide_L": 1.0, "eyeWide_R": 1.0, "jawOpen": 0.5},
-    "fear": {"browInnerUp_L": 0.8, "browInnerUp_R": 0.8, "eyeWide_L": 0.8, "eyeWide_R": 0.8,
-             "mouthStretch_L": 0.7, "mouthStretch_R": 0.7, "jawOpen": 0.2},
-    "disgust": {"noseSneer_L": 1.0, "noseSneer_R": 1.0, "mouthUpperUp_L": 0.7,
-                "mouthUpperUp_R": 0.7, "browDown_L": 0.4, "browDown_R": 0.4,
-                "cheekSquint_L": 0.4, "cheekSquint_R": 0.4},
-    "smirk_left": {"mouthSmile_L": 0.7, "mouthDimple_L": 0.5, "eyeSquint_L": 0.2,
-                   "mouthLeft": 0.2},
-    "eyes_closed": {"eyeBlink_L": 1.0, "eyeBlink_R": 1.0},
-    "cheek_puff": {"cheekPuff_L": 1.0, "cheekPuff_R": 1.0, "mouthPress_L": 0.3,
-                   "mouthPress_R": 0.3},
-    "viseme_PBM": {"mouthPress_L": 0.7, "mouthPress_R": 0.7, "mouthRollLower": 0.3,
-                   "mouthRollUpper": 0.3},
-    "viseme_FV": {"mouthRollLower": 0.6, "mouthUpperUp_L": 0.3, "mouthUpperUp_R": 0.3,
-                  "jawOpen": 0.1},
-    "viseme_TH": {"jawOpen": 0.2, "mouthLowerDown_L": 0.2, "mouthLowerDown_R": 0.2,
-                  "mouthUpperUp_L": 0.2, "mouthUpperUp_R": 0.2},
-    "viseme_TD": {"jawOpen": 0.15, "mouthStretch_L": 0.2, "mouthStretch_R": 0.2},
-    "viseme_KG": {"jawOpen": 0.3, "mouthStretch_L": 0.2, "mouthStretch_R": 0.2},
-    "viseme_CH": {"mouthFunnel": 0.6, "mouthShrugUpper": 0.3, "jawOpen": 0.15},
-    "viseme_SZ": {"mouthStretch_L": 0.4, "mouthStretch_R": 0.4, "mouthSmile_L": 0.2,
-                  "mouthSmile_R": 0.2, "jawOpen": 0.05},
-    "viseme_NL": {"jawOpen": 0.2, "mouthLowerDown_L": 0.3, "mouthLowerDown_R": 0.3},
-    "viseme_R": {"mouthPucker": 0.4, "mouthFunnel": 0.3, "jawOpen": 0.1},
-    "viseme_AA": {"jawOpen": 0.7, "mouthLowerDown_L": 0.3, "mouthLowerDown_R": 0.3},
-    "viseme_EH": {"jawOpen": 0.35, "mouthStretch_L": 0.4, "mouthStretch_R": 0.4,
-                  "mouthSmile_L": 0.2, "mouthSmile_R": 0.2},
-    "viseme_IH": {"jawOpen": 0.15, "mouthSmile_L": 0.5, "mouthSmile_R": 0.5,
-                  "mouthStretch_L": 0.3, "mouthStretch_R": 0.3},
-    "viseme_OH": {"jawOpen": 0.45, "mouthFunnel": 0.7},
-    "viseme_UU": {"mouthPucker": 1.0, "mouthFunnel": 0.3, "jawOpen": 0.1},
-}
-
-
-def _load_ict(model):
-    if model is None or (isinstance(model, (str, os.PathLike)) and Path(model).is_dir()):
-        from . import datasets
-
-        model = datasets.load_ict(model)  # the data folder / an ict folder
-    if isinstance(model, (str, os.PathLike)):
-        path = Path(model)
-        if not path.is_file():
-            raise FileNotFoundError(f"ict model path {str(path)!r} does not exist")
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
-    if hasattr(model, "_asdict"):  # datasets.ICTModel
-        z = dict(model._asdict())
-        if "face_tris" not in z and "faces" in z:
-            z["face_tris"] = z["faces"]
-        return z
-    if isinstance(model, Mapping):
-        return model
-    if hasattr(model, "__dict__"):
-        return {k: getattr(model, k) for k in dir(model) if not k.startswith("_")}
-    raise ValueError(f"ict_model must be a path to ict_facekit_face.npz or a mapping of its "
-                     f"arrays, got {type(model).__name__}")
-
-
-def _feature_lookup(feature_names, feature_idx, n_vertices):
-    if feature_idx is not None:
-        idx = np.asarray(feature_idx)
-        names = (tuple(feature_names) if feature_names is not None
-                 else tuple(f"v{int(i)}" for i in idx))
-        return idx, names
-    from . import mpeg4
-
-    table = getattr(mpeg4, "ICT_FEATURE_VERTICES", None)
-    if table is None:
-        raise ValueError("feature_idx is required: facemocap_jax.mpeg4.ICT_FEATURE_VERTICES "
-                         "is not available")
-    if feature_names is None:
-        feature_names = mpeg4.DEFAULT_MARKERS
-    missing = [n for n in feature_names if n not in table]
-    if missing:
-        raise ValueError(f"feature_names {missing} have no ICT vertex in "
-                         f"mpeg4.ICT_FEATURE_VERTICES")
-    return np.asarray([int(table[n]) for n in feature_names]), tuple(feature_names)
-
-
-def databank_from_ict(ict_model, *, bank: str = "paper25", identity_coeffs=None,
-                      region: str = "face", feature_names: Sequence[str] | None = None,
-                      feature_idx=None, dtype=None) -> Databank:
-    """A databank from the ICT-FaceKit model (``ict_facekit_face.npz``, centimetres).
-
-    Parameters
-    ----------
-    ict_model : path, ``datasets.ICTModel``, mapping or None
-        Path to ``ict_facekit_face.npz`` (or a folder / None: resolved by
-        ``datasets.load_ict``), the result of ``datasets.load_ict``, or a mapping with the npz
-        arrays (``neutral``, ``expression_names``, ``expression_deltas``,
-        ``identity_deltas``, ``face_tris``, ``headneck_tris``).
-    bank : {"paper25", "shapes53"}
-        ``"paper25"``: 25 whole-face examples (neutral, 10 expressions, 14 visemes) made from
-        the ICT shapes by ``PAPER25_RECIPES`` (use ``constraint="convex"``/``"none"``).
-        ``"shapes53"``: the 53 ICT expression shapes, each ``neutral + delta`` (delta bank, use
-        ``constraint="box"``).
-    identity_coeffs : (<= 8,) float, optional
-        ICT identity coefficients: neutral = generic neutral + sum_i c_i identity_deltas[i].
-        The expression deltas are added to that neutral (as ICT-FaceKit does).
-    region : {"face", "full"}
-        ``"face"``: vertices [0, 9409) and ``face_tris`` (dense errors are about the face);
-        ``"full"``: all 11248 kept vertices, face and head/neck triangles.
-    feature_names : sequence of str, optional
-        Marker names (default ``mpeg4.DEFAULT_MARKERS``), looked up in
-        ``mpeg4.ICT_FEATURE_VERTICES`` unless ``feature_idx`` is given.
-    feature_idx : (M,) int, optional
-        Explicit feature vertex ids (overrides the lookup).
-    dtype : numpy dtype, optional
-        float32 (default) or float64 (with x64 enabled).
-
-    Returns
-    -------
-    Databank
-
-    Notes
-    -----
-    The ``paper25`` recipes (ICT shape: weight):
-
-    ============  ===============================================================
-    example       recipe
-    ============  ===============================================================
-    neutral       (none)
-    smile         mouthSmile_L/R .8, cheekSquint_L/R .5
-    laugh         mouthSmile_L/R 1, jawOpen .4, cheekSquint_L/R .7, eyeSquint_L/R .4
-    sad           mouthFrown_L/R .8, browInnerUp_L/R .7, mouthShrugLower .3
-    angry         browDown_L/R 1, noseSneer_L/R .6, mouthPress_L/R .5, eyeSquint_L/R .4
-    surprise      browInnerUp_L/R 1, browOuterUp_L/R 1, eyeWide_L/R 1, jawOpen .5
-    fear          browInnerUp_L/R .8, eyeWide_L/R .8, mouthStretch_L/R .7, jawOpen .2
-    disgust       noseSneer_L/R 1, mouthUpperUp_L/R .7, browDown_L/R .4, cheekSquint_L/R .4
-    smirk_left    mouthSmile_L .7, mouthDimple_L .5, eyeSquint_L .2, mouthLeft .2
-    eyes_closed   eyeBlink_L/R 1
-    cheek_puff    cheekPuff_L/R 1, mouthPress_L/R .3
-    viseme_PBM    mouthPress_L/R .7, mouthRollLower .3, mouthRollUpper .3
-    viseme_FV     mouthRollLower .6, mouthUpperUp_L/R .3, jawOpen .1
-    viseme_TH     jawOpen .2, mouthLowerDown_L/R .2, mouthUpperUp_L/R .2
-    viseme_TD     jawOpen .15, mouthStretch_L/R .2
-    viseme_KG     jawOpen .3, mouthStretch_L/R .2
-    viseme_CH     mouthFunnel .6, mouthShrugUpper .3, jawOpen .15
-    viseme_SZ     mouthStretch_L/R .4, mouthSmile_L/R .2, jawOpen .05
-    viseme_NL     jawOpen .2, mouthLowerDown_L/R .3
-    viseme_R      mouthPucker .4, mouthFunnel .3, jawOpen .1
-    viseme_AA     jawOpen .7, mouthLowerDown_L/R .3
-    viseme_EH     jawOpen .35, mouthStretch_L/R .4, mouthSmile_L/R .2
-    viseme_IH     jawOpen .15, mouthSmile_L/R .5, mouthStretch_L/R .3
-    viseme_OH     jawOpen .45, mouthFunnel .7
-    viseme_UU     mouthPucker 1, mouthFunnel .3, jawOpen .1
-    ============  ===============================================================
-    """
-    check_option(bank, "bank", ("paper25", "shapes53"))
-    check_option(region, "region", ("face", "full"))
-    z = _load_ict(ict_model)
-    for key_ in ("neutral", "expression_names", "expression_deltas", "face_tris"):
-        if key_ not in z:
-            raise ValueError(f"ict_model is missing the array {key_!r}")
-    neutral = np.asarray(z["neutral"], np.float64)
-    deltas = np.asarray(z["expression_deltas"], np.float64)
-    names = [str(n) for n in np.asarray(z["expression_names"])]
-    if identity_coeffs is not None:
-        c = np.asarray(identity_coeffs, np.float64)
-        ids = np.asarray(z["identity_deltas"], np.float64)
-        if c.ndim != 1 or c.shape[0] > ids.shape[0]:
-            raise ValueError(f"identity_coeffs must have shape (n <= {ids.shape[0]},), "
-                             f"got {c.shape}")
-        neutral = neutral + np.tensordot(c, ids[: c.shape[0]], axes=1)
-    if region == "face":
-        nv = 9409
-        if "face_vertex_range" in z:
-            nv = int(np.asarray(z["face_vertex_range"])[1])
-        faces = np.asarray(z["face_tris"])
-    else:
-        nv = neutral.shape[0]
-        if "headneck_tris" in z:
-            faces = np.concatenate([np.asarray(z["face_tris"]), np.asarray(z["headneck_tris"])])
-        else:  # datasets.ICTModel: head_faces = face + head-and-neck triangles
-            faces = np.asarray(z["head_faces"])
-    neutral = neutral[:nv]
-    deltas = deltas[:, :nv]
-    if bank == "shapes53":
-        ex = neutral[None] + deltas
-        ex_names = tuple(names)
-    else:
-        ex, ex_names = [], []
-        for ename, recipe in PAPER25_RECIPES.items():
-            shape = neutral.copy()
-            for sname, wgt in recipe.items():
-                shape += wgt * deltas[names.index(sname)]
-            ex.append(shape)
-            ex_names.append(ename)
-        ex = np.stack(ex)
-        ex_names = tuple(ex_names)
-    idx, fnames = _feature_lookup(feature_names, feature_idx, nv)
-    dt = np.dtype(dtype) if dtype is not None else np.dtype(np.float32)
-    return Databank(jnp.asarray(neutral.astype(dt)), jnp.asarray(ex.astype(dt)), faces, idx,
-                    fnames, ex_names)
-
-
-def databank_from_meshes(folder_or_paths, *, neutral=None, feature_idx,
-                         feature_names: Sequence[str] | None = None, include_neutral: bool = True,
-                         dtype=None) -> Databank:
-    """A databank from consistent meshes on disk (OBJ/PLY/..., read with trimesh process=False).
-
-    Parameters
-    ----------
-    folder_or_paths : path or sequence of paths
-        A folder (every ``.obj``/``.ply``/``.off``/``.stl`` file in it, sorted by name) or a list
-        of mesh files. All must share one topology (vertex count and faces).
-    neutral : path, str or int, optional
-        The neutral face: a path, a file stem among the files, or an index into them. Default:
-        the file whose stem is ``"neutral"``.
-    feature_idx : (M,) int
-        Feature vertex ids.
-    feature_names : sequence of str, optional
-        Default ``("f0", "f1", ...)``.
-    include_neutral : bool
-        Also put the neutral face in the examples (first), so convex blends can reach it.
-    dtype : numpy dtype, optional
-        float32 (default) or float64.
-
-    Returns
-    -------
-    Databank
-        Example names are the file stems.
-    """
-    import trimesh
-
-    if isinstance(folder_or_paths, (str, os.PathLike)) and Path(folder_or_paths).is_dir():
-        folder = Path(folder_or_paths)
-        paths = sorted(p for p in folder.iterdir()
-                       if p.suffix.lower() in (".obj", ".ply", ".off", ".stl"))
-    elif isinstance(folder_or_paths, (str, os.PathLike)):
-        raise ValueError(f"folder_or_paths {str(folder_or_paths)!r} is not a folder")
-    else:
-        paths = [Path(p) for p in folder_or_paths]
-    if not paths:
-        raise ValueError(f"folder_or_paths holds no mesh files, got {folder_or_paths!r}")
-    stems = [p.stem for p in paths]
-    if neutral is None:
-        if "neutral" not in stems:
-            raise ValueError("neutral must name the neutral mesh: no file called 'neutral.*' "
-                             f"among {stems}")
-        ni = stems.index("neutral")
-    elif isinstance(neutral, int):
-        if not -len(paths) <= neutral < len(paths):
-            raise ValueError(f"neutral index must be in [0, {len(paths)}), got {neutral}")
-        ni = neutral % len(paths)
-    elif str(neutral) in stems:
-        ni = stems.index(str(neutral))
-    else:
-        np_ = Path(neutral)
-        if not np_.is_file():
-            raise ValueError(f"neutral {str(neutral)!r} is neither a file nor one of {stems}")
-        paths = [np_] + paths
-        stems = [np_.stem] + stems
-        ni = 0
-
-    def load(p):
-        if not p.is_file():
-            raise ValueError(f"mesh file {str(p)!r} does not exist")
-        m = trimesh.load(str(p), process=False, force="mesh")
-        return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
-
-    nv, nf = load(paths[ni])
-    shapes, names = [], []
-    for i, p in enumerate(paths):
-        if i == ni:
-            if include_neutral:
-                shapes.insert(0, nv)
-                names.insert(0, stems[i])
-            continue
-        v, f = load(p)
-        if v.shape != nv.shape or f.shape != nf.shape or not np.array_equal(f, nf):
-            raise ValueError(f"mesh {str(p)!r} has another topology than the neutral "
-                             f"{str(paths[ni])!r}: {v.shape[0]} vertices / {f.shape[0]} faces, "
-                             f"expected {nv.shape[0]} / {nf.shape[0]} with identical faces")
-        shapes.append(v)
-        names.append(stems[i])
-    if not shapes:
-        raise ValueError("the databank needs at least one example (got only the neutral mesh "
-                         "with include_neutral=False)")
-    idx = np.asarray(feature_idx)
-    if feature_names is None:
-        feature_names = tuple(f"f{i}" for i in range(idx.shape[0]))
-    dt = np.dtype(dtype) if dtype is not None else np.dtype(np.float32)
-    return Databank(jnp.asarray(nv.astype(dt)), jnp.asarray(np.stack(shapes).astype(dt)), nf,
-                    idx, tuple(feature_names), tuple(names))
-
-
-def databank_from_synthetic(face=None, *, feature_names: Sequence[str] | None = None,
-                            include_neutral: bool = True) -> Databank:
-    """A databank from ``facemocap_jax.datasets.synthetic_face()`` (or a compatible tuple).
-
-    Parameters
-    ----------
-    face : object, optional
-        The result of ``datasets.synthetic_face()`` (default: call it). It must provide the
-        neutral ``Mesh``, the expression full shapes ``(K, V, 3)`` (or a name -> shape mapping)
-        and a ``feature_vertices`` mapping name -> vertex id, either as attributes
-        (``neutral``, ``expressions``, ``feature_vertices``, optional ``expression_names``) or
-        as a 3-tuple in that order.
-    feature_names : sequence of str, optional
-        Subset/order of the feature points (default ``mpeg4.DEFAULT_MARKERS`` when the face has
-        them all, else every feature vertex in mapping order).
-    include_neutral : bool
-        Put the neutral face first in the examples.
-
-    Returns
-    -------
-    Databank
-    """
-    if face is None:
-        from . import datasets
-
-        face = datasets.synthetic_face()
-    if isinstance(face, tuple) and not hasattr(face, "_fields"):
-        mesh, expr, fv = face[:3]
-        enames = None
-    else:
-        get = face.get if isinstance(face, Mapping) else (lambda k, d=None: getattr(face, k, d))
-        mesh = get("neutral")
-        expr = get("expressions")
-        if expr is None:
-            expr = get("expression_shapes")
-        fv = get("feature_vertices")
-        enames = get("expression_names")
-    if mesh is None or expr is None or fv is None:
-        raise ValueError("face must provide neutral, expressions and feature_vertices")
-    if isinstance(expr, Mapping):
-        enames = list(expr.keys())
-        expr = np.stack([np.asarray(v) for v in expr.values()])
-    expr = np.asarray(expr)
-    if isinstance(mesh, Mesh):
-        nverts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    else:
-        nverts, faces = np.asarray(mesh[0]), np.asarray(mesh[1])
-    if enames is None:
-        enames = [f"expression{i}" for i in range(expr.shape[0])]
-    enames = [str(e) for e in enames]
-    if isinstance(feature_names, str):
-        raise ValueError(f"feature_names must be a sequence of names, got the string "
-                         f"{feature_names!r}")
-    if feature_names is None:
-        from . import mpeg4
-
-        default = tuple(getattr(mpeg4, "DEFAULT_MARKERS", ()))
-        feature_names = default if default and all(n in fv for n in default) else list(fv)
-    missing = [n for n in feature_names if n not in fv]
-    if missing:
-        raise ValueError(f"feature_names {missing} are not feature vertices of the face")
-    idx = [int(fv[n]) for n in feature_names]
-    ex = expr.astype(nverts.dtype)
-    if include_neutral:
-        ex = np.concatenate([nverts[None], ex])
-        enames = ["neutral"] + enames
-    return Databank(jnp.asarray(nverts), jnp.asarray(ex), faces, np.asarray(idx),
-                    tuple(feature_names), tuple(enames))

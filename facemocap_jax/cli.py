@@ -36,7 +36,7 @@ def _cmd_demo(args) -> int:
     import jax
 
     from . import datasets, mpeg4
-    from .blending import databank_from_synthetic
+    from .databank import databank_from_synthetic
     from .io import save_animation
     from .pipeline import reconstruct
     from .report import save_report
@@ -180,7 +180,7 @@ def _cmd_convert(args) -> int:
 
 def _load_databank(spec: str):
     from . import mpeg4
-    from .blending import databank_from_ict, databank_from_synthetic
+    from .databank import databank_from_ict, databank_from_synthetic
 
     if spec == "synthetic":
         from . import datasets

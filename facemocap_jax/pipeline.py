@@ -23,7 +23,7 @@ import numpy as np
 
 from . import mpeg4
 from ._batching import frame_mesh, frame_policy
-from ._checks import check_option, check_positive, check_surface, float_array
+from ._checks import check_option, check_positive, check_surface, device_array, float_array
 from .blending import blend_features, ga_blend, lsq_blend
 from .markers import (
     MAX_GAP_SECONDS,
@@ -320,7 +320,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
         mo = np.where(have[None, :, None], motion[a:b][:, cols], np.nan)
         targets[a:b] = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(dt)
     norm_valid = np.asarray(norm.valid)
-    residual, norm_status = norm.residual, jnp.asarray(norm.status)
+    residual, norm_status = norm.residual, device_array(norm.status)
     del norm, motion  # the stabilized markers and the motion are not kept
 
     # Solve on the feature points the take has (the solvers' unmasked fast path); the result's
@@ -347,7 +347,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     fit = np.asarray(res.fitness)
     fitness = np.where(valid, fit, np.full((), np.nan, fit.dtype))
     # one status per frame: why normalization failed, else what the solver did
-    status = jnp.asarray(np.where(norm_valid, np.asarray(res.status, np.int32),
+    status = device_array(np.where(norm_valid, np.asarray(res.status, np.int32),
                                   np.asarray(norm_status, np.int32)))
     del res, w
     jax.block_until_ready(weights)
@@ -376,7 +376,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
                "retarget": t_end - t_solve}
     return Reconstruction(animation=anim, performer=performer, fitness=anim.fitness,
                           valid=valid, targets=targets, scale=scale,
-                          rotation=jnp.asarray(rot.astype(dt)),
+                          rotation=device_array(rot.astype(dt)),
                           reference_frame=int(reference_frame), rigid_residual=residual,
                           normalize_status=norm_status, timings=timings,
                           implausible_samples=n_far)

@@ -171,7 +171,6 @@ def test_apply_clone_and_blend_chunked_equal(bank, face):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="after the last merge of batching with the Status/rename work one small jit(stage) over an int32 (T,) array compiles per take length; not yet found (open in issue 8)", strict=False)
 @pytest.mark.parametrize("solver", ["lsq", "ga"])
 def test_reconstruct_nearby_lengths_compile_nothing(bank, short, solver, tmp_path):
     kw = {"key": jax.random.key(0)} if solver == "ga" else {}
@@ -190,7 +189,6 @@ def test_reconstruct_nearby_lengths_compile_nothing(bank, short, solver, tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="after the last merge of batching with the Status/rename work one small jit(stage) over an int32 (T,) array compiles per take length; not yet found (open in issue 8)", strict=False)
 def test_long_takes_compile_nothing(bank, short):
     key = jax.random.key(0)
     fm.reconstruct(tiled(short, 20_000), bank, solver="lsq")

@@ -194,11 +194,11 @@ def test_lsq_convex_matches_slsqp(seed, noise, x64):
 def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
     """Screened path (ADMM guess + one exact solve + KKT check) and the exact active-set
     fallback alone (screen_iterations=0), on 150 frames: more than two fallback batches of
-    _FALLBACK_CHUNK frames, so the compaction loop runs several rounds."""
-    from facemocap_jax import blending
+    FALLBACK_CHUNK frames, so the compaction loop runs several rounds."""
+    from facemocap_jax import _qp
 
     tt = 30 * T
-    assert tt > 2 * blending._FALLBACK_CHUNK
+    assert tt > 2 * _qp.FALLBACK_CHUNK
     db = make_bank(40, k=K, m=M, dtype=np.float64)
     a, n0 = feature_matrix(db)
     rng = np.random.default_rng(41)
