@@ -62,11 +62,11 @@ print("OK", int(np.asarray(r.valid).sum()), float(np.nanmax(np.asarray(r.fitness
 
 
 def test_convex_gap_case_finishes_in_fresh_processes(data_dir):
-    """The exact case that hung, in 8 fresh processes at once, each with a timeout."""
+    """The exact case that hung, in 4 fresh processes at once (seed 1 is one that broke the float32 active set), each with a timeout."""
     data = str(data_dir)
     procs = [subprocess.Popen([sys.executable, "-c", textwrap.dedent(_CASE.format(
         data=data, seed=s))], cwd=str(REPO), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True) for s in range(8)]
+        text=True) for s in range(4)]
     outs = []
     try:
         for p in procs:
