@@ -6,8 +6,10 @@
 2. the take's neutral markers are aligned to the databank's neutral feature points (a rotation, and the
    scale ``S`` of eq. 1 from :func:`~facemocap_jax.scale_factor`), so ``targets = neutral_features +
    S * R motion`` are in databank space,
-3. :func:`~facemocap_jax.ga_blend` (the paper) or :func:`~facemocap_jax.lsq_blend` (the baseline)
-   finds blending weights per frame, and :func:`~facemocap_jax.blend` gives the dense surface,
+3. :func:`~facemocap_jax.fit_markers` solves the frames: the hybrid blend (default: a regularised
+   blend mixed with the feature-point field, cross-validated on the take's markers),
+   :func:`~facemocap_jax.ga_blend` (the paper) or :func:`~facemocap_jax.lsq_blend` (exact least
+   squares); the dense surface is a linear :class:`~facemocap_jax.Animation`,
 4. optionally :func:`~facemocap_jax.clone_motion` puts the motion on the performer's own neutral face.
 """
 
@@ -23,9 +25,10 @@ import numpy as np
 
 from . import mpeg4
 from ._checks import check_option, check_positive, float_array
-from .blending import blend_features, ga_blend, lsq_blend
+from .features import MarkerMap, feature_points
 from .markers import normalize_markers, scale_factor, select_reference_frame
 from .retarget import clone_motion
+from .solve import SOLVERS, _performer_positions, fit_markers, marker_basis
 from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
@@ -37,8 +40,10 @@ class Reconstruction(NamedTuple):
     Attributes
     ----------
     animation : Animation
-        The motion on the databank face: ``neutral``, ``basis = examples - neutral``,
-        ``coefficients`` = the blending weights, ``markers`` = the targets and
+        The motion on the databank face: ``neutral``, ``basis = examples - neutral`` (then, for
+        ``solver="hybrid"``, the rigid and feature-point fields of
+        :func:`~facemocap_jax.marker_basis`), ``coefficients`` = the blending weights (hybrid:
+        times the mixing weight, then the fields' coefficients), ``markers`` = the targets and
         ``solved_markers`` = the blend at the feature points (databank space), ``fitness``,
         ``status`` and ``valid`` per frame.
     performer : Animation or None
@@ -81,7 +86,7 @@ class Reconstruction(NamedTuple):
 
     @property
     def weights(self) -> jax.Array:
-        """(T, K) blending weights (``animation.coefficients``)."""
+        """(T, J) coefficients of ``animation.basis``: the K example weights first."""
         return self.animation.coefficients
 
     @property
@@ -134,11 +139,12 @@ def align_to_databank(mocap_neutral, model_neutral):
 
 
 def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
-                nose: str | None = mpeg4.NOSE_TIP, reference_frame: int | str = 0,
-                translation: str = "nose", solver: str = "ga", constraint: str = "convex",
+                nose: str | None = mpeg4.NOSE_TIP, reference_frame: int | str = "auto",
+                translation: str = "rigid", solver: str = "hybrid", constraint: str | None = None,
                 key=None, generations: int = 70, offspring_per_generation: int = 1,
                 scale: float | None = None, align: bool = True, scale_pairs=None,
-                performer_neutral: Mesh | None = None) -> Reconstruction:
+                performer_neutral: Mesh | None = None, marker_map: MarkerMap | None = None,
+                mix=None, ridge=None, symmetry=None) -> Reconstruction:
     """Reconstruct dense facial animation from a marker take.
 
     Parameters
@@ -154,14 +160,19 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     nose : str or None
         Nose-tip marker for the paper's translation rule (``translation="nose"``).
     reference_frame : int or "auto"
-        The neutral frame; ``"auto"`` picks it from the data with
+        The neutral frame; ``"auto"`` (default) picks it from the data with
         :func:`~facemocap_jax.select_reference_frame`.
-    translation : {"nose", "rigid"}
-        See :func:`~facemocap_jax.normalize_markers`.
-    solver : {"ga", "lsq"}
-        The paper's genetic algorithm, or least squares (the baseline).
-    constraint : {"convex", "box", "none"}
-        Weight constraint for ``solver="lsq"``; the GA keeps convex combinations.
+    translation : {"rigid", "nose"}
+        See :func:`~facemocap_jax.normalize_markers`; ``"nose"`` is the paper's rule.
+    solver : {"hybrid", "lsq", "ga"}
+        ``"hybrid"`` (default): the regularised blend mixed with the feature-point field, its
+        parameters picked by leave-markers-out cross-validation (:func:`~facemocap_jax.fit_markers`,
+        measured in docs/evaluation.md); ``"ga"``: the paper's genetic algorithm (the paper's
+        pipeline is ``solver="ga", translation="nose"``); ``"lsq"``: exact least squares.
+    constraint : str, optional
+        Weight constraint: ``"lsq"`` ``"convex"`` (default), ``"box"``, ``"nonneg"``, ``"none"``;
+        ``"ga"`` ``"convex"`` (default) or ``"box"``; ``"hybrid"`` ``"box"`` (default) or
+        ``"nonneg"``.
     key : jax PRNG key
         Required for ``solver="ga"``.
     generations, offspring_per_generation : int
@@ -173,6 +184,12 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         ``False`` the take's axes are assumed to be the databank's (as in the paper).
     performer_neutral : Mesh, optional
         The performer's neutral face; when given, the motion is cloned onto it.
+    marker_map : MarkerMap, optional
+        Where each marker sits on the databank face (:func:`~facemocap_jax.marker_map`), for a
+        marker set of any size; default the databank's ``feature_idx`` / ``feature_names``.
+    mix, ridge, symmetry : float, optional
+        ``solver="hybrid"`` settings (default: cross-validated); see
+        :func:`~facemocap_jax.fit_markers`.
 
     Returns
     -------
@@ -186,17 +203,26 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     if performer_neutral is not None and not isinstance(performer_neutral, Mesh):
         raise ValueError(f"performer_neutral must be a facemocap_jax.Mesh or None, got "
                          f"{type(performer_neutral).__name__}")
-    check_option(solver, "solver", ("ga", "lsq"))
-    check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
+    check_option(solver, "solver", SOLVERS)
+    if constraint is not None:
+        check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
+    if marker_map is not None and not isinstance(marker_map, MarkerMap):
+        raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap or None, got "
+                         f"{type(marker_map).__name__}")
+    if solver != "hybrid" and (mix, ridge, symmetry) != (None, None, None):
+        raise ValueError(f"mix, ridge and symmetry are options of solver='hybrid', got "
+                         f"solver={solver!r}")
     if not isinstance(align, (bool, np.bool_)):
         raise ValueError(f"align must be a bool, got {type(align).__name__}: {align!r}")
     if scale is not None:
         scale = check_positive(scale, "scale")
     if solver == "ga" and key is None:
         raise ValueError("key must be a jax PRNG key when solver='ga', got None")
-    present = [n for n in databank.feature_names if n in take.names]
+    fp = feature_points(databank, marker_map)
+    feature_names = fp.names
+    present = [n for n in feature_names if n in take.names]
     if len(present) < 3:
-        missing = [n for n in databank.feature_names if n not in take.names]
+        missing = [n for n in feature_names if n not in take.names]
         raise ValueError(f"take must hold at least 3 of the databank's feature markers; missing "
                          f"{missing} (take has {list(take.names)})")
     if reference_frame == "auto":
@@ -208,12 +234,12 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     t_norm = time.perf_counter()
     # Databank feature points the take has no marker for are NaN targets: the solvers leave them
     # out of every frame's fitness (a marker set smaller than the databank's, e.g. AnimFace).
-    have = np.asarray([n in take.names for n in databank.feature_names])
-    cols = np.asarray([take.index(n) if n in take.names else 0 for n in databank.feature_names],
+    have = np.asarray([n in take.names for n in feature_names])
+    cols = np.asarray([take.index(n) if n in take.names else 0 for n in feature_names],
                       dtype=np.int64)
     stab = np.where(have[None, :, None], np.asarray(norm.stabilized)[:, cols], np.nan)
     motion = np.where(have[None, :, None], np.asarray(norm.motion)[:, cols], np.nan)
-    model = np.asarray(databank.neutral)[np.asarray(databank.feature_idx)]
+    model = np.asarray(fp.neutral)
     mocap_neutral = stab[reference_frame]
 
     if scale is None:
@@ -227,44 +253,42 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         if not pairs:
             raise ValueError("no scale pair has both markers in the take and in the databank's "
                              "feature_names; pass scale= or scale_pairs=")
-        scale = float(scale_factor(mocap_neutral, model, pairs, names=databank.feature_names))
+        scale = float(scale_factor(mocap_neutral, model, pairs, names=feature_names))
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     dt = np.asarray(databank.neutral).dtype
     targets = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, motion)).astype(dt)
     targets = jnp.asarray(targets)
 
-    # Solve on the feature points the take has (the solvers' unmasked fast path); the result's
-    # targets keep NaN for the others.
-    solve_bank = databank
-    if not have.all():
-        solve_bank = Databank(neutral=databank.neutral, examples=databank.examples,
-                              faces=databank.faces,
-                              feature_idx=np.asarray(databank.feature_idx)[have],
-                              feature_names=tuple(present), example_names=databank.example_names)
-    solve_targets = targets[:, np.flatnonzero(have)]
-    if solver == "ga":
-        res = ga_blend(solve_bank, solve_targets, key=key, generations=generations,
-                       offspring_per_generation=offspring_per_generation)
-    else:
-        res = lsq_blend(solve_bank, solve_targets, constraint=constraint)
-    valid = jnp.asarray(norm.valid) & jnp.asarray(res.valid)
-    weights = jnp.where(valid[:, None], res.weights, jnp.zeros((), res.weights.dtype))
+    # The solvers drop the feature points the take has no marker for; the result's targets keep
+    # NaN for them.
+    positions = None
+    if solver == "hybrid":
+        positions = jnp.asarray(_performer_positions(mocap_neutral, model, scale, rot), dt)
+    fit = fit_markers(fp, targets, solver=solver, constraint=constraint, key=key,
+                      generations=generations, offspring_per_generation=offspring_per_generation,
+                      positions=positions, mix=mix, ridge=ridge, symmetry=symmetry)
+    valid = jnp.asarray(norm.valid) & jnp.asarray(fit.valid)
+    k = databank.n_examples
+    basis, coef, names = marker_basis(fit, databank.examples - databank.neutral[None],
+                                      databank.neutral)
+    weights = jnp.where(valid[:, None], coef, jnp.zeros((), coef.dtype))
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
-    status = jnp.asarray(res.status, jnp.int32) if hasattr(res, "status") else jnp.where(
-        res.valid, 0, 2).astype(jnp.int32)
-    basis = databank.examples - databank.neutral[None]
+    fb, fc, _ = marker_basis(fit, fp.deltas, fp.neutral, positions)
+    solved = fp.neutral[None] + jnp.einsum("tj,jmk->tmk", jnp.where(valid[:, None], fc, 0.0), fb)
     anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
-                     basis_names=databank.example_names, valid=valid, markers=targets,
-                     solved_markers=blend_features(databank, weights),
-                     marker_names=databank.feature_names,
-                     fitness=jnp.where(valid, res.fitness, jnp.nan), status=status)
+                     basis_names=databank.example_names + names[k:], valid=valid,
+                     markers=targets, solved_markers=solved, marker_names=feature_names,
+                     fitness=jnp.where(valid, fit.fitness, jnp.nan), status=fit.status)
     performer = None
     if performer_neutral is not None:
         # cloning is linear in the displacement at every vertex: clone the K example deltas
         # once, not the T frames
         source = Mesh(databank.neutral, databank.faces)
-        cloned = jnp.asarray(clone_motion(source, databank.examples, performer_neutral))
+        shapes = databank.examples
+        if basis.shape[0] > k:  # hybrid: the rigid and field elements are cloned as well
+            shapes = jnp.concatenate([shapes, databank.neutral[None] + basis[k:]])
+        cloned = jnp.asarray(clone_motion(source, shapes, performer_neutral))
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)

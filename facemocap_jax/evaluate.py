@@ -1,0 +1,421 @@
+"""Leave-markers-out evaluation of reconstruction methods on a real take.
+
+Where a face is right far from the markers, users cannot check; held-out markers are the closest
+real measure there is. :func:`evaluate`:
+
+1. normalizes the take once, like :func:`~facemocap_jax.reconstruct` (rigid markers, reference
+   frame, scale ``S`` of eq. 1, rotation onto the databank), keeping every ``step``-th frame
+   (the reference frame among them);
+2. deals the non-rigid markers into ``folds`` folds round-robin after sorting them from top to
+   bottom, so every fold spans the face (``grouping="mirror"`` keeps mirror pairs together: a
+   held-out marker's mirror partner is then never a training marker);
+3. solves every method from the training markers only (held-out markers are missing in every
+   frame, for the solver, the scale, everything) and reads the held-out markers' displacements
+   off the reconstructed surface, at their feature points;
+4. reports the error against the captured displacement in the performer's units (databank
+   units / ``S``) and mm: RMS, median, p95 per method, per marker and per fold.
+
+"zero" (no motion) and "rbf" (the feature-point animation of the paper's comparison: the
+thin-plate interpolant of the training markers' displacements, ``fm.rbf_deform`` per frame, read
+off the face at the held-out markers' feature points, the face being the databank neutral warped
+onto the training markers like every method's surface) are always in the table; "rbf (marker
+positions)" reads the same interpolant at the held-out markers' own captured neutral positions,
+information a surface point without a marker does not have (an optimistic baseline).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import mpeg4
+from ._checks import check_option, check_positive
+from .features import MarkerMap, feature_points
+from .io._common import _atomic_target, _write_path
+from .rbf import rbf_apply, rbf_deform, rbf_fit
+from .solve import _deal_folds, _performer_positions, fit_markers, marker_basis
+from .types import Databank, MarkerTake
+
+__all__ = ["Evaluation", "evaluate", "DEFAULT_METHODS"]
+
+#: Methods of :func:`evaluate` by default: name -> :func:`~facemocap_jax.fit_markers` options
+#: (``None`` for the two baselines computed directly).
+DEFAULT_METHODS: dict[str, dict | None] = {
+    "zero": None,
+    "rbf": None,
+    "rbf (marker positions)": None,
+    "ga (paper)": {"solver": "ga"},
+    "lsq convex": {"solver": "lsq", "constraint": "convex"},
+    "lsq box": {"solver": "lsq", "constraint": "box"},
+    "hybrid": {"solver": "hybrid"},
+}
+
+
+class Evaluation(NamedTuple):
+    """Result of :func:`evaluate`.
+
+    Attributes
+    ----------
+    methods : tuple of str
+        Method names (rows of the tables).
+    markers : tuple of str, length M
+        All markers of the feature set.
+    folds : tuple of (n,) int arrays
+        Marker indices held out in each fold.
+    frames : (T,) int
+        Frames of the take that were evaluated.
+    errors : (n_methods, T, M) float
+        Held-out error per frame and marker in mm (NaN where not held out or missing).
+    scale : float
+        ``S``, databank units per take unit.
+    mm_per_unit : float
+        Millimetres per take unit.
+    positions : (M, 3) float
+        Neutral markers in the databank frame (for plots).
+    settings : dict
+        Method name -> list per fold of the chosen settings (hybrid: mix, ridge, symmetry).
+    seconds : dict
+        Method name -> seconds spent (``"total"``: the whole evaluation).
+    reference_frame : int
+        The take's reference frame.
+    """
+
+    methods: tuple
+    markers: tuple
+    folds: tuple
+    frames: np.ndarray
+    errors: np.ndarray
+    scale: float
+    mm_per_unit: float
+    positions: np.ndarray
+    settings: dict
+    seconds: dict
+    reference_frame: int
+
+    def summary(self) -> dict:
+        """``{method: {"rms_mm", "median_mm", "p95_mm", "rms_units", "n"}}`` over all
+        held-out (frame, marker) pairs."""
+        out = {}
+        for i, m in enumerate(self.methods):
+            e = self.errors[i][np.isfinite(self.errors[i])]
+            rms = float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan")
+            out[m] = {"rms_mm": rms,
+                      "median_mm": float(np.median(e)) if e.size else float("nan"),
+                      "p95_mm": float(np.percentile(e, 95)) if e.size else float("nan"),
+                      "rms_units": rms / self.mm_per_unit, "n": int(e.size)}
+        return out
+
+    def per_marker(self) -> np.ndarray:
+        """(n_methods, M) RMS error per marker in mm (NaN for markers never held out)."""
+        with np.errstate(invalid="ignore"):
+            return np.sqrt(np.nanmean(self.errors ** 2, axis=1)) if np.isfinite(
+                self.errors).any() else np.full(self.errors.shape[::2], np.nan)
+
+    def per_fold(self) -> np.ndarray:
+        """(n_methods, folds) RMS error per fold in mm."""
+        return np.stack([np.sqrt(np.nanmean(self.errors[:, :, f] ** 2, axis=(1, 2)))
+                         for f in self.folds], axis=1)
+
+    def table(self, *, per_marker: bool = False) -> str:
+        """A markdown table: RMS, median, p95 (mm) per method, or RMS per marker.
+
+        Parameters
+        ----------
+        per_marker : bool
+            One row per held-out marker and one column per method instead.
+        """
+        if per_marker:
+            pm = self.per_marker()
+            rows = ["| marker | " + " | ".join(self.methods) + " |",
+                    "|---|" + "---|" * len(self.methods)]
+            for j, n in enumerate(self.markers):
+                if np.isfinite(pm[:, j]).any():
+                    rows.append(f"| {n} | " + " | ".join(f"{v:.2f}" for v in pm[:, j]) + " |")
+            return "\n".join(rows)
+        rows = ["| method | RMS (mm) | median (mm) | p95 (mm) | RMS (take units) |",
+                "|---|---|---|---|---|"]
+        for m, s in self.summary().items():
+            rows.append(f"| {m} | {s['rms_mm']:.2f} | {s['median_mm']:.2f} | {s['p95_mm']:.2f} "
+                        f"| {s['rms_units']:.4f} |")
+        return "\n".join(rows)
+
+    def to_dict(self) -> dict:
+        """JSON-ready: summary, per-marker and per-fold RMS, folds, settings, seconds."""
+        pm = self.per_marker()
+        pf = self.per_fold()
+
+        def num(x):
+            return None if not np.isfinite(x) else round(float(x), 4)
+
+        return {"summary": {m: {k: (num(v) if k != "n" else v) for k, v in s.items()}
+                            for m, s in self.summary().items()},
+                "per_marker_rms_mm": {m: {n: num(pm[i, j]) for j, n in enumerate(self.markers)
+                                          if np.isfinite(pm[:, j]).any()}
+                                      for i, m in enumerate(self.methods)},
+                "per_fold_rms_mm": {m: [num(x) for x in pf[i]]
+                                    for i, m in enumerate(self.methods)},
+                "folds": [[self.markers[j] for j in f] for f in self.folds],
+                "frames": len(self.frames), "reference_frame": self.reference_frame,
+                "scale": self.scale, "settings": self.settings,
+                "seconds": {k: round(v, 2) for k, v in self.seconds.items()}}
+
+    def save_json(self, path) -> None:
+        """Write :meth:`to_dict` as JSON.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            Destination ``.json`` (written atomically).
+        """
+        p = _write_path(path)
+        with _atomic_target(p) as tmp:
+            with open(tmp, "w") as fh:
+                json.dump(self.to_dict(), fh, indent=1, allow_nan=False)
+
+    def plot(self, path, *, outline=None, methods: Sequence[str] | None = None) -> None:
+        """Per-marker RMS bars on a face outline, one panel per method (PNG, needs matplotlib).
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            Destination ``.png``.
+        outline : (N, 2, 2) float, optional
+            Line segments (x, y) of a face outline in the databank frame, e.g. the boundary
+            edges of the databank mesh (:func:`evaluate` passes none; the CLI and the docs
+            pass the bank's boundary).
+        methods : sequence of str, optional
+            Panels to draw (default all).
+        """
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+        from matplotlib.collections import LineCollection
+
+        names = list(self.methods if methods is None else methods)
+        pm = self.per_marker()
+        xy = self.positions[:, :2]
+        held = np.isfinite(pm).any(0)
+        vmax = float(np.nanmax(pm[[self.methods.index(m) for m in names]][:, held]))
+        span = float(np.ptp(xy[held, 1])) if held.any() else 1.0
+        cols = min(3, len(names))
+        rows = -(-len(names) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.6 * rows), squeeze=False)
+        summ = self.summary()
+        cmap = plt.get_cmap("viridis")
+        for ax, m in zip(axes.ravel(), names):
+            i = self.methods.index(m)
+            if outline is not None:
+                ax.add_collection(LineCollection(np.asarray(outline)[..., :2], colors="0.75",
+                                                 linewidths=0.6))
+            for j in np.flatnonzero(held):
+                v = pm[i, j]
+                h = 0.25 * span * v / vmax
+                ax.plot([xy[j, 0], xy[j, 0]], [xy[j, 1], xy[j, 1] + h], lw=4,
+                        color=cmap(v / vmax), solid_capstyle="butt")
+            ax.scatter(xy[held, 0], xy[held, 1], s=6, c="k", zorder=3)
+            ax.set_title(f"{m}: {summ[m]['rms_mm']:.2f} mm RMS", fontsize=10)
+            ax.set_aspect("equal")
+            ax.axis("off")
+        for ax in axes.ravel()[len(names):]:
+            ax.axis("off")
+        fig.suptitle(f"held-out marker error (bar height and colour: RMS mm, max {vmax:.1f})",
+                     fontsize=10)
+        fig.tight_layout()
+        p = _write_path(path)
+        with _atomic_target(p) as tmp:
+            fig.savefig(tmp, format="png", dpi=100)
+        plt.close(fig)
+
+
+def _mirror_groups(pos: np.ndarray, ids: np.ndarray, mid: float) -> np.ndarray:
+    """Group ids: mutual nearest neighbours under x -> 2 mid - x share a group."""
+    p = pos[ids]
+    mir = p * np.array([-1.0, 1.0, 1.0]) + np.array([2 * mid, 0.0, 0.0])
+    d = np.linalg.norm(mir[:, None] - p[None], axis=-1)
+    nn = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.diag(np.full(len(p), np.inf))
+    tol = float(np.median(nn.min(1)))
+    partner = d.argmin(1)
+    groups = np.arange(len(ids))
+    for a, b in enumerate(partner):
+        if b != a and partner[b] == a and d[a, b] < tol and abs(p[a, 0] - mid) > tol / 2:
+            groups[max(a, b)] = min(a, b)
+    return groups
+
+
+@jax.jit
+def _rbf_frames(src, tgt, use, points):
+    """Thin-plate field of each frame's displacements (centers with ``use=False`` smoothed out,
+    as in :func:`~facemocap_jax.fit_markers`) at ``points``: (T, Q, 3) displacements."""
+    dt = src.dtype
+    half = jnp.max(jnp.max(src, axis=0) - jnp.min(src, axis=0)) / 2
+    smooth = jnp.where(use, jnp.zeros((), dt), jnp.asarray(1e7, dt) * half * half)
+    warps = jax.vmap(lambda t: rbf_fit(src, t, smoothing=smooth))(tgt)
+    return jax.vmap(lambda w: rbf_apply(w, points))(warps) - points[None]
+
+
+def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int = 5,
+             marker_map: MarkerMap | None = None, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
+             nose: str | None = mpeg4.NOSE_TIP, reference_frame: int | str = "auto",
+             translation: str = "rigid", step: int = 5, grouping: str = "height",
+             scale_pairs=None, key=None, mm_per_unit: float = 10.0,
+             hold_out: Sequence[str] | None = None) -> Evaluation:
+    """K-fold leave-markers-out evaluation of reconstruction methods on one take.
+
+    Parameters
+    ----------
+    take : MarkerTake
+        The capture (positions in ``1 / mm_per_unit`` mm, cm by default).
+    databank : Databank
+        The examples.
+    methods : sequence of str or mapping str -> dict, optional
+        Names of :data:`DEFAULT_METHODS`, or name -> :func:`~facemocap_jax.fit_markers` options
+        (e.g. ``{"hybrid, mix 0.5": {"solver": "hybrid", "mix": 0.5}}``). ``"zero"`` and
+        ``"rbf"`` are always added. Default: all of :data:`DEFAULT_METHODS`.
+    folds : int
+        Number of marker folds (>= 2).
+    marker_map : MarkerMap, optional
+        Feature points of the markers (default the databank's own ``feature_idx``).
+    rigid, nose, reference_frame, translation, scale_pairs
+        As in :func:`~facemocap_jax.reconstruct`; shared by all methods (the captured
+        displacements, the reference of the errors, depend on them).
+    step : int
+        Evaluate every ``step``-th frame (the reference frame is one of them).
+    grouping : {"height", "mirror"}
+        ``"mirror"``: mirror pairs (by position) are held out together.
+    key : jax PRNG key, optional
+        Required when a method uses ``solver="ga"``; each fold uses ``fold_in(key, fold)``.
+    mm_per_unit : float
+        Millimetres per take unit (10: centimetres).
+    hold_out : sequence of str, optional
+        Markers to deal into folds (default: every marker of the feature set present in the
+        take, except ``rigid``).
+
+    Returns
+    -------
+    Evaluation
+        Tables (:meth:`~Evaluation.table`), JSON (:meth:`~Evaluation.save_json`), figure
+        (:meth:`~Evaluation.plot`).
+    """
+    from .markers import select_reference_frame
+    from .pipeline import reconstruct
+
+    t_start = time.perf_counter()
+    if not isinstance(take, MarkerTake):
+        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    if not isinstance(databank, Databank):
+        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
+                         f"{type(databank).__name__}")
+    folds = check_positive(folds, "folds", integer=True)
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    step = check_positive(step, "step", integer=True)
+    check_option(grouping, "grouping", ("height", "mirror"))
+    mm_per_unit = check_positive(mm_per_unit, "mm_per_unit")
+    if methods is None:
+        methods = dict(DEFAULT_METHODS)
+    elif isinstance(methods, Mapping):
+        methods = {"zero": None, "rbf": None, "rbf (marker positions)": None} | dict(methods)
+    else:
+        if isinstance(methods, str):
+            raise ValueError(f"methods must be a sequence of names or a mapping, got the string "
+                             f"{methods!r}")
+        unknown = [m for m in methods if m not in DEFAULT_METHODS]
+        if unknown:
+            raise ValueError(f"methods must be names of DEFAULT_METHODS {list(DEFAULT_METHODS)} "
+                             f"(or a mapping name -> fit_markers options), got {unknown}")
+        methods = {"zero": None, "rbf": None, "rbf (marker positions)": None} | {
+            m: DEFAULT_METHODS[m] for m in methods}
+    for name, opts in methods.items():
+        if opts is not None and not isinstance(opts, Mapping):
+            raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got "
+                             f"{opts!r}")
+        if opts is None and name not in ("zero", "rbf", "rbf (marker positions)"):
+            raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got None")
+        if opts is not None and opts.get("solver", "hybrid") == "ga" and key is None:
+            raise ValueError(f"key must be a jax PRNG key: method {name!r} uses solver='ga'")
+    if reference_frame == "auto":
+        reference_frame = select_reference_frame(take, rigid=rigid)
+    ref = int(reference_frame)
+    frames = np.arange(ref % step, take.n_frames, step)
+    sub = MarkerTake(take.positions[frames], take.names, take.rate / step)
+    rec = reconstruct(sub, databank, marker_map=marker_map, rigid=rigid, nose=nose,
+                      reference_frame=ref // step, translation=translation, solver="lsq",
+                      constraint="box", scale_pairs=scale_pairs)
+    fp = feature_points(databank, marker_map)
+    names = fp.names
+    targets = np.asarray(rec.targets, np.float64)
+    neutral = np.asarray(fp.neutral, np.float64)
+    scale = float(rec.scale)
+    cols = [take.index(n) if n in take.names else None for n in names]
+    mocap0 = np.array([np.asarray(take.positions[ref, c]) if c is not None else [np.nan] * 3
+                       for c in cols], np.float64)
+    pos = _performer_positions(mocap0, neutral, scale, np.asarray(rec.rotation))
+    ok0 = np.isfinite(mocap0).all(1) & np.isfinite(targets).any(axis=(0, 2))
+    pool = [i for i, n in enumerate(names) if ok0[i] and n not in rigid]
+    if hold_out is not None:
+        bad = [n for n in hold_out if n not in names]
+        if bad:
+            raise ValueError(f"hold_out must name markers of the feature set; {bad} are not in "
+                             f"{list(names)}")
+        pool = [i for i in pool if names[i] in hold_out]
+    pool = np.asarray(pool, dtype=np.int64)
+    if len(pool) < folds:
+        raise ValueError(f"need at least folds={folds} markers to hold out, got {len(pool)}")
+    groups = None
+    if grouping == "mirror":
+        groups = _mirror_groups(pos, pool, float(np.mean(neutral[ok0, 0])))
+    fold_ids = tuple(pool[f] for f in _deal_folds(pos[pool, 1], folds, groups))
+    truth = targets - neutral[None]
+    dt = np.asarray(fp.neutral).dtype
+    errors = np.full((len(methods), len(frames), len(names)), np.nan)
+    settings = {m: [] for m in methods}
+    seconds = dict.fromkeys(methods, 0.0)
+    to_mm = mm_per_unit / scale
+    for f, held in enumerate(fold_ids):
+        t_in = targets.copy()
+        t_in[:, held] = np.nan
+        use = np.isfinite(t_in).all(-1).any(0)
+        for i, (name, opts) in enumerate(methods.items()):
+            t0 = time.perf_counter()
+            if opts is None and name == "zero":
+                pred = np.zeros((len(frames), len(held), 3))
+            elif opts is None:
+                d = np.nan_to_num(t_in - neutral[None])
+                src = np.where(use[:, None], pos, neutral)
+                if name == "rbf":  # the training warp of the databank face: the surface points
+                    at = np.asarray(rbf_deform(jnp.asarray(neutral, dt), jnp.asarray(neutral[use], dt),
+                                               jnp.asarray(pos[use], dt)), np.float64)
+                else:
+                    at = np.where(np.isfinite(pos), pos, neutral)
+                full = np.isfinite(t_in[:, use]).all(axis=(1, 2))
+                pred = np.full((len(frames), len(held), 3), np.nan)
+                if full.any():
+                    out = _rbf_frames(jnp.asarray(src, dt), jnp.asarray(src[None] + d[full], dt),
+                                      jnp.asarray(use), jnp.asarray(at, dt))
+                    pred[full] = np.asarray(out)[:, held]
+            else:
+                o = dict(opts)
+                if o.get("solver", "hybrid") == "ga":
+                    o["key"] = jax.random.fold_in(key, f)
+                if o.get("solver", "hybrid") == "hybrid":
+                    o.setdefault("positions", pos.astype(dt))
+                fit = fit_markers(fp, t_in.astype(dt), **o)
+                basis, coef, _ = marker_basis(fit, fp.deltas, fp.neutral)
+                pred = np.einsum("tj,jmk->tmk", np.asarray(coef, np.float64),
+                                 np.asarray(basis, np.float64)[:, held])
+                pred[~np.asarray(fit.valid)] = 0.0
+                if fit.solver == "hybrid":
+                    settings[name].append({"mix": round(fit.mix, 3), "ridge": fit.ridge,
+                                           "symmetry": fit.symmetry})
+            errors[i][:, held] = np.linalg.norm(pred - truth[:, held], axis=-1) * to_mm
+            seconds[name] += time.perf_counter() - t0
+    seconds["total"] = time.perf_counter() - t_start
+    return Evaluation(tuple(methods), tuple(names), fold_ids, frames, errors, scale, mm_per_unit,
+                      pos, settings, seconds, ref)
