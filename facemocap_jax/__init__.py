@@ -22,6 +22,22 @@ from .blending import databank_from_meshes as databank_from_meshes
 from .blending import databank_from_synthetic as databank_from_synthetic
 from .blending import ga_blend as ga_blend
 from .blending import lsq_blend as lsq_blend
+# evaluate
+from .evaluate import DEFAULT_METHODS as DEFAULT_METHODS
+from .evaluate import METHODS as METHODS
+from .evaluate import Evaluation as Evaluation
+from .evaluate import evaluate as evaluate
+
+# features
+from .features import ANIMFACE_ICT_ANCHORS as ANIMFACE_ICT_ANCHORS
+from .features import ANIMFACE_ICT_MAP as ANIMFACE_ICT_MAP
+from .features import ANIMFACE_SCALE_PAIRS as ANIMFACE_SCALE_PAIRS
+from .features import FeaturePoints as FeaturePoints
+from .features import MarkerMap as MarkerMap
+from .features import animface_ict_map as animface_ict_map
+from .features import eyelid_vertices as eyelid_vertices
+from .features import feature_points as feature_points
+from .features import marker_map as marker_map
 from .io import C3DFormatError as C3DFormatError
 from .io import MarkerFormatError as MarkerFormatError
 
@@ -89,6 +105,14 @@ from .retarget import clone_motion as clone_motion
 from .retarget import fit_neutral_from_markers as fit_neutral_from_markers
 from .retarget import local_frames as local_frames
 
+# solve
+from .solve import RIDGE_GRID as RIDGE_GRID
+from .solve import SOLVERS as SOLVERS
+from .solve import SYMMETRY_GRID as SYMMETRY_GRID
+from .solve import MarkerFit as MarkerFit
+from .solve import fit_markers as fit_markers
+from .solve import marker_basis as marker_basis
+
 # subdivision
 from .subdivision import LoopOperator as LoopOperator
 from .subdivision import apply_loop_operator as apply_loop_operator
@@ -118,4 +142,8 @@ __all__ = [
     "Correspondence", "build_correspondence", "clone_map", "apply_clone", "clone_motion",
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
     "align_to_databank", "take_report", "save_report", "save_report_png",
+    "MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
+    "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",
+    "MarkerFit", "fit_markers", "marker_basis", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID",
+    "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
 ]

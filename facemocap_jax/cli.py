@@ -8,6 +8,7 @@
     facemocap convert IN OUT
     facemocap reconstruct TAKE... --databank ict:PATH|synthetic -o anim.glb|FOLDER [...]
     facemocap view anim.glb|anim.npz
+    facemocap evaluate TAKE --databank ict:PATH[#shapes53] [--marker-map animface] [...]
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
 never as a traceback.
@@ -280,6 +281,45 @@ def _cmd_view(args) -> int:
     return 0
 
 
+def _cmd_evaluate(args) -> int:
+    import jax
+
+    from .evaluate import evaluate
+    from .features import ANIMFACE_SCALE_PAIRS, animface_ict_map
+    from .io import load_markers
+
+    take = load_markers(args.take)
+    bank = _load_databank(args.databank)
+    mm, pairs = None, None
+    if args.marker_map == "animface":
+        mm, pairs = animface_ict_map(), ANIMFACE_SCALE_PAIRS
+    elif args.rename == "animface":
+        from .mpeg4 import animface_to_mpeg4
+
+        keep = [n for n in args.rigid if n in take.names]
+        take = animface_to_mpeg4(take, keep=keep)
+    ref = args.reference if args.reference == "auto" else _int_arg(args.reference, "--reference")
+    ev = evaluate(take, bank, methods=args.methods, folds=args.folds, marker_map=mm,
+                  rigid=args.rigid, nose=args.nose, reference_frame=ref,
+                  translation=args.translation, step=args.step, grouping=args.grouping,
+                  scale_pairs=pairs, key=jax.random.key(args.seed))
+    print(f"{args.take}: {len(ev.frames)} frames (every {args.step}th), {len(ev.folds)} folds of "
+          f"{sum(len(f) for f in ev.folds)} held-out markers, reference frame "
+          f"{ev.reference_frame}; {ev.seconds['total']:.1f} s")
+    print(ev.table())
+    if args.per_marker:
+        print(ev.table(per_marker=True))
+    if args.json:
+        ev.save_json(args.json)
+        print(f"wrote {args.json}")
+    if args.png:
+        from .evaluate import _outline
+
+        ev.plot(args.png, outline=_outline(bank))
+        print(f"wrote {args.png}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     from . import mpeg4
 
@@ -324,8 +364,10 @@ def _parser() -> argparse.ArgumentParser:
                            help="'synthetic' or 'ict:PATH[#paper25|#shapes53]'")
             s.add_argument("--rename", choices=("none", "animface"), default="none",
                            help="map marker names to MPEG-4 (AnimFace takes)")
-            s.add_argument("--solver", choices=("ga", "lsq"), default="ga")
-            s.add_argument("--constraint", choices=("convex", "box", "none"), default="convex")
+            s.add_argument("--solver", choices=("hybrid", "ga", "lsq"), default="hybrid",
+                           help="hybrid (default, see docs/evaluation.md), ga (the paper) or lsq")
+            s.add_argument("--constraint", choices=("convex", "box", "none", "nonneg"),
+                           default=None, help="weight constraint (default per solver)")
             s.add_argument("--generations", type=int, default=70)
             s.add_argument("--seed", type=int, default=0)
             s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
@@ -334,6 +376,31 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--report", help="write the take report (JSON) here")
             s.add_argument("--report-png", help="write a summary figure (PNG) here")
             s.set_defaults(func=_cmd_reconstruct)
+
+    e = sub.add_parser("evaluate", help="leave-markers-out evaluation of the solvers on a take")
+    e.add_argument("take", help=".c3d, .trc, .csv or AnimFace .npz")
+    e.add_argument("--databank", default="synthetic",
+                   help="'synthetic' or 'ict:PATH[#paper25|#shapes53]'")
+    e.add_argument("--marker-map", choices=("none", "animface"), default="none",
+                   help="feature points: the databank's own, or the shipped AnimFace -> ICT map "
+                   "(all 41 AnimFace markers)")
+    e.add_argument("--rename", choices=("none", "animface"), default="none",
+                   help="map marker names to MPEG-4 (AnimFace takes, without --marker-map)")
+    e.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
+    e.add_argument("--nose", default=mpeg4.NOSE_TIP)
+    e.add_argument("--reference", default="auto")
+    e.add_argument("--translation", choices=("nose", "rigid"), default="rigid")
+    e.add_argument("--folds", type=int, default=5)
+    e.add_argument("--step", type=int, default=5, help="evaluate every STEP-th frame")
+    e.add_argument("--grouping", choices=("height", "mirror"), default="height",
+                   help="'mirror': hold out mirror pairs together")
+    e.add_argument("--methods", nargs="+", default=None,
+                   help="method names of fm.METHODS (default: fm.DEFAULT_METHODS)")
+    e.add_argument("--seed", type=int, default=0, help="GA key")
+    e.add_argument("--per-marker", action="store_true", help="also print the per-marker table")
+    e.add_argument("--json", help="write the evaluation as JSON here")
+    e.add_argument("--png", help="write the per-marker figure here")
+    e.set_defaults(func=_cmd_evaluate)
 
     c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv")
     c.add_argument("input")

@@ -42,11 +42,11 @@ from .rbf import rbf_apply, rbf_deform, rbf_fit
 from .solve import _deal_folds, _performer_positions, fit_markers, marker_basis
 from .types import Databank, MarkerTake
 
-__all__ = ["Evaluation", "evaluate", "DEFAULT_METHODS"]
+__all__ = ["Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS"]
 
-#: Methods of :func:`evaluate` by default: name -> :func:`~facemocap_jax.fit_markers` options
-#: (``None`` for the two baselines computed directly).
-DEFAULT_METHODS: dict[str, dict | None] = {
+#: Methods :func:`evaluate` knows by name: name -> :func:`~facemocap_jax.fit_markers` options
+#: (``None`` for the baselines computed directly).
+METHODS: dict[str, dict | None] = {
     "zero": None,
     "rbf": None,
     "rbf (marker positions)": None,
@@ -55,6 +55,10 @@ DEFAULT_METHODS: dict[str, dict | None] = {
     "lsq box": {"solver": "lsq", "constraint": "box"},
     "hybrid": {"solver": "hybrid"},
 }
+
+#: The methods of :func:`evaluate` by default (``"lsq convex"``, the slowest, on request).
+DEFAULT_METHODS: tuple[str, ...] = ("zero", "rbf", "rbf (marker positions)", "ga (paper)",
+                                    "lsq box", "hybrid")
 
 
 class Evaluation(NamedTuple):
@@ -234,6 +238,15 @@ class Evaluation(NamedTuple):
         plt.close(fig)
 
 
+def _outline(databank: Databank) -> np.ndarray:
+    """(N, 2, 2) boundary edges of the databank mesh in x, y (a face outline for plots)."""
+    f = np.asarray(databank.faces)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(e, axis=0, return_counts=True)
+    v = np.asarray(databank.neutral, np.float64)[:, :2]
+    return v[uniq[count == 1]]
+
+
 def _mirror_groups(pos: np.ndarray, ids: np.ndarray, mid: float) -> np.ndarray:
     """Group ids: mutual nearest neighbours under x -> 2 mid - x share a group."""
     p = pos[ids]
@@ -275,9 +288,9 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     databank : Databank
         The examples.
     methods : sequence of str or mapping str -> dict, optional
-        Names of :data:`DEFAULT_METHODS`, or name -> :func:`~facemocap_jax.fit_markers` options
-        (e.g. ``{"hybrid, mix 0.5": {"solver": "hybrid", "mix": 0.5}}``). ``"zero"`` and
-        ``"rbf"`` are always added. Default: all of :data:`DEFAULT_METHODS`.
+        Names of :data:`METHODS`, or name -> :func:`~facemocap_jax.fit_markers` options
+        (e.g. ``{"hybrid, mix 0.5": {"solver": "hybrid", "mix": 0.5}}``). ``"zero"`` and the
+        two ``"rbf"`` baselines are always added. Default: :data:`DEFAULT_METHODS`.
     folds : int
         Number of marker folds (>= 2).
     marker_map : MarkerMap, optional
@@ -319,19 +332,19 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     check_option(grouping, "grouping", ("height", "mirror"))
     mm_per_unit = check_positive(mm_per_unit, "mm_per_unit")
     if methods is None:
-        methods = dict(DEFAULT_METHODS)
+        methods = {m: METHODS[m] for m in DEFAULT_METHODS}
     elif isinstance(methods, Mapping):
         methods = {"zero": None, "rbf": None, "rbf (marker positions)": None} | dict(methods)
     else:
         if isinstance(methods, str):
             raise ValueError(f"methods must be a sequence of names or a mapping, got the string "
                              f"{methods!r}")
-        unknown = [m for m in methods if m not in DEFAULT_METHODS]
+        unknown = [m for m in methods if m not in METHODS]
         if unknown:
-            raise ValueError(f"methods must be names of DEFAULT_METHODS {list(DEFAULT_METHODS)} "
-                             f"(or a mapping name -> fit_markers options), got {unknown}")
+            raise ValueError(f"methods must be names of METHODS {list(METHODS)} (or a mapping "
+                             f"name -> fit_markers options), got {unknown}")
         methods = {"zero": None, "rbf": None, "rbf (marker positions)": None} | {
-            m: DEFAULT_METHODS[m] for m in methods}
+            m: METHODS[m] for m in methods}
     for name, opts in methods.items():
         if opts is not None and not isinstance(opts, Mapping):
             raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got "

@@ -49,9 +49,10 @@ __all__ = ["MarkerFit", "fit_markers", "marker_basis", "SOLVERS", "RIDGE_GRID", 
 SOLVERS: tuple[str, ...] = ("hybrid", "lsq", "ga")
 
 #: Ridge factors of the hybrid's cross-validation, times the mean squared norm of the bank's
-#: example deltas at the markers. They are tried from the largest down and the path stops at the
-#: first one that does worse than the previous (real takes stop around 0.01; exact data goes on
-#: to 0, the plain least-squares blend).
+#: example deltas at the markers. They are tried from the largest down and the path stops after
+#: the first one that gains less than 2% over the previous (real takes stop around 0.01-0.003;
+#: on exact data the error keeps falling with the ridge and the path reaches 0, the plain
+#: least-squares blend).
 RIDGE_GRID: tuple[float, ...] = (0.2, 0.05, 0.01, 0.003, 0.0)
 
 #: Mirror-symmetry factors tried by the hybrid's cross-validation (same unit as the ridge).
@@ -135,7 +136,7 @@ def _rigid_fields(points, center, scale):
     dt = points.dtype
     eye = xp.eye(3, dtype=dt)
     trans = xp.broadcast_to(scale * eye[:, None, :], (3,) + points.shape)
-    rot = xp.cross(_ROT * eye[:, None, :], (points - center)[None])
+    rot = xp.cross(_ROT * eye[:, None, :], (points - center[None])[None])
     return xp.concatenate([trans, rot.astype(dt)], axis=0)
 
 
@@ -307,7 +308,7 @@ def _hybrid_cv(h: _Hybrid, targets, used, folds, ridges, syms, mix):
                 a = float(mix)
             e = float(np.sqrt(np.mean((a * b + (1 - a) * rb - y) ** 2) * 3))
             out[(float(r), float(s))] = (a, e)
-            if e > last:  # the regularisation path has turned: smaller ridges do worse
+            if e > 0.98 * last:  # the regularisation path has levelled off or turned
                 break
             last = e
     return out
@@ -434,6 +435,8 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
                         (SYMMETRY_GRID if h.pairs else (0.0,)) if symmetry is None
                         else (symmetry,), mix)
         (ridge, symmetry), (mix, _) = min(cv.items(), key=lambda kv: kv[1][1])
+        if mix > 0.99:  # the blend alone explains the markers: no field in the result
+            mix = 1.0
     wx, status = _blend_solve(h, t, used, ridge, symmetry)
     wx = np.where(valid[:, None], wx, 0).astype(dt)
     blend_at = np.einsum("tk,kmj->tmj", wx, ext)

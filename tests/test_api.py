@@ -10,7 +10,7 @@ import pytest
 import facemocap_jax as fm
 
 STAGES = ("types", "io", "markers", "rbf", "subdivision", "projection", "parameterize", "blending",
-          "retarget", "pipeline", "report")
+          "retarget", "pipeline", "report", "features", "solve", "evaluate")
 
 
 @pytest.mark.parametrize("stage", STAGES)
