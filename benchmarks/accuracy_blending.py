@@ -56,7 +56,18 @@ SOLVERS = {
     "lsq none": lambda db, t, c: fm.lsq_blend(db, t, constraint="none"),
     "lsq convex": lambda db, t, c: fm.lsq_blend(db, t, constraint="convex"),
     "lsq box": lambda db, t, c: fm.lsq_blend(db, t, constraint="box"),
+    "hybrid (default)": None,
 }
+
+
+def hybrid_dense(db, t):
+    """The library default (fm.fit_markers, solver="hybrid") on the feature points: dense frames
+    and marker RMS."""
+    fit = fm.fit_markers(fm.feature_points(db), t)
+    basis, coef, _ = fm.marker_basis(fit, db.examples - db.neutral[None], db.neutral)
+    dense = np.asarray(db.neutral)[None] + np.einsum("tj,jvk->tvk", np.asarray(coef),
+                                                     np.asarray(basis))
+    return dense, np.asarray(fit.fitness)
 
 
 def evaluate(data: Path, frames: int | None = None):
@@ -65,10 +76,14 @@ def evaluate(data: Path, frames: int | None = None):
     rows, curves = [], {}
     for bank_name, db, c in (("paper25", b25, "convex"), ("shapes53", b53, "box")):
         for sname, solve in SOLVERS.items():
-            res = solve(db, markers, c)
-            rec = np.asarray(fm.blend(db, res.weights))
+            if solve is None:
+                rec, fit = hybrid_dense(db, markers)
+                mk = fit * 10.0
+            else:
+                res = solve(db, markers, c)
+                rec = np.asarray(fm.blend(db, res.weights))
+                mk = np.asarray(res.fitness) * 10.0
             err = np.linalg.norm(rec - dense, axis=-1) * 10.0  # cm -> mm
-            mk = np.asarray(res.fitness) * 10.0
             rows.append((bank_name, sname, float(np.sqrt((err ** 2).mean())), float(err.max()),
                          float(np.sqrt((mk ** 2).mean()))))
             curves[(bank_name, sname)] = np.sqrt((err ** 2).mean(axis=1))

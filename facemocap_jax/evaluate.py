@@ -117,14 +117,20 @@ class Evaluation(NamedTuple):
 
     def per_marker(self) -> np.ndarray:
         """(n_methods, M) RMS error per marker in mm (NaN for markers never held out)."""
-        with np.errstate(invalid="ignore"):
-            return np.sqrt(np.nanmean(self.errors ** 2, axis=1)) if np.isfinite(
-                self.errors).any() else np.full(self.errors.shape[::2], np.nan)
+        sq = self.errors ** 2
+        n = np.isfinite(sq).sum(1)
+        tot = np.where(np.isfinite(sq), sq, 0.0).sum(1)
+        return np.where(n > 0, np.sqrt(tot / np.maximum(n, 1)), np.nan)
 
     def per_fold(self) -> np.ndarray:
         """(n_methods, folds) RMS error per fold in mm."""
-        return np.stack([np.sqrt(np.nanmean(self.errors[:, :, f] ** 2, axis=(1, 2)))
-                         for f in self.folds], axis=1)
+        out = []
+        for f in self.folds:
+            sq = self.errors[:, :, f] ** 2
+            n = np.isfinite(sq).sum(axis=(1, 2))
+            tot = np.where(np.isfinite(sq), sq, 0.0).sum(axis=(1, 2))
+            out.append(np.where(n > 0, np.sqrt(tot / np.maximum(n, 1)), np.nan))
+        return np.stack(out, axis=1)
 
     def table(self, *, per_marker: bool = False) -> str:
         """A markdown table: RMS, median, p95 (mm) per method, or RMS per marker.
