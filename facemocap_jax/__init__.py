@@ -22,6 +22,7 @@ from .blending import databank_from_meshes as databank_from_meshes
 from .blending import databank_from_synthetic as databank_from_synthetic
 from .blending import ga_blend as ga_blend
 from .blending import lsq_blend as lsq_blend
+
 # evaluate
 from .evaluate import DEFAULT_METHODS as DEFAULT_METHODS
 from .evaluate import METHODS as METHODS
@@ -95,6 +96,7 @@ from .rbf import rbf_fit as rbf_fit
 from .report import save_report as save_report
 from .report import save_report_png as save_report_png
 from .report import take_report as take_report
+
 # retarget
 from .retarget import CloneMap as CloneMap
 from .retarget import Correspondence as Correspondence

@@ -81,7 +81,7 @@ class Evaluation(NamedTuple):
     mm_per_unit : float
         Millimetres per take unit.
     positions : (M, 3) float
-        Neutral markers in the databank frame (for plots).
+        The markers' feature points on the databank neutral (for plots).
     settings : dict
         Method name -> list per fold of the chosen settings (hybrid: mix, ridge, symmetry).
     seconds : dict
@@ -214,7 +214,7 @@ class Evaluation(NamedTuple):
         held = np.isfinite(pm).any(0)
         vmax = float(np.nanmax(pm[[self.methods.index(m) for m in names]][:, held]))
         span = float(np.ptp(xy[held, 1])) if held.any() else 1.0
-        cols = min(3, len(names))
+        cols = min(4, len(names))
         rows = -(-len(names) // cols)
         fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.6 * rows), squeeze=False)
         summ = self.summary()
@@ -437,4 +437,4 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
             seconds[name] += time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
     return Evaluation(tuple(methods), tuple(names), fold_ids, frames, errors, scale, mm_per_unit,
-                      pos, settings, seconds, ref)
+                      neutral, settings, seconds, ref)
