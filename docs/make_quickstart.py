@@ -220,11 +220,14 @@ print(f"performer: {performer.neutral.n_vertices} vertices; dense RMS error {per
 
 `fm.reconstruct` chains steps 2 to 5 (normalize, align and scale, blend, clone) and returns the
 dense frames, the weights, the per-frame fitness and `valid` flags, and the cloned performer
-frames. With `solver="ga"` it needs a PRNG `key`; `solver="lsq"` is the exact baseline. The same
+frames. With `solver="ga"` it needs a PRNG `key`; `solver="lsq"` is the exact baseline; the
+default, `solver="hybrid"`, mixes a regularised blend with the feature-point field (see
+docs/evaluation.md). `translation="nose"` repeats the step-by-step normalization above (the
+default is the rigid-marker translation). The same
 call with `fm.load_c3d("session.c3d")` as the take runs a real capture (the databank's
 feature-point names must be marker names of the take)."""),
     ("code", """\
-rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=ref,
+rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=ref, translation="nose",
                      performer_neutral=performer.neutral)
 rec_ok = np.asarray(rec.valid)
 rec_dense_rms_mm = 10 * rms(np.linalg.norm(np.asarray(rec.frames) - truth, axis=-1)[rec_ok])
