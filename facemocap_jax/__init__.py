@@ -9,7 +9,9 @@ per pipeline stage; their public names are re-exported here::
 
 from . import datasets as datasets
 from . import mpeg4 as mpeg4
-from .blending import PAPER25_RECIPES as PAPER25_RECIPES
+
+# batch (many takes on Dask)
+from .batch import reconstruct_many as reconstruct_many
 
 # blending
 from .blending import GAResult as GAResult
@@ -17,11 +19,12 @@ from .blending import LSQResult as LSQResult
 from .blending import blend as blend
 from .blending import blend_features as blend_features
 from .blending import blend_fitness as blend_fitness
-from .blending import databank_from_ict as databank_from_ict
-from .blending import databank_from_meshes as databank_from_meshes
-from .blending import databank_from_synthetic as databank_from_synthetic
 from .blending import ga_blend as ga_blend
 from .blending import lsq_blend as lsq_blend
+from .databank import PAPER25_RECIPES as PAPER25_RECIPES
+from .databank import databank_from_ict as databank_from_ict
+from .databank import databank_from_meshes as databank_from_meshes
+from .databank import databank_from_synthetic as databank_from_synthetic
 
 # evaluate
 from .evaluate import DEFAULT_METHODS as DEFAULT_METHODS
@@ -99,6 +102,7 @@ from .report import take_report as take_report
 
 # retarget
 from .retarget import CloneMap as CloneMap
+from .retarget import CloneResult as CloneResult
 from .retarget import Correspondence as Correspondence
 from .retarget import apply_clone as apply_clone
 from .retarget import build_correspondence as build_correspondence
@@ -125,6 +129,12 @@ from .types import Animation as Animation
 from .types import Databank as Databank
 from .types import MarkerTake as MarkerTake
 from .types import Mesh as Mesh
+from .types import Status as Status
+
+# viewer
+from .viewer import save_viewer as save_viewer
+from .viewer import show as show
+from .viewer import viewer_html as viewer_html
 
 __version__ = "0.1.0"
 
@@ -140,9 +150,11 @@ __all__ = [
     "project_cylindrical", "project_cylindrical_info", "snap_to_surface", "ParameterizeResult",
     "decimate_face", "parameterize", "snap_landmarks", "GAResult", "LSQResult", "blend",
     "blend_features", "ga_blend", "lsq_blend", "blend_fitness", "databank_from_meshes",
-    "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap",
+    "databank_from_ict", "databank_from_synthetic", "PAPER25_RECIPES", "CloneMap", "CloneResult",
     "Correspondence", "build_correspondence", "clone_map", "apply_clone", "clone_motion",
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
+    "align_to_databank", "take_report", "save_report", "save_report_png", "save_viewer", "show",
+    "viewer_html", "reconstruct_many", "Status",
     "align_to_databank", "take_report", "save_report", "save_report_png",
     "MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
     "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",

@@ -22,6 +22,18 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def device_array(x, dtype=None) -> jax.Array:
+    """``x`` on the default device without compiling anything.
+
+    In jax 0.10 ``jnp.asarray`` of a NumPy array binds a ``stage`` primitive that compiles once
+    per shape, so host results turned into arrays with it recompile for every take length;
+    ``jax.device_put`` copies without a program.
+    """
+    if isinstance(x, jax.Array) and (dtype is None or x.dtype == np.dtype(dtype)):
+        return x
+    return jax.device_put(np.asarray(x, dtype))
+
+
 def _shape_str(shape: Sequence) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
 
@@ -46,8 +58,8 @@ def float_array(x, name: str, shape: Sequence | None = None, *, what: str | None
                 finite: bool = False, allow_nan: bool = True):
     """Convert ``x`` to a floating JAX array, checking shape and (when concrete) values.
 
-    Floating input keeps its dtype (float64 becomes float32 unless x64 is enabled); integer or
-    boolean input becomes the default float. ``finite=True`` rejects inf (and NaN unless
+    Floating input keeps its dtype (float64 becomes float32 unless x64 is enabled); integer,
+    boolean and half-precision (float16, bfloat16) input becomes the default float. ``finite=True`` rejects inf (and NaN unless
     ``allow_nan``).
     """
     if isinstance(x, (str, bytes)) or x is None:
@@ -63,10 +75,12 @@ def float_array(x, name: str, shape: Sequence | None = None, *, what: str | None
         raise ValueError(f"{name} must be a real float array, got dtype {x.dtype}")
     if shape is not None:
         check_shape(x, name, shape, what=what)
-    if jnp.issubdtype(x.dtype, jnp.floating):
-        out = jnp.asarray(x)
-    else:
-        out = jnp.asarray(x, dtype=default_float())
+    keep = jnp.issubdtype(x.dtype, jnp.floating) and jnp.dtype(x.dtype).itemsize >= 4
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        out = jnp.asarray(x) if keep else jnp.asarray(x, dtype=default_float())
+    else:  # host data: one device_put (jnp.asarray compiles a copy per shape and copies twice)
+        # integers, booleans and half precision (float16, bfloat16) -> the default float
+        out = jax.device_put(np.asarray(x) if keep else np.asarray(x, dtype=default_float()))
     if finite and is_concrete(out) and out.size:
         arr = np.asarray(out)
         bad = ~np.isfinite(arr) if not allow_nan else np.isinf(arr)
@@ -120,3 +134,34 @@ def check_positive(value, name: str, *, integer: bool = False, allow_zero: bool 
         rel = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be finite and {rel}, got {value!r}")
     return int(v) if integer else v
+
+
+def check_surface(vertices, faces, name: str) -> None:
+    """Raise ``ValueError`` when a concrete mesh has no area: the vertices its faces use are
+    identical or collinear, or every triangle is degenerate (numpy; skipped under jit)."""
+    if not (is_concrete(vertices) and is_concrete(faces)):
+        return
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[0] == 0:
+        return
+    v = np.asarray(vertices, dtype=np.float64)[np.unique(f)]
+    if not np.all(np.isfinite(v)):
+        return  # the callers' finiteness checks say so
+    s = np.linalg.svd(v - v.mean(axis=0), compute_uv=False) if v.shape[0] > 1 else np.zeros(1)
+    if s[0] == 0 or s.size < 2 or s[1] <= 1e-6 * s[0]:
+        d = np.linalg.norm(v - np.median(v, axis=0), axis=1)
+        typical = float(np.median(d))
+        if s[0] > 0 and 0 < typical and d.max() > 1e6 * typical:
+            raise ValueError(f"{name} is numerically a line: a vertex lies {d.max():.3g} from "
+                             f"the median vertex, over 1e6 times the typical {typical:.3g} (a "
+                             "corrupt coordinate?); a surface is needed")
+        kind = "identical" if s[0] == 0 else "collinear"
+        raise ValueError(f"{name} has zero area: the {v.shape[0]} vertices of its faces are "
+                         f"{kind}; a surface is needed")
+    p = np.asarray(vertices, dtype=np.float64)
+    cross = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])
+    area = 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+    extent = float(np.ptp(v, axis=0).max())
+    if area <= 1e-9 * extent**2:
+        raise ValueError(f"{name} has zero area: all its {f.shape[0]} triangles are degenerate "
+                         f"(total area {area:.3g}, extent {extent:.3g})")

@@ -26,8 +26,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import mpeg4 as _mpeg4
+from ._batching import map_frames
 from ._checks import check_option, check_positive, check_shape, float_array, is_concrete
-from .types import MarkerTake
+from .types import MarkerTake, Status
 
 __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_frame",
            "fit_rigid", "scale_factor"]
@@ -36,12 +37,8 @@ HEAD_MARKERS: tuple[str, ...] = tuple(_mpeg4.HEAD_MARKERS)
 NOSE_TIP: str = _mpeg4.NOSE_TIP
 SCALE_PAIRS: tuple[tuple[str, str], ...] = tuple(tuple(p) for p in _mpeg4.SCALE_PAIRS)
 
-#: Per-frame status codes of :class:`NormalizedTake`.
-STATUS_OK = 0
-STATUS_TOO_FEW = 1        # fewer than 3 rigid markers present (in this frame and the reference)
-STATUS_COLLINEAR = 2      # the present rigid markers are (nearly) collinear
-STATUS_NO_NOSE = 3        # translation="nose" and the nose tip is missing in this frame
-STATUS_BAD_REFERENCE = 4  # the reference frame itself is invalid (only seen under a user's jit)
+#: Longest gap of the rigid markers (seconds) bridged by interpolating the head pose.
+MAX_GAP_SECONDS = 0.25
 
 _SWEEPS = 6
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -64,13 +61,15 @@ class NormalizedTake(NamedTuple):
     translation : (T, 3) float
         Translation per frame; zero for invalid frames.
     valid : (T,) bool
-        ``status == 0``.
+        ``status`` is ``Status.ok`` (fitted) or ``Status.interpolated`` (head pose
+        interpolated across a short gap).
     residual : (T,) float
         RMS distance of the rigid markers (present in the frame and the reference) to their
-        reference positions after stabilization, in the input's unit; NaN for invalid frames.
+        reference positions after stabilization, in the input's unit; NaN for invalid frames
+        (and for interpolated frames where no rigid marker is present).
     status : (T,) int32
-        0 ok, 1 fewer than 3 rigid markers, 2 collinear rigid markers, 3 nose tip missing
-        (``translation="nose"``), 4 invalid reference frame.
+        :class:`~facemocap_jax.Status` code: ``ok``, ``too_few_rigid``, ``collinear_rigid``,
+        ``no_nose`` (``translation="nose"``), ``bad_reference`` or ``interpolated`` (valid).
     names : tuple of str, length M
         Marker names (as in the take).
     rate : float
@@ -319,8 +318,8 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
     b0 = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
     R, ca, cb, wsum, ratio, ok = _fit_components(a0, b0, w, collinear_tol)
     n_present = jnp.sum(present.astype(jnp.int32))
-    status = jnp.where(n_present < 3, STATUS_TOO_FEW,
-                       jnp.where(ratio <= collinear_tol, STATUS_COLLINEAR, STATUS_OK))
+    status = jnp.where(n_present < 3, Status.too_few_rigid,
+                       jnp.where(ratio <= collinear_tol, Status.collinear_rigid, Status.ok))
     # Both translation rules are computed (a few flops) and one is selected by a traced flag,
     # so switching rules does not recompile.
     nose = x[nose_idx]
@@ -330,9 +329,9 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
               for i in range(3)]
     t_rigid = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
     t = [jnp.where(use_nose, t_nose[i], t_rigid[i]) for i in range(3)]
-    status = jnp.where((status == STATUS_OK) & use_nose & ~has_nose, STATUS_NO_NOSE, status)
-    status = jnp.where(ref_ok, status, STATUS_BAD_REFERENCE).astype(jnp.int32)
-    ok = status == STATUS_OK
+    status = jnp.where((status == Status.ok) & use_nose & ~has_nose, Status.no_nose, status)
+    status = jnp.where(ref_ok, status, Status.bad_reference).astype(jnp.int32)
+    ok = status == Status.ok
     R, t = _identity_where(ok, R, t)
     y = _apply(R, t, x)
     y = jnp.where(ok, y, jnp.full_like(y, jnp.nan))
@@ -359,33 +358,16 @@ def _reference_ok(ref_rigid, collinear_tol):
 
 
 @jax.jit
-def _normalize_kernel(positions, rigid_idx, nose_idx, reference_frame, collinear_tol, use_nose):
-    ref = positions[reference_frame]
+def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose, positions):
+    """One block of frames against the reference frame's markers ``ref`` (M, 3); ``offset``
+    (the block's first frame) is unused: frames are independent."""
+    del offset
     ref_rigid = ref[rigid_idx]
     ref_nose = ref[nose_idx]
     ref_ok = _reference_ok(ref_rigid, collinear_tol) & (~use_nose | ~jnp.isnan(ref_nose).any())
-    y, R, t, ok, res, status = jax.vmap(
+    return jax.vmap(
         _normalize_frame, in_axes=(0, None, None, None, None, None, None, None))(
         positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol, use_nose)
-    motion = y - y[reference_frame][None]
-    return y, motion, R, t, ok, res, status
-
-
-_BUCKET_MAX = 4096
-
-
-def _bucket(n: int) -> int:
-    """Frame count padded up to one of 4 sizes per octave (<= 25% padding), at least 16.
-
-    Only up to ``_BUCKET_MAX`` frames: beyond, the pad and the output slices cost more than a
-    compilation is worth (about 10 ms at 10,000 frames x 41 markers), so the count is kept.
-    """
-    if n <= 16:
-        return 16
-    if n > _BUCKET_MAX:
-        return n
-    step = 1 << max(0, (n - 1).bit_length() - 3)
-    return -(-n // step) * step
 
 
 def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
@@ -427,9 +409,80 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
     return rigid, rigid_idx, nose_idx
 
 
+def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref: int, rate: float,
+                 max_gap: float) -> None:
+    """Interpolate the head pose across short runs of frames that lack rigid markers.
+
+    A run of frames with status ``too_few_rigid`` or ``no_nose``, at most
+    ``max_gap`` seconds long and with a fitted frame on both sides, gets the slerp of the two
+    rotations and the linear blend of the two translations; its markers are stabilized with that
+    pose and the frames get status ``interpolated`` (valid). Runs touching the take's ends are
+    not extrapolated.
+    Works in place on the host arrays of :func:`normalize_markers` (``pos``: the positions).
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    longest = int(np.floor(max_gap * rate + 1e-9))
+    gap = np.isin(status, (Status.too_few_rigid, Status.no_nose))
+    if longest < 1 or not gap.any():
+        return
+    m = np.concatenate([[False], gap, [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    ref_rigid = y[ref][rigid_idx]
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a > longest or a == 0 or b == len(status) or not (ok[a - 1] and ok[b]):
+            continue
+        key = Rotation.from_matrix(np.stack([R[a - 1], R[b]]).astype(np.float64))
+        frac = (np.arange(a, b) - (a - 1)) / (b - (a - 1))
+        rot = Slerp([0.0, 1.0], key)(frac).as_matrix()
+        tr = (1 - frac)[:, None] * t[a - 1] + frac[:, None] * t[b]
+        yy = np.einsum("tij,tmj->tmi", rot, pos[a:b].astype(np.float64)) + tr[:, None]
+        y[a:b] = yy
+        R[a:b], t[a:b], ok[a:b], status[a:b] = rot, tr, True, Status.interpolated
+        d = np.linalg.norm(yy[:, rigid_idx] - ref_rigid[None], axis=-1)
+        cnt = np.isfinite(d).sum(axis=1)
+        sq = np.where(np.isfinite(d), d * d, 0.0).sum(axis=1)
+        res[a:b] = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
+
+
+#: A sample farther from the take's median position than this many times the take's extent
+#: (90th percentile of the samples' distances from that median) is treated as missing.
+IMPLAUSIBLE_EXTENT = 100.0
+
+
+def implausible_samples(positions) -> np.ndarray:
+    """(T, M) True where a marker sample is implausibly far from the rest of the take.
+
+    A sample is implausible when its distance from the take's median position exceeds
+    ``IMPLAUSIBLE_EXTENT`` times the 90th percentile of all samples' distances from it (plus
+    one unit), e.g. ``1e30`` written for a gap. :func:`normalize_markers` (and so
+    :func:`~facemocap_jax.reconstruct`) treats such samples as missing; the take report counts
+    them.
+
+    Parameters
+    ----------
+    positions : (T, M, 3) float
+        Marker positions, NaN where missing.
+
+    Returns
+    -------
+    (T, M) bool numpy array
+    """
+    x = np.asarray(positions, np.float64)
+    ok = np.isfinite(x).all(-1)
+    if not ok.any():
+        return np.zeros(x.shape[:2], bool)
+    c = np.median(x[ok], axis=0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        d = np.linalg.norm(x - c, axis=-1)
+    extent = float(np.percentile(d[ok], 90))
+    return ok & (d > IMPLAUSIBLE_EXTENT * extent + 1.0)
+
+
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                       nose: str | None = NOSE_TIP, reference_frame: int = 0,
-                      translation: str = "nose", collinear_tol: float = 1e-6) -> NormalizedTake:
+                      translation: str = "nose", collinear_tol: float = 1e-6,
+                      max_gap: float = MAX_GAP_SECONDS) -> NormalizedTake:
     """Remove rigid head motion from a take (paper section 3).
 
     Per frame ``t``, the rotation ``R[t]`` is the weighted least-squares proper rotation of
@@ -448,9 +501,10 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     nose tip are invalid: ``valid=False``, ``status`` says why, ``rotation`` is the identity,
     ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
     missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
-    and ``translation`` are traced (changing them does not recompile), and a frame count up
-    to 4096 is padded internally (with missing frames) to one of 4 sizes per octave, so takes
-    of similar length share one compilation.
+    and ``translation`` are traced (changing them does not recompile). A take of up to 4096
+    frames is padded internally (with missing frames) to one of 4 sizes per octave and a
+    longer one runs in chunks of 4096 frames, so takes of similar length share one
+    compilation and any long take compiles nothing new.
 
     Parameters
     ----------
@@ -470,6 +524,12 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     collinear_tol : float
         Collinearity threshold on ``I2 / tr^2`` of the rigid markers' scatter (see
         :func:`fit_rigid`).
+    max_gap : float, default 0.25
+        Longest run of frames (seconds) lacking rigid markers (or the nose tip) across which
+        the head pose is interpolated (slerp of the rotation, linear translation between the
+        fitted frames on both sides); those frames are valid with status
+        ``Status.interpolated``. 0 turns it off.
+        Done on concrete input only (after the jitted kernel).
 
     Returns
     -------
@@ -497,7 +557,10 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         raise ValueError(f"reference_frame must be in [0, {T}), got {ref}")
     pos = take.positions
     if is_concrete(pos):
-        ref_pts = np.asarray(pos[ref])
+        far = implausible_samples(np.asarray(pos))
+        if far.any():  # e.g. 1e30 from a broken writer: a missing sample, never a position
+            pos = np.where(far[..., None], np.nan, np.asarray(pos)).astype(np.asarray(pos).dtype)
+        ref_pts = np.asarray(pos)[ref]
         ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
         if not ok:
             raise ValueError(f"reference_frame {ref} is not valid: {why} (rigid={list(rigid)}); "
@@ -505,14 +568,24 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         if translation == "nose" and np.isnan(ref_pts[nose_idx]).any():
             raise ValueError(f"reference_frame {ref} is not valid: the nose tip {nose!r} is "
                              "missing there; pick another frame")
-    Tb = _bucket(T)
-    if Tb > T:  # pad with missing frames so that nearby take lengths share one compilation
-        pos = jnp.concatenate([pos, jnp.full((Tb - T,) + pos.shape[1:], jnp.nan, pos.dtype)])
-    out = _normalize_kernel(pos, jnp.asarray(rigid_idx), jnp.asarray(nose_idx, jnp.int32),
-                            jnp.asarray(ref, jnp.int32), jnp.asarray(tol, pos.dtype),
-                            jnp.asarray(translation == "nose"))
-    if Tb > T:
-        out = tuple(o[:T] for o in out)
+    max_gap = check_positive(max_gap, "max_gap", allow_zero=True)
+    ref_pos = np.asarray(pos)[ref] if is_concrete(pos) else pos[ref]
+    # frames padded to a bucket / run in fixed chunks (_batching): NaN frames are invalid
+    y, R, t, ok, res, status = map_frames(
+        _normalize_kernel, (jnp.asarray(ref_pos), jnp.asarray(rigid_idx),
+                            jnp.asarray(nose_idx, jnp.int32), jnp.asarray(tol, pos.dtype),
+                            jnp.asarray(translation == "nose")),
+        (pos,), fill=np.nan, host=True)
+    if isinstance(y, np.ndarray):  # concrete input: bridge gaps and finish on the host
+        if max_gap > 0:
+            _bridge_gaps(y, R, t, ok, res, status, np.asarray(pos), rigid_idx, ref, take.rate,
+                         max_gap)
+        motion = y - y[ref][None]
+        out = [y, motion, R, t, ok, res, status]
+        for i in range(len(out)):  # one array at a time: each host copy is freed after it
+            out[i] = jax.device_put(out[i])
+    else:
+        out = (y, y - y[ref][None], R, t, ok, res, status)
     return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref)
 
 

@@ -6,10 +6,10 @@
 2. the take's neutral markers are aligned to the databank's neutral feature points (a rotation, and the
    scale ``S`` of eq. 1 from :func:`~facemocap_jax.scale_factor`), so ``targets = neutral_features +
    S * R motion`` are in databank space,
-3. :func:`~facemocap_jax.fit_markers` solves the frames: the hybrid blend (default: a regularised
-   blend mixed with the feature-point field, cross-validated on the take's markers),
+3. the hybrid blend (default: a regularised blend mixed with the feature-point field,
+   cross-validated on the take's markers, :func:`~facemocap_jax.fit_markers`),
    :func:`~facemocap_jax.ga_blend` (the paper) or :func:`~facemocap_jax.lsq_blend` (exact least
-   squares); the dense surface is a linear :class:`~facemocap_jax.Animation`,
+   squares) solves the frames; the dense surface is a linear :class:`~facemocap_jax.Animation`,
 4. optionally :func:`~facemocap_jax.clone_motion` puts the motion on the performer's own neutral face.
 """
 
@@ -24,14 +24,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._checks import check_option, check_positive, float_array
+from ._batching import frame_mesh, frame_policy
+from ._checks import check_option, check_positive, check_surface, device_array, float_array
+from .blending import blend_features, ga_blend, lsq_blend
 from .features import MarkerMap, feature_points
-from .markers import normalize_markers, scale_factor, select_reference_frame
+from .markers import (
+    MAX_GAP_SECONDS,
+    fit_rigid,
+    implausible_samples,
+    normalize_markers,
+    scale_factor,
+    select_reference_frame,
+)
 from .retarget import clone_motion
 from .solve import SOLVERS, _performer_positions, fit_markers, marker_basis
 from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
+
+#: Frames per block of the host-side glue (float64 temporaries of one block).
+_HOST_BLOCK = 65536
 
 
 class Reconstruction(NamedTuple):
@@ -64,9 +76,13 @@ class Reconstruction(NamedTuple):
     rigid_residual : (T,) float
         RMS of the rigid markers after stabilization (mocap units).
     normalize_status : (T,) int32
-        :func:`~facemocap_jax.normalize_markers`' per-frame status.
+        :func:`~facemocap_jax.normalize_markers`' per-frame :class:`~facemocap_jax.Status`
+        (``interpolated`` frames are valid).
     timings : dict
         Seconds spent per stage (``normalize``, ``solve``, ``retarget``).
+    implausible_samples : int
+        Marker samples treated as missing because they were implausibly far from the take
+        (:func:`~facemocap_jax.markers.implausible_samples`, e.g. 1e30 written for a gap).
 
     ``frames``, ``performer_frames`` (dense, materialised on access: prefer
     ``animation.iter_frames`` for long takes) and ``weights`` are kept as properties.
@@ -83,6 +99,7 @@ class Reconstruction(NamedTuple):
     rigid_residual: jax.Array
     normalize_status: jax.Array
     timings: dict
+    implausible_samples: int = 0
 
     @property
     def weights(self) -> jax.Array:
@@ -107,9 +124,10 @@ class Reconstruction(NamedTuple):
 
 
 def align_to_databank(mocap_neutral, model_neutral):
-    """Rotation ``R`` and scale-free centroids that best map mocap neutral markers onto the model's.
+    """Rotation ``R`` that best maps the mocap neutral markers onto the model's (no scale).
 
-    Kabsch on the markers present in both (rows with NaN are ignored).
+    :func:`~facemocap_jax.fit_rigid` (least-squares proper rotation about the centroids) on the
+    markers present in both (rows with NaN are ignored).
 
     Parameters
     ----------
@@ -132,10 +150,12 @@ def align_to_databank(mocap_neutral, model_neutral):
     if ok.sum() < 3:
         raise ValueError(f"need at least 3 markers present in the neutral frame to align the take to "
                          f"the databank, got {int(ok.sum())}")
-    a, b = a[ok] - a[ok].mean(0), b[ok] - b[ok].mean(0)
-    u, _, vt = np.linalg.svd(b.T @ a)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+    dt = jnp.result_type(float)  # float64 under x64, else float32
+    fit = fit_rigid(jnp.asarray(a[ok], dt), jnp.asarray(b[ok], dt))
+    if not bool(fit.valid):
+        raise ValueError("the neutral-frame markers present in both are collinear: cannot align "
+                         "the take to the databank (pass align=False)")
+    return np.asarray(fit.rotation, dtype=np.float64)
 
 
 def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
@@ -144,7 +164,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                 key=None, generations: int = 70, offspring_per_generation: int = 1,
                 scale: float | None = None, align: bool = True, scale_pairs=None,
                 performer_neutral: Mesh | None = None, marker_map: MarkerMap | None = None,
-                mix=None, ridge=None, symmetry=None) -> Reconstruction:
+                mix=None, ridge=None, symmetry=None, max_gap: float = MAX_GAP_SECONDS,
+                progress: bool = False, devices=None, mesh=None) -> Reconstruction:
     """Reconstruct dense facial animation from a marker take.
 
     Parameters
@@ -191,9 +212,32 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         ``solver="hybrid"`` settings (default: cross-validated); see
         :func:`~facemocap_jax.fit_markers`.
 
+    max_gap : float
+        Seconds of missing rigid markers bridged by interpolating the head pose (see
+        :func:`~facemocap_jax.normalize_markers`; 0 turns it off).
+    progress : bool, default False
+        Show a tqdm progress bar over the frames of each stage (normalize, solve, features).
+    devices : int or sequence of jax.Device, optional
+        Shard the frame axis of every per-frame stage over these devices (a count of local
+        devices, or the devices); the databank is replicated. Results equal the single-device
+        ones (to float tolerance; the GA bit for bit). See docs/scaling.md.
+    mesh : jax.sharding.Mesh, optional
+        Instead of ``devices``: a 1-D mesh (e.g. over every host's devices after
+        ``jax.distributed.initialize()``).
+
     Returns
     -------
     Reconstruction
+
+    Notes
+    -----
+    Every per-frame stage (normalization, the solve, the solved markers) runs in fixed-size
+    chunks of frames (4096; 256 for the GA), the last one padded with missing frames: any take
+    length reuses the programs compiled for the first take (same databank and options), and
+    at most one chunk of solver intermediates is alive at a time. What is kept is linear in
+    ``T``: the targets and solved markers ``(T, M, 3)``, the coefficients ``(T, K)`` and the
+    per-frame records (a 1-hour take at 120 Hz with 41 markers stays under 2 GB; see
+    docs/scaling.md).
     """
     if not isinstance(take, MarkerTake):
         raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
@@ -203,6 +247,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     if performer_neutral is not None and not isinstance(performer_neutral, Mesh):
         raise ValueError(f"performer_neutral must be a facemocap_jax.Mesh or None, got "
                          f"{type(performer_neutral).__name__}")
+    if performer_neutral is not None:  # before any work (clone_map checks it again)
+        check_surface(performer_neutral.vertices, performer_neutral.faces, "performer_neutral")
     check_option(solver, "solver", SOLVERS)
     if constraint is not None:
         check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
@@ -219,28 +265,65 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     if solver == "ga" and key is None:
         raise ValueError("key must be a jax PRNG key when solver='ga', got None")
     fp = feature_points(databank, marker_map)
-    feature_names = fp.names
-    present = [n for n in feature_names if n in take.names]
+    present = [n for n in fp.names if n in take.names]
     if len(present) < 3:
-        missing = [n for n in feature_names if n not in take.names]
+        missing = [n for n in fp.names if n not in take.names]
         raise ValueError(f"take must hold at least 3 of the databank's feature markers; missing "
                          f"{missing} (take has {list(take.names)})")
     if reference_frame == "auto":
         reference_frame = select_reference_frame(take, rigid=rigid)
+    mesh = frame_mesh(devices, mesh)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=take.n_frames, unit="frame", desc="normalize")
+    # Every per-frame stage runs in full fixed-size chunks (_batching): any take length reuses
+    # the same compiled programs, and one chunk of solver intermediates is alive at a time.
+    with frame_policy(fixed=True, mesh=mesh, progress=bar):
+        try:
+            return _reconstruct(take, databank, bar, rigid=rigid, nose=nose,
+                                reference_frame=reference_frame, translation=translation,
+                                solver=solver, constraint=constraint, key=key,
+                                generations=generations,
+                                offspring_per_generation=offspring_per_generation, scale=scale,
+                                align=align, scale_pairs=scale_pairs,
+                                performer_neutral=performer_neutral, max_gap=max_gap,
+                                present=present, fp=fp, marker_map=marker_map, mix=mix,
+                                ridge=ridge, symmetry=symmetry)
+        finally:
+            if bar is not None:
+                bar.close()
+
+
+def _stage(bar, name: str, total: int) -> None:
+    if bar is not None:
+        bar.reset(total=total)
+        bar.set_description(name)
+
+
+def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translation, solver,
+                 constraint, key, generations, offspring_per_generation, scale, align,
+                 scale_pairs, performer_neutral, max_gap, present, fp, marker_map, mix, ridge,
+                 symmetry) -> Reconstruction:
+    """The body of :func:`reconstruct` (arguments checked). T-sized work runs in the stages'
+    fixed-size chunks or in numpy on the host, so no program depends on the take's length."""
     t0 = time.perf_counter()
+    n_frames = take.n_frames
+    n_far = int(implausible_samples(np.asarray(take.positions)).sum())
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
-                             translation=translation)
+                             translation=translation, max_gap=max_gap)
     jax.block_until_ready(norm.motion)
     t_norm = time.perf_counter()
     # Databank feature points the take has no marker for are NaN targets: the solvers leave them
     # out of every frame's fitness (a marker set smaller than the databank's, e.g. AnimFace).
+    feature_names = fp.names
     have = np.asarray([n in take.names for n in feature_names])
     cols = np.asarray([take.index(n) if n in take.names else 0 for n in feature_names],
                       dtype=np.int64)
-    stab = np.where(have[None, :, None], np.asarray(norm.stabilized)[:, cols], np.nan)
-    motion = np.where(have[None, :, None], np.asarray(norm.motion)[:, cols], np.nan)
     model = np.asarray(fp.neutral)
-    mocap_neutral = stab[reference_frame]
+    mocap_neutral = np.where(have[:, None], np.asarray(norm.stabilized)[reference_frame][cols],
+                             np.nan)
 
     if scale is None:
         pairs = mpeg4.SCALE_PAIRS if scale_pairs is None else scale_pairs
@@ -256,30 +339,89 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         scale = float(scale_factor(mocap_neutral, model, pairs, names=feature_names))
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     dt = np.asarray(databank.neutral).dtype
-    targets = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, motion)).astype(dt)
-    targets = jnp.asarray(targets)
+    # targets = neutral features + S R motion, on the host in blocks (float64 temporaries of
+    # one block only)
+    motion = np.asarray(norm.motion)
+    targets = np.empty((n_frames, len(have), 3), dt)
+    for a in range(0, n_frames, _HOST_BLOCK):
+        b = min(a + _HOST_BLOCK, n_frames)
+        mo = np.where(have[None, :, None], motion[a:b][:, cols], np.nan)
+        targets[a:b] = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(dt)
+    norm_valid = np.asarray(norm.valid)
+    residual, norm_status = norm.residual, device_array(norm.status)
+    del norm, motion  # the stabilized markers and the motion are not kept
 
-    # The solvers drop the feature points the take has no marker for; the result's targets keep
-    # NaN for them.
-    positions = None
-    if solver == "hybrid":
-        positions = jnp.asarray(_performer_positions(mocap_neutral, model, scale, rot), dt)
-    fit = fit_markers(fp, targets, solver=solver, constraint=constraint, key=key,
-                      generations=generations, offspring_per_generation=offspring_per_generation,
-                      positions=positions, mix=mix, ridge=ridge, symmetry=symmetry)
-    valid = jnp.asarray(norm.valid) & jnp.asarray(fit.valid)
+    _stage(bar, "solve", n_frames)
     k = databank.n_examples
-    basis, coef, names = marker_basis(fit, databank.examples - databank.neutral[None],
-                                      databank.neutral)
-    weights = jnp.where(valid[:, None], coef, jnp.zeros((), coef.dtype))
+    if marker_map is None and solver != "hybrid":
+        # The paper's GA or exact least squares on the databank's feature vertices that the take
+        # has (the solvers' unmasked fast path); the result's targets keep NaN for the others.
+        solve_bank = databank
+        solve_targets = targets
+        if not have.all():
+            solve_bank = Databank(neutral=databank.neutral, examples=databank.examples,
+                                  faces=databank.faces,
+                                  feature_idx=np.asarray(databank.feature_idx)[have],
+                                  feature_names=tuple(present),
+                                  example_names=databank.example_names)
+            solve_targets = targets[:, np.flatnonzero(have)]
+        if solver == "ga":
+            res = ga_blend(solve_bank, solve_targets, key=key, generations=generations,
+                           offspring_per_generation=offspring_per_generation,
+                           **({} if constraint is None else {"constraint": constraint}))
+        else:
+            res = lsq_blend(solve_bank, solve_targets,
+                            constraint="convex" if constraint is None else constraint)
+        del solve_targets
+        ok, w = np.asarray(res.valid), np.asarray(res.weights)
+        fit, solver_status = np.asarray(res.fitness), np.asarray(res.status, np.int32)
+        basis = databank.examples - databank.neutral[None]
+        basis_names, feature_basis = databank.example_names, None
+        del res
+    else:
+        # fit_markers: the hybrid blend (or GA / LSQ on a marker map's surface points); the
+        # result is linear in per-frame coefficients of a basis of J >= K elements
+        positions = None
+        if solver == "hybrid":
+            positions = jnp.asarray(_performer_positions(mocap_neutral, model, scale, rot), dt)
+        res = fit_markers(fp, targets, solver=solver, constraint=constraint, key=key,
+                          generations=generations,
+                          offspring_per_generation=offspring_per_generation,
+                          positions=positions, mix=mix, ridge=ridge, symmetry=symmetry)
+        ok, fit = np.asarray(res.valid), np.asarray(res.fitness)
+        solver_status = np.asarray(res.status, np.int32)
+        basis, coef, names = marker_basis(res, databank.examples - databank.neutral[None],
+                                          databank.neutral)
+        w = np.asarray(coef)
+        basis_names = databank.example_names + names[k:]
+        feature_basis = np.asarray(marker_basis(res, fp.deltas, fp.neutral, positions)[0])
+        del res, coef
+    valid = norm_valid & ok
+    weights = jax.device_put(np.where(valid[:, None], w, np.zeros((), w.dtype)))
+    fitness = np.where(valid, fit, np.full((), np.nan, fit.dtype))
+    # one status per frame: why normalization failed, else what the solver did
+    status = device_array(np.where(norm_valid, solver_status, np.asarray(norm_status, np.int32)))
+    del w
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
-    fb, fc, _ = marker_basis(fit, fp.deltas, fp.neutral, positions)
-    solved = fp.neutral[None] + jnp.einsum("tj,jmk->tmk", jnp.where(valid[:, None], fc, 0.0), fb)
+    _stage(bar, "features", n_frames)
+    if feature_basis is None:
+        solved = blend_features(databank, weights)
+    else:  # on the host (no program per take length): neutral + coefficients @ basis
+        j = feature_basis.shape[0]
+        wv = np.asarray(weights)
+        solved = np.empty((n_frames,) + feature_basis.shape[1:], dt)
+        for a in range(0, n_frames, _HOST_BLOCK):
+            b = min(a + _HOST_BLOCK, n_frames)
+            solved[a:b] = model[None] + (wv[a:b] @ feature_basis.reshape(j, -1)).reshape(
+                b - a, -1, 3)
+        solved = jax.device_put(solved)
+    targets = jax.device_put(targets)
+    valid = jax.device_put(valid)
     anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
-                     basis_names=databank.example_names + names[k:], valid=valid,
-                     markers=targets, solved_markers=solved, marker_names=feature_names,
-                     fitness=jnp.where(valid, fit.fitness, jnp.nan), status=fit.status)
+                     basis_names=basis_names, valid=valid, markers=targets,
+                     solved_markers=solved, marker_names=feature_names,
+                     fitness=jax.device_put(fitness), status=status)
     performer = None
     if performer_neutral is not None:
         # cloning is linear in the displacement at every vertex: clone the K example deltas
@@ -288,7 +430,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         shapes = databank.examples
         if basis.shape[0] > k:  # hybrid: the rigid and field elements are cloned as well
             shapes = jnp.concatenate([shapes, databank.neutral[None] + basis[k:]])
-        cloned = jnp.asarray(clone_motion(source, shapes, performer_neutral))
+        with frame_policy(fixed=False):  # J shapes, not the take's frames: no full chunks
+            cloned = jnp.asarray(clone_motion(source, shapes, performer_neutral).frames)
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)
@@ -297,6 +440,7 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                "retarget": t_end - t_solve}
     return Reconstruction(animation=anim, performer=performer, fitness=anim.fitness,
                           valid=valid, targets=targets, scale=scale,
-                          rotation=jnp.asarray(rot.astype(dt)),
-                          reference_frame=int(reference_frame), rigid_residual=norm.residual,
-                          normalize_status=jnp.asarray(norm.status), timings=timings)
+                          rotation=device_array(rot.astype(dt)),
+                          reference_frame=int(reference_frame), rigid_residual=residual,
+                          normalize_status=norm_status, timings=timings,
+                          implausible_samples=n_far)

@@ -30,7 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._checks import check_positive, float_array, is_concrete
+from ._batching import chunked_map
+from ._checks import check_positive, check_surface, float_array, is_concrete
+from ._topology import closest_points
 from .types import Mesh
 
 __all__ = ["CylIndex", "ProjectionInfo", "cylindrical_index", "project_cylindrical",
@@ -221,6 +223,7 @@ def cylindrical_index(scan, *, axis_origin=None, axis_direction=(0.0, 1.0, 0.0),
         raise ValueError("scan must be concrete (the index is built in numpy): build "
                          "cylindrical_index outside jit and pass the CylIndex into the jitted "
                          "function")
+    check_surface(mesh.vertices, mesh.faces, "scan")
     verts = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
@@ -422,24 +425,6 @@ def _best(index: CylIndex, ray: _Ray, k: int) -> _Best:
     return _Best(score[j], t[j], u[j], v[j], ray.start + j)
 
 
-def _chunked(fn, xs, chunk_size: int):
-    """Apply a per-item vmapped ``fn`` to a pytree of (N, ...) arrays in chunks via lax.map."""
-    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
-    if n <= chunk_size:
-        return jax.vmap(fn)(xs)
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-
-    def prep(a):
-        if pad:
-            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
-        return a.reshape((n_chunks, chunk_size) + a.shape[1:])
-
-    out = jax.lax.map(jax.vmap(fn), jax.tree_util.tree_map(prep, xs))
-    return jax.tree_util.tree_map(
-        lambda a: a.reshape((n_chunks * chunk_size,) + a.shape[2:])[:n], out)
-
-
 def _crowded_blocks(index: CylIndex, rays: _Ray, best: _Best, k: int) -> _Best:
     """Finish the rays whose leaf holds more than ``k`` candidates, ``k`` slots at a time.
 
@@ -481,7 +466,7 @@ def _query(index: CylIndex, points, chunk_size: int):
     inv = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0], dtype=order.dtype))
     srays = jax.tree_util.tree_map(lambda a: a[order], rays)
     k = index.k_cap
-    best = _chunked(lambda ray: _best(index, ray, k), srays, chunk_size)
+    best = chunked_map(lambda ray: _best(index, ray, k), srays, chunk_size)
     if index.k_max > k:
         best = _crowded_blocks(index, srays, best, k)
     best = jax.tree_util.tree_map(lambda a: a[inv], best)
@@ -611,8 +596,6 @@ def snap_to_surface(points, scan):
     distance : (N,) float
         Euclidean distance from each point to its snapped point.
     """
-    import igl
-
     mesh = _as_mesh(scan, index_ok=False)
     pts = float_array(points, "points", (None, 3), what="(N, 3)", finite=True, allow_nan=False)
     if not is_concrete(pts):
@@ -621,8 +604,5 @@ def snap_to_surface(points, scan):
     dt = pts.dtype
     if pts.shape[0] == 0:
         return pts, jnp.zeros((0,), dt)
-    p64 = np.ascontiguousarray(np.asarray(pts, dtype=np.float64))
-    v64 = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
-    f64 = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
-    sq, _, closest = igl.point_mesh_squared_distance(p64, v64, f64)
-    return jnp.asarray(closest, dt), jnp.asarray(np.sqrt(np.maximum(sq, 0.0)), dt)
+    closest, _, dist = closest_points(pts, mesh.vertices, mesh.faces)
+    return jnp.asarray(closest, dt), jnp.asarray(dist, dt)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._batching import chunked_map
 from ._checks import check_option, check_positive, float_array, is_concrete
 
 __all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS"]
@@ -193,22 +194,14 @@ def _eval_chunk(warp: RBFWarp, x):
 
 @jax.jit(static_argnames=("chunk_size",))
 def _apply(warp: RBFWarp, points, chunk_size: int):
-    n = points.shape[0]
     dt = points.dtype
     warp = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating)
                                   else a, warp)
-    if n <= chunk_size:
-        return points + _eval_chunk(warp, points)
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))], axis=0) \
-        if pad else points
-    chunks = padded.reshape(n_chunks, chunk_size, 3)
-    disp = jax.lax.map(lambda c: _eval_chunk(warp, c), chunks)
-    return points + disp.reshape(n_chunks * chunk_size, 3)[:n]
+    return points + chunked_map(lambda c: _eval_chunk(warp, c), points, chunk_size,
+                                batched=True)
 
 
-def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray, kernel: str) -> None:
+def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray) -> None:
     """Value checks on concrete landmarks: duplicates and coplanarity make the system singular."""
     n = src.shape[0]
     eps_dt = float(np.finfo(src.dtype).eps)
@@ -268,7 +261,7 @@ def _prepare(source, target, smoothing, epsilon, kernel):
         if not np.all(np.isfinite(smn)) or np.any(smn < 0):
             raise ValueError(f"smoothing must be finite and >= 0, got min {float(smn.min())}")
         if is_concrete(src):
-            _check_landmarks_concrete(np.asarray(src), smn, kernel)
+            _check_landmarks_concrete(np.asarray(src), smn)
     return src, tgt, sm, eps
 
 
@@ -334,11 +327,19 @@ def rbf_apply(warp: RBFWarp, points, *, chunk_size: int = _DEFAULT_CHUNK):
     if not isinstance(warp, RBFWarp):
         raise ValueError(f"warp must be an RBFWarp (from rbf_fit), got {type(warp).__name__}")
     chunk_size = check_positive(chunk_size, "chunk_size", integer=True)
-    pts = float_array(points, "points", (None, 3), what="(N, 3)")
+    pts = float_array(points, "points", (None, 3), what="(N, 3)", finite=True)
     if warp.centers.ndim != 2:
         raise ValueError(f"warp must be unbatched (centers of shape (L, 3)), got centers of "
                          f"shape {warp.centers.shape}; use jax.vmap(rbf_apply)")
-    return _apply(warp, pts, chunk_size)
+    out = _apply(warp, pts, chunk_size)
+    if is_concrete(out) and is_concrete(pts) and pts.shape[0]:
+        bad = np.isfinite(np.asarray(pts)).all(axis=1) & ~np.isfinite(np.asarray(out)).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"points {np.flatnonzero(bad)[:5].tolist()} ({int(bad.sum())} in "
+                             f"all) are too far from the landmarks: the RBF field overflows "
+                             f"{out.dtype} there (point {i} is {np.asarray(pts)[i].tolist()})")
+    return out
 
 
 def rbf_deform(points, source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,

@@ -38,8 +38,8 @@ Local frames
   ``[g / max_scale_ratio, g * max_scale_ratio]`` where ``g`` is the median of ``sqrt(s_t s_b)``
   over the valid vertices (so the clamp follows the global size ratio and works in any unit);
   default ``max_scale_ratio=2``.
-- smoothing: the matrices are then averaged over the target's one-ring ``smooth`` times (default
-  3, valid vertices only): a constant field (identity, similarity) stays exact, the per-vertex
+- averaging: the matrices are then averaged over the target's one-ring ``averaging_passes``
+  times (default 3, valid vertices only): a constant field (identity, similarity) stays exact, the per-vertex
   noise of the bounding boxes goes (ICT identity transfer: 1.11 -> 1.00 mm RMS).
 
 Degenerate input
@@ -48,13 +48,15 @@ Vertices whose frame cannot be built (isolated vertices, only degenerate triangl
 zero-length neighbourhoods) are flagged ``valid = False`` in the map: their transfer matrix is
 the mean of their valid neighbours' matrices, or ``g * I`` when no neighbour is valid. A
 ``UserWarning`` says how many vertices fell back. Non-finite frame values never spread: motion
-is set to zero where a frame is not finite and the frame is reported (error by default, or a
-per-frame flag with ``on_invalid="flag"``).
+is set to zero where a frame is not finite and the frame is flagged (``valid`` False, ``status``
+``Status.non_finite`` in the :class:`CloneResult`), never raised: one bad frame does not stop a
+take.
 """
 
 from __future__ import annotations
 
 import warnings
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -62,12 +64,22 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._checks import check_option, check_positive, float_array, index_array, is_concrete
+from ._batching import DENSE_CHUNK, map_frames
+from ._checks import (
+    check_option,
+    check_positive,
+    check_surface,
+    float_array,
+    index_array,
+    is_concrete,
+)
+from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
 from .rbf import RBF_KERNELS
-from .types import Mesh
+from .types import Mesh, Status
 
 __all__ = [
     "CloneMap",
+    "CloneResult",
     "Correspondence",
     "build_correspondence",
     "clone_map",
@@ -79,7 +91,6 @@ __all__ = [
 
 _NORMAL_SCALES = ("tangent", "extent")
 _PROJECTIONS = ("closest", "cylindrical")
-_ON_INVALID = ("raise", "flag")
 
 
 class Correspondence(eqx.Module):
@@ -145,42 +156,30 @@ class CloneMap(eqx.Module):
         return int(self.target_neutral.shape[0])
 
 
+class CloneResult(NamedTuple):
+    """Result of :func:`apply_clone` and :func:`clone_motion`.
+
+    Attributes
+    ----------
+    frames : (T, V', 3) or (V', 3) float
+        ``target_neutral + M_j @ (interpolated source motion)``; zero motion where a source
+        value is NaN or inf.
+    valid : (T,) or () bool
+        True where the source frame was finite.
+    status : (T,) or () int32
+        :class:`~facemocap_jax.Status`: ``ok``, or ``non_finite`` (NaN or inf in the frame).
+    """
+
+    frames: Float[Array, "*T V 3"]
+    valid: Bool[Array, " *T"]
+    status: Int[Array, " *T"]
+
+
 # ----------------------------------------------------------------------------------------------
 # topology (numpy, once)
 # ----------------------------------------------------------------------------------------------
 
-def _ring_table(faces: np.ndarray, n_vertices: int, rings: int):
-    """Padded k-ring neighbour table (V, K) int32 (self-padded) and its mask (V, K) bool."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    e = e[e[:, 0] != e[:, 1]]
-    e = np.unique(e, axis=0)
-    import scipy.sparse as sp
-
-    a = sp.csr_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
-                      shape=(n_vertices, n_vertices))
-    reach = a.copy()
-    frontier = a.copy()
-    for _ in range(rings - 1):
-        frontier = (frontier @ a).astype(bool).astype(np.int8)
-        reach = (reach + frontier).astype(bool).astype(np.int8)
-    reach.setdiag(0)
-    reach.eliminate_zeros()
-    reach = reach.tocsr()
-    reach.sort_indices()
-    deg = np.diff(reach.indptr)
-    k = max(int(deg.max()) if deg.size else 0, 1)
-    table = np.repeat(np.arange(n_vertices, dtype=np.int64)[:, None], k, axis=1)
-    mask = np.zeros((n_vertices, k), dtype=bool)
-    rows = np.repeat(np.arange(n_vertices), deg)
-    cols = np.arange(len(reach.indices)) - np.repeat(reach.indptr[:-1], deg)
-    table[rows, cols] = reach.indices
-    mask[rows, cols] = True
-    return table.astype(np.int32), mask
-
-
-def _face_checks(mesh: Mesh, name: str):
+def _face_checks(mesh: Mesh):
     """Count isolated vertices and degenerate triangles (numpy; for warnings)."""
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
@@ -197,24 +196,8 @@ def _face_checks(mesh: Mesh, name: str):
 # numerics (jitted)
 # ----------------------------------------------------------------------------------------------
 
-def _cross(a, b):
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
-
-
 def _dot(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _vertex_normals_raw(vertices, faces):
-    """Area-weighted vertex normals, unnormalised (V, 3)."""
-    p = vertices[faces]                                     # (F, 3, 3)
-    fn = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])       # 2 * area * unit normal
-    n = jnp.zeros_like(vertices)
-    for c in range(3):
-        n = n.at[faces[:, c]].add(fn)
-    return n
 
 
 def _normalize(x, eps):
@@ -225,7 +208,7 @@ def _normalize(x, eps):
 
 @jax.jit
 def _normals(vertices, faces):
-    n = _vertex_normals_raw(vertices, faces)
+    n = vertex_normals(vertices, faces)
     size = jnp.max(jnp.max(vertices, axis=0) - jnp.min(vertices, axis=0))
     eps = jnp.asarray(jnp.finfo(vertices.dtype).eps, vertices.dtype) * 10.0 * size * size
     return _normalize(n, eps)
@@ -240,7 +223,7 @@ def _frames(points, normals, table, mask, pick, eps):
     nb = off[jnp.arange(points.shape[0]), pick]                           # (V, 3)
     t = nb - _dot(nb, normals)[:, None] * normals
     t, ok_t = _normalize(t, eps)
-    b = _cross(normals, t)
+    b = cross(normals, t)
     fr = jnp.stack([t, b, normals], axis=1)                              # (V, 3, 3)
     loc = jnp.stack([_dot(off, t[:, None, :]), _dot(off, b[:, None, :]),
                      _dot(off, normals[:, None, :])], axis=-1)           # (V, K, 3)
@@ -334,7 +317,7 @@ def local_frames(mesh: Mesh, *, rings: int = 2):
     if not is_concrete(mesh.faces):
         raise ValueError("mesh.faces must be concrete (the k-ring table is built in numpy): "
                          "call local_frames outside jit")
-    table, mask = _ring_table(np.asarray(mesh.faces), mesh.n_vertices, rings)
+    table, mask = ring_table(np.asarray(mesh.faces), mesh.n_vertices, rings)
     return _local_frames(mesh.vertices, mesh.faces, jnp.asarray(table), jnp.asarray(mask))
 
 
@@ -365,37 +348,6 @@ def _landmark_points(lm, mesh: Mesh, name: str):
     pts = float_array(arr, name, (None, 3), what="(L,) vertex ids or (L, 3) points",
                       finite=True, allow_nan=False)
     return np.asarray(pts, dtype=np.float64)
-
-
-def _barycentric(p, a, b, c):
-    """Barycentric coordinates of points p (N,3) in triangles (a,b,c) (N,3 each), clipped >=0."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00 = np.einsum("ij,ij->i", v0, v0)
-    d01 = np.einsum("ij,ij->i", v0, v1)
-    d11 = np.einsum("ij,ij->i", v1, v1)
-    d20 = np.einsum("ij,ij->i", v2, v0)
-    d21 = np.einsum("ij,ij->i", v2, v1)
-    den = d00 * d11 - d01 * d01
-    good = np.abs(den) > 1e-300
-    den = np.where(good, den, 1.0)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    bc = np.stack([1.0 - v - w, v, w], axis=1)
-    bc = np.where(good[:, None], bc, 1.0 / 3.0)
-    bc = np.clip(bc, 0.0, None)
-    return bc / bc.sum(axis=1, keepdims=True)
-
-
-def _closest(points, verts, faces):
-    import igl
-
-    v = np.ascontiguousarray(verts, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    p = np.ascontiguousarray(points, dtype=np.float64)
-    sqd, tri, cp = igl.point_mesh_squared_distance(p, v, f)
-    tri = np.asarray(tri, dtype=np.int64).ravel()
-    bc = _barycentric(np.asarray(cp), v[f[tri, 0]], v[f[tri, 1]], v[f[tri, 2]])
-    return tri, bc, np.sqrt(np.maximum(np.asarray(sqd).ravel(), 0.0))
 
 
 def build_correspondence(source_neutral: Mesh, target_neutral: Mesh, *, source_landmarks,
@@ -452,7 +404,8 @@ def build_correspondence(source_neutral: Mesh, target_neutral: Mesh, *, source_l
     dverts = np.asarray(deformed, dtype=np.float64)
     sf = np.asarray(source_neutral.faces, dtype=np.int64)
     tv = np.asarray(target_neutral.vertices, dtype=np.float64)
-    tri, bc, dist = _closest(tv, dverts, sf)
+    cp, tri, dist = closest_points(tv, dverts, sf)
+    bc = barycentric(cp, dverts[sf[tri, 0]], dverts[sf[tri, 1]], dverts[sf[tri, 2]])
     hit = np.ones(len(tv), dtype=bool)
     if projection == "cylindrical":
         from .projection import project_cylindrical_info
@@ -488,7 +441,7 @@ def _same_faces(a: Mesh, b: Mesh) -> bool:
 def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None,
               source_landmarks=None, target_landmarks=None, rings: int = 2,
               normal_scale: str = "tangent", max_scale_ratio: float = 2.0,
-              smooth: int = 3, max_distance=None,
+              averaging_passes: int = 3, max_distance=None,
               kernel: str = "thin_plate_spline", smoothing: float = 0.0,
               projection: str = "closest", warn: bool = True) -> CloneMap:
     """Precompute the expression-cloning map from a source face to a target face.
@@ -514,7 +467,7 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         Clamp: every scale lies in ``[g / r, g * r]`` with ``g`` the median tangential scale.
     kernel, smoothing, projection
         Passed to :func:`build_correspondence` when it is built here.
-    smooth : int
+    averaging_passes : int
         Passes of neighbourhood averaging of the transfer matrices over the target's one-ring
         (valid vertices only; 0 = none). Averaging keeps a constant field (identity,
         similarity) exact and removes per-vertex noise of the bounding-box scales.
@@ -538,6 +491,8 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         raise ValueError(f"target_neutral must have the dtype of source_neutral "
                          f"({source_neutral.vertices.dtype}), got "
                          f"{target_neutral.vertices.dtype}")
+    for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
+        check_surface(m.vertices, m.faces, nm)
     rings = check_positive(rings, "rings", integer=True)
     check_option(normal_scale, "normal_scale", _NORMAL_SCALES)
     check_option(projection, "projection", _PROJECTIONS)
@@ -566,12 +521,12 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
                     upper=source_neutral.n_vertices)
     if warn:
         for m, nm in ((source_neutral, "source_neutral"), (target_neutral, "target_neutral")):
-            iso, deg = _face_checks(m, nm)
+            iso, deg = _face_checks(m)
             if iso or deg:
                 warnings.warn(f"{nm} has {iso} isolated vertices and {deg} degenerate "
                               "triangles; their local frames fall back to neighbours' "
                               "(or identity) transfer", UserWarning, stacklevel=2)
-    table, mask = _ring_table(np.asarray(target_neutral.faces), target_neutral.n_vertices, rings)
+    table, mask = ring_table(np.asarray(target_neutral.faces), target_neutral.n_vertices, rings)
     table, mask = jnp.asarray(table), jnp.asarray(mask)
     src_nrm, src_nok = _normals(source_neutral.vertices, source_neutral.faces)
     tgt_nrm, tgt_nok = _normals(target_neutral.vertices, target_neutral.faces)
@@ -583,14 +538,15 @@ def clone_map(source_neutral: Mesh, target_neutral: Mesh, *, correspondence=None
         w = corr.weights.astype(dt)
         src_pts, s_nrm, s_nok = _interp_frame_inputs(source_neutral.vertices, src_nrm,
                                                      src_nok, ids, w)
-    smooth = check_positive(smooth, "smooth", integer=True, allow_zero=True)
+    passes = check_positive(averaging_passes, "averaging_passes", integer=True,
+                            allow_zero=True)
     m, scales, valid = _build_matrices(
         target_neutral.vertices, tgt_nrm, tgt_nok, src_pts, s_nrm, s_nok, table, mask,
         jnp.asarray(ratio, dt), jnp.asarray(normal_scale == "extent"))
-    if smooth:
-        t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in _ring_table(
+    if passes:
+        t1, k1 = (table, mask) if rings == 1 else (jnp.asarray(a) for a in ring_table(
             np.asarray(target_neutral.faces), target_neutral.n_vertices, 1))
-        m = _smooth_matrices(m, valid, t1, k1, smooth)
+        m = _smooth_matrices(m, valid, t1, k1, passes)
     if max_distance is not None:
         cut = check_positive(max_distance, "max_distance")
         if corr is not None:
@@ -651,13 +607,17 @@ def _apply_batch(matrix, src_neutral, tgt_neutral, ids, w, frames):
 
 
 @jax.jit
-def _apply(cmap: CloneMap, frames):
+def _apply(offset, cmap: CloneMap, frames):
+    del offset  # frames are independent (the _batching kernel contract)
     return _apply_batch(cmap.matrix, cmap.source_neutral, cmap.target_neutral, cmap.source_ids,
                         cmap.weights, frames)
 
 
-def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
+def apply_clone(cmap: CloneMap, frames) -> CloneResult:
     """Carry source frames onto the target with a precomputed :class:`CloneMap`.
+
+    Like every per-frame stage, bad frame values are flagged, not raised: a frame holding NaN or
+    inf gets zero motion there (the target neutral) and ``status`` ``Status.non_finite``.
 
     Parameters
     ----------
@@ -665,22 +625,14 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
         From :func:`clone_map`.
     frames : (T, V, 3) or (V, 3) float
         Source frames (same dtype as the map), V = ``cmap.n_source_vertices``.
-    on_invalid : {"raise", "flag"}
-        Non-finite frame values get zero motion (the target neutral there) either way.
-        ``"raise"``: raise ``ValueError`` naming the bad frames (only when the values are
-        concrete; under an outer ``jit``/``vmap`` nothing is raised). ``"flag"``: also return a
-        per-frame bool, True where the frame was finite.
 
     Returns
     -------
-    target_frames : (T, V', 3) or (V', 3) float
-        ``target_neutral + M_j @ (interpolated source motion)``.
-    frame_ok : (T,) or () bool
-        Only with ``on_invalid="flag"``.
+    CloneResult
+        ``frames (T, V', 3)`` (or ``(V', 3)``), ``valid (T,)`` and ``status (T,)`` (or ``()``).
     """
     if not isinstance(cmap, CloneMap):
         raise ValueError(f"cmap must be a CloneMap (fm.clone_map), got {type(cmap).__name__}")
-    check_option(on_invalid, "on_invalid", _ON_INVALID)
     nv = cmap.n_source_vertices
     f = float_array(frames, "frames")
     if f.ndim not in (2, 3) or f.shape[-1] != 3 or f.shape[-2] != nv:
@@ -690,7 +642,9 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
         raise ValueError(f"frames must have the dtype of the clone map ({cmap.matrix.dtype}), "
                          f"got {f.dtype}")
     single = f.ndim == 2
-    out, ok = _apply(cmap, f[None] if single else f)
+    # padded to a bucket / fixed chunks of frames (_batching); NaN padding frames are flagged
+    out, ok = map_frames(_apply, (cmap,), (f[None] if single else f,), fill=np.nan,
+                         chunk=DENSE_CHUNK)
     if single:
         out, ok = out[0], ok[0]
     if is_concrete(ok) and not bool(np.all(np.asarray(ok))):
@@ -700,21 +654,13 @@ def apply_clone(cmap: CloneMap, frames, *, on_invalid: str = "raise"):
         for i in np.flatnonzero(~okn):
             okn[i] = bool(np.isfinite(fr[i]).all())
         ok = jnp.asarray(okn[0] if single else okn)
-    if on_invalid == "raise" and is_concrete(ok):
-        okn = np.atleast_1d(np.asarray(ok))
-        if not okn.all():
-            bad = np.flatnonzero(~okn)
-            raise ValueError(f"frames must be finite; frames {bad[:10].tolist()}"
-                             f"{' ...' if len(bad) > 10 else ''} ({len(bad)} in all) hold NaN "
-                             "or inf (use on_invalid='flag' to get those frames flagged, with "
-                             "zero motion where values are missing)")
-        return out
-    return (out, ok) if on_invalid == "flag" else out
+    status = jnp.where(ok, Status.ok, Status.non_finite).astype(jnp.int32)
+    return CloneResult(out, ok, status)
 
 
 def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
                  correspondence=None, source_landmarks=None, target_landmarks=None,
-                 on_invalid: str = "raise", **map_options):
+                 **map_options) -> CloneResult:
     """Expression cloning: ``apply_clone(clone_map(source_neutral, target_neutral), frames)``.
 
     Parameters
@@ -728,13 +674,11 @@ def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
         ``correspondence`` or landmark pairs).
     correspondence, source_landmarks, target_landmarks, **map_options
         See :func:`clone_map`.
-    on_invalid : {"raise", "flag"}
-        See :func:`apply_clone`.
 
     Returns
     -------
-    target_frames : (T, V', 3) or (V', 3) float
-        (plus the per-frame flags with ``on_invalid="flag"``).
+    CloneResult
+        ``frames``, ``valid``, ``status``: see :func:`apply_clone`.
     """
     if isinstance(source_neutral, Mesh):
         nv = source_neutral.n_vertices
@@ -745,7 +689,7 @@ def clone_motion(source_neutral: Mesh, source_frames, target_neutral: Mesh, *,
     cmap = clone_map(source_neutral, target_neutral, correspondence=correspondence,
                      source_landmarks=source_landmarks, target_landmarks=target_landmarks,
                      **map_options)
-    return apply_clone(cmap, source_frames, on_invalid=on_invalid)
+    return apply_clone(cmap, source_frames)
 
 
 def fit_neutral_from_markers(databank_neutral: Mesh, feature_idx, markers, *,

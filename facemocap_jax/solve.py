@@ -41,7 +41,7 @@ from ._checks import check_option, check_positive, float_array
 from .blending import ga_blend, lsq_blend
 from .features import FeaturePoints
 from .rbf import rbf_apply, rbf_deform, rbf_fit
-from .types import Databank
+from .types import Databank, Status
 
 __all__ = ["MarkerFit", "fit_markers", "marker_basis", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID"]
 
@@ -397,7 +397,9 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
         fit = _weights_fitness(np.einsum("tk,kmj->tmj", w, deltas), t, neutral)
         return MarkerFit(solver, jnp.asarray(w), None, None, None, None, jnp.asarray(used), None,
                          0.0, 1.0, 0.0, 0.0, jnp.asarray(np.where(valid, fit, np.nan), dt),
-                         jnp.asarray(valid), jnp.asarray(np.where(valid, status, 2), jnp.int32),
+                         jnp.asarray(valid),
+                         jnp.asarray(np.where(valid, status, int(Status.too_few_markers)),
+                                     jnp.int32),
                          {})
 
     c = "box" if constraint is None else check_option(constraint, "constraint", ("box", "nonneg"))
@@ -449,7 +451,8 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
                      jnp.asarray(pos), jnp.asarray(neutral), jnp.asarray(used),
                      jnp.asarray(center), float(scale), float(mix), float(ridge), float(symmetry),
                      jnp.asarray(np.where(valid, fit, np.nan), dt), jnp.asarray(valid),
-                     jnp.asarray(np.where(valid, status, 2), jnp.int32), cv)
+                     jnp.asarray(np.where(valid, status, int(Status.too_few_markers)),
+                                 jnp.int32), cv)
 
 
 def marker_basis(fit: MarkerFit, deltas, neutral, positions=None):

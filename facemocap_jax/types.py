@@ -15,6 +15,7 @@ keeps its frames as per-frame ``offsets`` from the neutral.
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Iterable, Iterator, Sequence
 
 import equinox as eqx
@@ -23,9 +24,83 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._checks import check_positive, float_array, index_array
+from ._batching import DENSE_CHUNK, frame_mesh, iter_chunks
+from ._checks import check_positive, float_array, index_array, is_concrete
 
-__all__ = ["Mesh", "MarkerTake", "Databank", "Animation"]
+__all__ = ["Mesh", "MarkerTake", "Databank", "Animation", "Status"]
+
+
+class Status(enum.IntEnum):
+    """Why a frame came out as it did: the one status code of every per-frame result.
+
+    Modelled on optimistix's ``RESULTS``: every stage run over many frames returns a per-frame
+    ``status`` (int32 array) instead of raising, so one bad frame never kills the batch, and the
+    codes are named here instead of being bare integers. The ``status`` fields hold these values
+    (compare with ``res.status == fm.Status.too_few_markers``; ``fm.Status(code).name`` and
+    ``.message`` give the name and a short reason). Used by :class:`~facemocap_jax.NormalizedTake`,
+    :class:`~facemocap_jax.GAResult`, :class:`~facemocap_jax.LSQResult`,
+    :class:`~facemocap_jax.CloneResult`, :class:`~facemocap_jax.Animation` and
+    :class:`~facemocap_jax.Reconstruction` (``normalize_status``).
+
+    Frames with ``ok``, ``interpolated`` or ``max_iterations`` are valid (``valid`` True); every
+    other code marks an invalid frame (zero weights, NaN fitness or markers).
+
+    Members (value: meaning)
+    ------------------------
+    ok (0)
+        Success: the frame was normalized, the solve converged, the frame was cloned.
+    too_few_rigid (1)
+        Normalization: fewer than 3 rigid markers present (in this frame and the reference).
+    collinear_rigid (2)
+        Normalization: the present rigid markers are (nearly) collinear.
+    no_nose (3)
+        Normalization: ``translation="nose"`` and the nose tip is missing in this frame.
+    bad_reference (4)
+        Normalization: the reference frame itself is invalid (only seen under a user's ``jit``;
+        on concrete input it is a ``ValueError``).
+    interpolated (5)
+        Normalization, valid: the head pose was interpolated across a short gap of the rigid
+        markers (or the nose tip).
+    max_iterations (6)
+        Solver, valid: the iteration cap was reached; the weights are feasible, maybe not
+        optimal.
+    too_few_markers (7)
+        Solver: fewer than ``min_markers`` face markers present in the frame.
+    non_finite (8)
+        Retargeting: the source frame holds NaN or inf (its motion is set to zero: the target
+        neutral).
+    """
+
+    ok = 0, "ok"
+    too_few_rigid = 1, "fewer than 3 rigid markers"
+    collinear_rigid = 2, "rigid markers collinear"
+    no_nose = 3, "nose tip missing"
+    bad_reference = 4, "reference frame invalid"
+    interpolated = 5, "head pose interpolated across a short gap"
+    max_iterations = 6, "solver iteration cap"
+    too_few_markers = 7, "too few face markers"
+    non_finite = 8, "non-finite (NaN or inf) frame values"
+
+    def __new__(cls, value: int, message: str = ""):
+        obj = int.__new__(cls, value)
+        obj._value_ = value
+        obj.message = message
+        return obj
+
+
+def _names(names, n: int, label: str, what: str = "names") -> tuple[str, ...]:
+    """``n`` unique names as a tuple of str, or a ValueError naming ``label``."""
+    if isinstance(names, str):
+        raise ValueError(f"{label} must be a sequence of {what}, got the string {names!r}")
+    if not isinstance(names, Iterable):
+        raise ValueError(f"{label} must be a sequence of {what}, got {type(names).__name__}")
+    out = tuple(str(x) for x in names)
+    if len(out) != n:
+        raise ValueError(f"{label} must have {n} entries, got {len(out)}")
+    dup = sorted({x for x in out if out.count(x) > 1})
+    if dup:
+        raise ValueError(f"{label} must be unique, got duplicates {dup}")
+    return out
 
 
 class Mesh(eqx.Module):
@@ -106,18 +181,10 @@ class MarkerTake(eqx.Module):
     def __init__(self, positions, names: Sequence[str], rate: float):
         p = float_array(positions, "positions", (None, None, 3), what="(T, M, 3)", finite=True,
                         allow_nan=True)
-        if isinstance(names, str):
-            raise ValueError(f"names must be a sequence of marker names, got the string {names!r}")
-        if not isinstance(names, Iterable):
-            raise ValueError(f"names must be a sequence of marker names, got "
-                             f"{type(names).__name__}")
-        names = tuple(str(n) for n in names)
-        if len(names) != p.shape[1]:
-            raise ValueError(f"names must have one entry per marker (M={p.shape[1]}), "
-                             f"got {len(names)}")
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            raise ValueError(f"names must be unique, got duplicates {dup}")
+        if p.shape[0] == 0 or p.shape[1] == 0:
+            raise ValueError(f"positions must hold at least one frame and one marker, got shape "
+                             f"{tuple(p.shape)}")
+        names = _names(names, p.shape[1], "names", "marker names")
         self.positions = p
         self.names = names
         self.rate = check_positive(rate, "rate")
@@ -212,21 +279,20 @@ class Databank(eqx.Module):
         idx = index_array(feature_idx, "feature_idx", (None,), upper=n.shape[0], what="(M,)")
         if idx.shape[0] == 0:
             raise ValueError("feature_idx must hold at least one feature point, got M = 0")
-        for label, names, count in (("feature_names", feature_names, idx.shape[0]),
-                                    ("example_names", example_names, e.shape[0])):
-            if isinstance(names, str):
-                raise ValueError(f"{label} must be a sequence of names, got the string {names!r}")
-            if not isinstance(names, Iterable):
-                raise ValueError(f"{label} must be a sequence of names, got "
-                                 f"{type(names).__name__}")
-            if len(tuple(names)) != count:
-                raise ValueError(f"{label} must have {count} entries, got {len(tuple(names))}")
+        feature_names = _names(feature_names, idx.shape[0], "feature_names")
+        example_names = _names(example_names, e.shape[0], "example_names")
+        if is_concrete(idx):
+            ii = np.asarray(idx)
+            dup = sorted({int(x) for x in ii if (ii == x).sum() > 1})
+            if dup:
+                raise ValueError(f"feature_idx must name distinct vertices, got vertices {dup} "
+                                 "more than once")
         self.neutral = n
         self.examples = e
         self.faces = f
         self.feature_idx = idx
-        self.feature_names = tuple(str(x) for x in feature_names)
-        self.example_names = tuple(str(x) for x in example_names)
+        self.feature_names = feature_names
+        self.example_names = example_names
 
     @property
     def n_examples(self) -> int:
@@ -251,30 +317,19 @@ class Databank(eqx.Module):
 
 #: Frames per chunk of :meth:`Animation.frames` / :meth:`Animation.iter_frames`: every chunk is
 #: padded to this length, so dense output compiles once whatever the take's length.
-DEFAULT_CHUNK = 256
+DEFAULT_CHUNK = DENSE_CHUNK
 
 
 @jax.jit
-def _dense_chunk(neutral, basis, coefficients):
+def _dense_chunk(offset, neutral, basis, coefficients):
     """(n, J) coefficients -> (n, V, 3) vertices; one GEMM over the flattened basis."""
+    del offset  # frames are independent (the _batching kernel contract)
     v = neutral.shape[0]
     j = basis.shape[0]
     if j == 0:
         return jnp.broadcast_to(neutral, (coefficients.shape[0], v, 3))
     flat = coefficients.astype(basis.dtype) @ basis.reshape(j, 3 * v)
     return flat.reshape(-1, v, 3) + neutral[None]
-
-
-def _names(names, n: int, what: str) -> tuple[str, ...]:
-    if isinstance(names, str):
-        raise ValueError(f"{what} must be a sequence of names, got the string {names!r}")
-    out = tuple(str(x) for x in names)
-    if len(out) != n:
-        raise ValueError(f"{what} must have {n} entries, got {len(out)}")
-    dup = sorted({x for x in out if out.count(x) > 1})
-    if dup:
-        raise ValueError(f"{what} must be unique, got duplicates {dup}")
-    return out
 
 
 class Animation(eqx.Module):
@@ -304,7 +359,7 @@ class Animation(eqx.Module):
     fitness : (T,) float, optional
         Per-frame RMS marker distance of the solve (units of the animation).
     status : (T,) int32, optional
-        Per-frame status code of the solve (0 = ok).
+        Per-frame :class:`Status` code (``Status.ok`` = 0).
     offsets : (T, V, 3) float, optional
         Per-frame dense offsets added to the linear part (dense animations read from files).
     units : str
@@ -420,31 +475,33 @@ class Animation(eqx.Module):
                              f"start={start}, stop={stop}")
         return start, stop
 
-    def iter_frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK
-                    ) -> Iterator[tuple[int, np.ndarray]]:
+    def iter_frames(self, start=None, stop=None, *, chunk_size: int = DEFAULT_CHUNK, devices=None,
+                    mesh=None) -> Iterator[tuple[int, np.ndarray]]:
         """Dense vertices in chunks: yields ``(first_frame, (n, V, 3) numpy array)``.
 
-        Every chunk is computed at the fixed length ``chunk`` (the last one padded), so one
-        compilation serves any take; memory is bounded by one chunk.
+        Every chunk is computed at the fixed length ``chunk_size`` (the last one padded), so one
+        compilation serves any take; memory is bounded by one chunk. ``devices`` (a count of
+        local devices or a sequence of devices) or ``mesh`` (a 1-D ``jax.sharding.Mesh``) shard
+        the frames of each step over several devices (``chunk_size`` frames per device), the
+        basis replicated; see docs/scaling.md.
         """
-        chunk = check_positive(chunk, "chunk", integer=True)
+        chunk = check_positive(chunk_size, "chunk_size", integer=True)
         start, stop = self._range(start, stop)
-        j = self.n_basis
-        for a in range(start, stop, chunk):
-            b = min(a + chunk, stop)
-            c = self.coefficients[a:b]
-            if b - a < chunk:
-                c = jnp.concatenate([c, jnp.zeros((chunk - (b - a), j), c.dtype)])
-            out = np.asarray(_dense_chunk(self.neutral, self.basis, c))[: b - a]
+        coeff = np.asarray(self.coefficients)[start:stop]
+        for a, b, out in iter_chunks(_dense_chunk, (self.neutral, self.basis), (coeff,), fill=0,
+                                     chunk=chunk, fixed=True, mesh=frame_mesh(devices, mesh)):
             if self.offsets is not None:
-                out = out + np.asarray(self.offsets[a:b])
-            yield a, out
+                out = out + np.asarray(self.offsets)[start + a: start + b]
+            yield start + a, out
 
-    def frames(self, start=None, stop=None, *, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
-        """Dense vertices of frames ``[start, stop)``, (n, V, 3), computed chunk by chunk."""
+    def frames(self, start=None, stop=None, *, chunk_size: int = DEFAULT_CHUNK, devices=None,
+               mesh=None) -> np.ndarray:
+        """Dense vertices of frames ``[start, stop)``, (n, V, 3), computed chunk by chunk
+        (``devices`` / ``mesh`` as in :meth:`iter_frames`)."""
         start, stop = self._range(start, stop)
         out = np.empty((stop - start, self.n_vertices, 3), np.dtype(self.neutral.dtype))
-        for a, block in self.iter_frames(start, stop, chunk=chunk):
+        for a, block in self.iter_frames(start, stop, chunk_size=chunk_size, devices=devices,
+                                         mesh=mesh):
             out[a - start: a - start + block.shape[0]] = block
         return out
 

@@ -4,19 +4,18 @@ Blender, npz, csv, c3d, OBJ folders), the reconstruction's linear performer basi
 from __future__ import annotations
 
 import json
-import logging
 import os
 import shutil
 import subprocess
 import sys
 import textwrap
-from contextlib import contextmanager
 from pathlib import Path
 
 import hypothesis.strategies as st
 import jax
 import numpy as np
 import pytest
+from _compile import compile_log
 from hypothesis import given, settings
 
 import facemocap_jax as fm
@@ -33,32 +32,6 @@ def _need(ok: bool, what: str):
         if REQUIRE_TOOLS:
             pytest.fail(f"{what} is required in CI (installed by .ci/run)")
         pytest.skip(f"{what} not installed")
-
-
-@contextmanager
-def compile_log():
-    """Collect the names of the functions XLA compiles inside the block (JAX's compile log)."""
-    names: list[str] = []
-
-    class _H(logging.Handler):
-        def emit(self, record):
-            msg = record.getMessage()
-            if "Finished XLA compilation of" in msg or "Compiling " in msg:
-                names.append(msg)
-
-    h = _H(level=logging.DEBUG)
-    loggers = [logging.getLogger("jax._src.dispatch"), logging.getLogger("jax._src.interpreters.pxla")]
-    old = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.addHandler(h)
-        lg.setLevel(logging.DEBUG)
-    with jax.log_compiles(True):
-        try:
-            yield names
-        finally:
-            for lg, lv in zip(loggers, old):
-                lg.removeHandler(h)
-                lg.setLevel(lv)
 
 
 @pytest.fixture(scope="module")
@@ -94,9 +67,9 @@ def _random_anim(rng, t=7, j=3, v=11, m=2):
 
 
 @settings(max_examples=20, deadline=None)
-@given(t=st.integers(1, 40), j=st.integers(0, 5), chunk=st.integers(1, 17),
+@given(t=st.integers(1, 40), j=st.integers(0, 5), chunk_size=st.integers(1, 17),
        start=st.integers(0, 40), seed=st.integers(0, 2**16))
-def test_frames_equal_the_linear_formula(t, j, chunk, start, seed):
+def test_frames_equal_the_linear_formula(t, j, chunk_size, start, seed):
     rng = np.random.default_rng(seed)
     v = 6
     neutral = rng.normal(size=(v, 3)).astype(np.float32)
@@ -105,10 +78,10 @@ def test_frames_equal_the_linear_formula(t, j, chunk, start, seed):
     a = fm.Animation(neutral, [[0, 1, 2], [3, 4, 5]], basis, coeff, 30.0)
     ref = neutral[None] + np.einsum("tj,jvc->tvc", coeff.astype(np.float64), basis)
     start = min(start, t)
-    got = a.frames(start, None, chunk=chunk)
+    got = a.frames(start, None, chunk_size=chunk_size)
     np.testing.assert_allclose(got, ref[start:], rtol=1e-5, atol=1e-5)
-    blocks = list(a.iter_frames(chunk=chunk))
-    assert [b[0] for b in blocks] == list(range(0, t, chunk))
+    blocks = list(a.iter_frames(chunk_size=chunk_size))
+    assert [b[0] for b in blocks] == list(range(0, t, chunk_size))
     assert sum(b[1].shape[0] for b in blocks) == t
 
 
@@ -150,7 +123,7 @@ def test_performer_from_cloned_basis_equals_cloning_dense_frames(rec, bank):
     r, _ = rec
     dense = r.frames
     perf = datasets.synthetic_face(identity=1).neutral
-    ref = np.asarray(fm.clone_motion(fm.Mesh(bank.neutral, bank.faces), dense, perf))
+    ref = np.asarray(fm.clone_motion(fm.Mesh(bank.neutral, bank.faces), dense, perf).frames)
     np.testing.assert_allclose(r.performer_frames, ref, atol=1e-5)
     assert r.performer.n_basis == bank.n_examples
     assert r.animation.basis_names == bank.example_names
@@ -188,15 +161,17 @@ def test_report_measures_the_solve(rec):
 
 
 def test_report_names_invalid_frames(bank):
-    st_ = datasets.synthetic_take(n_frames=30, seed=5, weights="convex")
+    st_ = datasets.synthetic_take(n_frames=60, seed=5, weights="convex")
     pos = np.asarray(st_.take.positions).copy()
     rigid = [st_.take.index(n) for n in fm.mpeg4.HEAD_MARKERS]
-    pos[10:13, rigid[0]] = np.nan  # two rigid markers left: frames 10-12 cannot be stabilized
-    pos[10:13, rigid[1]] = np.nan
+    pos[10:30, rigid[0]] = np.nan  # one rigid marker lost for 20 frames (1/3 s): too long to
+    pos[40:43, rigid[1]] = np.nan  # bridge; 3 frames: head pose interpolated
     take = fm.MarkerTake(pos, st_.take.names, st_.take.rate)
     r = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
     rep = r.report()
-    assert rep["invalid"] == [{"start": 10, "stop": 13, "reason": "fewer than 3 rigid markers"}]
+    assert rep["invalid"] == [{"start": 10, "stop": 30, "status": "too_few_rigid",
+                              "reason": "fewer than 3 rigid markers"}]
+    assert rep["head_pose_interpolated"] == 3
     from facemocap_jax.report import save_report_png
 
     save_report_png(r, Path(os.environ.get("TMPDIR", "/tmp")) / "facemocap_report_test.png")
@@ -215,7 +190,7 @@ def test_npz_round_trips_linear_and_streams_dense(tmp_path, rec):
         np.testing.assert_array_equal(np.asarray(getattr(back, name)), np.asarray(getattr(a, name)))
     assert back.basis_names == a.basis_names and back.marker_names == a.marker_names
     seen = []
-    fm.save_animation(a, tmp_path / "dense.npz", dense=True, chunk=32, progress=seen.append)
+    fm.save_animation(a, tmp_path / "dense.npz", dense=True, chunk_size=32, progress=seen.append)
     assert seen == [32, 32, 26]
     with np.load(tmp_path / "dense.npz") as z:
         v = z["vertices"]
@@ -412,3 +387,20 @@ def test_cli_batch_skips_a_corrupt_take(tmp_path, capsys):
     assert "2 of 3 takes reconstructed" in cap.out
     a = fm.load_animation(out / "take1.glb")
     assert a.n_frames == 20
+
+
+def test_cli_view_writes_a_self_contained_page(tmp_path, rec):
+    from facemocap_jax.cli import main
+
+    r, _ = rec
+    fm.save_animation(r.animation, tmp_path / "a.npz")
+    fm.save_animation(r.animation, tmp_path / "b.glb")
+    fm.save_report(r.report(), tmp_path / "r.json")
+    assert main(["view", str(tmp_path / "a.npz"), "--no-browser"]) == 0
+    assert main(["view", str(tmp_path / "b.glb"), "--no-browser", "--report",
+                 str(tmp_path / "r.json"), "--out", str(tmp_path / "page.html")]) == 0
+    for page in (tmp_path / "a.html", tmp_path / "page.html"):
+        text = page.read_text()
+        assert "<html" in text.lower() and "http://" not in text and "https://" not in text
+    assert '"residual_mm"' in (tmp_path / "page.html").read_text()
+    assert main(["view", str(tmp_path / "missing.glb"), "--no-browser"]) == 2

@@ -94,9 +94,14 @@ def test_databank_validation():
         fm.Databank(n, e, db.faces, db.feature_idx, ("a",), db.example_names)
     with pytest.raises(ValueError, match="example_names"):
         fm.Databank(n, e, db.faces, db.feature_idx, db.feature_names, ("a",))
-    with pytest.raises(ValueError, match="dtype"):
-        fm.Databank(n, e.astype(np.float16), db.faces, db.feature_idx, db.feature_names,
-                    db.example_names)
+    # half precision is upcast to the default float (the kernels do not run in float16)
+    half = fm.Databank(n, e.astype(np.float16), db.faces, db.feature_idx, db.feature_names,
+                       db.example_names)
+    assert half.examples.dtype == jnp.float32 == half.neutral.dtype
+    with pytest.raises(ValueError, match="feature_names must be unique"):
+        fm.Databank(n, e, db.faces, db.feature_idx[:2], ("a", "a"), db.example_names)
+    with pytest.raises(ValueError, match="feature_idx must name distinct vertices"):
+        fm.Databank(n, e, db.faces, np.array([3, 3]), ("a", "b"), db.example_names)
 
 
 def test_blend_formula_and_features(dtype):
@@ -135,7 +140,7 @@ def test_lsq_box_matches_scipy_bvls(seed, noise, spread, x64):
     w_true = rng.uniform(-spread, 1 + spread, size=(5, k))
     d = w_true @ a.T + noise * rng.normal(size=(5, a.shape[0]))
     res = fm.lsq_blend(db, (d + n0).reshape(5, -1, 3), constraint="box")
-    assert np.all(np.asarray(res.status) == 0)
+    assert np.all(np.asarray(res.status) == fm.Status.ok)
     for i in range(5):
         ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
         f_ref = np.sqrt(2 * ref.cost / db.n_features)
@@ -189,11 +194,11 @@ def test_lsq_convex_matches_slsqp(seed, noise, x64):
 def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
     """Screened path (ADMM guess + one exact solve + KKT check) and the exact active-set
     fallback alone (screen_iterations=0), on 150 frames: more than two fallback batches of
-    _FALLBACK_CHUNK frames, so the compaction loop runs several rounds."""
-    from facemocap_jax import blending
+    FALLBACK_CHUNK frames, so the compaction loop runs several rounds."""
+    from facemocap_jax import _qp
 
     tt = 30 * T
-    assert tt > 2 * blending._FALLBACK_CHUNK
+    assert tt > 2 * _qp.FALLBACK_CHUNK
     db = make_bank(40, k=K, m=M, dtype=np.float64)
     a, n0 = feature_matrix(db)
     rng = np.random.default_rng(41)
@@ -207,7 +212,7 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
     screened = fm.LSQResult(*(np.concatenate(x) for x in zip(*parts)))
     exact = fm.lsq_blend(db, t, constraint=constraint, screen_iterations=0)
     for r in (screened, exact):
-        assert np.all(np.asarray(r.status) == 0)
+        assert np.all(np.asarray(r.status) == fm.Status.ok)
         w = np.asarray(r.weights)
         assert w.min() >= 0 and (constraint != "box" or w.max() <= 1)
     it_s, it_e = np.asarray(screened.iterations), np.asarray(exact.iterations)
@@ -218,6 +223,45 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
         for i in range(0, tt, 7):
             ref = so.lsq_linear(a, d[i], bounds=(0.0, 1.0), method="bvls", tol=1e-14)
             np.testing.assert_allclose(screened.weights[i], ref.x, atol=1e-6)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_lsq_rank_deficient_real_bank_matches_scipy(data_dir, masked):
+    """The paper25 ICT bank is rank-deficient (a zero neutral column and 4 near-null directions
+    of the 24 expression columns: its recipes share ICT shapes), the float32 case that broke
+    the active set before its KKT test checked stationarity and a'w = 1 at the point itself
+    (10% of frames claimed optimal 5x off the optimum, some NaN). Every frame of a 200-frame
+    take, with and without two empty marker columns, is as good as scipy's solvers."""
+    bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="paper25")
+    a, n0 = feature_matrix(bank)
+    ev = np.linalg.eigvalsh(a.T @ a)
+    assert ev[0] < 1e-9 * ev[-1] and (ev < 1e-9 * ev[-1]).sum() >= 4  # the premise
+    rng = np.random.default_rng(1)
+    n = 200
+    wc = rng.dirichlet(np.ones(bank.n_examples), size=n)
+    wb = rng.uniform(size=(n, bank.n_examples)) * (rng.uniform(size=(n, bank.n_examples)) < 0.3)
+    for constraint, w_true in (("convex", wc), ("box", wb), ("nonneg", wb)):
+        d = w_true @ a.T + rng.normal(scale=0.03, size=(n, a.shape[0]))
+        t = (d + n0).reshape(n, -1, 3).astype(np.float32)
+        if masked:
+            t[:, :2] = np.nan
+        res = fm.lsq_blend(bank, t, constraint=constraint)
+        assert (np.asarray(res.status) == 0).all(), constraint
+        w = np.asarray(res.weights, np.float64)
+        assert np.isfinite(w).all() and w.min() >= 0
+        worst = 0.0  # float32 normal equations of a float32 bank: ~1e-3 of the optimum
+        for i in range(n):
+            m = np.isfinite(t[i].reshape(-1))
+            ai, di = a[m], t[i].reshape(-1)[m].astype(np.float64) - n0[m]
+            if constraint == "convex":
+                x = convex_ref(ai, di)
+            elif constraint == "box":
+                x = so.lsq_linear(ai, di, bounds=(0, 1), method="bvls").x
+            else:
+                x = so.nnls(ai, di)[0]
+            obj, obj_ref = (float(np.sum((ai @ y - di) ** 2)) for y in (w[i], x))
+            worst = max(worst, (obj - obj_ref) / obj_ref)
+        assert worst <= 3e-3, (constraint, worst)
 
 
 def test_lsq_affine_matches_kkt(x64):
@@ -271,7 +315,8 @@ def test_lsq_smoothness_matches_dense_reference(x64):
     rng = np.random.default_rng(9)
     tt, k, s = 12, db.n_examples, 0.7
     d = rng.normal(size=(tt, a.shape[0]))
-    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none", smoothness=s)
+    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none",
+                       temporal_smoothness=s)
     # reference: dense KKT over the whole take, one sum-to-one constraint per frame
     d2 = np.zeros((tt - 2, tt))
     for i in range(tt - 2):
@@ -285,8 +330,8 @@ def test_lsq_smoothness_matches_dense_reference(x64):
     plain = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint="none")
     rough = lambda w: np.sum(np.diff(np.asarray(w), 2, axis=0) ** 2)  # noqa: E731
     assert rough(res.weights) < 0.5 * rough(plain.weights)
-    with pytest.raises(ValueError, match="smoothness"):
-        fm.lsq_blend(db, (d + n0)[0].reshape(-1, 3), constraint="none", smoothness=1.0)
+    with pytest.raises(ValueError, match="temporal_smoothness"):
+        fm.lsq_blend(db, (d + n0)[0].reshape(-1, 3), constraint="none", temporal_smoothness=1.0)
 
 
 @pytest.mark.parametrize("constraint", ["box", "convex"])
@@ -297,7 +342,8 @@ def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
     tt, k, s = 8, db.n_examples, 0.5
     d = a @ rng.uniform(-0.2, 1.0, size=(k, tt)) + 0.3 * rng.normal(size=(a.shape[0], tt))
     d = d.T
-    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint=constraint, smoothness=s)
+    res = fm.lsq_blend(db, (d + n0).reshape(tt, -1, 3), constraint=constraint,
+                       temporal_smoothness=s)
     d2 = np.zeros((tt - 2, tt))
     for i in range(tt - 2):
         d2[i, i:i + 3] = (1, -2, 1)
@@ -321,7 +367,7 @@ def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
         np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-9)
     assert abs(obj(w.reshape(-1)) - ref.fun) <= 1e-6 * ref.fun
     np.testing.assert_allclose(w, ref.x.reshape(tt, k), atol=1e-4)
-    assert np.all(np.asarray(res.status) == 0)
+    assert np.all(np.asarray(res.status) == fm.Status.ok)
 
 
 @pytest.mark.slow
@@ -386,7 +432,8 @@ def test_too_few_markers_flagged():
     for c in ("none", "convex", "box"):
         r = fm.lsq_blend(db, t, constraint=c)
         np.testing.assert_array_equal(r.valid, [True, False, False, True, True])
-        np.testing.assert_array_equal(r.status, [0, 2, 2, 0, 0])
+        ok, few = fm.Status.ok, fm.Status.too_few_markers
+        np.testing.assert_array_equal(r.status, [ok, few, few, ok, ok])
         assert np.all(np.asarray(r.weights[1:3]) == 0)
         assert np.isnan(np.asarray(r.fitness[1:3])).all()
         assert np.isfinite(np.asarray(r.fitness)[[0, 3, 4]]).all()
@@ -483,9 +530,8 @@ def test_ga_vmap_equals_loop_and_jit():
     key = jax.random.key(0)
     for kw in ({}, BOX_MUTATION):  # BOX_MUTATION also runs 3 parallel tournaments
         full = fm.ga_blend(db, t, key=key, **kw)
-        keys = jax.random.split(key, T)
-        for i in range(T):
-            one = fm.ga_blend(db, t[i], key=keys[i], **kw)
+        for i in range(T):  # frame i of a take draws from fold_in(key, i)
+            one = fm.ga_blend(db, t[i], key=jax.random.fold_in(key, i), **kw)
             np.testing.assert_allclose(one.weights, full.weights[i], atol=1e-6)
             np.testing.assert_allclose(one.history, full.history[i], rtol=1e-5)
         if kw:

@@ -31,6 +31,8 @@ from ._common import (
     MeshFormatError,
     _atomic_target,
     _atomic_write_bytes,
+    _atomic_write_files,
+    _check_size,
     _read_path,
     _write_path,
     read_npz,
@@ -72,7 +74,7 @@ def _npz_dense(anim: Animation, fh, chunk: int, progress) -> None:
             np.lib.format.write_array_header_1_0(
                 ent, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
                       "fortran_order": False, "shape": (t, v, 3)})
-            for a, block in anim.iter_frames(chunk=chunk):
+            for a, block in anim.iter_frames(chunk_size=chunk):
                 ok = np.asarray(anim.valid[a:a + block.shape[0]])
                 block = np.where(ok[:, None, None], block, np.nan).astype(np.float32)
                 ent.write(np.ascontiguousarray(block).tobytes())
@@ -113,15 +115,28 @@ def _obj_folder(anim: Animation, d: Path, chunk: int, progress) -> list[Path]:
     faces = np.asarray(anim.faces)
     width = max(5, len(str(anim.n_frames - 1)))
     paths = []
-    for a, block in anim.iter_frames(chunk=chunk):
+    for a, block in anim.iter_frames(chunk_size=chunk):
         paths += _write_objs(d, block, faces, "frame_", a, width)
         if progress is not None:
             progress(block.shape[0])
     return paths
 
 
+def _verify_npz(tmp: str, path: Path, names) -> None:
+    """The temp file is a whole npz archive listing the arrays written (read before the rename)."""
+    try:
+        with zipfile.ZipFile(tmp) as zf:
+            files = {n.removesuffix(".npy") for n in zf.namelist()}
+    except Exception as err:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file does not read back "
+                      f"({err}); the destination is unchanged") from None
+    if not set(names) <= files:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file lacks "
+                      f"{sorted(set(names) - files)}; the destination is unchanged")
+
+
 def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool = False,
-                   chunk: int = DEFAULT_CHUNK, progress=None):
+                   chunk_size: int = DEFAULT_CHUNK, progress=None):
     """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix.
 
     Parameters
@@ -135,7 +150,7 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
     dense : bool, default False
         ``.npz``: write dense ``vertices`` (T, V, 3) float32 (NaN on invalid frames), streamed
         in chunks, instead of the linear form.
-    chunk : int
+    chunk_size : int
         Frames per chunk for the dense outputs (bounded memory).
     progress : callable, optional
         Called with the number of frames written after each chunk (e.g. ``tqdm.update``).
@@ -146,7 +161,7 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
         The files written.
     """
     anim = _check_animation(anim)
-    chunk = check_positive(chunk, "chunk", integer=True)
+    chunk = check_positive(chunk_size, "chunk_size", integer=True)
     if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     p = Path(path)
@@ -158,17 +173,18 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
                          f"existing folder (OBJ frames), got {str(p)!r}")
     p = _write_path(p)
     if ext in (".glb", ".gltf"):
-        write_gltf(anim, p, _atomic_write_bytes, markers=markers)
+        write_gltf(anim, p, _atomic_write_files, markers=markers)
         return [p] if ext == ".glb" else [p.with_suffix(".bin"), p]
     if ext == ".npz":
-        with _atomic_target(p) as tmp:
+        need = ("vertices", "faces", "rate") if dense else ("neutral", "basis", "coefficients")
+        with _atomic_target(p, lambda tmp: _verify_npz(tmp, p, need)) as tmp:
             with open(tmp, "wb") as fh:
                 if dense:
                     _npz_dense(anim, fh, chunk, progress)
                 else:
                     _npz_linear(anim, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
+                size = fh.tell()
+            _check_size(tmp, p, size)
         return [p]
     if ext == ".csv":
         _atomic_write_bytes(p, _csv_bytes(anim))

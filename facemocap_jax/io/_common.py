@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import os
+import signal
 import tempfile
-from collections.abc import Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -69,30 +72,128 @@ def _umask() -> int:
     return old
 
 
+class _Terminated(BaseException):
+    """SIGTERM arrived while a file was being written (private: turned into a re-delivery)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated(signum)
+
+
 @contextmanager
-def _atomic_target(path: Path) -> Iterator[str]:
-    """Yield a temporary file name next to ``path``; move it onto ``path`` on success."""
-    fd, tmp = tempfile.mkstemp(dir=str(path.parent) if str(path.parent) else ".",
-                               prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
+def _term_guard() -> Iterator[None]:
+    """While a write runs, SIGTERM raises instead of killing the process, so that the ``except``
+    of :func:`_atomic_target` removes the temp file. Only in the main thread (Python delivers
+    signals there), never when SIGTERM is ignored; the previous handler is restored."""
+    prev = None
+    if threading.current_thread() is threading.main_thread():
         try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+            if signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN:
+                prev = signal.signal(signal.SIGTERM, _raise_terminated)
+                prev = signal.SIG_DFL if prev is None else prev
+        except (ValueError, OSError):  # no signals here (embedded interpreter)
+            prev = None
+    try:
+        yield
+    finally:
+        if prev is not None:
+            signal.signal(signal.SIGTERM, prev)
+
+
+def _fsync(tmp: str) -> None:
+    fd = os.open(tmp, os.O_RDWR)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _check_size(tmp: str, path: Path, expected: int) -> None:
+    got = os.path.getsize(tmp)
+    if got != expected:
+        raise OSError(f"writing {str(path)!r} failed: the temporary file holds {got} bytes, "
+                      f"expected {expected} (disk full?); the destination is unchanged")
+
+
+@contextmanager
+def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None] | None]
+                    ) -> Iterator[list[str]]:
+    """Yield one temporary file name next to each of ``paths``; when the body is done, flush
+    and ``verify`` every one, and only then move each onto its path (so files written together,
+    a .gltf and its .bin, are replaced together or not at all).
+
+    On any error, KeyboardInterrupt or SIGTERM the temp files are removed and ``paths`` are
+    unchanged; an OS error (disk full, ...) names the destination. A SIGTERM is then passed on
+    to the handler that was installed before (by default it ends the process).
+    """
+    tmps: list[str] = []
+    try:
+        with _term_guard():
+            for path in paths:
+                folder = str(path.parent) if str(path.parent) else "."
+                try:
+                    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.",
+                                               suffix=".tmp" + path.suffix)
+                except OSError as err:  # read-only folder, ...: name the destination
+                    raise type(err)(err.errno, f"cannot write {str(path)!r}: cannot create a "
+                                    f"file in the folder {folder!r} ({err.strerror})") from None
+                os.close(fd)
+                tmps.append(tmp)
+            try:
+                yield list(tmps)
+                for tmp in tmps:
+                    _fsync(tmp)
+            except OSError as err:
+                if err.errno is None or err.filename is not None and err.filename not in tmps:
+                    raise
+                raise type(err)(err.errno, f"writing {', '.join(repr(str(p)) for p in paths)} "
+                                f"failed ({err.strerror}); the destination is unchanged") \
+                    from None
+            for tmp, check in zip(tmps, verify):
+                if check is not None:
+                    check(tmp)
+            mode = 0o666 & ~_umask()
+            for tmp in tmps:
+                os.chmod(tmp, mode)
+            for tmp, path in zip(tmps, paths):
+                os.replace(tmp, path)
+    except BaseException as err:
+        for tmp in tmps:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+        if isinstance(err, _Terminated):
+            signal.raise_signal(err.signum)  # the previous handler runs (default: terminate)
+            raise InterruptedError(f"writing {str(paths[0])!r} was interrupted by signal "
+                                   f"{err.signum}; the destination is unchanged") from None
         raise
 
 
+@contextmanager
+def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> Iterator[str]:
+    """Yield a temporary file name next to ``path``; move it onto ``path`` on success
+    (:func:`_atomic_targets` with one file: flushed, ``verify(tmp)``, then ``os.replace``)."""
+    with _atomic_targets([path], [verify]) as tmps:
+        yield tmps[0]
+
+
+def _atomic_write_files(items: Sequence[tuple[Path, bytes]]) -> None:
+    """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked."""
+    paths = [p for p, _ in items]
+    checks = [partial(_check_size, path=p, expected=len(d)) for p, d in items]
+    with _atomic_targets(paths, checks) as tmps:
+        for tmp, (_, data) in zip(tmps, items):
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with _atomic_target(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+    _atomic_write_files([(path, data)])
 
 
 def _suffix(path: Path, allowed: Sequence[str], what: str) -> str:
@@ -146,9 +247,27 @@ def read_npz(p: Path, keys: Sequence[str], error=ValueError, *, optional: Sequen
                         f"{missing} (it has {sorted(z.files)})")
         names = z.files if optional == "*" else [k for k in (*keys, *optional) if k in z.files]
         try:
+            for k in names:
+                _check_npy_size(z.zip, k)
             return {k: z[k] for k in names}
         except Exception as err:
             raise error(f"{pre}cannot read {str(p)!r} ({err})") from None
+
+
+def _check_npy_size(zf, key: str) -> None:
+    """The array ``key`` of an npz archive declares no more bytes than its entry holds (so a
+    corrupt header cannot make numpy allocate terabytes before the read fails)."""
+    info = zf.getinfo(key + ".npy")
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)  # 2.0 and 3.0: the same layout
+        shape, _, dtype = read(fh)
+        head = fh.tell() if fh.seekable() else 0
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if dtype.hasobject or need > info.file_size - head:
+        raise ValueError(f"the array {key!r} declares shape {shape} of {dtype} ({need} bytes) "
+                         f"but its entry holds {info.file_size - head} bytes")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -165,22 +284,44 @@ def _check_take(take) -> tuple[np.ndarray, tuple[str, ...], float]:
     return pos, take.names, float(take.rate)
 
 
+_UNIT_WORDS = {"millimeters": "mm", "millimetres": "mm", "millimeter": "mm", "millimetre": "mm",
+               "centimeters": "cm", "centimetres": "cm", "centimeter": "cm", "centimetre": "cm",
+               "meters": "m", "metres": "m", "meter": "m", "metre": "m"}
+
+
 def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError) -> float:
+    """Factor from ``file_units`` to ``units``. Unit words may be cut short (C3D writers store
+    ``'mete'`` or ``'mill'``): three or more letters that start exactly one unit's name read as
+    that unit."""
     check_option(units, "units", tuple(_UNITS_TO_CM))
     fu = str(file_units).strip().lower()
-    aliases = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm",
-               "centimetres": "cm", "meters": "m", "metres": "m"}
-    fu = aliases.get(fu, fu)
     if fu not in _UNITS_TO_CM:
-        raise err(f"{str(path)!r}: unknown units {file_units!r}; expected one of "
-                  f"{tuple(_UNITS_TO_CM)} (pass file_units= to override)")
+        hits = {u for w, u in _UNIT_WORDS.items() if len(fu) >= 3 and w.startswith(fu)}
+        if len(hits) != 1:
+            raise err(f"{str(path)!r}: unknown units {file_units!r}; expected one of "
+                      f"{tuple(_UNITS_TO_CM)} (pass file_units= to override)")
+        fu = hits.pop()
     return _UNITS_TO_CM[fu] / _UNITS_TO_CM[units]
 
 
-def _finish(pos64: np.ndarray, names, rate, factor: float) -> MarkerTake:
-    pos = pos64 * factor
+def _finish(pos64: np.ndarray, names, rate, factor: float, path: Path) -> MarkerTake:
+    """The take of a marker file: scaled, a sample with a NaN coordinate all NaN, in the
+    default float; values beyond its range and a bad take (duplicate names, ...) are errors
+    naming the file."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        pos = (pos64 * factor).astype(default_float())
     pos[np.isnan(pos).any(axis=-1)] = np.nan
-    return MarkerTake(pos.astype(default_float()), tuple(names), rate)
+    inf = np.isinf(pos).any(axis=-1)
+    if inf.any():
+        t, m = (int(i) for i in np.argwhere(inf)[0])
+        raise MarkerFormatError(
+            f"{str(path)!r}: {int(inf.sum())} samples are infinite or beyond the {pos.dtype} "
+            f"range once scaled (first: frame {t + 1}, marker {names[m]!r}, file value "
+            f"{pos64[t, m].tolist()})")
+    try:
+        return MarkerTake(pos, tuple(names), rate)
+    except ValueError as err:
+        raise MarkerFormatError(f"{str(path)!r}: {err}") from None
 
 
 def _unique_names(labels: Sequence[str]) -> list[str]:
@@ -200,6 +341,13 @@ def _scaled_for_write(pos: np.ndarray, units: str) -> np.ndarray:
     check_option(units, "units", tuple(_UNITS_TO_CM))
     if units == "cm":
         return pos
-    return (pos.astype(np.float64) / _UNITS_TO_CM[units]).astype(pos.dtype)
+    scaled = pos.astype(np.float64) / _UNITS_TO_CM[units]
+    big = np.abs(scaled) > np.finfo(pos.dtype).max
+    if big.any():
+        t, m = (int(i) for i in np.argwhere(big.any(axis=-1))[0])
+        raise ValueError(f"take positions exceed the {pos.dtype} range once converted to "
+                         f"{units} ({int(big.any(axis=-1).sum())} samples; first: frame {t}, "
+                         f"marker {m}, {pos[t, m].tolist()} cm)")
+    return scaled.astype(pos.dtype)
 
 

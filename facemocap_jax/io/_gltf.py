@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
+from .._topology import vertex_normals
 from ..types import Animation
 
 __all__: list[str] = []
@@ -36,16 +37,11 @@ _FLOAT, _UINT = 5126, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (float64); an isolated vertex gets +z."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, f[:, c], fn)
+def _unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals (float64); a vertex on no face gets +z."""
+    n = vertex_normals(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     length = np.linalg.norm(n, axis=1, keepdims=True)
-    out = np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0)
+    out = n / np.where(length > 0, length, 1.0)
     out[length[:, 0] == 0] = (0.0, 0.0, 1.0)
     return out
 
@@ -129,7 +125,7 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
     idx_acc = blob.accessors[idx]
     idx_acc["min"], idx_acc["max"] = [int(faces.min())], [int(faces.max())]
     pos = blob.accessor(blob.view(neutral, _ARRAY_BUFFER), v, "VEC3", minmax=neutral)
-    nrm = vertex_normals(neutral, faces).astype(np.float32)
+    nrm = _unit_normals(neutral, faces).astype(np.float32)
     nor = blob.accessor(blob.view(nrm, _ARRAY_BUFFER), v, "VEC3")
     basis = (np.asarray(anim.basis, np.float64) * s).astype(np.float32)
     targets = [{"POSITION": blob.accessor(blob.view(basis[k], _ARRAY_BUFFER), v, "VEC3",
@@ -201,16 +197,17 @@ def glb_bytes(doc: dict, data: bytes) -> bytes:
     return b"".join(g.save_to_bytes())
 
 
-def write_gltf(anim: Animation, path: Path, write_bytes, *, markers: bool = True) -> None:
-    """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``), atomically each."""
+def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True) -> None:
+    """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``) with
+    ``write_files([(path, bytes), ...])`` (atomic: the pair is replaced together)."""
     doc, data = gltf_document(anim, markers=markers)
     if path.suffix.lower() == ".glb":
-        write_bytes(path, glb_bytes(doc, data))
+        write_files([(path, glb_bytes(doc, data))])
         return
     bin_path = path.with_suffix(".bin")
     doc["buffers"][0]["uri"] = bin_path.name
-    write_bytes(bin_path, data)
-    write_bytes(path, pygltflib.GLTF2.from_dict(doc).to_json(indent=1).encode())
+    write_files([(bin_path, data),
+                 (path, pygltflib.GLTF2.from_dict(doc).to_json(indent=1).encode())])
 
 
 # ----------------------------------------------------------------------------------------------
