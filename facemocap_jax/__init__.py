@@ -155,7 +155,6 @@ __all__ = [
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
     "align_to_databank", "take_report", "save_report", "save_report_png", "save_viewer", "show",
     "viewer_html", "reconstruct_many", "Status",
-    "align_to_databank", "take_report", "save_report", "save_report_png",
     "MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
     "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",
     "MarkerFit", "fit_markers", "marker_basis", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID",

@@ -17,6 +17,7 @@ databank's space by one scale factor ``S`` (:func:`scale_factor`): ``S * motion`
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -593,18 +594,21 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
 # select_reference_frame
 
 
-@jax.jit
 def _rest_distance(stabilized, valid):
-    """RMS distance of each frame's markers to the per-marker median over the valid frames."""
-    masked = jnp.where(valid[:, None, None], stabilized, jnp.full_like(stabilized, jnp.nan))
-    med = jnp.nanmedian(masked, axis=0)
+    """RMS distance of each frame's markers to the per-marker median over the valid frames
+    (numpy, on the host: the window's length must not compile a program)."""
+    stabilized, valid = np.asarray(stabilized), np.asarray(valid)
+    masked = np.where(valid[:, None, None], stabilized, np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no median
+        med = np.nanmedian(masked, axis=0)
     d = stabilized - med[None]
-    sq = jnp.sum(d * d, axis=-1)
-    present = ~jnp.isnan(sq)
-    n = jnp.sum(present.astype(jnp.int32), axis=-1)
-    tot = jnp.sum(jnp.where(present, sq, jnp.zeros_like(sq)), axis=-1)
-    rms = jnp.sqrt(tot / jnp.maximum(n, 1).astype(sq.dtype))
-    return jnp.where(valid & (n > 0), rms, jnp.full_like(rms, jnp.inf))
+    sq = np.sum(d * d, axis=-1)
+    present = ~np.isnan(sq)
+    n = present.sum(axis=-1)
+    tot = np.where(present, sq, 0).sum(axis=-1)
+    rms = np.sqrt(tot / np.maximum(n, 1))
+    return np.where(valid & (n > 0), rms, np.inf)
 
 
 def select_reference_frame(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
@@ -640,15 +644,16 @@ def select_reference_frame(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARK
     tol = check_positive(collinear_tol, "collinear_tol", allow_zero=True)
     _, rigid_idx, _ = _resolve_names(take, rigid, None, "rigid")
     n = int(min(take.n_frames, max(1, round(window * take.rate))))
-    sub = np.asarray(take.positions[:n])
+    sub = np.asarray(take.positions)[:n]  # on the host: no slice program per take length
     first = next((i for i in range(n) if _numpy_frame_ok(sub[i][rigid_idx], tol)[0]), None)
     if first is None:
         raise ValueError(f"no valid frame (3 non-collinear rigid markers {list(rigid)}) in the "
                          f"first {window} s ({n} frames) of the take")
-    norm = normalize_markers(take.frames(0, n), rigid=rigid, reference_frame=first,
+    norm = normalize_markers(MarkerTake(sub, take.names, take.rate), rigid=rigid,
+                             reference_frame=first,
                              translation="rigid", collinear_tol=tol)
     dist = _rest_distance(norm.stabilized, norm.valid)
-    return int(jnp.argmin(dist))
+    return int(np.argmin(dist))
 
 
 # --------------------------------------------------------------------------------------------

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_option, check_positive, float_array
+from ._checks import check_option, check_positive, device_array, float_array
 from .blending import ga_blend, lsq_blend
 from .features import FeaturePoints
 from .rbf import rbf_apply, rbf_deform, rbf_fit
@@ -395,10 +395,10 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
                                   constraint=c, **opts)
         w = np.where(valid[:, None], w, 0).astype(dt)
         fit = _weights_fitness(np.einsum("tk,kmj->tmj", w, deltas), t, neutral)
-        return MarkerFit(solver, jnp.asarray(w), None, None, None, None, jnp.asarray(used), None,
-                         0.0, 1.0, 0.0, 0.0, jnp.asarray(np.where(valid, fit, np.nan), dt),
-                         jnp.asarray(valid),
-                         jnp.asarray(np.where(valid, status, int(Status.too_few_markers)),
+        return MarkerFit(solver, device_array(w), None, None, None, None, device_array(used), None,
+                         0.0, 1.0, 0.0, 0.0, device_array(np.where(valid, fit, np.nan), dt),
+                         device_array(valid),
+                         device_array(np.where(valid, status, int(Status.too_few_markers)),
                                      jnp.int32),
                          {})
 
@@ -446,12 +446,12 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
     # the field interpolates d exactly: at a marker the surface is mix * blend + (1 - mix) * d
     fit = mix * _weights_fitness(blend_at, t, neutral)
     rigid = (wx[:, k:k + 6] - wx[:, k + 6:]) if rigid_fields else None
-    return MarkerFit("hybrid", jnp.asarray(wx[:, :k]),
-                     None if rigid is None else jnp.asarray(rigid), jnp.asarray(d),
-                     jnp.asarray(pos), jnp.asarray(neutral), jnp.asarray(used),
-                     jnp.asarray(center), float(scale), float(mix), float(ridge), float(symmetry),
-                     jnp.asarray(np.where(valid, fit, np.nan), dt), jnp.asarray(valid),
-                     jnp.asarray(np.where(valid, status, int(Status.too_few_markers)),
+    return MarkerFit("hybrid", device_array(wx[:, :k]),
+                     None if rigid is None else device_array(rigid), device_array(d),
+                     device_array(pos), device_array(neutral), device_array(used),
+                     device_array(center), float(scale), float(mix), float(ridge), float(symmetry),
+                     device_array(np.where(valid, fit, np.nan), dt), device_array(valid),
+                     device_array(np.where(valid, status, int(Status.too_few_markers)),
                                  jnp.int32), cv)
 
 
@@ -492,13 +492,14 @@ def marker_basis(fit: MarkerFit, deltas, neutral, positions=None):
     dt = nq.dtype
     dq = dq.astype(dt)
     if fit.solver != "hybrid":
-        return dq, fit.weights.astype(dt), ("",) * k
-    a = jnp.asarray(fit.mix, dt)
-    basis, coef, names = [dq], [a * fit.weights.astype(dt)], [""] * k
+        return dq, device_array(np.asarray(fit.weights, dt)), ("",) * k
+    # the coefficients are (T, J): numpy on the host, so no program depends on the take length
+    a = np.asarray(fit.mix, dt)
+    basis, coef, names = [dq], [a * np.asarray(fit.weights, dt)], [""] * k
     if fit.rigid is not None:
         basis.append(_rigid_fields(nq, fit.rigid_center.astype(dt),
                                    jnp.asarray(fit.rigid_scale, dt)))
-        coef.append(a * fit.rigid.astype(dt))
+        coef.append(a * np.asarray(fit.rigid, dt))
         names += ["rigid_tx", "rigid_ty", "rigid_tz", "rigid_rx", "rigid_ry", "rigid_rz"]
     if fit.mix < 1:
         use = np.asarray(fit.used)
@@ -516,6 +517,7 @@ def marker_basis(fit: MarkerFit, deltas, neutral, positions=None):
         eye = np.eye(3, dtype=dt)
         basis.append(jnp.asarray((card.T[:, None, :, None] * eye[None, :, None, :])
                                  .reshape(3 * l, -1, 3).astype(dt)))
-        coef.append((1 - a) * fit.displacements.astype(dt)[:, ids].reshape(-1, 3 * l))
+        coef.append((1 - a) * np.asarray(fit.displacements, dt)[:, ids].reshape(-1, 3 * l))
         names += [f"field_{i}_{ax}" for i in ids for ax in "xyz"]
-    return jnp.concatenate(basis), jnp.concatenate(coef, axis=1), tuple(names)
+    return (jnp.concatenate(basis), device_array(np.concatenate(coef, axis=1).astype(dt)),
+            tuple(names))

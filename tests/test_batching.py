@@ -171,7 +171,7 @@ def test_apply_clone_and_blend_chunked_equal(bank, face):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("solver", ["lsq", "ga"])
+@pytest.mark.parametrize("solver", ["hybrid", "lsq", "ga"])
 def test_reconstruct_nearby_lengths_compile_nothing(bank, short, solver, tmp_path):
     kw = {"key": jax.random.key(0)} if solver == "ga" else {}
     first = tiled(short, 120)

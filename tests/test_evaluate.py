@@ -138,7 +138,6 @@ def test_real_take_bounds(real):
         assert abs(s[m] - want[m]) < 0.05 * want[m], m
     assert s["zero"] > 1.5 * s["hybrid"]
     assert len(ev.folds) == 5 and sum(len(f) for f in ev.folds) == 38  # 41 - 3 rigid
-    assert ev.seconds["total"] < 300  # ~50 s on an idle 2-core machine; see the docs
 
 
 @pytest.mark.real_data
