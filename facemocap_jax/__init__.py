@@ -25,6 +25,23 @@ from .databank import PAPER25_RECIPES as PAPER25_RECIPES
 from .databank import databank_from_ict as databank_from_ict
 from .databank import databank_from_meshes as databank_from_meshes
 from .databank import databank_from_synthetic as databank_from_synthetic
+
+# evaluate
+from .evaluate import DEFAULT_METHODS as DEFAULT_METHODS
+from .evaluate import METHODS as METHODS
+from .evaluate import Evaluation as Evaluation
+from .evaluate import evaluate as evaluate
+
+# features
+from .features import ANIMFACE_ICT_ANCHORS as ANIMFACE_ICT_ANCHORS
+from .features import ANIMFACE_ICT_MAP as ANIMFACE_ICT_MAP
+from .features import ANIMFACE_SCALE_PAIRS as ANIMFACE_SCALE_PAIRS
+from .features import FeaturePoints as FeaturePoints
+from .features import MarkerMap as MarkerMap
+from .features import animface_ict_map as animface_ict_map
+from .features import eyelid_vertices as eyelid_vertices
+from .features import feature_points as feature_points
+from .features import marker_map as marker_map
 from .io import C3DFormatError as C3DFormatError
 from .io import MarkerFormatError as MarkerFormatError
 
@@ -94,6 +111,14 @@ from .retarget import clone_motion as clone_motion
 from .retarget import fit_neutral_from_markers as fit_neutral_from_markers
 from .retarget import local_frames as local_frames
 
+# solve
+from .solve import RIDGE_GRID as RIDGE_GRID
+from .solve import SOLVERS as SOLVERS
+from .solve import SYMMETRY_GRID as SYMMETRY_GRID
+from .solve import MarkerFit as MarkerFit
+from .solve import fit_markers as fit_markers
+from .solve import marker_basis as marker_basis
+
 # subdivision
 from .subdivision import LoopOperator as LoopOperator
 from .subdivision import apply_loop_operator as apply_loop_operator
@@ -130,4 +155,8 @@ __all__ = [
     "fit_neutral_from_markers", "local_frames", "Reconstruction", "reconstruct",
     "align_to_databank", "take_report", "save_report", "save_report_png", "save_viewer", "show",
     "viewer_html", "reconstruct_many", "Status",
+    "MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
+    "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",
+    "MarkerFit", "fit_markers", "marker_basis", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID",
+    "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
 ]

@@ -6,8 +6,10 @@
 2. the take's neutral markers are aligned to the databank's neutral feature points (a rotation, and the
    scale ``S`` of eq. 1 from :func:`~facemocap_jax.scale_factor`), so ``targets = neutral_features +
    S * R motion`` are in databank space,
-3. :func:`~facemocap_jax.ga_blend` (the paper) or :func:`~facemocap_jax.lsq_blend` (the baseline)
-   finds blending weights per frame, and :func:`~facemocap_jax.blend` gives the dense surface,
+3. the hybrid blend (default: a regularised blend mixed with the feature-point field,
+   cross-validated on the take's markers, :func:`~facemocap_jax.fit_markers`),
+   :func:`~facemocap_jax.ga_blend` (the paper) or :func:`~facemocap_jax.lsq_blend` (exact least
+   squares) solves the frames; the dense surface is a linear :class:`~facemocap_jax.Animation`,
 4. optionally :func:`~facemocap_jax.clone_motion` puts the motion on the performer's own neutral face.
 """
 
@@ -25,6 +27,7 @@ from . import mpeg4
 from ._batching import frame_mesh, frame_policy
 from ._checks import check_option, check_positive, check_surface, device_array, float_array
 from .blending import blend_features, ga_blend, lsq_blend
+from .features import MarkerMap, feature_points
 from .markers import (
     MAX_GAP_SECONDS,
     fit_rigid,
@@ -34,6 +37,7 @@ from .markers import (
     select_reference_frame,
 )
 from .retarget import clone_motion
+from .solve import SOLVERS, _performer_positions, fit_markers, marker_basis
 from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
@@ -48,11 +52,12 @@ class Reconstruction(NamedTuple):
     Attributes
     ----------
     animation : Animation
-        The motion on the databank face: ``neutral``, ``basis = examples - neutral``,
-        ``coefficients`` = the blending weights, ``markers`` = the targets and
+        The motion on the databank face: ``neutral``, ``basis = examples - neutral`` (then, for
+        ``solver="hybrid"``, the rigid and feature-point fields of
+        :func:`~facemocap_jax.marker_basis`), ``coefficients`` = the blending weights (hybrid:
+        times the mixing weight, then the fields' coefficients), ``markers`` = the targets and
         ``solved_markers`` = the blend at the feature points (databank space), ``fitness``,
-        ``status`` and ``valid`` per frame (``status``: the normalization's
-        :class:`~facemocap_jax.Status` where that failed, else the solver's).
+        ``status`` and ``valid`` per frame.
     performer : Animation or None
         The same coefficients on the performer's cloned basis (``clone(ex_k - neutral)``),
         when ``performer_neutral`` was given.
@@ -98,7 +103,7 @@ class Reconstruction(NamedTuple):
 
     @property
     def weights(self) -> jax.Array:
-        """(T, K) blending weights (``animation.coefficients``)."""
+        """(T, J) coefficients of ``animation.basis``: the K example weights first."""
         return self.animation.coefficients
 
     @property
@@ -154,13 +159,13 @@ def align_to_databank(mocap_neutral, model_neutral):
 
 
 def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
-                nose: str | None = mpeg4.NOSE_TIP, reference_frame: int | str = 0,
-                translation: str = "nose", solver: str = "ga", constraint: str = "convex",
+                nose: str | None = mpeg4.NOSE_TIP, reference_frame: int | str = "auto",
+                translation: str = "rigid", solver: str = "hybrid", constraint: str | None = None,
                 key=None, generations: int = 70, offspring_per_generation: int = 1,
                 scale: float | None = None, align: bool = True, scale_pairs=None,
-                performer_neutral: Mesh | None = None,
-                max_gap: float = MAX_GAP_SECONDS, progress: bool = False, devices=None,
-                mesh=None) -> Reconstruction:
+                performer_neutral: Mesh | None = None, marker_map: MarkerMap | None = None,
+                mix=None, ridge=None, symmetry=None, max_gap: float = MAX_GAP_SECONDS,
+                progress: bool = False, devices=None, mesh=None) -> Reconstruction:
     """Reconstruct dense facial animation from a marker take.
 
     Parameters
@@ -176,14 +181,19 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     nose : str or None
         Nose-tip marker for the paper's translation rule (``translation="nose"``).
     reference_frame : int or "auto"
-        The neutral frame; ``"auto"`` picks it from the data with
+        The neutral frame; ``"auto"`` (default) picks it from the data with
         :func:`~facemocap_jax.select_reference_frame`.
-    translation : {"nose", "rigid"}
-        See :func:`~facemocap_jax.normalize_markers`.
-    solver : {"ga", "lsq"}
-        The paper's genetic algorithm, or least squares (the baseline).
-    constraint : {"convex", "box", "none"}
-        Weight constraint for ``solver="lsq"``; the GA keeps convex combinations.
+    translation : {"rigid", "nose"}
+        See :func:`~facemocap_jax.normalize_markers`; ``"nose"`` is the paper's rule.
+    solver : {"hybrid", "lsq", "ga"}
+        ``"hybrid"`` (default): the regularised blend mixed with the feature-point field, its
+        parameters picked by leave-markers-out cross-validation (:func:`~facemocap_jax.fit_markers`,
+        measured in docs/evaluation.md); ``"ga"``: the paper's genetic algorithm (the paper's
+        pipeline is ``solver="ga", translation="nose"``); ``"lsq"``: exact least squares.
+    constraint : str, optional
+        Weight constraint: ``"lsq"`` ``"convex"`` (default), ``"box"``, ``"nonneg"``, ``"none"``;
+        ``"ga"`` ``"convex"`` (default) or ``"box"``; ``"hybrid"`` ``"box"`` (default) or
+        ``"nonneg"``.
     key : jax PRNG key
         Required for ``solver="ga"``.
     generations, offspring_per_generation : int
@@ -195,6 +205,13 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
         ``False`` the take's axes are assumed to be the databank's (as in the paper).
     performer_neutral : Mesh, optional
         The performer's neutral face; when given, the motion is cloned onto it.
+    marker_map : MarkerMap, optional
+        Where each marker sits on the databank face (:func:`~facemocap_jax.marker_map`), for a
+        marker set of any size; default the databank's ``feature_idx`` / ``feature_names``.
+    mix, ridge, symmetry : float, optional
+        ``solver="hybrid"`` settings (default: cross-validated); see
+        :func:`~facemocap_jax.fit_markers`.
+
     max_gap : float
         Seconds of missing rigid markers bridged by interpolating the head pose (see
         :func:`~facemocap_jax.normalize_markers`; 0 turns it off).
@@ -232,17 +249,25 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                          f"{type(performer_neutral).__name__}")
     if performer_neutral is not None:  # before any work (clone_map checks it again)
         check_surface(performer_neutral.vertices, performer_neutral.faces, "performer_neutral")
-    check_option(solver, "solver", ("ga", "lsq"))
-    check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
+    check_option(solver, "solver", SOLVERS)
+    if constraint is not None:
+        check_option(constraint, "constraint", ("none", "convex", "box", "nonneg"))
+    if marker_map is not None and not isinstance(marker_map, MarkerMap):
+        raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap or None, got "
+                         f"{type(marker_map).__name__}")
+    if solver != "hybrid" and (mix, ridge, symmetry) != (None, None, None):
+        raise ValueError(f"mix, ridge and symmetry are options of solver='hybrid', got "
+                         f"solver={solver!r}")
     if not isinstance(align, (bool, np.bool_)):
         raise ValueError(f"align must be a bool, got {type(align).__name__}: {align!r}")
     if scale is not None:
         scale = check_positive(scale, "scale")
     if solver == "ga" and key is None:
         raise ValueError("key must be a jax PRNG key when solver='ga', got None")
-    present = [n for n in databank.feature_names if n in take.names]
+    fp = feature_points(databank, marker_map)
+    present = [n for n in fp.names if n in take.names]
     if len(present) < 3:
-        missing = [n for n in databank.feature_names if n not in take.names]
+        missing = [n for n in fp.names if n not in take.names]
         raise ValueError(f"take must hold at least 3 of the databank's feature markers; missing "
                          f"{missing} (take has {list(take.names)})")
     if reference_frame == "auto":
@@ -264,7 +289,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
                                 offspring_per_generation=offspring_per_generation, scale=scale,
                                 align=align, scale_pairs=scale_pairs,
                                 performer_neutral=performer_neutral, max_gap=max_gap,
-                                present=present)
+                                present=present, fp=fp, marker_map=marker_map, mix=mix,
+                                ridge=ridge, symmetry=symmetry)
         finally:
             if bar is not None:
                 bar.close()
@@ -278,7 +304,8 @@ def _stage(bar, name: str, total: int) -> None:
 
 def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translation, solver,
                  constraint, key, generations, offspring_per_generation, scale, align,
-                 scale_pairs, performer_neutral, max_gap, present) -> Reconstruction:
+                 scale_pairs, performer_neutral, max_gap, present, fp, marker_map, mix, ridge,
+                 symmetry) -> Reconstruction:
     """The body of :func:`reconstruct` (arguments checked). T-sized work runs in the stages'
     fixed-size chunks or in numpy on the host, so no program depends on the take's length."""
     t0 = time.perf_counter()
@@ -290,10 +317,11 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     t_norm = time.perf_counter()
     # Databank feature points the take has no marker for are NaN targets: the solvers leave them
     # out of every frame's fitness (a marker set smaller than the databank's, e.g. AnimFace).
-    have = np.asarray([n in take.names for n in databank.feature_names])
-    cols = np.asarray([take.index(n) if n in take.names else 0 for n in databank.feature_names],
+    feature_names = fp.names
+    have = np.asarray([n in take.names for n in feature_names])
+    cols = np.asarray([take.index(n) if n in take.names else 0 for n in feature_names],
                       dtype=np.int64)
-    model = np.asarray(databank.neutral)[np.asarray(databank.feature_idx)]
+    model = np.asarray(fp.neutral)
     mocap_neutral = np.where(have[:, None], np.asarray(norm.stabilized)[reference_frame][cols],
                              np.nan)
 
@@ -308,7 +336,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
         if not pairs:
             raise ValueError("no scale pair has both markers in the take and in the databank's "
                              "feature_names; pass scale= or scale_pairs=")
-        scale = float(scale_factor(mocap_neutral, model, pairs, names=databank.feature_names))
+        scale = float(scale_factor(mocap_neutral, model, pairs, names=feature_names))
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     dt = np.asarray(databank.neutral).dtype
     # targets = neutral features + S R motion, on the host in blocks (float64 temporaries of
@@ -323,51 +351,87 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     residual, norm_status = norm.residual, device_array(norm.status)
     del norm, motion  # the stabilized markers and the motion are not kept
 
-    # Solve on the feature points the take has (the solvers' unmasked fast path); the result's
-    # targets keep NaN for the others.
-    solve_bank = databank
-    solve_targets = targets
-    if not have.all():
-        solve_bank = Databank(neutral=databank.neutral, examples=databank.examples,
-                              faces=databank.faces,
-                              feature_idx=np.asarray(databank.feature_idx)[have],
-                              feature_names=tuple(present), example_names=databank.example_names)
-        solve_targets = targets[:, np.flatnonzero(have)]
     _stage(bar, "solve", n_frames)
-    if solver == "ga":
-        res = ga_blend(solve_bank, solve_targets, key=key, generations=generations,
-                       offspring_per_generation=offspring_per_generation)
+    k = databank.n_examples
+    if marker_map is None and solver != "hybrid":
+        # The paper's GA or exact least squares on the databank's feature vertices that the take
+        # has (the solvers' unmasked fast path); the result's targets keep NaN for the others.
+        solve_bank = databank
+        solve_targets = targets
+        if not have.all():
+            solve_bank = Databank(neutral=databank.neutral, examples=databank.examples,
+                                  faces=databank.faces,
+                                  feature_idx=np.asarray(databank.feature_idx)[have],
+                                  feature_names=tuple(present),
+                                  example_names=databank.example_names)
+            solve_targets = targets[:, np.flatnonzero(have)]
+        if solver == "ga":
+            res = ga_blend(solve_bank, solve_targets, key=key, generations=generations,
+                           offspring_per_generation=offspring_per_generation,
+                           **({} if constraint is None else {"constraint": constraint}))
+        else:
+            res = lsq_blend(solve_bank, solve_targets,
+                            constraint="convex" if constraint is None else constraint)
+        del solve_targets
+        ok, w = np.asarray(res.valid), np.asarray(res.weights)
+        fit, solver_status = np.asarray(res.fitness), np.asarray(res.status, np.int32)
+        basis = databank.examples - databank.neutral[None]
+        basis_names, feature_basis = databank.example_names, None
+        del res
     else:
-        res = lsq_blend(solve_bank, solve_targets, constraint=constraint)
-    del solve_targets
-    ok = np.asarray(res.valid)
+        # fit_markers: the hybrid blend (or GA / LSQ on a marker map's surface points); the
+        # result is linear in per-frame coefficients of a basis of J >= K elements
+        positions = None
+        if solver == "hybrid":
+            positions = jnp.asarray(_performer_positions(mocap_neutral, model, scale, rot), dt)
+        res = fit_markers(fp, targets, solver=solver, constraint=constraint, key=key,
+                          generations=generations,
+                          offspring_per_generation=offspring_per_generation,
+                          positions=positions, mix=mix, ridge=ridge, symmetry=symmetry)
+        ok, fit = np.asarray(res.valid), np.asarray(res.fitness)
+        solver_status = np.asarray(res.status, np.int32)
+        basis, coef, names = marker_basis(res, databank.examples - databank.neutral[None],
+                                          databank.neutral)
+        w = np.asarray(coef)
+        basis_names = databank.example_names + names[k:]
+        feature_basis = np.asarray(marker_basis(res, fp.deltas, fp.neutral, positions)[0])
+        del res, coef
     valid = norm_valid & ok
-    w = np.asarray(res.weights)
     weights = jax.device_put(np.where(valid[:, None], w, np.zeros((), w.dtype)))
-    fit = np.asarray(res.fitness)
     fitness = np.where(valid, fit, np.full((), np.nan, fit.dtype))
     # one status per frame: why normalization failed, else what the solver did
-    status = device_array(np.where(norm_valid, np.asarray(res.status, np.int32),
-                                  np.asarray(norm_status, np.int32)))
-    del res, w
+    status = device_array(np.where(norm_valid, solver_status, np.asarray(norm_status, np.int32)))
+    del w
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
     _stage(bar, "features", n_frames)
-    solved = blend_features(databank, weights)
+    if feature_basis is None:
+        solved = blend_features(databank, weights)
+    else:  # on the host (no program per take length): neutral + coefficients @ basis
+        j = feature_basis.shape[0]
+        wv = np.asarray(weights)
+        solved = np.empty((n_frames,) + feature_basis.shape[1:], dt)
+        for a in range(0, n_frames, _HOST_BLOCK):
+            b = min(a + _HOST_BLOCK, n_frames)
+            solved[a:b] = model[None] + (wv[a:b] @ feature_basis.reshape(j, -1)).reshape(
+                b - a, -1, 3)
+        solved = jax.device_put(solved)
     targets = jax.device_put(targets)
     valid = jax.device_put(valid)
-    basis = databank.examples - databank.neutral[None]
     anim = Animation(databank.neutral, databank.faces, basis, weights, take.rate,
-                     basis_names=databank.example_names, valid=valid, markers=targets,
-                     solved_markers=solved, marker_names=databank.feature_names,
+                     basis_names=basis_names, valid=valid, markers=targets,
+                     solved_markers=solved, marker_names=feature_names,
                      fitness=jax.device_put(fitness), status=status)
     performer = None
     if performer_neutral is not None:
         # cloning is linear in the displacement at every vertex: clone the K example deltas
         # once, not the T frames
         source = Mesh(databank.neutral, databank.faces)
-        with frame_policy(fixed=False):  # K frames, not the take's: no full chunks
-            cloned = jnp.asarray(clone_motion(source, databank.examples, performer_neutral).frames)
+        shapes = databank.examples
+        if basis.shape[0] > k:  # hybrid: the rigid and field elements are cloned as well
+            shapes = jnp.concatenate([shapes, databank.neutral[None] + basis[k:]])
+        with frame_policy(fixed=False):  # J shapes, not the take's frames: no full chunks
+            cloned = jnp.asarray(clone_motion(source, shapes, performer_neutral).frames)
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)

@@ -10,7 +10,8 @@ import pytest
 import facemocap_jax as fm
 
 STAGES = ("types", "io", "markers", "rbf", "subdivision", "projection", "parameterize", "blending",
-          "retarget", "pipeline", "report", "viewer", "batch")
+          "retarget", "pipeline", "report", "viewer", "batch", "databank", "features", "solve",
+          "evaluate")
 
 
 @pytest.mark.parametrize("stage", STAGES)
