@@ -332,10 +332,12 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
                 for p in pairs):
             raise ValueError(f"scale_pairs must be a sequence of (name, name) pairs, got "
                              f"{scale_pairs!r}")
-        pairs = [p for p in pairs if p[0] in present and p[1] in present]
+        # pairs with both markers in the take and seen on the reference frame
+        seen = {n for n, ok in zip(feature_names, np.isfinite(mocap_neutral).all(1)) if ok}
+        pairs = [p for p in pairs if p[0] in seen and p[1] in seen]
         if not pairs:
-            raise ValueError("no scale pair has both markers in the take and in the databank's "
-                             "feature_names; pass scale= or scale_pairs=")
+            raise ValueError("no scale pair has both markers in the databank's feature_names and "
+                             "on the take's reference frame; pass scale= or scale_pairs=")
         scale = float(scale_factor(mocap_neutral, model, pairs, names=feature_names))
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     dt = np.asarray(databank.neutral).dtype

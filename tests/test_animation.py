@@ -354,8 +354,10 @@ def test_100k_frame_take_to_glb_in_bounded_memory(tmp_path):
         del st, pos
         rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
         fm.save_animation(rec.animation, {str(tmp_path / 'long.glb')!r})
-        print("RSS", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, rec.animation.n_frames,
-              float(np.asarray(rec.valid).mean()))
+        # VmHWM: this process's own peak (ru_maxrss carries the forking parent's across exec)
+        hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM")]
+        kb = int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        print("RSS", kb, rec.animation.n_frames, float(np.asarray(rec.valid).mean()))
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          timeout=600, cwd=str(REPO))
