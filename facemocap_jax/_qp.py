@@ -527,12 +527,14 @@ def bounded_lsq(h, g, constraint: str, *, max_iter: int, screen: int):
     use_eq = constraint == "convex"
     free = jnp.ones((k,), bool)
 
-    def unconstrained(hh, gg, aa):  # one frame: the affine (a'v = 1) or unconstrained optimum
-        chol = cholesky(hh)
+    def unconstrained(chol, gg, aa):  # one frame: the affine (a'v = 1) / unconstrained optimum
         return kkt_step(lambda x: cho_solve(chol, x), free, gg, aa, one, use_eq)[0]
 
-    hb = jnp.broadcast_to(hs, (tt, k, k)) if shared else hs
-    vu = jax.vmap(unconstrained)(hb, gs, s)
+    if shared:  # one factorisation for every frame
+        chol = cholesky(hs)
+        vu = jax.vmap(partial(unconstrained, chol))(gs, s)
+    else:
+        vu = jax.vmap(unconstrained)(cholesky(hs), gs, s)
     if use_eq:
         hi = jnp.full((tt, k), jnp.inf, dtype)
         wst = project_simplex(vu * s)
