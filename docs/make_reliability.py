@@ -345,7 +345,7 @@ for i, e in enumerate(np.asarray(FACE.expressions)[:3]):
     fm.save_mesh(fm.Mesh(e, F), TMP / f"ex{i}.obj")
 fm.save_mesh(SPHERE, TMP / "sphere.obj")
 exs = [TMP / "ex0.obj", TMP / "ex1.obj", TMP / "ex2.obj"]
-case("databank_from_meshes", "neutral given as a Mesh (documented: path, stem or index)",
+case("databank_from_meshes", "neutral given as a Mesh",
      lambda: fm.databank_from_meshes(exs, neutral=N0, feature_idx=[0, 1, 2]))
 case("databank_from_meshes", "feature_idx out of range", lambda: fm.databank_from_meshes(
     exs, neutral=0, feature_idx=[len(V)]))

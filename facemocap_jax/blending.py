@@ -307,7 +307,7 @@ def blend_fitness(databank: Databank, weights, targets) -> Float[Array, ...]:
         0 for a frame with no present marker.
     """
     t, single, dtype = _targets(databank, targets)
-    w = float_array(weights, "weights")
+    w = float_array(weights, "weights", finite=True, allow_nan=False)  # a NaN fitness is a flag
     k = databank.n_examples
     if w.shape != ((k,) if single else (t.shape[0], k)):
         raise ValueError(f"weights must have shape {((k,) if single else (t.shape[0], k))}, "

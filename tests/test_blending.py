@@ -585,6 +585,8 @@ def test_bad_inputs():
         fm.ga_blend(db, np.zeros((2, 6, 3), np.float32), key=key)
     with pytest.raises(ValueError, match="constraint"):
         fm.lsq_blend(db, t, constraint="simplex")
+    with pytest.raises(ValueError, match="weights must not contain NaN"):  # never a silent NaN
+        fm.blend_fitness(db, np.full((K,), np.nan, np.float32), t)
     with pytest.raises(ValueError, match="constraint"):
         fm.ga_blend(db, t, key=key, constraint="none")
     with pytest.raises(ValueError, match="tournament_size"):
