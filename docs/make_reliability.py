@@ -316,7 +316,7 @@ case("decimate_face", "feature_idx out of range", lambda: fm.decimate_face(
     N0, target_faces=100, feature_idx=[len(V)]))
 
 # ----------------------------------------------------------------------------------------------
-section("Blending (blending.py / _qp.py: the lead's; listed, not changed here)")
+section("Blending (blending.py, _qp.py, databank.py)")
 w = np.full((4, BANK.n_examples), 0.05, np.float32)
 for k, x in variants(w, last=BANK.n_examples).items():
     case("blend", f"weights {k}", lambda x=x: fm.blend(BANK, x))

@@ -233,7 +233,7 @@ def _blend_impl(databank, w, *, features=False):
         n0 = n.reshape(-1)
     lead = w.shape[:-1]
     out = w.reshape(-1, b.shape[0]).astype(dtype) @ b + n0[None]
-    return out.reshape(*lead, -1, 3)
+    return out.reshape(*lead, b.shape[1] // 3, 3)  # explicit: a take may have 0 frames
 
 
 def _blend_chunk(offset, databank, w, *, features):

@@ -587,6 +587,9 @@ def test_bad_inputs():
         fm.lsq_blend(db, t, constraint="simplex")
     with pytest.raises(ValueError, match="weights must not contain NaN"):  # never a silent NaN
         fm.blend_fitness(db, np.full((K,), np.nan, np.float32), t)
+    empty = np.zeros((0, K), np.float32)  # a take of 0 frames blends to 0 faces
+    assert fm.blend(db, empty).shape == (0, 60, 3)
+    assert fm.blend_features(db, empty).shape == (0, M, 3)
     with pytest.raises(ValueError, match="constraint"):
         fm.ga_blend(db, t, key=key, constraint="none")
     with pytest.raises(ValueError, match="tournament_size"):
