@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+import facemocap_jax as fm
+
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -64,3 +66,15 @@ def x64():
     """Enable float64 for one test."""
     with jax.enable_x64(True):
         yield
+
+
+@pytest.fixture(scope="session")
+def face():
+    """The embedded synthetic face (identity 0), shared by the test files."""
+    return fm.datasets.synthetic_face()
+
+
+@pytest.fixture(scope="session")
+def bank(face):
+    """The synthetic databank on the MPEG-4 default markers."""
+    return fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)

@@ -35,16 +35,6 @@ def _need(ok: bool, what: str):
 
 
 @pytest.fixture(scope="module")
-def face():
-    return datasets.synthetic_face()
-
-
-@pytest.fixture(scope="module")
-def bank(face):
-    return fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
-
-
-@pytest.fixture(scope="module")
 def rec(bank):
     st_ = datasets.synthetic_take(n_frames=90, noise=0.02, weights="convex", missing=0.05, seed=3)
     perf = datasets.synthetic_face(identity=1).neutral

@@ -25,16 +25,6 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def face():
-    return datasets.synthetic_face()
-
-
-@pytest.fixture(scope="module")
-def bank(face):
-    return fm.databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
-
-
-@pytest.fixture(scope="module")
 def short(face):
     """A 1,000-frame take with noise and a few missing markers (tiled into long takes)."""
     return datasets.synthetic_take(n_frames=1000, seed=5, face=face, noise=0.02,

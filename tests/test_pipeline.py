@@ -11,16 +11,6 @@ import facemocap_jax as fm
 from facemocap_jax import datasets, mpeg4
 
 
-@pytest.fixture(scope="module")
-def face():
-    return datasets.synthetic_face(identity=0)
-
-
-@pytest.fixture(scope="module")
-def bank(face):
-    return fm.databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
-
-
 def _take(face, **kw):
     kw.setdefault("weights", "convex")
     return datasets.synthetic_take(n_frames=40, seed=3, face=face, **kw)

@@ -10,18 +10,8 @@ import numpy as np
 import pytest
 
 import facemocap_jax as fm
-from facemocap_jax import datasets, mpeg4
+from facemocap_jax import datasets
 from facemocap_jax.solve import _deal_folds, _mirror_pairs
-
-
-@pytest.fixture(scope="module")
-def face():
-    return datasets.synthetic_face(identity=0)
-
-
-@pytest.fixture(scope="module")
-def bank(face):
-    return fm.databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
 
 
 @pytest.fixture(scope="module")
