@@ -213,6 +213,19 @@ def _check_landmarks_concrete(src: np.ndarray, smooth: np.ndarray) -> None:
     rank = int(np.sum(sv > sv[0] * 10 * n * eps_dt)) if sv[0] > 0 else 0
     if rank < 3:
         shape = {0: "all identical", 1: "collinear", 2: "coplanar"}[rank]
+        # one landmark far off (a bad sample) makes the others look flat beside it: name it
+        far = np.linalg.norm(src - np.median(src, axis=0), axis=1)
+        i = int(np.argmax(far)) if n else 0
+        rest = np.delete(src, i, axis=0)
+        if n >= 5:
+            rc = rest - rest.mean(axis=0, keepdims=True)
+            sv_r = np.linalg.svd(rc, compute_uv=False)
+            if sv_r[0] > 0 and int(np.sum(sv_r > sv_r[0] * 10 * n * eps_dt)) == 3:
+                spread = float(np.max(np.ptp(rest, axis=0)))
+                raise ValueError(
+                    f"source landmark {i} at {src[i].tolist()} is {far[i] / spread:.3g} times "
+                    f"the spread of the other {n - 1} away from them: beside it they are "
+                    f"{shape} in floating point; drop or fix that landmark")
         raise ValueError(
             f"source landmarks are {shape} (affine rank {rank}/3): the degree-1 RBF system is "
             "singular whatever the smoothing; give at least 4 landmarks that do not lie in one "

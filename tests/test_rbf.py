@@ -201,6 +201,14 @@ def test_flat_landmark_sets_raise(what):
         fm.rbf_fit(src, src + 0.1, smoothing=0.1)
 
 
+def test_one_far_landmark_is_named_not_called_collinear():
+    rng = np.random.default_rng(16)
+    src = rng.normal(size=(10, 3)).astype(np.float32)
+    src[6] = (1e30, -2e29, 5e29)  # a bad sample: the other nine look collinear beside it
+    with pytest.raises(ValueError, match=r"source landmark 6 at .* times the spread of the other 9"):
+        fm.rbf_fit(src, src + 0.1)
+
+
 def test_singular_system_under_jit_raises_not_nan():
     src, tgt, _ = _problem(16)
     src[3] = src[0]
