@@ -650,7 +650,7 @@ def _lsq_chunk(offset, databank, ridge, smoothness, min_markers, t, **static):
 
 def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
               temporal_smoothness=0.0, min_markers: int = 3, max_iterations: int | None = None,
-              admm_iterations: int = 2000, screen_iterations: int = 100, devices=None,
+              admm_iterations: int = 2000, screen_iterations: int | None = None, devices=None,
               mesh=None) -> LSQResult:
     """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
 
@@ -693,9 +693,11 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         Active-set iteration cap (default ``3 K + 10``).
     admm_iterations : int
         ADMM iterations for ``temporal_smoothness > 0`` with ``"convex"``, ``"box"``, ``"nonneg"``.
-    screen_iterations : int >= 0
+    screen_iterations : int >= 0, optional
         ADMM screening iterations of the bounded solvers (speed only: every frame's result is
-        an exact KKT point either way); 0 runs the exact active-set method alone.
+        an exact KKT point either way); 0 runs the exact active-set method alone. Default 300
+        for ``"convex"`` (the sum constraint settles slower: on the ICT shapes53 bank 49% of
+        frames pass the screening after 300 iterations, 16% after 100) and 100 otherwise.
     devices : int or sequence of jax.Device, optional
         Shard the frames over these devices (a count of local devices, or the devices); equal
         to the one-device result to float tolerance. Not with ``temporal_smoothness``. See
@@ -735,6 +737,8 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         raise ValueError("temporal_smoothness needs a take: targets of shape (T, M, 3), got "
                          "(M, 3)")
     admm_iterations = check_positive(admm_iterations, "admm_iterations", integer=True)
+    if screen_iterations is None:
+        screen_iterations = 300 if constraint == "convex" else 100
     screen_iterations = check_positive(screen_iterations, "screen_iterations", integer=True,
                                        allow_zero=True)
     if smooth and (devices is not None or mesh is not None):
