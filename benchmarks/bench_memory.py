@@ -4,7 +4,8 @@
 
 Each length runs in a fresh subprocess (so the peak is that take's alone): a synthetic take of
 N frames x 41 markers (a 1,000-frame ``fm.datasets.synthetic_take`` tiled, see
-``bench_pipeline.take41``), ``fm.reconstruct(solver="lsq")`` on the pipeline bank
+``bench_pipeline.take41``), ``fm.reconstruct`` with the default solver (``"hybrid"``, what
+``facemocap reconstruct`` runs; ``--solver lsq`` for least squares) on the pipeline bank
 (``bench_pipeline.pipeline_bank``), then ``save_animation`` to npz (linear coefficients) and then
 to GLB. The peak RSS (``VmHWM`` of ``/proc/self/status``; ``ru_maxrss`` where there is no
 /proc: on Linux ``getrusage(RUSAGE_SELF).ru_maxrss`` carries the forking parent's peak across
@@ -54,20 +55,20 @@ def _ru_maxrss_mb() -> float:
     return r / 2**20 if sys.platform == "darwin" else r / 1024.0  # bytes on macOS, KiB on Linux
 
 
-def _worker(frames: int, folder: str, quick: bool) -> dict:
+def _worker(frames: int, folder: str, quick: bool, solver: str = "hybrid") -> dict:
     import jax
     from bench_pipeline import pipeline_bank, take41
 
     import facemocap_jax as fm
 
     ru_start = _ru_maxrss_mb()  # inherited from the parent on Linux (see _peak_mb)
-    out = {"frames": frames, "rss_imports_mb": _peak_mb()}
+    out = {"frames": frames, "solver": solver, "rss_imports_mb": _peak_mb()}
     bank, what = pipeline_bank(quick)
     take = take41(frames)
     out.update(bank=what, markers=take.n_markers, vertices=bank.n_vertices,
                rss_setup_mb=_peak_mb())
     t0 = time.perf_counter()
-    rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
+    rec = fm.reconstruct(take, bank, solver=solver, reference_frame=0)
     jax.block_until_ready(rec.animation.coefficients)
     out.update(reconstruct_s=time.perf_counter() - t0, rss_reconstruct_mb=_peak_mb(),
                valid=float(jax.numpy.mean(rec.valid)))
@@ -87,10 +88,11 @@ def _worker(frames: int, folder: str, quick: bool) -> dict:
 class _Run:
     """One length's worker subprocess (started now, collected by :meth:`result`)."""
 
-    def __init__(self, frames: int, quick: bool):
+    def __init__(self, frames: int, quick: bool, solver: str = "hybrid"):
         self.frames = frames
         self._dir = tempfile.TemporaryDirectory(dir=REPO / "benchmarks")
-        cmd = [sys.executable, str(Path(__file__)), "--worker", str(frames), self._dir.name]
+        cmd = [sys.executable, str(Path(__file__)), "--worker", str(frames), self._dir.name,
+               "--solver", solver]
         self._proc = subprocess.Popen(cmd + (["--quick"] if quick else []), cwd=REPO,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -107,7 +109,8 @@ def start(quick: bool = False, *, lengths=None) -> list[_Run]:
     return [_Run(n, quick) for n in (lengths or ((10_000,) if quick else FULL))]
 
 
-def rows(quick: bool = False, *, lengths=None, started=None) -> list[dict]:
+def rows(quick: bool = False, *, lengths=None, started=None, solver: str = "hybrid"
+         ) -> list[dict]:
     """Two rows per take length (npz, GLB): wall time, peak RSS, met = under 2 GB.
 
     The lengths run one after the other (each alone on the machine), unless ``started`` holds
@@ -116,9 +119,9 @@ def rows(quick: bool = False, *, lengths=None, started=None) -> list[dict]:
     lengths = lengths or ((10_000,) if quick else FULL)
     out, recs = [], []
     for i, n in enumerate(lengths):
-        r = started[i].result() if started else _Run(n, quick).result()
+        r = started[i].result() if started else _Run(n, quick, solver).result()
         recs.append(r)
-        case = f"T={n} M={r['markers']} V={r['vertices']} lsq"
+        case = f"T={n} M={r['markers']} V={r['vertices']} {r['solver']}"
         for fmt in ("npz", "glb"):
             peak = r[f"rss_{fmt}_mb"]
             out.append(row(f"memory: reconstruct->{fmt}", case, 0.0,
@@ -141,13 +144,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--frames", default=None, help="comma-separated take lengths")
+    ap.add_argument("--solver", default="hybrid", help="fm.reconstruct solver (default hybrid)")
     ap.add_argument("--worker", nargs=2, metavar=("FRAMES", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
-        print(json.dumps(_worker(int(a.worker[0]), a.worker[1], a.quick)))
+        print(json.dumps(_worker(int(a.worker[0]), a.worker[1], a.quick, a.solver)))
         return
     lengths = [int(x) for x in a.frames.split(",")] if a.frames else None
-    print_table(rows(a.quick, lengths=lengths))
+    print_table(rows(a.quick, lengths=lengths, solver=a.solver))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,50 @@ def device_array(x, dtype=None) -> jax.Array:
     return jax.device_put(np.asarray(x, dtype))
 
 
+#: Frames per block of the host-side helpers below (float64 temporaries of one block only).
+HOST_BLOCK = 65536
+
+
+def point_distances(x, center) -> np.ndarray:
+    """(T, M) float32 distances of the points ``x`` (T, M, 3) from ``center`` (3,), computed in
+    float64 one block of ``HOST_BLOCK`` frames at a time (no (T, M, 3) float64 temporary of a
+    long take). NaN where a point has NaN; distances beyond float32 are clipped to its largest
+    value (finite points give finite distances)."""
+    x = np.asarray(x)
+    c = np.asarray(center, np.float64)
+    out = np.empty(x.shape[:-1], np.float32)
+    big = float(np.finfo(np.float32).max)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for a in range(0, x.shape[0], HOST_BLOCK):
+            blk = x[a:a + HOST_BLOCK].astype(np.float64) - c
+            out[a:a + HOST_BLOCK] = np.minimum(np.sqrt(np.einsum("...i,...i->...", blk, blk)),
+                                               big)
+    return out
+
+
+def release_memory() -> None:
+    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``; nothing elsewhere).
+
+    The per-chunk buffers of a long take are below glibc's mmap threshold, so after a stage
+    they sit free but resident in the heap arenas; trimming between the stages of a long take
+    keeps its peak resident set near what is alive (measured: 1.66 -> 1.38 GB peak for a
+    300,000-frame hybrid reconstruction to GLB). Costs milliseconds.
+    """
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC(0)
+
+
+_LIBC = None
+
+
 def _shape_str(shape: Sequence) -> str:
     return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
 

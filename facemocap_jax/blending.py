@@ -40,7 +40,14 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._batching import CHUNK, DENSE_CHUNK, frame_mesh, map_frames
-from ._checks import check_option, check_positive, device_array, float_array, is_concrete
+from ._checks import (
+    check_option,
+    check_positive,
+    device_array,
+    float_array,
+    is_concrete,
+    point_distances,
+)
 from ._qp import bounded_lsq, project, smooth_admm, temporal_system
 from .types import Databank, Status
 
@@ -175,8 +182,7 @@ def _implausible(databank, t: np.ndarray) -> np.ndarray:
     n = np.asarray(databank.neutral, np.float64)
     c = n[np.asarray(databank.feature_idx)].mean(0)
     extent = float(np.linalg.norm(n - c, axis=1).max()) or 1.0
-    with np.errstate(invalid="ignore", over="ignore"):
-        d = np.linalg.norm(t.astype(np.float64) - c, axis=-1)
+    d = point_distances(t, c)
     return np.isfinite(d) & (d > IMPLAUSIBLE_EXTENT * extent)
 
 
@@ -642,6 +648,13 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
                      status, iters.astype(jnp.int32))
 
 
+#: Frames per chunk of lsq_blend (a long take, or every take in reconstruct's fixed chunks): the
+#: frames of a chunk iterate the active set together, so a smaller chunk pads a short take less
+#: (measured on 1,000 pipeline frames, convex K=25: 195 ms in chunks of 1024, 400 ms in 4096);
+#: on long takes 512 to 4096 cost the same per frame.
+_LSQ_CHUNK = 1024
+
+
 def _lsq_chunk(offset, databank, ridge, smoothness, min_markers, t, **static):
     """:func:`_lsq_impl` under the _batching kernel contract (frames are independent)."""
     del offset
@@ -705,8 +718,8 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     mesh : jax.sharding.Mesh, optional
         Instead of ``devices``: a 1-D mesh.
 
-    Without ``temporal_smoothness`` the frames are independent: a take of up to 4096 frames is padded
-    (with missing frames) to one of 4 sizes per octave and a longer one runs in chunks of 4096
+    Without ``temporal_smoothness`` the frames are independent: a take of up to 1024 frames is padded
+    (with missing frames) to one of 4 sizes per octave and a longer one runs in chunks of 1024
     frames, so nearby lengths share a compilation and memory holds one chunk of solver work
     arrays. With ``temporal_smoothness`` the frames are coupled and the whole take is one system (no
     padding, no chunks: each length compiles its own program).
@@ -758,7 +771,7 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     if smooth:  # frames coupled in time: the whole take in one system
         out = _lsq_chunk(0, *args, t, **static)
     else:  # per frame: buckets / fixed chunks of frames (_batching), NaN padding frames
-        out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static,
+        out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static, chunk=_LSQ_CHUNK,
                          mesh=frame_mesh(devices, mesh))
     out = _flag_non_finite(out)
     if single:

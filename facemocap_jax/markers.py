@@ -28,7 +28,14 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import mpeg4 as _mpeg4
 from ._batching import map_frames
-from ._checks import check_option, check_positive, check_shape, float_array, is_concrete
+from ._checks import (
+    check_option,
+    check_positive,
+    check_shape,
+    float_array,
+    is_concrete,
+    point_distances,
+)
 from .types import MarkerTake, Status
 
 __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_frame",
@@ -469,13 +476,13 @@ def implausible_samples(positions) -> np.ndarray:
     -------
     (T, M) bool numpy array
     """
-    x = np.asarray(positions, np.float64)
+    x = np.asarray(positions)
     ok = np.isfinite(x).all(-1)
     if not ok.any():
         return np.zeros(x.shape[:2], bool)
-    c = np.median(x[ok], axis=0)
-    with np.errstate(invalid="ignore", over="ignore"):
-        d = np.linalg.norm(x - c, axis=-1)
+    # per coordinate (no (T, M, 3) float64 copy of a long take)
+    c = np.array([np.median(x[..., j][ok].astype(np.float64)) for j in range(3)])
+    d = point_distances(x, c)
     extent = float(np.percentile(d[ok], 90))
     return ok & (d > IMPLAUSIBLE_EXTENT * extent + 1.0)
 

@@ -25,7 +25,15 @@ import numpy as np
 
 from . import mpeg4
 from ._batching import frame_mesh, frame_policy
-from ._checks import check_option, check_positive, check_surface, device_array, float_array
+from ._checks import (
+    HOST_BLOCK,
+    check_option,
+    check_positive,
+    check_surface,
+    device_array,
+    float_array,
+    release_memory,
+)
 from .blending import blend_features, ga_blend, lsq_blend
 from .features import MarkerMap, feature_points
 from .markers import (
@@ -37,14 +45,10 @@ from .markers import (
     select_reference_frame,
 )
 from .retarget import clone_motion
-from .solve import SOLVERS, _performer_positions, fit_markers, marker_basis
+from .solve import SOLVERS, _basis, _coefficients, _performer_positions, fit_markers
 from .types import Animation, Databank, MarkerTake, Mesh
 
 __all__ = ["Reconstruction", "reconstruct", "align_to_databank"]
-
-#: Frames per block of the host-side glue (float64 temporaries of one block).
-_HOST_BLOCK = 65536
-
 
 class Reconstruction(NamedTuple):
     """Result of :func:`reconstruct`: the animation(s) in linear form plus the solve's record.
@@ -232,7 +236,7 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     Notes
     -----
     Every per-frame stage (normalization, the solve, the solved markers) runs in fixed-size
-    chunks of frames (4096; 256 for the GA), the last one padded with missing frames: any take
+    chunks of frames (4096; 1024 for least squares, 256 for the GA), the last one padded with missing frames: any take
     length reuses the programs compiled for the first take (same databank and options), and
     at most one chunk of solver intermediates is alive at a time. What is kept is linear in
     ``T``: the targets and solved markers ``(T, M, 3)``, the coefficients ``(T, K)`` and the
@@ -345,13 +349,14 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     # one block only)
     motion = np.asarray(norm.motion)
     targets = np.empty((n_frames, len(have), 3), dt)
-    for a in range(0, n_frames, _HOST_BLOCK):
-        b = min(a + _HOST_BLOCK, n_frames)
+    for a in range(0, n_frames, HOST_BLOCK):
+        b = min(a + HOST_BLOCK, n_frames)
         mo = np.where(have[None, :, None], motion[a:b][:, cols], np.nan)
         targets[a:b] = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(dt)
     norm_valid = np.asarray(norm.valid)
     residual, norm_status = norm.residual, device_array(norm.status)
     del norm, motion  # the stabilized markers and the motion are not kept
+    release_memory()  # free heap pages of the stage back to the OS (a long take's peak)
 
     _stage(bar, "solve", n_frames)
     k = databank.n_examples
@@ -392,18 +397,22 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
                           positions=positions, mix=mix, ridge=ridge, symmetry=symmetry)
         ok, fit = np.asarray(res.valid), np.asarray(res.fitness)
         solver_status = np.asarray(res.status, np.int32)
-        basis, coef, names = marker_basis(res, databank.examples - databank.neutral[None],
-                                          databank.neutral)
-        w = np.asarray(coef)
+        basis, names = _basis(res, databank.examples - databank.neutral[None],
+                              databank.neutral)
+        w = _coefficients(res, np.dtype(dt))  # (T, J) host array, written once
         basis_names = databank.example_names + names[k:]
-        feature_basis = np.asarray(marker_basis(res, fp.deltas, fp.neutral, positions)[0])
-        del res, coef
+        feature_basis = np.asarray(_basis(res, fp.deltas, fp.neutral, positions)[0])
+        del res
     valid = norm_valid & ok
-    weights = jax.device_put(np.where(valid[:, None], w, np.zeros((), w.dtype)))
+    if not w.flags.writeable:
+        w = np.array(w)
+    w[~valid] = 0  # in place: no second (T, J) array
+    weights = jax.device_put(w)
     fitness = np.where(valid, fit, np.full((), np.nan, fit.dtype))
     # one status per frame: why normalization failed, else what the solver did
     status = device_array(np.where(norm_valid, solver_status, np.asarray(norm_status, np.int32)))
     del w
+    release_memory()
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
     _stage(bar, "features", n_frames)
@@ -413,8 +422,8 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
         j = feature_basis.shape[0]
         wv = np.asarray(weights)
         solved = np.empty((n_frames,) + feature_basis.shape[1:], dt)
-        for a in range(0, n_frames, _HOST_BLOCK):
-            b = min(a + _HOST_BLOCK, n_frames)
+        for a in range(0, n_frames, HOST_BLOCK):
+            b = min(a + HOST_BLOCK, n_frames)
             solved[a:b] = model[None] + (wv[a:b] @ feature_basis.reshape(j, -1)).reshape(
                 b - a, -1, 3)
         solved = jax.device_put(solved)
@@ -437,6 +446,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)
+    release_memory()
     t_end = time.perf_counter()
     timings = {"normalize": t_norm - t0, "solve": t_solve - t_norm,
                "retarget": t_end - t_solve}

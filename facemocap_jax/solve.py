@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_option, check_positive, device_array, float_array
+from ._checks import HOST_BLOCK, check_option, check_positive, device_array, float_array
 from .blending import ga_blend, lsq_blend
 from .features import FeaturePoints
 from .rbf import rbf_apply, rbf_deform, rbf_fit
@@ -218,13 +218,16 @@ def _linear_solve(deltas, neutral, targets, use, names, *, solver, constraint, k
     for every subset, the solvers' unmasked path when no other value is missing)."""
     dt = neutral.dtype
     d = np.where(use[None, :, None], deltas, 0).astype(dt)
-    tg = np.where(use[None, :, None], targets, neutral[None]).astype(dt)
     nb = neutral
+    q = 0 if pseudo is None else pseudo.shape[1]
+    m = targets.shape[1]
+    tg = np.zeros((targets.shape[0], m + q, 3), dt)  # one (T, M + q, 3) array, no temporaries
+    for a in range(0, targets.shape[0], HOST_BLOCK):
+        tg[a:a + HOST_BLOCK, :m] = np.where(use[None, :, None], targets[a:a + HOST_BLOCK],
+                                            neutral[None])
     if pseudo is not None:
-        q = pseudo.shape[1]
         d = np.concatenate([d, pseudo.astype(dt)], axis=1)
         nb = np.concatenate([neutral, np.zeros((q, 3), dt)])
-        tg = np.concatenate([tg, np.zeros((tg.shape[0], q, 3), dt)], axis=1)
     bank = _tiny_bank(nb, d, names)
     if solver == "ga":
         res = ga_blend(bank, tg, key=key, generations=generations,
@@ -441,10 +444,14 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
             mix = 1.0
     wx, status = _blend_solve(h, t, used, ridge, symmetry)
     wx = np.where(valid[:, None], wx, 0).astype(dt)
-    blend_at = np.einsum("tk,kmj->tmj", wx, ext)
-    d = np.where(used[None, :, None] & valid[:, None, None], _fill(h, t, wx), 0).astype(dt)
-    # the field interpolates d exactly: at a marker the surface is mix * blend + (1 - mix) * d
-    fit = mix * _weights_fitness(blend_at, t, neutral)
+    # per block of frames (the (T, M, 3) temporaries of one block only)
+    d = np.empty(t.shape, dt)
+    fit = np.empty(t.shape[0], dt)
+    for a in range(0, t.shape[0], HOST_BLOCK):
+        b = slice(a, a + HOST_BLOCK)
+        d[b] = np.where(used[None, :, None] & valid[b, None, None], _fill(h, t[b], wx[b]), 0)
+        # the field interpolates d exactly: at a marker the surface is mix * blend + (1 - mix) d
+        fit[b] = mix * _weights_fitness(np.einsum("tk,kmj->tmj", wx[b], ext), t[b], neutral)
     rigid = (wx[:, k:k + 6] - wx[:, k + 6:]) if rigid_fields else None
     return MarkerFit("hybrid", device_array(wx[:, :k]),
                      None if rigid is None else device_array(rigid), device_array(d),
@@ -484,6 +491,36 @@ def marker_basis(fit: MarkerFit, deltas, neutral, positions=None):
         ``K`` empty example slots (for the caller's example names), ``rigid_tx`` ...
         ``rigid_rz``, ``field_<marker index>_<x|y|z>``.
     """
+    basis, names = _basis(fit, deltas, neutral, positions)
+    return basis, device_array(_coefficients(fit, basis.dtype)), names
+
+
+def _coefficients(fit: MarkerFit, dt) -> np.ndarray:
+    """The (T, J) coefficients of :func:`marker_basis` as one writable host array (numpy, so
+    no program depends on the take length; written in place, no per-part temporaries)."""
+    w = np.asarray(fit.weights)
+    if fit.solver != "hybrid":
+        return np.array(w, dt)
+    t, k = w.shape
+    ids = np.flatnonzero(np.asarray(fit.used)) if fit.mix < 1 else np.zeros(0, np.int64)
+    j = k + (6 if fit.rigid is not None else 0) + 3 * len(ids)
+    a = np.asarray(fit.mix, dt)
+    out = np.empty((t, j), dt)
+    np.multiply(a, w, out=out[:, :k], casting="unsafe")
+    c = k
+    if fit.rigid is not None:
+        np.multiply(a, np.asarray(fit.rigid), out=out[:, c:c + 6], casting="unsafe")
+        c += 6
+    if len(ids):
+        disp = np.asarray(fit.displacements)
+        for i, m in enumerate(ids):
+            np.multiply(1 - a, disp[:, m], out=out[:, c + 3 * i: c + 3 * i + 3],
+                        casting="unsafe")
+    return out
+
+
+def _basis(fit: MarkerFit, deltas, neutral, positions=None):
+    """``(basis (J, Q, 3), names)`` of :func:`marker_basis` (no coefficients)."""
     if not isinstance(fit, MarkerFit):
         raise ValueError(f"fit must be a facemocap_jax.MarkerFit, got {type(fit).__name__}")
     k = fit.weights.shape[1]
@@ -492,14 +529,11 @@ def marker_basis(fit: MarkerFit, deltas, neutral, positions=None):
     dt = nq.dtype
     dq = dq.astype(dt)
     if fit.solver != "hybrid":
-        return dq, device_array(np.asarray(fit.weights, dt)), ("",) * k
-    # the coefficients are (T, J): numpy on the host, so no program depends on the take length
-    a = np.asarray(fit.mix, dt)
-    basis, coef, names = [dq], [a * np.asarray(fit.weights, dt)], [""] * k
+        return dq, ("",) * k
+    basis, names = [dq], [""] * k
     if fit.rigid is not None:
         basis.append(_rigid_fields(nq, fit.rigid_center.astype(dt),
                                    jnp.asarray(fit.rigid_scale, dt)))
-        coef.append(a * np.asarray(fit.rigid, dt))
         names += ["rigid_tx", "rigid_ty", "rigid_tz", "rigid_rx", "rigid_ry", "rigid_rz"]
     if fit.mix < 1:
         use = np.asarray(fit.used)
@@ -517,7 +551,5 @@ def marker_basis(fit: MarkerFit, deltas, neutral, positions=None):
         eye = np.eye(3, dtype=dt)
         basis.append(jnp.asarray((card.T[:, None, :, None] * eye[None, :, None, :])
                                  .reshape(3 * l, -1, 3).astype(dt)))
-        coef.append((1 - a) * np.asarray(fit.displacements, dt)[:, ids].reshape(-1, 3 * l))
         names += [f"field_{i}_{ax}" for i in ids for ax in "xyz"]
-    return (jnp.concatenate(basis), device_array(np.concatenate(coef, axis=1).astype(dt)),
-            tuple(names))
+    return jnp.concatenate(basis), tuple(names)

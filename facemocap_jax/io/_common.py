@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -182,14 +183,50 @@ def _atomic_target(path: Path, verify: Callable[[str], None] | None = None) -> I
         yield tmps[0]
 
 
-def _atomic_write_files(items: Sequence[tuple[Path, bytes]]) -> None:
-    """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked."""
+class LazyPart(NamedTuple):
+    """A part of a file made only when it is written (so a writer never holds every part of a
+    large file at once): ``make()`` returns a contiguous array or bytes of ``nbytes`` bytes."""
+
+    nbytes: int
+    make: Callable[[], object]
+
+
+def _part_size(part) -> int:
+    return int(part.nbytes) if hasattr(part, "nbytes") else len(part)
+
+
+def _part_data(part):
+    """The bytes-like data of a part (a :class:`LazyPart` is made now, and its size checked)."""
+    if not isinstance(part, LazyPart):
+        return part
+    data = part.make()
+    if _part_size(data) != part.nbytes:
+        raise RuntimeError(f"a lazily made part has {_part_size(data)} bytes, expected "
+                           f"{part.nbytes}")
+    return data
+
+
+def _nbytes(data) -> int:
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        return memoryview(data).nbytes
+    return sum(_part_size(part) for part in data)
+
+
+def _atomic_write_files(items: Sequence[tuple[Path, object]]) -> None:
+    """Write ``(path, data)`` pairs atomically and together; each temp file's size is checked.
+
+    ``data`` is ``bytes`` or a sequence of parts (bytes, contiguous numpy arrays,
+    :class:`LazyPart`) written one after the other, so a large file is never assembled in
+    memory first.
+    """
     paths = [p for p, _ in items]
-    checks = [partial(_check_size, path=p, expected=len(d)) for p, d in items]
+    checks = [partial(_check_size, path=p, expected=_nbytes(d)) for p, d in items]
     with _atomic_targets(paths, checks) as tmps:
         for tmp, (_, data) in zip(tmps, items):
             with open(tmp, "wb") as fh:
-                fh.write(data)
+                for part in ([data] if isinstance(data, (bytes, bytearray, memoryview))
+                             else data):
+                    fh.write(_part_data(part))
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import json
 import struct
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pygltflib
 
+from .._checks import release_memory
 from .._topology import vertex_normals
 from ..types import Animation
+from ._common import LazyPart, _part_data, _part_size
 
 __all__: list[str] = []
 
@@ -74,17 +77,20 @@ class _Blob:
         self.views: list[dict] = []
         self.accessors: list[dict] = []
 
-    def view(self, data: np.ndarray, target: int | None = None) -> int:
-        raw = np.ascontiguousarray(data).tobytes()
+    def view(self, data, target: int | None = None) -> int:
+        """A buffer view of an array (no copy), or of a :class:`LazyPart` made at write time."""
+        if not isinstance(data, LazyPart):
+            data = np.ascontiguousarray(data).reshape(-1).view(np.uint8)
         pad = (-self.size) % 4
         if pad:
             self.parts.append(b"\0" * pad)
             self.size += pad
-        v = {"buffer": 0, "byteOffset": self.size, "byteLength": len(raw)}
+        n = _part_size(data)
+        v = {"buffer": 0, "byteOffset": self.size, "byteLength": n}
         if target is not None:
             v["target"] = target
-        self.parts.append(raw)
-        self.size += len(raw)
+        self.parts.append(data)
+        self.size += n
         self.views.append(v)
         return len(self.views) - 1
 
@@ -100,14 +106,19 @@ class _Blob:
         self.accessors.append(a)
         return len(self.accessors) - 1
 
-    def data(self) -> bytes:
-        out = b"".join(self.parts)
-        return out + b"\0" * ((-len(out)) % 4)
+    def chunks(self) -> list:
+        """The buffer as a list of parts (bytes and uint8 views of the arrays), 4-byte padded."""
+        return self.parts + [b"\0" * ((-self.size) % 4)]
+
+    @property
+    def nbytes(self) -> int:
+        return self.size + (-self.size) % 4
 
 
 def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
-                  ) -> tuple[dict, bytes]:
-    """The glTF JSON (as a dict) and binary buffer of ``anim``."""
+                  ) -> tuple[dict, list]:
+    """The glTF JSON (as a dict) and binary buffer of ``anim`` (a list of parts, see
+    ``_Blob.chunks``: the arrays are not copied into one bytes object)."""
     from .. import __version__
 
     if anim.n_basis == 0:
@@ -143,16 +154,21 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
         for prefix, arr in tracks:
             if arr is None:
                 continue
-            a = np.asarray(arr, np.float64) * s
+            a = np.asarray(arr)  # a view on the CPU
+
+            def track(m, a=a):  # one marker's held positions in metres (made when written)
+                return _hold(a[:, m].astype(np.float64) * s).astype(np.float32)
+
             for m, mname in enumerate(anim.marker_names):
-                x = a[:, m]
-                ok = np.isfinite(x).all(axis=1)
-                held = _hold(x).astype(np.float32)
-                node = {"name": f"{prefix}:{mname}", "translation": [float(c) for c in held[0]]}
+                ok = np.isfinite(a[:, m]).all(axis=1)
+                first = (a[int(np.argmax(ok)), m].astype(np.float64) * s if ok.any()
+                         else np.zeros(3))
+                node = {"name": f"{prefix}:{mname}",
+                        "translation": [float(np.float32(c)) for c in first]}
                 nodes.append(node)
                 ni = len(nodes) - 1
                 children.append(ni)
-                out = blob.accessor(blob.view(held), t, "VEC3")
+                out = blob.accessor(blob.view(LazyPart(t * 12, partial(track, m))), t, "VEC3")
                 samplers.append({"input": tacc, "output": out, "interpolation": "LINEAR"})
                 channels.append({"sampler": len(samplers) - 1,
                                  "target": {"node": ni, "path": "translation"}})
@@ -185,24 +201,40 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
         "bufferViews": blob.views,
         "buffers": [{"byteLength": 0}],
     }
-    data = blob.data()
-    doc["buffers"][0]["byteLength"] = len(data)
-    return doc, data
+    doc["buffers"][0]["byteLength"] = blob.nbytes
+    return doc, blob.chunks()
 
 
-def glb_bytes(doc: dict, data: bytes) -> bytes:
-    """Pack a glTF JSON dict and its buffer into GLB container bytes (pygltflib)."""
-    g = pygltflib.GLTF2.from_dict(doc)
-    g.set_binary_blob(data)
-    return b"".join(g.save_to_bytes())
+def glb_parts(doc: dict, data: list) -> list:
+    """The GLB container (glTF 2.0 binary: 12-byte header, JSON chunk padded with spaces, BIN
+    chunk) of a glTF JSON dict and its buffer parts, as a list of parts to write in order.
+    The JSON is serialised by pygltflib."""
+    js = pygltflib.GLTF2.from_dict(doc).gltf_to_json(separators=(",", ":"), indent=None)
+    js = js.encode("utf-8")
+    js += b" " * ((-len(js)) % 4)
+    n_bin = sum(_part_size(p) for p in data)
+    total = 12 + 8 + len(js) + 8 + n_bin
+    if total >= 2**32:
+        raise ValueError(f"a GLB file holds at most 4 GiB (its lengths are 32-bit), this "
+                         f"animation needs {total / 2**30:.1f} GiB: save it as .gltf (+ .bin) "
+                         f"or .npz")
+    head = struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON")
+    return [head, js, struct.pack("<I4s", n_bin, b"BIN\0"), *data]
+
+
+def glb_bytes(doc: dict, data: list) -> bytes:
+    """GLB container bytes of a glTF JSON dict and its buffer parts (in memory)."""
+    return b"".join(bytes(_part_data(p)) for p in glb_parts(doc, data))
 
 
 def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True) -> None:
     """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``) with
-    ``write_files([(path, bytes), ...])`` (atomic: the pair is replaced together)."""
+    ``write_files([(path, parts), ...])`` (atomic: the pair is replaced together; the parts are
+    written one after the other, never joined in memory)."""
+    release_memory()
     doc, data = gltf_document(anim, markers=markers)
     if path.suffix.lower() == ".glb":
-        write_files([(path, glb_bytes(doc, data))])
+        write_files([(path, glb_parts(doc, data))])
         return
     bin_path = path.with_suffix(".bin")
     doc["buffers"][0]["uri"] = bin_path.name
