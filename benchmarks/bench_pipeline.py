@@ -12,10 +12,13 @@ face as is (6,706 vertices), ``solver="lsq"`` only.
 
 Rows and targets (issue 11):
 - ``reconstruct -> coefs``: normalize + align + solve + the Animation, ``solver="lsq"``
-  (convex) and ``"ga"`` (paper settings): >= 20,000 frames/s end to end.
-- ``reconstruct -> dense``: the same plus ``anim.frames()`` (float32 numpy): within 3x of
-  writing the output at the machine's copy rate (``np.copyto`` of an array of the output's
-  size into another, both already touched, measured in the same run), i.e. ratio >= 0.33.
+  (convex), ``"ga"`` (paper settings) and ``"hybrid"`` (the default, its cross-validation
+  included): >= 20,000 frames/s end to end.
+- ``reconstruct -> dense``: the same plus ``anim.frames()`` (float32 numpy), lsq (J = K basis
+  elements) and hybrid (J = K + 6 + 3 x markers): within 3x of writing the output at the
+  machine's copy rate (``np.copyto`` of an array of the output's size into another, both
+  already touched, measured in the same run), i.e. ratio >= 0.33; the note gives the ratio to
+  a copy into a new array as well (first-touch page faults included, as for any new output).
 - ``Animation.frames()``: the dense product alone against numpy's ``neutral + W @ B`` (max_err
   = largest vertex difference, cm).
 - ``save_animation``: GLB, npz (linear) and npz dense (streamed), each against writing the
@@ -107,6 +110,19 @@ def _timed(fn, repeat):
     return first, statistics.median(times), out
 
 
+def fresh_copy_ms(shape, repeat=5) -> float:
+    """Median ms of ``src.copy()`` (a new float32 array of ``shape``: its pages are touched for
+    the first time, as any function returning a new array must)."""
+    src = np.ones(shape, np.float32)
+    times = []
+    for _ in range(repeat + 1):
+        t0 = time.perf_counter()
+        dst = src.copy()
+        times.append((time.perf_counter() - t0) * 1e3)
+        del dst
+    return statistics.median(times[1:])
+
+
 def copy_ms(shape, repeat=5) -> float:
     """Median ms of ``np.copyto`` between two touched float32 arrays of ``shape``."""
     src = np.ones(shape, np.float32)
@@ -120,8 +136,9 @@ def copy_ms(shape, repeat=5) -> float:
 
 
 def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
-                     solvers=("lsq", "ga")) -> list[dict]:
-    """reconstruct -> coefficients (lsq, ga) and -> dense (lsq) rows, with the copy-rate row."""
+                     solvers=("lsq", "ga", "hybrid"), dense_solvers=("lsq", "hybrid")
+                     ) -> list[dict]:
+    """reconstruct -> coefficients and -> dense rows per solver, with the copy-rate row."""
     kw = kw or {}
     n, v = take.n_frames, bank.n_vertices
     case = f"T={n} M={take.n_markers} V={v} K={bank.n_examples}"
@@ -145,10 +162,16 @@ def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
     # dense: reconstruct + frames(), float32 numpy
     size_mb = n * v * 3 * 4 / 1e6
     cp = copy_ms((n, v, 3))
-    first, ms, (r, _) = _timed(lambda: (lambda r: (r, r.animation.frames()))(rec("lsq")), rep)
-    out.append(row("reconstruct lsq -> dense", case, first, ms, "numpy copy of output", cp,
-                   target=1 / 3, target_text="<=3x copy",
-                   note=f"{size_mb:.0f} MB float32 output{dn}"))
+    cp_new = fresh_copy_ms((n, v, 3))
+    for solver in dense_solvers:
+        first, ms, (r, _) = _timed(lambda s=solver: (lambda r: (r, r.animation.frames()))(rec(s)),
+                                   rep)
+        j = r.animation.n_basis
+        out.append(row(f"reconstruct {solver} -> dense", case, first, ms, "numpy copy of output",
+                       cp, target=1 / 3, target_text="<=3x copy",
+                       note=f"{size_mb:.0f} MB float32 output, J={j}; {ms / cp_new:.1f}x a copy "
+                       f"into a new array ({cp_new:.0f} ms){dn}"))
+    r = rec("lsq")
     anim = r.animation
     w = np.asarray(anim.coefficients, np.float32)
     basis = np.asarray(anim.basis, np.float32).reshape(anim.n_basis, -1)
@@ -162,7 +185,8 @@ def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
     out.append(row("Animation.frames()", case, c_fr, ms_fr, "numpy W@B + neutral", ms_ref,
                    float(np.abs(frames - ref).max()), note="the dense product alone"))
     out.append(row("machine copy rate", f"{n}x{v}x3 float32", 0.0, cp,
-                   note=f"{2 * size_mb / cp:.1f} GB/s read+write ({size_mb:.0f} MB)"))
+                   note=f"{2 * size_mb / cp:.1f} GB/s read+write ({size_mb:.0f} MB, both "
+                   f"arrays touched); into a new array {cp_new:.0f} ms"))
     return out
 
 
@@ -204,12 +228,15 @@ def evaluate_rows(bank, take) -> list[dict]:
         note("evaluate row skipped: fm.evaluate is not in this checkout")
         return []
     try:
-        first, ms, _ = _timed(lambda: ev(take, bank), 1)
+        first, ms, res = _timed(lambda: ev(take, bank, key=jax.random.key(0)), 1)
     except Exception as err:  # the API is another helper's; report, do not fail the run
         note(f"evaluate row skipped: fm.evaluate(take, databank) raised {type(err).__name__}: "
              f"{err}")
         return []
-    return [row("evaluate (one take)", f"T={take.n_frames} M={take.n_markers}", first, ms)]
+    extra = "; held-out RMS mm: " + ", ".join(f"{m} {v['rms_mm']:.2f}"
+                                               for m, v in res.summary().items())
+    return [row("evaluate (one take)", f"T={take.n_frames} M={take.n_markers}", first, ms,
+                note=f"every method, 5 marker folds (first call {first:.1f} s){extra}")]
 
 
 def device_rows(devices, *, quick=False) -> list[dict]:
@@ -240,7 +267,9 @@ def rows(quick: bool = False, *, devices=None) -> list[dict]:
     take = take41(n)
     note(f"pipeline bank: {what}, K={bank.n_examples}; take {n} x {take.n_markers} markers "
          f"(synthetic, tiled)")
-    out = reconstruct_rows(bank, take, quick=quick, solvers=("lsq",) if quick else ("lsq", "ga"))
+    out = reconstruct_rows(bank, take, quick=quick,
+                           solvers=("lsq",) if quick else ("lsq", "ga", "hybrid"),
+                           dense_solvers=("lsq",) if quick else ("lsq", "hybrid"))
     rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
     out += save_rows(rec.animation, quick=quick)
     out += evaluate_rows(bank, take)
@@ -256,7 +285,8 @@ def _worker_devices(quick: bool) -> None:
     bank, _ = pipeline_bank(quick)
     take = take41(200 if quick else 1000)
     kw, dn = _devices_kw()
-    rs = reconstruct_rows(bank, take, quick=quick, devices_note=dn, kw=kw, solvers=("lsq",))
+    rs = reconstruct_rows(bank, take, quick=quick, devices_note=dn, kw=kw, solvers=("lsq",),
+                          dense_solvers=("lsq",))
     print(json.dumps(rs))
 
 

@@ -208,9 +208,9 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
 def glb_parts(doc: dict, data: list) -> list:
     """The GLB container (glTF 2.0 binary: 12-byte header, JSON chunk padded with spaces, BIN
     chunk) of a glTF JSON dict and its buffer parts, as a list of parts to write in order.
-    The JSON is serialised by pygltflib."""
-    js = pygltflib.GLTF2.from_dict(doc).gltf_to_json(separators=(",", ":"), indent=None)
-    js = js.encode("utf-8")
+    The dict is plain JSON (``json.dumps``: pygltflib's dataclass round trip took 0.36 s of a
+    0.47 s save of a 1,000-frame take)."""
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     js += b" " * ((-len(js)) % 4)
     n_bin = sum(_part_size(p) for p in data)
     total = 12 + 8 + len(js) + 8 + n_bin
@@ -239,7 +239,7 @@ def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True
     bin_path = path.with_suffix(".bin")
     doc["buffers"][0]["uri"] = bin_path.name
     write_files([(bin_path, data),
-                 (path, pygltflib.GLTF2.from_dict(doc).to_json(indent=1).encode())])
+                 (path, json.dumps(doc, indent=1).encode("utf-8"))])
 
 
 # ----------------------------------------------------------------------------------------------
