@@ -74,10 +74,13 @@ def _npz_dense(anim: Animation, fh, chunk: int, progress) -> None:
             np.lib.format.write_array_header_1_0(
                 ent, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
                       "fortran_order": False, "shape": (t, v, 3)})
+            valid = small["valid"]
             for a, block in anim.iter_frames(chunk_size=chunk):
-                ok = np.asarray(anim.valid[a:a + block.shape[0]])
-                block = np.where(ok[:, None, None], block, np.nan).astype(np.float32)
-                ent.write(np.ascontiguousarray(block).tobytes())
+                ok = valid[a:a + block.shape[0]]
+                if not ok.all():
+                    block = np.where(ok[:, None, None], block, np.nan)
+                block = np.ascontiguousarray(block, np.float32)
+                ent.write(memoryview(block).cast("B"))  # the chunk's bytes, not a copy
                 if progress is not None:
                     progress(block.shape[0])
         for name, arr in small.items():
