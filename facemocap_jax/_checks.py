@@ -39,20 +39,31 @@ HOST_BLOCK = 65536
 
 
 def point_distances(x, center) -> np.ndarray:
-    """(T, M) float32 distances of the points ``x`` (T, M, 3) from ``center`` (3,), computed in
-    float64 one block of ``HOST_BLOCK`` frames at a time (no (T, M, 3) float64 temporary of a
-    long take). NaN where a point has NaN; distances beyond float32 are clipped to its largest
-    value (finite points give finite distances)."""
+    """(T, M) float32 distances of the points ``x`` (T, M, 3) from ``center`` (3,), in ``x``'s
+    float precision (at least float32) one block of ``HOST_BLOCK`` frames at a time (no
+    (T, M, 3) temporary of a long take). NaN where a point has NaN; a distance beyond float32
+    (or whose square overflows) is float32's largest value, so finite points give finite
+    distances."""
     x = np.asarray(x)
-    c = np.asarray(center, np.float64)
+    dt = np.result_type(x.dtype, np.float32)
+    c = np.asarray(center, dt)
     out = np.empty(x.shape[:-1], np.float32)
     big = float(np.finfo(np.float32).max)
     with np.errstate(invalid="ignore", over="ignore"):
         for a in range(0, x.shape[0], HOST_BLOCK):
-            blk = x[a:a + HOST_BLOCK].astype(np.float64) - c
-            out[a:a + HOST_BLOCK] = np.minimum(np.sqrt(np.einsum("...i,...i->...", blk, blk)),
-                                               big)
+            blk = x[a:a + HOST_BLOCK]
+            sq = np.square(blk[..., 0] - c[0])  # per coordinate: 3x faster than a reduction
+            sq += np.square(blk[..., 1] - c[1])  # over a last axis of length 3
+            sq += np.square(blk[..., 2] - c[2])
+            out[a:a + HOST_BLOCK] = np.minimum(np.sqrt(sq), big)
     return out
+
+
+def finite_points(x) -> np.ndarray:
+    """(...) True where the point ``x[..., :]`` (last axis 3) is finite in all coordinates
+    (7x faster than ``np.isfinite(x).all(-1)``, a reduction over a length-3 axis)."""
+    f = np.isfinite(np.asarray(x))
+    return f[..., 0] & f[..., 1] & f[..., 2]
 
 
 def release_memory() -> None:

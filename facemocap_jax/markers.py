@@ -32,6 +32,7 @@ from ._checks import (
     check_option,
     check_positive,
     check_shape,
+    finite_points,
     float_array,
     is_concrete,
     point_distances,
@@ -462,8 +463,11 @@ def implausible_samples(positions) -> np.ndarray:
     """(T, M) True where a marker sample is implausibly far from the rest of the take.
 
     A sample is implausible when its distance from the take's median position exceeds
-    ``IMPLAUSIBLE_EXTENT`` times the 90th percentile of all samples' distances from it (plus
-    one unit), e.g. ``1e30`` written for a gap. :func:`normalize_markers` (and so
+    ``IMPLAUSIBLE_EXTENT`` times the 90th percentile of the samples' distances from it (plus
+    one unit), e.g. ``1e30`` written for a gap. The median and the percentile are taken over
+    at most ``_ROBUST_FRAMES`` evenly spaced frames of a long take (robust statistics of a
+    100x gate: a subsample estimates them as well as the whole take, at a fraction of the
+    cost); every sample is tested. :func:`normalize_markers` (and so
     :func:`~facemocap_jax.reconstruct`) treats such samples as missing; the take report counts
     them.
 
@@ -477,14 +481,21 @@ def implausible_samples(positions) -> np.ndarray:
     (T, M) bool numpy array
     """
     x = np.asarray(positions)
-    ok = np.isfinite(x).all(-1)
+    ok = finite_points(x)
     if not ok.any():
         return np.zeros(x.shape[:2], bool)
-    # per coordinate (no (T, M, 3) float64 copy of a long take)
-    c = np.array([np.median(x[..., j][ok].astype(np.float64)) for j in range(3)])
-    d = point_distances(x, c)
-    extent = float(np.percentile(d[ok], 90))
-    return ok & (d > IMPLAUSIBLE_EXTENT * extent + 1.0)
+    step = max(1, -(-x.shape[0] // _ROBUST_FRAMES))
+    xs, oks = x[::step], ok[::step]
+    if not oks.any():  # the frames with data fell between the samples
+        xs, oks = x, ok
+    pts = xs[oks].astype(np.float64)
+    c = np.median(pts, axis=0)
+    extent = float(np.percentile(point_distances(pts[None], c)[0], 90))
+    return ok & (point_distances(x, c) > IMPLAUSIBLE_EXTENT * extent + 1.0)
+
+
+#: Frames of a take that :func:`implausible_samples` takes its median and percentile over.
+_ROBUST_FRAMES = 2048
 
 
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
