@@ -66,8 +66,10 @@ def finite_points(x) -> np.ndarray:
     return f[..., 0] & f[..., 1] & f[..., 2]
 
 
-def release_memory() -> None:
-    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``; nothing elsewhere).
+def release_memory(n_frames: int) -> None:
+    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``; nothing elsewhere),
+    for takes of at least ``TRIM_FRAMES`` frames (a trim costs ~4 ms: 13 ms of a 71 ms
+    1,000-frame reconstruction when it ran for every take).
 
     The per-chunk buffers of a long take are below glibc's mmap threshold, so after a stage
     they sit free but resident in the heap arenas; trimming between the stages of a long take
@@ -75,6 +77,8 @@ def release_memory() -> None:
     300,000-frame hybrid reconstruction to GLB). Costs milliseconds.
     """
     global _LIBC
+    if n_frames < TRIM_FRAMES:
+        return
     if _LIBC is None:
         try:
             import ctypes
@@ -87,6 +91,8 @@ def release_memory() -> None:
 
 
 _LIBC = None
+#: Takes shorter than this are not worth a heap trim (see :func:`release_memory`).
+TRIM_FRAMES = 20_000
 
 
 def _shape_str(shape: Sequence) -> str:

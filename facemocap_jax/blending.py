@@ -325,9 +325,12 @@ def blend_fitness(databank: Databank, weights, targets) -> Float[Array, ...]:
 # ----------------------------------------------------------------------------------------------
 # genetic algorithm
 
-#: Frames per GA chunk: every take runs in chunks of this size (the fastest per frame on the CPU,
-#: where larger chunks fall out of cache), so padding and chunking never change a bit.
-_GA_CHUNK = 256
+#: Frames per GA chunk: every take runs in chunks of this size, so padding and chunking never
+#: change a bit. The fastest per frame on this 2-core CPU (paper settings, K=25, 8,000 frames:
+#: 33.6k frames/s in chunks of 256, 38.7k in 512, 48.0k in 1024, 42.8k in 2048; the 70
+#: generations are a loop of small ops whose dispatch a larger chunk amortises until it falls
+#: out of cache).
+_GA_CHUNK = 1024
 
 
 def _maybe_nonzero(value, arr, name) -> bool:
@@ -415,6 +418,8 @@ def _ga_impl(offset, databank, pop0, key_data, mutation_scale, min_markers, t, p
     best_w = jnp.take_along_axis(pop, best[:, None, None], axis=1)[:, 0]
     best_f = jnp.take_along_axis(fit, best[:, None], axis=1)[:, 0]
 
+    rows = jnp.arange(tt, dtype=jnp.int32)[:, None]  # (T, 1) frame of each child
+
     def step(carry, xs):
         pop, fit, best_w, best_f = carry
         ix, a, zz = xs  # (T, n, ts), (T, n), (T, n, K|0)
@@ -434,14 +439,11 @@ def _ga_impl(offset, databank, pop0, key_data, mutation_scale, min_markers, t, p
         if mutation:
             child = project(child + mutation_scale * zz, constraint)
         cf = sse(child)  # (T, n)
-        loser = ranked[2]  # (T, n)
-        onehot = loser[..., None] == jnp.arange(p, dtype=jnp.int32)[None, None]  # (T, n, P)
-        hit = onehot.any(axis=1)  # (T, P)
-        src = jnp.argmax(onehot, axis=1)  # (T, P) which child goes there
-        new_w = jnp.take_along_axis(child, src[..., None], axis=1)
-        new_f = jnp.take_along_axis(cf, src, axis=1)
-        pop = jnp.where(hit[..., None], new_w, pop)
-        fit = jnp.where(hit, new_f, fit)
+        loser = ranked[2]  # (T, n), distinct within a frame (disjoint tournaments)
+        # the children replace the losers in place (a scatter of T n rows, not a rewrite of
+        # the (T, P, K) population every generation)
+        pop = pop.at[rows, loser].set(child, unique_indices=True)
+        fit = fit.at[rows, loser].set(cf, unique_indices=True)
         cb = jnp.argmin(cf, axis=-1)
         cbf = jnp.take_along_axis(cf, cb[:, None], axis=1)[:, 0]
         cbw = jnp.take_along_axis(child, cb[:, None, None], axis=1)[:, 0]
@@ -490,7 +492,7 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         Keyword-only PRNG key. Frame ``t`` of a (T, M, 3) call uses
         ``jax.random.fold_in(key, t)``; a single (M, 3) frame uses ``key`` itself. The same key
         gives the same answer, bit for bit, however the take is padded or chunked: frames run in
-        chunks of 256 (the last one padded with missing frames), so any take length reuses one
+        chunks of 1024 (the last one padded with missing frames), so any take length reuses one
         compilation.
     generations : int
         Number of generations (each evaluates ``offspring_per_generation`` children).

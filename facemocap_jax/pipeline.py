@@ -236,8 +236,8 @@ def reconstruct(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = 
     Notes
     -----
     Every per-frame stage (normalization, the solve, the solved markers) runs in fixed-size
-    chunks of frames (4096; 1024 for least squares, 256 for the GA), the last one padded with missing frames: any take
-    length reuses the programs compiled for the first take (same databank and options), and
+    chunks of frames (4096; 1024 for the solvers), the last one padded with missing frames: any
+    take length reuses the programs compiled for the first take (same databank and options), and
     at most one chunk of solver intermediates is alive at a time. What is kept is linear in
     ``T``: the targets and solved markers ``(T, M, 3)``, the coefficients ``(T, K)`` and the
     per-frame records (a 1-hour take at 120 Hz with 41 markers stays under 2 GB; see
@@ -356,7 +356,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     norm_valid = np.asarray(norm.valid)
     residual, norm_status = norm.residual, device_array(norm.status)
     del norm, motion  # the stabilized markers and the motion are not kept
-    release_memory()  # free heap pages of the stage back to the OS (a long take's peak)
+    release_memory(n_frames)  # free heap pages of the stage back to the OS (a long take's peak)
 
     _stage(bar, "solve", n_frames)
     k = databank.n_examples
@@ -412,7 +412,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     # one status per frame: why normalization failed, else what the solver did
     status = device_array(np.where(norm_valid, solver_status, np.asarray(norm_status, np.int32)))
     del w
-    release_memory()
+    release_memory(n_frames)
     jax.block_until_ready(weights)
     t_solve = time.perf_counter()
     _stage(bar, "features", n_frames)
@@ -446,7 +446,7 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
         performer = anim.with_basis(performer_neutral.vertices,
                                     cloned - performer_neutral.vertices[None],
                                     faces=performer_neutral.faces)
-    release_memory()
+    release_memory(n_frames)
     t_end = time.perf_counter()
     timings = {"normalize": t_norm - t0, "solve": t_solve - t_norm,
                "retarget": t_end - t_solve}

@@ -116,13 +116,13 @@ def test_lsq_padded_and_chunked_equal_whole(bank, n):
 
 
 def test_ga_identical_bit_for_bit_across_chunks(bank):
-    n = 700  # three GA chunks (256 frames), the last one padded
+    n = 2100  # three GA chunks (1024 frames), the last one padded
     t = targets_for(bank, n, seed=3)
     key = jax.random.key(7)
     for kw in ({}, {"constraint": "box", "mutation_scale": 0.05,
                     "offspring_per_generation": 3, "generations": 40}):
         whole = fm.ga_blend(bank, t, key=key, **kw)
-        for stop in (1, 100, 256, 300, 513):  # prefixes padded to other sizes
+        for stop in (1, 100, 1024, 1100, 2049):  # prefixes padded to other sizes
             part = fm.ga_blend(bank, t[:stop], key=key, **kw)
             # the search (draws, selections, weights) is identical bit for bit; the fitness
             # GEMM may round differently by one ulp at another batch shape on the CPU

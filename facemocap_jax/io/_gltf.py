@@ -231,7 +231,7 @@ def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True
     """Write ``.glb`` (one file) or ``.gltf`` (JSON + ``<stem>.bin``) with
     ``write_files([(path, parts), ...])`` (atomic: the pair is replaced together; the parts are
     written one after the other, never joined in memory)."""
-    release_memory()
+    release_memory(anim.n_frames)
     doc, data = gltf_document(anim, markers=markers)
     if path.suffix.lower() == ".glb":
         write_files([(path, glb_parts(doc, data))])
