@@ -420,7 +420,7 @@ def _screen(h, g, lo, hi, a, v0, *, use_eq, iterations):
         zn = jnp.clip(xr + u, lo, hi)
         return zn, u + xr - zn
 
-    z, _ = jax.lax.fori_loop(0, iterations, admm, (v0, jnp.zeros_like(v0)))
+    z, _ = jax.lax.fori_loop(0, iterations, admm, (v0, jnp.zeros_like(v0)), unroll=4)
     return z
 
 
