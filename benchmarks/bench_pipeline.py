@@ -163,9 +163,10 @@ def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
     size_mb = n * v * 3 * 4 / 1e6
     cp = copy_ms((n, v, 3))
     cp_new = fresh_copy_ms((n, v, 3))
+    fkw = {"devices": kw["devices"]} if "devices" in kw else {}  # sharded dense product
     for solver in dense_solvers:
-        first, ms, (r, _) = _timed(lambda s=solver: (lambda r: (r, r.animation.frames()))(rec(s)),
-                                   rep)
+        first, ms, (r, _) = _timed(
+            lambda s=solver: (lambda r: (r, r.animation.frames(**fkw)))(rec(s)), rep)
         j = r.animation.n_basis
         out.append(row(f"reconstruct {solver} -> dense", case, first, ms, "numpy copy of output",
                        cp, target=1 / 3, target_text="<=3x copy",
@@ -180,10 +181,12 @@ def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
     def gemm():
         return (w @ basis).reshape(n, v, 3) + neutral[None]
 
-    c_fr, ms_fr, frames = _timed(anim.frames, rep)
+    c_fr, ms_fr, frames = _timed(lambda: anim.frames(**fkw), rep)
     ms_ref, ref = _timed(gemm, rep)[1:]
     out.append(row("Animation.frames()", case, c_fr, ms_fr, "numpy W@B + neutral", ms_ref,
-                   float(np.abs(frames - ref).max()), note="the dense product alone"))
+                   float(np.abs(frames - ref).max()),
+                   note="the dense product alone" + (" (XLA, sharded over the devices)" if fkw
+                                                     else " (host BLAS into the output)")))
     out.append(row("machine copy rate", f"{n}x{v}x3 float32", 0.0, cp,
                    note=f"{2 * size_mb / cp:.1f} GB/s read+write ({size_mb:.0f} MB, both "
                    f"arrays touched); into a new array {cp_new:.0f} ms"))
