@@ -60,7 +60,12 @@ def run(argv=None) -> int:
                     help="where to write the JSON (default benchmarks/results/<machine>-<date>"
                     ".json)")
     ap.add_argument("--machine", default=None, help="machine name in the JSON file name")
+    ap.add_argument("--markdown", default=None, metavar="RESULTS.json",
+                    help="print the rows of a results file as a Markdown table and exit")
     a = ap.parse_args(argv)
+    if a.markdown:
+        print(_harness.markdown_table(json.loads(Path(a.markdown).read_text())["rows"]))
+        return 0
     stages = STAGES if a.only is None else tuple(s.strip() for s in a.only.split(","))
     bad = [s for s in stages if s not in STAGES]
     if bad:

@@ -213,6 +213,25 @@ def format_table(rows) -> str:
     return "\n".join(lines)
 
 
+def markdown_table(rows) -> str:
+    """The rows as a Markdown table (for docs/scaling.md: ``python -m benchmarks --markdown
+    RESULTS.json``)."""
+
+    def num(v, fmt):
+        return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+    lines = ["| stage | case | dtype | compile s | ours ms | reference | ref ms | ratio | target "
+             "| met | max err | note |", "|---|---|---|---:|---:|---|---:|---:|---|---|---:|---|"]
+    for r in rows:
+        met = "" if r.get("met") is None else ("met" if r["met"] else "**missed**")
+        lines.append(" | ".join([
+            f"| {r['stage']}", r["case"], r.get("dtype", ""), num(r.get("compile_s"), ".2f"),
+            num(r.get("ours_ms"), ".1f"), r.get("reference") or "", num(r.get("ref_ms"), ".1f"),
+            num(r.get("ratio"), ".2f"), r.get("target_text") or "", met,
+            num(r.get("max_err"), ".1e"), (r.get("note") or "").replace("|", "/")]) + " |")
+    return "\n".join(lines)
+
+
 def print_table(rows, *, modules=None, notes=True) -> None:
     """The header line, the table and (optionally) the collected notes, on stdout."""
     header(modules)
