@@ -710,9 +710,10 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         ADMM iterations for ``temporal_smoothness > 0`` with ``"convex"``, ``"box"``, ``"nonneg"``.
     screen_iterations : int >= 0, optional
         ADMM screening iterations of the bounded solvers (speed only: every frame's result is
-        an exact KKT point either way); 0 runs the exact active-set method alone. Default 300
-        for ``"convex"`` (the sum constraint settles slower: on the ICT shapes53 bank 49% of
-        frames pass the screening after 300 iterations, 16% after 100) and 100 otherwise.
+        an exact KKT point either way); 0 runs the exact active-set method alone. Default
+        ``max(100, 4 K)`` for ``"convex"`` (the sum constraint settles slower on larger banks:
+        1,000 noisy ICT frames took 38 / 58 ms with 100 / 300 iterations at K=25, 293 / 240 ms
+        at K=53) and 100 otherwise.
     devices : int or sequence of jax.Device, optional
         Shard the frames over these devices (a count of local devices, or the devices); equal
         to the one-device result to float tolerance. Not with ``temporal_smoothness``. See
@@ -753,7 +754,7 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
                          "(M, 3)")
     admm_iterations = check_positive(admm_iterations, "admm_iterations", integer=True)
     if screen_iterations is None:
-        screen_iterations = 300 if constraint == "convex" else 100
+        screen_iterations = max(100, 4 * k) if constraint == "convex" else 100
     screen_iterations = check_positive(screen_iterations, "screen_iterations", integer=True,
                                        allow_zero=True)
     if smooth and (devices is not None or mesh is not None):

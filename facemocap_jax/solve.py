@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import frame_policy
 from ._checks import HOST_BLOCK, check_option, check_positive, device_array, float_array
 from .blending import ga_blend, lsq_blend
 from .features import FeaturePoints
@@ -435,10 +436,13 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
         good = np.flatnonzero(valid)
         frames = good[np.unique(np.linspace(0, len(good) - 1, min(cv_frames, len(good)))
                                 .round().astype(int))] if len(good) else np.arange(1)
-        cv = _hybrid_cv(h, t[frames], used, cv_folds,
-                        RIDGE_GRID if ridge is None else (ridge,),
-                        (SYMMETRY_GRID if h.pairs else (0.0,)) if symmetry is None
-                        else (symmetry,), mix)
+        # at most cv_frames frames: one bucket (no full 1024-frame chunks from reconstruct's
+        # fixed policy, which made every cross-validation solve 10x the work)
+        with frame_policy(fixed=False):
+            cv = _hybrid_cv(h, t[frames], used, cv_folds,
+                            RIDGE_GRID if ridge is None else (ridge,),
+                            (SYMMETRY_GRID if h.pairs else (0.0,)) if symmetry is None
+                            else (symmetry,), mix)
         (ridge, symmetry), (mix, _) = min(cv.items(), key=lambda kv: kv[1][1])
         if mix > 0.99:  # the blend alone explains the markers: no field in the result
             mix = 1.0
