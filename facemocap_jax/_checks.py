@@ -8,7 +8,7 @@ the kernels use masks or ``eqx.error_if`` instead.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,13 @@ def device_array(x, dtype=None) -> jax.Array:
 HOST_BLOCK = 65536
 
 
+def host_blocks(n: int) -> Iterator[slice]:
+    """Slices of ``HOST_BLOCK`` frames covering ``range(n)``: host-side work on a long take
+    holds the temporaries of one block only."""
+    for a in range(0, n, HOST_BLOCK):
+        yield slice(a, min(a + HOST_BLOCK, n))
+
+
 def point_distances(x, center) -> np.ndarray:
     """(T, M) float32 distances of the points ``x`` (T, M, 3) from ``center`` (3,), in ``x``'s
     float precision (at least float32) one block of ``HOST_BLOCK`` frames at a time (no
@@ -50,12 +57,12 @@ def point_distances(x, center) -> np.ndarray:
     out = np.empty(x.shape[:-1], np.float32)
     big = float(np.finfo(np.float32).max)
     with np.errstate(invalid="ignore", over="ignore"):
-        for a in range(0, x.shape[0], HOST_BLOCK):
-            blk = x[a:a + HOST_BLOCK]
+        for b in host_blocks(x.shape[0]):
+            blk = x[b]
             sq = np.square(blk[..., 0] - c[0])  # per coordinate: 3x faster than a reduction
             sq += np.square(blk[..., 1] - c[1])  # over a last axis of length 3
             sq += np.square(blk[..., 2] - c[2])
-            out[a:a + HOST_BLOCK] = np.minimum(np.sqrt(sq), big)
+            out[b] = np.minimum(np.sqrt(sq), big)
     return out
 
 
@@ -74,7 +81,7 @@ def release_memory(n_frames: int) -> None:
     The per-chunk buffers of a long take are below glibc's mmap threshold, so after a stage
     they sit free but resident in the heap arenas; trimming between the stages of a long take
     keeps its peak resident set near what is alive (measured: 1.66 -> 1.38 GB peak for a
-    300,000-frame hybrid reconstruction to GLB). Costs milliseconds.
+    300,000-frame hybrid reconstruction to GLB).
     """
     global _LIBC
     if n_frames < TRIM_FRAMES:

@@ -56,6 +56,9 @@ METHODS: dict[str, dict | None] = {
     "hybrid": {"solver": "hybrid"},
 }
 
+#: The baselines computed directly (always evaluated).
+_BASELINES = {name: None for name, opts in METHODS.items() if opts is None}
+
 #: The methods of :func:`evaluate` by default (``"lsq convex"``, the slowest, on request).
 DEFAULT_METHODS: tuple[str, ...] = ("zero", "rbf", "rbf (marker positions)", "ga (paper)",
                                     "lsq box", "hybrid")
@@ -340,7 +343,7 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     if methods is None:
         methods = {m: METHODS[m] for m in DEFAULT_METHODS}
     elif isinstance(methods, Mapping):
-        methods = {"zero": None, "rbf": None, "rbf (marker positions)": None} | dict(methods)
+        methods = _BASELINES | dict(methods)
     else:
         if isinstance(methods, str):
             raise ValueError(f"methods must be a sequence of names or a mapping, got the string "
@@ -349,13 +352,12 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         if unknown:
             raise ValueError(f"methods must be names of METHODS {list(METHODS)} (or a mapping "
                              f"name -> fit_markers options), got {unknown}")
-        methods = {"zero": None, "rbf": None, "rbf (marker positions)": None} | {
-            m: METHODS[m] for m in methods}
+        methods = _BASELINES | {m: METHODS[m] for m in methods}
     for name, opts in methods.items():
         if opts is not None and not isinstance(opts, Mapping):
             raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got "
                              f"{opts!r}")
-        if opts is None and name not in ("zero", "rbf", "rbf (marker positions)"):
+        if opts is None and name not in _BASELINES:
             raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got None")
         if opts is not None and opts.get("solver", "hybrid") == "ga" and key is None:
             raise ValueError(f"key must be a jax PRNG key: method {name!r} uses solver='ga'")

@@ -85,6 +85,9 @@ class NormalizedTake(NamedTuple):
         Frame rate of the take.
     reference_frame : int
         Index of the reference frame.
+    implausible_samples : int
+        Marker samples treated as missing because they were implausibly far from the take
+        (:func:`implausible_samples`, e.g. 1e30 written for a gap); 0 under ``jit``.
     """
 
     stabilized: Float[Array, "T M 3"]
@@ -97,6 +100,7 @@ class NormalizedTake(NamedTuple):
     names: tuple[str, ...]
     rate: float
     reference_frame: int
+    implausible_samples: int = 0
 
     def motion_take(self) -> MarkerTake:
         """The motion as a :class:`MarkerTake` (same names and rate)."""
@@ -575,9 +579,11 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     if not 0 <= ref < T:
         raise ValueError(f"reference_frame must be in [0, {T}), got {ref}")
     pos = take.positions
+    n_far = 0
     if is_concrete(pos):
         far = implausible_samples(np.asarray(pos))
-        if far.any():  # e.g. 1e30 from a broken writer: a missing sample, never a position
+        n_far = int(far.sum())
+        if n_far:  # e.g. 1e30 from a broken writer: a missing sample, never a position
             pos = np.where(far[..., None], np.nan, np.asarray(pos)).astype(np.asarray(pos).dtype)
         ref_pts = np.asarray(pos)[ref]
         ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
@@ -605,7 +611,8 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
             out[i] = jax.device_put(out[i])
     else:
         out = (y, y - y[ref][None], R, t, ok, res, status)
-    return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref)
+    return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref,
+                          implausible_samples=n_far)
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,12 +26,12 @@ import numpy as np
 from . import mpeg4
 from ._batching import frame_mesh, frame_policy
 from ._checks import (
-    HOST_BLOCK,
     check_option,
     check_positive,
     check_surface,
     device_array,
     float_array,
+    host_blocks,
     release_memory,
 )
 from .blending import blend_features, ga_blend, lsq_blend
@@ -39,7 +39,6 @@ from .features import MarkerMap, feature_points
 from .markers import (
     MAX_GAP_SECONDS,
     fit_rigid,
-    implausible_samples,
     normalize_markers,
     scale_factor,
     select_reference_frame,
@@ -314,10 +313,10 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     fixed-size chunks or in numpy on the host, so no program depends on the take's length."""
     t0 = time.perf_counter()
     n_frames = take.n_frames
-    n_far = int(implausible_samples(np.asarray(take.positions)).sum())
     norm = normalize_markers(take, rigid=rigid, nose=nose, reference_frame=reference_frame,
                              translation=translation, max_gap=max_gap)
     jax.block_until_ready(norm.motion)
+    n_far = norm.implausible_samples  # counted by normalize_markers (treated as missing there)
     t_norm = time.perf_counter()
     # Databank feature points the take has no marker for are NaN targets: the solvers leave them
     # out of every frame's fitness (a marker set smaller than the databank's, e.g. AnimFace).
@@ -349,10 +348,9 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
     # one block only)
     motion = np.asarray(norm.motion)
     targets = np.empty((n_frames, len(have), 3), dt)
-    for a in range(0, n_frames, HOST_BLOCK):
-        b = min(a + HOST_BLOCK, n_frames)
-        mo = np.where(have[None, :, None], motion[a:b][:, cols], np.nan)
-        targets[a:b] = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(dt)
+    for b in host_blocks(n_frames):
+        mo = np.where(have[None, :, None], motion[b][:, cols], np.nan)
+        targets[b] = (model[None] + scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(dt)
     norm_valid = np.asarray(norm.valid)
     residual, norm_status = norm.residual, device_array(norm.status)
     del norm, motion  # the stabilized markers and the motion are not kept
@@ -422,10 +420,9 @@ def _reconstruct(take, databank, bar, *, rigid, nose, reference_frame, translati
         j = feature_basis.shape[0]
         wv = np.asarray(weights)
         solved = np.empty((n_frames,) + feature_basis.shape[1:], dt)
-        for a in range(0, n_frames, HOST_BLOCK):
-            b = min(a + HOST_BLOCK, n_frames)
-            solved[a:b] = model[None] + (wv[a:b] @ feature_basis.reshape(j, -1)).reshape(
-                b - a, -1, 3)
+        for b in host_blocks(n_frames):
+            solved[b] = model[None] + (wv[b] @ feature_basis.reshape(j, -1)).reshape(
+                -1, *feature_basis.shape[1:])
         solved = jax.device_put(solved)
     targets = jax.device_put(targets)
     valid = jax.device_put(valid)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._batching import frame_policy
-from ._checks import HOST_BLOCK, check_option, check_positive, device_array, float_array
+from ._checks import check_option, check_positive, device_array, float_array, host_blocks
 from .blending import ga_blend, lsq_blend
 from .features import FeaturePoints
 from .rbf import rbf_apply, rbf_deform, rbf_fit
@@ -223,9 +223,8 @@ def _linear_solve(deltas, neutral, targets, use, names, *, solver, constraint, k
     q = 0 if pseudo is None else pseudo.shape[1]
     m = targets.shape[1]
     tg = np.zeros((targets.shape[0], m + q, 3), dt)  # one (T, M + q, 3) array, no temporaries
-    for a in range(0, targets.shape[0], HOST_BLOCK):
-        tg[a:a + HOST_BLOCK, :m] = np.where(use[None, :, None], targets[a:a + HOST_BLOCK],
-                                            neutral[None])
+    for b in host_blocks(targets.shape[0]):
+        tg[b, :m] = np.where(use[None, :, None], targets[b], neutral[None])
     if pseudo is not None:
         d = np.concatenate([d, pseudo.astype(dt)], axis=1)
         nb = np.concatenate([neutral, np.zeros((q, 3), dt)])
@@ -451,8 +450,7 @@ def fit_markers(features: FeaturePoints, targets, *, solver: str = "hybrid",
     # per block of frames (the (T, M, 3) temporaries of one block only)
     d = np.empty(t.shape, dt)
     fit = np.empty(t.shape[0], dt)
-    for a in range(0, t.shape[0], HOST_BLOCK):
-        b = slice(a, a + HOST_BLOCK)
+    for b in host_blocks(t.shape[0]):
         d[b] = np.where(used[None, :, None] & valid[b, None, None], _fill(h, t[b], wx[b]), 0)
         # the field interpolates d exactly: at a marker the surface is mix * blend + (1 - mix) d
         fit[b] = mix * _weights_fitness(np.einsum("tk,kmj->tmj", wx[b], ext), t[b], neutral)

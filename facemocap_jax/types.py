@@ -489,11 +489,7 @@ class Animation(eqx.Module):
         start, stop = self._range(start, stop)
         m = frame_mesh(devices, mesh)
         if m is None and self._on_cpu():
-            product = self._host_product()
-            for a in range(start, stop, chunk):
-                b = min(a + chunk, stop)
-                out = np.empty((b - a, self.n_vertices, 3), product[1].dtype)
-                yield a, self._host_block(product, a, b, out)
+            yield from self._host_chunks(start, stop, chunk)
             return
         coeff = np.asarray(self.coefficients)[start:stop]
         for a, b, out in iter_chunks(_dense_chunk, (self.neutral, self.basis), (coeff,), fill=0,
@@ -510,10 +506,8 @@ class Animation(eqx.Module):
         out = np.empty((stop - start, self.n_vertices, 3), np.dtype(self.neutral.dtype))
         if frame_mesh(devices, mesh) is None and self._on_cpu():  # straight into the output
             chunk = check_positive(chunk_size, "chunk_size", integer=True)
-            product = self._host_product()
-            for a in range(start, stop, chunk):
-                b = min(a + chunk, stop)
-                self._host_block(product, a, b, out[a - start: b - start])
+            for _ in self._host_chunks(start, stop, chunk, out):
+                pass
             return out
         for a, block in self.iter_frames(start, stop, chunk_size=chunk_size, devices=devices,
                                          mesh=mesh):
@@ -527,27 +521,31 @@ class Animation(eqx.Module):
                    and all(d.platform == "cpu" for d in x.devices())
                    for x in (self.neutral, self.basis, self.coefficients))
 
-    def _host_product(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(coefficients (T, J), [basis; neutral] (J + 1, 3V))`` as host arrays: one GEMM of
-        ``[w, 1]`` with the stacked matrix gives ``neutral + w @ basis`` in one pass."""
+    def _host_chunks(self, start: int, stop: int, chunk: int, out: np.ndarray | None = None
+                     ) -> Iterator[tuple[int, np.ndarray]]:
+        """Frames ``[start, stop)`` on the host, ``chunk`` at a time: ``(first frame, block)``.
+
+        One GEMM of ``[w, 1]`` with the stacked ``[basis; neutral]`` (J + 1, 3V) gives
+        ``neutral + w @ basis`` in one pass, written into a new block or, with ``out``
+        ((stop - start, V, 3)), into its rows.
+        """
         j, v = self.n_basis, self.n_vertices
         dt = np.dtype(self.neutral.dtype)
         stacked = np.empty((j + 1, 3 * v), dt)
         stacked[:j] = np.asarray(self.basis).reshape(j, 3 * v)
         stacked[j] = np.asarray(self.neutral).reshape(-1)
-        return np.asarray(self.coefficients), stacked
-
-    def _host_block(self, product, a: int, b: int, out: np.ndarray) -> np.ndarray:
-        """Frames ``[a, b)`` into ``out`` ((b - a, V, 3), written in place) on the host."""
-        coeff, stacked = product
-        j = stacked.shape[0] - 1
-        w = np.empty((b - a, j + 1), stacked.dtype)
-        w[:, :j] = coeff[a:b]
-        w[:, j] = 1
-        np.matmul(w, stacked, out=out.reshape(b - a, -1))
-        if self.offsets is not None:
-            out += np.asarray(self.offsets)[a:b]
-        return out
+        coeff = np.asarray(self.coefficients)
+        for a in range(start, stop, chunk):
+            b = min(a + chunk, stop)
+            block = (np.empty((b - a, v, 3), dt) if out is None
+                     else out[a - start: b - start])
+            w = np.empty((b - a, j + 1), dt)
+            w[:, :j] = coeff[a:b]
+            w[:, j] = 1
+            np.matmul(w, stacked, out=block.reshape(b - a, -1))
+            if self.offsets is not None:
+                block += np.asarray(self.offsets)[a:b]
+            yield a, block
 
     def frame(self, t: int) -> np.ndarray:
         """Dense vertices of one frame, (V, 3)."""

@@ -206,10 +206,9 @@ def _part_data(part):
     return data
 
 
-def _nbytes(data) -> int:
-    if isinstance(data, (bytes, bytearray, memoryview)):
-        return memoryview(data).nbytes
-    return sum(_part_size(part) for part in data)
+def _parts(data) -> list:
+    """``data`` (bytes, or a sequence of parts) as a list of parts."""
+    return [data] if isinstance(data, (bytes, bytearray, memoryview)) else list(data)
 
 
 def _atomic_write_files(items: Sequence[tuple[Path, object]]) -> None:
@@ -220,12 +219,13 @@ def _atomic_write_files(items: Sequence[tuple[Path, object]]) -> None:
     memory first.
     """
     paths = [p for p, _ in items]
-    checks = [partial(_check_size, path=p, expected=_nbytes(d)) for p, d in items]
+    parts = [_parts(d) for _, d in items]
+    checks = [partial(_check_size, path=p, expected=sum(map(_part_size, ps)))
+              for p, ps in zip(paths, parts)]
     with _atomic_targets(paths, checks) as tmps:
-        for tmp, (_, data) in zip(tmps, items):
+        for tmp, ps in zip(tmps, parts):
             with open(tmp, "wb") as fh:
-                for part in ([data] if isinstance(data, (bytes, bytearray, memoryview))
-                             else data):
+                for part in ps:
                     fh.write(_part_data(part))
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
-from .._checks import release_memory
+from .._checks import finite_points, release_memory
 from .._topology import vertex_normals
 from ..types import Animation
 from ._common import LazyPart, _part_data, _part_size
@@ -59,7 +59,7 @@ def _runs(mask: np.ndarray) -> list[list[int]]:
 def _hold(x: np.ndarray) -> np.ndarray:
     """Fill NaN rows of a (T, 3) track with the last present row (the first present before it);
     all-missing tracks become zeros."""
-    ok = np.isfinite(x).all(axis=1)
+    ok = finite_points(x)
     if not ok.any():
         return np.zeros_like(x)
     idx = np.where(ok, np.arange(len(x)), 0)
@@ -160,7 +160,7 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
                 return _hold(a[:, m].astype(np.float64) * s).astype(np.float32)
 
             for m, mname in enumerate(anim.marker_names):
-                ok = np.isfinite(a[:, m]).all(axis=1)
+                ok = finite_points(a[:, m])
                 first = (a[int(np.argmax(ok)), m].astype(np.float64) * s if ok.any()
                          else np.zeros(3))
                 node = {"name": f"{prefix}:{mname}",
