@@ -40,15 +40,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._batching import CHUNK, DENSE_CHUNK, frame_mesh, map_frames
-from ._checks import (
-    check_option,
-    check_positive,
-    device_array,
-    float_array,
-    is_concrete,
-    point_distances,
-)
+from ._memory import device_array, point_distances
 from ._qp import bounded_lsq, project, smooth_admm, temporal_system
+from ._validate import check_option, check_positive, float_array, is_concrete
 from .types import Databank, Status
 
 __all__ = [

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import datasets, mpeg4
-from ._checks import check_option
+from ._validate import check_option
 from .io import load_mesh
 from .types import Databank, Mesh
 

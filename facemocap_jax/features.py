@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._checks import check_positive, float_array, index_array
+from ._validate import check_positive, float_array, index_array
 from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",

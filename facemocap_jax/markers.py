@@ -28,15 +28,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import mpeg4 as _mpeg4
 from ._batching import map_frames
-from ._checks import (
-    check_option,
-    check_positive,
-    check_shape,
-    finite_points,
-    float_array,
-    is_concrete,
-    point_distances,
-)
+from ._memory import finite_points, point_distances
+from ._validate import check_option, check_positive, check_shape, float_array, is_concrete
 from .types import MarkerTake, Status
 
 __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "select_reference_frame",

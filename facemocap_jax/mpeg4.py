@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import float_array
+from ._validate import float_array
 from .types import MarkerTake
 
 __all__ = [

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_positive, check_surface, float_array, index_array
 from ._topology import n_boundary_loops, ring_table, unique_edges
+from ._validate import check_positive, check_surface, float_array, index_array
 from .projection import project_cylindrical, snap_to_surface
 from .rbf import rbf_deform
 from .subdivision import loop_subdivision_operator

@@ -31,8 +31,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import chunked_map
-from ._checks import check_positive, check_surface, float_array, is_concrete
 from ._topology import closest_points
+from ._validate import check_positive, check_surface, float_array, is_concrete
 from .types import Mesh
 
 __all__ = ["CylIndex", "ProjectionInfo", "cylindrical_index", "project_cylindrical",

@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._batching import chunked_map
-from ._checks import check_option, check_positive, float_array, is_concrete
+from ._validate import check_option, check_positive, float_array, is_concrete
 
 __all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS"]
 

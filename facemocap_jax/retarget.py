@@ -65,7 +65,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import DENSE_CHUNK, map_frames
-from ._checks import (
+from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
+from ._validate import (
     check_option,
     check_positive,
     check_surface,
@@ -73,7 +74,6 @@ from ._checks import (
     index_array,
     is_concrete,
 )
-from ._topology import barycentric, closest_points, cross, ring_table, vertex_normals
 from .rbf import RBF_KERNELS
 from .types import Mesh, Status
 

@@ -42,7 +42,8 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
-from ._checks import (
+from ._topology import one_ring, unique_edges
+from ._validate import (
     check_option,
     check_positive,
     default_float,
@@ -50,7 +51,6 @@ from ._checks import (
     index_array,
     is_concrete,
 )
-from ._topology import one_ring, unique_edges
 from .types import Mesh
 
 __all__ = ["LoopOperator", "loop_subdivision_operator", "loop_subdivide",

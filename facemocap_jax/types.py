@@ -25,7 +25,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import DENSE_CHUNK, frame_mesh, iter_chunks
-from ._checks import check_positive, float_array, index_array, is_concrete
+from ._validate import check_positive, float_array, index_array, is_concrete
 
 __all__ = ["Mesh", "MarkerTake", "Databank", "Animation", "Status"]
 

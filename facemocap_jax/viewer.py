@@ -36,7 +36,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .io._common import _atomic_write_bytes
+from ._files import _atomic_write_bytes
 
 __all__ = ["viewer_html", "save_viewer", "show"]  # view_main, screenshot: fm.viewer.*
 

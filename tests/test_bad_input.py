@@ -288,7 +288,7 @@ def test_read_only_inputs_are_not_modified(sphere, faces_pair):
 
 
 def test_numeric_strings_are_not_numbers():
-    from facemocap_jax._checks import check_positive
+    from facemocap_jax._validate import check_positive
 
     with pytest.raises(ValueError, match="iterations must be a number, got the string '2'"):
         check_positive("2", "iterations", integer=True)

@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 
 import facemocap_jax as fm
+from facemocap_jax import _files as fio_files
 from facemocap_jax.cli import main
 from facemocap_jax.io import _c3d as fio_c3d
-from facemocap_jax.io import _common as fio_common
 
 INTEL, DEC, MIPS = 84, 85, 86
 _FLOAT_BYTES = [12, 20] + [304 + 4 * k for k in range(18)]  # header scale, rate, event times
@@ -679,7 +679,7 @@ def test_truncated_temp_file_is_not_renamed(tmp_path, monkeypatch):
         def __exit__(self, *exc):
             self.fh.close()
 
-    monkeypatch.setattr(fio_common, "open", lambda *a, **k: Lossy(real_open(*a, **k)),
+    monkeypatch.setattr(fio_files, "open", lambda *a, **k: Lossy(real_open(*a, **k)),
                         raising=False)
     for name, save in (("t.trc", fm.save_trc), ("t.csv", fm.save_marker_csv)):
         (tmp_path / name).write_bytes(b"old")
@@ -725,7 +725,7 @@ def test_sigterm_in_process_removes_temp_and_calls_previous_handler(tmp_path, mo
         handler = signal.getsignal(signal.SIGTERM)
     finally:
         signal.signal(signal.SIGTERM, prev)
-    assert calls == [signal.SIGTERM] and handler is not fio_common._raise_terminated
+    assert calls == [signal.SIGTERM] and handler is not fio_files._raise_terminated
     assert p.read_bytes() == b"old" and os.listdir(tmp_path) == ["t.c3d"]
 
 
@@ -733,6 +733,7 @@ _SLOW_WRITER = """
 import sys, time
 import numpy as np
 import facemocap_jax as fm
+from facemocap_jax import _files as fio_files
 from facemocap_jax.io import _c3d
 
 def slow(fh, prologue, data):

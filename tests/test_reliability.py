@@ -240,20 +240,20 @@ def test_a_write_the_os_stops_half_way_keeps_the_previous_file(tmp_path):
 
 def test_a_gltf_and_its_bin_are_replaced_together(tmp_path, monkeypatch):
     """The .bin is complete but the .gltf fails its check: neither file is replaced."""
-    from facemocap_jax.io import _common
+    from facemocap_jax import _files
 
     anim = fm.Animation(np.eye(3), [[0, 1, 2]], np.ones((1, 3, 3)), np.zeros((4, 1)), 30.0)
     old = {"a.gltf": b"previous gltf", "a.bin": b"previous bin"}
     for name, data in old.items():
         (tmp_path / name).write_bytes(data)
-    real = _common._check_size
+    real = _files._check_size
 
     def gltf_comes_out_short(tmp, path, expected):
         real(tmp, path, expected)
         if path.suffix == ".gltf":
             raise OSError(f"writing {str(path)!r} failed: the temporary file holds fewer bytes")
 
-    monkeypatch.setattr(_common, "_check_size", gltf_comes_out_short)
+    monkeypatch.setattr(_files, "_check_size", gltf_comes_out_short)
     with pytest.raises(OSError, match="a.gltf"):
         fm.save_animation(anim, tmp_path / "a.gltf")
     assert {q.name: q.read_bytes() for q in tmp_path.iterdir()} == old

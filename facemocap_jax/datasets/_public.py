@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import check_option, float_array
+from .._validate import check_option, float_array
 from ..io._common import read_npz  # the one npz reader
 from ..types import MarkerTake, Mesh
 

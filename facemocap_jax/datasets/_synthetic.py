@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import mpeg4
-from .._checks import check_option, check_positive, default_float, float_array
 from .._topology import vertex_normals
+from .._validate import check_option, check_positive, default_float, float_array
 from ..types import MarkerTake, Mesh
 from ._public import _identity_kernel
 

@@ -24,19 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .._checks import check_positive
-from ..types import DEFAULT_CHUNK, Animation, MarkerTake, _check_animation
-from ._c3d import save_c3d
-from ._common import (
-    MeshFormatError,
+from .._files import (
     _atomic_target,
     _atomic_write_bytes,
     _atomic_write_files,
     _check_size,
     _read_path,
     _write_path,
-    read_npz,
 )
+from .._validate import check_positive
+from ..types import DEFAULT_CHUNK, Animation, MarkerTake, _check_animation
+from ._c3d import save_c3d
+from ._common import MeshFormatError, read_npz
 from ._gltf import read_gltf, write_gltf
 from ._mesh import _obj_bytes
 

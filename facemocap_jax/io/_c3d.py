@@ -24,18 +24,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .._checks import check_option, default_float
+from .._files import _atomic_target, _read_path, _write_path
+from .._validate import check_option, default_float
 from ..types import MarkerTake
 from ._common import (
     _UNITS_TO_CM,
     C3DFormatError,
-    _atomic_target,
     _check_take,
-    _read_path,
     _scaled_for_write,
     _unique_names,
     _unit_factor,
-    _write_path,
 )
 
 # processor byte -> (name, byte order); DEC stores VAX F-floats (little-endian words)

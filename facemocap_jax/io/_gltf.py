@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import pygltflib
 
-from .._checks import finite_points, release_memory
+from .._files import LazyPart, _part_data, _part_size
+from .._memory import finite_points, release_memory
 from .._topology import vertex_normals
 from ..types import Animation
-from ._common import LazyPart, _part_data, _part_size
 
 __all__: list[str] = []
 

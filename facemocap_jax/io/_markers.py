@@ -6,18 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .._checks import check_option
+from .._files import _read_path
+from .._validate import check_option
 from ..types import MarkerTake
 from ._c3d import load_c3d, save_c3d
-from ._common import (
-    _UNITS_TO_CM,
-    MarkerFormatError,
-    _finish,
-    _read_path,
-    _suffix,
-    _unit_factor,
-    read_npz,
-)
+from ._common import _UNITS_TO_CM, MarkerFormatError, _finish, _suffix, _unit_factor, read_npz
 from ._text import load_marker_csv, load_trc, save_marker_csv, save_trc
 
 

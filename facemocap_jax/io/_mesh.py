@@ -10,16 +10,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .._checks import default_float
+from .._files import _atomic_write_bytes, _read_path, _write_path
+from .._validate import default_float
 from ..types import Mesh
-from ._common import (
-    MeshFormatError,
-    _atomic_write_bytes,
-    _fmt_for,
-    _read_path,
-    _suffix,
-    _write_path,
-)
+from ._common import MeshFormatError, _fmt_for, _suffix
 
 _MESH_FORMATS = ("obj", "off", "ply", "glb", "gltf", "stl")
 _MESH_WRITE_FORMATS = ("obj", "off", "ply", "glb", "stl")

@@ -7,20 +7,18 @@ import io as _pyio
 
 import numpy as np
 
-from .._checks import check_option, check_positive
+from .._files import _atomic_write_bytes, _read_path, _write_path
+from .._validate import check_option, check_positive
 from ..types import MarkerTake
 from ._common import (
     _UNITS_TO_CM,
     MarkerFormatError,
-    _atomic_write_bytes,
     _check_take,
     _finish,
     _fmt_for,
-    _read_path,
     _scaled_for_write,
     _unique_names,
     _unit_factor,
-    _write_path,
 )
 
 
