@@ -4,7 +4,8 @@ Zhu & Lee, "Facial animation with motion capture based on surface blending", in 
 per pipeline stage; their public names are re-exported here::
 
     import facemocap_jax as fm
-    rec = fm.reconstruct(fm.load_c3d("take.c3d"), bank, key=jax.random.key(0))
+    cal = fm.calibrate(fm.load_c3d("rom.c3d"), bank, rigid=[...])   # once per performer
+    rec = fm.reconstruct(fm.load_c3d("take.c3d"), cal)
 """
 
 from . import datasets as datasets
@@ -75,9 +76,13 @@ from .parameterize import decimate_face as decimate_face
 from .parameterize import parameterize as parameterize
 from .parameterize import snap_landmarks as snap_landmarks
 
+# calibration
+from .calibration import Calibration as Calibration
+from .calibration import calibrate as calibrate
+from .calibration import load_calibration as load_calibration
+from .calibration import save_calibration as save_calibration
+
 # pipeline
-from .pipeline import Reconstruction as Reconstruction
-from .pipeline import align_to_databank as align_to_databank
 from .pipeline import reconstruct as reconstruct
 
 # projection
@@ -111,13 +116,18 @@ from .retarget import clone_motion as clone_motion
 from .retarget import fit_neutral_from_markers as fit_neutral_from_markers
 from .retarget import local_frames as local_frames
 
-# solve
-from .solve import RIDGE_GRID as RIDGE_GRID
-from .solve import SOLVERS as SOLVERS
-from .solve import SYMMETRY_GRID as SYMMETRY_GRID
-from .solve import MarkerFit as MarkerFit
-from .solve import fit_markers as fit_markers
-from .solve import marker_basis as marker_basis
+# solvers
+from .solvers import GA as GA
+from .solvers import LSQ as LSQ
+from .solvers import RIDGE_GRID as RIDGE_GRID
+from .solvers import SOLVERS as SOLVERS
+from .solvers import SYMMETRY_GRID as SYMMETRY_GRID
+from .solvers import Hybrid as Hybrid
+from .solvers import HybridState as HybridState
+from .solvers import MarkerFit as MarkerFit
+from .solvers import Solution as Solution
+from .solvers import Solver as Solver
+from .solvers import fit_markers as fit_markers
 
 # subdivision
 from .subdivision import LoopOperator as LoopOperator
@@ -129,7 +139,13 @@ from .types import Animation as Animation
 from .types import Databank as Databank
 from .types import MarkerTake as MarkerTake
 from .types import Mesh as Mesh
+from .types import Reconstruction as Reconstruction
 from .types import Status as Status
+
+# targets
+from .targets import Alignment as Alignment
+from .targets import Targets as Targets
+from .targets import align_to_databank as align_to_databank
 
 # viewer
 from .viewer import save_viewer as save_viewer
@@ -157,6 +173,8 @@ __all__ = [
     "viewer_html", "reconstruct_many", "Status",
     "MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
     "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",
-    "MarkerFit", "fit_markers", "marker_basis", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID",
+    "MarkerFit", "fit_markers", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID", "Solver", "Solution",
+    "Hybrid", "HybridState", "LSQ", "GA", "Calibration", "calibrate", "save_calibration",
+    "load_calibration", "Alignment", "Targets",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
 ]

@@ -11,9 +11,9 @@ memory and compiled shapes stay bounded whatever the number of items:
   stage flags them invalid) to one of 4 sizes per octave and sliced back; a long take runs in
   fixed-size chunks (the last one padded), so any long length compiles nothing new and holds one
   chunk of the kernel's intermediates at a time. Outputs are assembled on the host.
-- :func:`frame_policy`: a context that makes every :func:`map_frames` call inside it use full
-  chunks (``fixed=True``: every take length runs the same compiled programs; what
-  ``reconstruct`` does), shard the frame axis over a device mesh, or report progress.
+- ``fixed=True`` runs every take, short or long, in full chunks (every take length runs the
+  same compiled programs; what ``reconstruct`` does); ``mesh`` shards the frame axis over
+  devices; ``progress`` is advanced per step. The callers pass them explicitly.
 - :func:`frame_mesh`: the 1-D ``jax.sharding.Mesh`` of ``devices=`` / ``mesh=`` arguments. Each
   step of :func:`map_frames` then gives every device one block of frames (``NamedSharding``
   over the mesh's axis, everything else replicated) through ``shard_map``, so each device runs
@@ -27,11 +27,8 @@ axis, ``static`` hashable keyword arguments; it returns a pytree of per-frame ou
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import functools
 from collections.abc import Callable, Iterator, Sequence
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +36,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-__all__ = ["chunked_map", "bucket", "map_frames", "iter_chunks", "frame_policy", "frame_mesh",
+__all__ = ["chunked_map", "bucket", "map_frames", "iter_chunks", "frame_mesh",
            "CHUNK", "DENSE_CHUNK", "MIN_BUCKET"]
 
 #: Frames per chunk of a long take, and the largest bucket of a short one.
@@ -123,33 +120,7 @@ def _plan(n: int, chunk: int, fixed: bool, n_dev: int) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------------------------
-# policy: full chunks, device mesh, progress
-
-
-class _Policy(NamedTuple):
-    fixed: bool = False
-    mesh: Mesh | None = None
-    progress: object = None
-
-
-_POLICY: contextvars.ContextVar[_Policy] = contextvars.ContextVar("facemocap_frame_policy",
-                                                                  default=_Policy())  # noqa: B039 (immutable)
-
-
-@contextlib.contextmanager
-def frame_policy(*, fixed: bool | None = None, mesh: Mesh | None = None, progress=None):
-    """Within the block, :func:`map_frames` calls use full chunks (``fixed``), shard over
-    ``mesh`` and advance ``progress`` (an object with ``update(n_frames)``), unless a call says
-    otherwise. ``None`` keeps the enclosing setting."""
-    cur = _POLICY.get()
-    new = _Policy(cur.fixed if fixed is None else bool(fixed),
-                  cur.mesh if mesh is None else mesh,
-                  cur.progress if progress is None else progress)
-    token = _POLICY.set(new)
-    try:
-        yield new
-    finally:
-        _POLICY.reset(token)
+# devices
 
 
 def frame_mesh(devices=None, mesh=None) -> Mesh | None:
@@ -157,15 +128,17 @@ def frame_mesh(devices=None, mesh=None) -> Mesh | None:
 
     Parameters
     ----------
-    devices : int or sequence of jax.Device, optional
-        A count of local devices (the first ``devices`` of ``jax.local_devices()``) or the
-        devices themselves.
+    devices : int, sequence of jax.Device or jax.sharding.Mesh, optional
+        A count of local devices (the first ``devices`` of ``jax.local_devices()``), the
+        devices themselves, or a 1-D mesh (as ``mesh``).
     mesh : jax.sharding.Mesh, optional
         A mesh with one axis (the frame axis); for multi-host runs, a mesh over
         ``jax.devices()`` after ``jax.distributed.initialize()``.
     """
     if devices is not None and mesh is not None:
         raise ValueError("give devices= or mesh=, not both")
+    if isinstance(devices, Mesh):
+        devices, mesh = None, devices
     if mesh is not None:
         if not isinstance(mesh, Mesh):
             raise ValueError(f"mesh must be a jax.sharding.Mesh, got {type(mesh).__name__}")
@@ -244,17 +217,14 @@ def _sharded(kernel, mesh: Mesh, static: tuple):
 
 
 def iter_chunks(kernel: Callable, args: tuple, frames: tuple, *, fill, chunk: int = CHUNK,
-                fixed: bool | None = None, mesh: Mesh | None = None, static: dict | None = None,
+                fixed: bool = False, mesh: Mesh | None = None, static: dict | None = None,
                 progress=None) -> Iterator[tuple[int, int, object]]:
     """Run ``kernel`` over the frame axis step by step; yields ``(start, stop, outputs)``.
 
     ``outputs`` is the kernel's pytree as host numpy arrays of ``stop - start`` frames (the
     padding removed). Concrete input only (see :func:`map_frames` for the arguments).
     """
-    pol = _POLICY.get()
-    fixed = pol.fixed if fixed is None else fixed
-    mesh = pol.mesh if mesh is None else mesh
-    progress = pol.progress if progress is None else progress
+    fixed = bool(fixed)
     static = tuple(sorted((static or {}).items()))
     host = [np.asarray(x) for x in frames]
     n = host[0].shape[0]
@@ -306,7 +276,7 @@ def iter_chunks(kernel: Callable, args: tuple, frames: tuple, *, fill, chunk: in
 
 
 def map_frames(kernel: Callable, args: tuple, frames: tuple, *, fill, chunk: int = CHUNK,
-               fixed: bool | None = None, mesh: Mesh | None = None, static: dict | None = None,
+               fixed: bool = False, mesh: Mesh | None = None, static: dict | None = None,
                host: bool = False, progress=None):
     """Apply ``kernel`` to every frame of a take in buckets / fixed-size chunks.
 
@@ -325,10 +295,9 @@ def map_frames(kernel: Callable, args: tuple, frames: tuple, *, fill, chunk: int
     chunk : int
         Frames per chunk (per device) of a long take; largest bucket of a short one.
     fixed : bool, optional
-        Every take, short or long, runs in full chunks (one compiled size for any length);
-        default from :func:`frame_policy` (False).
+        Every take, short or long, runs in full chunks (one compiled size for any length).
     mesh : jax.sharding.Mesh, optional
-        Shard each step's frames over this 1-D mesh; default from :func:`frame_policy`.
+        Shard each step's frames over this 1-D mesh.
     static : dict, optional
         Hashable keyword arguments of ``kernel``.
     host : bool
@@ -343,13 +312,10 @@ def map_frames(kernel: Callable, args: tuple, frames: tuple, *, fill, chunk: int
         is called once on the whole input instead.
     """
     kw = dict(static or {})
-    pol = _POLICY.get()
-    use_mesh = pol.mesh if mesh is None else mesh
     n = int(np.shape(frames[0])[0])
     if not _concrete((args, frames)) or n == 0:
         return kernel(jnp.int32(0), *args, *frames, **kw)
-    if use_mesh is None and not (pol.fixed if fixed is None else fixed) and n == bucket(
-            n, largest=chunk) and (progress or pol.progress) is None:
+    if mesh is None and not fixed and n == bucket(n, largest=chunk) and progress is None:
         out = kernel(np.int32(0), *args, *frames, **kw)  # exactly one bucket: no padding
         return jax.tree_util.tree_map(np.array, out) if host else out  # writable
     leaves = treedef = None

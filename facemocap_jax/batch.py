@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._checks import check_option
+from ._validate import check_option
+from .calibration import Calibration
 from .types import Databank
 
 __all__ = ["reconstruct_many"]
@@ -72,7 +73,7 @@ def _record(path, **kw) -> dict:
     return rec
 
 
-def _reconstruct_take(path: str, databank: Databank, output: Path | None, rename: str,
+def _reconstruct_take(path: str, source, output: Path | None, rename: str,
                       report: bool, options: dict) -> dict:
     """One task, on a worker: read, reconstruct, write; never raises for a bad take."""
     from .io import load_markers, save_animation
@@ -87,7 +88,7 @@ def _reconstruct_take(path: str, databank: Databank, output: Path | None, rename
             from .mpeg4 import animface_to_mpeg4
 
             take = animface_to_mpeg4(take)
-        rec = reconstruct(take, databank, **options)
+        rec = reconstruct(take, source, **options)
         anim = rec.performer if rec.performer is not None else rec.animation
         rep = rec.report()
         extra = {}
@@ -115,11 +116,13 @@ def _check_options(options: dict) -> None:
     if bad:
         raise ValueError(f"reconstruct_options must be keyword options of fm.reconstruct "
                          f"({', '.join(allowed)}), got {bad}")
-    if options.get("solver", "ga") == "ga" and options.get("key") is None:
-        raise ValueError("key must be a jax PRNG key when solver='ga' (the default), got None")
+    if "solver" in options:  # an unusable solver fails here, not on every worker
+        from .solvers import check_solver
+
+        check_solver(options["solver"]).check()
 
 
-def reconstruct_many(paths, databank: Databank, *, out=None, fmt: str = "glb", client=None,
+def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: str = "glb", client=None,
                      n_workers: int | None = None, rename: str = "none", report: bool = False,
                      progress: bool = True, **reconstruct_options) -> list[dict]:
     """Reconstruct many takes on a Dask cluster, one task per take.
@@ -129,8 +132,11 @@ def reconstruct_many(paths, databank: Databank, *, out=None, fmt: str = "glb", c
     paths : sequence of str or os.PathLike
         Take files (``.c3d``, ``.trc``, ``.csv``, AnimFace ``.npz``). On a cluster of several
         machines they (and ``out``) must be on a file system every worker sees.
-    databank : Databank
-        Scattered once to every worker (``client.scatter(..., broadcast=True)``).
+    source : Calibration or Databank
+        A performer's :class:`~facemocap_jax.Calibration` (every take solved with it, the same
+        compiled programs on every worker), or a databank (each take calibrates itself, as in
+        :func:`~facemocap_jax.reconstruct`). Scattered once to every worker
+        (``client.scatter(..., broadcast=True)``).
     out : str, os.PathLike, sequence of paths or None
         A folder (created; ``<take stem>.<fmt>`` in it), a file for a single take, or one
         output path per take. ``None``: nothing is written and each record holds the result's
@@ -151,9 +157,9 @@ def reconstruct_many(paths, databank: Databank, *, out=None, fmt: str = "glb", c
     progress : bool
         Show a tqdm progress bar (stderr) while the takes complete.
     **reconstruct_options
-        Passed to :func:`~facemocap_jax.reconstruct` for every take (``solver``, ``key``,
-        ``rigid``, ``performer_neutral``...). A GA solve (the default) needs ``key``; every take
-        uses the same key.
+        Passed to :func:`~facemocap_jax.reconstruct` for every take (with a databank:
+        ``solver``, ``rigid``, ``marker_map``, ``performer_neutral``...; with a calibration only
+        ``devices``), with reconstruct's own defaults.
 
     Returns
     -------
@@ -179,9 +185,14 @@ def reconstruct_many(paths, databank: Databank, *, out=None, fmt: str = "glb", c
     bad = [p for p in paths if not isinstance(p, (str, os.PathLike))]
     if bad:
         raise ValueError(f"paths must be str or os.PathLike, got {bad[:3]}")
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
+    if not isinstance(source, (Databank, Calibration)):
+        raise ValueError(f"source must be a facemocap_jax.Calibration or Databank, got "
+                         f"{type(source).__name__}")
+    if isinstance(source, Calibration):
+        fixed = sorted(set(reconstruct_options) - {"devices"})
+        if fixed:
+            raise ValueError(f"{', '.join(fixed)}: fixed by the calibration (pass them to "
+                             "fm.calibrate)")
     check_option(fmt, "fmt", _FORMATS)
     check_option(rename, "rename", ("none", "animface"))
     if n_workers is not None and (isinstance(n_workers, bool) or not isinstance(n_workers, int)
@@ -209,7 +220,7 @@ def reconstruct_many(paths, databank: Databank, *, out=None, fmt: str = "glb", c
         elif isinstance(client, str):
             client = Client(client)
             owned.append(client)
-        bank = client.scatter(databank, broadcast=True)
+        bank = client.scatter(source, broadcast=True)
         tag = uuid.uuid4().hex[:8]
         futures = [client.submit(_reconstruct_take, t, bank, o, rename, report,
                                  reconstruct_options, key=f"facemocap-take-{tag}-{i}",

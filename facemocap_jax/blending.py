@@ -460,7 +460,7 @@ def _ga_impl(offset, databank, pop0, key_data, mutation_scale, min_markers, t, p
 def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
              tournament_size: int = 3, offspring_per_generation: int = 1,
              constraint: str = "convex", mutation_scale=0.0, extra_individuals=None,
-             min_markers: int = 3, devices=None, mesh=None) -> GAResult:
+             min_markers: int = 3, devices=None, mesh=None, progress=None) -> GAResult:
     """Blend weights by the paper's steady-state genetic algorithm (Zhu & Lee, section 4.2).
 
     Paper mode (the defaults): the initial population is the K databank examples (one-hot
@@ -511,6 +511,8 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         bit. See docs/scaling.md.
     mesh : jax.sharding.Mesh, optional
         Instead of ``devices``: a 1-D mesh.
+    progress : object with ``update(n)``, optional
+        Advanced by the frames of each chunk (e.g. a tqdm bar).
 
     Returns
     -------
@@ -569,7 +571,7 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
         _ga_impl, (databank, None if per_frame else pop0, key_data, ms.astype(dtype),
                    jnp.asarray(min_markers, jnp.int32)),
         (t, pop0) if per_frame else (t,), fill=(np.nan, 0.0), chunk=_GA_CHUNK, fixed=True,
-        mesh=frame_mesh(devices, mesh),
+        mesh=frame_mesh(devices, mesh), progress=progress,
         static=dict(generations=generations, tournament_size=tournament_size,
                     offspring_per_generation=offspring_per_generation, constraint=constraint,
                     mutation=mutation, impl=impl, fold=not single))
@@ -660,7 +662,7 @@ def _lsq_chunk(offset, databank, ridge, smoothness, min_markers, t, **static):
 def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=0.0,
               temporal_smoothness=0.0, min_markers: int = 3, max_iterations: int | None = None,
               admm_iterations: int = 2000, screen_iterations: int | None = None, devices=None,
-              mesh=None) -> LSQResult:
+              mesh=None, fixed_chunks: bool = False, progress=None) -> LSQResult:
     """Blend weights by least squares on the feature points (the baseline to ``ga_blend``).
 
     Minimises ``sum_{present m} |blend_features(w)[m] - target[m]|^2 + ridge |w|^2`` per frame
@@ -714,6 +716,11 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         docs/scaling.md.
     mesh : jax.sharding.Mesh, optional
         Instead of ``devices``: a 1-D mesh.
+    fixed_chunks : bool, default False
+        Run every take in full chunks of 1024 frames (one compiled program for any length; what
+        the pipeline's solvers do) instead of padding a short take to its bucket.
+    progress : object with ``update(n)``, optional
+        Advanced by the frames of each chunk (e.g. a tqdm bar).
 
     Without ``temporal_smoothness`` the frames are independent: a take of up to 1024 frames is padded
     (with missing frames) to one of 4 sizes per octave and a longer one runs in chunks of 1024
@@ -769,7 +776,8 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         out = _lsq_chunk(0, *args, t, **static)
     else:  # per frame: buckets / fixed chunks of frames (_batching), NaN padding frames
         out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static, chunk=_LSQ_CHUNK,
-                         mesh=frame_mesh(devices, mesh))
+                         mesh=frame_mesh(devices, mesh), fixed=bool(fixed_chunks),
+                         progress=progress)
     out = _flag_non_finite(out)
     if single:
         out = LSQResult(*(x[0] for x in out))

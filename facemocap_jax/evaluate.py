@@ -34,26 +34,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import equinox as eqx
+
 from . import mpeg4
-from ._checks import check_option, check_positive
+from ._files import _atomic_target, _write_path
+from ._validate import check_option, check_positive
 from .features import MarkerMap, feature_points
-from .io._common import _atomic_target, _write_path
 from .rbf import rbf_apply, rbf_deform, rbf_fit
-from .solve import _deal_folds, _performer_positions, fit_markers, marker_basis
+from .solvers import GA, LSQ, Hybrid, Solver, check_solver, fit_markers
+from .solvers.hybrid import HybridState, deal_folds
+from .targets import align_take
 from .types import Databank, MarkerTake
 
 __all__ = ["Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS"]
 
-#: Methods :func:`evaluate` knows by name: name -> :func:`~facemocap_jax.fit_markers` options
-#: (``None`` for the baselines computed directly).
-METHODS: dict[str, dict | None] = {
+#: Methods :func:`evaluate` knows by name: name -> solver (``None`` for the baselines computed
+#: directly). The GA's key is filled per fold from ``evaluate``'s ``key``.
+METHODS: dict[str, Solver | None] = {
     "zero": None,
     "rbf": None,
     "rbf (marker positions)": None,
-    "ga (paper)": {"solver": "ga"},
-    "lsq convex": {"solver": "lsq", "constraint": "convex"},
-    "lsq box": {"solver": "lsq", "constraint": "box"},
-    "hybrid": {"solver": "hybrid"},
+    "ga (paper)": GA(),
+    "lsq convex": LSQ(constraint="convex"),
+    "lsq box": LSQ(constraint="box"),
+    "hybrid": Hybrid(),
 }
 
 #: The baselines computed directly (always evaluated).
@@ -86,7 +90,7 @@ class Evaluation(NamedTuple):
     positions : (M, 3) float
         The markers' feature points on the databank neutral (for plots).
     settings : dict
-        Method name -> list per fold of the chosen settings (hybrid: mix, ridge, symmetry).
+        Method name -> list per fold of the fitted settings (hybrid: mix, ridge, symmetry).
     seconds : dict
         Method name -> seconds spent (``"total"``: the whole evaluation).
     reference_frame : int
@@ -284,8 +288,8 @@ def _rbf_frames(src, tgt, use, points):
 
 def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int = 5,
              marker_map: MarkerMap | None = None, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
-             nose: str | None = mpeg4.NOSE_TIP, reference_frame: int | str = "auto",
-             translation: str = "rigid", step: int = 5, grouping: str = "height",
+             nose: str | None = None, reference_frame: int | str = "auto",
+             step: int = 5, grouping: str = "height",
              scale_pairs=None, key=None, mm_per_unit: float = 10.0,
              hold_out: Sequence[str] | None = None) -> Evaluation:
     """K-fold leave-markers-out evaluation of reconstruction methods on one take.
@@ -296,23 +300,24 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         The capture (positions in ``1 / mm_per_unit`` mm, cm by default).
     databank : Databank
         The examples.
-    methods : sequence of str or mapping str -> dict, optional
-        Names of :data:`METHODS`, or name -> :func:`~facemocap_jax.fit_markers` options
-        (e.g. ``{"hybrid, mix 0.5": {"solver": "hybrid", "mix": 0.5}}``). ``"zero"`` and the
-        two ``"rbf"`` baselines are always added. Default: :data:`DEFAULT_METHODS`.
+    methods : sequence of str or mapping str -> Solver, optional
+        Names of :data:`METHODS`, or name -> solver (e.g. ``{"hybrid, mix 0.5":
+        fm.Hybrid(mix=0.5)}``). ``"zero"`` and the two ``"rbf"`` baselines are always added.
+        Default: :data:`DEFAULT_METHODS`.
     folds : int
         Number of marker folds (>= 2).
     marker_map : MarkerMap, optional
         Feature points of the markers (default the databank's own ``feature_idx``).
-    rigid, nose, reference_frame, translation, scale_pairs
-        As in :func:`~facemocap_jax.reconstruct`; shared by all methods (the captured
+    rigid, nose, reference_frame, scale_pairs
+        As in :func:`~facemocap_jax.calibrate`; shared by all methods (the captured
         displacements, the reference of the errors, depend on them).
     step : int
         Evaluate every ``step``-th frame (the reference frame is one of them).
     grouping : {"height", "mirror"}
         ``"mirror"``: mirror pairs (by position) are held out together.
     key : jax PRNG key, optional
-        Required when a method uses ``solver="ga"``; each fold uses ``fold_in(key, fold)``.
+        For the GA methods: each fold uses ``fold_in(key, fold)`` (default: the solver's own
+        key, folded in the same way; one of the two is required).
     mm_per_unit : float
         Millimetres per take unit (10: centimetres).
     hold_out : sequence of str, optional
@@ -326,7 +331,6 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         (:meth:`~Evaluation.plot`).
     """
     from .markers import select_reference_frame
-    from .pipeline import reconstruct
 
     t_start = time.perf_counter()
     if not isinstance(take, MarkerTake):
@@ -351,34 +355,31 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         unknown = [m for m in methods if m not in METHODS]
         if unknown:
             raise ValueError(f"methods must be names of METHODS {list(METHODS)} (or a mapping "
-                             f"name -> fit_markers options), got {unknown}")
+                             f"name -> solver), got {unknown}")
         methods = _BASELINES | {m: METHODS[m] for m in methods}
-    for name, opts in methods.items():
-        if opts is not None and not isinstance(opts, Mapping):
-            raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got "
-                             f"{opts!r}")
-        if opts is None and name not in _BASELINES:
-            raise ValueError(f"methods[{name!r}] must be a dict of fit_markers options, got None")
-        if opts is not None and opts.get("solver", "hybrid") == "ga" and key is None:
-            raise ValueError(f"key must be a jax PRNG key: method {name!r} uses solver='ga'")
+    for name, solver in methods.items():
+        if solver is None and name not in _BASELINES:
+            raise ValueError(f"methods[{name!r}] must be a solver such as fm.Hybrid(), got None")
+        if solver is not None:
+            check_solver(solver, f"methods[{name!r}]")
+            if isinstance(solver, GA) and key is None and solver.key is None:
+                raise ValueError(f"key must be a jax PRNG key: method {name!r} is a GA without "
+                                 "a key of its own")
     if reference_frame == "auto":
         reference_frame = select_reference_frame(take, rigid=rigid)
     ref = int(reference_frame)
     frames = np.arange(ref % step, take.n_frames, step)
     sub = MarkerTake(take.positions[frames], take.names, take.rate / step)
-    rec = reconstruct(sub, databank, marker_map=marker_map, rigid=rigid, nose=nose,
-                      reference_frame=ref // step, translation=translation, solver="lsq",
-                      constraint="box", scale_pairs=scale_pairs)
     fp = feature_points(databank, marker_map)
+    fp = fp._replace(neutral=np.asarray(fp.neutral), deltas=np.asarray(fp.deltas))
+    al, tg = align_take(sub, fp, rigid=rigid, nose=nose, reference_frame=ref // step,
+                        scale_pairs=scale_pairs)
     names = fp.names
-    targets = np.asarray(rec.targets, np.float64)
+    targets = np.asarray(tg.targets, np.float64)
     neutral = np.asarray(fp.neutral, np.float64)
-    scale = float(rec.scale)
-    cols = [take.index(n) if n in take.names else None for n in names]
-    mocap0 = np.array([np.asarray(take.positions[ref, c]) if c is not None else [np.nan] * 3
-                       for c in cols], np.float64)
-    pos = _performer_positions(mocap0, neutral, scale, np.asarray(rec.rotation))
-    ok0 = np.isfinite(mocap0).all(1) & np.isfinite(targets).any(axis=(0, 2))
+    scale = float(al.scale)
+    pos = np.asarray(al.positions, np.float64)
+    ok0 = np.isfinite(pos).all(1) & np.isfinite(targets).any(axis=(0, 2))
     pool = [i for i, n in enumerate(names) if ok0[i] and n not in rigid]
     if hold_out is not None:
         bad = [n for n in hold_out if n not in names]
@@ -392,7 +393,7 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     groups = None
     if grouping == "mirror":
         groups = _mirror_groups(pos, pool, float(np.mean(neutral[ok0, 0])))
-    fold_ids = tuple(pool[f] for f in _deal_folds(pos[pool, 1], folds, groups))
+    fold_ids = tuple(pool[f] for f in deal_folds(pos[pool, 1], folds, groups))
     truth = targets - neutral[None]
     dt = np.asarray(fp.neutral).dtype
     errors = np.full((len(methods), len(frames), len(names)), np.nan)
@@ -403,11 +404,11 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         t_in = targets.copy()
         t_in[:, held] = np.nan
         use = np.isfinite(t_in).all(-1).any(0)
-        for i, (name, opts) in enumerate(methods.items()):
+        for i, (name, solver) in enumerate(methods.items()):
             t0 = time.perf_counter()
-            if opts is None and name == "zero":
+            if solver is None and name == "zero":
                 pred = np.zeros((len(frames), len(held), 3))
-            elif opts is None:
+            elif solver is None:
                 d = np.nan_to_num(t_in - neutral[None])
                 src = np.where(use[:, None], pos, neutral)
                 if name == "rbf":  # the training warp of the databank face: the surface points
@@ -422,19 +423,17 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
                                       jnp.asarray(use), jnp.asarray(at, dt))
                     pred[full] = np.asarray(out)[:, held]
             else:
-                o = dict(opts)
-                if o.get("solver", "hybrid") == "ga":
-                    o["key"] = jax.random.fold_in(key, f)
-                if o.get("solver", "hybrid") == "hybrid":
-                    o.setdefault("positions", pos.astype(dt))
-                fit = fit_markers(fp, t_in.astype(dt), **o)
-                basis, coef, _ = marker_basis(fit, fp.deltas, fp.neutral)
-                pred = np.einsum("tj,jmk->tmk", np.asarray(coef, np.float64),
-                                 np.asarray(basis, np.float64)[:, held])
-                pred[~np.asarray(fit.valid)] = 0.0
-                if fit.solver == "hybrid":
-                    settings[name].append({"mix": round(fit.mix, 3), "ridge": fit.ridge,
-                                           "symmetry": fit.symmetry})
+                if isinstance(solver, GA):
+                    solver = eqx.tree_at(lambda s: s.key, solver,
+                                         jax.random.fold_in(solver.key if key is None else key, f),
+                                         is_leaf=lambda x: x is None)
+                fit = fit_markers(fp, t_in.astype(dt), solver=solver, positions=pos.astype(dt))
+                pred = fit.surface(fp.deltas, fp.neutral)[:, held].astype(np.float64)
+                pred[np.isfinite(t_in).all(-1).sum(1) < 3] = 0.0
+                if isinstance(fit.state, HybridState):
+                    settings[name].append({"mix": round(fit.state.mix, 3),
+                                           "ridge": fit.state.ridge,
+                                           "symmetry": fit.state.symmetry})
             errors[i][:, held] = np.linalg.norm(pred - truth[:, held], axis=-1) * to_mm
             seconds[name] += time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start

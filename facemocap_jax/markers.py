@@ -77,7 +77,7 @@ class NormalizedTake(NamedTuple):
     rate : float
         Frame rate of the take.
     reference_frame : int
-        Index of the reference frame.
+        Index of the reference frame (-1 when an external ``reference`` pose was given).
     implausible_samples : int
         Marker samples treated as missing because they were implausibly far from the take
         (:func:`implausible_samples`, e.g. 1e30 written for a gap); 0 under ``jit``.
@@ -415,7 +415,7 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
     return rigid, rigid_idx, nose_idx
 
 
-def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref: int, rate: float,
+def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref_rigid, rate: float,
                  max_gap: float) -> None:
     """Interpolate the head pose across short runs of frames that lack rigid markers.
 
@@ -434,7 +434,6 @@ def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref: int, rate: float
         return
     m = np.concatenate([[False], gap, [False]])
     edges = np.flatnonzero(m[1:] != m[:-1])
-    ref_rigid = y[ref][rigid_idx]
     for a, b in zip(edges[::2], edges[1::2]):
         if b - a > longest or a == 0 or b == len(status) or not (ok[a - 1] and ok[b]):
             continue
@@ -498,7 +497,8 @@ _ROBUST_FRAMES = 2048
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                       nose: str | None = NOSE_TIP, reference_frame: int = 0,
                       translation: str = "nose", collinear_tol: float = 1e-6,
-                      max_gap: float = MAX_GAP_SECONDS) -> NormalizedTake:
+                      max_gap: float = MAX_GAP_SECONDS, reference=None,
+                      fixed_chunks: bool = False, progress=None) -> NormalizedTake:
     """Remove rigid head motion from a take (paper section 3).
 
     Per frame ``t``, the rotation ``R[t]`` is the weighted least-squares proper rotation of
@@ -546,6 +546,15 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         fitted frames on both sides); those frames are valid with status
         ``Status.interpolated``. 0 turns it off.
         Done on concrete input only (after the jitted kernel).
+    reference : (M, 3) float, optional
+        A reference pose from outside the take (e.g. a calibration's stabilized neutral frame),
+        the take's markers in order: the head pose and ``motion`` are measured against it
+        instead of ``reference_frame`` (which is then ignored). Its rigid markers must be valid.
+    fixed_chunks : bool, default False
+        Run every take in full chunks of 4096 frames: one compiled program for any take
+        length (what :func:`~facemocap_jax.reconstruct` does).
+    progress : object with ``update(n)``, optional
+        Advanced by the frames of each chunk (e.g. a tqdm bar).
 
     Returns
     -------
@@ -569,15 +578,25 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     if isinstance(reference_frame, bool) or not isinstance(reference_frame, (int, np.integer)):
         raise ValueError(f"reference_frame must be an int, got {reference_frame!r}")
     ref = int(reference_frame)
-    if not 0 <= ref < T:
+    if reference is None and not 0 <= ref < T:
         raise ValueError(f"reference_frame must be in [0, {T}), got {ref}")
     pos = take.positions
     n_far = 0
+    if reference is not None:
+        ext = np.asarray(float_array(reference, "reference", (take.n_markers, 3),
+                                     what=f"({take.n_markers}, 3) (the take's markers)"))
+        ext = ext.astype(np.asarray(pos).dtype if is_concrete(pos) else pos.dtype)
+        ok, why = _numpy_frame_ok(ext[rigid_idx], tol)
+        if not ok:
+            raise ValueError(f"reference is not a valid pose: {why} (rigid={list(rigid)})")
+        if translation == "nose" and np.isnan(ext[nose_idx]).any():
+            raise ValueError(f"reference is not a valid pose: the nose tip {nose!r} is missing")
     if is_concrete(pos):
         far = implausible_samples(np.asarray(pos))
         n_far = int(far.sum())
         if n_far:  # e.g. 1e30 from a broken writer: a missing sample, never a position
             pos = np.where(far[..., None], np.nan, np.asarray(pos)).astype(np.asarray(pos).dtype)
+    if is_concrete(pos) and reference is None:
         ref_pts = np.asarray(pos)[ref]
         ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
         if not ok:
@@ -587,24 +606,30 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
             raise ValueError(f"reference_frame {ref} is not valid: the nose tip {nose!r} is "
                              "missing there; pick another frame")
     max_gap = check_positive(max_gap, "max_gap", allow_zero=True)
-    ref_pos = np.asarray(pos)[ref] if is_concrete(pos) else pos[ref]
+    if reference is not None:
+        ref_pos = ext
+    else:
+        ref_pos = np.asarray(pos)[ref] if is_concrete(pos) else pos[ref]
     # frames padded to a bucket / run in fixed chunks (_batching): NaN frames are invalid
     y, R, t, ok, res, status = map_frames(
         _normalize_kernel, (jnp.asarray(ref_pos), jnp.asarray(rigid_idx),
                             jnp.asarray(nose_idx, jnp.int32), jnp.asarray(tol, pos.dtype),
                             jnp.asarray(translation == "nose")),
-        (pos,), fill=np.nan, host=True)
+        (pos,), fill=np.nan, host=True, fixed=bool(fixed_chunks), progress=progress)
     if isinstance(y, np.ndarray):  # concrete input: bridge gaps and finish on the host
+        base = np.asarray(ref_pos) if reference is not None else y[ref]
         if max_gap > 0:
-            _bridge_gaps(y, R, t, ok, res, status, np.asarray(pos), rigid_idx, ref, take.rate,
-                         max_gap)
-        motion = y - y[ref][None]
+            _bridge_gaps(y, R, t, ok, res, status, np.asarray(pos), rigid_idx, base[rigid_idx],
+                         take.rate, max_gap)
+        motion = y - base[None]
         out = [y, motion, R, t, ok, res, status]
         for i in range(len(out)):  # one array at a time: each host copy is freed after it
             out[i] = jax.device_put(out[i])
     else:
-        out = (y, y - y[ref][None], R, t, ok, res, status)
-    return NormalizedTake(*out, names=take.names, rate=take.rate, reference_frame=ref,
+        out = (y, y - (jnp.asarray(ref_pos) if reference is not None else y[ref])[None], R, t,
+               ok, res, status)
+    return NormalizedTake(*out, names=take.names, rate=take.rate,
+                          reference_frame=-1 if reference is not None else ref,
                           implausible_samples=n_far)
 
 

@@ -25,8 +25,8 @@ from importlib import metadata
 
 import numpy as np
 
-from .io._common import _atomic_target, _write_path
-from .types import Status
+from ._files import _atomic_target, _write_path
+from ._status import Status
 
 __all__ = ["take_report", "save_report", "save_report_png"]
 
@@ -76,9 +76,9 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _check_reconstruction(rec) -> None:
-    from .pipeline import Reconstruction
-
-    if not isinstance(rec, Reconstruction):
+    # by its fields, not by importing the type (types.Reconstruction.report imports this module)
+    if not all(hasattr(rec, f) for f in ("animation", "valid", "rigid_residual",
+                                         "normalize_status", "timings")):
         raise ValueError(f"rec must be a facemocap_jax.Reconstruction (from fm.reconstruct), got "
                          f"{type(rec).__name__}")
 

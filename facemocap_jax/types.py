@@ -15,8 +15,8 @@ keeps its frames as per-frame ``offsets`` from the neutral.
 
 from __future__ import annotations
 
-import enum
 from collections.abc import Iterable, Iterator, Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -25,67 +25,13 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import DENSE_CHUNK, frame_mesh, iter_chunks
+from ._status import Status
 from ._validate import check_positive, float_array, index_array, is_concrete
 
-__all__ = ["Mesh", "MarkerTake", "Databank", "Animation", "Status"]
+__all__ = ["Mesh", "MarkerTake", "Databank", "Animation", "Status", "Reconstruction", "CORRECTIVE"]
 
-
-class Status(enum.IntEnum):
-    """Why a frame came out as it did: the one status code of every per-frame result.
-
-    Modelled on optimistix's ``RESULTS``: every stage run over many frames returns a per-frame
-    ``status`` (int32 array) instead of raising, so one bad frame never kills the batch, and the
-    codes are named here instead of being bare integers. The ``status`` fields hold these values
-    (compare with ``res.status == fm.Status.too_few_markers``; ``fm.Status(code).name`` and
-    ``.message`` give the name and a short reason). Used by :class:`~facemocap_jax.NormalizedTake`,
-    :class:`~facemocap_jax.GAResult`, :class:`~facemocap_jax.LSQResult`,
-    :class:`~facemocap_jax.CloneResult`, :class:`~facemocap_jax.Animation` and
-    :class:`~facemocap_jax.Reconstruction` (``normalize_status``).
-
-    Frames with ``ok``, ``interpolated`` or ``max_iterations`` are valid (``valid`` True); every
-    other code marks an invalid frame (zero weights, NaN fitness or markers).
-
-    Members (value: meaning)
-    ------------------------
-    ok (0)
-        Success: the frame was normalized, the solve converged, the frame was cloned.
-    too_few_rigid (1)
-        Normalization: fewer than 3 rigid markers present (in this frame and the reference).
-    collinear_rigid (2)
-        Normalization: the present rigid markers are (nearly) collinear.
-    no_nose (3)
-        Normalization: ``translation="nose"`` and the nose tip is missing in this frame.
-    bad_reference (4)
-        Normalization: the reference frame itself is invalid (only seen under a user's ``jit``;
-        on concrete input it is a ``ValueError``).
-    interpolated (5)
-        Normalization, valid: the head pose was interpolated across a short gap of the rigid
-        markers (or the nose tip).
-    max_iterations (6)
-        Solver, valid: the iteration cap was reached; the weights are feasible, maybe not
-        optimal.
-    too_few_markers (7)
-        Solver: fewer than ``min_markers`` face markers present in the frame.
-    non_finite (8)
-        Retargeting: the source frame holds NaN or inf (its motion is set to zero: the target
-        neutral).
-    """
-
-    ok = 0, "ok"
-    too_few_rigid = 1, "fewer than 3 rigid markers"
-    collinear_rigid = 2, "rigid markers collinear"
-    no_nose = 3, "nose tip missing"
-    bad_reference = 4, "reference frame invalid"
-    interpolated = 5, "head pose interpolated across a short gap"
-    max_iterations = 6, "solver iteration cap"
-    too_few_markers = 7, "too few face markers"
-    non_finite = 8, "non-finite (NaN or inf) frame values"
-
-    def __new__(cls, value: int, message: str = ""):
-        obj = int.__new__(cls, value)
-        obj._value_ = value
-        obj.message = message
-        return obj
+#: Name prefix of a solver's corrective basis elements (the rest are the databank shapes).
+CORRECTIVE = "corrective:"
 
 
 def _names(names, n: int, label: str, what: str = "names") -> tuple[str, ...]:
@@ -560,13 +506,6 @@ class Animation(eqx.Module):
         :meth:`iter_frames` for long takes."""
         return self.frames()
 
-    def to_glb_bytes(self, *, markers: bool = True) -> bytes:
-        """This animation as GLB bytes (what :func:`~facemocap_jax.save_animation` writes to
-        ``.glb``; the viewer and ``fm.show`` take it)."""
-        from .io._gltf import glb_bytes, gltf_document
-
-        return glb_bytes(*gltf_document(self, markers=markers))
-
     # -- construction helpers ---------------------------------------------------------------
 
     @classmethod
@@ -613,8 +552,107 @@ class Animation(eqx.Module):
                          fitness=cut(self.fitness), status=cut(self.status),
                          offsets=cut(self.offsets), units=self.units)
 
+    def shapes_only(self) -> Animation:
+        """The databank shapes alone: the basis elements whose names do not start with
+        ``corrective:`` (a solver's corrective layer, e.g. the hybrid's rigid and feature-point
+        fields), with their coefficients unchanged: a pure rig animation."""
+        keep = [i for i, n in enumerate(self.basis_names) if not n.startswith(CORRECTIVE)]
+        if len(keep) == self.n_basis:
+            return self
+        idx = np.asarray(keep, np.int64)
+        return Animation(self.neutral, self.faces, self.basis[idx], self.coefficients[:, idx],
+                         self.rate, basis_names=[self.basis_names[i] for i in keep],
+                         valid=self.valid, markers=self.markers, marker_names=self.marker_names
+                         if self.markers is not None else None, status=self.status,
+                         offsets=self.offsets, units=self.units)
+
+    @property
+    def corrective_names(self) -> tuple[str, ...]:
+        """Names of the corrective layer's basis elements (``corrective:...``)."""
+        return tuple(n for n in self.basis_names if n.startswith(CORRECTIVE))
+
 
 def _check_animation(anim, name: str = "anim") -> Animation:
     if not isinstance(anim, Animation):
         raise ValueError(f"{name} must be a facemocap_jax.Animation, got {type(anim).__name__}")
     return anim
+
+
+class Reconstruction(NamedTuple):
+    """Result of :func:`~facemocap_jax.reconstruct`: the animation(s) in linear form plus the
+    solve's record.
+
+    Attributes
+    ----------
+    animation : Animation
+        The motion on the databank face: ``neutral``, ``basis`` = the databank shapes' deltas
+        (``examples - neutral``) then the solver's corrective layer (``corrective:...``, e.g.
+        the hybrid's rigid and feature-point fields); ``coefficients`` = the shapes' own
+        weights (never scaled), then the corrective coefficients; ``markers`` = the targets and
+        ``solved_markers`` = the surface at the feature points (databank space), ``fitness``,
+        ``status`` and ``valid`` per frame. ``animation.shapes_only()``: the shapes alone.
+    performer : Animation or None
+        The same coefficients on the calibration's basis cloned onto the performer.
+    fitness : (T,) float
+        Feature-point RMS distance of the surface to the targets (databank units).
+    valid : (T,) bool
+        Frame was normalized (>= 3 rigid markers) and solved (enough face markers).
+    targets : (T, M, 3) float
+        Feature-point targets in databank space (NaN where a marker is missing).
+    scale : float
+        The scale ``S`` (databank units per mocap unit).
+    rotation : (3, 3) float
+        Rotation of the take's stabilized frame onto the databank's frame.
+    reference_frame : int
+        The calibration take's frame used as the neutral.
+    rigid_residual : (T,) float
+        RMS of the rigid markers after stabilization (mocap units).
+    normalize_status : (T,) int32
+        :func:`~facemocap_jax.normalize_markers`' per-frame :class:`Status`.
+    timings : dict
+        Seconds spent per stage (``targets``: normalization, and with a databank the whole
+        calibration; ``solve``).
+    implausible_samples : int
+        Marker samples treated as missing because they were implausibly far from the take.
+    calibration : Calibration or None
+        The calibration the take was solved with (made from the take itself when
+        :func:`~facemocap_jax.reconstruct` was given a databank): reuse it for the next take.
+
+    ``frames``, ``performer_frames`` (dense, materialised on access: prefer
+    ``animation.iter_frames`` for long takes) and ``weights`` are kept as properties.
+    """
+
+    animation: Animation
+    performer: Animation | None
+    fitness: jax.Array
+    valid: jax.Array
+    targets: jax.Array
+    scale: float
+    rotation: jax.Array
+    reference_frame: int
+    rigid_residual: jax.Array
+    normalize_status: jax.Array
+    timings: dict
+    implausible_samples: int = 0
+    calibration: object = None
+
+    @property
+    def weights(self) -> jax.Array:
+        """(T, J) coefficients of ``animation.basis``: the K shape weights first."""
+        return self.animation.coefficients
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(T, V, 3) dense blended faces in databank space (computed in chunks)."""
+        return self.animation.frames()
+
+    @property
+    def performer_frames(self) -> np.ndarray | None:
+        """(T, V', 3) dense performer faces, or None."""
+        return None if self.performer is None else self.performer.frames()
+
+    def report(self) -> dict:
+        """Per-take diagnostics as a JSON-ready dict (see :func:`take_report`)."""
+        from .report import take_report
+
+        return take_report(self)

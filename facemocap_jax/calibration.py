@@ -1,0 +1,318 @@
+"""Calibrate once, solve anywhere: :class:`Calibration`, :func:`calibrate`, save and load.
+
+A calibration holds everything a performer's takes share: the markers and their order, the
+marker map's feature points, the reference (neutral) pose, the scale ``S`` and the rotation onto
+the databank (:class:`~facemocap_jax.targets.Alignment`), the solver with its fitted state
+(cross-validated settings), the dense basis (the databank shapes, then the solver's corrective
+layer) and, when a performer is given, that basis cloned onto the performer's face.
+:func:`~facemocap_jax.reconstruct` solves any take with it and compiles nothing new.
+
+Saved as ``.npz`` (no pickle): the arrays as members, the rest as one JSON member, with a
+format name and version checked on load.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import mpeg4
+from ._files import _atomic_target, _write_path
+from .features import FeaturePoints, MarkerMap, feature_points
+from .io._common import read_npz
+from .markers import MAX_GAP_SECONDS
+from .retarget import clone_motion
+from .solvers import Solver, check_solver, solver_from_settings
+from .solvers._base import state_from_npz, state_to_npz
+from .targets import Alignment, Targets, align_take
+from ._validate import check_surface
+from .types import Databank, MarkerTake, Mesh
+
+__all__ = ["Calibration", "calibrate", "save_calibration", "load_calibration",
+           "CALIBRATION_FORMAT", "CALIBRATION_VERSION"]
+
+#: The ``format`` member of a calibration file and the layout version this library writes.
+CALIBRATION_FORMAT = "facemocap_jax.calibration"
+CALIBRATION_VERSION = 1
+
+
+class Calibration(NamedTuple):
+    """A performer's calibration (:func:`calibrate`): what every take of theirs shares.
+
+    Attributes
+    ----------
+    alignment : Alignment
+        Markers in order, rigid and nose markers, reference pose and frame, scale, rotation,
+        the performer's neutral markers in the databank frame.
+    features : FeaturePoints
+        The databank at the markers (neutral, example deltas, marker and example names).
+    solver : Solver
+        The solver and its settings.
+    state : NamedTuple
+        The solver's fitted state (:meth:`Solver.fit`; e.g. :class:`HybridState`).
+    neutral : (V, 3) float
+        The databank's neutral face.
+    faces : (F, 3) int
+    basis : (K + E, V, 3) float
+        The databank shapes' deltas, then the corrective layer (E elements).
+    basis_names : tuple of str, length K + E
+        The example names, then ``corrective:...``.
+    feature_basis : (K + E, M, 3) float
+        ``basis`` at the markers' feature points.
+    performer : Mesh or None
+        The performer's neutral face.
+    performer_basis : (K + E, V', 3) float or None
+        ``basis`` cloned onto the performer (expression cloning, Noh & Neumann).
+    """
+
+    alignment: Alignment
+    features: FeaturePoints
+    solver: Solver
+    state: NamedTuple
+    neutral: jax.Array
+    faces: jax.Array
+    basis: jax.Array
+    basis_names: tuple
+    feature_basis: np.ndarray
+    performer: Mesh | None = None
+    performer_basis: jax.Array | None = None
+
+    @property
+    def n_shapes(self) -> int:
+        """K, the databank shapes (the first K basis elements)."""
+        return len(self.features.example_names)
+
+    def describe(self) -> str:
+        """A few lines: markers in order, solver and settings, scale, reference, bank."""
+        al = self.alignment
+        st = {k: v for k, v in self.state._asdict().items()
+              if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
+        lines = [
+            f"calibration (format {CALIBRATION_FORMAT} v{CALIBRATION_VERSION})",
+            f"  markers ({len(al.markers)}, in order): {', '.join(al.markers)}",
+            f"  rigid: {', '.join(al.rigid)}; translation: "
+            + ("rigid markers" if al.nose is None else f"nose tip {al.nose!r}"),
+            f"  reference frame: {al.reference_frame}; scale S = {al.scale:.6g} databank units "
+            f"per take unit; max gap {al.max_gap:g} s",
+            f"  solver: {self.solver}",
+            "  fitted: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                     for k, v in st.items()),
+            f"  databank: {self.neutral.shape[0]} vertices, {self.faces.shape[0]} faces, "
+            f"{self.n_shapes} shapes ({', '.join(self.features.example_names[:6])}"
+            f"{', ...' if self.n_shapes > 6 else ''}), "
+            f"{len(self.basis_names) - self.n_shapes} corrective elements",
+            f"  feature points: {len(self.features.names)}",
+            "  performer: " + ("none" if self.performer is None else
+                               f"{self.performer.n_vertices} vertices (cloned basis)"),
+        ]
+        return "\n".join(lines)
+
+
+def _check_inputs(take, databank, marker_map, performer_neutral):
+    if not isinstance(take, MarkerTake):
+        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    if not isinstance(databank, Databank):
+        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
+                         f"{type(databank).__name__}")
+    if marker_map is not None and not isinstance(marker_map, MarkerMap):
+        raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap or None, got "
+                         f"{type(marker_map).__name__}")
+    if performer_neutral is not None:
+        if not isinstance(performer_neutral, Mesh):
+            raise ValueError(f"performer_neutral must be a facemocap_jax.Mesh or None, got "
+                             f"{type(performer_neutral).__name__}")
+        check_surface(performer_neutral.vertices, performer_neutral.faces, "performer_neutral")
+
+
+def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_frame, scale,
+               scale_pairs, align, performer_neutral, max_gap, progress
+               ) -> tuple[Calibration, Targets]:
+    """:func:`calibrate`, also returning the calibration take's targets (reconstruct's one
+    call solves them without normalizing the take twice)."""
+    _check_inputs(take, databank, marker_map, performer_neutral)
+    solver = check_solver(solver)
+    solver.check()
+    fp = feature_points(databank, marker_map)
+    fp = fp._replace(neutral=np.asarray(fp.neutral), deltas=np.asarray(fp.deltas))
+    al, tg = align_take(take, fp, rigid=rigid, nose=nose, reference_frame=reference_frame,
+                        scale=scale, scale_pairs=scale_pairs, align=align, max_gap=max_gap,
+                        progress=progress)
+    dt = fp.neutral.dtype
+    good = tg.valid & (np.isfinite(tg.targets).all(-1).sum(1) >= 3)
+    fit_t = tg.targets[good] if good.any() else tg.targets[:1]
+    state = solver.fit(fp, fit_t, al.positions.astype(dt))
+    neutral = np.asarray(databank.neutral)
+    corr, names = solver.corrective(state, fp, neutral)
+    fcorr, _ = solver.corrective(state, fp, fp.neutral)
+    basis = jnp.concatenate([databank.examples - databank.neutral[None],
+                             jax.device_put(corr.astype(dt))])
+    cal = Calibration(al, fp, solver, state, databank.neutral, databank.faces, basis,
+                      tuple(databank.example_names) + tuple(names),
+                      np.concatenate([fp.deltas, fcorr.astype(dt)]))
+    if performer_neutral is not None:
+        cal = _with_performer(cal, performer_neutral)
+    return cal, tg
+
+
+def _with_performer(cal: Calibration, performer: Mesh) -> Calibration:
+    """Clone the basis onto the performer: cloning is linear in the displacement at every
+    vertex, so the K + E basis elements are cloned once, not the frames."""
+    source = Mesh(cal.neutral, cal.faces)
+    cloned = jnp.asarray(clone_motion(source, cal.neutral[None] + cal.basis, performer).frames)
+    return cal._replace(performer=performer,
+                        performer_basis=cloned - performer.vertices[None].astype(cloned.dtype))
+
+
+def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
+              marker_map: MarkerMap | None = None, solver: Solver | None = None,
+              nose: str | None = None, reference_frame: int | str = "auto",
+              scale_pairs=None, scale: float | None = None, align: bool = True,
+              performer_neutral: Mesh | None = None, max_gap: float = MAX_GAP_SECONDS,
+              progress=None) -> Calibration:
+    """Calibrate a performer on one take (typically a range-of-motion take).
+
+    Parameters
+    ----------
+    take : MarkerTake
+        Must hold the rigid markers and at least 3 of the feature markers (by name). Feature
+        points with no marker in the take are left out (a smaller marker set works).
+    databank : Databank
+        Consistent-topology examples.
+    rigid : sequence of str
+        Three or more rigid head markers (default the MPEG-4 head jig).
+    marker_map : MarkerMap, optional
+        Where each marker sits on the databank face (:func:`~facemocap_jax.marker_map`, e.g.
+        :func:`~facemocap_jax.animface_ict_map`); default the databank's ``feature_idx``.
+    solver : Solver, optional
+        Default :class:`~facemocap_jax.Hybrid` (cross-validated on this take); the paper:
+        ``fm.GA(key=...)`` with ``nose=fm.mpeg4.NOSE_TIP``.
+    nose : str, optional
+        The nose-tip marker of the paper's translation rule (the nose tip is put back on the
+        reference's); default None: the rigid markers' least-squares translation (better for
+        takes whose nose tip moves).
+    reference_frame : int or "auto"
+        The neutral frame; ``"auto"`` picks it (:func:`~facemocap_jax.select_reference_frame`).
+    scale_pairs : sequence of (name, name), optional
+        Marker pairs of eq. 1 (default :data:`mpeg4.SCALE_PAIRS`; AnimFace:
+        ``fm.ANIMFACE_SCALE_PAIRS``).
+    scale : float, optional
+        Override ``S`` (databank units per take unit).
+    align : bool
+        Rotate the take onto the databank's neutral (Kabsch on the reference frame); False
+        assumes the take's axes are the databank's (as in the paper).
+    performer_neutral : Mesh, optional
+        The performer's neutral face: the basis is cloned onto it once.
+    max_gap : float
+        Seconds of missing rigid markers bridged by interpolating the head pose.
+    progress : object with ``update(n)``, optional
+
+    Returns
+    -------
+    Calibration
+    """
+    return _calibrate(take, databank, rigid=rigid, marker_map=marker_map, solver=solver,
+                      nose=nose, reference_frame=reference_frame, scale=scale,
+                      scale_pairs=scale_pairs, align=align, performer_neutral=performer_neutral,
+                      max_gap=max_gap, progress=progress)[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# files
+
+
+def save_calibration(calibration: Calibration, path) -> None:
+    """Write a calibration as ``.npz`` (atomically; no pickle).
+
+    Parameters
+    ----------
+    calibration : Calibration
+    path : str or os.PathLike
+        Destination, ``.npz``.
+    """
+    if not isinstance(calibration, Calibration):
+        raise ValueError(f"calibration must be a facemocap_jax.Calibration, got "
+                         f"{type(calibration).__name__}")
+    p = _write_path(path)
+    if p.suffix.lower() != ".npz":
+        raise ValueError(f"path must end in .npz, got {str(path)!r}")
+    c = calibration
+    al = c.alignment
+    arrays, state_meta = state_to_npz(c.state, "state.")
+    arrays.update({
+        "alignment.reference": np.asarray(al.reference), "alignment.rotation": al.rotation,
+        "alignment.feature_columns": al.feature_columns, "alignment.positions": al.positions,
+        "features.neutral": np.asarray(c.features.neutral),
+        "features.deltas": np.asarray(c.features.deltas),
+        "neutral": np.asarray(c.neutral), "faces": np.asarray(c.faces),
+        "basis": np.asarray(c.basis), "feature_basis": np.asarray(c.feature_basis)})
+    if c.performer is not None:
+        arrays.update({"performer.vertices": np.asarray(c.performer.vertices),
+                       "performer.faces": np.asarray(c.performer.faces),
+                       "performer.basis": np.asarray(c.performer_basis)})
+    meta = {"format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION,
+            "alignment": {"markers": list(al.markers), "rigid": list(al.rigid), "nose": al.nose,
+                          "reference_frame": al.reference_frame, "scale": al.scale,
+                          "max_gap": al.max_gap},
+            "features": {"names": list(c.features.names),
+                         "example_names": list(c.features.example_names)},
+            "solver": {"name": c.solver.name, "settings": c.solver.settings()},
+            "state": state_meta, "basis_names": list(c.basis_names)}
+    arrays["meta.json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    with _atomic_target(p) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def load_calibration(path) -> Calibration:
+    """Read a calibration written by :func:`save_calibration`.
+
+    Raises
+    ------
+    ValueError
+        Not a calibration file, or one of another layout version (the message says which).
+    """
+    from ._files import _read_path
+
+    p = _read_path(path, "calibration file")
+    z = read_npz(p, ["meta.json"], optional="*", what="load_calibration")
+    try:
+        meta = json.loads(bytes(np.asarray(z["meta.json"], np.uint8)).decode())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"load_calibration: {str(p)!r} has an unreadable meta.json ({err})") \
+            from None
+    if not isinstance(meta, dict) or meta.get("format") != CALIBRATION_FORMAT:
+        raise ValueError(f"load_calibration: {str(p)!r} is not a facemocap_jax calibration "
+                         f"(format {meta.get('format') if isinstance(meta, dict) else None!r})")
+    if meta.get("version") != CALIBRATION_VERSION:
+        raise ValueError(f"load_calibration: {str(p)!r} is calibration layout version "
+                         f"{meta.get('version')!r}; this facemocap_jax reads version "
+                         f"{CALIBRATION_VERSION} (calibrate again with this version)")
+    need = ["alignment.reference", "alignment.rotation", "alignment.feature_columns",
+            "alignment.positions", "features.neutral", "features.deltas", "neutral", "faces",
+            "basis", "feature_basis"]
+    missing = [k for k in need if k not in z]
+    if missing:
+        raise ValueError(f"load_calibration: {str(p)!r} lacks {missing}")
+    a = meta["alignment"]
+    al = Alignment(tuple(a["markers"]), tuple(a["rigid"]), a["nose"], z["alignment.reference"],
+                   int(a["reference_frame"]), float(a["scale"]), z["alignment.rotation"],
+                   z["alignment.feature_columns"], z["alignment.positions"],
+                   float(a["max_gap"]))
+    fp = FeaturePoints(tuple(meta["features"]["names"]), z["features.neutral"],
+                       z["features.deltas"], tuple(meta["features"]["example_names"]))
+    solver = solver_from_settings(meta["solver"]["name"], meta["solver"]["settings"])
+    state = state_from_npz(solver.state_type, {k: v for k, v in z.items()
+                                               if k.startswith("state.")}, meta["state"],
+                           "state.")
+    performer = pbasis = None
+    if "performer.vertices" in z:
+        performer = Mesh(z["performer.vertices"], z["performer.faces"])
+        pbasis = jax.device_put(z["performer.basis"])
+    return Calibration(al, fp, solver, state, jax.device_put(z["neutral"]),
+                       jax.device_put(z["faces"]), jax.device_put(z["basis"]),
+                       tuple(meta["basis_names"]), z["feature_basis"], performer, pbasis)

@@ -1,0 +1,373 @@
+"""``Hybrid``: the regularised blend plus a corrective feature-point field (the default solver).
+
+Per frame, the surface is::
+
+    face(t) = neutral + sum_k w_k(t) delta_k            (the databank shapes, weights unscaled)
+                      + rigid(t)                        (corrective: six small rigid fields)
+                      + (1 - a) u_t(x)                  (corrective: the feature-point field)
+
+``w`` are box-constrained blend weights with a ridge and a mirror-symmetry penalty (``sum over
+_L/_R example pairs of (w_L - w_R)^2``), fitted together with the coefficients of the six rigid
+fields (the residual head motion that stabilisation leaves); ``u_t`` is the thin-plate
+interpolant (``fm.rbf_deform``'s kernel) of the markers' residuals, what the blend leaves
+unexplained at each marker, evaluated on the face warped onto the performer's neutral markers.
+At a marker the surface is therefore ``a * blend + (1 - a) * captured``: ``a`` (``mix``) weighs
+the blend against the capture, and the shapes keep their own weights whatever ``a`` is.
+
+``ridge``, ``symmetry`` and ``a`` are picked in :meth:`Hybrid.fit` by leave-markers-out
+cross-validation over the calibration take's own markers: folds of markers dealt round-robin
+from top to bottom, each predicted from the others over a subset of frames; ``a`` is the
+least-squares weight of the pooled predictions, clipped to [0, 1]. On markers that the bank
+reproduces exactly (synthetic or real-driven ground truth) the CV picks ``a = 1`` and no ridge:
+the plain blend, with no field in the result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._memory import host_blocks
+from .._validate import check_option, check_positive
+from ..blending import lsq_blend
+from ..features import FeaturePoints
+from ..rbf import rbf_apply, rbf_deform, rbf_fit
+from ._base import Solution, Solver, feature_bank, masked_targets
+
+__all__ = ["Hybrid", "HybridState", "RIDGE_GRID", "SYMMETRY_GRID", "deal_folds"]
+
+#: Ridge factors of the cross-validation, times the mean squared norm of the bank's example
+#: deltas at the markers. Tried from the largest down; the path stops after the first one that
+#: gains less than 2% over the previous (on exact data it reaches 0, the plain blend).
+RIDGE_GRID: tuple[float, ...] = (0.2, 0.05, 0.01, 0.003, 0.0)
+
+#: Mirror-symmetry factors tried by the cross-validation (same unit as the ridge).
+SYMMETRY_GRID: tuple[float, ...] = (0.0, 0.25)
+
+_ROT = 0.1  # rad: unit of the rigid rotation fields; the translation unit is 0.1 x RMS radius
+_RIGID_NAMES = ("rigid_tx", "rigid_ty", "rigid_tz", "rigid_rx", "rigid_ry", "rigid_rz")
+
+
+class HybridState(NamedTuple):
+    """What :meth:`Hybrid.fit` keeps (saved with a :class:`~facemocap_jax.Calibration`).
+
+    Attributes
+    ----------
+    used : (M,) bool
+        Markers with data in the calibration take (the others are left out of every solve).
+    positions : (M, 3) float
+        The markers' neutral positions in the performer's geometry (databank frame): where the
+        feature-point field interpolates.
+    rigid_center : (3,) float
+    rigid_scale : float
+        Centre of the rotation fields and length of the translation fields (databank units).
+    mix : float
+        ``a``: 1 = blend only (no field), 0 = the surface interpolates the markers.
+    ridge, symmetry : float
+        Regularisation factors used (relative to ``md``).
+    md : float
+        Mean squared norm of the bank's example deltas at the used markers.
+    cv : tuple of (ridge, symmetry, mix, rms) tuples
+        The cross-validation's path (empty when every setting was given).
+    """
+
+    used: np.ndarray
+    positions: np.ndarray
+    rigid_center: np.ndarray
+    rigid_scale: float
+    mix: float
+    ridge: float
+    symmetry: float
+    md: float
+    cv: tuple = ()
+
+
+# ----------------------------------------------------------------------------------------------
+# building blocks (numpy bookkeeping; the solves and the thin-plate fields are jitted)
+
+
+def rigid_fields(points, center, scale):
+    """(6, Q, 3): translations of length ``scale`` along x, y, z, then rotations of 0.1 rad."""
+    xp = jnp if isinstance(points, jax.Array) else np
+    dt = points.dtype
+    eye = xp.eye(3, dtype=dt)
+    trans = xp.broadcast_to(scale * eye[:, None, :], (3,) + points.shape)
+    rot = xp.cross(_ROT * eye[:, None, :], (points - center[None])[None])
+    return xp.concatenate([trans.astype(dt), rot.astype(dt)], axis=0)
+
+
+def mirror_pairs(names: Sequence[str]) -> list[tuple[int, int]]:
+    """Example pairs that are mirror images by name (``x_L``/``x_R``, ``xLeft``/``xRight``)."""
+    names = list(names)
+    out = []
+    for i, n in enumerate(names):
+        for a, b in (("_L", "_R"), ("Left", "Right")):
+            if n.endswith(a) and n[: -len(a)] + b in names:
+                out.append((i, names.index(n[: -len(a)] + b)))
+    return out
+
+
+def deal_folds(heights, k: int, groups=None) -> list[np.ndarray]:
+    """Deal items into ``k`` folds round-robin from the highest to the lowest (items sharing a
+    ``groups`` id go together, at their mean height)."""
+    h = np.asarray(heights, np.float64)
+    g = np.arange(len(h)) if groups is None else np.asarray(groups)
+    ids = list(dict.fromkeys(g.tolist()))
+    gh = np.array([h[g == i].mean() for i in ids])
+    order = [ids[i] for i in np.argsort(-gh, kind="stable")]
+    out = [[] for _ in range(k)]
+    for j, gid in enumerate(order):
+        out[j % k].extend(np.flatnonzero(g == gid).tolist())
+    return [np.asarray(sorted(f), dtype=np.int64) for f in out]
+
+
+@jax.jit
+def _field_fit(centers, use):
+    """Thin-plate cardinal fields of ``centers``: warp l moves center l by (1, 0, 0). Centers
+    with ``use = False`` get a huge smoothing, which takes them out of the interpolant (their
+    coefficient vanishes), so one compiled program serves every subset of the markers."""
+    dt = centers.dtype
+    n = centers.shape[0]
+    half = jnp.max(jnp.max(centers, axis=0) - jnp.min(centers, axis=0)) / 2
+    smooth = jnp.where(use, jnp.zeros((), dt), jnp.asarray(1e7, dt) * half * half)
+    unit = jnp.zeros((n, 3), dt).at[:, 0].set(1.0)
+    targets = centers[None] + jnp.eye(n, dtype=dt)[:, :, None] * unit[None]
+    return jax.vmap(lambda tg: rbf_fit(centers, tg, smoothing=smooth))(targets)
+
+
+@jax.jit
+def _field_eval(warps, queries):
+    """(Q, L) values of the cardinal fields at ``queries``."""
+    moved = jax.vmap(lambda w: rbf_apply(w, queries))(warps)
+    return (moved[..., 0] - queries[None, :, 0]).T
+
+
+def cardinals(centers, use, queries) -> np.ndarray:
+    """(Q, M) thin-plate cardinal functions of the used centers at the queries (unused columns
+    are zero)."""
+    c = jnp.asarray(centers)
+    out = np.asarray(_field_eval(_field_fit(c, jnp.asarray(use)), jnp.asarray(queries, c.dtype)))
+    return np.where(np.asarray(use)[None], out, 0.0)
+
+
+def _pseudo_rows(n_examples: int, pairs, strength, dtype):
+    """The symmetry penalty as zero-target feature points: (K, ceil(P/3), 3) deltas."""
+    q = max(1, -(-len(pairs) // 3))
+    rows = np.zeros((n_examples, q * 3))
+    for p, (a, b) in enumerate(pairs):
+        rows[a, p] = 1.0
+        rows[b, p] = -1.0
+    return (np.sqrt(strength) * rows).reshape(n_examples, q, 3).astype(dtype)
+
+
+class _Problem(NamedTuple):
+    ext: np.ndarray        # (K + 12, M, 3) bank deltas, then +rigid, -rigid fields
+    neutral: np.ndarray    # (M, 3)
+    md: float
+    pairs: list
+    constraint: str
+
+
+# ----------------------------------------------------------------------------------------------
+# the solver
+
+
+class Hybrid(Solver):
+    """The regularised blend with a corrective feature-point field (module docstring).
+
+    Parameters
+    ----------
+    constraint : {"box", "nonneg"}
+        Blend-weight constraint (delta banks: each weight in [0, 1]).
+    mix : float in [0, 1], optional
+        The blend's weight ``a`` at the markers; default chosen by cross-validation.
+    ridge, symmetry : float >= 0, optional
+        Regularisation factors (times the mean squared example delta at the markers); default
+        chosen by cross-validation over :data:`RIDGE_GRID` (a path from the largest down) x
+        :data:`SYMMETRY_GRID`.
+    rigid_fields : bool
+        Fit the six rigid fields with the blend (corrective ``rigid_*`` channels).
+    cv_folds : int
+        Marker folds of the cross-validation.
+    cv_frames : int
+        At most this many frames (evenly spaced valid ones) enter the cross-validation.
+    """
+
+    name = "hybrid"
+    state_type = HybridState
+    constraint: str = "box"
+    mix: float | None = None
+    ridge: float | None = None
+    symmetry: float | None = None
+    rigid_fields: bool = True
+    cv_folds: int = 4
+    cv_frames: int = 96
+
+    def __check_init__(self):
+        check_option(self.constraint, "constraint", ("box", "nonneg"))
+        for name in ("mix", "ridge", "symmetry"):
+            v = getattr(self, name)
+            if v is not None:
+                check_positive(v, name, allow_zero=True)
+        if self.mix is not None and float(self.mix) > 1:
+            raise ValueError(f"mix must be in [0, 1], got {self.mix}")
+        if not isinstance(self.rigid_fields, (bool, np.bool_)):
+            raise ValueError(f"rigid_fields must be a bool, got {self.rigid_fields!r}")
+        check_positive(self.cv_folds, "cv_folds", integer=True)
+        check_positive(self.cv_frames, "cv_frames", integer=True)
+
+    # -- pieces ---------------------------------------------------------------------------
+
+    def _problem(self, state: HybridState, features: FeaturePoints) -> _Problem:
+        neutral = np.asarray(features.neutral)
+        deltas = np.asarray(features.deltas, neutral.dtype)
+        ext = deltas
+        if self.rigid_fields:
+            rf = rigid_fields(neutral, np.asarray(state.rigid_center, neutral.dtype),
+                              np.asarray(state.rigid_scale, neutral.dtype))
+            ext = np.concatenate([deltas, rf, -rf])
+        return _Problem(ext, neutral, state.md, mirror_pairs(features.example_names),
+                        self.constraint)
+
+    @staticmethod
+    def _blend(p: _Problem, targets, use, ridge, symmetry, *, fixed, mesh=None, progress=None):
+        """(T, K [+ 12]) weights of the extended bank (markers outside ``use`` left out)."""
+        dt = p.neutral.dtype
+        pseudo = _pseudo_rows(p.ext.shape[0], p.pairs, symmetry * p.md, dt)
+        d = np.concatenate([np.where(use[None, :, None], p.ext, 0).astype(dt), pseudo], axis=1)
+        nb = np.concatenate([p.neutral, np.zeros((pseudo.shape[1], 3), dt)])
+        res = lsq_blend(feature_bank(nb, d),
+                        masked_targets(targets, p.neutral, use, pseudo.shape[1]),
+                        constraint=p.constraint, ridge=np.asarray(ridge * p.md, dt),
+                        min_markers=0, fixed_chunks=fixed,
+                        devices=mesh, progress=progress)
+        return np.asarray(res.weights), np.asarray(res.status, np.int32)
+
+    @staticmethod
+    def _residual(p: _Problem, targets, wx, use):
+        """Per marker what the blend leaves unexplained (0 where missing or unused)."""
+        r = targets - p.neutral[None] - np.einsum("tk,kmj->tmj", wx, p.ext)
+        return np.where(use[None, :, None] & np.isfinite(r), r, 0.0).astype(p.neutral.dtype)
+
+    # -- the protocol ---------------------------------------------------------------------
+
+    def fit(self, features: FeaturePoints, targets, positions) -> HybridState:
+        neutral = np.asarray(features.neutral)
+        dt = neutral.dtype
+        deltas = np.asarray(features.deltas, dt)
+        t = np.asarray(targets, dt)
+        present = np.isfinite(t).all(-1)
+        used = present.any(0)
+        if used.sum() < 4:
+            raise ValueError(f"the Hybrid solver needs at least 4 markers with data (thin-plate "
+                             f"field), got {int(used.sum())}")
+        pos = neutral if positions is None else np.asarray(positions, dt)
+        if not np.isfinite(pos[used]).all():
+            raise ValueError("positions must be finite for every marker that has data")
+        pos = np.where(np.isfinite(pos), pos, neutral)
+        center = neutral[used].mean(0)
+        scale = float(0.1 * np.sqrt(np.mean(np.sum((neutral[used] - center) ** 2, -1))))
+        md = float(np.mean(np.sum(deltas[:, used].astype(np.float64) ** 2, axis=(1, 2))))
+        state = HybridState(used, pos, center, scale, 1.0 if self.mix is None else float(self.mix),
+                            0.0 if self.ridge is None else float(self.ridge),
+                            0.0 if self.symmetry is None else float(self.symmetry),
+                            max(md, 1e-30))
+        if self.ridge is not None and self.symmetry is not None and self.mix is not None:
+            return state
+        p = self._problem(state, features)
+        good = np.flatnonzero(present.sum(1) >= 3)
+        frames = good[np.unique(np.linspace(0, len(good) - 1, min(self.cv_frames, len(good)))
+                                .round().astype(int))] if len(good) else np.arange(1)
+        ridges = RIDGE_GRID if self.ridge is None else (float(self.ridge),)
+        syms = (SYMMETRY_GRID if p.pairs else (0.0,)) if self.symmetry is None \
+            else (float(self.symmetry),)
+        cv = self._cross_validate(p, t[frames], used, pos, ridges, syms)
+        ridge, sym, mix, _ = min(cv, key=lambda row: row[3])
+        if mix > 0.99:  # the blend alone explains the markers: no field in the result
+            mix = 1.0
+        return state._replace(mix=mix, ridge=ridge, symmetry=sym, cv=tuple(cv))
+
+    def _cross_validate(self, p: _Problem, targets, used, positions, ridges, syms):
+        ok = np.isfinite(targets).all(-1)
+        avail = np.flatnonzero(used)
+        folds = []
+        for f in deal_folds(positions[avail, 1], min(self.cv_folds, len(avail))):
+            held = avail[f]
+            use = used.copy()
+            use[held] = False
+            if use.sum() >= 4:
+                folds.append((held, use, cardinals(positions, use, positions)[held]))
+        rows = []
+        for s in syms:
+            last = np.inf
+            for r in sorted(ridges, reverse=True):
+                bs, rs, ys = [], [], []
+                for held, use, card in folds:
+                    wx, _ = self._blend(p, targets, use, r, s, fixed=False)
+                    sel = ok[:, held]
+                    bs.append(np.einsum("tk,kmj->tmj", wx, p.ext[:, held])[sel])
+                    rs.append(np.einsum("qm,tmj->tqj", card, self._residual(p, targets, wx,
+                                                                            use))[sel])
+                    ys.append((targets[:, held] - p.neutral[None, held])[sel])
+                b, rb, y = (np.concatenate(x).astype(np.float64).ravel() for x in (bs, rs, ys))
+                if self.mix is None:  # least-squares weight of the field: y ~ b + (1 - a) rb
+                    c = float(np.clip((y - b) @ rb / max(float(rb @ rb), 1e-300), 0.0, 1.0))
+                else:
+                    c = 1.0 - float(self.mix)
+                e = float(np.sqrt(np.mean((b + c * rb - y) ** 2) * 3))
+                rows.append((float(r), float(s), 1.0 - c, e))
+                if e > 0.98 * last:  # the regularisation path has levelled off or turned
+                    break
+                last = e
+        return rows
+
+    def solve(self, state: HybridState, features: FeaturePoints, targets, *, mesh=None,
+              progress=None) -> Solution:
+        p = self._problem(state, features)
+        t = np.asarray(targets, p.neutral.dtype)
+        used = np.asarray(state.used)
+        k = np.asarray(features.deltas).shape[0]
+        wx, status = self._blend(p, t, used, state.ridge, state.symmetry, fixed=True, mesh=mesh,
+                                 progress=progress)
+        ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
+        n_rigid = 6 if self.rigid_fields else 0
+        corr = np.empty((t.shape[0], n_rigid + 3 * len(ids)), p.neutral.dtype)
+        if self.rigid_fields:
+            corr[:, :6] = wx[:, k:k + 6] - wx[:, k + 6:]
+        for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of one block at a time
+            if len(ids):
+                r = self._residual(p, t[b], wx[b], used)[:, ids]
+                corr[b, n_rigid:] = (1 - state.mix) * r.reshape(r.shape[0], -1)
+        valid = np.ones(t.shape[0], bool)
+        return Solution(wx[:, :k].astype(p.neutral.dtype), corr, valid, status)
+
+    def corrective(self, state: HybridState, features: FeaturePoints, points):
+        """The rigid fields, then per used marker and axis the thin-plate cardinal field, at
+        ``points`` (the databank neutral at the query points), carried onto the performer's
+        geometry by the thin-plate warp of the markers' feature points onto ``positions``."""
+        nq = np.asarray(points)
+        dt = nq.dtype
+        basis, names = [], []
+        if self.rigid_fields:
+            basis.append(np.asarray(rigid_fields(nq, np.asarray(state.rigid_center, dt),
+                                                 np.asarray(state.rigid_scale, dt))))
+            names += [f"corrective:{n}" for n in _RIGID_NAMES]
+        if state.mix < 1:
+            use = np.asarray(state.used)
+            ids = np.flatnonzero(use)
+            src = np.asarray(features.neutral, dt)[ids]
+            dst = np.asarray(state.positions, dt)[ids]
+            pq = nq if np.allclose(src, dst, atol=1e-6 * (1 + np.abs(src).max())) else \
+                np.asarray(rbf_deform(jnp.asarray(nq), jnp.asarray(src), jnp.asarray(dst)))
+            card = cardinals(np.asarray(state.positions, dt), use, pq)[:, ids]  # (Q, L)
+            eye = np.eye(3, dtype=dt)
+            basis.append((card.T[:, None, :, None] * eye[None, :, None, :])
+                         .reshape(3 * len(ids), -1, 3).astype(dt))
+            names += [f"corrective:field_{features.names[i]}_{ax}" for i in ids for ax in "xyz"]
+        if not basis:
+            return np.zeros((0,) + nq.shape, dt), ()
+        return np.concatenate(basis), tuple(names)
