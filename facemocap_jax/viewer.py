@@ -37,6 +37,8 @@ from pathlib import Path
 from typing import Any
 
 from ._files import _atomic_write_bytes
+from .io import to_glb_bytes
+from .types import Animation
 
 __all__ = ["viewer_html", "save_viewer", "show"]  # view_main, screenshot: fm.viewer.*
 
@@ -185,9 +187,12 @@ def _json_default(obj: Any) -> Any:
 
 
 def _glb_and_name(source: Any) -> tuple[bytes, str]:
-    """GLB bytes and a display name from a path, bytes, or an object with ``to_glb_bytes()``."""
+    """GLB bytes and a display name from a path, bytes, an :class:`~facemocap_jax.Animation`
+    (:func:`facemocap_jax.io.to_glb_bytes`) or an object with ``to_glb_bytes()``."""
     if isinstance(source, bytes | bytearray | memoryview):
         return bytes(source), "facemocap"
+    if isinstance(source, Animation):
+        return to_glb_bytes(source), "facemocap"
     if isinstance(source, str | os.PathLike):
         path = Path(source)
         if path.suffix.lower() != ".glb":
@@ -196,7 +201,7 @@ def _glb_and_name(source: Any) -> tuple[bytes, str]:
     to_glb = getattr(source, "to_glb_bytes", None)
     if callable(to_glb):
         return bytes(to_glb()), "facemocap"
-    raise TypeError("expected GLB bytes, a path to a .glb file, or an object with a "
+    raise TypeError("expected GLB bytes, a path to a .glb file, an Animation, or an object with a "
                     f".to_glb_bytes() method; got {type(source).__name__}")
 
 
@@ -206,7 +211,7 @@ def save_viewer(glb_path_or_bytes: Any, html_path: str | os.PathLike, *,
 
     Parameters
     ----------
-    glb_path_or_bytes : str, os.PathLike, bytes or object with ``to_glb_bytes()``
+    glb_path_or_bytes : str, os.PathLike, bytes, Animation or object with ``to_glb_bytes()``
         The take: a ``.glb`` path, GLB bytes, or an animation that writes itself as GLB.
     html_path : str or os.PathLike
         The page to write; its folder must exist.
@@ -233,7 +238,7 @@ def show(glb_path_or_bytes_or_anim: Any, *, height: int = 480,
 
     Parameters
     ----------
-    glb_path_or_bytes_or_anim : str, os.PathLike, bytes or object with ``to_glb_bytes()``
+    glb_path_or_bytes_or_anim : str, os.PathLike, bytes, Animation or object with ``to_glb_bytes()``
         A ``.glb`` path, GLB bytes, or an animation that writes itself as GLB.
     height : int
         Height of the frame in pixels (its width follows the output cell).
@@ -304,7 +309,7 @@ def screenshot(glb_path_or_bytes: Any, png_path: str | os.PathLike, *, frame: in
 
     Parameters
     ----------
-    glb_path_or_bytes : str, os.PathLike, bytes or object with ``to_glb_bytes()``
+    glb_path_or_bytes : str, os.PathLike, bytes, Animation or object with ``to_glb_bytes()``
         The take, as for :func:`save_viewer`.
     png_path : str or os.PathLike
         The image to write.

@@ -174,6 +174,22 @@ def test_save_viewer_and_view_main(glb, tmp_path, monkeypatch):
     assert (tmp_path / "anim.html").read_text() == viewer.viewer_html(glb)
 
 
+def test_an_animation_is_shown_through_io_to_glb_bytes(tmp_path):
+    """fm.io.to_glb_bytes gives the bytes save_animation writes to .glb; the viewer takes an
+    Animation itself (types.Animation has no GLB method: types does not import io)."""
+    import facemocap_jax as fm
+
+    anim = fm.Animation(np.eye(3), [[0, 1, 2]], np.ones((1, 3, 3)), np.zeros((4, 1)), 30.0)
+    data = fm.io.to_glb_bytes(anim)
+    fm.save_animation(anim, tmp_path / "a.glb")
+    assert data[:4] == b"glTF" and data == (tmp_path / "a.glb").read_bytes()
+    assert fm.io.to_glb_bytes(anim, markers=False)[:4] == b"glTF"
+    viewer.save_viewer(anim, tmp_path / "a.html")
+    assert (tmp_path / "a.html").read_text() == viewer.viewer_html(data)
+    with pytest.raises(ValueError, match="anim must be a facemocap_jax.Animation"):
+        fm.io.to_glb_bytes(data)
+
+
 def test_show_returns_an_iframe(glb):
     pytest.importorskip("IPython")
     shown = viewer.show(glb, height=300)

@@ -52,6 +52,7 @@ from ._c3d import save_c3d as save_c3d
 from ._common import C3DFormatError as C3DFormatError
 from ._common import MarkerFormatError as MarkerFormatError
 from ._common import MeshFormatError as MeshFormatError
+from ._gltf import to_glb_bytes as to_glb_bytes
 from ._markers import load_markers as load_markers
 from ._markers import save_markers as save_markers
 from ._mesh import load_mesh as load_mesh
@@ -79,3 +80,5 @@ __all__ = [
     "load_markers",
     "save_markers",
 ]
+# Also public as fm.io.* (not in __all__ until facemocap_jax/__init__.py re-exports them, which
+# tests/test_api.py requires of every name in __all__): to_glb_bytes.

@@ -31,7 +31,7 @@ import pygltflib
 from .._files import LazyPart, _part_data, _part_size
 from .._memory import finite_points, release_memory
 from .._topology import vertex_normals
-from ..types import Animation
+from ..types import Animation, _check_animation
 
 __all__: list[str] = []
 
@@ -225,6 +225,25 @@ def glb_parts(doc: dict, data: list) -> list:
 def glb_bytes(doc: dict, data: list) -> bytes:
     """GLB container bytes of a glTF JSON dict and its buffer parts (in memory)."""
     return b"".join(bytes(_part_data(p)) for p in glb_parts(doc, data))
+
+
+def to_glb_bytes(anim: Animation, *, markers: bool = True) -> bytes:
+    """An animation as GLB bytes, in memory: what :func:`~facemocap_jax.save_animation` writes
+    to ``.glb`` (the viewer and ``fm.show`` take an Animation and call it).
+
+    Parameters
+    ----------
+    anim : Animation
+    markers : bool, default True
+        Include the captured / solved markers as animated empty nodes.
+
+    Returns
+    -------
+    bytes
+        The GLB file.
+    """
+    anim = _check_animation(anim)
+    return glb_bytes(*gltf_document(anim, markers=markers))
 
 
 def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True) -> None:
