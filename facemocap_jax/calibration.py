@@ -147,10 +147,10 @@ def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_fra
     fit_t = tg.targets[good] if good.any() else tg.targets[:1]
     state = solver.fit(fp, fit_t, al.positions.astype(dt))
     neutral = np.asarray(databank.neutral)
-    corr, names = solver.corrective(state, fp, neutral)
-    fcorr, _ = solver.corrective(state, fp, fp.neutral)
-    basis = jnp.concatenate([databank.examples - databank.neutral[None],
-                             jax.device_put(corr.astype(dt))])
+    deltas = databank.examples - databank.neutral[None]
+    corr, names = solver.corrective(state, fp, neutral, np.asarray(deltas))
+    fcorr, _ = solver.corrective(state, fp, fp.neutral, fp.deltas)
+    basis = jnp.concatenate([deltas, jax.device_put(corr.astype(dt))])
     cal = Calibration(al, fp, solver, state, databank.neutral, databank.faces, basis,
                       tuple(databank.example_names) + tuple(names),
                       np.concatenate([fp.deltas, fcorr.astype(dt)]))

@@ -291,7 +291,7 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
              nose: str | None = None, reference_frame: int | str = "auto",
              step: int = 5, grouping: str = "height",
              scale_pairs=None, key=None, mm_per_unit: float = 10.0,
-             hold_out: Sequence[str] | None = None) -> Evaluation:
+             hold_out: Sequence[str] | None = None, shapes_only: bool = False) -> Evaluation:
     """K-fold leave-markers-out evaluation of reconstruction methods on one take.
 
     Parameters
@@ -323,6 +323,9 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     hold_out : sequence of str, optional
         Markers to deal into folds (default: every marker of the feature set present in the
         take, except ``rigid``).
+    shapes_only : bool
+        Also score every solver's databank shapes alone (its weights without the corrective
+        layer: what a rig driven by the curves shows), as ``"<method> (shapes only)"``.
 
     Returns
     -------
@@ -396,10 +399,17 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     fold_ids = tuple(pool[f] for f in deal_folds(pos[pool, 1], folds, groups))
     truth = targets - neutral[None]
     dt = np.asarray(fp.neutral).dtype
-    errors = np.full((len(methods), len(frames), len(names)), np.nan)
     settings = {m: [] for m in methods}
-    seconds = dict.fromkeys(methods, 0.0)
     to_mm = mm_per_unit / scale
+    rows = list(methods)
+    if not isinstance(shapes_only, (bool, np.bool_)):
+        raise ValueError(f"shapes_only must be a bool, got {shapes_only!r}")
+    if shapes_only:
+        for name, solver in methods.items():
+            if solver is not None:
+                rows.append(f"{name} (shapes only)")
+    errors = np.full((len(rows), len(frames), len(names)), np.nan)
+    seconds = dict.fromkeys(rows, 0.0)
     for f, held in enumerate(fold_ids):
         t_in = targets.copy()
         t_in[:, held] = np.nan
@@ -428,8 +438,16 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
                                          jax.random.fold_in(solver.key if key is None else key, f),
                                          is_leaf=lambda x: x is None)
                 fit = fit_markers(fp, t_in.astype(dt), solver=solver, positions=pos.astype(dt))
-                pred = fit.surface(fp.deltas, fp.neutral)[:, held].astype(np.float64)
-                pred[np.isfinite(t_in).all(-1).sum(1) < 3] = 0.0
+                pred = (fit.surface(fp.deltas, fp.neutral)[:, held].astype(np.float64)
+                        - neutral[None, held])
+                few = np.isfinite(t_in).all(-1).sum(1) < 3
+                pred[few] = 0.0
+                if shapes_only:
+                    j = rows.index(f"{name} (shapes only)")
+                    alone = np.einsum("tk,kmj->tmj", fit.weights.astype(np.float64),
+                                      np.asarray(fp.deltas, np.float64)[:, held])
+                    alone[few] = 0.0
+                    errors[j][:, held] = np.linalg.norm(alone - truth[:, held], axis=-1) * to_mm
                 if isinstance(fit.state, HybridState):
                     settings[name].append({"mix": round(fit.state.mix, 3),
                                            "ridge": fit.state.ridge,
@@ -437,5 +455,5 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
             errors[i][:, held] = np.linalg.norm(pred - truth[:, held], axis=-1) * to_mm
             seconds[name] += time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
-    return Evaluation(tuple(methods), tuple(names), fold_ids, frames, errors, scale, mm_per_unit,
+    return Evaluation(tuple(rows), tuple(names), fold_ids, frames, errors, scale, mm_per_unit,
                       neutral, settings, seconds, ref)

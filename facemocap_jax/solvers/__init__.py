@@ -109,7 +109,8 @@ class MarkerFit(NamedTuple):
         q = float_array(points, "points", (None, 3), what="(Q, 3)")
         k = self.solution.weights.shape[1]
         d = float_array(deltas, "deltas", (k, q.shape[0], 3), what=f"({k}, {q.shape[0]}, 3)")
-        corr, names = self.solver.corrective(self.state, self.features, np.asarray(q))
+        corr, names = self.solver.corrective(self.state, self.features, np.asarray(q),
+                                             np.asarray(d))
         return np.concatenate([np.asarray(d, corr.dtype), corr]), names
 
     def surface(self, deltas, points) -> np.ndarray:

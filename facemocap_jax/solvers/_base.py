@@ -21,7 +21,7 @@ methods:
     (run the frames in fixed chunks: ``fixed_chunks=True`` of the blending solvers). The
     pipeline reads the fitness off the solved surface and flags frames with fewer than 3
     markers itself.
-``corrective(state, features, points) -> (basis, names)``
+``corrective(state, features, points, deltas) -> (basis, names)``
     The corrective layer's basis at query points (the dense face or the feature points); the
     default is no layer. Names start with ``corrective:``.
 
@@ -94,10 +94,11 @@ class Solver(eqx.Module):
               progress=None) -> Solution:
         raise NotImplementedError
 
-    def corrective(self, state, features: FeaturePoints, points):
+    def corrective(self, state, features: FeaturePoints, points, deltas):
         """``(basis (E, Q, 3), names)`` of the corrective layer at ``points`` (the databank
-        neutral at Q query points: the dense face or the feature points); default none."""
-        del state, features
+        neutral at Q query points: the dense face or the feature points; ``deltas`` (K, Q, 3)
+        the shapes' deltas there); default none."""
+        del state, features, deltas
         return np.zeros((0,) + tuple(np.shape(points)), np.asarray(points).dtype), ()
 
     def check(self) -> None:

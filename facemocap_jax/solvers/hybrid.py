@@ -1,25 +1,31 @@
-"""``Hybrid``: the regularised blend plus a corrective feature-point field (the default solver).
+"""``Hybrid``: the regularised blend plus a corrective feature-point layer (the default solver).
 
 Per frame, the surface is::
 
-    face(t) = neutral + sum_k w_k(t) delta_k            (the databank shapes, weights unscaled)
-                      + rigid(t)                        (corrective: six small rigid fields)
-                      + (1 - a) u_t(x)                  (corrective: the feature-point field)
+    face(t) = neutral + sum_k w_k(t) delta_k                  the databank shapes (unscaled)
+                      + rigid(t)                              corrective: six rigid fields
+                      + (1 - a) u_t(x)                        corrective: the residual field
+                      + (1 - a) sum_k w_k(t) s_k(x)           corrective: shape smoothing
 
 ``w`` are box-constrained blend weights with a ridge and a mirror-symmetry penalty (``sum over
 _L/_R example pairs of (w_L - w_R)^2``), fitted together with the coefficients of the six rigid
-fields (the residual head motion that stabilisation leaves); ``u_t`` is the thin-plate
-interpolant (``fm.rbf_deform``'s kernel) of the markers' residuals, what the blend leaves
-unexplained at each marker, evaluated on the face warped onto the performer's neutral markers.
-At a marker the surface is therefore ``a * blend + (1 - a) * captured``: ``a`` (``mix``) weighs
-the blend against the capture, and the shapes keep their own weights whatever ``a`` is.
+fields (the residual head motion that stabilisation leaves). ``u_t`` is the thin-plate
+interpolant (``fm.rbf_deform``'s kernel) of the markers' residuals (what the blend leaves
+unexplained at each marker) and ``s_k`` = the thin-plate interpolant of shape ``k``'s delta at
+the markers minus the shape's delta, both evaluated on the face warped onto the performer's
+neutral markers. Summed, this is ``a * (blend + rigid) + (1 - a) * field(captured
+displacements)``: the blend mixed with the feature-point animation of the captured markers,
+with weight ``a`` (``mix``); at a marker the surface is ``a * blend + (1 - a) * captured``.
+Written this way the shapes keep their own weights (an animator's ``jawOpen`` is the jaw's
+opening) and everything the mix adds is a separate corrective layer (``corrective:rigid_*``,
+``corrective:field_<marker>_<axis>``, ``corrective:smooth_<shape>``).
 
 ``ridge``, ``symmetry`` and ``a`` are picked in :meth:`Hybrid.fit` by leave-markers-out
 cross-validation over the calibration take's own markers: folds of markers dealt round-robin
 from top to bottom, each predicted from the others over a subset of frames; ``a`` is the
 least-squares weight of the pooled predictions, clipped to [0, 1]. On markers that the bank
 reproduces exactly (synthetic or real-driven ground truth) the CV picks ``a = 1`` and no ridge:
-the plain blend, with no field in the result.
+the plain blend, with the rigid fields as the only corrective layer.
 """
 
 from __future__ import annotations
@@ -66,7 +72,8 @@ class HybridState(NamedTuple):
     rigid_scale : float
         Centre of the rotation fields and length of the translation fields (databank units).
     mix : float
-        ``a``: 1 = blend only (no field), 0 = the surface interpolates the markers.
+        ``a``: 1 = blend only (no corrective field), 0 = the surface is the markers'
+        thin-plate interpolant.
     ridge, symmetry : float
         Regularisation factors used (relative to ``md``).
     md : float
@@ -305,20 +312,25 @@ class Hybrid(Solver):
         for s in syms:
             last = np.inf
             for r in sorted(ridges, reverse=True):
-                bs, rs, ys = [], [], []
+                bs, rs, ss, ys = [], [], [], []
                 for held, use, card in folds:
                     wx, _ = self._blend(p, targets, use, r, s, fixed=False)
                     sel = ok[:, held]
-                    bs.append(np.einsum("tk,kmj->tmj", wx, p.ext[:, held])[sel])
+                    pred = np.einsum("tk,kmj->tmj", wx, p.ext)
+                    bs.append(pred[:, held][sel])
                     rs.append(np.einsum("qm,tmj->tqj", card, self._residual(p, targets, wx,
                                                                             use))[sel])
+                    seen = np.where(use[None, :, None], pred, 0.0)  # the blend's interpolant
+                    ss.append(np.einsum("qm,tmj->tqj", card, seen)[sel] - pred[:, held][sel])
                     ys.append((targets[:, held] - p.neutral[None, held])[sel])
-                b, rb, y = (np.concatenate(x).astype(np.float64).ravel() for x in (bs, rs, ys))
-                if self.mix is None:  # least-squares weight of the field: y ~ b + (1 - a) rb
-                    c = float(np.clip((y - b) @ rb / max(float(rb @ rb), 1e-300), 0.0, 1.0))
+                b, rb, sb, y = (np.concatenate(x).astype(np.float64).ravel()
+                                for x in (bs, rs, ss, ys))
+                f = rb + sb  # the field of the captured displacements minus the blend there
+                if self.mix is None:  # least-squares weight of the field: y ~ b + (1 - a) f
+                    c = float(np.clip((y - b) @ f / max(float(f @ f), 1e-300), 0.0, 1.0))
                 else:
                     c = 1.0 - float(self.mix)
-                e = float(np.sqrt(np.mean((b + c * rb - y) ** 2) * 3))
+                e = float(np.sqrt(np.mean((b + c * f - y) ** 2) * 3))
                 rows.append((float(r), float(s), 1.0 - c, e))
                 if e > 0.98 * last:  # the regularisation path has levelled off or turned
                     break
@@ -335,20 +347,27 @@ class Hybrid(Solver):
                                  progress=progress)
         ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
         n_rigid = 6 if self.rigid_fields else 0
-        corr = np.empty((t.shape[0], n_rigid + 3 * len(ids)), p.neutral.dtype)
+        n_smooth = k if len(ids) else 0
+        corr = np.empty((t.shape[0], n_rigid + 3 * len(ids) + n_smooth), p.neutral.dtype)
         if self.rigid_fields:
             corr[:, :6] = wx[:, k:k + 6] - wx[:, k + 6:]
         for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of one block at a time
             if len(ids):
                 r = self._residual(p, t[b], wx[b], used)[:, ids]
-                corr[b, n_rigid:] = (1 - state.mix) * r.reshape(r.shape[0], -1)
+                corr[b, n_rigid:n_rigid + 3 * len(ids)] = (1 - state.mix) * r.reshape(
+                    r.shape[0], -1)
+        if n_smooth:
+            corr[:, n_rigid + 3 * len(ids):] = (1 - state.mix) * wx[:, :k]
         valid = np.ones(t.shape[0], bool)
         return Solution(wx[:, :k].astype(p.neutral.dtype), corr, valid, status)
 
-    def corrective(self, state: HybridState, features: FeaturePoints, points):
-        """The rigid fields, then per used marker and axis the thin-plate cardinal field, at
-        ``points`` (the databank neutral at the query points), carried onto the performer's
-        geometry by the thin-plate warp of the markers' feature points onto ``positions``."""
+    def corrective(self, state: HybridState, features: FeaturePoints, points, deltas):
+        """The rigid fields, then per used marker and axis the thin-plate cardinal field, then
+        per shape its smoothing field (the thin-plate interpolant of the
+        shape's delta at the markers minus the shape's delta), at ``points`` (the databank
+        neutral at the query points; ``deltas`` the shapes' deltas there), carried onto the
+        performer's geometry by the thin-plate warp of the markers' feature points onto
+        ``positions``."""
         nq = np.asarray(points)
         dt = nq.dtype
         basis, names = [], []
@@ -368,6 +387,9 @@ class Hybrid(Solver):
             basis.append((card.T[:, None, :, None] * eye[None, :, None, :])
                          .reshape(3 * len(ids), -1, 3).astype(dt))
             names += [f"corrective:field_{features.names[i]}_{ax}" for i in ids for ax in "xyz"]
+            fd = np.asarray(features.deltas, dt)[:, ids]  # (K, L, 3)
+            basis.append((np.einsum("ql,klj->kqj", card, fd) - np.asarray(deltas, dt)).astype(dt))
+            names += [f"corrective:smooth_{n}" for n in features.example_names]
         if not basis:
             return np.zeros((0,) + nq.shape, dt), ()
         return np.concatenate(basis), tuple(names)
