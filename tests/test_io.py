@@ -874,3 +874,56 @@ def test_text_takes_name_the_culprit(tmp_path):
     with pytest.raises(ValueError, match="exceed the float32 range once converted to mm"):
         fm.save_c3d(take, tmp_path / "t.c3d", units="mm")  # was written as a gap
     assert not (tmp_path / "t.c3d").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# the suffix registry
+
+
+def test_format_lists_come_from_the_registry():
+    from facemocap_jax.io import _registry
+
+    assert fm.io.ANIMATION_FORMATS == (".glb", ".gltf", ".npz", ".csv", ".c3d", "<folder>")
+    assert fm.io.animation_formats(dot=False) == ("glb", "gltf", "npz", "csv", "c3d")
+    assert fm.io.animation_formats("read") == (".glb", ".gltf", ".npz")
+    assert fm.io.MARKER_FORMATS == fm.io.marker_formats() == (".c3d", ".trc", ".csv", ".npz")
+    assert fm.io.MARKER_WRITE_FORMATS == fm.io.marker_formats("write", dot=True)
+    assert fm.io.marker_formats("write", dot=False) == ("c3d", "trc", "csv")
+    assert tuple(_registry.ANIMATION_WRITERS) == fm.io.ANIMATION_FORMATS[:-1]
+    with pytest.raises(ValueError, match="mode must be one of"):
+        fm.io.animation_formats("append")
+
+
+def test_a_registered_writer_and_reader_are_chosen_by_suffix(tmp_path, monkeypatch):
+    from facemocap_jax.io import _registry
+
+    for table in ("ANIMATION_WRITERS", "ANIMATION_READERS", "MARKER_READERS", "MARKER_WRITERS"):
+        monkeypatch.setattr(_registry, table, dict(getattr(_registry, table)))
+    anim = fm.Animation(np.eye(3), [[0, 1, 2]], np.ones((1, 3, 3)), np.zeros((4, 1)), 30.0)
+    calls = []
+
+    def write_abc(a, path, **options):
+        calls.append((a, path, sorted(options)))
+        path.write_bytes(b"abc")
+        return [path]
+
+    fm.io.register_animation_writer(".abc", write_abc)
+    fm.io.register_animation_reader(".abc", lambda path: anim)
+    assert fm.io.animation_formats()[-1] == ".abc"
+    assert fm.save_animation(anim, tmp_path / "t.ABC") == [tmp_path / "t.ABC"]
+    assert calls == [(anim, tmp_path / "t.ABC", ["chunk_size", "dense", "markers", "progress"])]
+    assert fm.load_animation(tmp_path / "t.ABC") is anim
+    take = fm.MarkerTake(np.ones((2, 1, 3)), ("a",), 30.0)
+    fm.io.register_marker_writer(".mk", lambda t, path, **kw: Path(path).write_bytes(b"m"))
+    fm.io.register_marker_reader(".mk", lambda path, **kw: take)
+    fm.save_markers(take, tmp_path / "t.mk")
+    assert fm.load_markers(tmp_path / "t.mk") is take
+    for bad in ("abc", ".ABC", ".", ".a b", 3):
+        with pytest.raises(ValueError, match="suffix must be a lower-case file suffix"):
+            fm.io.register_animation_writer(bad, write_abc)
+    with pytest.raises(ValueError, match="must be callable"):
+        fm.io.register_marker_reader(".x", "not a function")
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match=r"path must end in one of \.glb, \.gltf, \.npz, \.csv, "
+                       r"\.c3d or name an existing folder"):
+        fm.save_animation(anim, tmp_path / "u.abc")

@@ -34,18 +34,23 @@ weights animation, ``_gltf.py``), ``.npz`` (linear, or dense ``vertices`` stream
 ``.csv`` (named coefficients per frame), ``.c3d`` (virtual markers) and OBJ folders, chosen by
 suffix in :func:`save_animation`.
 
+Every suffix is one entry of ``_registry.py``: ``ANIMATION_WRITERS``, ``ANIMATION_READERS``,
+``MARKER_READERS`` and ``MARKER_WRITERS`` map it to its writer or reader, and
+:func:`animation_formats` / :func:`marker_formats` (or the built-in tuples
+``ANIMATION_FORMATS``, ``MARKER_FORMATS``, ``MARKER_WRITE_FORMATS``) list them; adding a format is
+one writer and one line there (or ``register_animation_writer(suffix, fn)`` at run time).
+
 Files
 -----
 One format per file, like trimesh's ``exchange/``: ``_mesh.py`` (OBJ, OFF, PLY, GLB, STL),
-``_c3d.py``, ``_text.py`` (TRC and CSV), ``_animation.py`` (animations by suffix), ``_gltf.py``, ``_markers.py``
-(marker files by suffix, npz takes) and ``_common.py`` (errors, paths, atomic writes, units, the
-one npz reader). This module only re-exports.
+``_c3d.py``, ``_text.py`` (TRC and CSV), ``_animation.py`` (the animation formats), ``_gltf.py``,
+``_markers.py`` (npz takes), ``_registry.py`` (suffix -> reader / writer, and the functions that
+choose by suffix) and ``_common.py`` (errors, suffix checks, units, the one npz reader); paths and
+atomic writes are in ``facemocap_jax/_files.py``. This module only re-exports.
 """
 
 from __future__ import annotations
 
-from ._animation import load_animation as load_animation
-from ._animation import save_animation as save_animation
 from ._animation import save_obj_sequence as save_obj_sequence
 from ._c3d import load_c3d as load_c3d
 from ._c3d import save_c3d as save_c3d
@@ -53,10 +58,21 @@ from ._common import C3DFormatError as C3DFormatError
 from ._common import MarkerFormatError as MarkerFormatError
 from ._common import MeshFormatError as MeshFormatError
 from ._gltf import to_glb_bytes as to_glb_bytes
-from ._markers import load_markers as load_markers
-from ._markers import save_markers as save_markers
 from ._mesh import load_mesh as load_mesh
 from ._mesh import save_mesh as save_mesh
+from ._registry import ANIMATION_FORMATS as ANIMATION_FORMATS
+from ._registry import MARKER_FORMATS as MARKER_FORMATS
+from ._registry import MARKER_WRITE_FORMATS as MARKER_WRITE_FORMATS
+from ._registry import animation_formats as animation_formats
+from ._registry import load_animation as load_animation
+from ._registry import load_markers as load_markers
+from ._registry import marker_formats as marker_formats
+from ._registry import register_animation_reader as register_animation_reader
+from ._registry import register_animation_writer as register_animation_writer
+from ._registry import register_marker_reader as register_marker_reader
+from ._registry import register_marker_writer as register_marker_writer
+from ._registry import save_animation as save_animation
+from ._registry import save_markers as save_markers
 from ._text import load_marker_csv as load_marker_csv
 from ._text import load_trc as load_trc
 from ._text import save_marker_csv as save_marker_csv
@@ -81,4 +97,7 @@ __all__ = [
     "save_markers",
 ]
 # Also public as fm.io.* (not in __all__ until facemocap_jax/__init__.py re-exports them, which
-# tests/test_api.py requires of every name in __all__): to_glb_bytes.
+# tests/test_api.py requires of every name in __all__): to_glb_bytes, ANIMATION_FORMATS,
+# MARKER_FORMATS, MARKER_WRITE_FORMATS, animation_formats, marker_formats and the
+# register_animation_writer / register_animation_reader / register_marker_reader /
+# register_marker_writer functions of ``_registry``.

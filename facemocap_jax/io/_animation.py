@@ -1,4 +1,6 @@
-"""Saving and loading :class:`~facemocap_jax.Animation` in every format (by suffix).
+"""The :class:`~facemocap_jax.Animation` formats: one writer (and reader) per suffix, chosen by
+:func:`~facemocap_jax.save_animation` / :func:`~facemocap_jax.load_animation` through
+:mod:`._registry`.
 
 =================  ===========================================================================
 ``.glb``/``.gltf``  glTF 2.0: neutral mesh + one morph target per basis element + a weights
@@ -29,19 +31,16 @@ from .._files import (
     _atomic_write_bytes,
     _atomic_write_files,
     _check_size,
-    _read_path,
-    _write_path,
 )
 from .._validate import check_positive
-from ..types import DEFAULT_CHUNK, Animation, MarkerTake, _check_animation
+from ..types import DEFAULT_CHUNK, Animation, MarkerTake
 from ._c3d import save_c3d
 from ._common import MeshFormatError, read_npz
 from ._gltf import read_gltf, write_gltf
 from ._mesh import _obj_bytes
 
-__all__ = ["save_animation", "load_animation", "save_obj_sequence", "ANIMATION_FORMATS"]
+__all__ = ["save_obj_sequence"]
 
-ANIMATION_FORMATS = (".glb", ".gltf", ".npz", ".csv", ".c3d", "<folder>")
 _LINEAR_KEYS = ("neutral", "faces", "basis", "coefficients", "rate")
 
 
@@ -137,60 +136,39 @@ def _verify_npz(tmp: str, path: Path, names) -> None:
                       f"{sorted(set(names) - files)}; the destination is unchanged")
 
 
-def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool = False,
-                   chunk_size: int = DEFAULT_CHUNK, progress=None):
-    """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix.
+# ----------------------------------------------------------------------------------------------
+# the writers and readers of :mod:`._registry` (``save_animation`` / ``load_animation`` there)
 
-    Parameters
-    ----------
-    anim : Animation
-    path : str or os.PathLike
-        ``.glb``, ``.gltf`` (+ ``<stem>.bin``), ``.npz``, ``.csv``, ``.c3d``, or an existing
-        folder (one OBJ per frame). The folder of a file must exist.
-    markers : bool, default True
-        glTF: include the captured / solved markers as animated empty nodes.
-    dense : bool, default False
-        ``.npz``: write dense ``vertices`` (T, V, 3) float32 (NaN on invalid frames), streamed
-        in chunks, instead of the linear form.
-    chunk_size : int
-        Frames per chunk for the dense outputs (bounded memory).
-    progress : callable, optional
-        Called with the number of frames written after each chunk (e.g. ``tqdm.update``).
 
-    Returns
-    -------
-    list of pathlib.Path
-        The files written.
-    """
-    anim = _check_animation(anim)
-    chunk = check_positive(chunk_size, "chunk_size", integer=True)
-    if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
-        raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
-    p = Path(path)
-    if p.is_dir():
-        return _obj_folder(anim, p, chunk, progress)
-    ext = p.suffix.lower()
-    if ext not in (".glb", ".gltf", ".npz", ".csv", ".c3d"):
-        raise ValueError(f"path must end in one of .glb, .gltf, .npz, .csv, .c3d or name an "
-                         f"existing folder (OBJ frames), got {str(p)!r}")
-    p = _write_path(p)
-    if ext in (".glb", ".gltf"):
-        write_gltf(anim, p, _atomic_write_files, markers=markers)
-        return [p] if ext == ".glb" else [p.with_suffix(".bin"), p]
-    if ext == ".npz":
-        need = ("vertices", "faces", "rate") if dense else ("neutral", "basis", "coefficients")
-        with _atomic_target(p, lambda tmp: _verify_npz(tmp, p, need)) as tmp:
-            with open(tmp, "wb") as fh:
-                if dense:
-                    _npz_dense(anim, fh, chunk, progress)
-                else:
-                    _npz_linear(anim, fh)
-                size = fh.tell()
-            _check_size(tmp, p, size)
-        return [p]
-    if ext == ".csv":
-        _atomic_write_bytes(p, _csv_bytes(anim))
-        return [p]
+def _save_gltf(anim: Animation, p: Path, *, markers: bool = True, **_) -> list[Path]:
+    """``.glb`` (one file) or ``.gltf`` + ``<stem>.bin``, written together."""
+    write_gltf(anim, p, _atomic_write_files, markers=markers)
+    return [p] if p.suffix.lower() == ".glb" else [p.with_suffix(".bin"), p]
+
+
+def _save_npz(anim: Animation, p: Path, *, dense: bool = False, chunk_size: int = DEFAULT_CHUNK,
+              progress=None, **_) -> list[Path]:
+    """The linear npz, or with ``dense`` the ``vertices`` streamed chunk by chunk."""
+    need = ("vertices", "faces", "rate") if dense else ("neutral", "basis", "coefficients")
+    with _atomic_target(p, lambda tmp: _verify_npz(tmp, p, need)) as tmp:
+        with open(tmp, "wb") as fh:
+            if dense:
+                _npz_dense(anim, fh, chunk_size, progress)
+            else:
+                _npz_linear(anim, fh)
+            size = fh.tell()
+        _check_size(tmp, p, size)
+    return [p]
+
+
+def _save_csv(anim: Animation, p: Path, **_) -> list[Path]:
+    """The named coefficients per frame."""
+    _atomic_write_bytes(p, _csv_bytes(anim))
+    return [p]
+
+
+def _save_c3d(anim: Animation, p: Path, **_) -> list[Path]:
+    """Virtual markers: the solved surface at the marker points."""
     if anim.solved_markers is None:
         raise ValueError("anim has no solved_markers: a .c3d of virtual markers needs the solved "
                          "surface at the marker points (animations from fm.reconstruct have it)")
@@ -201,26 +179,13 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
     return [p]
 
 
-def load_animation(path) -> Animation:
-    """Read an animation written by :func:`save_animation` (``.glb``, ``.gltf``, ``.npz``).
+def _load_gltf(p: Path) -> Animation:
+    """A glTF / GLB animation (:func:`._gltf.read_gltf`)."""
+    return read_gltf(p, MeshFormatError)
 
-    A dense ``.npz`` (``vertices``) gives an Animation with no basis and per-frame ``offsets``;
-    a glTF gives the neutral, morph targets, weights and markers back (units from the file's
-    ``facemocap`` extras; metres for a foreign glTF).
 
-    Parameters
-    ----------
-    path : str or os.PathLike
-        ``.glb``, ``.gltf`` or ``.npz`` (linear or dense).
-
-    Returns
-    -------
-    Animation
-    """
-    p = _read_path(path, "animation file")
-    ext = p.suffix.lower()
-    if ext in (".glb", ".gltf"):
-        return read_gltf(p, MeshFormatError)
+def _load_npz(p: Path) -> Animation:
+    """A linear or dense npz animation."""
     z = read_npz(p, ("faces", "rate"), MeshFormatError,
                   optional=("vertices", "neutral", "basis", "coefficients", "basis_names",
                             "valid", "units", "markers", "solved_markers", "marker_names",
@@ -244,6 +209,10 @@ def load_animation(path) -> Animation:
                          if "marker_names" in z else None, units=units, **opt)
     except (ValueError, IndexError, TypeError) as err:
         raise MeshFormatError(f"{str(p)!r}: {err}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# OBJ sequences
 
 
 def _frames_faces(frames, faces) -> tuple[np.ndarray, np.ndarray]:

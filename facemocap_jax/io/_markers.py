@@ -1,4 +1,5 @@
-"""Marker files by suffix, and the AnimFace-style ``.npz`` take."""
+"""The AnimFace-style ``.npz`` marker take (``markers`` (T, M, 3), ``marker_names`` (M,),
+``frame_rate`` ()); :func:`~facemocap_jax.load_markers` reads it through :mod:`._registry`."""
 
 from __future__ import annotations
 
@@ -6,12 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .._files import _read_path
 from .._validate import check_option
 from ..types import MarkerTake
-from ._c3d import load_c3d, save_c3d
-from ._common import _UNITS_TO_CM, MarkerFormatError, _finish, _suffix, _unit_factor, read_npz
-from ._text import load_marker_csv, load_trc, save_marker_csv, save_trc
+from ._common import _UNITS_TO_CM, MarkerFormatError, _finish, _unit_factor, read_npz
 
 
 def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
@@ -38,49 +36,10 @@ def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
     return _finish(pos, names, rate, factor, p)
 
 
-def load_markers(path, **kwargs) -> MarkerTake:
-    """Read a marker take, choosing the reader by suffix.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        ``.c3d`` (:func:`load_c3d`), ``.trc`` (:func:`load_trc`), ``.csv``
-        (:func:`load_marker_csv`) or ``.npz`` (AnimFace layout: ``markers`` (T, M, 3) cm,
-        ``marker_names`` (M,), ``frame_rate`` ()).
-    **kwargs
-        Passed to the reader (``units``, ``file_units``, ``rate`` for CSV). For ``.npz``,
-        ``units`` and ``file_units`` (default ``"cm"``).
-
-    Returns
-    -------
-    take : MarkerTake
-        ``positions`` (T, M, 3) float32 (float64 with x64), cm by default.
-    """
-    p = _read_path(path, "marker file")
-    ext = _suffix(p, ("c3d", "trc", "csv", "npz"), "marker")
-    if ext == "c3d":
-        return load_c3d(p, **kwargs)
-    if ext == "trc":
-        return load_trc(p, **kwargs)
-    if ext == "csv":
-        return load_marker_csv(p, **kwargs)
+def _load_npz_markers(p: Path, **kwargs) -> MarkerTake:
+    """The ``.npz`` reader of :func:`~facemocap_jax.load_markers`: ``units`` and ``file_units``
+    (default ``"cm"``) only."""
     bad = set(kwargs) - {"units", "file_units"}
     if bad:
         raise ValueError(f"unexpected arguments for an .npz take: {sorted(bad)}")
     return _load_npz_take(p, kwargs.get("units", "cm"), kwargs.get("file_units", "cm"))
-
-
-def save_markers(take: MarkerTake, path, **kwargs) -> None:
-    """Write a take, choosing the writer by suffix (``.c3d``, ``.trc`` or ``.csv``).
-
-    Parameters
-    ----------
-    take : MarkerTake
-        ``positions`` (T, M, 3) in cm.
-    path : str or os.PathLike
-        Destination; the folder must exist.
-    **kwargs
-        Passed to :func:`save_c3d`, :func:`save_trc` or :func:`save_marker_csv` (``units``).
-    """
-    ext = _suffix(Path(path), ("c3d", "trc", "csv"), "marker")
-    {"c3d": save_c3d, "trc": save_trc, "csv": save_marker_csv}[ext](take, path, **kwargs)
