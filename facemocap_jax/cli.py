@@ -2,15 +2,28 @@
 
 ::
 
-    facemocap demo [--out DIR] [--frames N] [--solver ga|lsq] [--seed S]
-    facemocap info FILE...
+    facemocap demo [--out DIR] [--frames N] [--solver hybrid|ga|lsq|both|all] [--seed S]
+    facemocap info FILE...                      (takes, meshes, animations, calibrations)
     facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
     facemocap convert IN OUT [--dense]
-    facemocap reconstruct TAKE... --databank ict:PATH|synthetic -o anim.glb|FOLDER [...]
+    facemocap calibrate TAKE [--databank synthetic|ict:PATH[#paper25|#shapes53]]
+        [--marker-map animface] [--rename animface] [--rigid A B C] [--nose N]
+        [--solver hybrid|lsq|ga] [--constraint C] [--seed S] [--reference auto|K]
+        [--scale-pairs animface|mpeg4] [--performer MESH] -o cal.npz
+    facemocap reconstruct TAKE... --calibration cal.npz -o anim.glb|FOLDER [--shapes-only] [...]
+    facemocap reconstruct TAKE... [--databank SPEC] [the calibrate options] -o anim.glb|FOLDER
+        [--shapes-only] [--format F] [--report r.json] [--report-png r.png]
         [--scheduler local|ADDRESS]
     facemocap view anim.glb|anim.npz
-    facemocap evaluate TAKE --databank ict:PATH[#shapes53] [--marker-map animface] [...]
+    facemocap evaluate TAKE --databank ict:PATH#shapes53 [--marker-map animface] [...]
     facemocap bench [--quick] [...]
+
+``--databank`` defaults to ``synthetic`` (the embedded face); the real ICT-FaceKit bank of the
+docs is ``ict:PATH#shapes53``. ``--marker-map animface`` takes all 41 AnimFace markers onto ICT
+(with ``--rigid`` defaulting to ``ForeHead_L ForeHead_R NoseTop`` and ``--scale-pairs`` to
+``animface``); ``--rename animface`` instead renames the AnimFace markers to MPEG-4 names,
+keeping the ``--rigid`` (and ``--nose``) markers under their own names. Head translation: the
+rigid markers' least squares, or the paper's nose-tip rule with ``--nose N``.
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
 never as a traceback.
@@ -28,14 +41,30 @@ import numpy as np
 __all__ = ["main"]
 
 
+def _io_formats() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(marker file suffixes other than .npz, animation output suffixes), from the io package's
+    suffix registry (``facemocap_jax/io/_registry.py``); the built-in lists where an io module
+    has no registry."""
+    from . import io
+
+    markers, anims = (".c3d", ".trc", ".csv"), (".glb", ".gltf", ".npz", ".csv", ".c3d")
+    if hasattr(io, "marker_formats") and hasattr(io, "animation_formats"):
+        markers = tuple(x for x in io.marker_formats("read") if x != ".npz")
+        anims = tuple(io.animation_formats("write"))
+    return markers, anims
+
+
+_MARKER_SUFFIXES, _ANIMATION_SUFFIXES = _io_formats()
+#: ``--format`` of reconstruct (an output folder's files).
+_ANIMATION_FORMATS = tuple(x.lstrip(".") for x in _ANIMATION_SUFFIXES)
+
+
 def _rms(a, axis=None):
     a = np.asarray(a, dtype=np.float64)
     return float(np.sqrt(np.nanmean(a**2, axis=axis)))
 
 
 def _cmd_demo(args) -> int:
-    import jax
-
     from . import datasets, mpeg4
     from .databank import databank_from_synthetic
     from .io import save_animation
@@ -61,8 +90,10 @@ def _cmd_demo(args) -> int:
           f"(noise {args.noise:g} cm, {args.missing:.0%} missing, random head motion)")
     rows = []
     out.mkdir(parents=True, exist_ok=True)
-    for solver in (["ga", "lsq"] if args.solver == "both" else [args.solver]):
-        rec = reconstruct(st.take, bank, solver=solver, key=jax.random.key(args.seed),
+    names = {"both": ["ga", "lsq"], "all": ["hybrid", "ga", "lsq"]}.get(args.solver,
+                                                                         [args.solver])
+    for solver in names:
+        rec = reconstruct(st.take, bank, solver=_solver(solver, seed=args.seed),
                           reference_frame=st.reference_frame, performer_neutral=performer)
         frames = np.asarray(rec.frames)
         ok = np.asarray(rec.valid)
@@ -80,7 +111,7 @@ def _cmd_demo(args) -> int:
             save_animation(anim, out / f"demo_{solver}_{kind}.glb")
         save_report(rec.report(), out / f"demo_{solver}_report.json")
     resid = _rms(rec.rigid_residual) * 10
-    print(f"head motion removed (jig rotation, nose-tip translation): rigid-marker residual "
+    print(f"head motion removed (jig rotation and translation): rigid-marker residual "
           f"{resid:.3g} mm RMS; scale S = {rec.scale:.4f}")
     print("errors against the known ground truth, over valid frames:")
     print(f"{'solver':<8}{'marker RMS mm':>15}{'dense RMS mm':>15}{'dense max mm':>15}"
@@ -98,6 +129,7 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_info(args) -> int:
+    from .calibration import load_calibration
     from .io import load_animation, load_markers, load_mesh
 
     def describe(p, take) -> None:
@@ -111,9 +143,12 @@ def _cmd_info(args) -> int:
         if Path(p).is_dir():
             raise ValueError(f"{p!r} is a folder; give the files in it")
         suffix = Path(p).suffix.lower()
-        if suffix in (".c3d", ".trc", ".csv"):
+        if suffix in _MARKER_SUFFIXES:
             describe(p, load_markers(p))
         elif suffix == ".npz":
+            if _is_calibration(p):
+                print(f"{p}: " + load_calibration(p).describe())
+                continue
             try:
                 anim = load_animation(p)
                 print(f"{p}: animation, {anim.n_frames} frames x {anim.n_vertices} vertices, "
@@ -128,6 +163,18 @@ def _cmd_info(args) -> int:
             print(f"{p}: mesh, {m.n_vertices} vertices, {m.n_faces} triangles, bounding box "
                   f"{ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g}")
     return 0
+
+
+def _is_calibration(path) -> bool:
+    """Whether an ``.npz`` is meant as a calibration (it holds the ``meta.json`` member that
+    :func:`~facemocap_jax.save_calibration` writes): then its load errors are the ones to show."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return "meta.json.npy" in z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def _cmd_normalize(args) -> int:
@@ -163,7 +210,7 @@ def _cmd_convert(args) -> int:
     anim = None
     if src.suffix.lower() in (".glb", ".gltf"):
         anim = load_animation(src)
-    elif src.suffix.lower() == ".npz" and dst.suffix.lower() not in (".c3d", ".trc", ".csv"):
+    elif src.suffix.lower() == ".npz" and dst.suffix.lower() not in _MARKER_SUFFIXES:
         anim = load_animation(src)  # an npz take converts to .c3d/.trc/.csv only
     if anim is None:
         if args.dense:
@@ -179,6 +226,10 @@ def _cmd_convert(args) -> int:
     return 0
 
 
+#: ``--databank``'s default: the embedded synthetic face (needs no data; ``facemocap demo``'s).
+DEFAULT_DATABANK = "synthetic"
+
+
 def _load_databank(spec: str):
     from . import mpeg4
     from .databank import databank_from_ict, databank_from_synthetic
@@ -192,6 +243,138 @@ def _load_databank(spec: str):
         path, _, bank = rest.partition("#")
         return databank_from_ict(path or None, bank=bank or "paper25")
     raise ValueError(f"--databank must be 'synthetic', 'ict:PATH[#paper25|#shapes53]', got {spec!r}")
+
+
+def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
+            generations: int | None = None):
+    """The solver object of ``--solver`` (``--constraint``: the solver's own default if None)."""
+    import jax
+
+    from .solvers import GA, LSQ, Hybrid
+
+    kw = {} if constraint is None else {"constraint": constraint}
+    if name == "hybrid":
+        if generations is not None:
+            raise ValueError("--generations is for --solver ga")
+        return Hybrid(**kw)
+    if name == "lsq":
+        if generations is not None:
+            raise ValueError("--generations is for --solver ga")
+        return LSQ(**kw)
+    if name == "ga":
+        return GA(key=jax.random.key(seed), generations=70 if generations is None
+                  else generations, **kw)
+    raise ValueError(f"--solver must be hybrid, lsq or ga, got {name!r}")
+
+
+#: Options that make a calibration (``facemocap calibrate``; ``reconstruct --databank``):
+#: argparse destination -> the option's spelling.
+_CALIBRATE_OPTIONS = {"databank": "--databank", "marker_map": "--marker-map", "rigid": "--rigid",
+                      "nose": "--nose", "solver": "--solver", "constraint": "--constraint",
+                      "seed": "--seed", "generations": "--generations",
+                      "reference": "--reference", "scale_pairs": "--scale-pairs",
+                      "performer": "--performer"}
+
+
+def _add_take_options(s, *, calibrate: bool = True) -> None:
+    """The options that turn a take and a databank into targets (and, with ``calibrate``, a
+    solver): shared by calibrate, reconstruct and evaluate. Defaults are None here so that
+    reconstruct can tell what was given; :func:`_take_options` fills them in."""
+    s.add_argument("--databank", default=None,
+                   help="'synthetic' (default: the embedded face) or "
+                   "'ict:PATH[#paper25|#shapes53]' (the docs' real bank: ict:PATH#shapes53)")
+    s.add_argument("--marker-map", choices=("none", "animface"), default=None,
+                   help="feature points: the databank's own (MPEG-4 names), or the shipped "
+                   "AnimFace -> ICT map (all 41 AnimFace markers; --rigid then defaults to "
+                   "ForeHead_L ForeHead_R NoseTop, --scale-pairs to animface)")
+    s.add_argument("--rename", choices=("none", "animface"), default="none",
+                   help="rename AnimFace markers to MPEG-4 (without --marker-map); the --rigid "
+                   "and --nose markers are kept under their own names")
+    s.add_argument("--rigid", nargs="+", default=None,
+                   help="three or more rigid head markers (default the MPEG-4 head jig "
+                   "jig_top jig_left jig_right)")
+    s.add_argument("--nose", default=None,
+                   help="the paper's nose-tip translation rule with this marker (default: the "
+                   "rigid markers' least-squares translation)")
+    s.add_argument("--reference", default=None, help="reference (neutral) frame index or "
+                   "'auto' (default: picked from the data)")
+    s.add_argument("--scale-pairs", choices=("mpeg4", "animface"), default=None,
+                   help="marker pairs of the scale S (default animface with --marker-map "
+                   "animface, else mpeg4)")
+    if calibrate:
+        s.add_argument("--solver", choices=("hybrid", "ga", "lsq"), default=None,
+                       help="hybrid (default, see docs/evaluation.md), ga (the paper) or lsq")
+        s.add_argument("--constraint", choices=("convex", "box", "none", "nonneg"),
+                       default=None, help="weight constraint (default per solver: hybrid box, "
+                       "lsq and ga convex)")
+        s.add_argument("--generations", type=int, default=None, help="GA generations (70)")
+        s.add_argument("--seed", type=int, default=None, help="GA key (default 0)")
+        s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
+
+
+def _take_options(args, *, calibrate: bool = True) -> dict:
+    """The keyword options of fm.calibrate / reconstruct / evaluate from the parsed options."""
+    from . import mpeg4
+    from .features import ANIMFACE_SCALE_PAIRS, animface_ict_map
+
+    animface = args.marker_map == "animface"
+    if animface and args.rename == "animface":
+        raise ValueError("--marker-map animface takes the AnimFace names as they are; leave "
+                         "out --rename animface")
+    ref = args.reference or "auto"
+    pairs = args.scale_pairs or ("animface" if animface else "mpeg4")
+    opts = {"marker_map": animface_ict_map() if animface else None,
+            "rigid": tuple(args.rigid) if args.rigid else
+            (mpeg4.ANIMFACE_RIGID if animface else tuple(mpeg4.HEAD_MARKERS)),
+            "nose": args.nose,
+            "reference_frame": ref if ref == "auto" else _int_arg(ref, "--reference"),
+            "scale_pairs": ANIMFACE_SCALE_PAIRS if pairs == "animface" else None}
+    if calibrate:
+        from .io import load_mesh
+
+        opts["solver"] = _solver(args.solver or "hybrid", constraint=args.constraint,
+                                 seed=0 if args.seed is None else args.seed,
+                                 generations=args.generations)
+        opts["performer_neutral"] = load_mesh(args.performer) if args.performer else None
+    return opts
+
+
+def _rename(take, rename: str, rigid, nose=None):
+    """``--rename animface``: AnimFace names to MPEG-4, keeping the rigid (and nose) markers
+    that have no MPEG-4 name under their own names (they are what the head motion is read
+    from). One helper for every command."""
+    if rename != "animface":
+        return take
+    from .mpeg4 import ANIMFACE_TO_MPEG4, animface_to_mpeg4
+
+    want = list(rigid) + ([nose] if nose else [])
+    keep = [n for n in dict.fromkeys(want) if n in take.names and n not in ANIMFACE_TO_MPEG4]
+    return animface_to_mpeg4(take, keep=keep)
+
+
+def _load_take(path, args, rigid, nose=None):
+    from .io import load_markers
+
+    return _rename(load_markers(path), args.rename, rigid, nose)
+
+
+def _cmd_calibrate(args) -> int:
+    from .calibration import calibrate, save_calibration
+
+    _file_out(args.out, "--out", ".npz")
+    if Path(args.out).suffix.lower() != ".npz":
+        raise ValueError(f"--out must be an .npz file (the calibration), got {args.out!r}")
+    bank = _load_databank(args.databank or DEFAULT_DATABANK)
+    opts = _take_options(args)
+    take = _load_take(args.take, args, opts["rigid"], opts["nose"])
+    t0 = time.perf_counter()
+    cal = calibrate(take, bank, **opts)
+    save_calibration(cal, args.out)
+    print(f"{args.take}: {take.n_frames} frames x {take.n_markers} markers calibrated in "
+          f"{time.perf_counter() - t0:.1f} s")
+    print(cal.describe())
+    print(f"wrote {args.out}")
+    return 0
 
 
 def _outputs(takes: list[str], out: str, fmt: str) -> list[Path]:
@@ -228,28 +411,50 @@ def _progress(total: int, desc: str):
 
 
 def _cmd_reconstruct(args) -> int:
-    import jax
-
-    from .io import load_markers, load_mesh, save_animation
+    from .io import save_animation
     from .pipeline import reconstruct
     from .report import save_report, save_report_png
 
+    if args.calibration:
+        given = [opt for dest, opt in _CALIBRATE_OPTIONS.items()
+                 if getattr(args, dest) is not None]
+        if given:
+            raise ValueError(f"{', '.join(given)}: fixed by --calibration (give "
+                             f"{'it' if len(given) == 1 else 'them'} to facemocap calibrate)")
     outs = _outputs(args.take, args.out, args.format)
-    bank = _load_databank(args.databank)
-    performer = load_mesh(args.performer) if args.performer else None
-    ref = args.reference if args.reference == "auto" else _int_arg(args.reference, "--reference")
+    if args.calibration:
+        from .calibration import load_calibration
+
+        if Path(args.calibration).is_file() and not _is_calibration(args.calibration):
+            raise ValueError(f"--calibration {args.calibration!r} is not a calibration file "
+                             "(write one with facemocap calibrate)")
+        cal = load_calibration(args.calibration)
+        source, opts = cal, {}
+        rigid, nose = cal.alignment.rigid, cal.alignment.nose
+    else:
+        opts = _take_options(args)
+        opts["solver"].check()  # e.g. a GA without a key: before any take is read
+        source = _load_databank(args.databank or DEFAULT_DATABANK)
+        rigid, nose = opts["rigid"], opts["nose"]
     if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
         from .batch import _summary_table, reconstruct_many
 
-        if args.report_png:
-            raise ValueError("--report-png is not available with --scheduler (use --report)")
+        for flag, name in ((args.report_png, "--report-png"), (args.shapes_only,
+                                                                "--shapes-only")):
+            if flag:
+                raise ValueError(f"{name} is not available with --scheduler")
+        if args.rename == "animface":
+            from .mpeg4 import ANIMFACE_TO_MPEG4
+
+            lost = [n for n in (*rigid, *([nose] if nose else []))
+                    if n not in ANIMFACE_TO_MPEG4.values()]
+            if lost:  # fm.reconstruct_many's workers rename without keeping any marker
+                raise ValueError(f"--rename animface with --scheduler drops the markers {lost} "
+                                 "(they have no MPEG-4 name); use --marker-map animface")
         records = reconstruct_many(
-            args.take, bank, out=outs, client=None if args.scheduler == "local" else
+            args.take, source, out=outs, client=None if args.scheduler == "local" else
             args.scheduler, n_workers=args.workers, rename=args.rename,
-            report=bool(args.report), progress=sys.stderr.isatty(), rigid=args.rigid,
-            nose=args.nose, reference_frame=ref, translation=args.translation,
-            solver=args.solver, constraint=args.constraint, key=jax.random.key(args.seed),
-            generations=args.generations, performer_neutral=performer)
+            report=bool(args.report), progress=sys.stderr.isatty(), **opts)
         for r in records:
             if r["status"] != "ok":
                 print(f"facemocap reconstruct: {r['path']}: error: {r['error']}", file=sys.stderr)
@@ -260,16 +465,11 @@ def _cmd_reconstruct(args) -> int:
     for path, out in zip(args.take, outs):
         t0 = time.perf_counter()
         try:
-            take = load_markers(path)
-            if args.rename == "animface":
-                from .mpeg4 import animface_to_mpeg4
-
-                take = animface_to_mpeg4(take)
-            rec = reconstruct(take, bank, rigid=args.rigid, nose=args.nose, reference_frame=ref,
-                              translation=args.translation, solver=args.solver,
-                              constraint=args.constraint, key=jax.random.key(args.seed),
-                              generations=args.generations, performer_neutral=performer)
-            anim = rec.performer if performer is not None else rec.animation
+            take = _load_take(path, args, rigid, nose)
+            rec = reconstruct(take, source, **opts)
+            anim = rec.performer if rec.performer is not None else rec.animation
+            if args.shapes_only:
+                anim = anim.shapes_only()
             save_animation(anim, out)
             report = rec.report()
             if args.report:
@@ -345,24 +545,12 @@ def _cmd_evaluate(args) -> int:
     import jax
 
     from .evaluate import evaluate
-    from .features import ANIMFACE_SCALE_PAIRS, animface_ict_map
-    from .io import load_markers
 
-    take = load_markers(args.take)
-    bank = _load_databank(args.databank)
-    mm, pairs = None, None
-    if args.marker_map == "animface":
-        mm, pairs = animface_ict_map(), ANIMFACE_SCALE_PAIRS
-    elif args.rename == "animface":
-        from .mpeg4 import animface_to_mpeg4
-
-        keep = [n for n in args.rigid if n in take.names]
-        take = animface_to_mpeg4(take, keep=keep)
-    ref = args.reference if args.reference == "auto" else _int_arg(args.reference, "--reference")
-    ev = evaluate(take, bank, methods=args.methods, folds=args.folds, marker_map=mm,
-                  rigid=args.rigid, nose=args.nose, reference_frame=ref,
-                  translation=args.translation, step=args.step, grouping=args.grouping,
-                  scale_pairs=pairs, key=jax.random.key(args.seed))
+    bank = _load_databank(args.databank or DEFAULT_DATABANK)
+    opts = _take_options(args, calibrate=False)
+    take = _load_take(args.take, args, opts["rigid"], opts["nose"])
+    ev = evaluate(take, bank, methods=args.methods, folds=args.folds, step=args.step,
+                  grouping=args.grouping, key=jax.random.key(args.seed), **opts)
     print(f"{args.take}: {len(ev.frames)} frames (every {args.step}th), {len(ev.folds)} folds of "
           f"{sum(len(f) for f in ev.folds)} held-out markers, reference frame "
           f"{ev.reference_frame}; {ev.seconds['total']:.1f} s")
@@ -389,74 +577,65 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run the whole method on the embedded synthetic face and take")
     d.add_argument("--out", default="facemocap_demo_out", help="output folder")
     d.add_argument("--frames", type=int, default=120)
-    d.add_argument("--solver", choices=("ga", "lsq", "both"), default="both")
+    d.add_argument("--solver", choices=("hybrid", "ga", "lsq", "both", "all"), default="both",
+                   help="fm.Hybrid(), fm.GA(key=...) (the paper), fm.LSQ(); both: ga and lsq "
+                   "(default); all three")
     d.add_argument("--noise", type=float, default=0.02, help="marker noise, cm")
     d.add_argument("--missing", type=float, default=0.02, help="fraction of missing markers")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_cmd_demo)
 
-    i = sub.add_parser("info", help="describe mesh, marker and animation files")
+    i = sub.add_parser("info", help="describe mesh, marker, animation and calibration files")
     i.add_argument("files", nargs="+")
     i.set_defaults(func=_cmd_info)
 
-    for name, helptext in (("normalize", "remove head motion from a take"),
-                           ("reconstruct", "dense animation from a take")):
-        s = sub.add_parser(name, help=helptext)
-        if name == "normalize":
-            s.add_argument("take", help=".c3d, .trc, .csv or AnimFace-style .npz")
-        else:
-            s.add_argument("take", nargs="+", help="takes: .c3d, .trc, .csv or AnimFace .npz")
-        s.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
-        s.add_argument("--nose", default=mpeg4.NOSE_TIP)
-        s.add_argument("--reference", default="auto", help="reference frame index or 'auto' "
-                       "(picked from the data)")
-        s.add_argument("--translation", choices=("nose", "rigid"), default="rigid",
-                       help="head translation from the rigid markers (default) or the paper's "
-                       "nose-tip rule")
-        s.add_argument("-o", "--out", required=True,
-                       help="output file (one take) or folder (many takes)")
-        if name == "normalize":
-            s.add_argument("--motion", action="store_true",
-                           help="write motion (frame - reference) instead of stabilized positions")
-            s.set_defaults(func=_cmd_normalize)
-        else:
-            s.add_argument("--databank", default="synthetic",
-                           help="'synthetic' or 'ict:PATH[#paper25|#shapes53]'")
-            s.add_argument("--rename", choices=("none", "animface"), default="none",
-                           help="map marker names to MPEG-4 (AnimFace takes)")
-            s.add_argument("--solver", choices=("hybrid", "ga", "lsq"), default="hybrid",
-                           help="hybrid (default, see docs/evaluation.md), ga (the paper) or lsq")
-            s.add_argument("--constraint", choices=("convex", "box", "none", "nonneg"),
-                           default=None, help="weight constraint (default per solver)")
-            s.add_argument("--generations", type=int, default=70)
-            s.add_argument("--seed", type=int, default=0)
-            s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
-            s.add_argument("--format", default="glb", choices=("glb", "gltf", "npz", "csv", "c3d"),
-                           help="output format when --out is a folder")
-            s.add_argument("--report", help="write the take report (JSON) here (with "
-                           "--scheduler: next to each output)")
-            s.add_argument("--report-png", help="write a summary figure (PNG) here")
-            s.add_argument("--scheduler", metavar="ADDRESS",
-                           help="run one task per take on a Dask cluster: 'local' (worker "
-                           "processes on this machine) or a scheduler address "
-                           "(tcp://host:8786); needs facemocap_jax[cluster]")
-            s.add_argument("--workers", type=int, default=None,
-                           help="worker processes of --scheduler local (default: one per core)")
-            s.set_defaults(func=_cmd_reconstruct)
+    n = sub.add_parser("normalize", help="remove head motion from a take")
+    n.add_argument("take", help=".c3d, .trc, .csv or AnimFace-style .npz")
+    n.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
+    n.add_argument("--nose", default=mpeg4.NOSE_TIP)
+    n.add_argument("--reference", default="auto", help="reference frame index or 'auto' "
+                   "(picked from the data)")
+    n.add_argument("--translation", choices=("nose", "rigid"), default="rigid",
+                   help="head translation from the rigid markers (default) or the paper's "
+                   "nose-tip rule")
+    n.add_argument("-o", "--out", required=True, help="output file (.c3d, .trc or .csv)")
+    n.add_argument("--motion", action="store_true",
+                   help="write motion (frame - reference) instead of stabilized positions")
+    n.set_defaults(func=_cmd_normalize)
+
+    k = sub.add_parser("calibrate", help="calibrate a performer on one take (a range of motion): "
+                       "a calibration file for reconstruct --calibration")
+    k.add_argument("take", help=".c3d, .trc, .csv or AnimFace .npz")
+    _add_take_options(k)
+    k.add_argument("-o", "--out", required=True, help="calibration file to write (.npz)")
+    k.set_defaults(func=_cmd_calibrate)
+
+    r = sub.add_parser("reconstruct", help="dense animation from takes")
+    r.add_argument("take", nargs="+", help="takes: .c3d, .trc, .csv or AnimFace .npz")
+    r.add_argument("--calibration", help="a calibration file (facemocap calibrate): every take "
+                   "is solved with it; the calibrate options are then left out")
+    _add_take_options(r)
+    r.add_argument("-o", "--out", required=True,
+                   help="output file (one take) or folder (many takes)")
+    r.add_argument("--shapes-only", action="store_true",
+                   help="write the databank shapes alone (their weights, without the solver's "
+                   "corrective layer): a pure rig animation")
+    r.add_argument("--format", default="glb", choices=_ANIMATION_FORMATS,
+                   help="output format when --out is a folder")
+    r.add_argument("--report", help="write the take report (JSON) here (with "
+                   "--scheduler: next to each output)")
+    r.add_argument("--report-png", help="write a summary figure (PNG) here")
+    r.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run one task per take on a Dask cluster: 'local' (worker "
+                   "processes on this machine) or a scheduler address "
+                   "(tcp://host:8786); needs facemocap_jax[cluster]")
+    r.add_argument("--workers", type=int, default=None,
+                   help="worker processes of --scheduler local (default: one per core)")
+    r.set_defaults(func=_cmd_reconstruct)
 
     e = sub.add_parser("evaluate", help="leave-markers-out evaluation of the solvers on a take")
     e.add_argument("take", help=".c3d, .trc, .csv or AnimFace .npz")
-    e.add_argument("--databank", default="synthetic",
-                   help="'synthetic' or 'ict:PATH[#paper25|#shapes53]'")
-    e.add_argument("--marker-map", choices=("none", "animface"), default="none",
-                   help="feature points: the databank's own, or the shipped AnimFace -> ICT map "
-                   "(all 41 AnimFace markers)")
-    e.add_argument("--rename", choices=("none", "animface"), default="none",
-                   help="map marker names to MPEG-4 (AnimFace takes, without --marker-map)")
-    e.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
-    e.add_argument("--nose", default=mpeg4.NOSE_TIP)
-    e.add_argument("--reference", default="auto")
-    e.add_argument("--translation", choices=("nose", "rigid"), default="rigid")
+    _add_take_options(e, calibrate=False)
     e.add_argument("--folds", type=int, default=5)
     e.add_argument("--step", type=int, default=5, help="evaluate every STEP-th frame")
     e.add_argument("--grouping", choices=("height", "mirror"), default="height",

@@ -1,4 +1,5 @@
-"""The facemocap command line: demo on the embedded default, info/convert/normalize/reconstruct."""
+"""The facemocap command line: demo on the embedded default, info/convert/normalize/reconstruct,
+calibrate -> info -> reconstruct --calibration on a real AnimFace take written as C3D."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 import facemocap_jax as fm
-from facemocap_jax import datasets
+from facemocap_jax import datasets, mpeg4
 from facemocap_jax.cli import main
 
 
@@ -61,14 +62,55 @@ def test_info_convert_normalize(tmp_path, take_csv, capsys):
 
 
 def test_reconstruct_command(tmp_path, take_csv, capsys):
+    """--solver builds the solver object, --nose picks the paper's nose-tip rule: the file
+    equals fm.reconstruct with the same options."""
     path, st = take_csv
     out = tmp_path / "anim.npz"
-    assert main(["reconstruct", str(path), "--out", str(out), "--solver", "lsq", "--reference",
-                 str(st.reference_frame)]) == 0
+    assert main(["reconstruct", str(path), "--out", str(out), "--solver", "lsq", "--nose",
+                 mpeg4.NOSE_TIP, "--reference", str(st.reference_frame)]) == 0
     anim = fm.load_animation(out)
     err = np.linalg.norm(anim.frames() - np.asarray(st.dense), axis=-1)
     assert np.sqrt(np.mean(err**2)) < 0.05  # cm
     assert "1 of 1 takes reconstructed" in capsys.readouterr().out
+    bank = fm.databank_from_synthetic(datasets.synthetic_face(),
+                                      feature_names=mpeg4.DEFAULT_MARKERS)
+    rec = fm.reconstruct(fm.load_marker_csv(path), bank, solver=fm.LSQ(), nose=mpeg4.NOSE_TIP,
+                         reference_frame=st.reference_frame)
+    np.testing.assert_allclose(np.asarray(anim.coefficients),
+                               np.asarray(rec.animation.coefficients), atol=1e-5)
+    # a solver setting it cannot take: one line, exit 2, before any work
+    assert main(["reconstruct", str(path), "-o", str(out), "--solver", "hybrid", "--constraint",
+                 "convex"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "constraint" in err
+
+
+def test_solver_options_build_the_solver_objects():
+    import jax
+
+    from facemocap_jax.cli import _solver
+
+    assert _solver("hybrid") == fm.Hybrid()
+    assert _solver("lsq", constraint="box") == fm.LSQ(constraint="box")
+    ga = _solver("ga", seed=3, generations=12, constraint="box")
+    assert isinstance(ga, fm.GA) and ga.generations == 12 and ga.constraint == "box"
+    np.testing.assert_array_equal(jax.random.key_data(ga.key),
+                                  jax.random.key_data(jax.random.key(3)))
+    with pytest.raises(ValueError, match="--generations is for --solver ga"):
+        _solver("lsq", generations=5)
+
+
+def test_rename_animface_keeps_the_rigid_markers():
+    """--rename animface keeps --rigid (and --nose) markers without an MPEG-4 name under their
+    own names (they used to be dropped, so --rigid ForeHead_L ForeHead_R NoseTop failed)."""
+    from facemocap_jax.cli import _rename
+
+    names = ("ForeHead_L", "ForeHead_R", "NoseTop", "NoseHead", "Chin", "Mouth_Lend")
+    take = fm.MarkerTake(np.zeros((2, len(names), 3), np.float32), names, 60.0)
+    out = _rename(take, "animface", mpeg4.ANIMFACE_RIGID)
+    assert set(mpeg4.ANIMFACE_RIGID) <= set(out.names)
+    assert mpeg4.ANIMFACE_TO_MPEG4["NoseHead"] in out.names and "NoseHead" not in out.names
+    assert _rename(take, "none", mpeg4.ANIMFACE_RIGID) is take
 
 
 def test_bad_input_is_one_line_exit_2(tmp_path, capsys):
@@ -78,6 +120,35 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.c3d"
     bad.write_bytes(b"\x00" * 100)
     assert main(["info", str(bad)]) == 2
+
+
+def test_calibration_bad_input_is_one_line_exit_2(tmp_path, take_csv, capsys):
+    """--calibration with a file that is not a calibration, calibrate options next to
+    --calibration, calibrate -o not .npz: one line each, exit 2, nothing written."""
+    take = str(take_csv[0])
+    anim = tmp_path / "anim.npz"
+    fm.save_animation(fm.Animation(np.zeros((4, 3), np.float32), np.array([[0, 1, 2], [0, 2, 3]]),
+                                   np.zeros((1, 4, 3), np.float32),
+                                   np.zeros((2, 1), np.float32), 30.0), anim)
+    out = tmp_path / "o.glb"
+    cases = [
+        (["reconstruct", take, "-o", str(out), "--calibration", str(anim)],
+         f"facemocap reconstruct: error: --calibration {str(anim)!r} is not a calibration file"),
+        (["reconstruct", take, "-o", str(out), "--calibration", take],
+         f"facemocap reconstruct: error: --calibration {take!r} is not a calibration file"),
+        (["reconstruct", take, "-o", str(out), "--calibration", str(tmp_path / "nope.npz")],
+         "facemocap reconstruct: error: "),
+        (["reconstruct", take, "-o", str(out), "--calibration", str(anim), "--rigid", "a", "b",
+          "c", "--solver", "ga"], "facemocap reconstruct: error: --rigid, --solver: fixed by "
+         "--calibration (give them to facemocap calibrate)"),
+        (["calibrate", take, "-o", str(tmp_path / "cal.glb")],
+         "facemocap calibrate: error: --out must be an .npz file"),
+    ]
+    for argv, want in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and err.startswith(want), (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.npz"]
 
 
 def test_console_script_entry_point():
@@ -188,3 +259,89 @@ def test_sigint_during_a_long_write_exits_130_and_keeps_the_old_file(tmp_path):
     assert err == "facemocap convert: interrupted\n" and "wrote" not in out
     assert (tmp_path / "dense.npz").read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dense.npz", "linear.npz"]
+
+
+# ----------------------------------------------------------------------------------------------
+# a real AnimFace take (the first 200 frames of Jaw) written as C3D, on the ICT 53-shape bank:
+# through the command line only, the same numbers as the API
+
+
+AF_RIGID = list(mpeg4.ANIMFACE_RIGID)  # ForeHead_L ForeHead_R NoseTop
+
+
+@pytest.fixture(scope="module")
+def animface_c3d(data_dir, tmp_path_factory):
+    """(c3d path, ict spec, bank, the API's reconstruction of the C3D)."""
+    take = fm.datasets.load_animface(data_dir, take="Jaw")
+    short = fm.MarkerTake(np.asarray(take.positions)[:200], take.names, take.rate)
+    c3d = tmp_path_factory.mktemp("animface") / "jaw.c3d"
+    fm.save_c3d(short, c3d)
+    ict = data_dir / "ict" / "ict_facekit_face.npz"
+    bank = fm.databank_from_ict(ict, bank="shapes53")
+    rec = fm.reconstruct(fm.load_c3d(c3d), bank, marker_map=fm.animface_ict_map(),
+                         rigid=AF_RIGID, scale_pairs=fm.ANIMFACE_SCALE_PAIRS)
+    return c3d, f"ict:{ict}#shapes53", bank, rec
+
+
+@pytest.mark.real_data
+def test_animface_c3d_through_the_cli_equals_the_api(animface_c3d, tmp_path, capsys):
+    c3d, spec, bank, rec = animface_c3d
+    out = tmp_path / "anim.npz"
+    assert main(["reconstruct", str(c3d), "--databank", spec, "--marker-map", "animface",
+                 "--rigid", *AF_RIGID, "--scale-pairs", "animface", "-o", str(out)]) == 0
+    assert "1 of 1 takes reconstructed" in capsys.readouterr().out
+    anim = fm.load_animation(out)
+    assert anim.basis_names == rec.animation.basis_names
+    assert anim.n_frames == 200 and np.asarray(anim.valid).all()
+    np.testing.assert_allclose(np.asarray(anim.coefficients),
+                               np.asarray(rec.animation.coefficients), atol=1e-5)
+    # --marker-map animface alone defaults --rigid and --scale-pairs to AnimFace's
+    out2 = tmp_path / "anim2.npz"
+    assert main(["reconstruct", str(c3d), "--databank", spec, "--marker-map", "animface",
+                 "-o", str(out2)]) == 0
+    np.testing.assert_array_equal(np.asarray(fm.load_animation(out2).coefficients),
+                                  np.asarray(anim.coefficients))
+
+
+@pytest.mark.real_data
+def test_calibrate_info_reconstruct_with_the_calibration(animface_c3d, tmp_path, capsys):
+    c3d, spec, bank, rec = animface_c3d
+    cal = tmp_path / "cal.npz"
+    assert main(["calibrate", str(c3d), "--databank", spec, "--marker-map", "animface",
+                 "--rigid", *AF_RIGID, "-o", str(cal)]) == 0
+    out = capsys.readouterr().out
+    assert "markers (41, in order): ForeHead_M, ForeHead_L" in out and f"wrote {cal}" in out
+    assert "solver: Hybrid(" in out and "53 shapes" in out
+    assert main(["info", str(cal)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{cal}: calibration (format facemocap_jax.calibration v1)")
+    assert "rigid: ForeHead_L, ForeHead_R, NoseTop; translation: rigid markers" in out
+    # the file the command wrote is the API's calibration
+    api = rec.calibration
+    loaded = fm.load_calibration(cal)
+    assert loaded.alignment.markers == api.alignment.markers
+    np.testing.assert_allclose(loaded.alignment.scale, api.alignment.scale, rtol=1e-6)
+
+    full, shapes = tmp_path / "full.npz", tmp_path / "shapes.npz"
+    assert main(["reconstruct", str(c3d), "--calibration", str(cal), "-o", str(full)]) == 0
+    assert main(["reconstruct", str(c3d), "--calibration", str(cal), "--shapes-only",
+                 "-o", str(shapes)]) == 0
+    anim = fm.load_animation(full)
+    assert anim.basis_names == rec.animation.basis_names
+    np.testing.assert_allclose(np.asarray(anim.coefficients),
+                               np.asarray(rec.animation.coefficients), atol=1e-5)
+    only = fm.load_animation(shapes)
+    assert only.n_basis == 53 == len(bank.example_names)
+    assert list(only.basis_names) == list(bank.example_names)
+    assert not any(n.startswith("corrective:") for n in only.basis_names)
+    np.testing.assert_allclose(np.asarray(only.coefficients),
+                               np.asarray(rec.animation.coefficients)[:, :53], atol=1e-5)
+    capsys.readouterr()
+    # options that belong to the calibration: one line, exit 2, nothing written
+    bad = tmp_path / "bad.npz"
+    assert main(["reconstruct", str(c3d), "--calibration", str(cal), "--nose", "NoseHead",
+                 "--marker-map", "animface", "-o", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == ("facemocap reconstruct: error: --marker-map, --nose: fixed by "
+                           "--calibration (give them to facemocap calibrate)")
+    assert not bad.exists()
