@@ -22,6 +22,12 @@ from .blending import blend_features as blend_features
 from .blending import blend_fitness as blend_fitness
 from .blending import ga_blend as ga_blend
 from .blending import lsq_blend as lsq_blend
+
+# calibration
+from .calibration import Calibration as Calibration
+from .calibration import calibrate as calibrate
+from .calibration import load_calibration as load_calibration
+from .calibration import save_calibration as save_calibration
 from .databank import PAPER25_RECIPES as PAPER25_RECIPES
 from .databank import databank_from_ict as databank_from_ict
 from .databank import databank_from_meshes as databank_from_meshes
@@ -76,12 +82,6 @@ from .parameterize import decimate_face as decimate_face
 from .parameterize import parameterize as parameterize
 from .parameterize import snap_landmarks as snap_landmarks
 
-# calibration
-from .calibration import Calibration as Calibration
-from .calibration import calibrate as calibrate
-from .calibration import load_calibration as load_calibration
-from .calibration import save_calibration as save_calibration
-
 # pipeline
 from .pipeline import reconstruct as reconstruct
 
@@ -135,17 +135,18 @@ from .subdivision import apply_loop_operator as apply_loop_operator
 from .subdivision import loop_reference_permutation as loop_reference_permutation
 from .subdivision import loop_subdivide as loop_subdivide
 from .subdivision import loop_subdivision_operator as loop_subdivision_operator
+
+# targets
+from .targets import Alignment as Alignment
+from .targets import Targets as Targets
+from .targets import align_to_databank as align_to_databank
+from .types import CORRECTIVE as CORRECTIVE
 from .types import Animation as Animation
 from .types import Databank as Databank
 from .types import MarkerTake as MarkerTake
 from .types import Mesh as Mesh
 from .types import Reconstruction as Reconstruction
 from .types import Status as Status
-
-# targets
-from .targets import Alignment as Alignment
-from .targets import Targets as Targets
-from .targets import align_to_databank as align_to_databank
 
 # viewer
 from .viewer import save_viewer as save_viewer
@@ -175,6 +176,6 @@ __all__ = [
     "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",
     "MarkerFit", "fit_markers", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID", "Solver", "Solution",
     "Hybrid", "HybridState", "LSQ", "GA", "Calibration", "calibrate", "save_calibration",
-    "load_calibration", "Alignment", "Targets",
+    "load_calibration", "Alignment", "Targets", "CORRECTIVE",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
 ]

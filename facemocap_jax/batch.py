@@ -31,11 +31,12 @@ import numpy as np
 
 from ._validate import check_option
 from .calibration import Calibration
+from .io import animation_formats
+from .mpeg4 import HEAD_MARKERS, rename_take
 from .types import Databank
 
 __all__ = ["reconstruct_many"]
 
-_FORMATS = ("glb", "gltf", "npz", "csv", "c3d")
 
 
 def _output_paths(paths: list[str], out, fmt: str) -> list[Path | None]:
@@ -84,10 +85,11 @@ def _reconstruct_take(path: str, source, output: Path | None, rename: str,
     worker = f"{socket.gethostname()}:{os.getpid()}"
     try:
         take = load_markers(path)
-        if rename == "animface":
-            from .mpeg4 import animface_to_mpeg4
-
-            take = animface_to_mpeg4(take)
+        if isinstance(source, Calibration):
+            rigid, nose = source.alignment.rigid, source.alignment.nose
+        else:
+            rigid, nose = options.get("rigid") or HEAD_MARKERS, options.get("nose")
+        take = rename_take(take, rename, rigid=rigid, nose=nose)
         rec = reconstruct(take, source, **options)
         anim = rec.performer if rec.performer is not None else rec.animation
         rep = rec.report()
@@ -141,8 +143,9 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
         A folder (created; ``<take stem>.<fmt>`` in it), a file for a single take, or one
         output path per take. ``None``: nothing is written and each record holds the result's
         ``animation`` (sent back to this process).
-    fmt : {"glb", "gltf", "npz", "csv", "c3d"}
-        Output format when ``out`` is a folder.
+    fmt : str
+        Output format when ``out`` is a folder: a suffix of the writer registry
+        (``fm.io.animation_formats("write")``: glb, gltf, npz, csv, c3d, ...).
     client : dask.distributed.Client, str or None
         The cluster to use: a client, or a scheduler address (``"tcp://host:8786"``) to connect
         to (closed afterwards). ``None``: a ``LocalCluster`` of ``n_workers`` worker processes
@@ -193,7 +196,7 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed by the calibration (pass them to "
                              "fm.calibrate)")
-    check_option(fmt, "fmt", _FORMATS)
+    check_option(fmt, "fmt", [f for f in animation_formats("write", dot=False) if f != "<folder>"])
     check_option(rename, "rename", ("none", "animface"))
     if n_workers is not None and (isinstance(n_workers, bool) or not isinstance(n_workers, int)
                                   or n_workers < 1):

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import mpeg4
 from ._files import _atomic_target, _write_path
+from ._validate import check_surface
 from .features import FeaturePoints, MarkerMap, feature_points
 from .io._common import read_npz
 from .markers import MAX_GAP_SECONDS
@@ -30,7 +31,6 @@ from .retarget import clone_motion
 from .solvers import Solver, check_solver, solver_from_settings
 from .solvers._base import state_from_npz, state_to_npz
 from .targets import Alignment, Targets, align_take
-from ._validate import check_surface
 from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["Calibration", "calibrate", "save_calibration", "load_calibration",

@@ -343,13 +343,9 @@ def _rename(take, rename: str, rigid, nose=None):
     """``--rename animface``: AnimFace names to MPEG-4, keeping the rigid (and nose) markers
     that have no MPEG-4 name under their own names (they are what the head motion is read
     from). One helper for every command."""
-    if rename != "animface":
-        return take
-    from .mpeg4 import ANIMFACE_TO_MPEG4, animface_to_mpeg4
+    from .mpeg4 import rename_take
 
-    want = list(rigid) + ([nose] if nose else [])
-    keep = [n for n in dict.fromkeys(want) if n in take.names and n not in ANIMFACE_TO_MPEG4]
-    return animface_to_mpeg4(take, keep=keep)
+    return rename_take(take, rename, rigid=rigid, nose=nose)
 
 
 def _load_take(path, args, rigid, nose=None):
@@ -443,14 +439,6 @@ def _cmd_reconstruct(args) -> int:
                                                                 "--shapes-only")):
             if flag:
                 raise ValueError(f"{name} is not available with --scheduler")
-        if args.rename == "animface":
-            from .mpeg4 import ANIMFACE_TO_MPEG4
-
-            lost = [n for n in (*rigid, *([nose] if nose else []))
-                    if n not in ANIMFACE_TO_MPEG4.values()]
-            if lost:  # fm.reconstruct_many's workers rename without keeping any marker
-                raise ValueError(f"--rename animface with --scheduler drops the markers {lost} "
-                                 "(they have no MPEG-4 name); use --marker-map animface")
         records = reconstruct_many(
             args.take, source, out=outs, client=None if args.scheduler == "local" else
             args.scheduler, n_workers=args.workers, rename=args.rename,

@@ -30,11 +30,10 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-import equinox as eqx
 
 from . import mpeg4
 from ._files import _atomic_target, _write_path

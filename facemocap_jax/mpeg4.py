@@ -420,3 +420,18 @@ def marker_positions(vertices, names: Sequence[str], table: Mapping[str, int] | 
         raise ValueError(f"table must hold vertex ids in [0, {n_v}) for these names, got ids in "
                          f"[{idx.min()}, {idx.max()}] (is it the table of another mesh?)")
     return _gather(v, jnp.asarray(idx, dtype=jnp.int32))
+
+
+def rename_take(take: MarkerTake, rename: str, *, rigid: Sequence[str] = (),
+                nose: str | None = None) -> MarkerTake:
+    """``rename="animface"``: AnimFace names to MPEG-4 (:func:`animface_to_mpeg4`), keeping
+    the ``rigid`` (and ``nose``) markers that have no MPEG-4 name under their own names (the
+    head motion is read from them); ``"none"``: the take as it is. The one renaming of the
+    command line and of :func:`~facemocap_jax.reconstruct_many`."""
+    if rename == "none":
+        return take
+    if rename != "animface":
+        raise ValueError(f"rename must be 'none' or 'animface', got {rename!r}")
+    want = list(rigid) + ([nose] if nose else [])
+    keep = [n for n in dict.fromkeys(want) if n in take.names and n not in ANIMFACE_TO_MPEG4]
+    return animface_to_mpeg4(take, keep=keep)

@@ -160,9 +160,11 @@ class MarkerTake(eqx.Module):
 
     def select(self, names: Sequence[str]) -> MarkerTake:
         """A take with only the named markers, in the given order."""
-        idx = self.index(list(names))
-        return MarkerTake(self.positions[:, np.asarray(idx, dtype=np.int64)], tuple(names),
-                          self.rate)
+        idx = np.asarray(self.index(list(names)), dtype=np.int64)
+        if is_concrete(self.positions):  # on the host: no gather program per take length
+            return MarkerTake(jax.device_put(np.asarray(self.positions)[:, idx]), tuple(names),
+                              self.rate)
+        return MarkerTake(self.positions[:, idx], tuple(names), self.rate)
 
     def frames(self, start: int = 0, stop: int | None = None) -> MarkerTake:
         """A take with frames ``[start, stop)``."""

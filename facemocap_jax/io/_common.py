@@ -10,9 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-# transitional: evaluate.py and report.py import _atomic_target and _write_path from here
-from .._files import _atomic_target as _atomic_target
-from .._files import _write_path as _write_path
 from .._validate import check_option, default_float
 from ..types import MarkerTake
 

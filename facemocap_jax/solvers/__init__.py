@@ -22,6 +22,8 @@ from ..features import FeaturePoints
 from ._base import NoState as NoState
 from ._base import Solution as Solution
 from ._base import Solver as Solver
+from ._base import feature_bank as feature_bank
+from ._base import masked_targets as masked_targets
 from .ga import GA as GA
 from .hybrid import RIDGE_GRID as RIDGE_GRID
 from .hybrid import SYMMETRY_GRID as SYMMETRY_GRID
@@ -31,7 +33,7 @@ from .lsq import LSQ as LSQ
 
 __all__ = ["Solver", "Solution", "NoState", "Hybrid", "HybridState", "LSQ", "GA", "SOLVERS",
            "RIDGE_GRID", "SYMMETRY_GRID", "MarkerFit", "fit_markers", "solver_from_settings",
-           "check_solver"]
+           "check_solver", "feature_bank", "masked_targets"]
 
 #: The registry: solver name (saved in calibrations) -> class. Add a line for a new solver.
 SOLVERS: dict[str, type[Solver]] = {

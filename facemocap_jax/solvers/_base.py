@@ -132,7 +132,7 @@ class Solver(eqx.Module):
 
     def __str__(self) -> str:
         s = self.settings()
-        parts = [f"{k}={'<key>' if isinstance(v, dict) else v!r}" for k, v in s.items()]
+        parts = [f"{k}=<key>" if isinstance(v, dict) else f"{k}={v!r}" for k, v in s.items()]
         return f"{type(self).__name__}({', '.join(parts)})"
 
 
