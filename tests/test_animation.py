@@ -38,7 +38,7 @@ def _need(ok: bool, what: str):
 def rec(bank):
     st_ = datasets.synthetic_take(n_frames=90, noise=0.02, weights="convex", missing=0.05, seed=3)
     perf = datasets.synthetic_face(identity=1).neutral
-    return fm.reconstruct(st_.take, bank, solver="lsq", reference_frame=st_.reference_frame,
+    return fm.reconstruct(st_.take, bank, solver=fm.LSQ(), reference_frame=st_.reference_frame,
                           performer_neutral=perf), st_
 
 
@@ -146,7 +146,7 @@ def test_report_measures_the_solve(rec):
     jitter = np.sqrt(np.mean(np.sum(d2[keep] ** 2, -1))) * 10
     assert rep["jitter_mm"]["databank"] == pytest.approx(jitter, rel=1e-4)
     assert rep["n_frames"] == 90 and len(rep["frames"]["fitness"]) == 90
-    assert set(rep["timings_s"]) == {"normalize", "solve", "retarget"}
+    assert set(rep["timings_s"]) == {"targets", "solve"}
     assert rep["versions"]["jax"] == jax.__version__
 
 
@@ -157,7 +157,7 @@ def test_report_names_invalid_frames(bank):
     pos[10:30, rigid[0]] = np.nan  # one rigid marker lost for 20 frames (1/3 s): too long to
     pos[40:43, rigid[1]] = np.nan  # bridge; 3 frames: head pose interpolated
     take = fm.MarkerTake(pos, st_.take.names, st_.take.rate)
-    r = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
+    r = fm.reconstruct(take, bank, solver=fm.LSQ(), reference_frame=0)
     rep = r.report()
     assert rep["invalid"] == [{"start": 10, "stop": 30, "status": "too_few_rigid",
                               "reason": "fewer than 3 rigid markers"}]
@@ -342,7 +342,7 @@ def test_100k_frame_take_to_glb_in_bounded_memory(tmp_path):
         pos = np.tile(np.asarray(st.take.positions), (100, 1, 1))
         take = fm.MarkerTake(pos, st.take.names, st.take.rate)
         del st, pos
-        rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
+        rec = fm.reconstruct(take, bank, solver=fm.LSQ(), reference_frame=0)
         fm.save_animation(rec.animation, {str(tmp_path / 'long.glb')!r})
         # VmHWM: this process's own peak (ru_maxrss carries the forking parent's across exec)
         hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM")]

@@ -242,23 +242,46 @@ def test_decimate_face_arguments(sphere, kw, match):
 # reconstruct: checked before any work
 
 
+def _ga():
+    return fm.GA(key=jax.random.key(0), generations=1)
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(take="x"), r"take must be a facemocap_jax\.MarkerTake"),
-    (dict(databank="x"), r"databank must be a facemocap_jax\.Databank"),
+    (dict(source="x"), r"source must be a facemocap_jax\.Calibration or Databank"),
     (dict(performer_neutral="x"), r"performer_neutral must be a facemocap_jax\.Mesh"),
+    (dict(scale_pairs=[1, 2]), r"scale_pairs must be a sequence of \(name, name\) pairs"),
+    (dict(scale_pairs="ab"), r"scale_pairs must be a sequence of \(name, name\) pairs"),
+    (dict(solver="ga"), r"solver='ga' is now fm\.GA\(\.\.\.\)"),
+    (dict(solver=fm.GA()), r"GA needs a PRNG key"),
+])
+def test_reconstruct_arguments(take, bank, kw, match):
+    args = dict(take=take, source=bank, solver=_ga())
+    args.update(kw)
+    t, b = args.pop("take"), args.pop("source")
+    _raises(lambda: fm.reconstruct(t, b, **args), match)
+
+
+def test_solver_settings_are_checked_when_made():
+    _raises(lambda: fm.GA(key=jax.random.key(0), generations=1, constraint="x"),
+            r"constraint must be one of")
+    _raises(lambda: fm.LSQ(constraint="x"), r"constraint must be one of")
+    _raises(lambda: fm.Hybrid(mix=2.0), r"mix must be in \[0, 1\]")
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(databank="x"), r"databank must be a facemocap_jax\.Databank"),
     (dict(align="no"), r"align must be a bool"),
     (dict(scale=0.0), r"scale must be finite and > 0"),
     (dict(scale=float("nan")), r"scale must be finite and > 0"),
     (dict(scale="a"), r"scale must be a number"),
-    (dict(constraint="x"), r"constraint must be one of"),
-    (dict(scale_pairs=[1, 2]), r"scale_pairs must be a sequence of \(name, name\) pairs"),
-    (dict(scale_pairs="ab"), r"scale_pairs must be a sequence of \(name, name\) pairs"),
 ])
-def test_reconstruct_arguments(take, bank, kw, match):
-    args = dict(take=take, databank=bank, solver="ga", key=jax.random.key(0), generations=1)
+def test_calibrate_arguments(take, bank, kw, match):
+    """``scale=`` and ``align=`` moved from reconstruct to fm.calibrate."""
+    args = dict(databank=bank, solver=_ga())
     args.update(kw)
-    t, b = args.pop("take"), args.pop("databank")
-    _raises(lambda: fm.reconstruct(t, b, **args), match)
+    b = args.pop("databank")
+    _raises(lambda: fm.calibrate(take, b, **args), match)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -349,7 +372,7 @@ def test_zero_area_performer_and_scan_are_refused(faces_pair, bank, take):
         _raises(lambda flat=flat: fm.parameterize(flat, gl, f1.neutral, sl),
                 r"generic has zero area")
     perf = _zero_area(fm.Mesh(bank.neutral, bank.faces))["identical"]
-    _raises(lambda: fm.reconstruct(take, bank, solver="lsq", performer_neutral=perf),
+    _raises(lambda: fm.reconstruct(take, bank, solver=fm.LSQ(), performer_neutral=perf),
             r"performer_neutral has zero area")
     v = np.asarray(f1.neutral.vertices).copy()
     v[0] = 1e30  # one corrupt coordinate: not "collinear" but named as what it is

@@ -15,7 +15,7 @@ from facemocap_jax.cli import main
 
 pytest.importorskip("distributed")
 
-OPTIONS = {"solver": "lsq", "reference_frame": 0}
+OPTIONS = {"solver": fm.LSQ(), "reference_frame": 0}
 
 
 @pytest.fixture(scope="module")
@@ -89,15 +89,33 @@ def test_cli_scheduler_address_and_no_output(cluster, takes, bank, tmp_path, cap
                                np.asarray(serial.animation.coefficients), atol=1e-5)
 
 
+def test_reconstruct_many_with_a_calibration_matches_serial(cluster, takes, bank):
+    """One calibration for every take: the same numbers as fm.reconstruct(take, calibration)."""
+    cal = fm.calibrate(fm.load_markers(takes[0]), bank, solver=fm.LSQ(), reference_frame=0)
+    recs = fm.reconstruct_many(takes[::2], cal, client=cluster.scheduler_address,
+                               progress=False)
+    assert [r["status"] for r in recs] == ["ok", "ok"]
+    for path, r in zip(takes[::2], recs):
+        serial = fm.reconstruct(fm.load_markers(path), cal)
+        np.testing.assert_allclose(np.asarray(r["animation"].coefficients),
+                                   np.asarray(serial.animation.coefficients), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(r["animation"].valid), np.asarray(serial.valid))
+
+
 def test_reconstruct_many_checks_arguments_first(takes, bank, tmp_path):
     with pytest.raises(ValueError, match="paths must be a sequence"):
         fm.reconstruct_many(str(takes[0]), bank, **OPTIONS)
-    with pytest.raises(ValueError, match="databank must be"):
+    with pytest.raises(ValueError, match="source must be a facemocap_jax.Calibration or Databank"):
         fm.reconstruct_many(takes, "bank", **OPTIONS)
     with pytest.raises(ValueError, match="reconstruct_options"):
-        fm.reconstruct_many(takes, bank, solver="lsq", soler="ga")
-    with pytest.raises(ValueError, match="key must be"):
-        fm.reconstruct_many(takes, bank, reference_frame=0)
+        fm.reconstruct_many(takes, bank, solver=fm.LSQ(), soler="ga")
+    with pytest.raises(ValueError, match="GA needs a PRNG key"):  # before any worker starts
+        fm.reconstruct_many(takes, bank, solver=fm.GA(), reference_frame=0)
+    with pytest.raises(ValueError, match=r"solver='lsq' is now fm\.LSQ"):
+        fm.reconstruct_many(takes, bank, solver="lsq", reference_frame=0)
+    cal = fm.calibrate(fm.load_markers(takes[0]), bank, solver=fm.LSQ(), reference_frame=0)
+    with pytest.raises(ValueError, match="fixed by the calibration"):
+        fm.reconstruct_many(takes, cal, reference_frame=0)
     with pytest.raises(ValueError, match="fmt"):
         fm.reconstruct_many(takes, bank, fmt="obj", **OPTIONS)
     same = [takes[0], takes[0]]

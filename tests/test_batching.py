@@ -137,8 +137,8 @@ def test_ga_identical_bit_for_bit_across_chunks(bank):
 def test_reconstruct_ga_bit_for_bit_on_prefixes(bank, short):
     take = tiled(short, 1500)
     key = jax.random.key(1)
-    whole = fm.reconstruct(take, bank, solver="ga", key=key)
-    part = fm.reconstruct(take.frames(0, 700), bank, solver="ga", key=key)
+    whole = fm.reconstruct(take, bank, solver=fm.GA(key=key))
+    part = fm.reconstruct(take.frames(0, 700), bank, solver=fm.GA(key=key))
     np.testing.assert_array_equal(np.asarray(whole.weights)[:700], np.asarray(part.weights))
     np.testing.assert_array_equal(np.asarray(whole.fitness)[:700], np.asarray(part.fitness))
 
@@ -163,16 +163,17 @@ def test_apply_clone_and_blend_chunked_equal(bank, face):
 @pytest.mark.slow
 @pytest.mark.parametrize("solver", ["hybrid", "lsq", "ga"])
 def test_reconstruct_nearby_lengths_compile_nothing(bank, short, solver, tmp_path):
-    kw = {"key": jax.random.key(0)} if solver == "ga" else {}
+    solver = {"hybrid": fm.Hybrid(), "lsq": fm.LSQ(),
+              "ga": fm.GA(key=jax.random.key(0))}[solver]
     first = tiled(short, 120)
-    rec = fm.reconstruct(first, bank, solver=solver, **kw)
+    rec = fm.reconstruct(first, bank, solver=solver)
     fm.save_animation(rec.animation, tmp_path / "a.npz")
     fm.save_animation(rec.animation, tmp_path / "a.glb")
     # within 10% of the first take, and (the chunks are fixed) far from it
     for n in (108, 121, 132, 1000, 1100):
         take = tiled(short, n)
         with compile_log() as log:
-            rec = fm.reconstruct(take, bank, solver=solver, **kw)
+            rec = fm.reconstruct(take, bank, solver=solver)
             fm.save_animation(rec.animation, tmp_path / f"{n}.npz")
             fm.save_animation(rec.animation, tmp_path / f"{n}.glb")
         assert not compiled(log), (n, compiled(log))
@@ -181,13 +182,13 @@ def test_reconstruct_nearby_lengths_compile_nothing(bank, short, solver, tmp_pat
 @pytest.mark.slow
 def test_long_takes_compile_nothing(bank, short):
     key = jax.random.key(0)
-    fm.reconstruct(tiled(short, 20_000), bank, solver="lsq")
-    fm.reconstruct(tiled(short, 20_000), bank, solver="ga", key=key)
+    fm.reconstruct(tiled(short, 20_000), bank, solver=fm.LSQ())
+    fm.reconstruct(tiled(short, 20_000), bank, solver=fm.GA(key=key))
     for n in (25_000, 33_333):
         take = tiled(short, n)
         with compile_log() as log:
-            lsq = fm.reconstruct(take, bank, solver="lsq")
-            ga = fm.reconstruct(take, bank, solver="ga", key=key)
+            lsq = fm.reconstruct(take, bank, solver=fm.LSQ())
+            ga = fm.reconstruct(take, bank, solver=fm.GA(key=key))
         assert not compiled(log), compiled(log)
         assert lsq.weights.shape == ga.weights.shape == (n, bank.n_examples)
     # the public solvers on long targets, too
@@ -203,7 +204,7 @@ def test_long_takes_compile_nothing(bank, short):
 
 
 def test_reconstruct_progress_bar(bank, short, capsys):
-    rec = fm.reconstruct(tiled(short, 5000), bank, solver="lsq", progress=True)
+    rec = fm.reconstruct(tiled(short, 5000), bank, solver=fm.LSQ(), progress=True)
     assert rec.weights.shape[0] == 5000
     err = capsys.readouterr().err
     assert "solve" in err and "frame" in err
@@ -216,16 +217,16 @@ def test_reconstruct_progress_bar(bank, short, capsys):
 def test_devices_argument_checks(bank, short):
     take = short.frames(0, 50)
     with pytest.raises(ValueError, match="devices must be between 1 and"):
-        fm.reconstruct(take, bank, solver="lsq", devices=len(jax.local_devices()) + 1)
+        fm.reconstruct(take, bank, solver=fm.LSQ(), devices=len(jax.local_devices()) + 1)
     with pytest.raises(ValueError, match="devices must be an int or a"):
-        fm.reconstruct(take, bank, solver="lsq", devices="cpu")
+        fm.reconstruct(take, bank, solver=fm.LSQ(), devices="cpu")
     with pytest.raises(ValueError, match="mesh must have one axis"):
         mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]).reshape(1, 1), ("a", "b"))
-        fm.reconstruct(take, bank, solver="lsq", mesh=mesh)
+        fm.reconstruct(take, bank, solver=fm.LSQ(), devices=mesh)  # a Mesh goes to devices=
     with pytest.raises(ValueError, match="not both"):
         fm.lsq_blend(bank, targets_for(bank, 4), devices=1, mesh=_batching.frame_mesh(1))
-    rec = fm.reconstruct(take, bank, solver="lsq", devices=1)
-    np.testing.assert_allclose(rec.weights, fm.reconstruct(take, bank, solver="lsq").weights,
+    rec = fm.reconstruct(take, bank, solver=fm.LSQ(), devices=1)
+    np.testing.assert_allclose(rec.weights, fm.reconstruct(take, bank, solver=fm.LSQ()).weights,
                                atol=1e-6)
 
 
@@ -245,12 +246,13 @@ _SHARDED = textwrap.dedent("""
     out, times = {}, {}
     counts = [int(c) for c in sys.argv[2].split(",")]
     for solver in ("lsq", "ga"):
+        sv = fm.LSQ() if solver == "lsq" else fm.GA(key=key)
         runs = {}
         for d in [None] + counts:
             kw = {"devices": d} if d else {}
-            fm.reconstruct(take.frames(0, 1000), bank, solver=solver, key=key, **kw)  # compile
+            fm.reconstruct(take.frames(0, 1000), bank, solver=sv, **kw)  # compile
             t0 = time.perf_counter()
-            rec = fm.reconstruct(take, bank, solver=solver, key=key, **kw)
+            rec = fm.reconstruct(take, bank, solver=sv, **kw)
             times[f"{solver}-{d or 0}"] = time.perf_counter() - t0
             runs[d] = rec
         ref = runs[None]

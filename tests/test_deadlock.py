@@ -92,8 +92,8 @@ def test_one_bad_sample_never_sinks_a_take():
     pos[20, face_m] = 1e30
     pos[40, jig] = -1e30
     take = fm.MarkerTake(pos, st.take.names, st.take.rate)
-    for solver in ("lsq", "ga"):
-        rec = fm.reconstruct(take, bank, solver=solver, key=jax.random.key(0), reference_frame=0)
+    for solver in (fm.LSQ(), fm.GA(key=jax.random.key(0))):
+        rec = fm.reconstruct(take, bank, solver=solver, reference_frame=0)
         valid = np.asarray(rec.valid)
         assert valid.all()  # the 1e30 samples are missing markers; frame 40's pose is bridged
         assert np.isfinite(np.asarray(rec.fitness)).all()
