@@ -110,7 +110,7 @@ def test_cli_evaluate(tmp_path, capsys):
 
 #: Held-out RMS (mm) measured for docs/evaluation.md (Cheeks, Eyebrows, Jaw), every 5th frame,
 #: 5 folds by height, shipped AnimFace -> ICT map, rigid translation, reference frame "auto".
-MEASURED = {"Cheeks": {"hybrid": 2.72, "rbf": 3.11, "ga (paper)": 5.83, "lsq box": 3.90},
+MEASURED = {"Cheeks": {"hybrid": 2.76, "rbf": 3.11, "ga (paper)": 5.83, "lsq box": 3.90},
             "Eyebrows": {"hybrid": 1.84, "rbf": 2.15, "ga (paper)": 3.24, "lsq box": 2.88},
             "Jaw": {"hybrid": 1.85, "rbf": 2.11, "ga (paper)": 2.75, "lsq box": 2.66}}
 
@@ -120,7 +120,8 @@ def real(request, data_dir):
     bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="shapes53")
     take = fm.datasets.load_animface(data_dir, take=request.param)
     ev = fm.evaluate(take, bank, marker_map=fm.animface_ict_map(), rigid=mpeg4.ANIMFACE_RIGID,
-                     scale_pairs=fm.ANIMFACE_SCALE_PAIRS, key=jax.random.key(0))
+                     scale_pairs=fm.ANIMFACE_SCALE_PAIRS, key=jax.random.key(0),
+                     shapes_only=True)
     return request.param, ev
 
 
@@ -137,6 +138,10 @@ def test_real_take_bounds(real):
     for m in ("rbf", "ga (paper)", "lsq box"):
         assert abs(s[m] - want[m]) < 0.05 * want[m], m
     assert s["zero"] > 1.5 * s["hybrid"]
+    # the hybrid's shapes alone (the rig curves, no corrective layer) still beat the exact
+    # box least squares blend (measured 3.61 / 2.59 / 2.10 mm), and the GA's have no layer
+    assert s["hybrid"] < s["hybrid (shapes only)"] < s["lsq box"]
+    assert s["ga (paper) (shapes only)"] == pytest.approx(s["ga (paper)"], rel=1e-5)
     assert len(ev.folds) == 5 and sum(len(f) for f in ev.folds) == 38  # 41 - 3 rigid
 
 
