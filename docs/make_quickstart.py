@@ -224,14 +224,16 @@ print(f"performer: {performer.neutral.n_vertices} vertices; dense RMS error {per
 
 `fm.reconstruct` chains steps 2 to 5 (normalize, align and scale, blend, clone) and returns the
 dense frames, the weights, the per-frame fitness and `valid` flags, and the cloned performer
-frames. With `solver="ga"` it needs a PRNG `key`; `solver="lsq"` is the exact baseline; the
-default, `solver="hybrid"`, mixes a regularised blend with the feature-point field (see
-docs/evaluation.md). `translation="nose"` repeats the step-by-step normalization above (the
-default is the rigid-marker translation). The same
+frames. Solvers are objects: `solver=fm.GA(key=jax.random.key(0))` is the paper's genetic
+algorithm, `solver=fm.LSQ()` the exact baseline; the default, `fm.Hybrid()`, mixes a regularised
+blend with the feature-point field (see docs/evaluation.md). `nose=fm.mpeg4.NOSE_TIP` repeats the
+step-by-step normalization above (the paper's nose rule; the default, `nose=None`, is the
+rigid-marker translation). For many takes of one performer, `cal = fm.calibrate(take, bank,
+...)` once and then `fm.reconstruct(other_take, cal)`. The same
 call with `fm.load_c3d("session.c3d")` as the take runs a real capture (the databank's
 feature-point names must be marker names of the take)."""),
     ("code", """\
-rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=ref, translation="nose",
+rec = fm.reconstruct(take, bank, solver=fm.LSQ(), reference_frame=ref, nose=fm.mpeg4.NOSE_TIP,
                      performer_neutral=performer.neutral)
 rec_ok = np.asarray(rec.valid)
 rec_dense_rms_mm = 10 * rms(np.linalg.norm(np.asarray(rec.frames) - truth, axis=-1)[rec_ok])
@@ -245,8 +247,9 @@ print(f"step by step above: dense RMS {lsq_dense_rms_mm:.3f} mm, performer RMS "
 ## The result: `fm.Animation`, files and a viewer
 
 `rec.animation` (databank face) and `rec.performer` are `fm.Animation`s: `neutral +
-coefficients[t] @ basis` with the K example deltas (cloned once onto the performer) as the basis,
-so nothing dense is kept unless asked (`anim.frames(a, b)`, `anim.iter_frames(chunk_size=...)`).
+coefficients[t] @ basis` with the K example deltas (cloned once onto the performer) as the basis
+(the default `fm.Hybrid` appends its corrective layer, named `corrective:...`;
+`anim.shapes_only()` keeps the K shapes alone), so nothing dense is kept unless asked (`anim.frames(a, b)`, `anim.iter_frames(chunk_size=...)`).
 `fm.save_animation` picks the format by suffix: `.glb` (glTF morph targets + a weights animation:
 Blender, three.js, game engines), `.npz`, `.csv` (channel curves), `.c3d` (virtual markers), or a
 folder of OBJs. `rec.report()` measures the solve; `fm.show(anim)` plays it right here (a
@@ -274,7 +277,7 @@ facial markers at 60 Hz and **no head jig**. The markers with an MPEG-4 match ar
 (`fm.mpeg4.animface_to_mpeg4`), the three most rigid ones (`fm.mpeg4.ANIMFACE_RIGID`: both
 forehead markers and the top of the nose) are kept under their own names to stand in for the jig,
 and since the nose tip moves with the expression the least-squares translation of the rigid
-markers is used (`translation="rigid"`). The residual of the rigid markers after normalization
+markers is used (`translation="rigid"`; in `fm.reconstruct`, `nose=None`). The residual of the rigid markers after normalization
 shows how well the head motion is removed. Then the take drives the synthetic databank
 (restricted to the feature points the take has): a real performance on a face it was not
 captured from, so only the marker fit is measured (and `jaw_open` saturates at 1 where the real
@@ -305,7 +308,7 @@ else:
     names = [n for n in fm.mpeg4.DEFAULT_MARKERS if n in real.names]
     real_bank = fm.databank_from_synthetic(face, feature_names=names)
     real_rec = fm.reconstruct(real, real_bank, rigid=fm.mpeg4.ANIMFACE_RIGID,
-                              translation="rigid", reference_frame=real_ref, solver="lsq")
+                              nose=None, reference_frame=real_ref, solver=fm.LSQ())
     rv = np.asarray(real_rec.valid)
     real_fit_rms_mm = float(10 * rms(np.asarray(real_rec.fitness)[rv]))
     moved = np.asarray(real_rec.targets) - np.asarray(real_rec.targets)[real_ref][None]

@@ -333,8 +333,8 @@ st = fm.datasets.synthetic_take(n_frames=6, seed=3, face=face, noise=0.01, missi
                                 weights="convex")
 out = {}
 for rep in range(2):  # the second call of each hits the compiled programs of the first
-    for s in ("ga", "lsq"):
-        rec = fm.reconstruct(st.take, bank, solver=s, key=jax.random.key(0), generations=5)
+    for s, solver in (("ga", fm.GA(key=jax.random.key(0), generations=5)), ("lsq", fm.LSQ())):
+        rec = fm.reconstruct(st.take, bank, solver=solver)
         out[f"reconstruct_{s}_{rep}"] = np.asarray(rec.animation.coefficients)
         out[f"reconstruct_{s}_fitness_{rep}"] = np.asarray(rec.fitness)
     r = fm.ga_blend(bank, rec.targets, key=jax.random.key(0), generations=5)
