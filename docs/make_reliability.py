@@ -392,12 +392,14 @@ case("local_frames", "zero-area mesh", lambda: fm.local_frames(ZERO))
 section("reconstruct")
 
 
-def rec(take=None, **kw):
-    kw = {"solver": "lsq", **kw}
-    if kw["solver"] == "ga":
-        kw.setdefault("key", KEY)
-        kw.setdefault("generations", 5)
-    return fm.reconstruct(TAKE if take is None else take, BANK, **kw)
+SOLVERS = {"lsq": fm.LSQ(), "ga": fm.GA(key=KEY, generations=5)}
+
+
+def rec(take=None, solver="lsq", **kw):
+    """fm.reconstruct on the small take; ``solver`` names one of SOLVERS (anything else is
+    passed as is)."""
+    solver = SOLVERS.get(solver, solver) if isinstance(solver, str) else solver
+    return fm.reconstruct(TAKE if take is None else take, BANK, solver=solver, **kw)
 
 
 names_none = [f"x{i}" for i in range(TAKE.n_markers)]
@@ -416,8 +418,10 @@ for s in ("lsq", "ga"):
         lambda p: p.__setitem__((slice(None), slice(0, 2)), np.nan))), solver=s).fitness)
 case("reconstruct", "reference_frame 99", lambda: rec(reference_frame=99))
 case("reconstruct", "reference_frame 'x'", lambda: rec(reference_frame="x"))
-case("reconstruct", "solver 'x'", lambda: rec(solver="x"))
-case("reconstruct", "ga without a key", lambda: fm.reconstruct(TAKE, BANK, solver="ga"))
+case("reconstruct", "solver 'x'", lambda: fm.reconstruct(TAKE, BANK, solver="x"))
+case("reconstruct", "solver 'ga' (the old string API)", lambda: fm.reconstruct(TAKE, BANK,
+                                                                               solver="ga"))
+case("reconstruct", "ga without a key", lambda: fm.reconstruct(TAKE, BANK, solver=fm.GA()))
 case("reconstruct", "zero-area performer", lambda: rec(performer_neutral=ZERO))
 case("reconstruct", "performer of another vertex count", lambda: rec(performer_neutral=SPHERE))
 r = rec()
