@@ -61,13 +61,15 @@ SOLVERS = {
 
 
 def hybrid_dense(db, t):
-    """The library default (fm.fit_markers, solver="hybrid") on the feature points: dense frames
-    and marker RMS."""
-    fit = fm.fit_markers(fm.feature_points(db), t)
-    basis, coef, _ = fm.marker_basis(fit, db.examples - db.neutral[None], db.neutral)
-    dense = np.asarray(db.neutral)[None] + np.einsum("tj,jvk->tvk", np.asarray(coef),
-                                                     np.asarray(basis))
-    return dense, np.asarray(fit.fitness)
+    """The library default (fm.fit_markers, solver fm.Hybrid()) on the feature points: dense
+    frames (the shapes' weights and the corrective layer, on the whole face) and the per-frame
+    marker RMS."""
+    fp = fm.feature_points(db)
+    fit = fm.fit_markers(fp, t)
+    dense = fit.surface(db.examples - db.neutral[None], db.neutral)
+    at = fit.surface(fp.deltas, fp.neutral)
+    d2 = np.sum((np.asarray(at, np.float64) - np.asarray(t, np.float64)) ** 2, axis=-1)
+    return dense, np.sqrt(np.nanmean(d2, axis=1))
 
 
 def evaluate(data: Path, frames: int | None = None):

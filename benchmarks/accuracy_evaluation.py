@@ -30,17 +30,16 @@ from facemocap_jax import mpeg4  # noqa: E402
 from facemocap_jax.evaluate import _outline  # noqa: E402
 
 LADDER = {
-    "lsq convex": {"solver": "lsq", "constraint": "convex"},
-    "lsq box (exact)": {"solver": "lsq", "constraint": "box"},
-    "ga (paper)": {"solver": "ga"},
-    "box + ridge 0.05": {"solver": "hybrid", "mix": 1.0, "ridge": 0.05, "symmetry": 0.0,
-                         "rigid_fields": False},
-    "+ rigid fields": {"solver": "hybrid", "mix": 1.0, "ridge": 0.05, "symmetry": 0.0},
-    "+ symmetry 0.25": {"solver": "hybrid", "mix": 1.0, "ridge": 0.05, "symmetry": 0.25},
-    "+ ridge/symmetry by CV": {"solver": "hybrid", "mix": 1.0},
-    "+ field, mix 0.5": {"solver": "hybrid", "mix": 0.5},
-    "hybrid (default: all by CV)": {"solver": "hybrid"},
-    "hybrid without rigid fields": {"solver": "hybrid", "rigid_fields": False},
+    "lsq convex": fm.LSQ(constraint="convex"),
+    "lsq box (exact)": fm.LSQ(constraint="box"),
+    "ga (paper)": fm.GA(),  # fm.evaluate fills the key per fold from its own key
+    "box + ridge 0.05": fm.Hybrid(mix=1.0, ridge=0.05, symmetry=0.0, rigid_fields=False),
+    "+ rigid fields": fm.Hybrid(mix=1.0, ridge=0.05, symmetry=0.0),
+    "+ symmetry 0.25": fm.Hybrid(mix=1.0, ridge=0.05, symmetry=0.25),
+    "+ ridge/symmetry by CV": fm.Hybrid(mix=1.0),
+    "+ field, mix 0.5": fm.Hybrid(mix=0.5),
+    "hybrid (default: all by CV)": fm.Hybrid(),
+    "hybrid without rigid fields": fm.Hybrid(rigid_fields=False),
 }
 
 

@@ -4,8 +4,8 @@
 
 Each length runs in a fresh subprocess (so the peak is that take's alone): a synthetic take of
 N frames x 41 markers (a 1,000-frame ``fm.datasets.synthetic_take`` tiled, see
-``bench_pipeline.take41``), ``fm.reconstruct`` with the default solver (``"hybrid"``, what
-``facemocap reconstruct`` runs; ``--solver lsq`` for least squares) on the pipeline bank
+``bench_pipeline.take41``), ``fm.reconstruct`` with the default solver (``fm.Hybrid()``, what
+``facemocap reconstruct`` runs; ``--solver lsq`` for ``fm.LSQ()``) on the pipeline bank
 (``bench_pipeline.pipeline_bank``), then ``save_animation`` to npz (linear coefficients) and then
 to GLB. The peak RSS (``VmHWM`` of ``/proc/self/status``; ``ru_maxrss`` where there is no
 /proc: on Linux ``getrusage(RUSAGE_SELF).ru_maxrss`` carries the forking parent's peak across
@@ -68,7 +68,8 @@ def _worker(frames: int, folder: str, quick: bool, solver: str = "hybrid") -> di
     out.update(bank=what, markers=take.n_markers, vertices=bank.n_vertices,
                rss_setup_mb=_peak_mb())
     t0 = time.perf_counter()
-    rec = fm.reconstruct(take, bank, solver=solver, reference_frame=0)
+    solvers = {"hybrid": fm.Hybrid(), "lsq": fm.LSQ(), "ga": fm.GA(key=jax.random.key(0))}
+    rec = fm.reconstruct(take, bank, solver=solvers[solver], reference_frame=0)
     jax.block_until_ready(rec.animation.coefficients)
     out.update(reconstruct_s=time.perf_counter() - t0, rss_reconstruct_mb=_peak_mb(),
                valid=float(jax.numpy.mean(rec.valid)))
@@ -144,7 +145,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--frames", default=None, help="comma-separated take lengths")
-    ap.add_argument("--solver", default="hybrid", help="fm.reconstruct solver (default hybrid)")
+    ap.add_argument("--solver", default="hybrid", help="fm.reconstruct solver: hybrid (default, fm.Hybrid()), lsq or ga")
     ap.add_argument("--worker", nargs=2, metavar=("FRAMES", "DIR"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:

@@ -8,14 +8,15 @@ examples) restricted to the narrow face region (vertices [0, 6706), the triangle
 and subdivided once by ``fm.loop_subdivision_operator``: 26,534 vertices, so the dense output
 is 1,000 x 26,534 x 3 float32 = 318 MB (the issue's "24k-vertex animation"). Without the data
 folder: the synthetic bank subdivided once (9k vertices). ``--quick``: 200 frames, the narrow
-face as is (6,706 vertices), ``solver="lsq"`` only.
+face as is (6,706 vertices), ``solver=fm.LSQ()`` only.
 
 Rows and targets (issue 11):
-- ``reconstruct -> coefs``: normalize + align + solve + the Animation, ``solver="lsq"``
-  (convex), ``"ga"`` (paper settings) and ``"hybrid"`` (the default, its cross-validation
-  included): >= 20,000 frames/s end to end.
+- ``reconstruct -> coefs``: targets (normalize + align, with the calibration) + solve + the
+  Animation, ``fm.LSQ()`` (convex), ``fm.GA(key=...)`` (paper settings) and ``fm.Hybrid()``
+  (the default, its cross-validation included): >= 20,000 frames/s end to end.
 - ``reconstruct -> dense``: the same plus ``anim.frames()`` (float32 numpy), lsq (J = K basis
-  elements) and hybrid (J = K + 6 + 3 x markers): within 3x of writing the output at the
+  elements) and hybrid (J = K + its corrective layer: 6 rigid fields, plus 3 x markers + K smoothing
+  fields when the cross-validation mixes in the field): within 3x of writing the output at the
   machine's copy rate (``np.copyto`` of an array of the output's size into another, both
   already touched, measured in the same run), i.e. ratio >= 0.33; the note gives the ratio to
   a copy into a new array as well (first-touch page faults included, as for any new output).
@@ -147,8 +148,10 @@ def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
     out = []
     key = jax.random.key(0)
 
+    objects = {"lsq": fm.LSQ(), "ga": fm.GA(key=key), "hybrid": fm.Hybrid()}
+
     def rec(solver):
-        r = fm.reconstruct(take, bank, solver=solver, key=key, reference_frame=0, **kw)
+        r = fm.reconstruct(take, bank, solver=objects[solver], reference_frame=0, **kw)
         jax.block_until_ready(r.animation.coefficients)
         return r
 
@@ -157,7 +160,7 @@ def reconstruct_rows(bank, take, *, quick=False, devices_note=None, kw=None,
         t = r.timings
         out.append(row(f"reconstruct {solver} -> coefs", case, first, ms, "target 20k frames/s",
                        n / 20_000 * 1e3, target=1,
-                       note=f"{n / ms * 1e3:,.0f} frames/s; normalize {t['normalize'] * 1e3:.0f}"
+                       note=f"{n / ms * 1e3:,.0f} frames/s; targets {t['targets'] * 1e3:.0f}"
                        f" ms, solve {t['solve'] * 1e3:.0f} ms{dn}"))
     # dense: reconstruct + frames(), float32 numpy
     size_mb = n * v * 3 * 4 / 1e6
@@ -273,7 +276,7 @@ def rows(quick: bool = False, *, devices=None) -> list[dict]:
     out = reconstruct_rows(bank, take, quick=quick,
                            solvers=("lsq",) if quick else ("lsq", "ga", "hybrid"),
                            dense_solvers=("lsq",) if quick else ("lsq", "hybrid"))
-    rec = fm.reconstruct(take, bank, solver="lsq", reference_frame=0)
+    rec = fm.reconstruct(take, bank, solver=fm.LSQ(), reference_frame=0)
     out += save_rows(rec.animation, quick=quick)
     out += evaluate_rows(bank, take)
     if devices:
