@@ -247,24 +247,36 @@ def _load_databank(spec: str):
 
 def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
             generations: int | None = None):
-    """The solver object of ``--solver`` (``--constraint``: the solver's own default if None)."""
+    """The registered solver ``--solver`` (``fm.SOLVERS``), with the options it has as settings:
+    ``--constraint`` (the solver's own default if None), ``--seed`` for a ``key``,
+    ``--generations``."""
+    import dataclasses
+
     import jax
 
-    from .solvers import GA, LSQ, Hybrid
+    from .solvers import SOLVERS
 
-    kw = {} if constraint is None else {"constraint": constraint}
-    if name == "hybrid":
-        if generations is not None:
-            raise ValueError("--generations is for --solver ga")
-        return Hybrid(**kw)
-    if name == "lsq":
-        if generations is not None:
-            raise ValueError("--generations is for --solver ga")
-        return LSQ(**kw)
-    if name == "ga":
-        return GA(key=jax.random.key(seed), generations=70 if generations is None
-                  else generations, **kw)
-    raise ValueError(f"--solver must be hybrid, lsq or ga, got {name!r}")
+    if name not in SOLVERS:
+        raise ValueError(f"--solver must be one of {', '.join(SOLVERS)}, got {name!r}")
+    cls = SOLVERS[name]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kw = {}
+    for opt, flag, value in (("constraint", "--constraint", constraint),
+                             ("generations", "--generations", generations)):
+        if value is None:
+            continue
+        if opt not in fields:
+            raise ValueError(f"{flag} is not a setting of --solver {name}")
+        kw[opt] = value
+    if "key" in fields:
+        kw["key"] = jax.random.key(seed)
+    return cls(**kw)
+
+
+def _solver_names():
+    from .solvers import SOLVERS
+
+    return SOLVERS
 
 
 #: Options that make a calibration (``facemocap calibrate``; ``reconstruct --databank``):
@@ -302,7 +314,7 @@ def _add_take_options(s, *, calibrate: bool = True) -> None:
                    help="marker pairs of the scale S (default animface with --marker-map "
                    "animface, else mpeg4)")
     if calibrate:
-        s.add_argument("--solver", choices=("hybrid", "ga", "lsq"), default=None,
+        s.add_argument("--solver", choices=tuple(_solver_names()), default=None,
                        help="hybrid (default, see docs/evaluation.md), ga (the paper) or lsq")
         s.add_argument("--constraint", choices=("convex", "box", "none", "nonneg"),
                        default=None, help="weight constraint (default per solver: hybrid box, "
@@ -565,7 +577,7 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run the whole method on the embedded synthetic face and take")
     d.add_argument("--out", default="facemocap_demo_out", help="output folder")
     d.add_argument("--frames", type=int, default=120)
-    d.add_argument("--solver", choices=("hybrid", "ga", "lsq", "both", "all"), default="both",
+    d.add_argument("--solver", choices=(*_solver_names(), "both", "all"), default="both",
                    help="fm.Hybrid(), fm.GA(key=...) (the paper), fm.LSQ(); both: ga and lsq "
                    "(default); all three")
     d.add_argument("--noise", type=float, default=0.02, help="marker noise, cm")

@@ -96,8 +96,14 @@ def test_solver_options_build_the_solver_objects():
     assert isinstance(ga, fm.GA) and ga.generations == 12 and ga.constraint == "box"
     np.testing.assert_array_equal(jax.random.key_data(ga.key),
                                   jax.random.key_data(jax.random.key(3)))
-    with pytest.raises(ValueError, match="--generations is for --solver ga"):
+    with pytest.raises(ValueError, match="--generations is not a setting of --solver lsq"):
         _solver("lsq", generations=5)
+    # the choices come from the registry: a registered solver is on the command line too
+    fm.SOLVERS["nnls_test"] = fm.LSQ
+    try:
+        assert _solver("nnls_test", constraint="nonneg") == fm.LSQ(constraint="nonneg")
+    finally:
+        del fm.SOLVERS["nnls_test"]
 
 
 def test_rename_animface_keeps_the_rigid_markers():
