@@ -241,7 +241,7 @@ def _load_databank(spec: str):
     if spec.startswith("ict:"):
         rest = spec[4:]
         path, _, bank = rest.partition("#")
-        return databank_from_ict(path or None, bank=bank or "paper25")
+        return databank_from_ict(path or None, bank=bank or "shapes53")  # the docs' bank
     raise ValueError(f"--databank must be 'synthetic', 'ict:PATH[#paper25|#shapes53]', got {spec!r}")
 
 
@@ -294,7 +294,8 @@ def _add_take_options(s, *, calibrate: bool = True) -> None:
     reconstruct can tell what was given; :func:`_take_options` fills them in."""
     s.add_argument("--databank", default=None,
                    help="'synthetic' (default: the embedded face) or "
-                   "'ict:PATH[#paper25|#shapes53]' (the docs' real bank: ict:PATH#shapes53)")
+                   "'ict:PATH[#shapes53|#paper25]' (default #shapes53, the docs' bank, which the default "
+                   "solver's box constraint is for)")
     s.add_argument("--marker-map", choices=("none", "animface"), default=None,
                    help="feature points: the databank's own (MPEG-4 names), or the shipped "
                    "AnimFace -> ICT map (all 41 AnimFace markers; --rigid then defaults to "
