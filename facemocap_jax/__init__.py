@@ -84,6 +84,7 @@ from .parameterize import snap_landmarks as snap_landmarks
 
 # pipeline
 from .pipeline import reconstruct as reconstruct
+from .pipeline import solve_targets as solve_targets
 
 # projection
 from .projection import CylIndex as CylIndex
@@ -139,7 +140,9 @@ from .subdivision import loop_subdivision_operator as loop_subdivision_operator
 # targets
 from .targets import Alignment as Alignment
 from .targets import Targets as Targets
+from .targets import align_take as align_take
 from .targets import align_to_databank as align_to_databank
+from .targets import take_targets as take_targets
 from .types import CORRECTIVE as CORRECTIVE
 from .types import Animation as Animation
 from .types import Databank as Databank
@@ -176,6 +179,7 @@ __all__ = [
     "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP", "ANIMFACE_SCALE_PAIRS", "animface_ict_map",
     "MarkerFit", "fit_markers", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID", "Solver", "Solution",
     "Hybrid", "HybridState", "LSQ", "GA", "Calibration", "calibrate", "save_calibration",
-    "load_calibration", "Alignment", "Targets", "CORRECTIVE",
+    "load_calibration", "Alignment", "Targets", "CORRECTIVE", "solve_targets", "align_take",
+    "take_targets",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
 ]

@@ -217,3 +217,17 @@ def _atomic_write_files(items: Sequence[tuple[Path, object]]) -> None:
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     _atomic_write_files([(path, data)])
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (a temporary file in the same folder, fsynced, its
+    size checked, then renamed; the old file stays on any failure or signal): what a new export
+    format's writer should use (``fm.io.atomic_write_bytes``).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Destination (its folder must exist).
+    data : bytes
+    """
+    _atomic_write_bytes(_write_path(path), bytes(data))

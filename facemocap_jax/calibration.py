@@ -33,8 +33,7 @@ from .solvers._base import state_from_npz, state_to_npz
 from .targets import Alignment, Targets, align_take
 from .types import Databank, MarkerTake, Mesh
 
-__all__ = ["Calibration", "calibrate", "save_calibration", "load_calibration",
-           "CALIBRATION_FORMAT", "CALIBRATION_VERSION"]
+__all__ = ["Calibration", "calibrate", "save_calibration", "load_calibration"]
 
 #: The ``format`` member of a calibration file and the layout version this library writes.
 CALIBRATION_FORMAT = "facemocap_jax.calibration"
@@ -270,6 +269,15 @@ def save_calibration(calibration: Calibration, path) -> None:
 
 def load_calibration(path) -> Calibration:
     """Read a calibration written by :func:`save_calibration`.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A ``.npz`` calibration file (read without pickle).
+
+    Returns
+    -------
+    Calibration
 
     Raises
     ------

@@ -42,15 +42,12 @@ __all__ = ["main"]
 
 
 def _io_formats() -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(marker file suffixes other than .npz, animation output suffixes), from the io package's
-    suffix registry (``facemocap_jax/io/_registry.py``); the built-in lists where an io module
-    has no registry."""
+    """(marker file suffixes other than .npz, animation output file suffixes), from the io
+    package's suffix registry (``facemocap_jax/io/_registry.py``)."""
     from . import io
 
-    markers, anims = (".c3d", ".trc", ".csv"), (".glb", ".gltf", ".npz", ".csv", ".c3d")
-    if hasattr(io, "marker_formats") and hasattr(io, "animation_formats"):
-        markers = tuple(x for x in io.marker_formats("read") if x != ".npz")
-        anims = tuple(io.animation_formats("write"))
+    markers = tuple(x for x in io.marker_formats("read") if x != ".npz")
+    anims = tuple(x for x in io.animation_formats("write") if x.startswith("."))  # no <folder>
     return markers, anims
 
 

@@ -38,7 +38,19 @@ MIN_MARKERS = 3
 
 def solve_targets(calibration: Calibration, targets: Targets, rate: float, *, mesh=None,
                   progress=None) -> tuple[Animation, Animation | None]:
-    """Solve a take's :class:`~facemocap_jax.targets.Targets` with a calibration.
+    """Solve a take's :class:`~facemocap_jax.targets.Targets` with a calibration (the solve
+    stage of :func:`reconstruct`, for targets computed elsewhere, e.g. frame by frame).
+
+    Parameters
+    ----------
+    calibration : Calibration
+    targets : Targets
+        From :func:`~facemocap_jax.take_targets` (or ``align_take``).
+    rate : float
+        Frames per second of the result.
+    mesh : jax.sharding.Mesh, optional
+        Shard the solve's frames over a 1-D device mesh.
+    progress : object with ``update(n)``, optional
 
     Returns
     -------

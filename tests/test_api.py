@@ -10,8 +10,8 @@ import pytest
 import facemocap_jax as fm
 
 STAGES = ("types", "io", "markers", "rbf", "subdivision", "projection", "parameterize", "blending",
-          "retarget", "pipeline", "report", "viewer", "batch", "databank", "features", "solve",
-          "evaluate")
+          "retarget", "pipeline", "report", "viewer", "batch", "databank", "features", "solvers",
+          "targets", "calibration", "evaluate")
 
 
 @pytest.mark.parametrize("stage", STAGES)

@@ -51,6 +51,7 @@ atomic writes are in ``facemocap_jax/_files.py``. This module only re-exports.
 
 from __future__ import annotations
 
+from .._files import atomic_write_bytes as atomic_write_bytes
 from ._animation import save_obj_sequence as save_obj_sequence
 from ._c3d import load_c3d as load_c3d
 from ._c3d import save_c3d as save_c3d

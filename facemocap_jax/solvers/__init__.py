@@ -31,9 +31,10 @@ from .hybrid import Hybrid as Hybrid
 from .hybrid import HybridState as HybridState
 from .lsq import LSQ as LSQ
 
-__all__ = ["Solver", "Solution", "NoState", "Hybrid", "HybridState", "LSQ", "GA", "SOLVERS",
-           "RIDGE_GRID", "SYMMETRY_GRID", "MarkerFit", "fit_markers", "solver_from_settings",
-           "check_solver", "feature_bank", "masked_targets"]
+#: Re-exported as ``fm.*``; the helpers for writing a solver (``NoState``, ``feature_bank``,
+#: ``masked_targets``, ``check_solver``, ``solver_from_settings``) are ``fm.solvers.*``.
+__all__ = ["Solver", "Solution", "Hybrid", "HybridState", "LSQ", "GA", "SOLVERS", "RIDGE_GRID",
+           "SYMMETRY_GRID", "MarkerFit", "fit_markers"]
 
 #: The registry: solver name (saved in calibrations) -> class. Add a line for a new solver.
 SOLVERS: dict[str, type[Solver]] = {
