@@ -108,6 +108,14 @@ def check_option(value, name: str, allowed: Sequence[str]) -> str:
     return value
 
 
+def check_known(items, known, message: str) -> None:
+    """Raise ``ValueError(message.format(bad=..., known=...))`` when some of ``items`` are not
+    in ``known`` (``bad``: those items, in order; ``known``: ``list(known)``)."""
+    bad = [x for x in items if x not in known]
+    if bad:
+        raise ValueError(message.format(bad=bad, known=list(known)))
+
+
 def check_positive(value, name: str, *, integer: bool = False, allow_zero: bool = False):
     """Raise ``ValueError`` unless ``value`` is a positive (or non-negative) finite number."""
     if isinstance(value, (str, bytes)):

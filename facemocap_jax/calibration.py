@@ -142,9 +142,7 @@ def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_fra
                         scale=scale, scale_pairs=scale_pairs, align=align, max_gap=max_gap,
                         progress=progress)
     dt = fp.neutral.dtype
-    good = tg.valid & (np.isfinite(tg.targets).all(-1).sum(1) >= 3)
-    fit_t = tg.targets[good] if good.any() else tg.targets[:1]
-    state = solver.fit(fp, fit_t, al.positions.astype(dt))
+    state = solver.fit(fp, tg.targets, al.positions.astype(dt))  # (no copy of the targets)
     neutral = np.asarray(databank.neutral)
     deltas = databank.examples - databank.neutral[None]
     corr, names = solver.corrective(state, fp, neutral, np.asarray(deltas))

@@ -37,7 +37,7 @@ import numpy as np
 
 from . import mpeg4
 from ._files import _atomic_target, _write_path
-from ._validate import check_option, check_positive
+from ._validate import check_known, check_option, check_positive
 from .features import MarkerMap, feature_points
 from .rbf import rbf_apply, rbf_deform, rbf_fit
 from .solvers import GA, LSQ, Hybrid, Solver, check_solver, fit_markers
@@ -354,10 +354,8 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         if isinstance(methods, str):
             raise ValueError(f"methods must be a sequence of names or a mapping, got the string "
                              f"{methods!r}")
-        unknown = [m for m in methods if m not in METHODS]
-        if unknown:
-            raise ValueError(f"methods must be names of METHODS {list(METHODS)} (or a mapping "
-                             f"name -> solver), got {unknown}")
+        check_known(methods, METHODS, "methods must be names of METHODS {known} (or a mapping "
+                    "name -> solver), got {bad}")
         methods = _BASELINES | {m: METHODS[m] for m in methods}
     for name, solver in methods.items():
         if solver is None and name not in _BASELINES:

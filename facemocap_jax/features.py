@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._validate import check_positive, float_array, index_array
+from ._validate import check_known, check_positive, float_array, index_array
 from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
@@ -333,10 +333,7 @@ def marker_map(neutral, databank: Databank | Mesh, *, anchors: Mapping[str, int]
     if not isinstance(anchors, Mapping):
         raise ValueError(f"anchors must be a mapping of marker name -> vertex id, got "
                          f"{type(anchors).__name__}")
-    missing = [a for a in anchors if a not in names]
-    if missing:
-        raise ValueError(f"anchors must name markers of the take; {missing} are not in "
-                         f"{list(names)}")
+    check_known(anchors, names, "anchors must name markers of the take; {bad} are not in {known}")
     if len(anchors) < 4:
         raise ValueError(f"anchors must hold at least 4 pairs, got {len(anchors)}")
     a_ids = np.asarray(index_array(list(anchors.values()), "anchors", (len(anchors),),

@@ -26,7 +26,7 @@ from ._memory import device_array, finite_points, host_blocks, release_memory
 from .calibration import Calibration, _calibrate
 from .features import MarkerMap
 from .markers import MAX_GAP_SECONDS
-from .solvers import Solver
+from .solvers import Solver, coefficients
 from .targets import Targets, take_targets
 from .types import Animation, Databank, MarkerTake, Mesh, Reconstruction, Status
 
@@ -57,40 +57,62 @@ def solve_targets(calibration: Calibration, targets: Targets, rate: float, *, me
     (animation, performer)
         The motion on the databank face, and on the performer's (None without one).
     """
-    cal = calibration
+    return _solve(calibration, [targets], rate, mesh=mesh, progress=progress)
+
+
+def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None):
+    """:func:`solve_targets` on the Targets in ``box`` (taken out of it: with no other
+    reference, each host array is freed once its device copy exists, so a long take holds one
+    copy of its (T, M, 3) and (T, J) arrays at a time)."""
+    targets = box.pop()
     fp = cal.features
     t = targets.targets
+    tvalid, tstatus = targets.valid, targets.status
+    del targets
     n = t.shape[0]
     model = np.asarray(fp.neutral)
     dt = model.dtype
     sol = cal.solver.solve(cal.state, fp, t, mesh=mesh, progress=progress)
     present = finite_points(t).sum(1)
     enough = present >= MIN_MARKERS
-    valid = targets.valid & enough & np.asarray(sol.valid)
-    k = sol.weights.shape[1]
+    valid = tvalid & enough & np.asarray(sol.valid)
+    solver_status = np.asarray(sol.status)
     fb = np.asarray(cal.feature_basis)
     j = fb.shape[0]
-    coef = np.empty((n, j), dt)  # one (T, J) host array, written once
-    coef[:, :k] = sol.weights
-    if j > k:
-        coef[:, k:] = sol.corrective
+    coef = coefficients(sol)  # one (T, J) host array (the solver's own when it gives one)
+    del sol
+    if coef.shape != (n, j):
+        raise ValueError(f"{type(cal.solver).__name__}.solve gave coefficients of shape "
+                         f"{coef.shape}; the calibration's basis needs ({n}, {j})")
+    if coef.dtype != dt:
+        coef = coef.astype(dt)
     coef[~valid] = 0
+    # one host array at a time: each is freed once its device copy exists (the device copy of
+    # the coefficients is read back as a view for the solved markers)
+    coef_d = jax.device_put(coef)
+    del coef
+    release_memory(n)  # the solve's chunk buffers back to the OS before the next stage
+    cv = np.asarray(coef_d)
     solved = np.empty((n,) + model.shape, dt)
     fitness = np.empty(n, dt)
     flat = fb.reshape(j, -1)
     for b in host_blocks(n):  # neutral + coefficients @ basis at the markers, and its RMS
-        solved[b] = model[None] + (coef[b] @ flat).reshape(-1, *model.shape)
+        solved[b] = model[None] + (cv[b] @ flat).reshape(-1, *model.shape)
         d = solved[b] - t[b]
         ok = finite_points(d)
         sq = np.where(ok, np.sum(np.nan_to_num(d) ** 2, -1), 0.0)
         fitness[b] = np.sqrt(sq.sum(1) / np.maximum(ok.sum(1), 1))
+    del cv
     fitness[~valid] = np.nan
-    status = np.where(targets.valid,
-                      np.where(enough, np.asarray(sol.status), int(Status.too_few_markers)),
-                      targets.status).astype(np.int32)
-    anim = Animation(cal.neutral, cal.faces, cal.basis, jax.device_put(coef), rate,
+    status = np.where(tvalid, np.where(enough, solver_status, int(Status.too_few_markers)),
+                      tstatus).astype(np.int32)
+    t_d = jax.device_put(t)
+    del t
+    solved_d = jax.device_put(solved)
+    del solved
+    anim = Animation(cal.neutral, cal.faces, cal.basis, coef_d, rate,
                      basis_names=cal.basis_names, valid=jax.device_put(valid),
-                     markers=jax.device_put(t), solved_markers=jax.device_put(solved),
+                     markers=t_d, solved_markers=solved_d,
                      marker_names=fp.names, fitness=jax.device_put(fitness),
                      status=device_array(status))
     performer = None
@@ -188,7 +210,10 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
         if bar is not None:
             bar.reset(total=take.n_frames)
             bar.set_description("solve")
-        anim, performer = solve_targets(cal, tg, take.rate, mesh=mesh, progress=bar)
+        residual, nstatus, n_far = tg.rigid_residual, tg.status, tg.implausible_samples
+        box = [tg]
+        del tg  # _solve holds the only reference: each host array goes once copied
+        anim, performer = _solve(cal, box, take.rate, mesh=mesh, progress=bar)
         release_memory(take.n_frames)
         t2 = time.perf_counter()
     finally:
@@ -199,7 +224,7 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
                           valid=anim.valid, targets=anim.markers, scale=al.scale,
                           rotation=device_array(np.asarray(al.rotation, anim.neutral.dtype)),
                           reference_frame=al.reference_frame,
-                          rigid_residual=device_array(tg.rigid_residual),
-                          normalize_status=device_array(tg.status),
+                          rigid_residual=device_array(residual),
+                          normalize_status=device_array(nstatus),
                           timings={"targets": t1 - t0, "solve": t2 - t1},
-                          implausible_samples=tg.implausible_samples, calibration=cal)
+                          implausible_samples=n_far, calibration=cal)

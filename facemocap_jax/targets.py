@@ -178,10 +178,11 @@ def _check_names(take: MarkerTake, rigid, nose, features: FeaturePoints):
     return tuple(n for n in take.names if n in wanted)
 
 
-def _to_databank(norm, al: Alignment, model, n_frames: int) -> Targets:
-    """``targets = model + S R motion`` per feature point, on the host in blocks (float64
-    temporaries of one block only); the normalization is released afterwards."""
-    cols = np.asarray(al.feature_columns)
+def _to_databank(norm, al: Alignment, model, n_frames: int, cols) -> Targets:
+    """``targets = model + S R motion`` per feature point (``cols``: its column in the
+    normalized take, -1 for none), on the host in blocks (float64 temporaries of one block
+    only); the normalization is released afterwards."""
+    cols = np.asarray(cols)
     have = cols >= 0
     c = np.where(have, cols, 0)
     model = np.asarray(model)
@@ -199,14 +200,27 @@ def _to_databank(norm, al: Alignment, model, n_frames: int) -> Targets:
     return out
 
 
+def _take_columns(take: MarkerTake, al: Alignment) -> np.ndarray:
+    """Column of ``take`` of each feature point of the alignment (-1: none)."""
+    cols = np.asarray(al.feature_columns)
+    return np.asarray([take.index(al.markers[c]) if c >= 0 else -1 for c in cols], np.int64)
+
+
 def _normalize(take: MarkerTake, al: Alignment, progress, reference_frame=None):
-    """``take`` (its ``al.markers`` columns, in order) stabilized against a frame of its own or
-    the alignment's reference pose."""
+    """The whole ``take`` stabilized (no copy of its columns) against a frame of its own or the
+    alignment's reference pose (its markers found by name; the take's other markers get NaN
+    there and are left out)."""
+    reference = None
+    if reference_frame is None:
+        reference = np.full((take.n_markers, 3), np.nan)
+        for j, n in enumerate(take.names):
+            if n in al.markers:
+                reference[j] = al.reference[al.markers.index(n)]
     return normalize_markers(take, rigid=al.rigid, nose=al.nose,
                              translation="rigid" if al.nose is None else "nose",
                              reference_frame=0 if reference_frame is None else reference_frame,
-                             reference=al.reference if reference_frame is None else None,
-                             max_gap=al.max_gap, fixed_chunks=True, progress=progress)
+                             reference=reference, max_gap=al.max_gap, fixed_chunks=True,
+                             progress=progress)
 
 
 def align_take(take: MarkerTake, features: FeaturePoints, *,
@@ -242,12 +256,11 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
         reference_frame = select_reference_frame(take, rigid=rigid)
     elif isinstance(reference_frame, bool) or not isinstance(reference_frame, (int, np.integer)):
         raise ValueError(f"reference_frame must be an int or 'auto', got {reference_frame!r}")
-    sub = take.select(names)
     cols = np.asarray([names.index(n) if n in names else -1 for n in features.names], np.int64)
     al = Alignment(names, tuple(rigid), nose, np.zeros((len(names), 3)), int(reference_frame),
                    1.0, np.eye(3), cols, np.zeros((len(cols), 3)), max_gap)
-    norm = _normalize(sub, al, progress, int(reference_frame))
-    ref = np.asarray(norm.stabilized)[int(reference_frame)]
+    norm = _normalize(take, al, progress, int(reference_frame))
+    ref = np.asarray(norm.stabilized)[int(reference_frame)][list(take.index(list(names)))]
     model = np.asarray(features.neutral)
     have = cols >= 0
     mocap_neutral = np.where(have[:, None], ref[np.where(have, cols, 0)], np.nan)
@@ -257,7 +270,7 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     al = al._replace(reference=ref.astype(np.float64), scale=scale, rotation=rot,
                      positions=performer_positions(mocap_neutral, model, scale, rot))
-    return al, _to_databank(norm, al, model, take.n_frames)
+    return al, _to_databank(norm, al, model, take.n_frames, _take_columns(take, al))
 
 
 def take_targets(take: MarkerTake, alignment: Alignment, features: FeaturePoints, *,
@@ -284,5 +297,5 @@ def take_targets(take: MarkerTake, alignment: Alignment, features: FeaturePoints
     if missing:
         raise ValueError(f"take lacks markers of the calibration: {missing} (the calibration "
                          f"uses {list(alignment.markers)}; the take has {list(take.names)})")
-    return _to_databank(_normalize(take.select(alignment.markers), alignment, progress),
-                        alignment, features.neutral, take.n_frames)
+    return _to_databank(_normalize(take, alignment, progress), alignment, features.neutral,
+                        take.n_frames, _take_columns(take, alignment))

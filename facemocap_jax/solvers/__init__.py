@@ -22,6 +22,7 @@ from ..features import FeaturePoints
 from ._base import NoState as NoState
 from ._base import Solution as Solution
 from ._base import Solver as Solver
+from ._base import coefficients as coefficients
 from ._base import feature_bank as feature_bank
 from ._base import masked_targets as masked_targets
 from .ga import GA as GA
@@ -95,9 +96,7 @@ class MarkerFit(NamedTuple):
 
     def coefficients(self) -> np.ndarray:
         """(T, K + E): the weights, then the corrective layer's coefficients."""
-        s = self.solution
-        return s.weights if s.corrective is None or s.corrective.shape[1] == 0 else \
-            np.concatenate([s.weights, s.corrective.astype(s.weights.dtype)], axis=1)
+        return coefficients(self.solution)
 
     def basis(self, deltas, points):
         """``(basis (K + E, Q, 3), corrective names)`` at query points.

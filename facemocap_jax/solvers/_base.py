@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._memory import host_blocks
+from .._memory import finite_points, host_blocks
 from ..features import FeaturePoints
 from ..types import Databank
 
@@ -49,6 +49,10 @@ __all__ = ["Solver", "Solution", "NoState", "feature_bank", "masked_targets"]
 
 class Solution(NamedTuple):
     """What :meth:`Solver.solve` returns for T frames (host numpy arrays).
+
+    ``weights`` and ``corrective`` may be the two column blocks of one (T, K + E) array (what
+    :class:`Hybrid` returns): the pipeline then keeps that array as the coefficients, with no
+    copy (a long take's (T, J) coefficients exist once).
 
     Attributes
     ----------
@@ -86,9 +90,10 @@ class Solver(eqx.Module):
     state_type: ClassVar[type] = NoState
 
     def fit(self, features: FeaturePoints, targets: np.ndarray, positions: np.ndarray):
-        """Fit on a calibration take; default: remember the markers with data."""
+        """Fit on a calibration take (its frames that could not be stabilized are NaN);
+        default: remember the markers with data."""
         del positions
-        return NoState(np.isfinite(targets).all(-1).any(0))
+        return NoState(finite_points(targets).any(0))
 
     def solve(self, state, features: FeaturePoints, targets: np.ndarray, *, mesh=None,
               progress=None) -> Solution:
@@ -189,4 +194,23 @@ def masked_targets(targets: np.ndarray, neutral: np.ndarray, use: np.ndarray,
     out = np.zeros((targets.shape[0], m + extra_rows, 3), dt)
     for b in host_blocks(targets.shape[0]):
         out[b, :m] = np.where(use[None, :, None], targets[b], neutral[None])
+    return out
+
+
+def coefficients(solution: Solution) -> np.ndarray:
+    """The (T, K + E) coefficients of a solution as one writable array: the array that
+    ``weights`` and ``corrective`` are views of when they are (no copy), else a new one."""
+    w, c = solution.weights, solution.corrective
+    if c is None or c.shape[1] == 0:
+        return w if w.flags.writeable and w.base is None else np.array(w)
+    base = w.base
+    if (base is not None and c.base is base and base.ndim == 2 and base.flags.writeable
+            and base.shape == (w.shape[0], w.shape[1] + c.shape[1])
+            and w.__array_interface__["data"][0] == base.__array_interface__["data"][0]
+            and c.__array_interface__["data"][0]
+            == base.__array_interface__["data"][0] + w.shape[1] * base.itemsize):
+        return base
+    out = np.empty((w.shape[0], w.shape[1] + c.shape[1]), np.result_type(w.dtype, c.dtype))
+    out[:, :w.shape[1]] = w
+    out[:, w.shape[1]:] = c
     return out

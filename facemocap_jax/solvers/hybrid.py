@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._memory import host_blocks
+from .._memory import finite_points, host_blocks
 from .._validate import check_option, check_positive
 from ..blending import lsq_blend
 from ..features import FeaturePoints
@@ -267,7 +267,7 @@ class Hybrid(Solver):
         dt = neutral.dtype
         deltas = np.asarray(features.deltas, dt)
         t = np.asarray(targets, dt)
-        present = np.isfinite(t).all(-1)
+        present = finite_points(t)
         used = present.any(0)
         if used.sum() < 4:
             raise ValueError(f"the Hybrid solver needs at least 4 markers with data (thin-plate "
@@ -347,19 +347,23 @@ class Hybrid(Solver):
                                  progress=progress)
         ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
         n_rigid = 6 if self.rigid_fields else 0
+        n_field = 3 * len(ids)
         n_smooth = k if len(ids) else 0
-        corr = np.empty((t.shape[0], n_rigid + 3 * len(ids) + n_smooth), p.neutral.dtype)
+        # one (T, K + E) array: the weights and the corrective coefficients are views of it
+        coef = np.empty((t.shape[0], k + n_rigid + n_field + n_smooth), p.neutral.dtype)
+        coef[:, :k] = wx[:, :k]
         if self.rigid_fields:
-            corr[:, :6] = wx[:, k:k + 6] - wx[:, k + 6:]
+            np.subtract(wx[:, k:k + 6], wx[:, k + 6:], out=coef[:, k:k + 6])
+        c = k + n_rigid
         for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of one block at a time
             if len(ids):
                 r = self._residual(p, t[b], wx[b], used)[:, ids]
-                corr[b, n_rigid:n_rigid + 3 * len(ids)] = (1 - state.mix) * r.reshape(
-                    r.shape[0], -1)
+                coef[b, c:c + n_field] = (1 - state.mix) * r.reshape(r.shape[0], -1)
         if n_smooth:
-            corr[:, n_rigid + 3 * len(ids):] = (1 - state.mix) * wx[:, :k]
+            np.multiply(1 - state.mix, wx[:, :k], out=coef[:, c + n_field:], casting="unsafe")
+        del wx
         valid = np.ones(t.shape[0], bool)
-        return Solution(wx[:, :k].astype(p.neutral.dtype), corr, valid, status)
+        return Solution(coef[:, :k], coef[:, k:], valid, status)
 
     def corrective(self, state: HybridState, features: FeaturePoints, points, deltas):
         """The rigid fields, then per used marker and axis the thin-plate cardinal field, then
