@@ -147,10 +147,12 @@ def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_fra
     deltas = databank.examples - databank.neutral[None]
     corr, names = solver.corrective(state, fp, neutral, np.asarray(deltas))
     fcorr, _ = solver.corrective(state, fp, fp.neutral, fp.deltas)
-    basis = jnp.concatenate([deltas, jax.device_put(corr.astype(dt))])
+    fbasis = fp.deltas if fcorr.shape[0] == 0 else np.concatenate([fp.deltas, fcorr.astype(dt)])
+    basis = deltas if corr.shape[0] == 0 else jnp.concatenate([deltas,
+                                                               jax.device_put(corr.astype(dt))])
     cal = Calibration(al, fp, solver, state, databank.neutral, databank.faces, basis,
                       tuple(databank.example_names) + tuple(names),
-                      np.concatenate([fp.deltas, fcorr.astype(dt)]))
+                      fbasis)
     if performer_neutral is not None:
         cal = _with_performer(cal, performer_neutral)
     return cal, tg

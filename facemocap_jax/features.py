@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._validate import check_known, check_positive, float_array, index_array
+from ._validate import check_known, check_positive, float_array, index_array, is_concrete
 from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
@@ -212,9 +212,14 @@ def feature_points(databank: Databank, marker_map: MarkerMap | None = None) -> F
         raise ValueError(f"databank must be a facemocap_jax.Databank, got "
                          f"{type(databank).__name__}")
     if marker_map is None:
-        idx = jnp.asarray(databank.feature_idx)
-        n = databank.neutral[idx]
-        d = databank.examples[:, idx] - n[None]
+        if is_concrete(databank.examples):  # on the host: a gather, no device program
+            idx = np.asarray(databank.feature_idx)
+            n = np.asarray(databank.neutral)[idx]
+            d = np.asarray(databank.examples)[:, idx] - n[None]
+        else:
+            idx = jnp.asarray(databank.feature_idx)
+            n = databank.neutral[idx]
+            d = databank.examples[:, idx] - n[None]
         return FeaturePoints(databank.feature_names, n, d, databank.example_names)
     if not isinstance(marker_map, MarkerMap):
         raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap or None, got "
