@@ -12,16 +12,24 @@
   :class:`~facemocap_jax.Status` (``status``: the name, ``reason``: its message);
 * ``jitter_mm``: RMS of the second difference of the vertex positions over valid runs of
   frames (mm/frame^2, databank face; performer face too when there is one), computed exactly
-  from the coefficients through the basis Gram matrix (no dense frames);
+  from the coefficients through the basis Gram matrix (no dense frames); ``None`` when it is
+  undefined (fewer than 3 frames, or no 3 consecutive valid frames);
 * the scale, the reference frame, seconds per stage, library and dependency versions.
+
+A figure that is undefined (no valid frame, a marker never present, ...) is ``None`` (JSON
+``null``), never NaN or infinity: the report is strict JSON. ``save_report`` and the viewer pass
+any dict through the same sanitiser (non-finite numbers become ``null``, numpy values become
+numbers and lists), so a hand-edited report writes too.
 
 ``save_report_png`` draws residual over time, per-marker bars and a weights heat map.
 """
 
 from __future__ import annotations
 
+import math
 import platform
 from importlib import metadata
+from typing import Any
 
 import numpy as np
 
@@ -44,15 +52,37 @@ def _versions() -> dict:
     return out
 
 
-def _jitter(anim, valid: np.ndarray) -> float:
-    """RMS over vertices and valid interior frames of ``x[t+1] - 2 x[t] + x[t-1]``."""
+def _json_ready(obj: Any) -> Any:
+    """``obj`` as strict JSON values: numpy / jax arrays and scalars become lists and numbers,
+    tuples lists, and every non-finite float (NaN, +-inf) ``None`` (JSON ``null``)."""
+    if obj is None or isinstance(obj, bool | str):
+        return obj
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {(k if isinstance(k, str | int | float | bool) or k is None else str(k)):
+                _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.generic | np.ndarray) or hasattr(obj, "tolist"):
+        return _json_ready(obj.tolist())
+    if hasattr(obj, "item"):
+        return _json_ready(obj.item())
+    raise TypeError(f"report value of type {type(obj).__name__} is not JSON serialisable")
+
+
+def _jitter(anim, valid: np.ndarray) -> float | None:
+    """RMS over vertices and valid interior frames of ``x[t+1] - 2 x[t] + x[t-1]`` (databank
+    units/frame^2); ``None`` with fewer than 3 frames or no 3 consecutive valid frames."""
     c = np.asarray(anim.coefficients, np.float64)
     if c.shape[0] < 3:
-        return float("nan")
+        return None
     d2 = c[2:] - 2 * c[1:-1] + c[:-2]
     ok = valid[2:] & valid[1:-1] & valid[:-2]
     if not ok.any():
-        return float("nan")
+        return None
     b = np.asarray(anim.basis, np.float64).reshape(anim.n_basis, -1)
     gram = b @ b.T
     d = d2[ok]
@@ -96,7 +126,9 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
     Returns
     -------
     dict
-        JSON-serialisable (no NaN: missing values are ``None``).
+        JSON-serialisable (no NaN or infinity: a figure that is undefined, e.g. ``jitter_mm``
+        of a take with fewer than 3 frames or no 3 consecutive valid frames, a marker never
+        present, the residual of a take with no valid frame, is ``None``).
     """
     _check_reconstruction(rec)
     anim = rec.animation
@@ -143,7 +175,7 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
         "markers": markers,
         "rigid_residual_mm": {"rms": float(np.sqrt(np.nanmean(rigid[valid] ** 2)))
                               if valid.any() else None},
-        "jitter_mm": {"databank": _jitter(anim, valid) * _CM_TO_MM},
+        "jitter_mm": {"databank": _mm(_jitter(anim, valid))},
         "active_shapes": {"mean": float(active[valid].mean()) if valid.any() else 0.0,
                           "max": int(active.max()), "threshold": active_threshold},
         "invalid": invalid,
@@ -153,8 +185,12 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
                    "active_shapes": [int(x) for x in active], "valid": valid.tolist()},
     }
     if rec.performer is not None:
-        out["jitter_mm"]["performer"] = _jitter(rec.performer, valid) * _CM_TO_MM
-    return out
+        out["jitter_mm"]["performer"] = _mm(_jitter(rec.performer, valid))
+    return _json_ready(out)
+
+
+def _mm(x: float | None) -> float | None:
+    return None if x is None else x * _CM_TO_MM
 
 
 def save_report(report: dict, path) -> None:
@@ -163,16 +199,18 @@ def save_report(report: dict, path) -> None:
     Parameters
     ----------
     report : dict
-        From :func:`take_report`.
+        From :func:`take_report` (or any dict of JSON values, numpy values included): every
+        non-finite number is written as ``null``, so the file is strict JSON.
     path : str or os.PathLike
         Destination ``.json``; the folder must exist.
     """
     import json
 
+    text = json.dumps(_json_ready(report), indent=1, allow_nan=False)
     p = _write_path(path)
     with _atomic_target(p) as tmp:
         with open(tmp, "w") as fh:
-            json.dump(report, fh, indent=1, allow_nan=False)
+            fh.write(text)
 
 
 def save_report_png(rec, path, *, report: dict | None = None) -> None:
@@ -204,7 +242,9 @@ def save_report_png(rec, path, *, report: dict | None = None) -> None:
     names = list(rep["markers"])
     vals = [rep["markers"][n]["rms_mm"] or 0.0 for n in names]
     ax[1].bar(range(len(names)), vals)
-    ax[1].set_xticks(range(len(names)), names, rotation=90, fontsize=7)
+    # marker names are text, not mathtext: "$...$" in a label must not be parsed as TeX
+    ax[1].set_xticks(range(len(names)), [str(n) for n in names], rotation=90, fontsize=7,
+                     parse_math=False, usetex=False)
     ax[1].set(ylabel="RMS mm", title="Per-marker residual (valid frames)")
     im = ax[2].imshow(np.asarray(anim.coefficients).T, aspect="auto", interpolation="nearest",
                       extent=(t[0], t[-1] if len(t) > 1 else 1.0, anim.n_basis, 0),

@@ -38,6 +38,7 @@ from typing import Any
 
 from ._files import _atomic_write_bytes
 from .io import to_glb_bytes
+from .report import _json_ready
 from .types import Animation
 
 __all__ = ["viewer_html", "save_viewer", "show"]  # view_main, screenshot: fm.viewer.*
@@ -59,18 +60,62 @@ def _import_map() -> str:
         "three": data_url("_vendor", "three", "three.module.min.js"),
         "facemocap/addons": data_url("_vendor", "three", "addons.min.js"),
     }
-    return json.dumps({"imports": imports})
+    return _script_json({"imports": imports})
 
 
 def _script_text(text: str) -> str:
-    """Text safe inside a <script> element (no ``</script``, no ``<!--``)."""
+    """JavaScript source safe inside a <script> element (no ``</script``, no ``<!--``)."""
     return text.replace("</", "<\\/").replace("<!--", "<\\!--")
+
+
+def _script_json(value: Any) -> str:
+    """``value`` as strict JSON safe inside a <script> element: ``<``, ``>`` and ``&`` are
+    written as ``\\u003c``, ``\\u003e``, ``\\u0026`` (still valid JSON, and no ``</script``
+    or ``<!--`` can appear), non-finite numbers as ``null`` (numpy values become lists)."""
+    text = json.dumps(_json_ready(value), allow_nan=False)
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+
+
+# The page loads nothing from the network: only inline scripts and the import map's data:
+# modules run, images and fetches (GLTFLoader's) may only read data: and blob: URLs.
+_CSP = ("default-src 'none'; script-src 'unsafe-inline' data:; style-src 'unsafe-inline'; "
+        "img-src data: blob:; connect-src data: blob:; base-uri 'none'; form-action 'none'")
+
+
+def _external_uris(glb_bytes: bytes) -> list[str]:
+    """Every ``uri`` in the GLB's JSON chunk (buffers, images, extensions) that is not a
+    ``data:`` URL. A GLB whose JSON chunk cannot be read raises ``ValueError``."""
+    import struct
+
+    try:
+        length, kind = struct.unpack_from("<II", glb_bytes, 12)
+        if kind != 0x4E4F534A:  # "JSON"
+            raise ValueError("the first chunk is not JSON")
+        doc = json.loads(glb_bytes[20:20 + length].decode("utf-8"))
+    except (struct.error, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"viewer_html could not read the GLB's JSON chunk: {err}") from err
+    found: list[str] = []
+
+    def walk(node: Any) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k == "uri" and isinstance(v, str) and not v.strip().lower().startswith("data:"):
+                    found.append(v)
+                else:
+                    walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+
+    walk(doc)
+    return found
 
 
 _PAGE = """<!doctype html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
+<meta http-equiv="Content-Security-Policy" content="{csp}">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{title}</title>
 <style>
@@ -148,7 +193,8 @@ def viewer_html(glb_bytes: bytes, *, title: str = "facemocap",
     title : str
         Shown in the page's title and top-left corner.
     report : dict, optional
-        Embedded as JSON (numpy values become lists) and shown in a collapsible panel. Its
+        Embedded as JSON (numpy values become lists, NaN and infinity ``null``; ``<``, ``>``
+        and ``&`` escaped as ``\\u003c`` ...) and shown in a collapsible panel. Its
         ``vertex_error_mm`` (``V`` values, or ``T`` rows of ``V``, millimetres; the scale is
         ``vertex_error_max_mm`` or the largest value) adds an "error" colour mode.
 
@@ -160,30 +206,28 @@ def viewer_html(glb_bytes: bytes, *, title: str = "facemocap",
     Raises
     ------
     ValueError
-        When the bytes are not a GLB.
+        When the bytes are not a GLB, or the GLB refers to anything outside itself (a buffer
+        or image ``uri`` that is not a ``data:`` URL): the page loads nothing from the network
+        (its Content-Security-Policy and GLTF loader refuse it too).
     """
     glb_bytes = bytes(glb_bytes)
     if glb_bytes[:4] != _GLB_MAGIC:
         raise ValueError("viewer_html needs a binary glTF (.glb): the bytes do not start with "
                          f"'glTF' (got {glb_bytes[:4]!r})")
-    report_json = "" if report is None else json.dumps(report, default=_json_default,
-                                                      allow_nan=False)
+    external = _external_uris(glb_bytes)
+    if external:
+        raise ValueError("viewer_html embeds self-contained GLBs only; this one refers to "
+                         f"external URIs (the page loads nothing from the network): "
+                         f"{', '.join(repr(u) for u in external[:5])}")
+    report_json = "" if report is None else _script_json(report)
     return _PAGE.format(
+        csp=html.escape(_CSP, quote=True),
         title=html.escape(str(title)),
-        import_map=_script_text(_import_map()),
-        report=_script_text(report_json),
+        import_map=_import_map(),
+        report=report_json,
         glb=base64.b64encode(glb_bytes).decode("ascii"),
         viewer_js=_script_text(_asset("_viewer", "viewer.js").decode("utf-8")),
     )
-
-
-def _json_default(obj: Any) -> Any:
-    """numpy / jax arrays and scalars in a report -> JSON lists and numbers."""
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    if hasattr(obj, "item"):
-        return obj.item()
-    raise TypeError(f"report value of type {type(obj).__name__} is not JSON serialisable")
 
 
 def _glb_and_name(source: Any) -> tuple[bytes, str]:

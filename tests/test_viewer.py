@@ -145,6 +145,68 @@ def test_page_is_self_contained(glb):
     assert page.count("<script") == page.count("</script>")
 
 
+def _with_json(glb: bytes, edit) -> bytes:
+    """``glb`` with its JSON chunk passed through ``edit(doc)`` (the BIN chunk kept)."""
+    import struct
+
+    n = struct.unpack_from("<I", glb, 12)[0]
+    doc = json.loads(glb[20:20 + n])
+    edit(doc)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    rest = glb[20 + n:]
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + rest
+    return b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body
+
+
+def test_page_has_a_content_security_policy(glb):
+    page = viewer.viewer_html(glb)
+    metas = re.findall(r'<meta http-equiv="Content-Security-Policy" content="([^"]*)">', page)
+    assert len(metas) == 1
+    # before any script, so it governs all of them
+    assert page.index("Content-Security-Policy") < page.index("<script")
+    csp = {d.split()[0]: d.split()[1:] for d in metas[0].replace("&#x27;", "'").split(";")}
+    assert csp["default-src"] == ["'none'"]
+    assert set(csp["script-src"]) == {"'unsafe-inline'", "data:"}  # inline + import map
+    assert set(csp["img-src"]) == set(csp["connect-src"]) == {"data:", "blob:"}
+    assert csp["style-src"] == ["'unsafe-inline'"]
+    assert not any("http" in s or "*" in s for v in csp.values() for s in v)
+    # the GLTF loader refuses anything but data: and blob: URLs before requesting it
+    js = viewer._asset("_viewer", "viewer.js").decode()
+    assert "setURLModifier" in js and "new GLTFLoader(manager)" in js
+
+
+@pytest.mark.parametrize("where", ["images", "buffers", "extension"])
+def test_viewer_refuses_a_glb_with_external_uris(glb, tmp_path, where):
+    url = "https://evil.example/track.png?id=1"
+
+    def edit(doc):
+        if where == "images":
+            doc["images"] = [{"uri": url}]
+        elif where == "buffers":
+            doc["buffers"].append({"uri": url, "byteLength": 4})
+        else:
+            doc.setdefault("extensions", {})["EXT_x"] = {"things": [{"uri": url}]}
+
+    hostile = _with_json(glb, edit)
+    with pytest.raises(ValueError, match=re.escape(url)):
+        viewer.viewer_html(hostile)
+    (tmp_path / "h.glb").write_bytes(hostile)
+    with pytest.raises(ValueError, match="external URI"):
+        viewer.save_viewer(tmp_path / "h.glb", tmp_path / "h.html")
+    assert not (tmp_path / "h.html").exists()
+
+
+def test_viewer_keeps_a_glb_with_data_uris(glb):
+    png = "data:image/png;base64,iVBORw0KGgo="
+    ok = _with_json(glb, lambda doc: doc.update(images=[{"uri": png}]))
+    assert png in __import__("base64").b64decode(
+        re.search(r'id="fm-glb">(.*?)</script>', viewer.viewer_html(ok), re.S)[1]).decode(
+        "latin-1")
+    with pytest.raises(ValueError, match="JSON chunk"):
+        viewer.viewer_html(b"glTF\x02\0\0\0" + b"\0" * 4)
+
+
 def test_viewer_rejects_non_glb(tmp_path):
     with pytest.raises(ValueError, match="glTF"):
         viewer.viewer_html(b'{"asset": {}}')

@@ -388,7 +388,16 @@ function onLoad(gltf) {
 try {
   resize();
   const bytes = base64Bytes($('fm-glb').textContent);
-  new GLTFLoader().parse(bytes.buffer, '', (gltf) => {
+  // nothing from the network (as the page's Content-Security-Policy says too): a GLB may refer
+  // only to itself, data: and blob: URLs (GLTFLoader makes blob: URLs of embedded images);
+  // any other URI is refused here, before a request is made, and reported in fm.errors
+  const manager = new THREE.LoadingManager();
+  manager.setURLModifier((url) => {
+    if (/^(data|blob):/i.test(url)) return url;
+    fm.errors.push('refused to load an external URI: ' + url);
+    return 'data:,';
+  });
+  new GLTFLoader(manager).parse(bytes.buffer, '', (gltf) => {
     try { onLoad(gltf); } catch (err) { fail(err); }
   }, fail);
 } catch (err) {
