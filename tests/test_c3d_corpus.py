@@ -762,3 +762,81 @@ def test_signal_during_write_leaves_old_file(tmp_path, sig):
         proc.kill()
     assert proc.returncode == -sig or (sig == signal.SIGINT and proc.returncode != 0)
     assert p.read_bytes() == b"old" and os.listdir(tmp_path) == ["t.c3d"]
+
+
+# ----------------------------------------------------------------------------------------------
+# reliability: NUL padding, analog-only wording, duplicate labels, size bombs
+
+
+def test_nul_padded_units_and_labels(corpus):
+    d = corpus["dir"]
+    c = parse(corpus["ez"])
+    c.set("POINT", "UNITS", -1, "m\x00\x00\x00")  # as a real file pads it
+    (d / "nul_units.c3d").write_bytes(write(c))
+    take = fm.load_c3d(d / "nul_units.c3d")
+    _same(_pos(take), corpus["ez_cm"] * 1000.0, rtol=1e-6)  # metres: x1000 the mm reading
+    c.set("POINT", "LABELS", -1, [f"P{i}\x00\x00" for i in range(_M)])
+    take = _load(d, "nul_labels.c3d", write(c))
+    assert take.names == tuple(f"P{i}" for i in range(_M))
+
+
+def test_analog_only_is_valid_wording(corpus):
+    d = corpus["dir"]
+    c = parse(corpus["ez"])
+    set_frame_values(c, frame_values(c)[:, 4 * _M:])
+    c.words[1] = 0
+    c.find("POINT", "USED").value = np.array([0])
+    (d / "emg.c3d").write_bytes(write(c))
+    with pytest.raises(fm.C3DFormatError) as ei:
+        fm.load_c3d(d / "emg.c3d")
+    assert "not a valid" not in str(ei.value)
+    assert "holds no 3D points, only 2 analog channels" in str(ei.value)
+    c.find("ANALOG", "USED").value = np.array([0])  # no analog either
+    c.words[2] = 0
+    set_frame_values(c, frame_values(c)[:, :0])
+    (d / "empty.c3d").write_bytes(write(c))
+    with pytest.raises(fm.C3DFormatError, match="empty.c3d' holds no 3D points") as ei:
+        fm.load_c3d(d / "empty.c3d")
+    assert "not a valid" not in str(ei.value)
+
+
+def test_duplicate_labels_warn(corpus):
+    d = corpus["dir"]
+    c = parse(corpus["lib"])
+    labels = [f"m{i}" for i in range(_M)]
+    labels[3] = labels[5] = labels[6] = "m1"
+    c.set("POINT", "LABELS", -1, labels)
+    (d / "dup.c3d").write_bytes(write(c))
+    with pytest.warns(UserWarning, match=r"dup.c3d.*duplicate POINT:LABELS \{'m1': 4\}"):
+        take = fm.load_c3d(d / "dup.c3d")
+    assert take.names[:7] == ("m0", "m1", "m2", "m1_2", "m4", "m1_3", "m1_4")
+
+
+def test_c3d_size_bombs_bounded(corpus):
+    d = corpus["dir"]
+    c = parse(corpus["lib"])
+    cases = []
+    c1 = parse(corpus["lib"])
+    c1.set("POINT", "LONG_FRAMES", 4, [2.0e9])  # 2e9 frames in a few kB
+    c1.words[4] = _HEADER_FRAMES_
+    cases.append(("long.c3d", c1, r"long.c3d.*truncated: the POINT:LONG_FRAMES declares "
+                                  r"2000000000 frames but the file \(\d+ bytes\) holds only"))
+    c2 = parse(corpus["lib"])
+    c2.words[1] = 65535
+    c2.find("POINT", "USED").value = np.array([65535])
+    cases.append(("points.c3d", c2, r"points.c3d.*truncated: the header declares \d+ frames"))
+    del c
+    for name, cc, pattern in cases:
+        (d / name).write_bytes(write(cc))
+        tracemalloc.start()
+        try:
+            with pytest.raises(fm.C3DFormatError, match=pattern):
+                fm.load_c3d(d / name)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 64 * 2**20, (name, peak)
+        assert (d / name).stat().st_size < 20000
+
+
+_HEADER_FRAMES_ = 65535

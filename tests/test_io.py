@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import struct
 from pathlib import Path
 
@@ -927,3 +928,183 @@ def test_a_registered_writer_and_reader_are_chosen_by_suffix(tmp_path, monkeypat
     with pytest.raises(ValueError, match=r"path must end in one of \.glb, \.gltf, \.npz, \.csv, "
                        r"\.c3d or name an existing folder"):
         fm.save_animation(anim, tmp_path / "u.abc")
+
+
+# ----------------------------------------------------------------------------------------------
+# reliability: size bombs, long messages, far-off takes
+
+
+def _peak_mb(fn, *args, **kw):
+    """(exception, peak traced MB) of a call that must raise."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        fn(*args, **kw)
+    except Exception as err:  # noqa: BLE001 - returned for the caller's assertions
+        exc = err
+    else:
+        exc = None
+    peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    assert exc is not None, "the hostile file was read without an error"
+    return exc, peak
+
+
+_TRC_HEAD = ("PathFileType\t4\t(X/Y/Z)\tx.trc\nDataRate\tCameraRate\tNumFrames\tNumMarkers\t"
+             "Units\n60\t60\t{T}\t{M}\tmm\nFrame#\tTime\t{names}\n\t\tX1\tY1\tZ1\n\n")
+
+
+def _bomb_files(d: Path) -> dict:
+    """One tiny hostile file per reader, each declaring a huge count: name -> (reader, regex)."""
+    import io as _io
+    import zipfile
+
+    out = {}
+    (d / "markers.trc").write_text(_TRC_HEAD.format(T=1, M=10**9, names="A\t\t") +
+                                   "1\t0\t1\t2\t3\n")
+    out["markers.trc"] = (fm.load_trc, r"markers.trc.*NumMarkers is 1000000000 but line 4 "
+                                       r"names 1 markers")
+    (d / "frames.trc").write_text(_TRC_HEAD.format(T=10**9, M=1, names="A\t\t") +
+                                  "1\t0\t1\t2\t3\n")
+    out["frames.trc"] = (fm.load_trc, r"frames.trc.*NumFrames is 1000000000 but the file has "
+                                      r"2 lines after the header")
+    names = "\t".join(f"M{i}\t\t" for i in range(20000))  # short rows: trailing markers missing
+    (d / "sparse.trc").write_text(_TRC_HEAD.format(T=20000, M=20000, names=names) +
+                                  "1\n" * 20000)
+    out["sparse.trc"] = (fm.load_trc, r"sparse.trc.*NumFrames 20000 x NumMarkers 20000 declares "
+                                      r"400000000 samples .* more than a \d+-byte file")
+    (d / "wide.csv").write_text("time," + ",".join(f"m{i}_{a}" for i in range(50000)
+                                                   for a in "xyz") + "\n0," + "1," * 10 + "\n")
+    out["wide.csv"] = (fm.load_marker_csv, r"wide.csv' data row 1: 12 columns, the header has "
+                                           r"150001")
+    (d / "big.off").write_text("OFF\n1000000000 1000000000 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    out["big.off"] = (fm.load_mesh, r"big.off.*1000000000 vertices and 1000000000 faces, more "
+                                    r"than the file holds")
+    ply = ("ply\nformat {fmt} 1.0\nelement vertex {nv}\nproperty float x\nproperty float y\n"
+           "property float z\nelement face {nf}\nproperty list uint int vertex_indices\n"
+           "end_header\n")
+    (d / "ascii.ply").write_text(ply.format(fmt="ascii", nv=10**9, nf=1) +
+                                 "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    out["ascii.ply"] = (fm.load_mesh, r"ascii.ply.*ends in vertex 4 of 1000000000")
+    (d / "bin.ply").write_bytes(ply.format(fmt="binary_little_endian", nv=10**9, nf=10**9)
+                                .encode())
+    out["bin.ply"] = (fm.load_mesh, r"bin.ply.*ends in vertex 0 of 1000000000")
+    (d / "list.ply").write_bytes(ply.format(fmt="binary_little_endian", nv=3, nf=1).encode() +
+                                 np.eye(3, dtype="<f4").tobytes() +
+                                 struct.pack("<I", 4_000_000_000) + bytes(12))
+    out["list.ply"] = (fm.load_mesh, r"list.ply.*face 0 of 1 .*declares a list of 4000000000 "
+                                     r"values, more than the 12 bytes left")
+    (d / "big.stl").write_bytes(bytes(80) + struct.pack("<I", 2**32 - 1) + bytes(50))
+    out["big.stl"] = (fm.load_mesh, r"big.stl.*declares 4294967295 triangles .* the file has "
+                                    r"134 bytes")
+    (d / "big.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 " + "9" * 100000 + "\n")
+    out["big.obj"] = (fm.load_mesh, r"big.obj' line 4: bad face index '9{20}.*\.\.\. "
+                                    r"\(100002 characters\)")
+
+    def npy(a):
+        b = _io.BytesIO()
+        np.save(b, a)
+        return b.getvalue()
+
+    head = _io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False,
+                                                "shape": (10**9, 1, 3)})
+    with zipfile.ZipFile(d / "header.npz", "w") as zf:  # an array header that lies
+        zf.writestr("markers.npy", head.getvalue() + bytes(24))
+        zf.writestr("marker_names.npy", npy(np.array(["a"])))
+        zf.writestr("frame_rate.npy", npy(np.float64(60)))
+    out["header.npz"] = (fm.load_markers, r"header.npz.*'markers' declares shape \(1000000000, 1, "
+                                          r"3\) of float64 \(24000000000 bytes\) but its entry "
+                                          r"holds 24 bytes")
+    # a zip entry that lies about its size, and an array header that agrees with the lie
+    head = _io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False,
+                                                "shape": (10**8, 1, 3)})  # 2.4 GB: a zip32 size
+    buf = _io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+        zf.writestr("vertices.npy", head.getvalue() + bytes(24))
+        zf.writestr("faces.npy", npy(np.zeros((1, 3), np.int32)))
+        zf.writestr("rate.npy", npy(np.float64(60)))
+    raw = bytearray(buf.getvalue())
+    lie = len(head.getvalue()) + 24 * 10**8
+    lh = raw.find(b"PK\x03\x04")
+    struct.pack_into("<I", raw, lh + 22, lie)
+    cd = raw.find(b"PK\x01\x02")
+    struct.pack_into("<I", raw, cd + 24, lie)
+    (d / "entry.npz").write_bytes(bytes(raw))
+    out["entry.npz"] = (fm.load_animation, r"entry.npz.*'vertices' declares 2400000\d+ bytes but "
+                                           r"holds \d+ compressed bytes")
+    return out
+
+
+def test_size_bombs_fail_fast_with_bounded_memory(tmp_path):
+    for name, (reader, pattern) in _bomb_files(tmp_path).items():
+        err, peak = _peak_mb(reader, tmp_path / name)
+        assert isinstance(err, (fm.MarkerFormatError, fm.MeshFormatError)), (name, repr(err))
+        assert re.search(pattern, str(err)), (name, str(err))
+        assert peak < 64, f"{name}: {peak:.0f} MB traced before the error"
+        assert len(str(err)) < 600, (name, len(str(err)))
+
+
+def test_long_values_are_cut_in_messages(tmp_path):
+    from facemocap_jax.io._common import _short
+
+    assert _short("x" * 10) == repr("x" * 10)
+    cut = _short(list(range(10**6)))
+    assert len(cut) < 260 and cut.endswith("characters)") and "..." in cut
+    # an OBJ face that repeats a vertex a million times: a short one-line message
+    (tmp_path / "rep.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 " + "3 " * 10**6 + "\n")
+    with pytest.raises(fm.MeshFormatError, match=r"rep.obj' line 4: the face "
+                                                 r"\[1, 2, 3, 3.*\.\.\. .*repeats a vertex") as ei:
+        fm.load_mesh(tmp_path / "rep.obj")
+    assert len(str(ei.value)) < 400 and "\n" not in str(ei.value)
+    (tmp_path / "v.obj").write_text("v 0 0 " + "y" * 10**6 + "\n")
+    with pytest.raises(fm.MeshFormatError, match="v.obj' line 1") as ei:
+        fm.load_mesh(tmp_path / "v.obj")
+    assert len(str(ei.value)) < 400
+    (tmp_path / "cell.trc").write_text(_TRC_HEAD.format(T=1, M=1, names="A\t\t") +
+                                       "1\t0\t" + "z" * 10**6 + "\t2\t3\n")
+    with pytest.raises(fm.MarkerFormatError, match="cell.trc' data row 1, column 3") as ei:
+        fm.load_trc(tmp_path / "cell.trc")
+    assert len(str(ei.value)) < 400
+
+
+def _far_take(offset_cm):
+    rng = np.random.default_rng(3)
+    pos = rng.normal(scale=5.0, size=(20, 4, 3)) + offset_cm
+    return fm.MarkerTake(pos, ("a", "b", "c", "d"), 60.0)
+
+
+@pytest.mark.parametrize("ext", ["trc", "csv", "npz", "c3d"])
+def test_far_off_take_warns_and_keeps_coordinates(tmp_path, ext):
+    """float64 file values 1e6 cm from the origin lose ~0.3 mm in float32: a warning naming
+    the file suggests re-centring; the coordinates are not shifted."""
+    import warnings
+
+    far = tmp_path / f"far.{ext}"
+    near = tmp_path / f"near.{ext}"
+    big = _far_take(1e6)
+    if ext == "npz":
+        np.savez(far, markers=np.asarray(big.positions, np.float64),
+                 marker_names=np.array(big.names), frame_rate=np.float64(60.0))
+        np.savez(near, markers=np.asarray(big.positions, np.float64) - 1e6,
+                 marker_names=np.array(big.names), frame_rate=np.float64(60.0))
+    else:
+        # the library writers take float32 positions (the default float): write float64 text
+        save = {"trc": fm.save_trc, "csv": fm.save_marker_csv, "c3d": fm.save_c3d}[ext]
+        save(big, far)
+        save(_far_take(0.0), near)
+    if np.dtype(fm.MarkerTake(np.zeros((1, 1, 3)), ("a",), 1.0).positions.dtype) != np.float32:
+        pytest.skip("x64: float64 positions keep the precision")
+    with pytest.warns(UserWarning, match=rf"far.{ext}.*reach 1\.0000\d*e\+06 cm from the origin.*"
+                                         r"re-centre") as rec:
+        take = fm.load_markers(far)
+    assert len([w for w in rec if "re-centre" in str(w.message)]) == 1
+    ref = np.asarray(big.positions, np.float64)
+    got = np.asarray(take.positions, np.float64)
+    assert np.nanmax(np.abs(got - ref)) < 0.1  # not re-centred: still at 1e6 cm
+    assert abs(np.nanmean(got) - 1e6) < 10
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fm.load_markers(near)

@@ -30,8 +30,10 @@ from ..types import MarkerTake
 from ._common import (
     _UNITS_TO_CM,
     C3DFormatError,
+    _check_precision,
     _check_take,
     _scaled_for_write,
+    _short,
     _unique_names,
     _unit_factor,
 )
@@ -40,6 +42,7 @@ from ._common import (
 _PROCESSORS = {84: ("Intel", "<"), 85: ("DEC", "<"), 86: ("MIPS", ">")}
 _HEADER_FRAMES = 65535  # the header's last-frame word is 16 bits
 _CHUNK_BYTES = 1 << 24  # point-block bytes read (or written) at a time
+_PAD = " \x00"  # strings are padded with spaces, by some writers with NULs
 
 
 def _c3d_error(p: Path, msg: str) -> C3DFormatError:
@@ -258,9 +261,12 @@ def _fit_layout(p, size, proc, h16, doff, params, hscale, hrate) -> _Layout:
         n_chan = _count(_get(params, "ANALOG", "USED"))
         if n_chan is None:
             n_chan = n_analog // max(h16[9], 1)
+        # a valid file (EMG, force plates), just not one with markers
         if n_chan or n_analog:
-            raise _c3d_error(p, f"it holds no 3D points, only {n_chan} analog channels")
-        raise _c3d_error(p, "it holds no 3D points")
+            raise C3DFormatError(f"{str(p)!r} holds no 3D points, only {n_chan} analog "
+                                 "channels (load_c3d reads 3D marker points)")
+        raise C3DFormatError(f"{str(p)!r} holds no 3D points (POINT:USED and the header's "
+                             "point count are 0)")
     pscale = _get(params, "POINT", "SCALE")
     pscale = float(np.ravel(pscale)[0]) if pscale is not None and not isinstance(
         pscale, list) and np.size(pscale) else None
@@ -385,7 +391,8 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         of writers that keep the residual), or a value that is not finite. Names from
         ``POINT:LABELS`` (+ ``LABELS2``, ... beyond 255 markers), spaces trimmed; empty or
         duplicate labels are made unique (``M007``, ``name_2``). Rate from ``POINT:RATE``
-        (header rate if absent), as the shortest decimal of its float32 value.
+        (header rate if absent), as the shortest decimal of its float32 value. Strings
+        (labels, ``POINT:UNITS``) are stripped of padding spaces and NULs.
 
     Raises
     ------
@@ -393,7 +400,8 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         No such file.
     C3DFormatError
         Not a C3D file, corrupt, truncated (the declared frames are checked against the data
-        present), or holding no 3D points (e.g. analog only).
+        present), or holding no 3D points (a valid analog-only file: the message says so and
+        how many analog channels it holds).
 
     Warns
     -----
@@ -401,7 +409,9 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         Naming the file: when more than half of the samples are missing, when ``POINT:UNITS``
         is absent and the positions span less than 10 mm (metres, probably), and when counts
         in the file disagree (header vs ``POINT:USED``, ``LONG_FRAMES`` vs the data): the
-        message says which value was used.
+        message says which value was used; when labels repeat (naming them); and when the
+        points lie so far from the origin that float32 rounds them by more than 0.01 mm (the
+        coordinates are kept; re-centre the take).
     """
     check_option(units, "units", tuple(_UNITS_TO_CM))
     p = _read_path(path, "C3D file")
@@ -412,9 +422,18 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         val = _get(params, "POINT", key)
         if not isinstance(val, list):
             break
-        labels.extend(s.strip() for s in val)
+        labels.extend(s.strip(_PAD) for s in val)
     M = lay.n_points
     labels = (labels + [""] * M)[:M]
+    seen: dict[str, int] = {}
+    for lab in labels:
+        if lab:
+            seen[lab] = seen.get(lab, 0) + 1
+    dups = {lab: k for lab, k in seen.items() if k > 1}
+    if dups:
+        warnings.warn(f"{str(p)!r}: duplicate POINT:LABELS {_short(dups)} (label: count); the "
+                      "repeats are renamed <label>_2, <label>_3, ... in file order",
+                      UserWarning, stacklevel=2)
     rate = _get(params, "POINT", "RATE")
     rate = float(np.ravel(rate)[0]) if rate is not None and not isinstance(rate, list) and \
         np.size(rate) else 0.0
@@ -426,7 +445,7 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
     units_absent = False
     if file_units is None:
         u = _get(params, "POINT", "UNITS")
-        u = u[0].strip() if isinstance(u, list) and u and u[0].strip() else ""
+        u = u[0].strip(_PAD) if isinstance(u, list) and u and u[0].strip(_PAD) else ""
         units_absent, file_units = not u, u or "mm"
     factor = _unit_factor(file_units, units, p, C3DFormatError)
     pos = _read_points(p, lay, factor)
@@ -442,6 +461,7 @@ def load_c3d(path, *, units: str = "cm", file_units: str | None = None) -> Marke
                          "file_units='m'")
     for note in notes:
         warnings.warn(f"{str(p)!r}: {note}", UserWarning, stacklevel=2)
+    _check_precision(pos, units, p)
     return MarkerTake(pos, tuple(_unique_names(labels)), rate)
 
 

@@ -5,6 +5,7 @@ Paths and atomic writes are in :mod:`facemocap_jax._files`.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -38,6 +39,19 @@ def _suffix(path: Path, allowed: Sequence[str], what: str) -> str:
         raise ValueError(f"{what} format is chosen by the file suffix, one of "
                          f"{tuple('.' + a for a in allowed)}; got {path.suffix!r} in {str(path)!r}")
     return ext
+
+
+def _short(value, limit: int = 200) -> str:
+    """``repr(value)`` cut to about ``limit`` characters (``...`` and the full length appended),
+    so that a message quoting a file's content stays one readable line."""
+    return _cut(repr(value), limit)
+
+
+def _cut(text: str, limit: int = 200) -> str:
+    """``text`` cut to about ``limit`` characters, as :func:`_short`."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
 
 
 def _fmt_for(dtype) -> str:
@@ -94,6 +108,15 @@ def _check_npy_size(zf, key: str) -> None:
     """The array ``key`` of an npz archive declares no more bytes than its entry holds (so a
     corrupt header cannot make numpy allocate terabytes before the read fails)."""
     info = zf.getinfo(key + ".npy")
+    archive = getattr(zf.fp, "seek", None) and _archive_size(zf)
+    if archive is not None and info.header_offset + info.compress_size > archive:
+        raise ValueError(f"the entry {key!r} declares {info.compress_size} stored bytes at "
+                         f"byte {info.header_offset} but the archive holds {archive} bytes")
+    # deflate cannot expand more than ~1032:1; a stored entry is not expanded at all
+    most = info.compress_size if info.compress_type == 0 else 1100 * info.compress_size + 1024
+    if info.file_size > most:
+        raise ValueError(f"the entry {key!r} declares {info.file_size} bytes but holds "
+                         f"{info.compress_size} compressed bytes (at most {most} once expanded)")
     with zf.open(info) as fh:
         version = np.lib.format.read_magic(fh)
         read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
@@ -104,6 +127,16 @@ def _check_npy_size(zf, key: str) -> None:
     if dtype.hasobject or need > info.file_size - head:
         raise ValueError(f"the array {key!r} declares shape {shape} of {dtype} ({need} bytes) "
                          f"but its entry holds {info.file_size - head} bytes")
+
+
+def _archive_size(zf) -> int | None:
+    try:
+        here = zf.fp.tell()
+        end = zf.fp.seek(0, 2)
+        zf.fp.seek(here)
+        return end
+    except (OSError, AttributeError, ValueError):
+        return None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -130,7 +163,7 @@ def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError)
     ``'mete'`` or ``'mill'``): three or more letters that start exactly one unit's name read as
     that unit."""
     check_option(units, "units", tuple(_UNITS_TO_CM))
-    fu = str(file_units).strip().lower()
+    fu = str(file_units).strip(" \x00").lower()  # C3D strings may be padded with NULs
     if fu not in _UNITS_TO_CM:
         hits = {u for w, u in _UNIT_WORDS.items() if len(fu) >= 3 and w.startswith(fu)}
         if len(hits) != 1:
@@ -140,10 +173,45 @@ def _unit_factor(file_units: str, units: str, path: Path, err=MarkerFormatError)
     return _UNITS_TO_CM[fu] / _UNITS_TO_CM[units]
 
 
-def _finish(pos64: np.ndarray, names, rate, factor: float, path: Path) -> MarkerTake:
+_PRECISION_MM = 0.01  # the rounding error (mm) past which a far-off take is reported
+
+
+def _check_precision(pos: np.ndarray, units: str, path: Path) -> None:
+    """Warn (naming the file) when ``pos`` (in ``units``) lies so far from the origin that its
+    dtype rounds a coordinate by more than 0.01 mm.
+
+    The coordinates are not changed: re-centring them silently would move the take away from
+    the frame of the calibration, reference pose or other takes. float32 has a 24-bit
+    significand, so this starts at about 164 m (1.6e4 cm) from the origin; a take offset by
+    1e6 cm rounds by up to 0.3 mm. The fix is the user's: subtract a reference point before
+    saving the file, or enable x64 (float64 positions)."""
+    if pos.size == 0 or not np.issubdtype(pos.dtype, np.floating):
+        return
+    with np.errstate(invalid="ignore"):
+        hi, lo = np.fmax.reduce(pos, axis=None), np.fmin.reduce(pos, axis=None)
+    far = max(abs(float(hi)), abs(float(lo))) if np.isfinite(hi) else 0.0
+    if not far:
+        return
+    mm = 10.0 * _UNITS_TO_CM.get(units, 1.0)
+    err_mm = float(np.spacing(pos.dtype.type(far))) / 2 * mm
+    if err_mm > _PRECISION_MM:
+        warnings.warn(
+            f"{str(path)!r}: the take's coordinates reach {far:.6g} {units} from the origin, "
+            f"where {pos.dtype} rounds them by up to {err_mm:.3g} mm (more than "
+            f"{_PRECISION_MM} mm); re-centre the take (subtract a reference point) before "
+            "saving it, or enable x64 for float64 positions", UserWarning, stacklevel=4)
+
+
+def _finish(pos64: np.ndarray, names, rate, factor: float, path: Path,
+            units: str = "cm") -> MarkerTake:
     """The take of a marker file: scaled, a sample with a NaN coordinate all NaN, in the
     default float; values beyond its range and a bad take (duplicate names, ...) are errors
-    naming the file."""
+    naming the file.
+
+    The float64 file values are cast to the default float (float32 unless x64) as they are:
+    a take so far from the origin that float32 rounds it by more than 0.01 mm gives a
+    ``UserWarning`` naming the file and suggesting to re-centre (:func:`_check_precision`); the
+    coordinates are never shifted silently."""
     with np.errstate(over="ignore", invalid="ignore"):
         pos = (pos64 * factor).astype(default_float())
     pos[np.isnan(pos).any(axis=-1)] = np.nan
@@ -152,12 +220,13 @@ def _finish(pos64: np.ndarray, names, rate, factor: float, path: Path) -> Marker
         t, m = (int(i) for i in np.argwhere(inf)[0])
         raise MarkerFormatError(
             f"{str(path)!r}: {int(inf.sum())} samples are infinite or beyond the {pos.dtype} "
-            f"range once scaled (first: frame {t + 1}, marker {names[m]!r}, file value "
+            f"range once scaled (first: frame {t + 1}, marker {_short(names[m])}, file value "
             f"{pos64[t, m].tolist()})")
+    _check_precision(pos, units, path)
     try:
         return MarkerTake(pos, tuple(names), rate)
     except ValueError as err:
-        raise MarkerFormatError(f"{str(path)!r}: {err}") from None
+        raise MarkerFormatError(f"{str(path)!r}: {_cut(str(err), 400)}") from None
 
 
 def _unique_names(labels: Sequence[str]) -> list[str]:

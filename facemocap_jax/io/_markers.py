@@ -33,7 +33,7 @@ def _load_npz_take(p: Path, units: str, file_units: str) -> MarkerTake:
     if pos.ndim != 3 or pos.shape[-1] != 3 or pos.shape[1] != len(names):
         raise MarkerFormatError(f"{str(p)!r}: markers must be (T, M, 3) with M = "
                                 f"{len(names)} names, got {pos.shape}")
-    return _finish(pos, names, rate, factor, p)
+    return _finish(pos, names, rate, factor, p, units)
 
 
 def _load_npz_markers(p: Path, **kwargs) -> MarkerTake:

@@ -13,7 +13,7 @@ import numpy as np
 from .._files import _atomic_write_bytes, _read_path, _write_path
 from .._validate import default_float
 from ..types import Mesh
-from ._common import MeshFormatError, _fmt_for, _suffix
+from ._common import MeshFormatError, _fmt_for, _short, _suffix
 
 _MESH_FORMATS = ("obj", "off", "ply", "glb", "gltf", "stl")
 _MESH_WRITE_FORMATS = ("obj", "off", "ply", "glb", "stl")
@@ -45,8 +45,9 @@ def _check_poly(poly: Sequence[int], path: Path, where: str, base: int = 0) -> N
         raise MeshFormatError(f"{str(path)!r} {where}: a face needs at least 3 vertices, got "
                               f"{len(poly)}")
     if len(set(poly)) != len(poly):
-        raise MeshFormatError(f"{str(path)!r} {where}: the face {[k + base for k in poly]} "
-                              "repeats a vertex (a degenerate triangle)")
+        raise MeshFormatError(f"{str(path)!r} {where}: the face "
+                              f"{_short([k + base for k in poly])} repeats a vertex (a "
+                              "degenerate triangle)")
 
 
 def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -64,14 +65,14 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 verts.append((float(tok[1]), float(tok[2]), float(tok[3])))
             except (IndexError, ValueError):
                 raise MeshFormatError(f"{str(path)!r} line {lineno}: a 'v' line needs 3 numbers, "
-                                      f"got {raw.strip()!r}") from None
+                                      f"got {_short(raw.strip())}") from None
         elif key == "f":
             poly = []
             for t in tok[1:]:
                 try:
                     k = int(t.split("/", 1)[0])
                 except ValueError:
-                    raise MeshFormatError(f"{str(path)!r} line {lineno}: bad face index {t!r}") \
+                    raise MeshFormatError(f"{str(path)!r} line {lineno}: bad face index {_short(t)}") \
                         from None
                 if k == 0 or k > len(verts) or k < -len(verts):
                     raise MeshFormatError(
@@ -104,7 +105,7 @@ def _read_off(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshFormatError(f"{str(path)!r} is not an OFF file (it must start with 'OFF')")
     head = toks[0].upper()
     if head not in ("OFF", "COFF", "NOFF", "CNOFF"):
-        raise MeshFormatError(f"{str(path)!r}: unsupported OFF variant {toks[0]!r}")
+        raise MeshFormatError(f"{str(path)!r}: unsupported OFF variant {_short(toks[0])}")
     ncol = 3 + (3 if "N" in head[:-3] else 0) + (4 if "C" in head[:-3] else 0)
     pos = 1
     try:
@@ -117,7 +118,7 @@ def _read_off(path: Path) -> tuple[np.ndarray, np.ndarray]:
             vals = np.asarray(toks[pos:pos + nv * ncol], dtype=np.float64)
         except ValueError:
             pos += next(i for i, t in enumerate(toks[pos:pos + nv * ncol]) if not _is_float(t))
-            raise ValueError(f"{toks[pos]!r} is not a number") from None
+            raise ValueError(f"{_short(toks[pos])} is not a number") from None
         verts = vals.reshape(nv, ncol)[:, :3]
         pos += nv * ncol
         tris = []
@@ -176,11 +177,12 @@ def _ply_header(raw: bytes, path: Path) -> tuple[str | None, list[_PlyElement], 
         tok = line.split()
         if not tok or tok[0] in ("ply", "comment", "obj_info"):
             continue
-        bad = MeshFormatError(f"{str(path)!r} header line {i}: cannot read {line.strip()!r}")
+        bad = MeshFormatError(f"{str(path)!r} header line {i}: cannot read "
+                              f"{_short(line.strip())}")
         if tok[0] == "format":
             if len(tok) < 2 or tok[1] not in _PLY_FORMATS:
                 raise MeshFormatError(f"{str(path)!r} header line {i}: unknown PLY format "
-                                      f"{line.strip()!r}; expected one of {tuple(_PLY_FORMATS)}")
+                                      f"{_short(line.strip())}; expected one of {tuple(_PLY_FORMATS)}")
             fmt = tok[1]
         elif tok[0] == "element":
             if len(tok) != 3 or not tok[2].isdigit():
@@ -315,10 +317,15 @@ def _ply_binary(raw: bytes, at: int, elems, order: str, path: Path) -> dict:
                     else:
                         m = int(np.frombuffer(raw, order + t[0], 1, at)[0])
                         at += np.dtype(t[0]).itemsize
-                        if m < 0:
-                            raise ValueError
+                        if m < 0 or at + m * np.dtype(t[1]).itemsize > len(raw):
+                            raise MeshFormatError(
+                                f"{str(path)!r}: the file ends in {el.name} {j} of {el.count} "
+                                f"(truncated?): it declares a list of {m} values, more than "
+                                f"the {len(raw) - at} bytes left")
                         cols[n].append(np.frombuffer(raw, order + t[1], m, at).astype(np.int64))
                         at += m * np.dtype(t[1]).itemsize
+            except MeshFormatError:
+                raise
             except ValueError:
                 raise MeshFormatError(f"{str(path)!r}: the file ends in {el.name} {j} of "
                                       f"{el.count} (truncated?)") from None
@@ -339,8 +346,8 @@ def _ply_uniform_binary(raw: bytes, at: int, el: _PlyElement, order: str):
             if k + np.dtype(t[0]).itemsize > len(raw):
                 return None
             n = int(np.frombuffer(raw, order + t[0], 1, k)[0])
-            if n < 0:
-                return None
+            if n < 0 or k + np.dtype(t[0]).itemsize + n * np.dtype(t[1]).itemsize > len(raw):
+                return None  # a list longer than the file: the slow path names the row
             fields += [(f"n{i}", order + t[0]), (f"p{i}", order + t[1], (n,))]
             k += np.dtype(t[0]).itemsize + n * np.dtype(t[1]).itemsize
     dt = np.dtype(fields)

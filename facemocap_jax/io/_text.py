@@ -17,6 +17,7 @@ from ._common import (
     _finish,
     _fmt_for,
     _scaled_for_write,
+    _short,
     _unique_names,
     _unit_factor,
 )
@@ -76,10 +77,10 @@ def _parse_row(cells, p, row: int, line: int, first_col: int) -> list[float]:
             x = _parse_float(cell)
         except ValueError:
             raise MarkerFormatError(f"{str(p)!r} data row {row}, column {c} (line {line}): "
-                                    f"{cell.strip()!r} is not a number") from None
+                                    f"{_short(cell.strip())} is not a number") from None
         if np.isinf(x):
             raise MarkerFormatError(f"{str(p)!r} data row {row}, column {c} (line {line}): "
-                                    f"{cell.strip()!r} is infinite (leave the cell empty for "
+                                    f"{_short(cell.strip())} is infinite (leave the cell empty for "
                                     "a missing sample)")
         out.append(x)
     return out
@@ -125,21 +126,30 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
     info = dict(zip(keys, vals))
     for k in ("DataRate", "NumFrames", "NumMarkers"):
         if k not in info or not info[k]:
-            raise MarkerFormatError(f"{str(p)!r}: header line 2/3 lacks {k!r} (has {keys})")
+            raise MarkerFormatError(f"{str(p)!r}: header line 2/3 lacks {k!r} (has "
+                                    f"{_short(keys)})")
     try:
         rate = float(info["DataRate"])
         nframes, nmarkers = int(info["NumFrames"]), int(info["NumMarkers"])
     except ValueError:
         raise MarkerFormatError(f"{str(p)!r}: bad DataRate/NumFrames/NumMarkers in header line 3: "
-                                f"{lines[2]!r}") from None
+                                f"{_short(lines[2])}") from None
     if not (np.isfinite(rate) and rate > 0):
-        raise MarkerFormatError(f"{str(p)!r}: DataRate must be > 0, got {info['DataRate']!r}")
+        raise MarkerFormatError(f"{str(p)!r}: DataRate must be > 0, got "
+                                f"{_short(info['DataRate'])}")
     if file_units is None:
         file_units = info.get("Units", "")
         if not file_units:
             raise MarkerFormatError(f"{str(p)!r}: the header has no Units; pass file_units=")
     factor = _unit_factor(file_units, units, p)
     cols = lines[3].split("\t")
+    # the counts are checked against what the file holds before anything is allocated
+    if nmarkers < 1 or nmarkers > len(cols) - 2:
+        held = sum(1 for c in cols[2:] if c.strip())
+        raise MarkerFormatError(f"{str(p)!r}: NumMarkers is {nmarkers} but line 4 names "
+                                f"{held} markers (it has {len(cols)} columns)")
+    if nframes < 0:
+        raise MarkerFormatError(f"{str(p)!r}: NumFrames is {nframes}, expected >= 0")
     names = [cols[2 + 3 * i] if 2 + 3 * i < len(cols) else "" for i in range(nmarkers)]
     extra = [c for c in cols[2 + 3 * nmarkers:] if c.strip()]
     found = [c for c in cols[2:] if c.strip()]
@@ -149,10 +159,15 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
         raise MarkerFormatError(f"{str(p)!r}: NumMarkers is {nmarkers} but line 4 names "
                                 f"{len(found)} markers")
     ncol = 2 + 3 * nmarkers
+    if nframes > len(lines) - 5:
+        raise MarkerFormatError(f"{str(p)!r}: NumFrames is {nframes} but the file has "
+                                f"{len(lines) - 5} lines after the header (one data row a "
+                                "line at most)")
     rows = [(i, ln) for i, ln in enumerate(lines[5:], 6) if ln.strip()]
     if len(rows) != nframes:
         raise MarkerFormatError(f"{str(p)!r}: NumFrames is {nframes} but the file has "
                                 f"{len(rows)} data rows")
+    _check_dense(p, nframes, nmarkers)
     pos = np.full((nframes, nmarkers * 3), np.nan)
     for t, (line, row) in enumerate(rows):
         cells = row.split("\t")
@@ -163,7 +178,26 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
                                     f"expected at most {ncol} (line {line})")
         vals_row = _parse_row(cells[2:], p, t + 1, line, 2)
         pos[t, :len(vals_row)] = vals_row
-    return _finish(pos.reshape(nframes, nmarkers, 3), _unique_names(names), rate, factor, p)
+    return _finish(pos.reshape(nframes, nmarkers, 3), _unique_names(names), rate, factor, p,
+                   units)
+
+
+_DENSE_FREE = 64 << 20  # the samples a file may declare whatever its size (bytes of float64)
+_DENSE_RATIO = 256       # beyond it, float64 bytes of samples per byte of file at most
+
+
+def _check_dense(p, nframes: int, nmarkers: int) -> None:
+    """Rows that stop early miss their trailing markers, so a few bytes of short rows could
+    declare terabytes of samples: refuse more than ``_DENSE_RATIO`` bytes of float64 samples
+    per byte of file (a written sample takes at least 3 bytes of text for 24 bytes), once past
+    ``_DENSE_FREE``."""
+    need = nframes * nmarkers * 3 * 8
+    size = p.stat().st_size
+    if need > _DENSE_FREE and need > _DENSE_RATIO * size:
+        raise MarkerFormatError(
+            f"{str(p)!r}: NumFrames {nframes} x NumMarkers {nmarkers} declares "
+            f"{nframes * nmarkers} samples ({need} bytes as float64), more than a "
+            f"{size}-byte file can hold (its rows are mostly empty); is the header right?")
 
 
 def save_trc(take: MarkerTake, path, *, units: str = "cm") -> None:
@@ -250,7 +284,7 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
             len(header) < 4:
         raise MarkerFormatError(f"{str(p)!r}: the header must be 'time' followed by "
                                 f"<name>_x,<name>_y,<name>_z triples; got {len(header)} columns "
-                                f"starting {header[:4]}")
+                                f"starting {_short(header[:4])}")
     names = []
     for i in range(1, len(header), 3):
         trip = header[i:i + 3]
@@ -258,7 +292,7 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
         sfx = [c[-2:].lower() for c in trip]
         if len(stems) != 1 or sfx != ["_x", "_y", "_z"]:
             raise MarkerFormatError(f"{str(p)!r}: columns {i + 1}-{i + 3} must be "
-                                    f"<name>_x,<name>_y,<name>_z; got {trip}")
+                                    f"<name>_x,<name>_y,<name>_z; got {_short(trip)}")
         names.append(stems.pop())
     M = len(names)
     data = rows[1:]
@@ -285,7 +319,7 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
         rate = float(f"{1.0 / step:.10g}")
     else:
         rate = check_positive(rate, "rate")
-    return _finish(vals[:, 1:].reshape(len(data), M, 3), names, rate, factor, p)
+    return _finish(vals[:, 1:].reshape(len(data), M, 3), names, rate, factor, p, units)
 
 
 def save_marker_csv(take: MarkerTake, path, *, units: str = "cm") -> None:
