@@ -547,6 +547,10 @@ def ga_blend(databank: Databank, targets, *, key, generations: int = 70,
             raise ValueError(f"extra_individuals must have shape (E, {k}) or ({tt}, E, {k}), "
                              f"got {tuple(e.shape)}")
     p = pop0.shape[-2]
+    if k < 2 and offspring_per_generation * tournament_size > p:
+        raise ValueError(
+            f"the GA needs a databank of at least 2 examples (its first population is one "
+            f"individual per example), got {k} example(s) {list(databank.example_names)}")
     if offspring_per_generation * tournament_size > p:
         raise ValueError(
             f"offspring_per_generation * tournament_size must be <= the population size {p} "

@@ -31,7 +31,7 @@ from .markers import (
     fit_rigid,
     normalize_markers,
     scale_factor,
-    select_reference_frame,
+    select_neutral_frame,
 )
 from .types import MarkerTake
 
@@ -236,7 +236,9 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     features : FeaturePoints
         The databank at the markers (:func:`~facemocap_jax.feature_points`).
     rigid, nose, reference_frame, scale, scale_pairs, align, max_gap
-        As in :func:`~facemocap_jax.calibrate`.
+        As in :func:`~facemocap_jax.calibrate`. ``reference_frame="auto"``: the frame that best
+        fits the databank's neutral (``features.neutral``) after a similarity, unless it does
+        not beat the rest-pose frame by the margin (:func:`~facemocap_jax.markers.select_neutral_frame`).
     progress : object with ``update(n)``, optional
         Advanced over the normalized frames.
 
@@ -252,8 +254,10 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     if scale is not None:
         scale = float(check_positive(scale, "scale"))
     max_gap = float(check_positive(max_gap, "max_gap", allow_zero=True))
-    if reference_frame == "auto":
-        reference_frame = select_reference_frame(take, rigid=rigid)
+    if isinstance(reference_frame, str) and reference_frame == "auto":
+        # the databank's neutral decides (the frame that best fits it after a similarity)
+        reference_frame = select_neutral_frame(take, features.neutral, features.names,
+                                               rigid=rigid)
     elif isinstance(reference_frame, bool) or not isinstance(reference_frame, (int, np.integer)):
         raise ValueError(f"reference_frame must be an int or 'auto', got {reference_frame!r}")
     cols = np.asarray([names.index(n) if n in names else -1 for n in features.names], np.int64)

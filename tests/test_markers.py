@@ -512,3 +512,36 @@ def test_head_pose_interpolated_across_short_gaps():
     assert (np.asarray(off.status)[50:56] == fm.Status.too_few_rigid).all()
     with pytest.raises(ValueError, match="max_gap"):
         fm.normalize_markers(take, translation="rigid", max_gap=-1)
+
+
+# ------------------------------------------------------------------------------------------
+# select_neutral_frame (the databank-aware reference frame)
+
+
+def test_select_neutral_frame_finds_a_short_neutral_at_the_start():
+    from facemocap_jax.markers import select_neutral_frame
+
+    # Frame 0 is the true neutral, then the performance ramps up within 0.2 s: the rest-pose
+    # rule (median of the first 1.5 s) lands on an expressive frame; the databank rule does not.
+    face = fm.datasets.synthetic_face()
+    fp = fm.feature_points(fm.databank_from_synthetic(face))
+    for seed, n in [(0, 120), (1, 600)]:
+        st = fm.datasets.synthetic_take(n_frames=n, seed=seed, face=face, weights="convex",
+                                        noise=0.01)
+        w = np.asarray(st.weights).sum(1)
+        old = fm.select_reference_frame(st.take)
+        new = select_neutral_frame(st.take, fp.neutral, fp.names)
+        assert w[old] > 0.5 and w[new] < 0.05
+        assert fm.select_reference_frame(st.take, neutral=fp.neutral, names=fp.names) == new
+        # a long take: only max_frames candidates (the start, then evenly spaced frames)
+        assert select_neutral_frame(st.take, fp.neutral, fp.names, max_frames=50) == new
+    # margin: a take at rest at its start keeps the rest-pose frame unless clearly beaten
+    assert select_neutral_frame(st.take, fp.neutral, fp.names, margin=0.999) == old
+    with pytest.raises(ValueError, match="margin must be in"):
+        select_neutral_frame(st.take, fp.neutral, fp.names, margin=1.0)
+    with pytest.raises(ValueError, match="neutral must have shape"):
+        select_neutral_frame(st.take, np.zeros((3, 3)), fp.names)
+    with pytest.raises(ValueError, match="at least 4 markers"):
+        select_neutral_frame(st.take, fp.neutral[:3], fp.names[:3])
+    with pytest.raises(ValueError, match="neutral and names go together"):
+        fm.select_reference_frame(st.take, neutral=fp.neutral)

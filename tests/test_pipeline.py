@@ -154,3 +154,32 @@ def test_real_animface_take_on_the_ict_bank(data_dir):
     w = np.asarray(rec.weights)
     jaw = bank.example_names.index("jawOpen")
     assert w[open_mouth, jaw].mean() > 3 * w[~open_mouth, jaw].mean()
+
+
+def test_auto_reference_uses_the_databank_neutral(face):
+    # Frame 0 is the neutral, then the performance: "auto" (align_take's databank rule) finds
+    # the neutral where the rest-pose rule picks an expressive frame, and the dense error is
+    # that of the true reference.
+    bank = fm.databank_from_synthetic(face)
+    st = datasets.synthetic_take(n_frames=120, seed=0, face=face, weights="convex", noise=0.02)
+    old = fm.select_reference_frame(st.take)
+
+    def err(ref):
+        rec = fm.reconstruct(st.take, bank, solver=fm.LSQ(), reference_frame=ref)
+        d = np.asarray(rec.frames) - np.asarray(st.dense)
+        return rec, np.sqrt(np.mean(np.sum(d[np.asarray(rec.valid)] ** 2, -1)))
+
+    rec, e_auto = err("auto")
+    assert np.asarray(st.weights)[rec.reference_frame].sum() < 0.05
+    assert np.asarray(st.weights)[old].sum() > 0.5
+    _, e0 = err(0)
+    _, e_old = err(old)
+    assert e_auto < 1.1 * e0 < e_old
+
+
+def test_ga_one_example_bank_says_two_are_needed(face, bank):
+    one = fm.Databank(bank.neutral, bank.examples[:1], bank.faces, bank.feature_idx,
+                      bank.feature_names, bank.example_names[:1])
+    t = np.asarray(bank.examples)[:1, np.asarray(bank.feature_idx)]
+    with pytest.raises(ValueError, match="at least 2 examples"):
+        fm.ga_blend(one, t, key=jax.random.key(0))
