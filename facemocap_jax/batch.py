@@ -46,7 +46,7 @@ def _output_paths(paths: list[str], out, fmt: str) -> list[Path | None]:
     if isinstance(out, (str, os.PathLike)):
         o = Path(out)
         if len(paths) == 1 and o.suffix and not o.is_dir():
-            return [o.resolve()]
+            return [_check_file_out(o)]
         if o.exists() and not o.is_dir():
             raise ValueError(f"out must be a folder for {len(paths)} takes, got the file "
                              f"{str(out)!r}")
@@ -62,9 +62,22 @@ def _output_paths(paths: list[str], out, fmt: str) -> list[Path | None]:
         if len(outs) != len(paths) or not all(isinstance(x, (str, os.PathLike)) for x in outs):
             raise ValueError(f"out must be a folder, or one output path per take ({len(paths)}),"
                              f" got {len(outs)} entries")
-        return [Path(x).resolve() for x in outs]
+        return [_check_file_out(Path(x)) for x in outs]
     raise ValueError(f"out must be None, a folder or a sequence of paths, got "
                      f"{type(out).__name__}")
+
+
+def _check_file_out(p: Path) -> Path:
+    """An output file, checked before any worker starts: a writer's suffix, an existing
+    folder. Returns the absolute path."""
+    suffixes = [x for x in animation_formats("write") if x.startswith(".")]
+    if p.is_dir():
+        raise ValueError(f"out names the folder {str(p)!r}; give file names or one folder")
+    if p.suffix.lower() not in suffixes:
+        raise ValueError(f"out files must end in one of {', '.join(suffixes)}, got {str(p)!r}")
+    if not p.resolve().parent.is_dir():
+        raise ValueError(f"the folder of {str(p)!r} does not exist: {str(p.parent)!r}")
+    return p.resolve()
 
 
 def _record(path, **kw) -> dict:
@@ -75,14 +88,22 @@ def _record(path, **kw) -> dict:
 
 
 def _reconstruct_take(path: str, source, output: Path | None, rename: str,
-                      report: bool, options: dict) -> dict:
-    """One task, on a worker: read, reconstruct, write; never raises for a bad take."""
+                      report: bool, options: dict, topic: str | None = None) -> dict:
+    """One task, on a worker: read, reconstruct, write; never raises for a bad take. With a
+    ``topic``, a start event is sent to the client (``Client.subscribe_topic``)."""
     from .io import load_markers, save_animation
     from .pipeline import reconstruct
     from .report import save_report
 
     t0 = time.perf_counter()
     worker = f"{socket.gethostname()}:{os.getpid()}"
+    if topic is not None:
+        try:
+            from distributed import get_worker
+
+            get_worker().log_event(topic, {"path": str(path), "worker": worker})
+        except Exception:  # not on a worker (or an old scheduler): no start line
+            pass
     try:
         take = load_markers(path)
         if isinstance(source, Calibration):
@@ -126,7 +147,7 @@ def _check_options(options: dict) -> None:
 
 def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: str = "glb", client=None,
                      n_workers: int | None = None, rename: str = "none", report: bool = False,
-                     progress: bool = True, **reconstruct_options) -> list[dict]:
+                     progress: bool = True, log=None, **reconstruct_options) -> list[dict]:
     """Reconstruct many takes on a Dask cluster, one task per take.
 
     Parameters
@@ -159,6 +180,11 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
         ``<output stem>_report.json`` next to its output.
     progress : bool
         Show a tqdm progress bar (stderr) while the takes complete.
+    log : callable, optional
+        Called with one line of text when a take starts on a worker (``"started TAKE on
+        host:pid"``) and when it finishes (``"finished TAKE (i/n): ok, F frames in S s on
+        host:pid"`` or ``"... FAILED: error"``); a long take is then visible before the bar
+        moves. The CLI prints these to stderr.
     **reconstruct_options
         Passed to :func:`~facemocap_jax.reconstruct` for every take (with a databank:
         ``solver``, ``rigid``, ``marker_map``, ``performer_neutral``...; with a calibration only
@@ -201,6 +227,8 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
     if n_workers is not None and (isinstance(n_workers, bool) or not isinstance(n_workers, int)
                                   or n_workers < 1):
         raise ValueError(f"n_workers must be a positive int or None, got {n_workers!r}")
+    if log is not None and not callable(log):
+        raise ValueError(f"log must be a callable or None, got {type(log).__name__}")
     _check_options(reconstruct_options)
     outputs = _output_paths([str(p) for p in paths], out, fmt)
     takes = [str(Path(p).resolve()) for p in paths]
@@ -225,14 +253,23 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
             owned.append(client)
         bank = client.scatter(source, broadcast=True)
         tag = uuid.uuid4().hex[:8]
+        topic = None
+        if log is not None:
+            topic = f"facemocap-take-start-{tag}"
+            try:
+                client.subscribe_topic(topic, lambda event: log(
+                    f"started {Path(event[1]['path']).name} on {event[1]['worker']}"))
+                owned.append(_Unsubscribe(client, topic))
+            except Exception:  # no topics on this client: finish lines only
+                topic = None
         futures = [client.submit(_reconstruct_take, t, bank, o, rename, report,
-                                 reconstruct_options, key=f"facemocap-take-{tag}-{i}",
+                                 reconstruct_options, topic, key=f"facemocap-take-{tag}-{i}",
                                  pure=False)
                    for i, (t, o) in enumerate(zip(takes, outputs))]
         where = {f.key: i for i, f in enumerate(futures)}
         records: list[dict | None] = [None] * len(paths)
         bar = tqdm(total=len(paths), desc="takes", unit="take", disable=not progress)
-        for fut in as_completed(futures):
+        for done, fut in enumerate(as_completed(futures), 1):
             i = where[fut.key]
             try:
                 records[i] = fut.result()
@@ -240,12 +277,38 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
                 records[i] = _record(paths[i], status="failed",
                                      error=f"{type(err).__name__}: {err}")
             records[i]["path"] = str(paths[i])
+            if log is not None:
+                log(_finish_line(records[i], done, len(paths)))
             bar.update(1)
         bar.close()
     finally:
         for obj in reversed(owned):
             obj.close()
     return records
+
+
+class _Unsubscribe:
+    """Closing it ends the client's subscription to a topic (in :func:`reconstruct_many`'s
+    ``owned`` list, closed before the client)."""
+
+    def __init__(self, client, topic):
+        self.client, self.topic = client, topic
+
+    def close(self):
+        try:
+            self.client.unsubscribe_topic(self.topic)
+        except Exception:
+            pass
+
+
+def _finish_line(r: dict, done: int, n: int) -> str:
+    """The ``log`` line of a finished take."""
+    name = Path(r["path"]).name
+    where = f" on {r['worker']}" if r.get("worker") else ""
+    if r["status"] == "ok":
+        return (f"finished {name} ({done}/{n}): ok, {r['frames']} frames in "
+                f"{r['seconds']:.1f} s{where}")
+    return f"finished {name} ({done}/{n}): FAILED{where}: {r['error']}"
 
 
 def _summary_table(records) -> str:

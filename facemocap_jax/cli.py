@@ -32,6 +32,9 @@ never as a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
+import importlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -150,10 +153,19 @@ def _cmd_info(args) -> int:
                 anim = load_animation(p)
                 print(f"{p}: animation, {anim.n_frames} frames x {anim.n_vertices} vertices, "
                       f"{anim.faces.shape[0]} faces, {anim.n_basis} basis shapes, "
-                      f"{anim.rate:g} fps")
+                      f"{anim.rate:g} fps, units {anim.units}")
             except ValueError:
                 describe(p, load_markers(p))
         else:
+            if suffix in (".glb", ".gltf"):
+                try:
+                    anim = load_animation(p)
+                except ValueError:  # a static glTF mesh: described as a mesh below
+                    anim = None
+                if anim is not None and anim.n_frames > 0:
+                    print(f"{p}: animation, {_animation_summary(anim)}, {anim.rate:g} fps, "
+                          f"{anim.duration:.3g} s, units {anim.units}")
+                    continue
             m = load_mesh(p)
             v = np.asarray(m.vertices)
             ext = v.max(0) - v.min(0)
@@ -195,6 +207,56 @@ def _cmd_normalize(args) -> int:
     return 0
 
 
+def _check_input(path: str) -> None:
+    """A take / input file must exist (one line, exit 2, before any work)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{path!r} is a folder; give the files in it")
+    if not p.exists():
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", str(path))
+
+
+def _check_parent(path, name: str) -> None:
+    """The folder of an output file must exist and be writable (checked before any work)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{name} names the folder {str(path)!r}; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{name}: the folder of {str(path)!r} does not exist: {str(parent)!r} "
+                         "(create it first)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write {str(path)!r}: the folder {str(parent)!r} is not "
+                         "writable")
+
+
+def _check_folder(path: Path, name: str) -> None:
+    """An output folder: it exists, or the nearest existing folder above it is writable (it is
+    created, with its parents)."""
+    q = path
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    if not q.is_dir():
+        raise ValueError(f"{name}: cannot create the folder {str(path)!r}: {str(q)!r} is a file")
+    if not os.access(q, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write into {str(path)!r}: the folder {str(q)!r} is not "
+                         "writable")
+
+
+#: Optional dependencies of some options: module -> (what to install, pip extra).
+_OPTIONAL = {"matplotlib": ("matplotlib", "docs"), "distributed": ("dask[distributed]", "cluster")}
+
+
+def _need(module: str, option: str) -> None:
+    """One line (exit 2) before any work when OPTION's optional dependency is missing."""
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        pkg, extra = _OPTIONAL[module]
+        raise ValueError(f"{option} needs {module}, which is not installed: pip install "
+                         f"\"{pkg}\" (or pip install \"facemocap_jax[{extra}]\")") from None
+
+
 def _file_out(path: str, name: str, kinds: str) -> None:
     if Path(path).is_dir():
         raise ValueError(f"{name} names the folder {path!r}; give a file name ({kinds})")
@@ -204,11 +266,18 @@ def _cmd_convert(args) -> int:
     from .io import load_animation, load_markers, save_animation, save_markers
 
     src, dst = Path(args.input), Path(args.output)
+    _check_input(args.input)
+    if not dst.is_dir():
+        _check_parent(args.output, "the output")
     anim = None
     if src.suffix.lower() in (".glb", ".gltf"):
         anim = load_animation(src)
-    elif src.suffix.lower() == ".npz" and dst.suffix.lower() not in _MARKER_SUFFIXES:
-        anim = load_animation(src)  # an npz take converts to .c3d/.trc/.csv only
+    elif src.suffix.lower() == ".npz":
+        try:  # an animation npz (to .c3d: its virtual markers; to .csv: its curves)
+            anim = load_animation(src)
+        except ValueError:  # an npz take converts to .c3d/.trc/.csv only
+            if dst.suffix.lower() not in _MARKER_SUFFIXES:
+                raise
     if anim is None:
         if args.dense:
             raise ValueError("--dense is for animations written to .npz")
@@ -217,10 +286,36 @@ def _cmd_convert(args) -> int:
         save_markers(take, dst)
         print(f"wrote {args.output}: {take.n_frames} frames x {take.n_markers} markers")
         return 0
+    if not dst.is_dir() and dst.suffix.lower() not in _ANIMATION_SUFFIXES:
+        raise ValueError(f"the output must end in one of {', '.join(_ANIMATION_SUFFIXES)} or "
+                         f"name an existing folder (OBJ frames), got {args.output!r}")
     files = save_animation(anim, dst, dense=args.dense)
     where = args.output if len(files) == 1 else f"{len(files)} files in {args.output}"
-    print(f"wrote {where}: {anim.n_frames} frames x {anim.n_vertices} vertices")
+    print(f"wrote {where}: {_written(anim, dst, dense=args.dense)}")
     return 0
+
+
+def _animation_summary(anim) -> str:
+    """'T frames x V vertices, K morph targets (J shapes + C correctives)'."""
+    n_corr = len(anim.corrective_names)
+    parts = f" ({anim.n_basis - n_corr} shapes + {n_corr} corrective)" if n_corr else ""
+    return (f"{anim.n_frames} frames x {anim.n_vertices} vertices, {anim.n_basis} morph "
+            f"targets{parts}")
+
+
+def _written(anim, dst: Path, *, dense: bool = False) -> str:
+    """What :func:`~facemocap_jax.save_animation` wrote to DST, in the output's own terms."""
+    ext = dst.suffix.lower()
+    if dst.is_dir():
+        return f"{anim.n_frames} OBJ frames x {anim.n_vertices} vertices"
+    if ext == ".c3d":
+        return (f"{anim.n_frames} frames x {np.asarray(anim.solved_markers).shape[1]} virtual "
+                "markers (the solved surface at the marker points)")
+    if ext == ".csv":
+        return f"{anim.n_frames} frames x {anim.n_basis} coefficient curves"
+    if ext == ".npz" and dense:
+        return f"{anim.n_frames} frames x {anim.n_vertices} vertices (dense)"
+    return _animation_summary(anim)
 
 
 #: ``--databank``'s default: the embedded synthetic face (needs no data; ``facemocap demo``'s).
@@ -384,13 +479,18 @@ def _cmd_calibrate(args) -> int:
 
 
 def _outputs(takes: list[str], out: str, fmt: str) -> list[Path]:
-    """One output path per take: OUT is a file for one take, else a folder."""
+    """One output path per take: OUT is a file for one take, else a folder (created by the
+    caller once everything is checked). Every path is checked here, before any work."""
     o = Path(out)
     if len(takes) == 1 and o.suffix and not o.is_dir():
+        if o.suffix.lower() not in _ANIMATION_SUFFIXES:
+            raise ValueError(f"--out must end in one of {', '.join(_ANIMATION_SUFFIXES)} (or "
+                             f"name a folder), got {out!r}")
+        _check_parent(o, "--out")
         return [o]
     if o.exists() and not o.is_dir():
         raise ValueError(f"--out must be a folder for {len(takes)} takes, got the file {out!r}")
-    o.mkdir(parents=True, exist_ok=True)
+    _check_folder(o, "--out")
     stems = [Path(t).stem for t in takes]
     dup = sorted({x for x in stems if stems.count(x) > 1})
     if dup:
@@ -427,7 +527,28 @@ def _cmd_reconstruct(args) -> int:
         if given:
             raise ValueError(f"{', '.join(given)}: fixed by --calibration (give "
                              f"{'it' if len(given) == 1 else 'them'} to facemocap calibrate)")
+    # every check before any work: the takes, each output path, the optional dependencies
+    for path in args.take:
+        _check_input(path)
     outs = _outputs(args.take, args.out, args.format)
+    if args.scheduler:
+        for flag, name in ((args.report_png, "--report-png"), (args.shapes_only,
+                                                                "--shapes-only")):
+            if flag:
+                raise ValueError(f"{name} is not available with --scheduler")
+        _need("distributed", "--scheduler")
+    if args.report and len(args.take) == 1:
+        _check_parent(args.report, "--report")
+    if args.report_png:
+        if Path(args.report_png).suffix.lower() != ".png" and len(args.take) == 1:
+            raise ValueError(f"--report-png must be a .png file, got {args.report_png!r}")
+        if len(args.take) == 1:
+            _check_parent(args.report_png, "--report-png")
+        _need("matplotlib", "--report-png")
+    if args.calibration:
+        _check_input(args.calibration)
+    if len(outs) > 1 or outs[0] != Path(args.out):
+        Path(args.out).mkdir(parents=True, exist_ok=True)
     if args.calibration:
         from .calibration import load_calibration
 
@@ -445,14 +566,12 @@ def _cmd_reconstruct(args) -> int:
     if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
         from .batch import _summary_table, reconstruct_many
 
-        for flag, name in ((args.report_png, "--report-png"), (args.shapes_only,
-                                                                "--shapes-only")):
-            if flag:
-                raise ValueError(f"{name} is not available with --scheduler")
         records = reconstruct_many(
             args.take, source, out=outs, client=None if args.scheduler == "local" else
             args.scheduler, n_workers=args.workers, rename=args.rename,
-            report=bool(args.report), progress=sys.stderr.isatty(), **opts)
+            report=bool(args.report), progress=sys.stderr.isatty(),
+            log=lambda line: print(f"facemocap reconstruct: {line}", file=sys.stderr,
+                                   flush=True), **opts)
         for r in records:
             if r["status"] != "ok":
                 print(f"facemocap reconstruct: {r['path']}: error: {r['error']}", file=sys.stderr)
@@ -464,7 +583,9 @@ def _cmd_reconstruct(args) -> int:
         t0 = time.perf_counter()
         try:
             take = _load_take(path, args, rigid, nose)
-            rec = reconstruct(take, source, **opts)
+            # within a take: tqdm bars over the frames of each stage on a terminal
+            rec = reconstruct(take, source, progress=sys.stderr.isatty(), **opts)
+            print(_solve_summary(path, rec, args))
             anim = rec.performer if rec.performer is not None else rec.animation
             if args.shapes_only:
                 anim = anim.shapes_only()
@@ -490,6 +611,16 @@ def _cmd_reconstruct(args) -> int:
               f"  {r[6]}")
     print(f"{len(rows) - failed} of {len(rows)} takes reconstructed")
     return 1 if failed else 0
+
+
+def _solve_summary(path, rec, args) -> str:
+    """One line per take: the solver, the bank, the scale and the reference frame used."""
+    cal = rec.calibration
+    bank = (f"calibration {args.calibration}" if args.calibration else
+            f"databank {args.databank or DEFAULT_DATABANK}")
+    return (f"{path}: solver {cal.solver}; {bank} ({cal.n_shapes} shapes, "
+            f"{len(cal.basis_names) - cal.n_shapes} corrective); scale S = {rec.scale:.6g}; "
+            f"reference frame {rec.reference_frame}")
 
 
 def _side(arg: str, out: Path, n: int, suffix: str) -> Path:
@@ -544,6 +675,12 @@ def _cmd_evaluate(args) -> int:
 
     from .evaluate import evaluate
 
+    _check_input(args.take)
+    if args.json:
+        _check_parent(args.json, "--json")
+    if args.png:
+        _check_parent(args.png, "--png")
+        _need("matplotlib", "--png")
     bank = _load_databank(args.databank or DEFAULT_DATABANK)
     opts = _take_options(args, calibrate=False)
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
@@ -622,11 +759,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="output format when --out is a folder")
     r.add_argument("--report", help="write the take report (JSON) here (with "
                    "--scheduler: next to each output)")
-    r.add_argument("--report-png", help="write a summary figure (PNG) here")
+    r.add_argument("--report-png", help="write a summary figure (PNG) here; needs matplotlib "
+                   "(pip install matplotlib, or the facemocap_jax[docs] extra)")
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="run one task per take on a Dask cluster: 'local' (worker "
                    "processes on this machine) or a scheduler address "
-                   "(tcp://host:8786); needs facemocap_jax[cluster]")
+                   "(tcp://host:8786); needs dask.distributed (the facemocap_jax[cluster] "
+                   "extra)")
     r.add_argument("--workers", type=int, default=None,
                    help="worker processes of --scheduler local (default: one per core)")
     r.set_defaults(func=_cmd_reconstruct)
@@ -643,7 +782,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="GA key")
     e.add_argument("--per-marker", action="store_true", help="also print the per-marker table")
     e.add_argument("--json", help="write the evaluation as JSON here")
-    e.add_argument("--png", help="write the per-marker figure here")
+    e.add_argument("--png", help="write the per-marker figure here; needs matplotlib (pip "
+                   "install matplotlib, or the facemocap_jax[docs] extra)")
     e.set_defaults(func=_cmd_evaluate)
 
     c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv, or "

@@ -79,6 +79,12 @@ def test_cli_scheduler_address_and_no_output(cluster, takes, bank, tmp_path, cap
     assert rc == 1
     assert "2 of 3 takes reconstructed" in cap.out and "FAILED" in cap.out
     assert "corrupt.c3d: error:" in cap.err
+    # a line as each take finishes (and when it starts, from the worker's event)
+    for name in ("take1.c3d", "take2.c3d"):
+        assert any(line.startswith(f"facemocap reconstruct: finished {name} (") and
+                   ": ok, 48 frames in " in line for line in cap.err.splitlines()), cap.err
+    assert "finished corrupt.c3d (" in cap.err and "FAILED" in cap.err
+    assert "facemocap reconstruct: started " in cap.err
     assert sorted(p.name for p in tmp_path.glob("*.glb")) == ["take1.glb", "take2.glb"]
     # out=None: the animations come back in the records (the workers' kernels are warm)
     recs = fm.reconstruct_many(takes[::2], bank, client=cluster.scheduler_address,
@@ -118,6 +124,17 @@ def test_reconstruct_many_checks_arguments_first(takes, bank, tmp_path):
         fm.reconstruct_many(takes, cal, reference_frame=0)
     with pytest.raises(ValueError, match="fmt"):
         fm.reconstruct_many(takes, bank, fmt="obj", **OPTIONS)
+    with pytest.raises(ValueError, match="log must be a callable"):
+        fm.reconstruct_many(takes, bank, log="stderr", **OPTIONS)
+    # output files are checked before any worker starts: suffix, folder
+    with pytest.raises(ValueError, match="out files must end in one of"):
+        fm.reconstruct_many(takes[:1], bank, out=tmp_path / "out.xyz", **OPTIONS)
+    with pytest.raises(ValueError, match="does not exist"):
+        fm.reconstruct_many(takes[:1], bank, out=tmp_path / "missing" / "o.glb", **OPTIONS)
+    with pytest.raises(ValueError, match="out files must end in one of"):
+        fm.reconstruct_many(takes, bank, out=[tmp_path / f"{i}.obj" for i in range(3)],
+                            **OPTIONS)
+    assert list(tmp_path.iterdir()) == []
     same = [takes[0], takes[0]]
     with pytest.raises(ValueError, match="share the file names"):
         fm.reconstruct_many(same, bank, out=tmp_path, **OPTIONS)

@@ -71,7 +71,12 @@ def test_reconstruct_command(tmp_path, take_csv, capsys):
     anim = fm.load_animation(out)
     err = np.linalg.norm(anim.frames() - np.asarray(st.dense), axis=-1)
     assert np.sqrt(np.mean(err**2)) < 0.05  # cm
-    assert "1 of 1 takes reconstructed" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "1 of 1 takes reconstructed" in out_text
+    # the summary names the solver, the bank, the scale and the reference frame
+    summary = next(line for line in out_text.splitlines() if line.startswith(f"{path}: solver"))
+    assert "solver LSQ(" in summary and "databank synthetic" in summary
+    assert "scale S = " in summary and summary.endswith(f"reference frame {st.reference_frame}")
     bank = fm.databank_from_synthetic(datasets.synthetic_face(),
                                       feature_names=mpeg4.DEFAULT_MARKERS)
     rec = fm.reconstruct(fm.load_marker_csv(path), bank, solver=fm.LSQ(), nose=mpeg4.NOSE_TIP,
@@ -83,6 +88,101 @@ def test_reconstruct_command(tmp_path, take_csv, capsys):
                  "convex"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "constraint" in err
+
+
+def test_convert_and_info_say_what_the_files_hold(tmp_path, take_csv, capsys):
+    """convert's status line in the output's own terms (virtual markers for a .c3d, curves for
+    a .csv, morph targets for a .glb); info on a .glb: frames, morph targets, rate, units."""
+    path, st = take_csv
+    anim_npz = tmp_path / "anim.npz"
+    assert main(["reconstruct", str(path), "-o", str(anim_npz), "--solver", "lsq",
+                 "--reference", str(st.reference_frame)]) == 0
+    anim = fm.load_animation(anim_npz)
+    capsys.readouterr()
+    n_markers = np.asarray(anim.solved_markers).shape[1]
+    want = {"a.c3d": f"{anim.n_frames} frames x {n_markers} virtual markers",
+            "a.csv": f"{anim.n_frames} frames x {anim.n_basis} coefficient curves",
+            "a.glb": f"{anim.n_frames} frames x {anim.n_vertices} vertices, {anim.n_basis} "
+                     "morph targets"}
+    for name, text in want.items():
+        assert main(["convert", str(anim_npz), str(tmp_path / name)]) == 0
+        line = capsys.readouterr().out.strip()
+        assert line.startswith(f"wrote {tmp_path / name}: {text}"), line
+    assert f"{anim.n_vertices} vertices" not in want["a.c3d"]
+    assert fm.load_c3d(tmp_path / "a.c3d").n_markers == n_markers
+    assert main(["info", str(tmp_path / "a.glb")]) == 0
+    line = capsys.readouterr().out.strip()
+    glb = fm.load_animation(tmp_path / "a.glb")
+    assert line.startswith(f"{tmp_path / 'a.glb'}: animation, {glb.n_frames} frames x "
+                           f"{glb.n_vertices} vertices, {glb.n_basis} morph targets"), line
+    assert f"{glb.rate:g} fps" in line and f"units {glb.units}" in line
+    # an unknown output suffix is refused before the animation is read
+    assert main(["convert", str(anim_npz), str(tmp_path / "a.xyz")]) == 2
+    assert "the output must end in one of" in capsys.readouterr().err
+
+
+def test_outputs_and_optional_dependencies_are_checked_before_any_work(tmp_path, take_csv,
+                                                                       monkeypatch, capsys):
+    """Every output path (suffix, folder), every take and the optional dependencies of
+    --report-png / --scheduler / evaluate --png: one line, exit 2, before the databank or the
+    calibration is even loaded, and nothing written."""
+    import facemocap_jax.cli as cli
+
+    def no_work(*a, **k):
+        raise AssertionError("the command started working before checking its arguments")
+
+    monkeypatch.setattr(cli, "_load_databank", no_work)
+    monkeypatch.setattr(cli, "_load_take", no_work)
+    take = str(take_csv[0])
+    missing = tmp_path / "missing"
+    cases = [
+        (["reconstruct", take, "-o", str(tmp_path / "out.xyz")], "--out must end in one of .glb"),
+        (["reconstruct", take, "-o", str(missing / "o.glb")], "the folder of"),
+        (["reconstruct", take, "-o", str(tmp_path / "o.glb"), "--report",
+          str(missing / "r.json")], "--report: the folder of"),
+        (["reconstruct", take, "-o", str(tmp_path / "o.glb"), "--report-png",
+          str(missing / "r.png")], "--report-png: the folder of"),
+        (["reconstruct", take, "-o", str(tmp_path / "o.glb"), "--report-png",
+          str(tmp_path / "r.txt")], "--report-png must be a .png file"),
+        (["reconstruct", str(tmp_path / "missing.c3d"), "-o", str(tmp_path / "o.glb")],
+         f"No such file or directory: {str(tmp_path / 'missing.c3d')!r}"),
+        (["reconstruct", take, str(tmp_path / "gone.csv"), "-o", str(tmp_path / "many")],
+         "No such file or directory"),
+        (["reconstruct", take, "-o", str(tmp_path / "o.glb"), "--calibration",
+          str(tmp_path / "nope.npz")], "No such file or directory"),
+        (["evaluate", take, "--json", str(missing / "ev.json")], "--json: the folder of"),
+    ]
+    for argv, want in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and want in err, (argv, err)
+    # the optional dependencies, as after a plain `pip install .`
+    import shutil
+
+    (tmp_path / "in").mkdir()
+    other = str(shutil.copy(take, tmp_path / "in" / "other.csv"))
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    cases = [
+        (["reconstruct", take, "-o", str(tmp_path / "o.glb"), "--report-png",
+          str(tmp_path / "r.png")], "--report-png needs matplotlib", "facemocap_jax[docs]"),
+        (["reconstruct", take, other, "-o", str(tmp_path / "many"), "--report-png", "x.png"],
+         "--report-png needs matplotlib", "pip install \"matplotlib\""),
+        (["reconstruct", take, "-o", str(tmp_path / "folder"), "--scheduler", "local"],
+         "--scheduler needs distributed", "facemocap_jax[cluster]"),
+        (["evaluate", take, "--png", str(tmp_path / "ev.png")], "--png needs matplotlib",
+         "facemocap_jax[docs]"),
+    ]
+    for argv, want, extra in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and want in err and extra in err, (argv, err)
+    assert [p.name for p in tmp_path.iterdir()] == ["in"]  # not even the output folders
+    # the extras are named in --help too
+    r = subprocess.run([sys.executable, "-m", "facemocap_jax.cli", "reconstruct", "--help"],
+                       capture_output=True, text=True, timeout=120)
+    helptext = " ".join(r.stdout.split())
+    assert "facemocap_jax[docs]" in helptext and "facemocap_jax[cluster]" in helptext
 
 
 def test_solver_options_build_the_solver_objects():
@@ -167,16 +267,25 @@ def test_console_script_entry_point():
 # the real command in subprocesses: one line and exit 2 for bad input, 130 on Ctrl-C
 
 
-def _cli(args, cwd):
-    """`python -m facemocap_jax.cli ARGS` in ``cwd``, importing this checkout's package."""
+#: First in every child: SIGINT raises KeyboardInterrupt again, as in a shell, even when this
+#: suite runs in a job that ignores SIGINT (SIG_IGN is inherited across exec, and Python then
+#: leaves it ignored). No preexec_fn: that would fork this multithreaded (JAX) process.
+_DEFAULT_SIGINT = "import signal\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+
+
+def _cli(args, cwd, *, hook: str | None = None):
+    """The CLI's main on ARGS in a fresh ``python`` in ``cwd``, importing this checkout's
+    package, SIGINT reset to KeyboardInterrupt (with ``hook``: that code runs before main)."""
     import os
     from pathlib import Path
 
     root = str(Path(fm.__file__).resolve().parent.parent)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
-    return subprocess.Popen([sys.executable, "-m", "facemocap_jax.cli", *args], cwd=cwd,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    code = (_DEFAULT_SIGINT + (hook or "") +
+            "\nimport sys\nfrom facemocap_jax.cli import main\nsys.exit(main())")
+    return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _refusing_folder(tmp_path):
@@ -221,6 +330,12 @@ def test_bad_input_in_subprocesses_is_one_line_exit_2(tmp_path, take_csv):
                                          "abc"], "--reference must be a frame index or 'auto'"),
         "--reference abc (reconstruct)": (["reconstruct", take, "--out", "o.glb",
                                            "--reference", "abc"], "--reference must be a frame"),
+        "a missing take (reconstruct)": (["reconstruct", "missing.c3d", "-o", "o.glb"],
+                                         "No such file or directory: 'missing.c3d'"),
+        "an unknown output suffix": (["reconstruct", take, "-o", "out.xyz"],
+                                     "--out must end in one of"),
+        "--report into a missing folder": (["reconstruct", take, "-o", "o.glb", "--report",
+                                            "nope/r.json"], "--report: the folder of"),
     }
     ro = _refusing_folder(tmp_path)
     if ro is not None:
@@ -238,29 +353,55 @@ def test_bad_input_in_subprocesses_is_one_line_exit_2(tmp_path, take_csv):
     assert list(folder.iterdir()) == []
 
 
-def test_sigint_during_a_long_write_exits_130_and_keeps_the_old_file(tmp_path):
+#: Run before the CLI in the child: the dense npz write announces itself on stdout once its
+#: temporary file exists, then waits (interruptibly) for the test's SIGINT, so that the signal
+#: lands in the middle of the write however loaded the machine is.
+_SLOW_DENSE_WRITE = """
+import sys, time
+from facemocap_jax.io import _animation
+
+_write = _animation._npz_dense
+
+def _slow(*args, **kwargs):
+    print("writing", flush=True)
+    time.sleep(120)
+    return _write(*args, **kwargs)
+
+_animation._npz_dense = _slow
+"""
+
+
+@pytest.mark.parametrize("parent_ignores_sigint", [False, True])
+def test_sigint_during_a_long_write_exits_130_and_keeps_the_old_file(tmp_path,
+                                                                     parent_ignores_sigint):
     """Ctrl-C while `facemocap convert` streams a dense npz: exit 130, one line, the previous
-    file byte for byte, no temporary file."""
+    file byte for byte, no temporary file; also when the suite itself was started with SIGINT
+    ignored (a background job), which children inherit."""
     import os
     import signal
-    import time
 
     rng = np.random.default_rng(0)
-    v = rng.normal(size=(5000, 3)).astype(np.float32)
-    f = np.stack([np.arange(4998), np.arange(1, 4999), np.arange(2, 5000)], 1)
-    anim = fm.Animation(v, f, rng.normal(size=(4, 5000, 3)).astype(np.float32),
-                        rng.normal(size=(2000, 4)).astype(np.float32), 30.0)  # 120 MB dense
+    v = rng.normal(size=(500, 3)).astype(np.float32)
+    f = np.stack([np.arange(498), np.arange(1, 499), np.arange(2, 500)], 1)
+    anim = fm.Animation(v, f, rng.normal(size=(4, 500, 3)).astype(np.float32),
+                        rng.normal(size=(200, 4)).astype(np.float32), 30.0)
     fm.save_animation(anim, tmp_path / "linear.npz")
     old = b"the previous file"
     (tmp_path / "dense.npz").write_bytes(old)
-    proc = _cli(["convert", "linear.npz", "dense.npz", "--dense"], tmp_path)
-    t0 = time.monotonic()
-    while not any(p.name.startswith(".dense.npz.") for p in tmp_path.iterdir()):
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() - t0 < 120
-        time.sleep(0.002)
-    os.kill(proc.pid, signal.SIGINT)  # the temp file exists: the write is under way
-    out, err = proc.communicate(timeout=120)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if parent_ignores_sigint else None
+    try:
+        proc = _cli(["convert", "linear.npz", "dense.npz", "--dense"], tmp_path,
+                    hook=_SLOW_DENSE_WRITE)
+    finally:
+        if parent_ignores_sigint:
+            signal.signal(signal.SIGINT, previous)
+    try:
+        assert proc.stdout.readline() == "writing\n", proc.communicate()
+        assert any(p.name.startswith(".dense.npz.") for p in tmp_path.iterdir())
+        os.kill(proc.pid, signal.SIGINT)  # the temp file exists: the write is under way
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
     assert proc.returncode == 130, (out, err)
     assert err == "facemocap convert: interrupted\n" and "wrote" not in out
     assert (tmp_path / "dense.npz").read_bytes() == old
