@@ -6,14 +6,29 @@ checked (its size, or a format's own check) and then moved onto the destination 
 ``os.replace``; on any error, KeyboardInterrupt or SIGTERM the temporary files are removed and
 the destinations are unchanged. :func:`_atomic_write_files` writes bytes or sequences of parts
 (:class:`LazyPart` made only when written) that way.
+
+Temporary files are named ``.<name>.<pid>.<8 random>.tmp<suffix>`` next to the destination
+``<name>``. A process killed by SIGKILL leaves its temp file behind: the next write to that
+destination removes such files whose writer process is gone (no live pid on this machine, and
+untouched for :data:`_STALE_DEAD_S` seconds), and files of the pid-less pattern of earlier
+versions untouched for :data:`_STALE_LEGACY_S` seconds; a live writer's file is never removed.
+
+Several destinations (a .gltf and its .bin) are replaced one after the other; before that, every
+existing destination but the last is hard-linked to a temp name, so that when a later rename
+fails (or SIGTERM arrives) the ones already replaced are put back: the pair stays the old pair.
+A process killed between the renames leaves a new .bin beside the old .gltf, which the glTF
+reader detects (the .gltf records the length and SHA-256 of its .bin).
 """
 
 from __future__ import annotations
 
 import os
+import re
+import secrets
 import signal
 import tempfile
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
@@ -106,6 +121,112 @@ def _check_size(tmp: str, path: Path, expected: int) -> None:
                       f"expected {expected} (disk full?); the destination is unchanged")
 
 
+_STALE_DEAD_S = 60.0  # a dead writer's temp file untouched this long is removed
+_STALE_LEGACY_S = 3600.0  # a temp file without a pid (earlier versions) untouched this long
+_RESCAN_S = 600.0  # a folder's listing is reused this long (an OBJ sequence writes many files)
+_scans: dict[str, tuple[float, list[str]]] = {}
+_scans_lock = threading.Lock()
+
+
+def _tmp_prefix(path: Path) -> str:
+    return f".{path.name}.{os.getpid()}."
+
+
+def _tmp_suffix(path: Path) -> str:
+    return ".tmp" + path.suffix
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return True  # not a pid we wrote: keep the file
+    if pid == os.getpid():
+        return True  # this process (another thread may be writing)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError, OverflowError):
+        return True  # exists (another user), or cannot tell: keep it
+    return True
+
+
+def _hidden_temps(folder: str) -> list[str]:
+    """The names in ``folder`` that may be temp files (hidden, containing ``.tmp``); the listing
+    is cached for :data:`_RESCAN_S` seconds per folder (stale files only come from dead
+    processes, so a fresh listing per write is not needed)."""
+    key = os.path.abspath(folder)
+    now = time.monotonic()
+    with _scans_lock:
+        hit = _scans.get(key)
+        if hit is not None and now - hit[0] < _RESCAN_S:
+            return hit[1]
+    with os.scandir(folder) as it:
+        names = [e.name for e in it if e.name.startswith(".") and ".tmp" in e.name]
+    with _scans_lock:
+        if len(_scans) > 256:
+            _scans.clear()
+        _scans[key] = (now, names)
+    return names
+
+
+def _remove_stale_temps(path: Path) -> list[str]:
+    """Remove the temp files a dead writer left for ``path`` (see the module docstring); best
+    effort, never raises. Returns the names removed."""
+    removed: list[str] = []
+    try:
+        folder = str(path.parent) if str(path.parent) else "."
+        name, suffix = re.escape(path.name), re.escape(_tmp_suffix(path))
+        ours = re.compile(rf"\.{name}\.(\d+)\.[a-z0-9_]{{8}}{suffix}")
+        legacy = re.compile(rf"\.{name}\.[a-z0-9_]{{8}}{suffix}")
+        candidates = _hidden_temps(folder)
+        now = time.time()
+        for cand in candidates:
+            m = ours.fullmatch(cand)
+            if m is None and legacy.fullmatch(cand) is None:
+                continue
+            full = os.path.join(folder, cand)
+            try:
+                st = os.lstat(full)
+            except FileNotFoundError:
+                continue
+            age = now - st.st_mtime
+            if m is not None:
+                stale = age >= _STALE_DEAD_S and not _pid_alive(int(m.group(1)))
+            else:
+                stale = age >= _STALE_LEGACY_S
+            if stale:
+                try:
+                    os.unlink(full)
+                    removed.append(cand)
+                except OSError:
+                    pass
+        if removed:
+            with _scans_lock:
+                hit = _scans.get(os.path.abspath(folder))
+                if hit is not None:
+                    _scans[os.path.abspath(folder)] = (hit[0], [c for c in hit[1]
+                                                               if c not in removed])
+    except (OSError, ValueError):
+        pass
+    return removed
+
+
+def _backup(path: Path) -> str | None:
+    """A hard link to the existing ``path`` under a temp name (None: no file, or no links)."""
+    folder = str(path.parent) if str(path.parent) else "."
+    for _ in range(8):
+        bak = os.path.join(folder, f"{_tmp_prefix(path)}{secrets.token_hex(4)}"
+                           f"{_tmp_suffix(path)}")
+        try:
+            os.link(path, bak, follow_symlinks=False)
+            return bak
+        except FileExistsError:
+            continue
+        except (OSError, NotImplementedError):
+            return None
+    return None
+
+
 @contextmanager
 def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None] | None]
                     ) -> Iterator[list[str]]:
@@ -118,13 +239,15 @@ def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None
     to the handler that was installed before (by default it ends the process).
     """
     tmps: list[str] = []
+    backups: list[str] = []
     try:
         with _term_guard():
             for path in paths:
+                _remove_stale_temps(path)
                 folder = str(path.parent) if str(path.parent) else "."
                 try:
-                    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.",
-                                               suffix=".tmp" + path.suffix)
+                    fd, tmp = tempfile.mkstemp(dir=folder, prefix=_tmp_prefix(path),
+                                               suffix=_tmp_suffix(path))
                 except OSError as err:  # read-only folder, ...: name the destination
                     raise type(err)(err.errno, f"cannot write {str(path)!r}: cannot create a "
                                     f"file in the folder {folder!r} ({err.strerror})") from None
@@ -146,10 +269,9 @@ def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None
             mode = 0o666 & ~_umask()
             for tmp in tmps:
                 os.chmod(tmp, mode)
-            for tmp, path in zip(tmps, paths):
-                os.replace(tmp, path)
+            _replace_all(tmps, paths, backups)
     except BaseException as err:
-        for tmp in tmps:
+        for tmp in tmps + backups:
             try:
                 os.unlink(tmp)
             except FileNotFoundError:
@@ -159,6 +281,45 @@ def _atomic_targets(paths: Sequence[Path], verify: Sequence[Callable[[str], None
             raise InterruptedError(f"writing {str(paths[0])!r} was interrupted by signal "
                                    f"{err.signum}; the destination is unchanged") from None
         raise
+
+
+def _replace_all(tmps: list[str], paths: Sequence[Path], backups: list[str]) -> None:
+    """``os.replace`` each temp file onto its path; if one fails (or SIGTERM arrives), put the
+    paths already replaced back (from hard-link backups made first) and raise."""
+    saved: list[str | None] = []
+    if len(paths) > 1:
+        for path in paths[:-1]:
+            bak = _backup(path) if os.path.lexists(path) else None
+            saved.append(bak)
+            if bak is not None:
+                backups.append(bak)
+    done = 0
+    try:
+        for tmp, path in zip(tmps, paths):
+            os.replace(tmp, path)
+            done += 1
+    except BaseException as err:
+        restored = True
+        for i in range(done):
+            try:
+                if saved[i] is not None:
+                    os.replace(saved[i], paths[i])
+                else:
+                    os.unlink(paths[i])
+            except OSError:
+                restored = False
+        if isinstance(err, OSError) and done:
+            state = ("the files already replaced were restored" if restored else
+                     "the files already replaced could not all be restored")
+            raise OSError(err.errno, f"replacing {', '.join(repr(str(p)) for p in paths)} "
+                          f"failed at {str(paths[done])!r} ({err.strerror or err}); "
+                          f"{state}") from None
+        raise
+    for bak in backups:
+        try:
+            os.unlink(bak)
+        except OSError:
+            pass
 
 
 @contextmanager

@@ -16,11 +16,19 @@ Layout written (one binary buffer):
   invalid frames and the library version, so :func:`read_gltf` restores the animation.
 
 glTF's unit is the metre: positions are scaled from the animation's ``units``.
+
+A ``.gltf`` records the SHA-256 of its ``.bin`` (``buffers[0].extras.facemocap_bin_sha256``,
+computed while the .bin is written) and the reader checks it and ``byteLength``: a .bin from
+another write beside the .gltf (a pair half replaced) is an error naming both files, never an
+animation read silently wrong. The reader checks every accessor and buffer view against the
+bytes present before it allocates anything (memory bounded by the file's size).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import struct
 from functools import partial
 from pathlib import Path
@@ -257,8 +265,40 @@ def write_gltf(anim: Animation, path: Path, write_files, *, markers: bool = True
         return
     bin_path = path.with_suffix(".bin")
     doc["buffers"][0]["uri"] = bin_path.name
-    write_files([(bin_path, data),
-                 (path, json.dumps(doc, indent=1).encode("utf-8"))])
+    bin_parts, gltf_part = _hashed_pair(doc, data)
+    write_files([(bin_path, bin_parts), (path, [gltf_part])])
+
+
+_HASH_KEY = "facemocap_bin_sha256"
+_PLACEHOLDER = "facemocap-bin-sha256-placeholder".ljust(64, "_")
+
+
+def _hashed_pair(doc: dict, data: list) -> tuple[list, LazyPart]:
+    """The .bin's parts, wrapped to feed a SHA-256 as they are written, and the .gltf as a
+    :class:`LazyPart` made after them (its JSON holds that hash: same length as the
+    placeholder it was sized with)."""
+    h = hashlib.sha256()
+    made = [0]
+
+    def make(part):
+        d = _part_data(part)
+        h.update(memoryview(np.ascontiguousarray(d) if isinstance(d, np.ndarray) else d)
+                 .cast("B"))
+        made[0] += 1
+        return d
+
+    parts = [LazyPart(_part_size(p), partial(make, p)) for p in data]
+    doc["buffers"][0]["extras"] = {_HASH_KEY: _PLACEHOLDER}
+    js = json.dumps(doc, indent=1).encode("utf-8")
+    if js.count(_PLACEHOLDER.encode()) != 1:
+        raise RuntimeError("the glTF JSON holds the .bin hash placeholder more than once")
+
+    def gltf():
+        if made[0] != len(parts):
+            raise RuntimeError("the .bin must be written before its .gltf (its hash is in it)")
+        return js.replace(_PLACEHOLDER.encode(), h.hexdigest().encode())
+
+    return parts, LazyPart(len(js), gltf)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -293,23 +333,109 @@ def _parse(path: Path, error) -> tuple[dict, bytes]:
             bin_path = path.parent / uri
             if "/" in uri or "\\" in uri or not bin_path.is_file():
                 raise error(f"{str(path)!r}: its buffer {uri!r} is not a file next to it")
-            data = bin_path.read_bytes()
+            data = _read_bin(path, bin_path, doc["buffers"][0], error)
     return doc, data
+
+
+def _read_bin(path: Path, bin_path: Path, buf: dict, error) -> bytes:
+    """The external buffer of ``path``, checked against the length (and, for the files this
+    library writes, the SHA-256) the .gltf records, before and after reading it."""
+    n = buf.get("byteLength")
+    if not _is_int(n) or n < 1:
+        raise error(f"{str(path)!r}: buffers[0].byteLength is {n!r}, expected a positive "
+                    f"integer")
+    size = os.path.getsize(bin_path)
+    if not n <= size <= n + 3:
+        raise error(f"{str(path)!r} and {str(bin_path)!r} do not belong together: the .gltf "
+                    f"says its buffer holds {n} bytes, {bin_path.name!r} has {size} (a pair "
+                    f"half replaced? save the animation again)")
+    data = bin_path.read_bytes()
+    extras = buf.get("extras")
+    want = extras.get(_HASH_KEY) if isinstance(extras, dict) else None
+    if want is not None:
+        got = hashlib.sha256(data).hexdigest()
+        if got != want:
+            raise error(f"{str(path)!r} and {str(bin_path)!r} do not belong together: the "
+                        f".gltf was written with a .bin of SHA-256 {str(want)[:16]}..., "
+                        f"{bin_path.name!r} has {got[:16]}... (a pair half replaced? save "
+                        f"the animation again)")
+    return data
 
 
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 _DTYPE = {5126: np.float32, 5125: np.uint32, 5123: np.uint16, 5121: np.uint8}
 
 
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+class _Bad(Exception):
+    """An accessor or buffer view that does not fit the bytes present (becomes ``error``)."""
+
+
+def _int(obj: dict, key: str, what: str, default=None, *, low: int = 0) -> int:
+    x = obj.get(key, default)
+    if not _is_int(x) or x < low:
+        raise _Bad(f"{what}.{key} is {x!r}, expected an integer >= {low}")
+    return x
+
+
+def _check_buffer(doc: dict, data: bytes) -> None:
+    """buffers[0].byteLength against the bytes present (a GLB's BIN chunk may be padded by up
+    to 3 bytes)."""
+    bufs = doc.get("buffers")
+    if not isinstance(bufs, list) or not bufs or not isinstance(bufs[0], dict):
+        raise _Bad("the file has no buffers")
+    n = _int(bufs[0], "byteLength", "buffers[0]", low=1)
+    if not n <= len(data) <= n + 3:
+        raise _Bad(f"buffers[0].byteLength is {n}, but {len(data)} bytes of buffer data are "
+                   f"present")
+
+
 def _accessor(doc: dict, data: bytes, i: int) -> np.ndarray:
-    a = doc["accessors"][i]
-    bv = doc["bufferViews"][a["bufferView"]]
-    dt = np.dtype(_DTYPE[a["componentType"]])
-    n = _NCOMP[a["type"]]
-    start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
-    stride = bv.get("byteStride", n * dt.itemsize)
-    count = a["count"]
-    if stride == n * dt.itemsize:
+    """Accessor ``i`` as an array, after checking its count, type, component type and buffer
+    view (offset, length, stride) against the bytes present (``_Bad`` otherwise): no
+    allocation larger than the data it is read from."""
+    accs, views = doc.get("accessors"), doc.get("bufferViews")
+    if not _is_int(i) or not isinstance(accs, list) or not 0 <= i < len(accs) \
+            or not isinstance(accs[i], dict):
+        raise _Bad(f"accessor {i!r} does not exist")
+    a, what = accs[i], f"accessor {i}"
+    if a.get("sparse") is not None or a.get("bufferView") is None:
+        raise _Bad(f"{what} is sparse or has no bufferView (not supported)")
+    k = a["bufferView"]
+    if not _is_int(k) or not isinstance(views, list) or not 0 <= k < len(views) \
+            or not isinstance(views[k], dict):
+        raise _Bad(f"{what}: its bufferView {k!r} does not exist")
+    bv, vwhat = views[k], f"bufferView {k} (of accessor {i})"
+    if bv.get("buffer", 0) != 0:
+        raise _Bad(f"{vwhat}: buffer {bv.get('buffer')!r}, only buffer 0 is supported")
+    ctype, kind = a.get("componentType"), a.get("type")
+    if not _is_int(ctype) or ctype not in _DTYPE:
+        raise _Bad(f"{what}.componentType is {ctype!r}, expected one of {sorted(_DTYPE)}")
+    if not isinstance(kind, str) or kind not in _NCOMP:
+        raise _Bad(f"{what}.type is {kind!r}, expected one of {sorted(_NCOMP)}")
+    dt = np.dtype(_DTYPE[ctype])
+    n = _NCOMP[kind]
+    elem = n * dt.itemsize
+    count = _int(a, "count", what, low=1)
+    v_off = _int(bv, "byteOffset", vwhat, 0)
+    v_len = _int(bv, "byteLength", vwhat, low=1)
+    a_off = _int(a, "byteOffset", what, 0)
+    if v_off + v_len > len(data):
+        raise _Bad(f"{vwhat}: byteOffset {v_off} + byteLength {v_len} = {v_off + v_len} > "
+                   f"the {len(data)} bytes of the buffer")
+    stride = bv.get("byteStride", elem)
+    if not _is_int(stride) or not elem <= stride <= max(252, elem):
+        raise _Bad(f"{vwhat}.byteStride is {stride!r}, expected an integer from {elem} (the "
+                   f"{kind} of {dt.name} of {what}) to 252")
+    span = (count - 1) * stride + elem
+    if a_off + span > v_len:
+        raise _Bad(f"{what}: {count} x {kind} {dt.name} (stride {stride}) from byteOffset "
+                   f"{a_off} need {a_off + span} bytes, its {vwhat} has {v_len}")
+    start = v_off + a_off
+    if stride == elem:
         out = np.frombuffer(data, dt, count * n, start)
     else:
         rows = np.frombuffer(data, np.uint8, (count - 1) * stride + n * dt.itemsize, start)
@@ -323,6 +449,7 @@ def read_gltf(path: Path, error) -> Animation:
     first mesh has morph targets and whose first animation drives their weights)."""
     try:
         doc, data = _parse(path, error)
+        _check_buffer(doc, data)
         mesh = doc["meshes"][0]
         prim = mesh["primitives"][0]
         info = doc.get("scenes", [{}])[doc.get("scene", 0)].get("extras", {}).get("facemocap", {})
@@ -365,6 +492,10 @@ def read_gltf(path: Path, error) -> Animation:
             for pre, tr in tracks.items():
                 if not tr:
                     continue
+                need = len(times) * len(mnames) * 24  # float64; each track is float32 data
+                if need > 2 * len(data) + 2**20:
+                    raise _Bad(f"{len(mnames)} marker names x {len(times)} frames need "
+                               f"{need} bytes, more than the {len(data)} bytes of tracks")
                 arr = np.full((len(times), len(mnames), 3), np.nan)
                 for m, mk in enumerate(mnames):
                     if "translation" not in tr.get(mk, {}):
@@ -386,8 +517,10 @@ def read_gltf(path: Path, error) -> Animation:
                          else None, units=units if units in _TO_METRES else "m")
     except error:
         raise
+    except _Bad as err:
+        raise error(f"{str(path)!r} is not a valid glTF file: {err}") from None
     except (KeyError, IndexError, StopIteration, ValueError, TypeError, json.JSONDecodeError,
-            struct.error) as err:
+            struct.error, AttributeError, MemoryError) as err:
         raise error(f"{str(path)!r} is not a glTF animation this library can read "
                     f"(a mesh with morph targets and a weights animation): "
                     f"{type(err).__name__}: {err}") from None
