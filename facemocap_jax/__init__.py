@@ -74,7 +74,10 @@ from .markers import RigidFit as RigidFit
 from .markers import fit_rigid as fit_rigid
 from .markers import normalize_markers as normalize_markers
 from .markers import scale_factor as scale_factor
-from .markers import select_reference_frame as select_reference_frame
+
+# neutral
+from .neutral import select_neutral_frame as select_neutral_frame
+from .neutral import select_reference_frame as select_reference_frame
 
 # parameterize
 from .parameterize import ParameterizeResult as ParameterizeResult
@@ -163,7 +166,7 @@ __all__ = [
     "C3DFormatError", "Animation", "load_mesh", "save_mesh", "save_animation", "load_animation",
     "save_obj_sequence", "load_c3d", "save_c3d", "load_trc", "save_trc", "load_marker_csv",
     "save_marker_csv", "load_markers", "save_markers", "NormalizedTake", "RigidFit",
-    "normalize_markers", "select_reference_frame", "fit_rigid", "scale_factor", "RBFWarp",
+    "normalize_markers", "select_reference_frame", "select_neutral_frame", "fit_rigid", "scale_factor", "RBFWarp",
     "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS", "LoopOperator",
     "loop_subdivision_operator", "loop_subdivide", "apply_loop_operator",
     "loop_reference_permutation", "CylIndex", "ProjectionInfo", "cylindrical_index",

@@ -195,7 +195,8 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
         reference's); default None: the rigid markers' least-squares translation (better for
         takes whose nose tip moves).
     reference_frame : int or "auto"
-        The neutral frame; ``"auto"`` picks it (:func:`~facemocap_jax.select_reference_frame`).
+        The neutral frame; ``"auto"`` picks the frame that best fits the databank's neutral
+        when it clearly beats the take's rest pose (:func:`~facemocap_jax.select_neutral_frame`).
     scale_pairs : sequence of (name, name), optional
         Marker pairs of eq. 1 (default :data:`mpeg4.SCALE_PAIRS`; AnimFace:
         ``fm.ANIMFACE_SCALE_PAIRS``).

@@ -188,7 +188,8 @@ def _is_calibration(path) -> bool:
 
 def _cmd_normalize(args) -> int:
     from .io import load_markers, save_markers
-    from .markers import normalize_markers, select_reference_frame
+    from .markers import normalize_markers
+    from .neutral import select_reference_frame
     from .types import MarkerTake
 
     _file_out(args.out, "--out", ".c3d, .trc or .csv")

@@ -39,6 +39,7 @@ from . import mpeg4
 from ._files import _atomic_target, _write_path
 from ._validate import check_known, check_option, check_positive
 from .features import MarkerMap, feature_points
+from .neutral import select_neutral_frame
 from .rbf import rbf_apply, rbf_deform, rbf_fit
 from .solvers import GA, LSQ, Hybrid, Solver, check_solver, fit_markers
 from .solvers.hybrid import HybridState, deal_folds
@@ -332,7 +333,6 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
         Tables (:meth:`~Evaluation.table`), JSON (:meth:`~Evaluation.save_json`), figure
         (:meth:`~Evaluation.plot`).
     """
-    from .markers import select_reference_frame
 
     t_start = time.perf_counter()
     if not isinstance(take, MarkerTake):
@@ -365,13 +365,13 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
             if isinstance(solver, GA) and key is None and solver.key is None:
                 raise ValueError(f"key must be a jax PRNG key: method {name!r} is a GA without "
                                  "a key of its own")
-    if reference_frame == "auto":
-        reference_frame = select_reference_frame(take, rigid=rigid)
+    fp = feature_points(databank, marker_map)
+    fp = fp._replace(neutral=np.asarray(fp.neutral), deltas=np.asarray(fp.deltas))
+    if reference_frame == "auto":  # the rule of fm.calibrate, on the whole take
+        reference_frame = select_neutral_frame(take, fp.neutral, fp.names, rigid=rigid)
     ref = int(reference_frame)
     frames = np.arange(ref % step, take.n_frames, step)
     sub = MarkerTake(take.positions[frames], take.names, take.rate / step)
-    fp = feature_points(databank, marker_map)
-    fp = fp._replace(neutral=np.asarray(fp.neutral), deltas=np.asarray(fp.deltas))
     al, tg = align_take(sub, fp, rigid=rigid, nose=nose, reference_frame=ref // step,
                         scale_pairs=scale_pairs)
     names = fp.names

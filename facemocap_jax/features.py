@@ -306,7 +306,7 @@ def marker_map(neutral, databank: Databank | Mesh, *, anchors: Mapping[str, int]
             raise ValueError("names must be None when neutral is a MarkerTake (it has names)")
         names = neutral.names
         if reference_frame == "auto":
-            from .markers import select_reference_frame
+            from .neutral import select_reference_frame
 
             reference_frame = select_reference_frame(neutral, rigid=rigid)
         if isinstance(reference_frame, bool) or not isinstance(reference_frame,

@@ -31,8 +31,8 @@ from .markers import (
     fit_rigid,
     normalize_markers,
     scale_factor,
-    select_neutral_frame,
 )
+from .neutral import select_neutral_frame
 from .types import MarkerTake
 
 __all__ = ["Alignment", "Targets", "align_take", "take_targets", "align_to_databank"]
@@ -238,7 +238,7 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     rigid, nose, reference_frame, scale, scale_pairs, align, max_gap
         As in :func:`~facemocap_jax.calibrate`. ``reference_frame="auto"``: the frame that best
         fits the databank's neutral (``features.neutral``) after a similarity, unless it does
-        not beat the rest-pose frame by the margin (:func:`~facemocap_jax.markers.select_neutral_frame`).
+        not beat the rest-pose frame by the margin (:func:`~facemocap_jax.select_neutral_frame`).
     progress : object with ``update(n)``, optional
         Advanced over the normalized frames.
 

@@ -10,7 +10,7 @@ import pytest
 import facemocap_jax as fm
 
 STAGES = ("types", "io", "markers", "rbf", "subdivision", "projection", "parameterize", "blending",
-          "retarget", "pipeline", "report", "viewer", "batch", "databank", "features", "solvers",
+          "retarget", "pipeline", "report", "viewer", "batch", "databank", "features", "solvers", "neutral",
           "targets", "calibration", "evaluate")
 
 

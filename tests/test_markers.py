@@ -519,7 +519,7 @@ def test_head_pose_interpolated_across_short_gaps():
 
 
 def test_select_neutral_frame_finds_a_short_neutral_at_the_start():
-    from facemocap_jax.markers import select_neutral_frame
+    from facemocap_jax.neutral import select_neutral_frame
 
     # Frame 0 is the true neutral, then the performance ramps up within 0.2 s: the rest-pose
     # rule (median of the first 1.5 s) lands on an expressive frame; the databank rule does not.
