@@ -730,7 +730,8 @@ def test_sigterm_in_process_removes_temp_and_calls_previous_handler(tmp_path, mo
 
 
 _SLOW_WRITER = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # even if the parent ignores SIGINT
 import numpy as np
 import facemocap_jax as fm
 from facemocap_jax import _files as fio_files
