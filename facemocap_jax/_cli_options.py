@@ -1,0 +1,209 @@
+"""The command line's shared pieces (private): the take/calibration options every solving
+command takes (``--databank``, ``--marker-map``, ``--rigid``, ``--solver``...), and the checks of
+inputs, outputs and optional dependencies that run before any work."""
+
+from __future__ import annotations
+
+import errno
+import importlib
+import os
+from pathlib import Path
+
+
+def _check_input(path: str) -> None:
+    """A take / input file must exist (one line, exit 2, before any work)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{path!r} is a folder; give the files in it")
+    if not p.exists():
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", str(path))
+
+
+def _check_parent(path, name: str) -> None:
+    """The folder of an output file must exist and be writable (checked before any work)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{name} names the folder {str(path)!r}; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{name}: the folder of {str(path)!r} does not exist: {str(parent)!r} "
+                         "(create it first)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write {str(path)!r}: the folder {str(parent)!r} is not "
+                         "writable")
+
+
+def _check_folder(path: Path, name: str) -> None:
+    """An output folder: it exists, or the nearest existing folder above it is writable (it is
+    created, with its parents)."""
+    q = path
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    if not q.is_dir():
+        raise ValueError(f"{name}: cannot create the folder {str(path)!r}: {str(q)!r} is a file")
+    if not os.access(q, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write into {str(path)!r}: the folder {str(q)!r} is not "
+                         "writable")
+
+
+#: Optional dependencies of some options: module -> (what to install, pip extra).
+_OPTIONAL = {"matplotlib": ("matplotlib", "docs"), "distributed": ("dask[distributed]", "cluster")}
+
+
+def _need(module: str, option: str) -> None:
+    """One line (exit 2) before any work when OPTION's optional dependency is missing."""
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        pkg, extra = _OPTIONAL[module]
+        raise ValueError(f"{option} needs {module}, which is not installed: pip install "
+                         f"\"{pkg}\" (or pip install \"facemocap_jax[{extra}]\")") from None
+
+
+def _file_out(path: str, name: str, kinds: str) -> None:
+    if Path(path).is_dir():
+        raise ValueError(f"{name} names the folder {path!r}; give a file name ({kinds})")
+
+
+def _load_databank(spec: str):
+    from . import mpeg4
+    from .databank import databank_from_ict, databank_from_synthetic
+
+    if spec == "synthetic":
+        from . import datasets
+
+        return databank_from_synthetic(datasets.synthetic_face(), feature_names=mpeg4.DEFAULT_MARKERS)
+    if spec.startswith("ict:"):
+        rest = spec[4:]
+        path, _, bank = rest.partition("#")
+        return databank_from_ict(path or None, bank=bank or "shapes53")  # the docs' bank
+    raise ValueError(f"--databank must be 'synthetic', 'ict:PATH[#paper25|#shapes53]', got {spec!r}")
+
+
+def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
+            generations: int | None = None):
+    """The registered solver ``--solver`` (``fm.SOLVERS``), with the options it has as settings:
+    ``--constraint`` (the solver's own default if None), ``--seed`` for a ``key``,
+    ``--generations``."""
+    import dataclasses
+
+    import jax
+
+    from .solvers import SOLVERS
+
+    if name not in SOLVERS:
+        raise ValueError(f"--solver must be one of {', '.join(SOLVERS)}, got {name!r}")
+    cls = SOLVERS[name]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kw = {}
+    for opt, flag, value in (("constraint", "--constraint", constraint),
+                             ("generations", "--generations", generations)):
+        if value is None:
+            continue
+        if opt not in fields:
+            raise ValueError(f"{flag} is not a setting of --solver {name}")
+        kw[opt] = value
+    if "key" in fields:
+        kw["key"] = jax.random.key(seed)
+    return cls(**kw)
+
+
+def _solver_names():
+    from .solvers import SOLVERS
+
+    return SOLVERS
+
+
+#: Options that make a calibration (``facemocap calibrate``; ``reconstruct --databank``):
+#: argparse destination -> the option's spelling.
+_CALIBRATE_OPTIONS = {"databank": "--databank", "marker_map": "--marker-map", "rigid": "--rigid",
+                      "nose": "--nose", "solver": "--solver", "constraint": "--constraint",
+                      "seed": "--seed", "generations": "--generations",
+                      "reference": "--reference", "scale_pairs": "--scale-pairs",
+                      "performer": "--performer"}
+
+
+def _add_take_options(s, *, calibrate: bool = True) -> None:
+    """The options that turn a take and a databank into targets (and, with ``calibrate``, a
+    solver): shared by calibrate, reconstruct and evaluate. Defaults are None here so that
+    reconstruct can tell what was given; :func:`_take_options` fills them in."""
+    s.add_argument("--databank", default=None,
+                   help="'synthetic' (default: the embedded face) or "
+                   "'ict:PATH[#shapes53|#paper25]' (default #shapes53, the docs' bank, which the default "
+                   "solver's box constraint is for)")
+    s.add_argument("--marker-map", choices=("none", "animface"), default=None,
+                   help="feature points: the databank's own (MPEG-4 names), or the shipped "
+                   "AnimFace -> ICT map (all 41 AnimFace markers; --rigid then defaults to "
+                   "ForeHead_L ForeHead_R NoseTop, --scale-pairs to animface)")
+    s.add_argument("--rename", choices=("none", "animface"), default="none",
+                   help="rename AnimFace markers to MPEG-4 (without --marker-map); the --rigid "
+                   "and --nose markers are kept under their own names")
+    s.add_argument("--rigid", nargs="+", default=None,
+                   help="three or more rigid head markers (default the MPEG-4 head jig "
+                   "jig_top jig_left jig_right)")
+    s.add_argument("--nose", default=None,
+                   help="the paper's nose-tip translation rule with this marker (default: the "
+                   "rigid markers' least-squares translation)")
+    s.add_argument("--reference", default=None, help="reference (neutral) frame index or "
+                   "'auto' (default: picked from the data)")
+    s.add_argument("--scale-pairs", choices=("mpeg4", "animface"), default=None,
+                   help="marker pairs of the scale S (default animface with --marker-map "
+                   "animface, else mpeg4)")
+    if calibrate:
+        s.add_argument("--solver", choices=tuple(_solver_names()), default=None,
+                       help="hybrid (default, see docs/evaluation.md), ga (the paper) or lsq")
+        s.add_argument("--constraint", choices=("convex", "box", "none", "nonneg"),
+                       default=None, help="weight constraint (default per solver: hybrid box, "
+                       "lsq and ga convex)")
+        s.add_argument("--generations", type=int, default=None, help="GA generations (70)")
+        s.add_argument("--seed", type=int, default=None, help="GA key (default 0)")
+        s.add_argument("--performer", help="performer's neutral mesh (databank topology)")
+
+
+def _take_options(args, *, calibrate: bool = True) -> dict:
+    """The keyword options of fm.calibrate / reconstruct / evaluate from the parsed options."""
+    from . import mpeg4
+    from .features import ANIMFACE_SCALE_PAIRS, animface_ict_map
+
+    animface = args.marker_map == "animface"
+    if animface and args.rename == "animface":
+        raise ValueError("--marker-map animface takes the AnimFace names as they are; leave "
+                         "out --rename animface")
+    ref = args.reference or "auto"
+    pairs = args.scale_pairs or ("animface" if animface else "mpeg4")
+    opts = {"marker_map": animface_ict_map() if animface else None,
+            "rigid": tuple(args.rigid) if args.rigid else
+            (mpeg4.ANIMFACE_RIGID if animface else tuple(mpeg4.HEAD_MARKERS)),
+            "nose": args.nose,
+            "reference_frame": ref if ref == "auto" else _int_arg(ref, "--reference"),
+            "scale_pairs": ANIMFACE_SCALE_PAIRS if pairs == "animface" else None}
+    if calibrate:
+        from .io import load_mesh
+
+        opts["solver"] = _solver(args.solver or "hybrid", constraint=args.constraint,
+                                 seed=0 if args.seed is None else args.seed,
+                                 generations=args.generations)
+        opts["performer_neutral"] = load_mesh(args.performer) if args.performer else None
+    return opts
+
+
+def _rename(take, rename: str, rigid, nose=None):
+    """``--rename animface``: AnimFace names to MPEG-4, keeping the rigid (and nose) markers
+    that have no MPEG-4 name under their own names (they are what the head motion is read
+    from). One helper for every command."""
+    from .mpeg4 import rename_take
+
+    return rename_take(take, rename, rigid=rigid, nose=nose)
+
+
+def _load_take(path, args, rigid, nose=None):
+    from .io import load_markers
+
+    return _rename(load_markers(path), args.rename, rigid, nose)
+
+
+def _int_arg(value: str, name: str) -> int:
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"{name} must be a frame index or 'auto', got {value!r}") from None
