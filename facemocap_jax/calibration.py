@@ -18,7 +18,6 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
@@ -144,12 +143,13 @@ def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_fra
     dt = fp.neutral.dtype
     state = solver.fit(fp, tg.targets, al.positions.astype(dt))  # (no copy of the targets)
     neutral = np.asarray(databank.neutral)
-    deltas = databank.examples - databank.neutral[None]
-    corr, names = solver.corrective(state, fp, neutral, np.asarray(deltas))
+    deltas = np.asarray(databank.examples) - neutral[None]  # on the host: no program per layer
+    corr, names = solver.corrective(state, fp, neutral, deltas)
     fcorr, _ = solver.corrective(state, fp, fp.neutral, fp.deltas)
     fbasis = fp.deltas if fcorr.shape[0] == 0 else np.concatenate([fp.deltas, fcorr.astype(dt)])
-    basis = deltas if corr.shape[0] == 0 else jnp.concatenate([deltas,
-                                                               jax.device_put(corr.astype(dt))])
+    basis = jax.device_put(deltas if corr.shape[0] == 0 else
+                           np.concatenate([deltas, corr.astype(deltas.dtype)]))
+    del deltas, corr
     cal = Calibration(al, fp, solver, state, databank.neutral, databank.faces, basis,
                       tuple(databank.example_names) + tuple(names),
                       fbasis)
@@ -162,9 +162,10 @@ def _with_performer(cal: Calibration, performer: Mesh) -> Calibration:
     """Clone the basis onto the performer: cloning is linear in the displacement at every
     vertex, so the K + E basis elements are cloned once, not the frames."""
     source = Mesh(cal.neutral, cal.faces)
-    cloned = jnp.asarray(clone_motion(source, cal.neutral[None] + cal.basis, performer).frames)
-    return cal._replace(performer=performer,
-                        performer_basis=cloned - performer.vertices[None].astype(cloned.dtype))
+    shapes = np.asarray(cal.neutral)[None] + np.asarray(cal.basis)  # host: no program per J
+    cloned = np.asarray(clone_motion(source, shapes, performer).frames)
+    return cal._replace(performer=performer, performer_basis=jax.device_put(
+        cloned - np.asarray(performer.vertices, cloned.dtype)[None]))
 
 
 def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
