@@ -314,7 +314,10 @@ def test_chromium_loads_the_glb_cleanly(tab):
     assert tab.evaluate("document.getElementById('fm-label').textContent") == \
         "frame 12 / 60  0.400 s"
     tab.evaluate("facemocap.play()")
-    tab.evaluate("new Promise(r => setTimeout(r, 300))")
+    # wait for the first animation frames (up to 10 s: a loaded machine throttles rendering)
+    tab.evaluate("new Promise(r => { const s = performance.now(); (function poll() { "
+                 "if (facemocap.frame !== 12 || performance.now() - s > 10000) r(); "
+                 "else setTimeout(poll, 20); })(); })")
     assert tab.evaluate("facemocap.playing") and tab.evaluate("facemocap.frame") != 12
     tab.evaluate("facemocap.pause()")
     assert not tab.evaluate("facemocap.playing")
