@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from . import mpeg4
 from ._batching import frame_mesh
 from ._memory import device_array, finite_points, host_blocks, release_memory
 from .calibration import Calibration, _calibrate
@@ -122,10 +123,6 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
     return anim, performer
 
 
-_CALIBRATE_OPTIONS = ("solver", "rigid", "marker_map", "nose", "reference_frame", "scale_pairs",
-                      "performer_neutral", "max_gap")
-
-
 def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Solver | None = None,
                 rigid: Sequence[str] | None = None, marker_map: MarkerMap | None = None,
                 nose: str | None = None, reference_frame: int | str = "auto",
@@ -196,8 +193,6 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
             cal = source
             tg = take_targets(take, cal.alignment, cal.features, progress=bar)
         else:
-            from . import mpeg4
-
             cal, tg = _calibrate(take, source, solver=solver,
                                  rigid=mpeg4.HEAD_MARKERS if rigid is None else rigid,
                                  marker_map=marker_map, nose=nose,

@@ -181,7 +181,7 @@ def _check_names(take: MarkerTake, rigid, nose, features: FeaturePoints):
 def _to_databank(norm, al: Alignment, model, n_frames: int, cols) -> Targets:
     """``targets = model + S R motion`` per feature point (``cols``: its column in the
     normalized take, -1 for none), on the host in blocks (float64 temporaries of one block
-    only); the normalization is released afterwards."""
+    only). The caller drops the normalization and trims the heap afterwards (it holds it)."""
     cols = np.asarray(cols)
     have = cols >= 0
     c = np.where(have, cols, 0)
@@ -193,11 +193,8 @@ def _to_databank(norm, al: Alignment, model, n_frames: int, cols) -> Targets:
         mo = np.where(have[None, :, None], motion[b][:, c], np.nan)
         targets[b] = (model[None] + al.scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(
             model.dtype)
-    out = Targets(targets, np.asarray(norm.valid), np.asarray(norm.status, np.int32),
-                  np.asarray(norm.residual), int(norm.implausible_samples))
-    del norm, motion
-    release_memory(n_frames)  # free the stage's heap pages back to the OS (a long take's peak)
-    return out
+    return Targets(targets, np.asarray(norm.valid), np.asarray(norm.status, np.int32),
+                   np.asarray(norm.residual), int(norm.implausible_samples))
 
 
 def _take_columns(take: MarkerTake, al: Alignment) -> np.ndarray:
@@ -274,7 +271,10 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     rot = align_to_databank(mocap_neutral, model) if align else np.eye(3)
     al = al._replace(reference=ref.astype(np.float64), scale=scale, rotation=rot,
                      positions=performer_positions(mocap_neutral, model, scale, rot))
-    return al, _to_databank(norm, al, model, take.n_frames, _take_columns(take, al))
+    tg = _to_databank(norm, al, model, take.n_frames, _take_columns(take, al))
+    del norm  # the stabilized take and its motion: free the stage's heap pages to the OS
+    release_memory(take.n_frames)
+    return al, tg
 
 
 def take_targets(take: MarkerTake, alignment: Alignment, features: FeaturePoints, *,
@@ -301,5 +301,9 @@ def take_targets(take: MarkerTake, alignment: Alignment, features: FeaturePoints
     if missing:
         raise ValueError(f"take lacks markers of the calibration: {missing} (the calibration "
                          f"uses {list(alignment.markers)}; the take has {list(take.names)})")
-    return _to_databank(_normalize(take, alignment, progress), alignment, features.neutral,
-                        take.n_frames, _take_columns(take, alignment))
+    norm = _normalize(take, alignment, progress)
+    tg = _to_databank(norm, alignment, features.neutral, take.n_frames,
+                      _take_columns(take, alignment))
+    del norm  # as in align_take
+    release_memory(take.n_frames)
+    return tg

@@ -97,14 +97,14 @@ class HybridState(NamedTuple):
 # building blocks (numpy bookkeeping; the solves and the thin-plate fields are jitted)
 
 
-def rigid_fields(points, center, scale):
-    """(6, Q, 3): translations of length ``scale`` along x, y, z, then rotations of 0.1 rad."""
-    xp = jnp if isinstance(points, jax.Array) else np
+def rigid_fields(points: np.ndarray, center, scale) -> np.ndarray:
+    """(6, Q, 3): translations of length ``scale`` along x, y, z, then rotations of 0.1 rad
+    about ``center`` (numpy, the points' dtype)."""
     dt = points.dtype
-    eye = xp.eye(3, dtype=dt)
-    trans = xp.broadcast_to(scale * eye[:, None, :], (3,) + points.shape)
-    rot = xp.cross(_ROT * eye[:, None, :], (points - center[None])[None])
-    return xp.concatenate([trans.astype(dt), rot.astype(dt)], axis=0)
+    eye = np.eye(3, dtype=dt)
+    trans = np.broadcast_to(scale * eye[:, None, :], (3,) + points.shape)
+    rot = np.cross(_ROT * eye[:, None, :], (points - center[None])[None])
+    return np.concatenate([trans.astype(dt), rot.astype(dt)], axis=0)
 
 
 def mirror_pairs(names: Sequence[str]) -> list[tuple[int, int]]:
@@ -376,8 +376,8 @@ class Hybrid(Solver):
         dt = nq.dtype
         basis, names = [], []
         if self.rigid_fields:
-            basis.append(np.asarray(rigid_fields(nq, np.asarray(state.rigid_center, dt),
-                                                 np.asarray(state.rigid_scale, dt))))
+            basis.append(rigid_fields(nq, np.asarray(state.rigid_center, dt),
+                                      np.asarray(state.rigid_scale, dt)))
             names += [f"corrective:{n}" for n in _RIGID_NAMES]
         if state.mix < 1:
             use = np.asarray(state.used)
