@@ -730,7 +730,7 @@ def test_sigterm_in_process_removes_temp_and_calls_previous_handler(tmp_path, mo
 
 
 _SLOW_WRITER = """
-import signal, sys, time
+import os, signal, sys, time
 signal.signal(signal.SIGINT, signal.default_int_handler)  # even if the parent ignores SIGINT
 import numpy as np
 import facemocap_jax as fm
@@ -744,7 +744,10 @@ def slow(fh, prologue, data):
     time.sleep(60)
 
 _c3d._write_c3d = slow
-fm.save_c3d(fm.MarkerTake(np.ones((5, 2, 3), np.float32), ["a", "b"], 30.0), sys.argv[1])
+try:
+    fm.save_c3d(fm.MarkerTake(np.ones((5, 2, 3), np.float32), ["a", "b"], 30.0), sys.argv[1])
+except KeyboardInterrupt:  # the write has cleaned up: leave without the interpreter's teardown
+    os._exit(130)          # (one suite run hung past 60 s after the KeyboardInterrupt)
 """
 
 
