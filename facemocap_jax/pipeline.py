@@ -69,6 +69,7 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
     fp = cal.features
     t = targets.targets
     tvalid, tstatus = targets.valid, targets.status
+    head = targets.head_rotation
     del targets
     n = t.shape[0]
     model = np.asarray(fp.neutral)
@@ -115,7 +116,8 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
                      basis_names=cal.basis_names, valid=jax.device_put(valid),
                      markers=t_d, solved_markers=solved_d,
                      marker_names=fp.names, fitness=jax.device_put(fitness),
-                     status=device_array(status))
+                     status=device_array(status),
+                     head_rotation=None if head is None else device_array(head))
     performer = None
     if cal.performer is not None:
         performer = anim.with_basis(cal.performer.vertices, cal.performer_basis,

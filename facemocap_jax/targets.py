@@ -95,6 +95,9 @@ class Targets(NamedTuple):
         RMS of the rigid markers after stabilization (take units).
     implausible_samples : int
         Samples treated as missing (implausibly far from the take).
+    head_rotation : (T, 3, 3) float or None
+        The head's rotation at each frame relative to the reference pose, in the databank's
+        axes (:func:`head_rotation`; the identity for frames that could not be stabilized).
     """
 
     targets: np.ndarray
@@ -102,6 +105,7 @@ class Targets(NamedTuple):
     status: np.ndarray
     rigid_residual: np.ndarray
     implausible_samples: int
+    head_rotation: np.ndarray | None = None
 
 
 def align_to_databank(mocap_neutral, model_neutral):
@@ -194,7 +198,32 @@ def _to_databank(norm, al: Alignment, model, n_frames: int, cols) -> Targets:
         targets[b] = (model[None] + al.scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(
             model.dtype)
     return Targets(targets, np.asarray(norm.valid), np.asarray(norm.status, np.int32),
-                   np.asarray(norm.residual), int(norm.implausible_samples))
+                   np.asarray(norm.residual), int(norm.implausible_samples),
+                   head_rotation(norm.rotation, rot))
+
+
+def head_rotation(stabilizing, rotation) -> np.ndarray:
+    """The head's rotation relative to the reference pose, in the databank's axes.
+
+    ``normalize_markers`` stabilizes a frame by ``R[t] @ x + t[t]``, so a rigid head point at
+    the reference pose ``p`` sits at ``R[t].T @ (p - t[t])``: the head turned by ``R[t].T``.
+    Seen in the databank's axes (``rotation``: the stabilized take onto the databank), that is
+    ``rotation @ R[t].T @ rotation.T``.
+
+    Parameters
+    ----------
+    stabilizing : (T, 3, 3) float
+        ``NormalizedTake.rotation``.
+    rotation : (3, 3) float
+        ``Alignment.rotation``.
+
+    Returns
+    -------
+    (T, 3, 3) float32
+    """
+    r = np.asarray(stabilizing, np.float64)
+    a = np.asarray(rotation, np.float64)
+    return np.einsum("ij,tkj,lk->til", a, r, a).astype(np.float32)
 
 
 def _take_columns(take: MarkerTake, al: Alignment) -> np.ndarray:

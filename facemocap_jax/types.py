@@ -310,6 +310,12 @@ class Animation(eqx.Module):
         Per-frame :class:`Status` code (``Status.ok`` = 0).
     offsets : (T, V, 3) float, optional
         Per-frame dense offsets added to the linear part (dense animations read from files).
+    head_rotation : (T, 3, 3) float, optional
+        The head's rotation at each frame relative to the calibration's reference (neutral)
+        pose, in this animation's axes (the databank's: for ICT x = the performer's left, y up,
+        z out of the face): a point ``p`` of the rigid head, relative to the head's centre, at the
+        reference pose is at ``head_rotation[t] @ p``. The frames themselves are stabilized
+        (head motion removed); this is what was removed. The identity for invalid frames.
     units : str
         Length unit of the positions (``"cm"``, the library's unit).
     """
@@ -324,6 +330,7 @@ class Animation(eqx.Module):
     fitness: Float[Array, " T"] | None
     status: Int[Array, " T"] | None
     offsets: Float[Array, "T V 3"] | None
+    head_rotation: Float[Array, "T 3 3"] | None
     rate: float = eqx.field(static=True)
     basis_names: tuple[str, ...] = eqx.field(static=True)
     marker_names: tuple[str, ...] = eqx.field(static=True)
@@ -331,7 +338,8 @@ class Animation(eqx.Module):
 
     def __init__(self, neutral, faces, basis, coefficients, rate, *, basis_names=None,
                  valid=None, markers=None, solved_markers=None, marker_names=None,
-                 fitness=None, status=None, offsets=None, units: str = "cm"):
+                 fitness=None, status=None, offsets=None, head_rotation=None,
+                 units: str = "cm"):
         n = float_array(neutral, "neutral", (None, 3), what="(V, 3)", finite=True,
                         allow_nan=False)
         v = n.shape[0]
@@ -385,6 +393,9 @@ class Animation(eqx.Module):
             self.status = jnp.asarray(s, jnp.int32)
         self.offsets = None if offsets is None else float_array(
             offsets, "offsets", (t, v, 3), what=f"({t}, {v}, 3)", finite=True, allow_nan=False)
+        self.head_rotation = None if head_rotation is None else float_array(
+            head_rotation, "head_rotation", (t, 3, 3), what=f"({t}, 3, 3)", finite=True,
+            allow_nan=False)
         if not isinstance(units, str) or units not in ("mm", "cm", "m"):
             raise ValueError(f"units must be one of 'mm', 'cm', 'm', got {units!r}")
         self.units = units
@@ -538,7 +549,8 @@ class Animation(eqx.Module):
                         what=f"({self.n_basis}, V, 3)")
         return Animation(neutral, self.faces if faces is None else faces, b, self.coefficients,
                          self.rate, basis_names=self.basis_names, valid=self.valid,
-                         fitness=self.fitness, status=self.status, units=self.units)
+                         fitness=self.fitness, status=self.status,
+                         head_rotation=self.head_rotation, units=self.units)
 
     def slice(self, start=None, stop=None) -> Animation:
         """Frames ``[start, stop)`` as a new Animation (the basis is shared)."""
@@ -552,7 +564,8 @@ class Animation(eqx.Module):
                          marker_names=self.marker_names if self.markers is not None
                          or self.solved_markers is not None else None,
                          fitness=cut(self.fitness), status=cut(self.status),
-                         offsets=cut(self.offsets), units=self.units)
+                         offsets=cut(self.offsets), head_rotation=cut(self.head_rotation),
+                         units=self.units)
 
     def shapes_only(self) -> Animation:
         """The databank shapes alone: the basis elements whose names do not start with
@@ -566,7 +579,15 @@ class Animation(eqx.Module):
                          self.rate, basis_names=[self.basis_names[i] for i in keep],
                          valid=self.valid, markers=self.markers, marker_names=self.marker_names
                          if self.markers is not None else None, status=self.status,
-                         offsets=self.offsets, units=self.units)
+                         offsets=self.offsets, head_rotation=self.head_rotation,
+                         units=self.units)
+
+    def to_arkit(self):
+        """The ARKit curves of the shape weights: :func:`facemocap_jax.arkit.to_arkit`
+        (``Curves`` of shape (T, 52); the corrective layer is ignored)."""
+        from .arkit import to_arkit
+
+        return to_arkit(self)
 
     @property
     def corrective_names(self) -> tuple[str, ...]:

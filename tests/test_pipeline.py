@@ -32,6 +32,40 @@ def test_exact_take_is_reconstructed_exactly_by_lsq(face, bank, nose):
     np.testing.assert_allclose(np.asarray(rec.weights)[:, 1:], np.asarray(st.weights), atol=2e-3)
 
 
+def test_head_rotation_is_the_takes_head_motion_in_databank_axes(face, bank, tmp_path):
+    st = _take(face, head_motion=True)
+    # captured in a turned volume: the head's rotation still comes out in the bank's axes
+    vol = Rotation.from_rotvec([0.2, 0.9, -0.3]).as_matrix()
+    pos = np.einsum("ij,tmj->tmi", vol, np.asarray(st.take.positions, np.float64)) + 5.0
+    take = fm.MarkerTake(pos.astype(np.float32), st.take.names, st.take.rate)
+    rec = fm.reconstruct(take, bank, solver=fm.LSQ(), reference_frame=st.reference_frame)
+    head = np.asarray(rec.animation.head_rotation)
+    truth = np.asarray(st.rotations)  # markers = R @ p + t in the bank's head frame
+    assert head.shape == (take.n_frames, 3, 3)
+    angle = Rotation.from_matrix(truth).magnitude()
+    assert angle.max() > 0.1  # the take really turns the head
+    err = (Rotation.from_matrix(head) * Rotation.from_matrix(truth).inv()).magnitude()
+    assert err.max() < 1e-3  # radians (float32)
+    # kept by slice and shapes_only, and through npz
+    np.testing.assert_array_equal(np.asarray(rec.animation.slice(3, 9).head_rotation), head[3:9])
+    path = tmp_path / "a.npz"
+    fm.save_animation(rec.animation, path)
+    np.testing.assert_array_equal(np.asarray(fm.load_animation(path).head_rotation), head)
+    # a short gap of the rigid markers: the head pose is interpolated across it; with no
+    # bridging (max_gap=0) the frame is invalid and holds the identity
+    bad = np.array(pos, np.float32)
+    bad[5][list(take.index(list(mpeg4.HEAD_MARKERS)))] = np.nan
+    bad_take = fm.MarkerTake(bad, take.names, take.rate)
+    h2 = np.asarray(fm.reconstruct(bad_take, rec.calibration).animation.head_rotation)
+    keep = np.arange(take.n_frames) != 5
+    np.testing.assert_allclose(h2[keep], head[keep], atol=1e-6)
+    assert (Rotation.from_matrix(h2[5]) * Rotation.from_matrix(truth[5]).inv()).magnitude() < 0.01
+    rec3 = fm.reconstruct(bad_take, bank, solver=fm.LSQ(), reference_frame=st.reference_frame,
+                          max_gap=0.0)
+    assert not bool(rec3.valid[5])
+    np.testing.assert_allclose(np.asarray(rec3.animation.head_rotation)[5], np.eye(3), atol=1e-7)
+
+
 def test_ga_is_worse_than_lsq_but_bounded(face, bank):
     st = _take(face)
     key = jax.random.key(0)

@@ -53,7 +53,7 @@ def _npz_linear(anim: Animation, fh) -> None:
               "basis_names": np.asarray(anim.basis_names, dtype=str),
               "rate": np.float64(anim.rate), "valid": np.asarray(anim.valid, bool),
               "units": np.array(anim.units)}
-    for name in ("markers", "solved_markers", "fitness", "status", "offsets"):
+    for name in ("markers", "solved_markers", "fitness", "status", "offsets", "head_rotation"):
         x = getattr(anim, name)
         if x is not None:
             arrays[name] = np.asarray(x)
@@ -189,7 +189,7 @@ def _load_npz(p: Path) -> Animation:
     z = read_npz(p, ("faces", "rate"), MeshFormatError,
                   optional=("vertices", "neutral", "basis", "coefficients", "basis_names",
                             "valid", "units", "markers", "solved_markers", "marker_names",
-                            "fitness", "status", "offsets"))
+                            "fitness", "status", "offsets", "head_rotation"))
     try:
         rate = check_positive(float(np.asarray(z["rate"]).reshape(-1)[0]), "rate")
         units = str(z["units"]) if "units" in z else "cm"
@@ -200,8 +200,8 @@ def _load_npz(p: Path) -> Animation:
         missing = [k for k in _LINEAR_KEYS if k not in z]
         if missing:
             raise ValueError(f"it has neither 'vertices' nor the linear arrays {missing}")
-        opt = {k: z[k] for k in ("markers", "solved_markers", "fitness", "status", "offsets")
-               if k in z}
+        opt = {k: z[k] for k in ("markers", "solved_markers", "fitness", "status", "offsets",
+                                 "head_rotation") if k in z}
         return Animation(z["neutral"], z["faces"], z["basis"], z["coefficients"], rate,
                          basis_names=[str(x) for x in z["basis_names"]] if "basis_names" in z
                          else None, valid=valid,
