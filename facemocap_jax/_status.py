@@ -22,28 +22,28 @@ class Status(enum.IntEnum):
     Frames with ``ok``, ``interpolated`` or ``max_iterations`` are valid (``valid`` True); every
     other code marks an invalid frame (zero weights, NaN fitness or markers).
 
-    Members (value: meaning)
-    ------------------------
-    ok (0)
+    Attributes
+    ----------
+    ok : 0
         Success: the frame was normalized, the solve converged, the frame was cloned.
-    too_few_rigid (1)
+    too_few_rigid : 1
         Normalization: fewer than 3 rigid markers present (in this frame and the reference).
-    collinear_rigid (2)
+    collinear_rigid : 2
         Normalization: the present rigid markers are (nearly) collinear.
-    no_nose (3)
+    no_nose : 3
         Normalization: ``translation="nose"`` and the nose tip is missing in this frame.
-    bad_reference (4)
+    bad_reference : 4
         Normalization: the reference frame itself is invalid (only seen under a user's ``jit``;
         on concrete input it is a ``ValueError``).
-    interpolated (5)
+    interpolated : 5
         Normalization, valid: the head pose was interpolated across a short gap of the rigid
         markers (or the nose tip).
-    max_iterations (6)
+    max_iterations : 6
         Solver, valid: the iteration cap was reached; the weights are feasible, maybe not
         optimal.
-    too_few_markers (7)
+    too_few_markers : 7
         Solver: fewer than ``min_markers`` face markers present in the frame.
-    non_finite (8)
+    non_finite : 8
         Retargeting: the source frame holds NaN or inf (its motion is set to zero: the target
         neutral).
     """
