@@ -1,0 +1,580 @@
+"""USD export and import of :class:`~facemocap_jax.Animation` as UsdSkel blend shapes (usd-core).
+
+Layout written (see docs/usd.md)::
+
+    /Face                 SkelRoot (the stage's defaultPrim)
+      /Face/Skeleton      Skeleton, one joint "root" (identity bind / rest), SkelBindingAPI:
+                          skel:animationSource -> /Face/Animation
+      /Face/Animation     SkelAnimation: blendShapes (tokens), blendShapeWeights (T samples at
+                          the integer time codes 0 .. T-1; invalid frames hold 0 weights)
+      /Face/Mesh          Mesh: points = neutral, faceVertexCounts all 3, faceVertexIndices,
+                          subdivisionScheme "none", extent; SkelBindingAPI: skel:skeleton,
+                          skel:blendShapes (tokens), skel:blendShapeTargets (one per shape)
+        /Face/Mesh/<tok>  BlendShape: offsets (+ pointIndices when the shape is sparse)
+
+Stage metadata: ``upAxis`` Y, ``metersPerUnit`` from ``anim.units`` (cm -> 0.01),
+``timeCodesPerSecond`` = ``framesPerSecond`` = the take's rate, start / end time codes 0 and
+T - 1. The mesh also holds two custom attributes, ``facemocap:basisNames`` (the basis names as
+given) and ``facemocap:valid`` (the solved frames), so that :func:`load_usd` restores both.
+
+A dense animation (``anim.offsets`` set), or ``dense=True``, cannot be blend shapes: the mesh
+then holds time-sampled ``points`` (and ``extent``), one sample per frame, under an ``Xform``
+``/Face`` (no skeleton).
+
+Names: a USD identifier holds only ``[A-Za-z0-9_]`` and does not start with a digit; every basis
+name becomes one (:func:`usd_name`): ``:`` -> ``__`` (``corrective:rigid_tx`` ->
+``corrective__rigid_tx``), any other character outside that set -> ``_``, a leading digit (or an
+empty name) gets a ``_`` prefix. Two names that map to the same token are an error. The token is
+both the ``blendShapes`` entry and the BlendShape prim's name.
+
+Sparse shapes: a vertex is left out of a shape (``pointIndices`` lists the others) when its
+delta is at most :data:`SPARSE_TOLERANCE` times the face size (the neutral's bounding-box
+diagonal); ``pointIndices`` is written only when that leaves out at least a quarter of the
+vertices (else every offset is written, exactly).
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .._files import _atomic_target, _read_path, _write_path
+from .._validate import check_positive, default_float
+from ..types import CORRECTIVE, DEFAULT_CHUNK, Animation, _check_animation
+from ._common import MeshFormatError
+
+__all__ = ["save_usd", "load_usd", "usd_name", "SPARSE_TOLERANCE", "USD_SUFFIXES"]
+
+#: A vertex whose delta is at most this times the face size is left out of a sparse shape.
+SPARSE_TOLERANCE = 1e-6
+#: The suffixes :func:`save_usd` writes: ``.usda`` text, ``.usdc`` and ``.usd`` crate (binary).
+USD_SUFFIXES = (".usd", ".usda", ".usdc")
+
+_METERS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+_ROOT, _MESH, _SKEL, _ANIM = "/Face", "/Face/Mesh", "/Face/Skeleton", "/Face/Animation"
+_NAMES_ATTR, _VALID_ATTR = "facemocap:basisNames", "facemocap:valid"
+_SPARSE_KEEP = 0.75  # pointIndices only when it leaves out at least 1 - this of the vertices
+_BAD = re.compile(r"[^A-Za-z0-9_]")
+
+
+def _pxr():
+    try:
+        from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+    except ImportError:  # pragma: no cover - usd-core is in the test extra
+        raise ImportError("USD files need usd-core: pip install usd-core (or the "
+                          "facemocap_jax[usd] extra)") from None
+    return Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+
+# ----------------------------------------------------------------------------------------------
+# names
+
+
+def usd_name(name: str) -> str:
+    """The USD identifier (BlendShape prim name and ``blendShapes`` token) of a basis name.
+
+    Parameters
+    ----------
+    name : str
+        A basis name, e.g. ``"corrective:rigid_tx"``, ``"3 mouth"`` or ``"bouche_fermée"``.
+
+    Returns
+    -------
+    str
+        ``:`` -> ``__``, every other character outside ``[A-Za-z0-9_]`` -> ``_``, and a ``_``
+        prefix when the result would start with a digit or be empty:
+        ``"corrective__rigid_tx"``, ``"_3_mouth"``, ``"bouche_ferm_e"``.
+
+    Examples
+    --------
+    >>> from facemocap_jax.io._usd import usd_name
+    >>> usd_name("corrective:rigid_tx")
+    'corrective__rigid_tx'
+    """
+    if not isinstance(name, str):
+        raise ValueError(f"name must be a str, got {type(name).__name__}")
+    out = _BAD.sub("_", name.replace(":", "__"))
+    return "_" + out if not out or out[0].isdigit() else out
+
+
+def _tokens(names) -> list[str]:
+    toks = [usd_name(n) for n in names]
+    seen: dict[str, str] = {}
+    for n, t in zip(names, toks):
+        if t in seen:
+            raise ValueError(f"basis_names {seen[t]!r} and {n!r} map to the same USD name {t!r} "
+                             "(':' -> '__', other characters outside [A-Za-z0-9_] -> '_'); "
+                             "rename one of them")
+        seen[t] = n
+    return toks
+
+
+def _unsanitize(token: str) -> str:
+    """A token of a file without ``facemocap:basisNames``: only the corrective prefix maps back."""
+    pre = usd_name(CORRECTIVE)
+    return CORRECTIVE + token[len(pre):] if token.startswith(pre) else token
+
+
+# ----------------------------------------------------------------------------------------------
+# writing
+
+
+def _tick(progress):
+    if progress is None:
+        return lambda n: None
+    return progress.update if hasattr(progress, "update") else progress
+
+
+def _sparse(delta: np.ndarray, tol: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """``(pointIndices or None, offsets)`` of one (V, 3) shape (module notes)."""
+    v = delta.shape[0]
+    keep = np.flatnonzero(np.linalg.norm(delta, axis=1) > tol)
+    if keep.size > _SPARSE_KEEP * v:
+        return None, delta
+    if keep.size == 0:  # an unused shape: one zero offset (importers dislike empty arrays)
+        keep = np.zeros(1, np.int64)
+    return keep.astype(np.int32), delta[keep]
+
+
+def _stage_metadata(stage, anim: Animation, n_frames: int, UsdGeom) -> None:
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, _METERS[anim.units])
+    stage.SetTimeCodesPerSecond(float(anim.rate))
+    stage.SetFramesPerSecond(float(anim.rate))
+    stage.SetStartTimeCode(0.0)
+    stage.SetEndTimeCode(float(n_frames - 1))
+
+
+def _define_mesh(stage, anim: Animation, neutral: np.ndarray, UsdGeom, Vt, Sdf):
+    mesh = UsdGeom.Mesh.Define(stage, _MESH)
+    faces = np.asarray(anim.faces, np.int32)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(neutral))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1)))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreateExtentAttr(UsdGeom.Mesh.ComputeExtent(Vt.Vec3fArray.FromNumpy(neutral)))
+    prim = mesh.GetPrim()
+    valid = prim.CreateAttribute(_VALID_ATTR, Sdf.ValueTypeNames.BoolArray, custom=True,
+                                 variability=Sdf.VariabilityUniform)
+    valid.Set(Vt.BoolArray.FromNumpy(np.asarray(anim.valid, bool)))
+    return mesh
+
+
+def _build_blend_shapes(stage, anim: Animation, tokens: list[str], chunk: int, tick) -> None:
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
+    root = UsdSkel.Root.Define(stage, _ROOT)
+    stage.SetDefaultPrim(root.GetPrim())
+    neutral = np.ascontiguousarray(anim.neutral, np.float32)
+    mesh = _define_mesh(stage, anim, neutral, UsdGeom, Vt, Sdf)
+    names = mesh.GetPrim().CreateAttribute(_NAMES_ATTR, Sdf.ValueTypeNames.StringArray,
+                                           custom=True, variability=Sdf.VariabilityUniform)
+    names.Set(list(anim.basis_names))
+
+    size = float(np.linalg.norm(neutral.max(0) - neutral.min(0)))
+    basis = np.asarray(anim.basis, np.float32)
+    targets = []
+    for k, tok in enumerate(tokens):
+        shape = UsdSkel.BlendShape.Define(stage, f"{_MESH}/{tok}")
+        idx, off = _sparse(basis[k], SPARSE_TOLERANCE * size)
+        shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(off)))
+        if idx is not None:
+            shape.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(idx))
+        targets.append(shape.GetPath())
+
+    skel = UsdSkel.Skeleton.Define(stage, _SKEL)
+    skel.CreateJointsAttr(["root"])
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)]))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)]))
+    anim_prim = UsdSkel.Animation.Define(stage, _ANIM)
+    anim_prim.CreateBlendShapesAttr(tokens)
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets(
+        [anim_prim.GetPath()])
+    binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    binding.CreateBlendShapesAttr(tokens)
+    binding.CreateBlendShapeTargetsRel().SetTargets(targets)
+
+    weights = anim_prim.CreateBlendShapeWeightsAttr()
+    coeff = np.asarray(anim.coefficients, np.float32)
+    valid = np.asarray(anim.valid, bool)
+    for a in range(0, anim.n_frames, chunk):
+        block = np.where(valid[a:a + chunk, None], coeff[a:a + chunk], np.float32(0))
+        for i, row in enumerate(np.ascontiguousarray(block, np.float32)):
+            weights.Set(Vt.FloatArray.FromNumpy(row), Usd.TimeCode(a + i))
+        tick(block.shape[0])
+
+
+def _build_points(stage, anim: Animation, chunk: int, tick) -> None:
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
+    root = UsdGeom.Xform.Define(stage, _ROOT)
+    stage.SetDefaultPrim(root.GetPrim())
+    neutral = np.ascontiguousarray(anim.neutral, np.float32)
+    mesh = _define_mesh(stage, anim, neutral, UsdGeom, Vt, Sdf)
+    points, extent = mesh.GetPointsAttr(), mesh.GetExtentAttr()
+    for a, block in anim.iter_frames(chunk_size=chunk):
+        for i, frame in enumerate(np.asarray(block, np.float32)):
+            t = Usd.TimeCode(a + i)
+            pts = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(frame))
+            points.Set(pts, t)
+            extent.Set(UsdGeom.Mesh.ComputeExtent(pts), t)
+        tick(block.shape[0])
+
+
+def _head_rotation(root_prim, rotations, UsdGeom, Usd, Gf) -> None:
+    """``xformOp:orient`` of the root, one sample per frame (identity as the default value):
+    ``head_rotation[t] @ p`` (column vectors) is ``p @ R.T`` in USD's row-vector convention."""
+    op = UsdGeom.Xformable(root_prim).AddOrientOp()
+    op.Set(Gf.Quatf(1.0))
+    for t, r in enumerate(np.asarray(rotations, np.float64)):
+        q = Gf.Matrix3d(*r.T.reshape(-1).tolist()).ExtractRotation().GetQuat()
+        op.Set(Gf.Quatf(q), Usd.TimeCode(t))
+
+
+def _read_head_rotation(prim, times, Usd, UsdGeom, Gf) -> np.ndarray | None:
+    """The (T, 3, 3) head rotation of a file written by :func:`save_usd` (its root's
+    ``xformOp:orient`` samples), else None."""
+    attr = prim.GetParent().GetAttribute("xformOp:orient")
+    if not attr or attr.GetNumTimeSamples() == 0 or times == [None]:
+        return None
+    out = np.empty((len(times), 3, 3))
+    for i, t in enumerate(times):
+        m = Gf.Matrix3d().SetRotate(Gf.Quatd(attr.Get(Usd.TimeCode(t))))
+        out[i] = np.asarray(m).T
+    return out
+
+
+def _verify(tmp: str, path: Path) -> None:
+    """The temp file opens as a USD layer with the /Face default prim (checked before the
+    rename)."""
+    _, Sdf, _, _, _, _ = _pxr()
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(tmp)
+    except Exception as err:  # noqa: BLE001 - Tf errors of a broken file
+        layer, why = None, str(err).strip().splitlines()[-1:]
+    else:
+        why = []
+    if layer is None or layer.defaultPrim != _ROOT.strip("/"):
+        raise OSError(f"writing {str(path)!r} failed: the temporary file does not read back as "
+                      f"a USD layer with the default prim {_ROOT!r} {why}; the destination is "
+                      "unchanged")
+
+
+def _save_usd(anim: Animation, path: Path, *, markers: bool = True, dense: bool = False,
+              chunk_size: int = DEFAULT_CHUNK, progress=None, shapes_only: bool = False,
+              correctives: bool = True, **_) -> list[Path]:
+    """The registry's writer (``.usd``, ``.usda``, ``.usdc``); see :func:`save_usd`.
+
+    ``markers`` is accepted and unused (the markers are not written to USD). ``dense=True``
+    writes time-sampled points instead of blend shapes.
+    """
+    del markers
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
+    ext = path.suffix.lower()
+    if ext not in USD_SUFFIXES:
+        raise ValueError(f"path must end in one of {', '.join(USD_SUFFIXES)}, got {str(path)!r}")
+    for flag, name in ((shapes_only, "shapes_only"), (correctives, "correctives"),
+                       (dense, "dense")):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise ValueError(f"{name} must be a bool, got {type(flag).__name__}")
+    chunk = check_positive(chunk_size, "chunk_size", integer=True)
+    if shapes_only or not correctives:
+        anim = anim.shapes_only()
+    points = bool(dense) or anim.offsets is not None
+    tokens = [] if points else _tokens(anim.basis_names)  # name errors before any work
+    tick = _tick(progress)
+
+    stage = Usd.Stage.CreateInMemory()
+    _stage_metadata(stage, anim, anim.n_frames, UsdGeom)
+    if points:
+        _build_points(stage, anim, chunk, tick)
+    else:
+        _build_blend_shapes(stage, anim, tokens, chunk, tick)
+    if getattr(anim, "head_rotation", None) is not None:
+        _head_rotation(stage.GetPrimAtPath(_ROOT), anim.head_rotation, UsdGeom, Usd, Gf)
+    args = {"format": "usdc"} if ext == ".usd" else {}
+    with _atomic_target(path, lambda tmp: _verify(tmp, path)) as tmp:
+        if not stage.GetRootLayer().Export(tmp, comment="facemocap_jax", args=args):
+            raise OSError(f"writing {str(path)!r} failed: USD could not export the stage; the "
+                          "destination is unchanged")
+    return [path]
+
+
+def save_usd(anim: Animation, path, *, shapes_only: bool = False, correctives: bool = True,
+             dense: bool = False, chunk_size: int = DEFAULT_CHUNK, progress=None) -> list[Path]:
+    """Write an animation as a USD stage of UsdSkel blend shapes (layout in docs/usd.md).
+
+    Parameters
+    ----------
+    anim : Animation
+        ``neutral`` (V, 3), ``faces`` (F, 3), ``basis`` (J, V, 3) -> one BlendShape each,
+        ``coefficients`` (T, J) -> T time samples of ``blendShapeWeights`` (0 on invalid
+        frames), ``rate`` -> time codes per second, ``units`` -> ``metersPerUnit``.
+    path : str or os.PathLike
+        ``.usda`` (text), ``.usdc`` or ``.usd`` (crate); the folder must exist. Written
+        atomically (a temporary file in the folder replaces ``path`` once complete).
+    shapes_only : bool, default False
+        Leave out the solver's corrective layer (``corrective:...``): a pure rig animation
+        (:meth:`Animation.shapes_only`).
+    correctives : bool, default True
+        ``False`` is the same as ``shapes_only=True``.
+    dense : bool, default False
+        Write time-sampled mesh ``points`` (one sample per frame) instead of blend shapes, for
+        tools that read point caches only. Always so for a dense animation (``anim.offsets``
+        set), which has no blend-shape form.
+    chunk_size : int
+        Frames per chunk (dense frames are made chunk by chunk).
+    progress : callable or object with ``update(n)``, optional
+        Told the number of frames written after each chunk (e.g. a ``tqdm`` bar).
+
+    Returns
+    -------
+    list of pathlib.Path
+        ``[path]``.
+
+    Raises
+    ------
+    ValueError
+        A bad argument, or two basis names that map to the same USD name (:func:`usd_name`).
+    """
+    anim = _check_animation(anim)
+    p = _write_path(path)
+    return _save_usd(anim, p, dense=dense, chunk_size=chunk_size, progress=progress,
+                     shapes_only=shapes_only, correctives=correctives)
+
+
+# ----------------------------------------------------------------------------------------------
+# reading
+
+
+def _error(p: Path, msg: str) -> MeshFormatError:
+    return MeshFormatError(f"{str(p)!r}: {msg}")
+
+
+def _open_stage(p: Path):
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
+    try:
+        layer = Sdf.Layer.Find(str(p))
+        if layer is not None:
+            layer.Reload(True)  # a file replaced since it was last opened in this process
+        else:
+            layer = Sdf.Layer.FindOrOpen(str(p))
+        stage = Usd.Stage.Open(layer) if layer is not None else None
+    except Exception as err:  # noqa: BLE001 - Tf errors of a broken file
+        raise _error(p, f"not a readable USD file ({str(err).strip().splitlines()[-1]})") \
+            from None
+    if stage is None:
+        raise _error(p, "not a readable USD file")
+    return stage
+
+
+def _faces(p: Path, mesh, time) -> np.ndarray:
+    """Triangles of a UsdGeom.Mesh: polygons fan-triangulated, left-handed winding flipped."""
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], np.int64)
+    idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], np.int64)
+    if counts.size == 0 or (counts < 3).any() or counts.sum() != idx.size:
+        raise _error(p, f"mesh {mesh.GetPath()} has faceVertexCounts {counts[:8].tolist()}... "
+                     f"(sum {int(counts.sum())}) and {idx.size} faceVertexIndices: need faces "
+                     "of at least 3 vertices whose counts add up to the indices")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    n_tri = counts - 2
+    first = np.repeat(starts, n_tri)
+    k = np.arange(n_tri.sum()) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri)
+    tri = np.stack([idx[first], idx[first + k + 1], idx[first + k + 2]], axis=1)
+    if mesh.GetOrientationAttr().Get() == "leftHanded":
+        tri = tri[:, ::-1]
+    return tri
+
+
+def _frame_times(stage, samples) -> tuple[list[float], float]:
+    """The frames' time codes and the rate (frames per second)."""
+    tcps = stage.GetTimeCodesPerSecond()
+    fps = stage.GetFramesPerSecond() if stage.HasAuthoredMetadata("framesPerSecond") else tcps
+    step = tcps / fps
+    if stage.HasAuthoredTimeCodeRange():
+        a, b = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+    elif len(samples):
+        a, b = samples[0], samples[-1]
+    else:
+        return [None], fps
+    n = int(np.floor((b - a) / step + 1e-9)) + 1
+    return [a + i * step for i in range(max(n, 1))], fps
+
+
+def _space(stage, prim, Usd, UsdGeom):
+    """(3, 3) linear part and (3,) translation that take the prim's points to the file's Y-up
+    world in the file's units (row vectors, as USD)."""
+    m = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(
+        Usd.TimeCode.Default()), np.float64)
+    lin, move = m[:3, :3], m[3, :3]
+    if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z:  # (x, y, z) -> (x, z, -y)
+        up = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+        lin, move = lin @ up, move @ up
+    return lin, move
+
+
+def _units(stage, UsdGeom) -> tuple[str, float]:
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    for name, m in _METERS.items():
+        if np.isclose(mpu, m, rtol=1e-6):
+            return name, 1.0
+    return "cm", mpu / _METERS["cm"]  # inches, feet, ...: scaled to centimetres
+
+
+def _pick_mesh(p: Path, stage, Usd, UsdGeom, UsdSkel):
+    """(mesh prim, skinning query or None, skeleton query or None): the first mesh with blend
+    shapes under a SkelRoot, else the first mesh."""
+    cache = UsdSkel.Cache()
+    found = []
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdSkel.Root):
+            continue
+        root = UsdSkel.Root(prim)
+        cache.Populate(root, Usd.PrimDefaultPredicate)
+        for binding in cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate):
+            for sq in binding.GetSkinningTargets():
+                if sq.HasBlendShapes() and sq.GetPrim().IsA(UsdGeom.Mesh):
+                    found.append((sq.GetPrim(), sq, cache.GetSkelQuery(binding.GetSkeleton())))
+    if found:
+        if len(found) > 1:
+            warnings.warn(f"{str(p)!r}: {len(found)} meshes have blend shapes; reading the first, "
+                          f"{found[0][0].GetPath()}", stacklevel=3)
+        return found[0]
+    mesh = next((q for q in stage.Traverse() if q.IsA(UsdGeom.Mesh)), None)
+    if mesh is None:
+        raise _error(p, "the stage holds no Mesh prim")
+    return mesh, None, None
+
+
+def _read_shapes(p: Path, prim, sq, v: int, UsdSkel) -> tuple[list[str], np.ndarray]:
+    """Blend-shape tokens (binding order) and the (J, V, 3) scattered offsets."""
+    query = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(prim))
+    tokens = [str(t) for t in (sq.GetBlendShapeOrder() or [])]
+    j = query.GetNumBlendShapes()
+    if j != len(tokens):
+        raise _error(p, f"mesh {prim.GetPath()} lists {len(tokens)} skel:blendShapes but "
+                     f"{j} skel:blendShapeTargets")
+    indices = query.ComputeBlendShapePointIndices()
+    basis = np.zeros((j, v, 3), np.float64)
+    dropped = []
+    for k in range(j):
+        shape = query.GetBlendShape(k)
+        off = np.asarray(shape.GetOffsetsAttr().Get() or [], np.float64).reshape(-1, 3)
+        idx = np.asarray(indices[k], np.int64)
+        if idx.size == 0:
+            idx = np.arange(off.shape[0])
+            if off.shape[0] != v:
+                raise _error(p, f"blend shape {shape.GetPath()} has {off.shape[0]} offsets and "
+                             f"no pointIndices; the mesh has {v} points")
+        if idx.size != off.shape[0] or (idx.size and (idx.min() < 0 or idx.max() >= v)):
+            raise _error(p, f"blend shape {shape.GetPath()} has {off.shape[0]} offsets for "
+                         f"{idx.size} pointIndices (each in [0, {v}) needed)")
+        basis[k, idx] = off
+        if shape.GetInbetweens():
+            dropped.append(tokens[k])
+    if dropped:
+        warnings.warn(f"{str(p)!r}: the inbetween shapes of {dropped} are not read (an "
+                      "Animation is linear in its blend shapes)", stacklevel=3)
+    return tokens, basis
+
+
+def _read_weights(stage, sq, skel_query, j: int, Usd):
+    anim_query = skel_query.GetAnimQuery() if skel_query is not None else None
+    samples = anim_query.GetBlendShapeWeightTimeSamples() if anim_query else []
+    times, rate = _frame_times(stage, samples)
+    coeff = np.zeros((len(times), j), np.float64)
+    if anim_query:
+        mapper = sq.GetBlendShapeMapper()
+        for i, t in enumerate(times):
+            w = anim_query.ComputeBlendShapeWeights(Usd.TimeCode.Default() if t is None
+                                                    else Usd.TimeCode(t))
+            if w is not None and len(w):
+                coeff[i] = np.asarray(mapper.Remap(w) if mapper else w, np.float64)[:j]
+    return coeff, times, rate
+
+
+def _load_usd(p: Path) -> Animation:
+    """The registry's reader (``.usd``, ``.usda``, ``.usdc``); see :func:`load_usd`."""
+    Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
+    stage = _open_stage(p)
+    prim, sq, skel_query = _pick_mesh(p, stage, Usd, UsdGeom, UsdSkel)
+    mesh = UsdGeom.Mesh(prim)
+    pts_attr = mesh.GetPointsAttr()
+    rest = pts_attr.Get(Usd.TimeCode.Default())
+    if rest is None:
+        samples = pts_attr.GetTimeSamples()
+        rest = pts_attr.Get(samples[0]) if samples else None
+    if rest is None or len(rest) == 0:
+        raise _error(p, f"mesh {prim.GetPath()} has no points")
+    neutral = np.asarray(rest, np.float64).reshape(-1, 3)
+    v = neutral.shape[0]
+    faces = _faces(p, mesh, Usd.TimeCode.Default())
+    if faces.max() >= v:
+        raise _error(p, f"mesh {prim.GetPath()} has face indices up to {int(faces.max())} for "
+                     f"{v} points")
+    lin, move = _space(stage, prim, Usd, UsdGeom)
+    units, scale = _units(stage, UsdGeom)
+    offsets = None
+    if sq is not None:
+        tokens, basis = _read_shapes(p, prim, sq, v, UsdSkel)
+        coeff, times, rate = _read_weights(stage, sq, skel_query, len(tokens), Usd)
+    else:
+        tokens, basis = [], np.zeros((0, v, 3))
+        times, rate = _frame_times(stage, pts_attr.GetTimeSamples())
+        coeff = np.zeros((len(times), 0))
+        if pts_attr.GetNumTimeSamples():
+            offsets = np.stack([np.asarray(pts_attr.Get(Usd.TimeCode(t)), np.float64)
+                                .reshape(v, 3) - neutral for t in times]) @ lin * scale
+    stored = prim.GetAttribute(_NAMES_ATTR).Get() if prim.HasAttribute(_NAMES_ATTR) else None
+    names = ([str(n) for n in stored] if stored is not None and len(stored) == len(tokens)
+             and [usd_name(str(n)) for n in stored] == tokens else
+             [_unsanitize(t) for t in tokens])
+    valid = prim.GetAttribute(_VALID_ATTR).Get() if prim.HasAttribute(_VALID_ATTR) else None
+    valid = (np.asarray(valid, bool) if valid is not None and len(valid) == len(times)
+             else None)
+    head = _read_head_rotation(prim, times, Usd, UsdGeom, Gf)
+    dt = default_float()
+    try:
+        return Animation(((neutral @ lin + move) * scale).astype(dt), faces.astype(np.int32),
+                         (basis @ lin * scale).astype(dt), coeff.astype(dt), rate,
+                         basis_names=names, valid=valid, units=units,
+                         offsets=None if offsets is None else offsets.astype(dt),
+                         head_rotation=None if head is None else head.astype(dt))
+    except ValueError as err:
+        raise _error(p, str(err)) from None
+
+
+def load_usd(path) -> Animation:
+    """Read a USD face animation: UsdSkel blend shapes, or a mesh with time-sampled points.
+
+    Files of other tools read when they are valid UsdSkel: the first mesh with blend shapes
+    under a SkelRoot (else the first mesh), its ``skel:blendShapes`` order, the bound
+    SkelAnimation's weights mapped to that order by name, BlendShapes with or without
+    ``pointIndices``; polygons are fan-triangulated; ``upAxis`` Z is turned to Y and the
+    mesh's transform (at the default time) applied.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``.usd``, ``.usda`` or ``.usdc``.
+
+    Returns
+    -------
+    Animation
+        ``neutral`` = the mesh's points, ``basis`` = the blend shapes' offsets (inbetweens are
+        not read), ``coefficients`` (T, J) = the weights at the frames from the stage's start
+        to end time code (else the weights' first to last sample), ``rate`` =
+        ``framesPerSecond`` (else ``timeCodesPerSecond``), ``units`` from ``metersPerUnit``
+        (other units are scaled to cm), ``basis_names`` as written by :func:`save_usd`
+        (another file's tokens as they are, ``corrective__`` -> ``corrective:``). A mesh with
+        time-sampled points and no blend shapes gives a dense animation (``offsets``).
+
+    Raises
+    ------
+    MeshFormatError
+        Not a USD file, no mesh, or inconsistent mesh / blend-shape data.
+    """
+    p = _read_path(path, "USD file")
+    return _load_usd(p)
