@@ -8,8 +8,17 @@ per pipeline stage; their public names are re-exported here::
     rec = fm.reconstruct(fm.load_c3d("take.c3d"), cal)
 """
 
+from . import arkit as arkit
 from . import datasets as datasets
 from . import mpeg4 as mpeg4
+from .arkit import ArkitMap as ArkitMap
+from .arkit import Curves as Curves
+from .arkit import arkit_map as arkit_map
+from .arkit import to_arkit as to_arkit
+
+# the persistent compilation cache (docs/scaling.md), turned on at the end of the imports
+from ._cache import cache_dir as cache_dir
+from ._cache import enable_cache as _enable_cache
 
 # batch (many takes on Dask)
 from .batch import reconstruct_many as reconstruct_many
@@ -32,6 +41,9 @@ from .databank import PAPER25_RECIPES as PAPER25_RECIPES
 from .databank import databank_from_ict as databank_from_ict
 from .databank import databank_from_meshes as databank_from_meshes
 from .databank import databank_from_synthetic as databank_from_synthetic
+
+# drive (ARKit curves -> animation)
+from .drive import animation_from_curves as animation_from_curves
 
 # evaluate
 from .evaluate import DEFAULT_METHODS as DEFAULT_METHODS
@@ -56,12 +68,14 @@ from .io import MarkerFormatError as MarkerFormatError
 from .io import MeshFormatError as MeshFormatError
 from .io import load_animation as load_animation
 from .io import load_c3d as load_c3d
+from .io import load_livelink as load_livelink
 from .io import load_marker_csv as load_marker_csv
 from .io import load_markers as load_markers
 from .io import load_mesh as load_mesh
 from .io import load_trc as load_trc
 from .io import save_animation as save_animation
 from .io import save_c3d as save_c3d
+from .io import save_livelink as save_livelink
 from .io import save_marker_csv as save_marker_csv
 from .io import save_markers as save_markers
 from .io import save_mesh as save_mesh
@@ -159,6 +173,8 @@ from .viewer import save_viewer as save_viewer
 from .viewer import show as show
 from .viewer import viewer_html as viewer_html
 
+_enable_cache()  # once, at import: nothing above compiles
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -185,4 +201,7 @@ __all__ = [
     "load_calibration", "Alignment", "Targets", "CORRECTIVE", "solve_targets", "align_take",
     "take_targets",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
+    "arkit", "Curves", "ArkitMap", "arkit_map", "to_arkit", "load_livelink", "save_livelink",
+    "animation_from_curves",
+    "cache_dir",
 ]

@@ -165,19 +165,33 @@ def _system(source, smoothing, epsilon, kernel):
     return jnp.concatenate([top, bot], axis=0), shift, scale, epsilon
 
 
-@jax.jit(static_argnames=("kernel",))
-def _fit(source, target, smoothing, epsilon, kernel):
+def _solve(source, target, smoothing, epsilon, kernel) -> RBFWarp:
+    """The warp of the landmarks (traceable, no value check: NaN where the system is
+    singular)."""
     dt = source.dtype
     n = source.shape[0]
     lhs, shift, scale, epsilon = _system(source, smoothing, epsilon, kernel)
     rhs = jnp.concatenate([target - source, jnp.zeros((4, 3), dt)], axis=0)
     coef = jnp.linalg.solve(lhs, rhs)
-    coef = eqx.error_if(
-        coef, ~jnp.all(jnp.isfinite(coef)),
-        "rbf_fit: the RBF system is singular (duplicate landmarks with smoothing=0, or coplanar "
-        "landmarks); use smoothing > 0 or non-coplanar landmarks")
     return RBFWarp(centers=source, weights=coef[:n], poly=coef[n:], shift=shift, scale=scale,
                    epsilon=epsilon, kernel=kernel)
+
+
+_SINGULAR = ("rbf_fit: the RBF system is singular (duplicate landmarks with smoothing=0, or "
+             "coplanar landmarks); use smoothing > 0 or non-coplanar landmarks")
+
+
+@jax.jit(static_argnames=("kernel", "check"))
+def _fit(source, target, smoothing, epsilon, kernel, check=True):
+    """:func:`_solve`, jitted; ``check``: an ``eqx.error_if`` on a singular system (traced
+    input). Concrete input runs unchecked and is tested on the host (a program with the
+    error's host callback cannot go into the persistent compilation cache)."""
+    warp = _solve(source, target, smoothing, epsilon, kernel)
+    if check:
+        weights = eqx.error_if(warp.weights, ~(jnp.all(jnp.isfinite(warp.weights))
+                                               & jnp.all(jnp.isfinite(warp.poly))), _SINGULAR)
+        warp = eqx.tree_at(lambda w: w.weights, warp, weights)
+    return warp
 
 
 def _eval_chunk(warp: RBFWarp, x):
@@ -317,7 +331,13 @@ def rbf_fit(source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,
     """
     check_option(kernel, "kernel", RBF_KERNELS)
     src, tgt, sm, eps = _prepare(source, target, smoothing, epsilon, kernel)
-    return _fit(src, tgt, sm, eps, kernel)
+    if not all(is_concrete(x) for x in (src, tgt, sm, eps)):
+        return _fit(src, tgt, sm, eps, kernel, check=True)
+    warp = _fit(src, tgt, sm, eps, kernel, check=False)
+    if not (np.isfinite(np.asarray(warp.weights)).all() and np.isfinite(np.asarray(warp.poly))
+            .all()):
+        raise ValueError(_SINGULAR)
+    return warp
 
 
 def rbf_apply(warp: RBFWarp, points, *, chunk_size: int = _DEFAULT_CHUNK):

@@ -41,7 +41,8 @@ from .._memory import finite_points, host_blocks
 from .._validate import check_option, check_positive
 from ..blending import lsq_blend
 from ..features import FeaturePoints
-from ..rbf import rbf_apply, rbf_deform, rbf_fit
+from ..rbf import _solve as _rbf_solve
+from ..rbf import rbf_apply, rbf_deform
 from ._base import Solution, Solver, feature_bank, masked_targets
 
 __all__ = ["Hybrid", "HybridState", "RIDGE_GRID", "SYMMETRY_GRID", "deal_folds"]
@@ -143,7 +144,10 @@ def _field_fit(centers, use):
     smooth = jnp.where(use, jnp.zeros((), dt), jnp.asarray(1e7, dt) * half * half)
     unit = jnp.zeros((n, 3), dt).at[:, 0].set(1.0)
     targets = centers[None] + jnp.eye(n, dtype=dt)[:, :, None] * unit[None]
-    return jax.vmap(lambda tg: rbf_fit(centers, tg, smoothing=smooth))(targets)
+    # unchecked: never singular (huge smoothing off the used markers), and a program without
+    # the check's host callback can go into the persistent compilation cache
+    one = jnp.ones((), dt)
+    return jax.vmap(lambda tg: _rbf_solve(centers, tg, smooth, one, "thin_plate_spline"))(targets)
 
 
 @jax.jit
