@@ -46,6 +46,7 @@ from ._c3d import load_c3d, save_c3d
 from ._common import _suffix
 from ._markers import _load_npz_markers
 from ._text import load_marker_csv, load_trc, save_marker_csv, save_trc
+from ._usd import _load_usd, _save_usd
 
 __all__ = ["save_animation", "load_animation", "load_markers", "save_markers",
            "animation_formats", "marker_formats", "register_animation_writer",
@@ -62,6 +63,9 @@ ANIMATION_WRITERS: dict[str, Callable[..., list[Path]]] = {
     ".npz": _save_npz,
     ".csv": _save_csv,
     ".c3d": _save_c3d,
+    ".usd": _save_usd,
+    ".usda": _save_usd,
+    ".usdc": _save_usd,
 }
 
 #: Animation readers of :func:`load_animation`; a suffix not listed is read as ``.npz``.
@@ -69,6 +73,9 @@ ANIMATION_READERS: dict[str, Callable[[Path], Animation]] = {
     ".glb": _load_gltf,
     ".gltf": _load_gltf,
     ".npz": _load_npz,
+    ".usd": _load_usd,
+    ".usda": _load_usd,
+    ".usdc": _load_usd,
 }
 
 #: Marker take readers of :func:`load_markers`.
