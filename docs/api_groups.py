@@ -78,9 +78,11 @@ GROUPS: list[tuple[str, str, str, list[tuple[str, tuple[str, ...]]]]] = [
      [("Evaluation (evaluate)", ("evaluate", "Evaluation", "METHODS", "DEFAULT_METHODS")),
       ("Reports (report)", ("take_report", "save_report", "save_report_png"))]),
     ("export", "Export",
-     "Animations to glTF/GLB (Blender, three.js), npz, csv, c3d, OBJ sequences and the other "
-     "registered formats. Guide: :doc:`../animation`.",
-     [("Animations (io)", ("save_animation", "load_animation", "save_obj_sequence"))]),
+     "Animations to glTF/GLB (Blender, three.js), USD (UsdSkel blend shapes), npz, csv, c3d, "
+     "OBJ sequences and the other registered formats. Guides: :doc:`../animation`, "
+     ":doc:`../usd`.",
+     [("Animations (io)", ("save_animation", "load_animation", "save_obj_sequence",
+                              "save_usd", "load_usd"))]),
     ("viewer", "Viewer",
      "A take in the browser or a notebook: one self-contained page. Guide: :doc:`../viewer`.",
      [("", ("viewer_html", "save_viewer", "show"))]),

@@ -11,14 +11,16 @@ per pipeline stage; their public names are re-exported here::
 from . import arkit as arkit
 from . import datasets as datasets
 from . import mpeg4 as mpeg4
-from .arkit import ArkitMap as ArkitMap
-from .arkit import Curves as Curves
-from .arkit import arkit_map as arkit_map
-from .arkit import to_arkit as to_arkit
 
 # the persistent compilation cache (docs/scaling.md), turned on at the end of the imports
 from ._cache import cache_dir as cache_dir
 from ._cache import enable_cache as _enable_cache
+
+# arkit (ARKit curves, Live Link Face)
+from .arkit import ArkitMap as ArkitMap
+from .arkit import Curves as Curves
+from .arkit import arkit_map as arkit_map
+from .arkit import to_arkit as to_arkit
 
 # batch (many takes on Dask)
 from .batch import reconstruct_many as reconstruct_many
@@ -73,6 +75,7 @@ from .io import load_marker_csv as load_marker_csv
 from .io import load_markers as load_markers
 from .io import load_mesh as load_mesh
 from .io import load_trc as load_trc
+from .io import load_usd as load_usd
 from .io import save_animation as save_animation
 from .io import save_c3d as save_c3d
 from .io import save_livelink as save_livelink
@@ -81,6 +84,7 @@ from .io import save_markers as save_markers
 from .io import save_mesh as save_mesh
 from .io import save_obj_sequence as save_obj_sequence
 from .io import save_trc as save_trc
+from .io import save_usd as save_usd
 
 # markers
 from .markers import NormalizedTake as NormalizedTake
@@ -117,6 +121,10 @@ from .rbf import RBFWarp as RBFWarp
 from .rbf import rbf_apply as rbf_apply
 from .rbf import rbf_deform as rbf_deform
 from .rbf import rbf_fit as rbf_fit
+
+# refine
+from .refine import RefinedMap as RefinedMap
+from .refine import refine_marker_map as refine_marker_map
 
 # report
 from .report import save_report as save_report
@@ -181,7 +189,8 @@ __all__ = [
     "Mesh", "MarkerTake", "Databank", "datasets", "mpeg4", "MeshFormatError", "MarkerFormatError",
     "C3DFormatError", "Animation", "load_mesh", "save_mesh", "save_animation", "load_animation",
     "save_obj_sequence", "load_c3d", "save_c3d", "load_trc", "save_trc", "load_marker_csv",
-    "save_marker_csv", "load_markers", "save_markers", "NormalizedTake", "RigidFit",
+    "save_marker_csv", "load_markers", "save_markers", "save_usd", "load_usd",
+    "NormalizedTake", "RigidFit",
     "normalize_markers", "select_reference_frame", "select_neutral_frame", "fit_rigid", "scale_factor", "RBFWarp",
     "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS", "LoopOperator",
     "loop_subdivision_operator", "loop_subdivide", "apply_loop_operator",
@@ -201,6 +210,7 @@ __all__ = [
     "load_calibration", "Alignment", "Targets", "CORRECTIVE", "solve_targets", "align_take",
     "take_targets",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
+    "RefinedMap", "refine_marker_map",
     "arkit", "Curves", "ArkitMap", "arkit_map", "to_arkit", "load_livelink", "save_livelink",
     "animation_from_curves",
     "cache_dir",

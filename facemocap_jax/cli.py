@@ -12,8 +12,9 @@
         [--scale-pairs animface|mpeg4] [--performer MESH] -o cal.npz
     facemocap reconstruct TAKE... --calibration cal.npz -o anim.glb|FOLDER [--shapes-only] [...]
     facemocap reconstruct TAKE... [--databank SPEC] [the calibrate options] -o anim.glb|FOLDER
-        [--shapes-only] [--format F] [--report r.json] [--report-png r.png]
+        [--shapes-only] [--format F|livelink] [--report r.json] [--report-png r.png]
         [--scheduler local|ADDRESS]
+    facemocap reconstruct TAKE ict:PATH [...] -o take.csv --format livelink   (ARKit curves)
     facemocap view anim.glb|anim.npz
     facemocap evaluate TAKE --databank ict:PATH#shapes53 [--marker-map animface] [...]
     facemocap bench [--quick] [...]
@@ -24,6 +25,11 @@ docs is ``ict:PATH#shapes53``. ``--marker-map animface`` takes all 41 AnimFace m
 ``animface``); ``--rename animface`` instead renames the AnimFace markers to MPEG-4 names,
 keeping the ``--rigid`` (and ``--nose``) markers under their own names. Head translation: the
 rigid markers' least squares, or the paper's nose-tip rule with ``--nose N``.
+
+``--format livelink`` writes a Live Link Face CSV of the shape weights' ARKit curves (the bank's
+shapes must map onto ARKit, e.g. ICT shapes53; docs/arkit.md): ``-o take.csv`` for one take, or
+``<take>.csv`` in an output folder. A databank spec (``ict:PATH[#...]``) may also be given after
+the takes instead of ``--databank``.
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
 never as a traceback.
@@ -68,9 +74,18 @@ def _io_formats() -> tuple[tuple[str, ...], tuple[str, ...]]:
     return markers, anims
 
 
+def _named_formats() -> dict[str, tuple[str, ...]]:
+    """The named animation formats of ``save_animation(format=...)`` -> the suffixes they
+    write (``{"livelink": (".csv",)}``)."""
+    from .io._registry import NAMED_ANIMATION_WRITERS
+
+    return {k: v[0] for k, v in NAMED_ANIMATION_WRITERS.items()}
+
+
 _MARKER_SUFFIXES, _ANIMATION_SUFFIXES = _io_formats()
-#: ``--format`` of reconstruct (an output folder's files).
-_ANIMATION_FORMATS = tuple(x.lstrip(".") for x in _ANIMATION_SUFFIXES)
+_NAMED_FORMATS = _named_formats()
+#: ``--format`` of reconstruct (an output folder's files; a named format also for a file).
+_ANIMATION_FORMATS = (*(x.lstrip(".") for x in _ANIMATION_SUFFIXES), *_NAMED_FORMATS)
 
 
 def _rms(a, axis=None):
@@ -157,7 +172,9 @@ def _cmd_info(args) -> int:
         if Path(p).is_dir():
             raise ValueError(f"{p!r} is a folder; give the files in it")
         suffix = Path(p).suffix.lower()
-        if suffix in _MARKER_SUFFIXES:
+        if suffix == ".csv" and _is_livelink(p):
+            print(f"{p}: {_livelink_summary(p)}")
+        elif suffix in _MARKER_SUFFIXES:
             describe(p, load_markers(p))
         elif suffix == ".npz":
             if _is_calibration(p):
@@ -186,6 +203,33 @@ def _cmd_info(args) -> int:
             print(f"{p}: mesh, {m.n_vertices} vertices, {m.n_faces} triangles, bounding box "
                   f"{ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g}")
     return 0
+
+
+def _is_livelink(path) -> bool:
+    from .io._livelink import is_livelink_csv
+
+    return is_livelink_csv(path)
+
+
+def _livelink_summary(path) -> str:
+    """'Live Link Face CSV, T frames at R fps, D s, N columns (...)', with the timecodes."""
+    from .arkit import LIVELINK_POSE
+    from .io import load_livelink
+    from .io._livelink import timecode_seconds
+
+    c = load_livelink(path)
+    t = timecode_seconds(c.timecodes)
+    steps = np.diff(t)
+    dropped = int((steps > 1.5 / c.rate).sum()) if steps.size else 0
+    n_pose = sum(n in LIVELINK_POSE for n in c.names)
+    moving = [n for j, n in enumerate(c.names) if n in LIVELINK_POSE
+              and np.any(c.values[:, j] != 0)]
+    span = t[-1] - t[0]
+    drop = f", {dropped} dropped sample{'s' if dropped != 1 else ''}" if dropped else ""
+    return (f"Live Link Face CSV, {c.values.shape[0]} frames at {c.rate:g} fps, "
+            f"{span:.4g} s (timecodes {c.timecodes[0]} to {c.timecodes[-1]}{drop}), "
+            f"{len(c.names)} columns ({len(c.names) - n_pose} ARKit curves + {n_pose} pose; "
+            f"pose columns with motion: {', '.join(moving) if moving else 'none'})")
 
 
 def _is_calibration(path) -> bool:
@@ -333,7 +377,11 @@ def _outputs(takes: list[str], out: str, fmt: str) -> list[Path]:
     """One output path per take: OUT is a file for one take, else a folder (created by the
     caller once everything is checked). Every path is checked here, before any work."""
     o = Path(out)
+    named = _NAMED_FORMATS.get(fmt)
     if len(takes) == 1 and o.suffix and not o.is_dir():
+        if named is not None and o.suffix.lower() not in named:
+            raise ValueError(f"--format {fmt} writes {' or '.join(named)} files: --out must "
+                             f"end in {' or '.join(named)} (or name a folder), got {out!r}")
         if o.suffix.lower() not in _ANIMATION_SUFFIXES:
             raise ValueError(f"--out must end in one of {', '.join(_ANIMATION_SUFFIXES)} (or "
                              f"name a folder), got {out!r}")
@@ -346,7 +394,8 @@ def _outputs(takes: list[str], out: str, fmt: str) -> list[Path]:
     dup = sorted({x for x in stems if stems.count(x) > 1})
     if dup:
         raise ValueError(f"takes share the file names {dup}; give them different names")
-    return [o / f"{st}.{fmt}" for st in stems]
+    ext = named[0] if named is not None else "." + fmt
+    return [o / f"{st}{ext}" for st in stems]
 
 
 def _progress(total: int, desc: str):
@@ -378,13 +427,16 @@ def _cmd_reconstruct(args) -> int:
         if given:
             raise ValueError(f"{', '.join(given)}: fixed by --calibration (give "
                              f"{'it' if len(given) == 1 else 'them'} to facemocap calibrate)")
+    _databank_in_takes(args)
+    named = args.format if args.format in _NAMED_FORMATS else None
     # every check before any work: the takes, each output path, the optional dependencies
     for path in args.take:
         _check_input(path)
     outs = _outputs(args.take, args.out, args.format)
     if args.scheduler:
         for flag, name in ((args.report_png, "--report-png"), (args.shapes_only,
-                                                                "--shapes-only")):
+                                                                "--shapes-only"),
+                           (named, f"--format {named}")):
             if flag:
                 raise ValueError(f"{name} is not available with --scheduler")
         _need("distributed", "--scheduler")
@@ -414,6 +466,8 @@ def _cmd_reconstruct(args) -> int:
         opts["solver"].check()  # e.g. a GA without a key: before any take is read
         source = _load_databank(args.databank or DEFAULT_DATABANK)
         rigid, nose = opts["rigid"], opts["nose"]
+    if named == "livelink":  # the bank's shapes must map onto ARKit: before any solve
+        _check_arkit(source, args)
     if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
         from .batch import _summary_table, reconstruct_many
 
@@ -440,7 +494,7 @@ def _cmd_reconstruct(args) -> int:
             anim = rec.performer if rec.performer is not None else rec.animation
             if args.shapes_only:
                 anim = anim.shapes_only()
-            save_animation(anim, out)
+            save_animation(anim, out, format=named)
             report = rec.report()
             if args.report:
                 save_report(report, _side(args.report, out, len(args.take), ".json"))
@@ -462,6 +516,36 @@ def _cmd_reconstruct(args) -> int:
               f"  {r[6]}")
     print(f"{len(rows) - failed} of {len(rows)} takes reconstructed")
     return 1 if failed else 0
+
+
+def _databank_in_takes(args) -> None:
+    """A databank spec among the takes (``reconstruct take.c3d ict:PATH``) is ``--databank``."""
+    specs = [t for t in args.take if t.startswith("ict:")]
+    if not specs:
+        return
+    if len(specs) > 1 or args.databank or args.calibration:
+        given = specs + ([f"--databank {args.databank}"] if args.databank else []) + \
+            ([f"--calibration {args.calibration}"] if args.calibration else [])
+        raise ValueError(f"give one databank: got {', '.join(given)}")
+    args.databank = specs[0]
+    args.take = [t for t in args.take if t != specs[0]]
+    if not args.take:
+        raise ValueError(f"no take given (only the databank {specs[0]!r})")
+
+
+def _check_arkit(source, args) -> None:
+    """``--format livelink``: the bank's shapes must map onto the ARKit curves."""
+    from .arkit import arkit_map
+
+    names = (source.example_names if hasattr(source, "example_names")
+             else source.features.example_names)
+    where = (f"--calibration {args.calibration}" if args.calibration else
+             f"the databank {args.databank or DEFAULT_DATABANK}")
+    try:
+        arkit_map(names)
+    except ValueError as err:
+        raise ValueError(f"--format livelink needs a bank whose shapes map onto ARKit curves "
+                         f"(e.g. ict:PATH#shapes53); {where}: {err}") from None
 
 
 def _solve_summary(path, rec, args) -> str:
@@ -602,7 +686,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="write the databank shapes alone (their weights, without the solver's "
                    "corrective layer): a pure rig animation")
     r.add_argument("--format", default="glb", choices=_ANIMATION_FORMATS,
-                   help="output format when --out is a folder")
+                   help="output format when --out is a folder; livelink: a Live Link Face "
+                   "CSV of the ARKit curves (also for --out x.csv; the bank's shapes must map "
+                   "onto ARKit, e.g. ict:PATH#shapes53)")
     r.add_argument("--report", help="write the take report (JSON) here (with "
                    "--scheduler: next to each output)")
     r.add_argument("--report-png", help="write a summary figure (PNG) here; needs matplotlib "

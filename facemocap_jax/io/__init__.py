@@ -32,7 +32,12 @@ and AnimFace-style ``.npz`` (``markers``, ``marker_names``, ``frame_rate``, cm).
 Animations (:class:`~facemocap_jax.Animation`): ``.glb``/``.gltf`` (glTF 2.0 morph targets and a
 weights animation, ``_gltf.py``), ``.npz`` (linear, or dense ``vertices`` streamed in chunks),
 ``.csv`` (named coefficients per frame), ``.c3d`` (virtual markers) and OBJ folders, chosen by
-suffix in :func:`save_animation`.
+suffix in :func:`save_animation`; ``format="livelink"`` writes a Live Link Face CSV of the
+ARKit curves instead.
+
+ARKit curves (:class:`~facemocap_jax.Curves`): Live Link Face CSV files (``_livelink.py``),
+:func:`load_livelink` and :func:`save_livelink`; curves are not an Animation
+(:func:`facemocap_jax.animation_from_curves` drives a databank with them).
 
 Every suffix is one entry of ``_registry.py``: ``ANIMATION_WRITERS``, ``ANIMATION_READERS``,
 ``MARKER_READERS`` and ``MARKER_WRITERS`` map it to its writer or reader, and
@@ -59,6 +64,9 @@ from ._common import C3DFormatError as C3DFormatError
 from ._common import MarkerFormatError as MarkerFormatError
 from ._common import MeshFormatError as MeshFormatError
 from ._gltf import to_glb_bytes as to_glb_bytes
+from ._livelink import LiveLinkFormatError as LiveLinkFormatError
+from ._livelink import load_livelink as load_livelink
+from ._livelink import save_livelink as save_livelink
 from ._mesh import load_mesh as load_mesh
 from ._mesh import save_mesh as save_mesh
 from ._registry import ANIMATION_FORMATS as ANIMATION_FORMATS
@@ -68,6 +76,7 @@ from ._registry import animation_formats as animation_formats
 from ._registry import load_animation as load_animation
 from ._registry import load_markers as load_markers
 from ._registry import marker_formats as marker_formats
+from ._registry import named_animation_formats as named_animation_formats
 from ._registry import register_animation_reader as register_animation_reader
 from ._registry import register_animation_writer as register_animation_writer
 from ._registry import register_marker_reader as register_marker_reader
@@ -78,6 +87,8 @@ from ._text import load_marker_csv as load_marker_csv
 from ._text import load_trc as load_trc
 from ._text import save_marker_csv as save_marker_csv
 from ._text import save_trc as save_trc
+from ._usd import load_usd as load_usd
+from ._usd import save_usd as save_usd
 
 __all__ = [
     "MeshFormatError",
@@ -96,9 +107,14 @@ __all__ = [
     "save_marker_csv",
     "load_markers",
     "save_markers",
+    "save_usd",
+    "load_usd",
+    "load_livelink",
+    "save_livelink",
 ]
 # Also public as fm.io.* (not in __all__ until facemocap_jax/__init__.py re-exports them, which
 # tests/test_api.py requires of every name in __all__): to_glb_bytes, ANIMATION_FORMATS,
 # MARKER_FORMATS, MARKER_WRITE_FORMATS, animation_formats, marker_formats and the
 # register_animation_writer / register_animation_reader / register_marker_reader /
-# register_marker_writer functions of ``_registry``.
+# register_marker_writer functions of ``_registry``, named_animation_formats, and
+# LiveLinkFormatError (the ValueError of load_livelink).

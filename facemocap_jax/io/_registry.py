@@ -44,6 +44,7 @@ from ._animation import (
 )
 from ._c3d import load_c3d, save_c3d
 from ._common import _suffix
+from ._livelink import _save_livelink_animation
 from ._markers import _load_npz_markers
 from ._text import load_marker_csv, load_trc, save_marker_csv, save_trc
 from ._usd import _load_usd, _save_usd
@@ -51,7 +52,8 @@ from ._usd import _load_usd, _save_usd
 __all__ = ["save_animation", "load_animation", "load_markers", "save_markers",
            "animation_formats", "marker_formats", "register_animation_writer",
            "register_animation_reader", "register_marker_reader", "register_marker_writer",
-           "ANIMATION_FORMATS", "MARKER_FORMATS", "MARKER_WRITE_FORMATS"]
+           "ANIMATION_FORMATS", "MARKER_FORMATS", "MARKER_WRITE_FORMATS",
+           "named_animation_formats", "NAMED_ANIMATION_WRITERS"]
 
 # ----------------------------------------------------------------------------------------------
 # the tables (suffix, lower case with its dot -> function); the order is the order of messages
@@ -66,6 +68,12 @@ ANIMATION_WRITERS: dict[str, Callable[..., list[Path]]] = {
     ".usd": _save_usd,
     ".usda": _save_usd,
     ".usdc": _save_usd,
+}
+
+#: Animation writers chosen by name, ``save_animation(..., format=name)``, whatever the format
+#: of the suffix: name -> (the suffixes the file may have, writer).
+NAMED_ANIMATION_WRITERS: dict[str, tuple[tuple[str, ...], Callable[..., list[Path]]]] = {
+    "livelink": ((".csv",), _save_livelink_animation),  # Live Link Face CSV (ARKit curves)
 }
 
 #: Animation readers of :func:`load_animation`; a suffix not listed is read as ``.npz``.
@@ -124,6 +132,18 @@ def animation_formats(mode: str = "write", *, dot: bool = True) -> tuple[str, ..
     """
     check_option(mode, "mode", ("write", "read"))
     return _formats(ANIMATION_WRITERS if mode == "write" else ANIMATION_READERS, dot)
+
+
+def named_animation_formats() -> tuple[str, ...]:
+    """The names :func:`save_animation` takes as ``format=`` (``("livelink",)``), in order.
+
+    Returns
+    -------
+    tuple of str
+        Each writes its own format whatever the format of its file suffix (the suffixes it
+        accepts are in ``NAMED_ANIMATION_WRITERS``).
+    """
+    return tuple(NAMED_ANIMATION_WRITERS)
 
 
 def marker_formats(mode: str = "read", *, dot: bool = True) -> tuple[str, ...]:
@@ -212,9 +232,9 @@ def register_marker_writer(suffix: str, writer: Callable[..., None]) -> None:
 # by suffix
 
 
-def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool = False,
-                   chunk_size: int = DEFAULT_CHUNK, progress=None):
-    """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix.
+def save_animation(anim: Animation, path, *, format: str | None = None, markers: bool = True,
+                   dense: bool = False, chunk_size: int = DEFAULT_CHUNK, progress=None):
+    """Write an :class:`~facemocap_jax.Animation`; the format follows the suffix, or ``format``.
 
     Parameters
     ----------
@@ -243,6 +263,14 @@ def save_animation(anim: Animation, path, *, markers: bool = True, dense: bool =
     if isinstance(path, (bytes, bytearray)) or not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     p = Path(path)
+    if format is not None:
+        check_option(format, "format", (None, *NAMED_ANIMATION_WRITERS))
+        suffixes, named = NAMED_ANIMATION_WRITERS[format]
+        if p.is_dir() or p.suffix.lower() not in suffixes:
+            raise ValueError(f"format={format!r} writes a file ending in "
+                             f"{' or '.join(suffixes)}; path must end so, got {str(p)!r}")
+        return named(anim, _write_path(p), markers=markers, dense=dense, chunk_size=chunk,
+                     progress=progress)
     if p.is_dir():
         return _obj_folder(anim, p, chunk, progress)
     ext = p.suffix.lower()
