@@ -9,6 +9,8 @@ screenshots with numpy. They skip only when no Chromium is installed.
 
 from __future__ import annotations
 
+import html
+import importlib.util
 import io
 import json
 import re
@@ -16,7 +18,7 @@ import re
 import numpy as np
 import pytest
 
-from facemocap_jax import viewer
+from facemocap_jax import arkit, viewer
 from facemocap_jax._chromium import Chromium, find_chromium
 
 RATE, N_FRAMES = 30.0, 60
@@ -414,3 +416,298 @@ def test_screenshot_writes_a_png(glb, tmp_path):
                             colour="displacement")
     img = _png(png.read_bytes())
     assert img.shape == (240, 320, 3) and img.std() > 5
+
+
+# ---------------------------------------------------------------- the ARKit curves panel
+
+CURVE_T = 12
+# 40 ARKit-named shapes (arkit.MIN_CURVES = 26 must map) in two spellings, and a corrective
+# element the map ignores; tongueOut, mouthPress_R... (the last 12 curves) have no shape
+ARKIT_SHAPES = [n if i % 2 else arkit.API_NAMES[i] for i, n in enumerate(arkit.NAMES[:40])]
+ARKIT_SHAPES.append("corrective:00")
+
+
+def _shape(curve: str) -> int:
+    """The column of ARKIT_SHAPES that is ``curve`` (NAMES spelling)."""
+    return ARKIT_SHAPES.index(arkit.API_NAMES[arkit.NAMES.index(curve)]
+                              if arkit.API_NAMES[arkit.NAMES.index(curve)] in ARKIT_SHAPES
+                              else curve)
+
+
+def _arkit_weights() -> np.ndarray:
+    """(12, 41): jawOpen ramps 0 -> 1, eyeBlink_L 1 -> 0, mouthSmile_R is 0.3 then 0.7 from
+    frame 6, the rest seeded uniform in [0, 1]; the corrective column is large (ignored)."""
+    w = np.random.default_rng(7).uniform(0, 1, (CURVE_T, len(ARKIT_SHAPES)))
+    i = np.arange(CURVE_T)
+    w[:, _shape("jawOpen")] = i / (CURVE_T - 1)
+    w[:, _shape("eyeBlink_L")] = 1 - i / (CURVE_T - 1)
+    w[:, _shape("mouthSmile_R")] = np.where(i < 6, 0.3, 0.7)
+    w[:, -1] = 5.0
+    return w.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def arkit_anim():
+    import facemocap_jax as fm
+
+    pos, _, faces, _ = _grid_face(9)
+    basis = np.random.default_rng(3).normal(0, 0.2, (len(ARKIT_SHAPES), len(pos), 3))
+    return fm.Animation(100 * pos, faces.astype(np.int32), basis.astype(np.float32),
+                        _arkit_weights(), RATE, basis_names=ARKIT_SHAPES)
+
+
+def _embedded_curves(page: str):
+    """(info, (T, 52) uint8) of the page's curves panel, or None."""
+    info = re.search(r'id="fm-curves-info">(.*?)</script>', page, re.S)[1]
+    data = re.search(r'id="fm-curves-data">(.*?)</script>', page, re.S)[1]
+    if not info:
+        assert not data
+        return None
+    info = json.loads(info)
+    q = np.frombuffer(__import__("base64").b64decode(data), np.uint8)
+    return info, q.reshape(info["frames"], len(info["names"]))
+
+
+def test_curves_are_embedded_for_arkit_names(arkit_anim, tmp_path):
+    import facemocap_jax as fm
+
+    glb = fm.io.to_glb_bytes(arkit_anim)
+    info, q = _embedded_curves(viewer.viewer_html(glb))  # the GLB's own weights track
+    # from the Animation itself (arkit.to_arkit(anim)): the same bytes
+    page = viewer.save_viewer(arkit_anim, tmp_path / "a.html").read_text()
+    assert _embedded_curves(page)[0] == info
+    np.testing.assert_array_equal(_embedded_curves(page)[1], q)
+    assert info["scale"] == 255 and info["frames"] == CURVE_T
+    assert sorted(info["names"]) == sorted(arkit.NAMES)
+    # grouped: eyes, jaw, mouth, brows, cheeks, nose, tongue, each in NAMES order
+    order = ["eyes", "jaw", "mouth", "brows", "cheeks", "nose", "tongue"]
+    assert [g for i, g in enumerate(info["groups"]) if i == 0 or g != info["groups"][i - 1]
+            ] == order
+    assert info["names"] == list(arkit.NAMES)  # Apple's order is grouped already
+    w = _arkit_weights()
+    col = {n: info["names"].index(arkit.arkit_name(n)) for n in ARKIT_SHAPES[:-1]}
+    for name, c in col.items():  # one byte per value: within half a step of the weight
+        np.testing.assert_allclose(q[:, c] / 255, w[:, ARKIT_SHAPES.index(name)],
+                                   atol=0.5 / 255 + 1e-6)
+    unmapped = [info["names"].index(n) for n in arkit.NAMES[40:]]
+    assert (q[:, unmapped] == 0).all()
+    assert q[:, col["jawOpen"]].tolist() == np.rint(255 * np.arange(12) / 11).tolist()
+    assert _embedded_curves(viewer.viewer_html(glb, curves=False)) is None
+    assert _embedded_curves(viewer.save_viewer(arkit_anim, tmp_path / "b.html",
+                                               curves=False).read_text()) is None
+    if importlib.util.find_spec("IPython"):  # fm.show embeds the same page in its iframe
+        assert html.escape(page, quote=True) in viewer.show(arkit_anim).data
+        assert "fm-curves-info&quot;&gt;&lt;" in viewer.show(arkit_anim, curves=False).data
+
+
+def test_no_curves_for_unmapped_names(glb):
+    import facemocap_jax as fm
+
+    anim = fm.Animation(np.eye(3), [[0, 1, 2]], np.ones((30, 3, 3)), np.zeros((4, 30)), 30.0)
+    assert anim.basis_names[0] == "shape_00"
+    assert _embedded_curves(viewer.viewer_html(fm.io.to_glb_bytes(anim))) is None
+    assert _embedded_curves(viewer.viewer_html(glb)) is None  # "mouth", "brow"
+    # 25 ARKit names are one short of arkit.MIN_CURVES: no map, no panel, no error
+    few = fm.Animation(np.eye(3), [[0, 1, 2]], np.ones((25, 3, 3)), np.zeros((4, 25)), 30.0,
+                       basis_names=arkit.NAMES[:25])
+    assert _embedded_curves(viewer.viewer_html(fm.io.to_glb_bytes(few))) is None
+
+
+def test_curves_at_frames_between_keys(arkit_anim):
+    """A GLB whose take has more frames than weight keys (here 2T - 1 frames at twice the
+    rate): the curves are the weights at each frame's time, linear between keys (as the page's
+    AnimationMixer plays them); invalid frames hold 0."""
+    import facemocap_jax as fm
+
+    def edit(doc):
+        doc["scenes"][0]["extras"]["facemocap"].update(
+            rate=2 * RATE, n_frames=2 * CURVE_T - 1, invalid=[[4, 6]])
+
+    info, q = _embedded_curves(viewer.viewer_html(_with_json(fm.io.to_glb_bytes(arkit_anim),
+                                                             edit)))
+    jaw = q[:, info["names"].index("jawOpen")] / 255
+    want = np.interp(np.arange(2 * CURVE_T - 1) / 2, np.arange(CURVE_T),
+                     np.arange(CURVE_T) / (CURVE_T - 1))
+    want[4:6] = 0
+    np.testing.assert_allclose(jaw, want, atol=0.5 / 255 + 1e-6)
+
+
+def test_curves_argument_is_checked(arkit_anim):
+    import facemocap_jax as fm
+
+    glb = fm.io.to_glb_bytes(arkit_anim)
+    curves = arkit.to_arkit(arkit_anim)
+    # a Curves in Live Link spelling and another order is shown as given, in NAMES order
+    perm = np.random.default_rng(1).permutation(52)
+    mine = arkit.Curves(tuple(arkit.LIVELINK_NAMES[i] for i in perm), curves.values[:, perm],
+                        RATE)
+    a, b = _embedded_curves(viewer.viewer_html(glb)), \
+        _embedded_curves(viewer.viewer_html(glb, curves=mine))
+    assert a[0] == b[0]
+    np.testing.assert_array_equal(a[1], b[1])
+    with pytest.raises(ValueError, match="curves must be True, False or an fm.Curves"):
+        viewer.viewer_html(glb, curves="yes")
+    with pytest.raises(ValueError, match=r"curves.values must have shape \(12, 52\)"):
+        viewer.viewer_html(glb, curves=curves._replace(values=curves.values[:5]))
+    with pytest.raises(ValueError, match="missing \\['tongueOut'\\]"):
+        viewer.viewer_html(glb, curves=curves._replace(names=curves.names[:51],
+                                                       values=curves.values[:, :51]))
+    with pytest.raises(ValueError, match="must be ARKit curve names.*'shape_00'"):
+        viewer.viewer_html(glb, curves=curves._replace(names=("shape_00",) + curves.names[1:]))
+    with pytest.raises(ValueError, match=r"finite and in \[0, 1\].*1.5"):
+        viewer.viewer_html(glb, curves=curves._replace(values=curves.values * 0 + 1.5))
+    nan = curves.values.copy()
+    nan[3, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        viewer.viewer_html(glb, curves=curves._replace(values=nan))
+
+    def hostile(doc):  # a take claiming far more frames than its bytes hold
+        doc["scenes"][0]["extras"]["facemocap"]["n_frames"] = 10**12
+
+    with pytest.raises(ValueError, match="curves=False"):
+        viewer.viewer_html(_with_json(glb, hostile))
+    assert _embedded_curves(viewer.viewer_html(_with_json(glb, hostile), curves=False)) is None
+
+
+@pytest.mark.real_data
+def test_curves_of_the_ict_shapes53_bank(data_dir):
+    """The real ICT shapes53 bank: browInnerUp is the mean of ICT's _L and _R halves, tongueOut
+    (no ICT shape) 0, jawOpen its shape's weight."""
+    import facemocap_jax as fm
+
+    bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="shapes53")
+    names = list(bank.example_names)
+    w = np.zeros((4, len(names)), np.float32)
+    w[:, names.index("jawOpen")] = [0.0, 0.25, 0.5, 1.0]
+    w[:, names.index("browInnerUp_L")], w[:, names.index("browInnerUp_R")] = 0.8, 0.2
+    anim = fm.Animation(bank.neutral, bank.faces, bank.examples - bank.neutral[None], w, RATE,
+                        basis_names=names)
+    info, q = _embedded_curves(viewer.viewer_html(fm.io.to_glb_bytes(anim)))
+    at = {n: q[:, info["names"].index(n)] / 255 for n in ("jawOpen", "browInnerUp",
+                                                           "tongueOut")}
+    np.testing.assert_allclose(at["jawOpen"], [0, 0.25, 0.5, 1], atol=0.5 / 255)
+    np.testing.assert_allclose(at["browInnerUp"], 0.5, atol=0.5 / 255)
+    assert (at["tongueOut"] == 0).all()
+
+
+def _curve_text(tab, name: str) -> str:
+    return tab.evaluate(f"document.querySelector('#fm-curves [data-curve=\"{name}\"]"
+                        " .fm-curve-value').textContent")
+
+
+def _close(shown: str, value: float) -> bool:
+    """A shown value (2 decimals of round(255 v) / 255) is v to the step and the rounding."""
+    return abs(float(shown) - value) <= 0.5 / 255 + 0.005 + 1e-9
+
+
+@pytest.fixture(scope="module")
+def arkit_tab(browser, arkit_anim, tmp_path_factory):
+    page = viewer.save_viewer(arkit_anim, tmp_path_factory.mktemp("arkit") / "a.html")
+    tab = browser.open_html(page.read_text(), size=SIZE, name="arkit.html")
+    tab.wait_ready()
+    return tab
+
+
+@requires_chromium
+def test_chromium_shows_the_arkit_curves_of_the_frame(arkit_tab):
+    tab, w = arkit_tab, _arkit_weights()
+    jaw, blink, smile = (_shape(n) for n in ("jawOpen", "eyeBlink_L", "mouthSmile_R"))
+    assert tab.evaluate("facemocap.curvesShown") is True
+    assert tab.evaluate("facemocap.curveNames") == list(arkit.NAMES)
+    assert tab.evaluate("document.querySelectorAll('#fm-curves .fm-curve').length") == 52
+    assert tab.evaluate("[...document.querySelectorAll('#fm-curves h3')].map(h => h.textContent)"
+                        ) == ["eyes", "jaw", "mouth", "brows", "cheeks", "nose", "tongue"]
+    # the tooltip states the quantisation
+    assert "round(255 x curve) / 255" in tab.evaluate("document.getElementById('fm-curves')"
+                                                      ".title")
+    for frame in (0, 4, 7, CURVE_T - 1):  # setFrame, as scrubbing does
+        tab.evaluate(f"facemocap.setFrame({frame})")
+        for name, k in (("jawOpen", jaw), ("eyeBlink_L", blink), ("mouthSmile_R", smile)):
+            assert _close(_curve_text(tab, name), w[frame, k]), (frame, name)
+        np.testing.assert_allclose(tab.evaluate("facemocap.curveValues()")[17], w[frame, jaw],
+                                   atol=0.5 / 255 + 1e-6)
+        width = tab.evaluate("document.querySelector('[data-curve=\"jawOpen\"] .fm-curve-fill')"
+                             ".style.width")
+        assert abs(float(width.rstrip("%")) - 100 * w[frame, jaw]) < 0.5
+    assert _curve_text(tab, "tongueOut") == "0.00"  # no shape
+    # the scrub bar (an input event) moves the bars
+    tab.evaluate("const s = document.getElementById('fm-scrub'); s.value = '2';"
+                 " s.dispatchEvent(new Event('input'))")
+    assert tab.evaluate("facemocap.frame") == 2 and _close(_curve_text(tab, "jawOpen"),
+                                                           w[2, jaw])
+    # playback: the shown values follow the frame played
+    tab.evaluate("facemocap.setFrame(0); facemocap.play()")
+    tab.evaluate("new Promise(r => { const s = performance.now(); (function poll() { "
+                 "if (facemocap.frame >= 2 || performance.now() - s > 10000) r(); "
+                 "else setTimeout(poll, 20); })(); })")
+    tab.evaluate("facemocap.pause()")
+    frame = tab.evaluate("facemocap.frame")
+    assert frame >= 2 and _close(_curve_text(tab, "jawOpen"), w[frame, jaw])
+    assert tab.errors() == [] and tab.console_errors() == []
+
+
+@requires_chromium
+def test_chromium_curves_panel_beside_the_face_and_its_toggle(arkit_tab):
+    tab = arkit_tab
+    rect = ("(id => { const r = document.querySelector(id).getBoundingClientRect();"
+            " return [r.left, r.top, r.right, r.bottom]; })")
+    canvas, panel = tab.evaluate(f"{rect}('#fm-view canvas')"), tab.evaluate(f"{rect}('#fm-curves')")
+    assert panel[0] >= canvas[2] - 0.5 and panel[2] <= SIZE[0] + 0.5  # a column on the right
+    assert canvas[2] - canvas[0] >= 0.55 * SIZE[0]
+    # the face (the grid's corners) is inside the 3D view, left of the panel
+    for x, y in ((-800, -1000), (800, 1000), (-800, 1000), (800, -1000)):
+        px, py = tab.evaluate(f"facemocap.project({x / 1e4}, {y / 1e4}, 0)")
+        assert canvas[0] <= px <= canvas[2] and canvas[1] <= py <= canvas[3]
+    assert tab.evaluate("getComputedStyle(document.getElementById('fm-curves')).overflowY"
+                        ) == "auto"
+    # key c hides it (the 3D view takes the width back); the button shows it again
+    tab.evaluate("window.dispatchEvent(new KeyboardEvent('keydown', {key: 'c'}))")
+    assert tab.evaluate("facemocap.curvesShown") is False
+    assert tab.evaluate("getComputedStyle(document.getElementById('fm-curves')).display"
+                        ) == "none"
+    assert tab.evaluate(f"{rect}('#fm-view canvas')")[2] == pytest.approx(SIZE[0], abs=1)
+    tab.evaluate("facemocap.setFrame(9)")  # hidden: not updated, shown again: current
+    tab.evaluate("document.getElementById('fm-curves-toggle').click()")
+    assert tab.evaluate("facemocap.curvesShown") is True
+    assert _close(_curve_text(tab, "jawOpen"), 9 / 11)
+    assert tab.evaluate(f"{rect}('#fm-view canvas')") == canvas
+    tab.evaluate("window.dispatchEvent(new KeyboardEvent('keydown', {key: 'c', ctrlKey: true}))")
+    assert tab.evaluate("facemocap.curvesShown") is True  # Ctrl+C is left alone
+    assert tab.errors() == [] and tab.console_errors() == []
+
+
+@requires_chromium
+def test_chromium_no_curves_panel_for_unmapped_names(tab):
+    assert tab.evaluate("facemocap.curveNames") == []
+    assert tab.evaluate("getComputedStyle(document.getElementById('fm-curves')).display"
+                        ) == "none"
+    assert tab.evaluate("getComputedStyle(document.getElementById('fm-curves-toggle')).display"
+                        ) == "none"
+    assert tab.evaluate("facemocap.setCurves(true)") is False
+    tab.evaluate("window.dispatchEvent(new KeyboardEvent('keydown', {key: 'c'}))")
+    assert tab.evaluate("facemocap.curvesShown") is False
+    assert tab.evaluate("document.querySelector('#fm-view canvas').getBoundingClientRect()"
+                        ".width") == SIZE[0]
+    assert tab.errors() == [] and tab.console_errors() == []
+
+
+@requires_chromium
+@pytest.mark.real_data
+def test_chromium_curves_of_a_real_ict_take(browser, data_dir):
+    import facemocap_jax as fm
+
+    bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="shapes53")
+    names = list(bank.example_names)
+    w = np.zeros((3, len(names)), np.float32)
+    w[:, names.index("jawOpen")] = [0.1, 0.6, 0.9]
+    w[:, names.index("cheekPuff_L")] = [0.0, 0.4, 1.0]
+    anim = fm.Animation(bank.neutral, bank.faces, bank.examples - bank.neutral[None], w, RATE,
+                        basis_names=names)
+    tab = browser.open_html(viewer.viewer_html(fm.io.to_glb_bytes(anim)), size=SIZE,
+                            name="ict.html")
+    tab.wait_ready()
+    for frame in range(3):
+        tab.evaluate(f"facemocap.setFrame({frame})")
+        assert _close(_curve_text(tab, "jawOpen"), w[frame, names.index("jawOpen")])
+        assert _close(_curve_text(tab, "cheekPuff"), w[frame, names.index("cheekPuff_L")] / 2)
+    assert tab.errors() == [] and tab.console_errors() == []

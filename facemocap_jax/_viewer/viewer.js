@@ -102,6 +102,7 @@ function applyTime(t) {
   scene.updateMatrixWorld(true);
   updateColours();
   updateLabel();
+  updateCurves();
   render();
 }
 
@@ -202,6 +203,77 @@ function setMarkers(on) {
   $('fm-markers').checked = !!on;
   for (const key in state.markers) for (const s of state.markers[key]) s.visible = !!on;
   render();
+}
+
+// ---------------------------------------------------------------- ARKit curves panel
+// The curves come computed from Python (facemocap_jax.arkit.to_arkit): #fm-curves-info holds
+// the rows (names, groups, in display order) and #fm-curves-data one byte per frame and row
+// (frame-major, value = byte / scale). The page only shows the row of the current frame.
+const curves = { n: 0, rows: 0, scale: 255, bytes: null, names: [], fills: [], values: [],
+  shown: false, row: -1 };
+
+function buildCurves() {
+  const info = readJSON('fm-curves-info');
+  if (!info) return;
+  const bytes = base64Bytes($('fm-curves-data').textContent);
+  const n = info.names.length;
+  if (!n || bytes.length !== n * info.frames) {
+    throw new Error(`curves: ${bytes.length} bytes for ${n} curves x ${info.frames} frames`);
+  }
+  Object.assign(curves, { n, rows: info.frames, scale: info.scale, bytes, names: info.names });
+  const panel = $('fm-curves');
+  let group = null;
+  for (let i = 0; i < n; i++) {
+    if (info.groups[i] !== group) {
+      group = info.groups[i];
+      const head = document.createElement('h3');
+      head.textContent = group;
+      panel.appendChild(head);
+    }
+    const row = document.createElement('div');
+    row.className = 'fm-curve';
+    row.dataset.curve = info.names[i];
+    const name = document.createElement('span'), track = document.createElement('span');
+    const fill = document.createElement('span'), value = document.createElement('span');
+    name.className = 'fm-curve-name'; name.textContent = info.names[i];
+    track.className = 'fm-curve-track'; fill.className = 'fm-curve-fill';
+    value.className = 'fm-curve-value';
+    track.appendChild(fill);
+    row.append(name, track, value);
+    panel.appendChild(row);
+    curves.fills.push(fill); curves.values.push(value);
+  }
+  $('fm-curves-toggle').style.display = 'inline-block';
+  curves.shown = window.innerWidth >= 480;  // a narrow frame keeps the face: hidden to start
+  panel.style.display = curves.shown ? 'block' : 'none';
+  $('fm-curves-toggle').setAttribute('aria-pressed', String(curves.shown));
+}
+
+function curveRow() {
+  return Math.min(state.frame, curves.rows - 1);
+}
+
+function updateCurves() {
+  if (!curves.n || !curves.shown) return;
+  const row = curveRow();
+  if (row === curves.row) return;
+  curves.row = row;
+  for (let i = 0; i < curves.n; i++) {
+    const x = curves.bytes[row * curves.n + i] / curves.scale;
+    curves.fills[i].style.width = `${(100 * x).toFixed(1)}%`;
+    curves.values[i].textContent = x.toFixed(2);
+  }
+}
+
+function setCurves(on) {
+  if (!curves.n) return false;
+  curves.shown = !!on;
+  $('fm-curves').style.display = curves.shown ? 'block' : 'none';
+  $('fm-curves-toggle').setAttribute('aria-pressed', String(curves.shown));
+  curves.row = -1;
+  updateCurves();
+  resize();  // the 3D view takes the panel's width back (or gives it up)
+  return curves.shown;
 }
 
 // ---------------------------------------------------------------- playback
@@ -348,6 +420,7 @@ function onLoad(gltf) {
   if (report) $('fm-report-text').textContent = JSON.stringify(report, null, 1).slice(0, 20000);
   else $('fm-report-box').style.display = 'none';
   if (!state.morphMeshes.length) $('fm-colour').disabled = true;
+  buildCurves();
 
   const scrub = $('fm-scrub');
   scrub.max = String(nFrames - 1);
@@ -355,11 +428,15 @@ function onLoad(gltf) {
   $('fm-play').addEventListener('click', () => (state.playing ? pause() : play()));
   $('fm-markers').addEventListener('change', (e) => setMarkers(e.target.checked));
   $('fm-colour').addEventListener('change', (e) => setColourMode(e.target.value));
+  $('fm-curves-toggle').addEventListener('click', () => setCurves(!curves.shown));
   window.addEventListener('keydown', (e) => {
     if (e.target && e.target.tagName === 'SELECT') return;
     if (e.key === ' ') { e.preventDefault(); state.playing ? pause() : play(); }
     else if (e.key === 'ArrowRight') { pause(); setFrame(state.frame + 1); }
     else if (e.key === 'ArrowLeft') { pause(); setFrame(state.frame - 1); }
+    else if ((e.key === 'c' || e.key === 'C') && !e.ctrlKey && !e.metaKey && !e.altKey) {
+      setCurves(!curves.shown);
+    }
   });
 
   resize();
@@ -370,7 +447,10 @@ function onLoad(gltf) {
   Object.assign(fm, {
     nFrames, rate,
     markerCount: { captured: nCaptured, solved: nSolved },
-    setFrame, play, pause, setMarkers, setColourMode,
+    setFrame, play, pause, setMarkers, setColourMode, setCurves,
+    curveNames: curves.names.slice(),  // [] when the take has no ARKit curves
+    curveValues: () => (curves.n ? Array.from(curves.bytes.subarray(curveRow() * curves.n,
+      (curveRow() + 1) * curves.n), (q) => q / curves.scale) : []),
     project: (x, y, z) => {  // world point -> CSS pixels in the canvas
       const p = new THREE.Vector3(x, y, z).project(camera), r = renderer.domElement.getBoundingClientRect();
       return [r.left + (p.x + 1) / 2 * r.width, r.top + (1 - p.y) / 2 * r.height];
@@ -381,6 +461,7 @@ function onLoad(gltf) {
   Object.defineProperties(fm, {
     frame: { get: () => state.frame, enumerable: true },
     playing: { get: () => state.playing, enumerable: true },
+    curvesShown: { get: () => curves.shown, enumerable: true },
   });
   requestAnimationFrame(() => { render(); fm.ready = true; });
 }
