@@ -48,7 +48,8 @@ GROUPS: list[tuple[str, str, str, list[tuple[str, tuple[str, ...]]]]] = [
       ("Feature points (features)", ("marker_map", "MarkerMap", "feature_points",
                                      "FeaturePoints", "eyelid_vertices", "animface_ict_map",
                                      "ANIMFACE_ICT_ANCHORS", "ANIMFACE_ICT_MAP",
-                                     "ANIMFACE_SCALE_PAIRS")),
+                                     "ANIMFACE_SCALE_PAIRS", "refine_marker_map",
+                                     "RefinedMap")),
       ("MPEG-4 feature points (mpeg4)", ("mpeg4",))]),
     ("blending", "Blending and solvers",
      "Paper section 4.2: per frame, the blend of databank examples whose feature points match "
@@ -78,11 +79,14 @@ GROUPS: list[tuple[str, str, str, list[tuple[str, tuple[str, ...]]]]] = [
      [("Evaluation (evaluate)", ("evaluate", "Evaluation", "METHODS", "DEFAULT_METHODS")),
       ("Reports (report)", ("take_report", "save_report", "save_report_png"))]),
     ("export", "Export",
-     "Animations to glTF/GLB (Blender, three.js), USD (UsdSkel blend shapes), npz, csv, c3d, "
-     "OBJ sequences and the other registered formats. Guides: :doc:`../animation`, "
-     ":doc:`../usd`.",
+     "Animations to glTF/GLB (Blender, three.js), USD (UsdSkel blend shapes), Live Link Face "
+     "CSV (Unreal), npz, csv, c3d, OBJ sequences and the other registered formats; ARKit "
+     "curves. Guides: :doc:`../animation`, :doc:`../usd`, :doc:`../arkit`.",
      [("Animations (io)", ("save_animation", "load_animation", "save_obj_sequence",
-                              "save_usd", "load_usd"))]),
+                           "save_usd", "load_usd")),
+      ("ARKit curves (arkit)", ("to_arkit", "Curves", "arkit_map", "ArkitMap",
+                                "animation_from_curves", "arkit")),
+      ("Live Link Face CSV", ("save_livelink", "load_livelink"))]),
     ("viewer", "Viewer",
      "A take in the browser or a notebook: one self-contained page. Guide: :doc:`../viewer`.",
      [("", ("viewer_html", "save_viewer", "show"))]),

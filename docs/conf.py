@@ -77,6 +77,11 @@ nb_ipywidgets_js: dict = {}           # no require.js / widget JavaScript from a
 nb_merge_streams = True
 
 
+# the kernels import this checkout's package (installed or not)
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+
+
 def _data_present() -> bool:
     root = os.environ.get("FACEMOCAP_DATA", str(REPO.parent / "shared" / "data"))
     return (Path(root) / "ict" / "ict_facekit_face.npz").is_file()
@@ -135,7 +140,7 @@ def _entry(name: str) -> list[str]:
     value = getattr(fm, name)
     if isinstance(value, types.ModuleType):
         return [f".. automodule:: facemocap_jax.{name}", "   :members:", "   :imported-members:",
-                ""]
+                "", ".. currentmodule:: facemocap_jax", ""]
     if inspect.isclass(value):
         return [f".. autoclass:: {name}", "   :members:", ""]
     if callable(value):
@@ -153,6 +158,16 @@ def _entry(name: str) -> list[str]:
     return lines
 
 
+_GUIDE_REF = re.compile(r"(,\s*)?:doc:`\.\./([\w-]+)`")
+
+
+def _present_guides(intro: str) -> str:
+    """Drop the intro's links to guides that are not in docs/ (yet)."""
+    text = _GUIDE_REF.sub(lambda m: m.group(0) if (DOCS / f"{m.group(2)}.md").is_file() else "",
+                          intro)
+    return re.sub(r"Guides?:\s*,?\s*\.", "", text).replace(": ,", ":").strip()
+
+
 def write_api_pages(out: Path = DOCS / "api") -> list[str]:
     """Write ``docs/api/<slug>.rst`` for every group with names; return the page names."""
     api_groups.check(fm.__all__)
@@ -161,7 +176,8 @@ def write_api_pages(out: Path = DOCS / "api") -> list[str]:
     for slug, title, intro, sections in api_groups.GROUPS:
         if not any(names for _, names in sections):
             continue
-        lines = [title, "=" * len(title), "", intro, "", ".. currentmodule:: facemocap_jax", ""]
+        lines = [title, "=" * len(title), "", _present_guides(intro), "",
+                 ".. currentmodule:: facemocap_jax", ""]
         for heading, names in sections:
             if heading:
                 lines += [heading, "-" * len(heading), ""]
