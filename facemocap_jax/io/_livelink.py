@@ -15,16 +15,18 @@ sample). The reader finds the timecode rate from the rows where the seconds roll
 frame before plus the usual step, minus the first frame after; the median over the take,
 rounded to a whole number), or 60 when the take never rolls over (the app's rate, unless the
 frame field goes beyond it: then the next common rate, 100 or 120). The row rate is the
-timecode rate divided by the median step between rows (in timecode frames) rounded to a whole
-number when it is within 1% of one (or times a whole number of rows per timecode frame);
-otherwise the inverse of the median step, rounded to 6 digits. Rows are taken as evenly spaced
-at that rate: a dropped sample shifts the rows after it by one frame (the timecodes are kept,
-:attr:`Curves.timecodes`, to place them exactly).
+timecode rate divided by the median step between rows (in timecode frames) when that step is a
+whole number to within 0.0015 frames (the frame field's three decimals; or 1 / a whole number:
+several rows per timecode frame); otherwise the inverse of the median step, rounded to 6
+digits (29.97 for an NTSC take). Rows are taken as evenly spaced at that rate: a dropped sample
+shifts the rows after it by one frame (the timecodes are kept, :attr:`Curves.timecodes`, to
+place them exactly). A take shorter than a second with its frame field at another rate than 60
+needs ``rate=``.
 
 The writer writes the curves' own timecodes when they have them (read -> write gives the
 original file back line for line), else timecodes from ``start_timecode`` at the row rate with
-the frame field counting at 60 for rates up to 60 (as the app does for a 30 fps take), at the
-row rate above.
+the frame field counting at 60, as the app's (a 30 fps take steps by 2 frames, a 120 fps take by
+0.5; ``timecode_rate=`` chooses another).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ _COUNT = len(arkit.LIVELINK_CSV_COLUMNS)  # 61, the BlendShapeCount the app writ
 _POSE = frozenset(arkit.LIVELINK_POSE)
 _MAX_COLUMNS = 4096  # a header longer than this is not a Live Link file
 _COMMON_RATES = (60, 100, 120)  # timecode rates tried when the take never rolls over a second
+_SNAP = 0.0015  # timecode frames: the frame field's 3 decimals round each step by up to 0.001
 
 
 def _column_key(name: str) -> str | None:
@@ -85,15 +88,16 @@ def _timecode_base(secs: np.ndarray, frames: np.ndarray) -> int:
     if within.size and roll.size:
         step = float(np.median(within))
         base = int(round(float(np.median(frames[roll] + step - frames[roll + 1]))))
-        if base >= 1 and base > frames.max():
+        if base >= 1:
             return base
     top = float(frames.max())
     return next((r for r in _COMMON_RATES if r > top), int(math.floor(top)) + 1)
 
 
-def _seconds(parsed: list[tuple[int, float]], at) -> tuple[np.ndarray, int]:
+def _seconds(parsed: list[tuple[int, float]], where: str, at) -> tuple[np.ndarray, int]:
     """Seconds of each row from its timecode (a take past midnight keeps increasing), and the
-    timecode rate; a timecode that does not increase is an error naming ``at(row)``."""
+    timecode rate; a timecode that does not increase is an error naming ``where`` and
+    ``at(row)``."""
     secs = np.array([s for s, _ in parsed], np.int64)
     frames = np.array([f for _, f in parsed])
     back = np.flatnonzero(np.diff(secs) < -43200)  # midnight
@@ -103,14 +107,14 @@ def _seconds(parsed: list[tuple[int, float]], at) -> tuple[np.ndarray, int]:
     bad = np.flatnonzero(frames >= base)
     if bad.size:
         i = int(bad[0])
-        raise LiveLinkFormatError(f"{at(i)}: the frame field {frames[i]:g} is not below the "
-                                  f"timecode rate {base}")
+        raise LiveLinkFormatError(f"{where} {at(i)}: the frame field {frames[i]:g} is not below "
+                                  f"the timecode rate {base}")
     t = secs + frames / base
     stop = np.flatnonzero(np.diff(t) <= 0)
     if stop.size:
         i = int(stop[0]) + 1
-        raise LiveLinkFormatError(f"{at(i)}: the timecode does not increase (the row before, "
-                                  f"{at(i - 1)}, is at the same time or later)")
+        raise LiveLinkFormatError(f"{where} {at(i)}: the timecode does not increase (the row "
+                                  f"before, {at(i - 1)}, is at the same time or later)")
     return t, base
 
 
@@ -135,7 +139,7 @@ def timecode_seconds(timecodes) -> np.ndarray:
         parsed.append(got)
     if not parsed:
         raise ValueError("timecodes must hold at least one timecode")
-    return _seconds(parsed, lambda i: f"timecodes[{i}]")[0]
+    return _seconds(parsed, "timecodes", lambda i: f"[{i}]")[0]
 
 
 def _row_rate(t: np.ndarray, base: int) -> float:
@@ -143,11 +147,12 @@ def _row_rate(t: np.ndarray, base: int) -> float:
     step = float(np.median(np.diff(t)))
     frames = step * base
     n = round(frames)
-    if n >= 1 and abs(frames - n) <= 0.01 * n:
+    if n >= 1 and abs(frames - n) <= _SNAP:
         return base / n
-    per = 1.0 / frames
-    if frames < 1 and abs(per - round(per)) <= 0.01 * round(per):
-        return float(base * round(per))
+    if frames < 1:
+        m = round(1.0 / frames)
+        if abs(frames - 1.0 / m) <= _SNAP:
+            return float(base * m)
     return float(f"{1.0 / step:.6g}")
 
 
@@ -164,7 +169,8 @@ def load_livelink(path, *, rate: float | None = None) -> arkit.Curves:
         The ``.csv`` file.
     rate : float, optional
         Frames per second. By default from the timecodes (module notes: the median step, 30
-        for the app's 30 fps takes whose frame field counts at 60).
+        for the app's 30 fps takes whose frame field counts at 60); the timecodes are checked
+        either way.
 
     Returns
     -------
@@ -205,7 +211,7 @@ def load_livelink(path, *, rate: float | None = None) -> arkit.Curves:
                                       f"({err})") from None
     if not rows:
         raise LiveLinkFormatError(f"{str(p)!r} has a header but no data rows")
-    t, base = _seconds(parsed, lambda i: f"{str(p)!r} line {lines[i]}")
+    t, base = _seconds(parsed, repr(str(p)), lambda i: f"line {lines[i]}")
     if rate is None:
         if len(rows) < 2:
             raise LiveLinkFormatError(f"{str(p)!r}: one row cannot give a rate; pass rate=")
@@ -311,9 +317,7 @@ def _format_timecode(thousandths: int, base: int) -> str:
 
 def _timecodes(n: int, rate: float, start: str, base) -> tuple[str, ...]:
     """``n`` timecodes from ``start`` at ``rate`` rows per second, the frame field at ``base``."""
-    if base is None:
-        base = 60 if rate <= 60 else rate
-    b = check_positive(base, "timecode_rate")
+    b = check_positive(60 if base is None else base, "timecode_rate")
     if b != round(b):
         raise ValueError(f"timecode_rate must be a whole number of frames per second, got "
                          f"{base!r}")
@@ -404,9 +408,9 @@ def save_livelink(data, path, *, rate: float | None = None, start_timecode: str 
         ``"HH:MM:SS:FF.fff"`` of the first row (the frame field at ``timecode_rate``). By
         default ``Curves`` with timecodes keep theirs (when ``rate`` and ``timecode_rate`` are
         not given either), or start at their first one; otherwise ``"00:00:00:00.000"``.
-    timecode_rate : int, optional
-        Frames per second of the timecodes' frame field: 60 by default for rates up to 60 (the
-        app's 30 fps takes count at 60 and step by 2), the row rate above.
+    timecode_rate : int, default 60
+        Frames per second of the timecodes' frame field (the app's: its 30 fps takes count at
+        60 and step by 2 frames; a 120 fps take steps by 0.5).
     """
     table, data_rate, stamps = _table(data)
     p = _write_path(path)
