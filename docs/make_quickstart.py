@@ -332,10 +332,11 @@ def _lines(text: str) -> list[str]:
     return [p + "\n" for p in parts[:-1]] + [parts[-1]]
 
 
-def notebook() -> dict:
-    """The notebook as a JSON-ready dict (nbformat 4.5, outputs empty)."""
+def notebook(cells_in: list[tuple[str, str]] | None = None) -> dict:
+    """The notebook of ``cells_in`` (default :data:`CELLS`) as a JSON-ready dict (nbformat 4.5,
+    outputs empty)."""
     cells = []
-    for i, (kind, src) in enumerate(CELLS):
+    for i, (kind, src) in enumerate(CELLS if cells_in is None else cells_in):
         cell = {"cell_type": kind, "id": f"cell-{i:02d}", "metadata": {}, "source": _lines(src)}
         if kind == "code":
             cell["execution_count"] = None
@@ -352,18 +353,19 @@ def notebook() -> dict:
     }
 
 
-def render() -> str:
+def render(cells: list[tuple[str, str]] | None = None) -> str:
     """The notebook file's text."""
-    return json.dumps(notebook(), indent=1, ensure_ascii=False) + "\n"
+    return json.dumps(notebook(cells), indent=1, ensure_ascii=False) + "\n"
 
 
-def write(path: str | os.PathLike = DEFAULT_OUT) -> Path:
+def write(path: str | os.PathLike = DEFAULT_OUT, cells: list[tuple[str, str]] | None = None
+          ) -> Path:
     """Write the notebook atomically (temp file in the same folder, then ``os.replace``)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(render())
+            f.write(render(cells))
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
