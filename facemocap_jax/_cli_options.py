@@ -207,3 +207,67 @@ def _int_arg(value: str, name: str) -> int:
         return int(value)
     except ValueError:
         raise ValueError(f"{name} must be a frame index or 'auto', got {value!r}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# ARKit curves / Live Link Face CSV (info, reconstruct --format livelink)
+
+
+def _is_livelink(path) -> bool:
+    from .io._livelink import is_livelink_csv
+
+    return is_livelink_csv(path)
+
+
+def _livelink_summary(path) -> str:
+    """'Live Link Face CSV, T frames at R fps, D s, N columns (...)', with the timecodes."""
+    import numpy as np
+
+    from .arkit import LIVELINK_POSE
+    from .io import load_livelink
+    from .io._livelink import timecode_seconds
+
+    c = load_livelink(path)
+    t = timecode_seconds(c.timecodes)
+    steps = np.diff(t)
+    dropped = int((steps > 1.5 / c.rate).sum()) if steps.size else 0
+    n_pose = sum(n in LIVELINK_POSE for n in c.names)
+    moving = [n for j, n in enumerate(c.names) if n in LIVELINK_POSE
+              and np.any(c.values[:, j] != 0)]
+    span = t[-1] - t[0]
+    drop = f", {dropped} dropped sample{'s' if dropped != 1 else ''}" if dropped else ""
+    return (f"Live Link Face CSV, {c.values.shape[0]} frames at {c.rate:g} fps, "
+            f"{span:.4g} s (timecodes {c.timecodes[0]} to {c.timecodes[-1]}{drop}), "
+            f"{len(c.names)} columns ({len(c.names) - n_pose} ARKit curves + {n_pose} pose; "
+            f"pose columns with motion: {', '.join(moving) if moving else 'none'})")
+
+
+def _databank_in_takes(args) -> None:
+    """A databank spec among the takes (``reconstruct take.c3d ict:PATH``) is ``--databank``."""
+    specs = [t for t in args.take if t.startswith("ict:")]
+    if not specs:
+        return
+    if len(specs) > 1 or args.databank or args.calibration:
+        given = specs + ([f"--databank {args.databank}"] if args.databank else []) + \
+            ([f"--calibration {args.calibration}"] if args.calibration else [])
+        raise ValueError(f"give one databank: got {', '.join(given)}")
+    args.databank = specs[0]
+    args.take = [t for t in args.take if t != specs[0]]
+    if not args.take:
+        raise ValueError(f"no take given (only the databank {specs[0]!r})")
+
+
+def _check_arkit(source, args, default_databank: str) -> None:
+    """``--format livelink``: the bank's shapes must map onto the ARKit curves (before any
+    solve)."""
+    from .arkit import arkit_map
+
+    names = (source.example_names if hasattr(source, "example_names")
+             else source.features.example_names)
+    where = (f"--calibration {args.calibration}" if args.calibration else
+             f"the databank {args.databank or default_databank}")
+    try:
+        arkit_map(names)
+    except ValueError as err:
+        raise ValueError(f"--format livelink needs a bank whose shapes map onto ARKit curves "
+                         f"(e.g. ict:PATH#shapes53); {where}: {err}") from None
