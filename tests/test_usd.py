@@ -46,12 +46,15 @@ def validators(request):
     test output (and recorded as a property of the first test that uses it)."""
     found = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
     names = sorted(v.GetMetadata().name for v in found)
-    rep = request.config.pluginmanager.get_plugin("terminalreporter")
-    line = f"usd-core {'.'.join(map(str, Usd.GetVersion()))}: {len(names)} UsdValidation " \
-           f"validators run on every written stage"
-    if rep is not None:
-        rep.write_line("\n" + line)
-    print(line, names)
+    v = Usd.GetVersion()
+    line = f"USD {v[1]}.{v[2]:02d}: {len(names)} UsdValidation validators run on every " \
+           "written stage"
+    capman = request.config.pluginmanager.getplugin("capturemanager")
+    if capman is not None:
+        with capman.global_and_fixture_disabled():
+            print("\n" + line)
+    else:
+        print(line)
     return found, names
 
 
@@ -63,10 +66,12 @@ def _errors(validators, path: Path) -> list[str]:
             if e.GetType() == UsdValidation.ValidationErrorType.Error]
 
 
-def test_the_validators_are_loaded_and_find_a_broken_binding(validators, tmp_path):
+def test_the_validators_are_loaded_and_find_a_broken_binding(validators, tmp_path,
+                                                            record_property):
     """The validators that matter here are registered, and they do report an error: a mesh with
     skel:blendShapes but no SkelBindingAPI, outside any SkelRoot."""
     _, names = validators
+    record_property("usd_validators", ", ".join(names))
     assert len(names) >= 30
     for need in ("usdSkelValidators:SkelBindingApiAppliedValidator",
                  "usdSkelValidators:SkelBindingApiValidator",
