@@ -296,6 +296,26 @@ def test_bad_files_are_clear_errors_with_the_line(tmp_path):
         fm.load_livelink(tmp_path / "missing.csv")
 
 
+def test_reading_takes_memory_proportional_to_the_file(tmp_path):
+    """No count in the file is trusted and rows are parsed one at a time into float32: the
+    densest text (every value '0', 2 bytes a value for 4 bytes of float32) peaks below 4 bytes
+    of memory per byte of file."""
+    import tracemalloc
+
+    cells = ",".join(["0"] * 61)
+    rows = [HEADER] + [f"00:{t // 1800:02d}:{t // 30 % 60:02d}:{2 * t % 60:02d}.000,61,{cells}"
+                       for t in range(8000)]
+    p = _file(tmp_path, "\n".join(rows) + "\n", "dense.csv")
+    tracemalloc.start()
+    try:
+        c = fm.load_livelink(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert c.values.shape == (8000, 61) and c.rate == 30.0
+    assert peak < 4 * p.stat().st_size, (peak, p.stat().st_size)
+
+
 def test_files_without_pose_columns_or_with_a_count_of_all_columns_read(tmp_path):
     base = _lines(tmp_path)
     keep = 2 + 52

@@ -34,6 +34,7 @@ from __future__ import annotations
 import csv
 import math
 import re
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -94,12 +95,12 @@ def _timecode_base(secs: np.ndarray, frames: np.ndarray) -> int:
     return next((r for r in _COMMON_RATES if r > top), int(math.floor(top)) + 1)
 
 
-def _seconds(parsed: list[tuple[int, float]], where: str, at) -> tuple[np.ndarray, int]:
-    """Seconds of each row from its timecode (a take past midnight keeps increasing), and the
-    timecode rate; a timecode that does not increase is an error naming ``where`` and
-    ``at(row)``."""
-    secs = np.array([s for s, _ in parsed], np.int64)
-    frames = np.array([f for _, f in parsed])
+def _seconds(secs, frames, where: str, at) -> tuple[np.ndarray, int]:
+    """Seconds of each row from its timecode (whole seconds since midnight, frame field; a take
+    past midnight keeps increasing), and the timecode rate; a timecode that does not increase is
+    an error naming ``where`` and ``at(row)``."""
+    secs = np.array(secs, np.int64)
+    frames = np.asarray(frames, np.float64)
     back = np.flatnonzero(np.diff(secs) < -43200)  # midnight
     for i in back:
         secs[i + 1:] += 86400
@@ -139,7 +140,8 @@ def timecode_seconds(timecodes) -> np.ndarray:
         parsed.append(got)
     if not parsed:
         raise ValueError("timecodes must hold at least one timecode")
-    return _seconds(parsed, "timecodes", lambda i: f"[{i}]")[0]
+    return _seconds([s for s, _ in parsed], [f for _, f in parsed], "timecodes",
+                    lambda i: f"[{i}]")[0]
 
 
 def _row_rate(t: np.ndarray, base: int) -> float:
@@ -205,19 +207,20 @@ def load_livelink(path, *, rate: float | None = None) -> arkit.Curves:
             while header and not header[-1]:
                 header.pop()
             cols = _header_columns(header, p)
-            parsed, lines, stamps, rows = _read_rows(reader, header, cols, p)
+            secs, frames, lines, stamps, flat = _read_rows(reader, header, cols, p)
         except csv.Error as err:
             raise LiveLinkFormatError(f"{str(p)!r} line {reader.line_num}: not valid CSV "
                                       f"({err})") from None
-    if not rows:
+    if not stamps:
         raise LiveLinkFormatError(f"{str(p)!r} has a header but no data rows")
-    t, base = _seconds(parsed, repr(str(p)), lambda i: f"line {lines[i]}")
+    t, base = _seconds(secs, frames, repr(str(p)), lambda i: f"line {lines[i]}")
     if rate is None:
-        if len(rows) < 2:
+        if len(stamps) < 2:
             raise LiveLinkFormatError(f"{str(p)!r}: one row cannot give a rate; pass rate=")
         rate = _row_rate(t, base)
     names = tuple(header[j] for j in cols["values"])
-    return arkit.Curves(names, np.stack(rows), float(rate), tuple(stamps))
+    values = np.frombuffer(flat, np.float32).reshape(len(stamps), len(names))  # no copy
+    return arkit.Curves(names, values, float(rate), tuple(stamps))
 
 
 def _header_columns(header: list[str], p) -> dict:
@@ -251,8 +254,12 @@ def _header_columns(header: list[str], p) -> dict:
 
 
 def _read_rows(reader, header, cols, p):
+    """The rows, parsed one at a time into compact arrays (memory a small multiple of the
+    file's size: no count in the file is trusted): whole seconds, frame fields, line numbers,
+    the timecodes' text and the values (float32, row after row)."""
     n, tcol, ccol, vcols = len(header), cols["timecode"], cols["count"], cols["values"]
-    parsed, lines, stamps, rows = [], [], [], []
+    secs, frames, lines, flat = array("q"), array("d"), array("q"), array("f")
+    stamps: list[str] = []
     for row in reader:
         if not any(c.strip() for c in row):
             continue
@@ -274,7 +281,7 @@ def _read_rows(reader, header, cols, p):
                 also = f" (or {' or '.join(map(str, other))}, the file's value columns)" \
                     if other else ""
                 raise LiveLinkFormatError(
-                    f"{str(p)!r} line {line} (data row {len(rows) + 1}): BlendShapeCount is "
+                    f"{str(p)!r} line {line} (data row {len(stamps) + 1}): BlendShapeCount is "
                     f"{_short(cell)}, expected {_COUNT}{also}")
         cells = [row[j] for j in vcols]
         try:
@@ -283,11 +290,12 @@ def _read_rows(reader, header, cols, p):
             vals = None
         if vals is None or not np.isfinite(vals).all():
             _bad_cell(cells, vcols, header, p, line)
-        rows.append(vals.astype(np.float32))
-        parsed.append(tc)
+        flat.frombytes(vals.astype(np.float32).tobytes())
+        secs.append(tc[0])
+        frames.append(tc[1])
         lines.append(line)
         stamps.append(stamp)
-    return parsed, lines, stamps, rows
+    return secs, frames, lines, stamps, flat
 
 
 def _bad_cell(cells, vcols, header, p, line) -> None:
@@ -439,7 +447,17 @@ def _save_livelink_animation(anim: Animation, p: Path, **_) -> list[Path]:
 
 
 def is_livelink_csv(path) -> bool:
-    """Whether a file's first line is a Live Link Face header (starts with ``Timecode,``)."""
+    """Whether a file's first line is a Live Link Face header (starts with ``Timecode,``).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Any file (an unreadable one gives False).
+
+    Returns
+    -------
+    bool
+    """
     try:
         with open(path, "rb") as fh:
             head = fh.read(64)
