@@ -182,6 +182,9 @@ def test_save_animation_format_livelink(tmp_path):
     fm.save_livelink(anim, b)
     assert a.read_bytes() == b.read_bytes()
     assert a.read_text().startswith(HEADER + "\n")
+    with pytest.raises(ValueError, match="is a Live Link Face CSV: ARKit curves, not an "
+                       "animation; read it with fm.load_livelink"):
+        fm.load_animation(a)
     fm.save_animation(anim, tmp_path / "coeffs.csv")  # by suffix: the coefficient CSV
     assert (tmp_path / "coeffs.csv").read_text().startswith("frame,time,valid,")
     assert fm.io.named_animation_formats() == ("livelink",)

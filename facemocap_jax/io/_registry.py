@@ -44,7 +44,7 @@ from ._animation import (
 )
 from ._c3d import load_c3d, save_c3d
 from ._common import _suffix
-from ._livelink import _save_livelink_animation
+from ._livelink import _save_livelink_animation, is_livelink_csv
 from ._markers import _load_npz_markers
 from ._text import load_marker_csv, load_trc, save_marker_csv, save_trc
 from ._usd import _load_usd, _save_usd
@@ -300,6 +300,10 @@ def load_animation(path) -> Animation:
     Animation
     """
     p = _read_path(path, "animation file")
+    if p.suffix.lower() == ".csv" and is_livelink_csv(p):
+        raise ValueError(f"{str(p)!r} is a Live Link Face CSV: ARKit curves, not an animation; "
+                         "read it with fm.load_livelink and drive a databank with "
+                         "fm.animation_from_curves(bank, curves)")
     reader = ANIMATION_READERS.get(p.suffix.lower(), ANIMATION_READERS[_DEFAULT_ANIMATION_READER])
     return reader(p)
 
