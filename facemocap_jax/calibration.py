@@ -23,9 +23,10 @@ import numpy as np
 from . import mpeg4
 from ._files import _atomic_target, _write_path
 from ._validate import check_surface
-from .features import FeaturePoints, MarkerMap, feature_points
+from .features import FeaturePoints, MarkerMap, eyelid_vertices, feature_points
 from .io._common import read_npz
 from .markers import MAX_GAP_SECONDS
+from .refine import refine_marker_map
 from .retarget import clone_motion
 from .solvers import Solver, check_solver, solver_from_settings
 from .solvers._base import state_from_npz, state_to_npz
@@ -168,12 +169,23 @@ def _with_performer(cal: Calibration, performer: Mesh) -> Calibration:
         cloned - np.asarray(performer.vertices, cloned.dtype)[None]))
 
 
+def _refined_map(take, databank, marker_map, **kw) -> MarkerMap:
+    """:func:`refine_marker_map` from ``marker_map`` (default: the feature vertices), the
+    eyelids excluded when the databank has blink examples."""
+    if marker_map is None:
+        marker_map = MarkerMap.from_vertex_ids(databank.feature_names,
+                                               np.asarray(databank.feature_idx))
+    blinks = {"eyeBlink_L", "eyeBlink_R"} <= set(databank.example_names)
+    exclude = eyelid_vertices(databank) if blinks else None
+    return refine_marker_map(take, databank, marker_map, exclude=exclude, **kw).marker_map
+
+
 def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
               marker_map: MarkerMap | None = None, solver: Solver | None = None,
               nose: str | None = None, reference_frame: int | str = "auto",
               scale_pairs=None, scale: float | None = None, align: bool = True,
               performer_neutral: Mesh | None = None, max_gap: float = MAX_GAP_SECONDS,
-              progress=None) -> Calibration:
+              refine: str | None = None, progress=None) -> Calibration:
     """Calibrate a performer on one take (typically a range-of-motion take).
 
     Parameters
@@ -210,12 +222,25 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
         The performer's neutral face: the basis is cloned onto it once.
     max_gap : float
         Seconds of missing rigid markers bridged by interpolating the head pose.
+    refine : {None, "markers"}
+        ``"markers"``: first move each marker's point on the databank face so the databank
+        explains this take's motion best (:func:`~facemocap_jax.refine_marker_map`, from
+        ``marker_map`` or the databank's feature vertices; the eyelids, where no skin marker
+        sits, are left out when the databank has ``eyeBlink_L``/``_R`` examples). Worth it on a
+        range-of-motion take; docs/evaluation.md measures it on takes it was not refined on.
     progress : object with ``update(n)``, optional
 
     Returns
     -------
     Calibration
     """
+    if refine is not None:
+        if refine != "markers":
+            raise ValueError(f"refine must be None or 'markers', got {refine!r}")
+        _check_inputs(take, databank, marker_map, performer_neutral)
+        marker_map = _refined_map(take, databank, marker_map, rigid=rigid, nose=nose,
+                                  reference_frame=reference_frame, scale_pairs=scale_pairs,
+                                  max_gap=max_gap)
     return _calibrate(take, databank, rigid=rigid, marker_map=marker_map, solver=solver,
                       nose=nose, reference_frame=reference_frame, scale=scale,
                       scale_pairs=scale_pairs, align=align, performer_neutral=performer_neutral,

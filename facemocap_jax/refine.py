@@ -160,7 +160,7 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
                       rigid: Sequence[str] = mpeg4.HEAD_MARKERS, nose: str | None = None,
                       reference_frame: int | str = "auto", scale_pairs=None,
                       max_gap: float = MAX_GAP_SECONDS, exclude=None, frames: int = 400,
-                      ridge: float = 0.01, stiffness: float = 0.05, rounds: int = 4,
+                      ridge: float = 0.01, stiffness: float = 0.01, rounds: int = 4,
                       max_steps: int = 60) -> RefinedMap:
     """Move each marker's surface point so the databank explains the take's motion best.
 

@@ -145,3 +145,21 @@ def test_bad_input(bank, misplaced):
         fm.refine_marker_map(st.take, bank, None)
     with pytest.raises(ValueError, match="rigid"):
         fm.refine_marker_map(st.take, bank, start, rigid=["nope", "nada", "nix"])
+
+
+def test_calibrate_refine_markers_solves_other_takes_better(face, bank, misplaced):
+    st, _, start = misplaced
+    kw = dict(marker_map=start, solver=fm.LSQ(constraint="box"),
+              reference_frame=st.reference_frame)
+    plain = fm.calibrate(st.take, bank, **kw)
+    refined = fm.calibrate(st.take, bank, refine="markers", **kw)
+    assert refined.features.names == plain.features.names
+    assert not np.allclose(np.asarray(refined.features.neutral),
+                           np.asarray(plain.features.neutral))
+    # another take of the same face: the refined calibration's solve fits it better
+    other = datasets.synthetic_take(n_frames=60, seed=9, face=face, weights="box", noise=0.0)
+    e = [float(np.nanmean(np.asarray(fm.reconstruct(other.take, c).fitness)))
+         for c in (plain, refined)]
+    assert e[1] < 0.7 * e[0]
+    with pytest.raises(ValueError, match="refine"):
+        fm.calibrate(st.take, bank, refine="everything", **kw)
