@@ -14,7 +14,7 @@ from pathlib import Path
 import hypothesis.strategies as st
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 
 import facemocap_jax as fm
 from facemocap_jax import mpeg4
@@ -168,14 +168,14 @@ def _check_read_back(anim: fm.Animation, back: fm.Animation):
     assert back.basis_names == anim.basis_names
     size = _face_size(anim.neutral)
     err = np.abs(np.asarray(back.basis, np.float64) - np.asarray(anim.basis, np.float64))
-    assert err.max() <= SPARSE_TOLERANCE * size, err.max() / size
+    assert err.max(initial=0) <= SPARSE_TOLERANCE * size, err.max() / size
     w = np.where(np.asarray(anim.valid)[:, None], np.asarray(anim.coefficients, np.float32), 0)
     np.testing.assert_array_equal(np.asarray(back.coefficients), w)
     np.testing.assert_array_equal(np.asarray(back.valid), np.asarray(anim.valid))
     assert back.rate == anim.rate and back.units == anim.units
     a, b = anim.frames(), back.frames()
     assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()
-    return err.max() / size
+    return err.max(initial=0) / size
 
 
 @pytest.mark.parametrize("suffix", SUFFIXES)
@@ -187,6 +187,39 @@ def test_synthetic_face_writes_valid_usd_and_reads_back(synthetic, validators, t
     _check_read_back(synthetic, load_usd(path))
     head = path.read_bytes()[:9]
     assert head == b"#usda 1.0" if suffix == ".usda" else head[:8] == b"PXR-USDC"
+
+
+@settings(max_examples=12, deadline=None)
+@given(t=st.integers(1, 9), j=st.integers(0, 4), v=st.integers(3, 12), seed=st.integers(0, 99),
+       sparsity=st.floats(0.0, 1.0), suffix=st.sampled_from(SUFFIXES),
+       units=st.sampled_from(["mm", "cm", "m"]), rate=st.sampled_from([24.0, 29.97, 60.0]))
+def test_any_small_animation_round_trips(tmp_path_factory, t, j, v, seed, sparsity, suffix,
+                                         units, rate):
+    """Random sizes, shapes that move any fraction of the vertices (none to all), invalid
+    frames, any units and rate: the read-back rules of _check_read_back hold."""
+    rng = np.random.default_rng(seed)
+    faces = np.stack([np.arange(v - 2), np.arange(1, v - 1), np.arange(2, v)], 1)
+    basis = rng.normal(size=(j, v, 3)) * (rng.uniform(size=(j, v, 1)) < sparsity)
+    valid = rng.uniform(size=t) < 0.8
+    coeff = rng.normal(size=(t, j)) * valid[:, None]
+    anim = fm.Animation(rng.normal(size=(v, 3)), faces, basis, coeff, rate, valid=valid,
+                        units=units, basis_names=[f"s{k}:{k % 2}" for k in range(j)])
+    path = tmp_path_factory.mktemp("any") / f"a{suffix}"
+    save_usd(anim, path)
+    _check_read_back(anim, load_usd(path))
+
+
+def test_float64_in_float64_out(synthetic, tmp_path, x64):
+    """USD stores float32 (point3f, float[]): under x64 the file reads as float64 holding those
+    float32 values."""
+    a = fm.Animation(np.asarray(synthetic.neutral, np.float64), synthetic.faces,
+                     np.asarray(synthetic.basis, np.float64),
+                     np.asarray(synthetic.coefficients, np.float64), synthetic.rate)
+    save_usd(a, tmp_path / "f64.usdc")
+    back = load_usd(tmp_path / "f64.usdc")
+    assert back.neutral.dtype == back.basis.dtype == back.coefficients.dtype == np.float64
+    np.testing.assert_array_equal(np.asarray(back.coefficients),
+                                  np.asarray(a.coefficients).astype(np.float32))
 
 
 def test_the_stage_layout(synthetic, tmp_path):
