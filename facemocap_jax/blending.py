@@ -720,9 +720,11 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
         docs/scaling.md.
     mesh : jax.sharding.Mesh, optional
         Instead of ``devices``: a 1-D mesh.
-    fixed_chunks : bool, default False
+    fixed_chunks : bool or int, default False
         Run every take in full chunks of 1024 frames (one compiled program for any length; what
-        the pipeline's solvers do) instead of padding a short take to its bucket.
+        the pipeline's solvers do) instead of padding a short take to its bucket; an int: in
+        full chunks of that many frames (the Hybrid's cross-validation and solve share chunks
+        of 128: one program for both).
     progress : object with ``update(n)``, optional
         Advanced by the frames of each chunk (e.g. a tqdm bar).
 
@@ -771,6 +773,9 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
                          "split the take into overlapping chunks")
     if constraint == "none" and k < 2:
         raise ValueError("constraint='none' needs at least 2 examples (K >= 2), got K = 1")
+    chunk = _LSQ_CHUNK
+    if not isinstance(fixed_chunks, (bool, np.bool_)):
+        chunk = check_positive(fixed_chunks, "fixed_chunks", integer=True)
     masked = (not is_concrete(t)) or bool(np.isnan(np.asarray(t)).any())
     args = (databank, vals["ridge"], vals["temporal_smoothness"],
             jnp.asarray(min_markers, jnp.int32))
@@ -779,7 +784,7 @@ def lsq_blend(databank: Databank, targets, *, constraint: str = "convex", ridge=
     if smooth:  # frames coupled in time: the whole take in one system
         out = _lsq_chunk(0, *args, t, **static)
     else:  # per frame: buckets / fixed chunks of frames (_batching), NaN padding frames
-        out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static, chunk=_LSQ_CHUNK,
+        out = map_frames(_lsq_chunk, args, (t,), fill=np.nan, static=static, chunk=chunk,
                          mesh=frame_mesh(devices, mesh), fixed=bool(fixed_chunks),
                          progress=progress)
     out = _flag_non_finite(out)

@@ -496,7 +496,7 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                       nose: str | None = NOSE_TIP, reference_frame: int = 0,
                       translation: str = "nose", collinear_tol: float = 1e-6,
                       max_gap: float = MAX_GAP_SECONDS, reference=None,
-                      fixed_chunks: bool = False, progress=None) -> NormalizedTake:
+                      fixed_chunks: bool = True, progress=None) -> NormalizedTake:
     """Remove rigid head motion from a take (paper section 3).
 
     Per frame ``t``, the rotation ``R[t]`` is the weighted least-squares proper rotation of
@@ -515,10 +515,9 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     nose tip are invalid: ``valid=False``, ``status`` says why, ``rotation`` is the identity,
     ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
     missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
-    and ``translation`` are traced (changing them does not recompile). A take of up to 4096
-    frames is padded internally (with missing frames) to one of 4 sizes per octave and a
-    longer one runs in chunks of 4096 frames, so takes of similar length share one
-    compilation and any long take compiles nothing new.
+    and ``translation`` are traced (changing them does not recompile). Every take runs in
+    chunks of 4096 frames (the last one padded with missing frames), so any take length runs
+    the one compiled program (``fixed_chunks``).
 
     Parameters
     ----------
@@ -548,9 +547,10 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         A reference pose from outside the take (e.g. a calibration's stabilized neutral frame),
         the take's markers in order: the head pose and ``motion`` are measured against it
         instead of ``reference_frame`` (which is then ignored). Its rigid markers must be valid.
-    fixed_chunks : bool, default False
+    fixed_chunks : bool, default True
         Run every take in full chunks of 4096 frames: one compiled program for any take
-        length (what :func:`~facemocap_jax.reconstruct` does).
+        length (a short take costs the compute of 4096 frames, ~10 ms, instead of a
+        compilation of its own); False pads a short take to its frame-count bucket instead.
     progress : object with ``update(n)``, optional
         Advanced by the frames of each chunk (e.g. a tqdm bar).
 

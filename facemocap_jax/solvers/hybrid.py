@@ -55,6 +55,10 @@ RIDGE_GRID: tuple[float, ...] = (0.2, 0.05, 0.01, 0.003, 0.0)
 #: Mirror-symmetry factors tried by the cross-validation (same unit as the ridge).
 SYMMETRY_GRID: tuple[float, ...] = (0.0, 0.25)
 
+#: Frames per chunk of the blend solves, in the cross-validation (its 96 frames padded to one
+#: chunk) and in the solve of a take: one compiled program for both (issue 22).
+_CHUNK = 128
+
 _ROT = 0.1  # rad: unit of the rigid rotation fields; the translation unit is 0.1 x RMS radius
 _RIGID_NAMES = ("rigid_tx", "rigid_ty", "rigid_tz", "rigid_rx", "rigid_ry", "rigid_rz")
 
@@ -318,7 +322,7 @@ class Hybrid(Solver):
             for r in sorted(ridges, reverse=True):
                 bs, rs, ss, ys = [], [], [], []
                 for held, use, card in folds:
-                    wx, _ = self._blend(p, targets, use, r, s, fixed=False)
+                    wx, _ = self._blend(p, targets, use, r, s, fixed=_CHUNK)
                     sel = ok[:, held]
                     pred = np.einsum("tk,kmj->tmj", wx, p.ext)
                     bs.append(pred[:, held][sel])
@@ -347,7 +351,7 @@ class Hybrid(Solver):
         t = np.asarray(targets, p.neutral.dtype)
         used = np.asarray(state.used)
         k = np.asarray(features.deltas).shape[0]
-        wx, status = self._blend(p, t, used, state.ridge, state.symmetry, fixed=True, mesh=mesh,
+        wx, status = self._blend(p, t, used, state.ridge, state.symmetry, fixed=_CHUNK, mesh=mesh,
                                  progress=progress)
         ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
         n_rigid = 6 if self.rigid_fields else 0

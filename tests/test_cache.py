@@ -1,0 +1,244 @@
+"""The persistent compilation cache (facemocap_jax/_cache.py, issue 22 item 1).
+
+Fresh processes with a fresh ``FACEMOCAP_CACHE_DIR``: the first one compiles and writes every
+program of a small reconstruct; a second one (and a Dask worker process) with the same directory
+compiles nothing (JAX's log: "Persistent compilation cache hit for '<program>'" for each program,
+no "PERSISTENT COMPILATION CACHE MISS"). An empty value writes nothing; ``XDG_CACHE_HOME`` and
+``~/.cache`` are the defaults; a user's own ``JAX_COMPILATION_CACHE_DIR`` is left alone; an
+unwritable directory warns once and runs without a cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+# A small reconstruct (the embedded synthetic face and take; LSQ's closed form keeps the cold
+# compile short), JAX's compile log captured; prints one JSON line.
+_RECONSTRUCT = """
+import json, logging, sys
+msgs = []
+class H(logging.Handler):
+    def emit(self, record):
+        msgs.append(record.getMessage())
+for name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.compiler",
+             "jax._src.compilation_cache"):
+    lg = logging.getLogger(name)
+    lg.addHandler(H(level=logging.DEBUG))
+    lg.setLevel(logging.DEBUG)
+import jax
+jax.config.update("jax_log_compiles", True)
+import numpy as np
+import facemocap_jax as fm
+face = fm.datasets.synthetic_face()
+bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+take = fm.datasets.synthetic_take(n_frames=40, seed=3, noise=0.01).take
+rec = fm.reconstruct(take, bank, solver=fm.LSQ(constraint="none"), reference_frame=0)
+print(json.dumps({"dir": fm.cache_dir(), "log": msgs,
+                  "coef": np.asarray(rec.animation.coefficients).tolist()}))
+"""
+
+# The same reconstruct on a Dask worker process (fm.reconstruct_many on a LocalCluster), the
+# worker's compile log captured there.
+_DASK = """
+import json, logging
+from pathlib import Path
+import numpy as np
+import facemocap_jax as fm
+from distributed import Client, LocalCluster
+
+def install():
+    import logging, jax
+    import facemocap_jax
+    msgs = []
+    class H(logging.Handler):
+        def emit(self, record):
+            msgs.append(record.getMessage())
+    for name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.compiler"):
+        lg = logging.getLogger(name)
+        lg.addHandler(H(level=logging.DEBUG))
+        lg.setLevel(logging.DEBUG)
+    jax.config.update("jax_log_compiles", True)
+    facemocap_jax._test_log = msgs
+    return facemocap_jax.cache_dir()
+
+def log():
+    import facemocap_jax
+    return facemocap_jax._test_log
+
+if __name__ == "__main__":
+    face = fm.datasets.synthetic_face()
+    bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+    take = fm.datasets.synthetic_take(n_frames=40, seed=3, noise=0.01).take
+    path = Path({tmp!r}) / "take.c3d"
+    fm.save_c3d(take, path)
+    with LocalCluster(processes=True, n_workers=1, threads_per_worker=1,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        dirs = list(client.run(install).values())
+        recs = fm.reconstruct_many([path], bank, client=client, progress=False,
+                                   solver=fm.LSQ(constraint="none"), reference_frame=0)
+        logs = list(client.run(log).values())
+    print(json.dumps({{"dirs": dirs, "log": logs[0], "status": recs[0]["status"],
+                      "coef": np.asarray(recs[0]["animation"].coefficients).tolist()}}))
+"""
+
+
+def _env(**over) -> dict:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("FACEMOCAP_CACHE_DIR", "XDG_CACHE_HOME", "JAX_COMPILATION_CACHE_DIR",
+                        "JAX_LOG_COMPILES")}
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    for k, v in over.items():
+        if v is None:
+            env.pop(k, None)
+        else:
+            env[k] = str(v)
+    return env
+
+
+def _run(code: str, env: dict, cwd) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=str(cwd), env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def _json(p: subprocess.CompletedProcess) -> dict:
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _compiled(log) -> list[str]:
+    """Program names of JAX's 'Finished XLA compilation of jit(name) in ...' lines."""
+    out = []
+    for m in log:
+        if m.startswith("Finished XLA compilation of "):
+            out.append(m[len("Finished XLA compilation of "):].split(" in ")[0])
+    return out
+
+
+def _hits(log) -> list[str]:
+    return [m.split("'")[1] for m in log if m.startswith("Persistent compilation cache hit for")]
+
+
+def _misses(log) -> list[str]:
+    return [m for m in log if m.startswith("PERSISTENT COMPILATION CACHE MISS")]
+
+
+@pytest.fixture(scope="module")
+def filled(tmp_path_factory):
+    """(cache dir, cold run, warm run): two fresh processes with one fresh cache directory."""
+    tmp = tmp_path_factory.mktemp("cache")
+    cache = tmp / "jaxcache"
+    env = _env(FACEMOCAP_CACHE_DIR=cache, HOME=tmp / "home", XDG_CACHE_HOME=tmp / "xdg")
+    cold = _json(_run(_RECONSTRUCT, env, tmp))
+    warm = _json(_run(_RECONSTRUCT, env, tmp))
+    return tmp, cache, cold, warm
+
+
+def test_second_process_compiles_nothing_that_is_cached(filled):
+    tmp, cache, cold, warm = filled
+    assert cold["dir"] == warm["dir"] == str(cache)
+    # cold: every program compiled, missed and written (no "Not writing ..." for a quick one)
+    progs = _compiled(cold["log"])
+    assert "jit(_normalize_kernel)" in progs and "jit(_lsq_impl)" in progs
+    assert len(_misses(cold["log"])) == len(progs) and not _hits(cold["log"])
+    assert not [m for m in cold["log"] if m.startswith("Not writing persistent cache entry")]
+    entries = [p.name for p in cache.iterdir()]
+    assert any(n.startswith("jit__lsq_impl-") for n in entries)
+    assert any(n.startswith("jit__normalize_kernel-") for n in entries)
+    # warm: the same programs, every one a cache hit, nothing missed
+    assert sorted(_compiled(warm["log"])) == sorted(progs)
+    assert not _misses(warm["log"])
+    hits = _hits(warm["log"])
+    assert len(hits) == len(progs)
+    assert "jit__lsq_impl" in hits and "jit__normalize_kernel" in hits
+    assert warm["coef"] == cold["coef"]  # the cached programs give the same numbers
+    # nothing written outside the cache directory (HOME and XDG_CACHE_HOME point at tmp)
+    assert not (tmp / "home").exists() and not (tmp / "xdg").exists()
+
+
+def test_dask_worker_processes_use_the_shared_cache(filled):
+    pytest.importorskip("distributed")
+    tmp, cache, cold, _ = filled
+    env = _env(FACEMOCAP_CACHE_DIR=cache, HOME=tmp / "home", XDG_CACHE_HOME=tmp / "xdg")
+    out = _json(_run(_DASK.format(tmp=str(tmp)), env, tmp))
+    assert out["status"] == "ok" and out["dirs"] == [str(cache)]
+    worker = out["log"]
+    assert "jit(_lsq_impl)" in _compiled(worker) and "jit(_normalize_kernel)" in _compiled(worker)
+    hits = _hits(worker)
+    assert "jit__lsq_impl" in hits and "jit__normalize_kernel" in hits
+    # the programs of the take are those the first process wrote: the worker compiled none
+    # of them itself (anything it did compile is another program, e.g. of the batch wrapper)
+    missed = [m.split("'")[1] for m in _misses(worker)]
+    assert "jit__lsq_impl" not in missed and "jit__normalize_kernel" not in missed
+    np.testing.assert_allclose(out["coef"], cold["coef"], atol=1e-5)  # through a C3D file
+
+
+_SMALL = """
+import json, warnings
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    import jax
+    import facemocap_jax as fm
+    import facemocap_jax._cache as c
+    c.enable_cache()  # a second call: no second warning
+    y = float(jax.jit(lambda x: x * 2.0 + 1.0)(3.0))
+print(json.dumps({"dir": fm.cache_dir(), "y": y,
+                  "min_time": jax.config.jax_persistent_cache_min_compile_time_secs,
+                  "warnings": [str(w.message) for w in caught
+                               if "facemocap_jax" in str(w.message)]}))
+"""
+
+
+def _files(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if p.is_file()] if root.exists() else []
+
+
+def test_empty_value_turns_the_cache_off_and_writes_nothing(tmp_path):
+    env = _env(FACEMOCAP_CACHE_DIR="", HOME=tmp_path / "home", XDG_CACHE_HOME=tmp_path / "xdg")
+    out = _json(_run(_SMALL, env, tmp_path))
+    assert out["dir"] is None and out["y"] == 7.0 and out["warnings"] == []
+    assert out["min_time"] == 1.0  # JAX's own default left as it was
+    assert _files(tmp_path) == []
+
+
+def test_xdg_cache_home_then_home(tmp_path):
+    env = _env(FACEMOCAP_CACHE_DIR=None, HOME=tmp_path / "home", XDG_CACHE_HOME=tmp_path / "xdg")
+    out = _json(_run(_SMALL, env, tmp_path))
+    want = tmp_path / "xdg" / "facemocap_jax"
+    assert out["dir"] == str(want) and out["min_time"] == 0.0
+    assert [p.name.split("-")[0] for p in _files(want)] == ["jit__lambda"]
+    assert not (tmp_path / "home").exists()
+    env = _env(FACEMOCAP_CACHE_DIR=None, XDG_CACHE_HOME=None, HOME=tmp_path / "home")
+    out = _json(_run(_SMALL, env, tmp_path))
+    assert out["dir"] == str(tmp_path / "home" / ".cache" / "facemocap_jax")
+    assert len(_files(tmp_path / "home" / ".cache" / "facemocap_jax")) == 1
+
+
+def test_the_users_own_jax_cache_dir_is_left_alone(tmp_path):
+    env = _env(JAX_COMPILATION_CACHE_DIR=tmp_path / "mine", FACEMOCAP_CACHE_DIR=tmp_path / "ours",
+               HOME=tmp_path / "home")
+    out = _json(_run(_SMALL, env, tmp_path))
+    assert out["dir"] == str(tmp_path / "mine")
+    assert out["min_time"] == 1.0  # their thresholds: JAX's defaults, untouched
+    assert not (tmp_path / "ours").exists() and not (tmp_path / "home").exists()
+
+
+def test_unwritable_dir_warns_once_and_runs_without_a_cache(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    env = _env(FACEMOCAP_CACHE_DIR=blocker / "cache", HOME=tmp_path / "home")
+    out = _json(_run(_SMALL, env, tmp_path))
+    assert out["dir"] is None and out["y"] == 7.0
+    assert len(out["warnings"]) == 1 and "not writable" in out["warnings"][0]
+    assert str(blocker / "cache") in out["warnings"][0]
+    assert sorted(p.name for p in _files(tmp_path)) == ["a_file"]
