@@ -9,7 +9,7 @@
     facemocap calibrate TAKE [--databank synthetic|ict:PATH[#paper25|#shapes53]]
         [--marker-map animface] [--rename animface] [--rigid A B C] [--nose N]
         [--solver hybrid|lsq|ga] [--constraint C] [--seed S] [--reference auto|K]
-        [--scale-pairs animface|mpeg4] [--performer MESH] -o cal.npz
+        [--scale-pairs animface|mpeg4] [--performer MESH] [--refine markers] -o cal.npz
     facemocap reconstruct TAKE... --calibration cal.npz -o anim.glb|FOLDER [--shapes-only] [...]
     facemocap reconstruct TAKE... [--databank SPEC] [the calibrate options] -o anim.glb|FOLDER
         [--shapes-only] [--format F|livelink] [--report r.json] [--report-png r.png]
@@ -315,22 +315,6 @@ def _written(anim, dst: Path, *, dense: bool = False) -> str:
 DEFAULT_DATABANK = "synthetic"
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def _cmd_calibrate(args) -> int:
     from .calibration import calibrate, save_calibration
 
@@ -341,7 +325,7 @@ def _cmd_calibrate(args) -> int:
     opts = _take_options(args)
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
     t0 = time.perf_counter()
-    cal = calibrate(take, bank, **opts)
+    cal = calibrate(take, bank, refine=args.refine, **opts)
     save_calibration(cal, args.out)
     print(f"{args.take}: {take.n_frames} frames x {take.n_markers} markers calibrated in "
           f"{time.perf_counter() - t0:.1f} s")
@@ -620,6 +604,10 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("take", help=".c3d, .trc, .csv or AnimFace .npz")
     _add_take_options(k)
     k.add_argument("-o", "--out", required=True, help="calibration file to write (.npz)")
+    k.add_argument("--refine", choices=("markers",), default=None,
+                   help="markers: move each marker's point on the databank face so the bank "
+                   "explains this take's motion best (fm.refine_marker_map; for a range of "
+                   "motion take)")
     k.set_defaults(func=_cmd_calibrate)
 
     r = sub.add_parser("reconstruct", help="dense animation from takes")

@@ -226,7 +226,8 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
     ids = np.asarray(marker_map.vertices, np.int64)
     bw = np.asarray(marker_map.weights, np.float64)
     start = np.einsum("mjc,mj->mc", neutral[ids], bw)
-    points = start.copy()
+    # a point on a real triangle (a vertex id's (v, v, v) has no plane to move in)
+    ids, bw, points = _snap(start, neutral, faces, allowed)
     solver = optx.BFGS(rtol=1e-7, atol=1e-10)
     data = (jnp.asarray(motion, dt), jnp.asarray(mask), jnp.asarray(start, dt), ridge, stiffness)
 

@@ -163,3 +163,21 @@ def test_calibrate_refine_markers_solves_other_takes_better(face, bank, misplace
     assert e[1] < 0.7 * e[0]
     with pytest.raises(ValueError, match="refine"):
         fm.calibrate(st.take, bank, refine="everything", **kw)
+
+
+def test_cli_calibrate_refine_markers_is_the_api(face, bank, misplaced, tmp_path, capsys):
+    from facemocap_jax.cli import main
+
+    st, _, _ = misplaced
+    c3d = tmp_path / "rom.c3d"
+    fm.save_c3d(st.take, c3d)
+    cal = tmp_path / "cal.npz"
+    assert main(["calibrate", str(c3d), "--solver", "lsq", "--constraint", "box",
+                 "--reference", str(st.reference_frame), "--refine", "markers",
+                 "-o", str(cal)]) == 0
+    assert f"wrote {cal}" in capsys.readouterr().out
+    api = fm.calibrate(fm.load_c3d(c3d), bank, solver=fm.LSQ(constraint="box"),
+                       reference_frame=st.reference_frame, refine="markers")
+    got = fm.load_calibration(cal)
+    np.testing.assert_allclose(np.asarray(got.features.neutral),
+                               np.asarray(api.features.neutral), atol=1e-6)
