@@ -11,6 +11,8 @@ import ast
 import importlib.util
 import json
 import os
+import re
+import shutil
 from pathlib import Path
 
 import matplotlib
@@ -136,3 +138,133 @@ def test_notebook_skips_real_data_without_folder(namespace, monkeypatch, capsys)
     assert ns["data"] is None and ns["real_residual_rms_mm"] is None
     assert ns["real_fit_rms_mm"] is None and ns["real_motion_rms_mm"] is None
     assert "skipped" in capsys.readouterr().out
+
+
+# --- the notebooks that walk real sessions (docs/make_notebooks.py), on the public data ---------
+
+SESSIONS = ("take_to_blender_unreal", "is_the_face_right", "own_databank")
+
+
+def _sessions_generator():
+    spec = importlib.util.spec_from_file_location("make_notebooks", DOCS / "make_notebooks.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run_session(name: str) -> dict:
+    """Run the session notebook's code cells in order in one namespace; remove what it wrote."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    with open(DOCS / f"{name}.ipynb", encoding="utf-8") as f:
+        cells = _code_cells(json.load(f))
+    ns: dict = {"__name__": f"__{name}__"}
+    try:
+        for i, src in enumerate(cells):
+            exec(compile(src, f"{name}.ipynb code cell {i}", "exec"), ns)
+    finally:
+        plt.close("all")
+        if isinstance(ns.get("out"), Path) and ns["out"].name.startswith("facemocap_"):
+            shutil.rmtree(ns["out"], ignore_errors=True)
+    return ns
+
+
+@pytest.mark.parametrize("name", SESSIONS)
+def test_session_notebook_is_generated_and_clean(name, tmp_path):
+    gen = _sessions_generator()
+    assert set(gen.NOTEBOOKS) == set(SESSIONS)
+    text = (DOCS / f"{name}.ipynb").read_text(encoding="utf-8")
+    out = gen.write(name, tmp_path / "nb.ipynb")
+    assert out.read_text(encoding="utf-8") == text            # committed == generated
+    nb = json.loads(text)
+    assert nb["cells"][0]["cell_type"] == "markdown" and nb["cells"][0]["source"][0].startswith("# ")
+    for c in nb["cells"]:
+        if c["cell_type"] == "code":
+            assert c["outputs"] == [] and c["execution_count"] is None
+            ast.parse("".join(c["source"]))
+    code = "\n".join(_code_cells(nb))
+    assert "tempfile.mkdtemp(" in code and "fm.datasets.data_dir()" in code
+    # each page's guide links point at pages that exist
+    for link in re.findall(r"\]\(([\w-]+\.md)\)", text):
+        assert (DOCS / link).is_file(), link
+
+
+def test_session_notebooks_use_the_session_calls():
+    code = {n: "\n".join(_code_cells(json.loads((DOCS / f"{n}.ipynb").read_text()))) for n in SESSIONS}
+    for call in ("fm.save_c3d(", "fm.load_markers(", "fm.calibrate(", "fm.save_calibration(",
+                 "fm.load_calibration(", "fm.reconstruct(take, cal)", "rec.report()",
+                 "fm.show(", 'format="livelink"', '"Jaw.usdc"', '"Jaw.glb"', "fm.load_animation("):
+        assert call in code["take_to_blender_unreal"], call
+    assert "fm.evaluate(" in code["is_the_face_right"] and "ev.plot(" in code["is_the_face_right"]
+    assert "folds=3, step=10" in code["is_the_face_right"]
+    for call in ("fm.parameterize(", "fm.databank_from_meshes(", "fm.decimate_face(",
+                 "fm.marker_map(", "fm.reconstruct("):
+        assert call in code["own_databank"], call
+
+
+@pytest.fixture(scope="module")
+def session_blender_unreal(data_dir):
+    return _run_session("take_to_blender_unreal")
+
+
+@pytest.fixture(scope="module")
+def session_evaluate(data_dir):
+    return _run_session("is_the_face_right")
+
+
+@pytest.fixture(scope="module")
+def session_databank(data_dir):
+    return _run_session("own_databank")
+
+
+def test_session_take_to_blender_unreal(session_blender_unreal, data_dir):
+    ns = session_blender_unreal
+    take, rec, anim = ns["take"], ns["rec"], ns["anim"]
+    # the C3D round trip kept the real take (mm in the file, cm in memory)
+    ref = fm.datasets.load_animface(data_dir, take="Jaw")
+    assert take.names == ref.names and take.rate == pytest.approx(ref.rate, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(take.positions), np.asarray(ref.positions), atol=1e-3)
+    assert ns["cal"].alignment.rigid == tuple(fm.mpeg4.ANIMFACE_RIGID)
+    assert np.asarray(rec.valid).all() and anim.n_frames == 1590
+    assert anim.basis_names[:53] == ns["bank"].example_names
+    # the calibrated hybrid meets the markers it was solved from within a few mm
+    res = ns["report"]["residual_mm"]
+    assert 0.2 < res["rms"] < 2.0 and res["median"] < res["rms"] < res["p95"]   # measured 0.96
+    assert ns["glb_error"] < 1e-6
+    # the viewer cell holds the self-contained page (no network)
+    html = ns["viewer"].data
+    assert "<iframe srcdoc=" in html and "https://" not in html.split("srcdoc=")[0]
+    assert ns["light"].n_basis == 12
+    # Live Link Face CSV: the app's header and one row per frame, curves in [0, 1]
+    lines = ns["lines"]
+    assert ns["header"] == ["Timecode", "BlendShapeCount", *fm.arkit.LIVELINK_CSV_COLUMNS]
+    assert len(lines) - 1 == anim.n_frames
+    curves = np.array([[float(v) for v in line.split(",")[2:54]] for line in lines[1:]])
+    assert curves.min() >= 0.0 and curves.max() <= 1.0 and curves.max() > 0.5
+    # USD: pxr reads one blend shape per basis shape and one time sample per frame
+    assert ns["usd_shapes"] == anim.n_basis and ns["usd_samples"] == anim.n_frames
+
+
+def test_session_is_the_face_right(session_evaluate):
+    ns = session_evaluate
+    s = ns["summary"]
+    # docs/evaluation.md's ordering on Jaw, in this cheap setting (3 folds, every 10th frame)
+    assert s["hybrid"]["rms_mm"] < s["rbf (marker positions)"]["rms_mm"] < s["rbf"]["rms_mm"]
+    assert s["rbf"]["rms_mm"] < s["zero"]["rms_mm"]
+    assert 1.0 < s["hybrid"]["rms_mm"] < 2.6                 # measured 1.87 mm
+    assert 4.0 < s["zero"]["rms_mm"] < 6.5                   # the motion itself: 5.10 mm
+    assert len(ns["ev"].folds) == 3 and len(ns["ev"].frames) == 159
+    assert "Chin" in ns["worst"][:3]
+    assert ns["png"].suffix == ".png" and not ns["png"].exists()        # removed with `out`
+
+
+def test_session_own_databank(session_databank):
+    ns = session_databank
+    assert ns["same_topology"] and len(ns["fitted"]) == 6
+    assert min(ns["hits"].values()) > 0.85                   # measured 0.897 (jawOpen) - 0.98
+    own = ns["own"]
+    assert own.n_vertices == 12034 and set(own.example_names) == set(ns["SCANS"])
+    rec = ns["rec"]
+    assert np.asarray(rec.valid).all()
+    assert 0.2 < ns["report"]["residual_mm"]["rms"] < 2.0   # measured 0.70 mm
+    w = dict(zip(own.example_names, ns["shape_weights"].max(axis=0)))
+    assert max(w["jawOpen"], w["jawLeft"]) > 0.3             # a jaw take uses the jaw scans
