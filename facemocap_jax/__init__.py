@@ -183,7 +183,7 @@ from .viewer import viewer_html as viewer_html
 
 _enable_cache()  # once, at import: nothing above compiles
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "Mesh", "MarkerTake", "Databank", "datasets", "mpeg4", "MeshFormatError", "MarkerFormatError",
