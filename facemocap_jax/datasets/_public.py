@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import arkit
 from .._validate import check_option, float_array
 from ..io._common import read_npz  # the one npz reader
 from ..types import MarkerTake, Mesh
@@ -370,31 +371,30 @@ def load_facecap(path: str | os.PathLike | None = None) -> FaceCap:
 
 
 def _arkit_matrix(arkit_names: Sequence[str], ict_names: Sequence[str], json_path: Path):
+    """(len(arkit_names), E) float32: :func:`facemocap_jax.arkit.arkit_map`'s ``from_arkit``
+    with the JSON file's ARKit -> ICT lists as the ``mapping``, rows in ``arkit_names``'
+    order."""
     try:
         spec = json.loads(Path(json_path).read_text())
-        mapping = spec["mapping"]
+        mapping = {m["arkit"]: list(m["ict"]) for m in spec["mapping"] if m.get("ict")}
     except FileNotFoundError:
         raise FileNotFoundError(f"arkit_json_path {str(json_path)!r} does not exist; expected "
                                 "ict/arkit_to_ict.json of the data folder") from None
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"arkit_json_path {str(json_path)!r} is not an ARKit -> ICT map "
                          f"(a JSON object with a 'mapping' list): {err}") from None
-    lookup = {}
-    for m in mapping:
-        for key in ("arkit", "arkit_api_name"):
-            if key in m:
-                lookup[m[key]] = list(m.get("ict", []))
-    mat = np.zeros((len(arkit_names), len(ict_names)), dtype=np.float32)
-    for a, name in enumerate(arkit_names):
-        if name not in lookup:
-            raise ValueError(f"facecap.names must be ARKit names listed in {str(json_path)!r}; "
-                             f"{name!r} is not")
-        for t in lookup[name]:
-            if t not in ict_names:
-                raise ValueError(f"ICT expression {t!r} (for ARKit {name!r} in "
-                                 f"{str(json_path)!r}) is not in the model's expression_names")
-            mat[a, list(ict_names).index(t)] = 1.0
-    return mat
+    rows = []
+    for name in arkit_names:
+        try:
+            rows.append(arkit.NAMES.index(arkit.arkit_name(name)))
+        except ValueError:
+            raise ValueError(f"facecap.names must be ARKit names; {name!r} is not") from None
+    try:
+        amap = arkit.arkit_map(tuple(ict_names), mapping=mapping)
+    except ValueError as err:
+        raise ValueError(f"{str(json_path)!r} does not fit the model's expression_names: "
+                         f"{err}") from None
+    return amap.from_arkit.T[rows].astype(np.float32)
 
 
 @jax.jit
