@@ -460,6 +460,22 @@ def test_a_foreign_usdskel_face_reads(validators, tmp_path):
     assert back.head_rotation is None
 
 
+def test_a_foreign_animated_transform_is_taken_at_its_first_sample(tmp_path):
+    """A transform with time samples and no default value (a tool's animated Xform) places the
+    rest mesh at the first sample, not at the identity."""
+    path = tmp_path / "moving.usda"
+    pts, _, _, _ = _foreign_stage(path)
+    stage = Usd.Stage.Open(str(path))
+    op = UsdGeom.Xformable(stage.GetPrimAtPath("/Character/Geo")).GetOrderedXformOps()[0]
+    op.GetAttr().Clear()
+    op.Set(Gf.Vec3d(5, 0, 0), 0)
+    op.Set(Gf.Vec3d(9, 0, 0), 4)
+    stage.GetRootLayer().Save()
+    back = load_usd(path)
+    z_to_y = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)
+    np.testing.assert_allclose(np.asarray(back.neutral), (pts + [5, 0, 0]) @ z_to_y, atol=1e-6)
+
+
 def test_foreign_inches_are_scaled_to_cm(tmp_path):
     path = tmp_path / "inch.usda"
     pts, offs, _, _ = _foreign_stage(path)
@@ -539,7 +555,7 @@ def test_cli_reconstruct_writes_usdc(tmp_path, validators):
 _BLENDER_PROBE = r"""
 import json, sys
 import bpy
-path = sys.argv[sys.argv.index("--") + 1]
+path, back = sys.argv[sys.argv.index("--") + 1:]
 out = {"version": bpy.app.version_string, "usd": bool(bpy.app.build_options.usd)}
 if out["usd"]:
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -558,6 +574,8 @@ if out["usd"]:
             if sk:
                 key = sk.key_blocks[1]
                 out["key1_v0"] = list(key.data[0].co)
+    # and out again: Blender's own UsdSkel export of what it imported (another tool's file)
+    bpy.ops.wm.usd_export(filepath=back, export_animation=True, export_shapekeys=True)
 print("PROBE" + json.dumps(out))
 """
 
@@ -580,12 +598,15 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
         _need(shutil.which("blender") is not None, "Debian blender")
     elif prefix is None:
         pytest.skip("FACEMOCAP_BPY_PYTHON (a Python with `pip install bpy`) not set")
-    anim = synthetic.slice(0, 10)
+    short = synthetic.slice(0, 10)  # without the head rotation: Blender re-exports it baked
+    anim = fm.Animation(short.neutral, short.faces, short.basis, short.coefficients, short.rate,
+                        basis_names=short.basis_names, valid=short.valid)
     path = tmp_path / "face.usdc"
     save_usd(anim, path)
     (tmp_path / "probe.py").write_text(_BLENDER_PROBE)
     env = dict(os.environ, PYTHONHOME="/usr") if which == "debian-blender" else None
-    r = subprocess.run([*prefix, str(tmp_path / "probe.py"), "--", str(path)],
+    r = subprocess.run([*prefix, str(tmp_path / "probe.py"), "--", str(path),
+                        str(tmp_path / "blender.usda")],
                        capture_output=True, text=True, timeout=300, env=env)
     line = next((x for x in r.stdout.splitlines() if x.startswith("PROBE")), None)
     assert line is not None, r.stdout[-2000:] + r.stderr[-2000:]
@@ -603,3 +624,23 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     for k, tok in enumerate(tokens):
         curve = got["curves"][f'key_blocks["{tok}"].value']
         np.testing.assert_allclose(curve, w[[0, 5, 9], k], atol=1e-6)
+    # Blender's export reads back: Z up with the face under a rotated Xform, metres, a joint
+    # binding, every shape with pointIndices. Blender keeps the numbers of the file it imported
+    # (its importer does not apply metersPerUnit) and its scene's 24 fps.
+    theirs = load_usd(tmp_path / "blender.usda")
+    assert theirs.units == "m" and theirs.rate == 24.0 and theirs.n_frames == 10
+    # names: the tokens (no facemocap:basisNames there), the corrective prefix read back
+    assert theirs.basis_names == tuple("corrective:" + t[12:] if t.startswith("corrective__")
+                                       else t for t in tokens)
+    assert theirs.basis_names[-3:] == ("corrective:rigid_tx", "corrective:feature_2_1",
+                                       "corrective:unused")
+    np.testing.assert_array_equal(np.asarray(theirs.faces), np.asarray(anim.faces))
+    scale = np.abs(np.asarray(anim.neutral)).max()
+    np.testing.assert_allclose(np.asarray(theirs.neutral), np.asarray(anim.neutral),
+                               atol=1e-6 * scale)
+    np.testing.assert_allclose(np.asarray(theirs.basis), np.asarray(anim.basis),  # + sparsity
+                               atol=SPARSE_TOLERANCE * _face_size(anim.neutral) + 1e-6 * scale)
+    # Blender evaluates a shape key's value within its slider range, [0, 1] by default: its
+    # export clips the (here negative) weights its import kept on the curves
+    np.testing.assert_allclose(np.asarray(theirs.coefficients), np.clip(w, 0, 1), atol=1e-6)
+    assert (w < 0).any()

@@ -403,11 +403,26 @@ def _frame_times(stage, samples) -> tuple[list[float], float]:
     return [a + i * step for i in range(max(n, 1))], fps
 
 
+def _rest_time(prim, Usd, UsdGeom):
+    """The default time, unless a transform op above the mesh has time samples and no default
+    value (an animated transform of another tool): then its first sample's time."""
+    first = None
+    while prim and not prim.IsPseudoRoot():
+        if prim.IsA(UsdGeom.Xformable):
+            for op in UsdGeom.Xformable(prim).GetOrderedXformOps():
+                attr = op.GetAttr()
+                if attr.Get(Usd.TimeCode.Default()) is None and attr.GetNumTimeSamples():
+                    t = attr.GetTimeSamples()[0]
+                    first = t if first is None else min(first, t)
+        prim = prim.GetParent()
+    return Usd.TimeCode.Default() if first is None else Usd.TimeCode(first)
+
+
 def _space(stage, prim, Usd, UsdGeom):
     """(3, 3) linear part and (3,) translation that take the prim's points to the file's Y-up
-    world in the file's units (row vectors, as USD)."""
+    world in the file's units (row vectors, as USD), at :func:`_rest_time`."""
     m = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(
-        Usd.TimeCode.Default()), np.float64)
+        _rest_time(prim, Usd, UsdGeom)), np.float64)
     lin, move = m[:3, :3], m[3, :3]
     if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z:  # (x, y, z) -> (x, z, -y)
         up = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
