@@ -884,9 +884,12 @@ def test_text_takes_name_the_culprit(tmp_path):
 def test_format_lists_come_from_the_registry():
     from facemocap_jax.io import _registry
 
-    assert fm.io.ANIMATION_FORMATS == (".glb", ".gltf", ".npz", ".csv", ".c3d", "<folder>")
-    assert fm.io.animation_formats(dot=False) == ("glb", "gltf", "npz", "csv", "c3d")
-    assert fm.io.animation_formats("read") == (".glb", ".gltf", ".npz")
+    assert fm.io.ANIMATION_FORMATS == (".glb", ".gltf", ".npz", ".csv", ".c3d", ".usd", ".usda",
+                                       ".usdc", "<folder>")
+    assert fm.io.animation_formats(dot=False) == ("glb", "gltf", "npz", "csv", "c3d", "usd",
+                                                  "usda", "usdc")
+    assert fm.io.animation_formats("read") == (".glb", ".gltf", ".npz", ".usd", ".usda",
+                                               ".usdc")
     assert fm.io.MARKER_FORMATS == fm.io.marker_formats() == (".c3d", ".trc", ".csv", ".npz")
     assert fm.io.MARKER_WRITE_FORMATS == fm.io.marker_formats("write", dot=True)
     assert fm.io.marker_formats("write", dot=False) == ("c3d", "trc", "csv")
