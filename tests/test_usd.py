@@ -555,9 +555,18 @@ def test_cli_reconstruct_writes_usdc(tmp_path, validators):
 _BLENDER_PROBE = r"""
 import json, sys
 import bpy
-path, back = sys.argv[sys.argv.index("--") + 1:]
+path, turning, back = sys.argv[sys.argv.index("--") + 1:]
 out = {"version": bpy.app.version_string, "usd": bool(bpy.app.build_options.usd)}
 if out["usd"]:
+    # the head rotation: the SkelRoot's world matrix per frame
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.usd_import(filepath=turning)
+    root = bpy.data.objects["Face"]
+    out["root_constraints"] = [c.type for c in root.constraints]
+    out["root_matrix"] = {}
+    for f in (0, 9):
+        bpy.context.scene.frame_set(f)
+        out["root_matrix"][f] = [list(r)[:3] for r in root.matrix_world.to_3x3()]
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.usd_import(filepath=path)
     for ob in bpy.context.scene.objects:
@@ -598,7 +607,9 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
         _need(shutil.which("blender") is not None, "Debian blender")
     elif prefix is None:
         pytest.skip("FACEMOCAP_BPY_PYTHON (a Python with `pip install bpy`) not set")
-    short = synthetic.slice(0, 10)  # without the head rotation: Blender re-exports it baked
+    short = synthetic.slice(0, 10)
+    save_usd(short, tmp_path / "turning.usdc")
+    # and without the head rotation, for the round trip through Blender's export
     anim = fm.Animation(short.neutral, short.faces, short.basis, short.coefficients, short.rate,
                         basis_names=short.basis_names, valid=short.valid)
     path = tmp_path / "face.usdc"
@@ -606,7 +617,7 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     (tmp_path / "probe.py").write_text(_BLENDER_PROBE)
     env = dict(os.environ, PYTHONHOME="/usr") if which == "debian-blender" else None
     r = subprocess.run([*prefix, str(tmp_path / "probe.py"), "--", str(path),
-                        str(tmp_path / "blender.usda")],
+                        str(tmp_path / "turning.usdc"), str(tmp_path / "blender.usda")],
                        capture_output=True, text=True, timeout=300, env=env)
     line = next((x for x in r.stdout.splitlines() if x.startswith("PROBE")), None)
     assert line is not None, r.stdout[-2000:] + r.stderr[-2000:]
@@ -620,6 +631,12 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     np.testing.assert_allclose(got["key1_v0"], np.asarray(anim.neutral[0] + anim.basis[0, 0]),
                                atol=1e-5)
     assert got["range"] == [0.0, 9.0]
+    # the head turns in Blender: its Z-up world is USD's Y-up one turned +90 deg about x
+    y_to_z = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)
+    assert got["root_constraints"] == ["TRANSFORM_CACHE"]
+    for f in (0, 9):
+        np.testing.assert_allclose(got["root_matrix"][str(f)],
+                                   y_to_z @ np.asarray(short.head_rotation[f]), atol=1e-5)
     w = np.asarray(anim.coefficients)
     for k, tok in enumerate(tokens):
         curve = got["curves"][f'key_blocks["{tok}"].value']
