@@ -65,7 +65,8 @@ numpydoc_class_members_toctree = False
 numpydoc_xref_param_type = False
 numpydoc_attributes_as_param_list = True
 
-# --- myst-nb: run the notebooks (cached in _build/.jupyter_cache), fail on any cell error
+# --- myst-nb: run the notebooks (cached in _build/.jupyter_cache, keyed on their code: remove
+# it to re-run them after a library change), fail on any cell error
 _execute = os.environ.get("FACEMOCAP_DOCS_EXECUTE", "1") != "0"
 nb_execution_mode = "cache" if _execute else "off"
 nb_execution_cache_path = str(DOCS / "_build" / ".jupyter_cache")
@@ -80,6 +81,13 @@ nb_merge_streams = True
 # the kernels import this checkout's package (installed or not)
 os.environ["PYTHONPATH"] = os.pathsep.join(
     [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+
+
+# what the notebooks write (tempfile.mkdtemp) goes under the build folder, removed at the end
+NOTEBOOK_TMP = DOCS / "_build" / ".notebook_tmp"
+if _execute:
+    NOTEBOOK_TMP.mkdir(parents=True, exist_ok=True)
+    os.environ["TMPDIR"] = str(NOTEBOOK_TMP)
 
 
 def _data_present() -> bool:
@@ -271,8 +279,16 @@ def _route_python_warnings():
     warnings.filterwarnings("always", category=UserWarning, module="numpydoc")
 
 
+def _remove_notebook_tmp(app, exception):
+    import shutil
+
+    if _execute:
+        shutil.rmtree(NOTEBOOK_TMP, ignore_errors=True)
+
+
 def setup(app):
     _route_python_warnings()
+    app.connect("build-finished", _remove_notebook_tmp)
     app.connect("autodoc-process-docstring", _quote_defaults, priority=100)
     app.add_html_math_renderer("plain", (_math_inline, None), (_math_block, None))
     app.connect("source-read", _toctrees)
