@@ -235,7 +235,9 @@ def _head_rotation(root_prim, rotations, UsdGeom, Usd, Gf) -> None:
 
 def _read_head_rotation(prim, times, Usd, UsdGeom, Gf) -> np.ndarray | None:
     """The (T, 3, 3) head rotation of a file written by :func:`save_usd` (its root's
-    ``xformOp:orient`` samples), else None."""
+    ``xformOp:orient`` samples), else None (another tool's transforms are not a head rotation)."""
+    if not prim.HasAttribute(_VALID_ATTR):
+        return None
     attr = prim.GetParent().GetAttribute("xformOp:orient")
     if not attr or attr.GetNumTimeSamples() == 0 or times == [None]:
         return None
