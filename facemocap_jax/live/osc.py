@@ -1,0 +1,141 @@
+"""OSC over UDP (python-osc): the ``osc://HOST:PORT`` source and sink.
+
+Source: ``/facemocap/markers`` messages with an int frame number, then ``3 M`` floats: the
+calibration's markers in order (x, y, z each), in the calibration take's units (cm for AnimFace),
+NaN where missing. Sink: ``/facemocap/curves`` with the frame number and the 52 ARKit curves
+(:data:`facemocap_jax.arkit.NAMES` order).
+"""
+
+from __future__ import annotations
+
+import socket
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from .sinks import Sink
+from .sources import Packet, Reject, Source, now, parse_host_port
+
+__all__ = ["OSCSource", "OSCSink", "MARKERS_ADDRESS", "CURVES_ADDRESS", "markers_message",
+           "curves_message"]
+
+#: The address of marker frames (int frame, then 3 M floats).
+MARKERS_ADDRESS = "/facemocap/markers"
+#: The address of curve frames (int frame, then 52 floats).
+CURVES_ADDRESS = "/facemocap/curves"
+
+
+def _message(address: str, frame: int, values) -> bytes:
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    b = OscMessageBuilder(address)
+    b.add_arg(int(frame), "i")
+    for v in np.asarray(values, np.float32).reshape(-1).tolist():
+        b.add_arg(v, "f")
+    return b.build().dgram
+
+
+def markers_message(frame: int, markers) -> bytes:
+    """The OSC datagram of one marker frame (what a capture system sends).
+
+    Parameters
+    ----------
+    frame : int
+    markers : (M, 3) float
+        The calibration's markers in order, NaN where missing.
+    """
+    return _message(MARKERS_ADDRESS, frame, markers)
+
+
+def curves_message(frame: int, curves) -> bytes:
+    """The OSC datagram of one frame of curves (what :class:`OSCSink` sends)."""
+    return _message(CURVES_ADDRESS, frame, curves)
+
+
+class OSCSource(Source):
+    """Marker frames from OSC over UDP (``osc://HOST:PORT``: binds HOST:PORT)."""
+
+    def __init__(self, host: str, port: int, markers: tuple[str, ...]):
+        self.n = len(markers)
+        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
+                                  socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        self.sock.bind((host, port))
+        self.address = "udp {}:{}".format(*self.sock.getsockname()[:2])
+        self.port = self.sock.getsockname()[1]
+
+    @classmethod
+    def from_url(cls, url: str, markers: tuple[str, ...]) -> OSCSource:
+        host, port = parse_host_port(urlsplit(url).netloc, "osc source")
+        return cls(host, port, markers)
+
+    def recv(self, timeout: float) -> list:
+        self.sock.settimeout(max(timeout, 1e-4))
+        try:
+            data = self.sock.recv(65536)
+        except TimeoutError:
+            return []
+        except OSError:
+            return []
+        t = now()
+        out = []
+        self.sock.settimeout(0.0)
+        while True:
+            out.extend(self._parse(data, t))
+            try:  # drain what is queued (bundles of frames, bursts) without waiting
+                data = self.sock.recv(65536)
+            except (BlockingIOError, TimeoutError, OSError):
+                break
+            t = now()
+        return out
+
+    def _parse(self, data: bytes, t: float) -> list:
+        from pythonosc.osc_packet import OscPacket
+
+        try:
+            msgs = [m.message for m in OscPacket(data).messages]
+        except Exception as err:  # python-osc raises ParseError and others on garbage
+            return [Reject("malformed", str(err)[:80])]
+        out = []
+        for m in msgs:
+            if m.address != MARKERS_ADDRESS:
+                out.append(Reject("unknown_address", m.address[:80]))
+                continue
+            p = m.params
+            if (len(p) != 1 + 3 * self.n or isinstance(p[0], bool) or not isinstance(p[0], int)
+                    or not all(isinstance(v, float) for v in p[1:])):
+                out.append(Reject("short", f"{len(p)} arguments, expected 1 int and "
+                                           f"{3 * self.n} floats"))
+                continue
+            out.append(Packet(int(p[0]), np.asarray(p[1:], np.float32).reshape(self.n, 3), t))
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class OSCSink(Sink):
+    """Curves to OSC over UDP (``osc://HOST:PORT``: sends to HOST:PORT)."""
+
+    def __init__(self, host: str, port: int):
+        self.target = (host, port)
+        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
+                                  socket.SOCK_DGRAM)
+        self.address = f"osc {host}:{port}"
+
+    @classmethod
+    def from_url(cls, url: str, solver) -> OSCSink:
+        if solver.arkit_map is None:
+            raise ValueError("osc sink: the calibration's bank does not map onto ARKit curves "
+                             "(facemocap_jax.arkit.find_arkit_map found no map)")
+        host, port = parse_host_port(urlsplit(url).netloc, "osc sink")
+        return cls(host, port)
+
+    def send(self, frame) -> None:
+        try:
+            self.sock.sendto(curves_message(frame.frame, frame.curves), self.target)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,126 @@
+"""Where live frames come from: one small interface, one file per protocol.
+
+A source is opened on a URL (``replay:PATH``, ``osc://HOST:PORT``) for a calibration's markers
+and handed to :func:`~facemocap_jax.live.session.run`, which calls :meth:`Source.recv` in a
+loop. A new protocol (Qualisys, Vicon, NatNet) is one more file: a :class:`Source` subclass
+with ``from_url`` and a line in :data:`SOURCES`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+__all__ = ["Packet", "Reject", "Source", "SOURCES", "open_source", "parse_host_port"]
+
+
+class Packet(NamedTuple):
+    """One frame of markers as received.
+
+    Attributes
+    ----------
+    frame : int
+        The sender's frame number.
+    markers : (M, 3) float32
+        The calibration's markers in order (NaN where missing).
+    received : float
+        ``time.perf_counter()`` when it arrived.
+    """
+
+    frame: int
+    markers: np.ndarray
+    received: float
+
+
+class Reject(NamedTuple):
+    """Something received that is not a frame: ``kind`` is ``"malformed"`` (unreadable),
+    ``"short"`` (the right address with the wrong arguments) or ``"unknown_address"``."""
+
+    kind: str
+    detail: str = ""
+
+
+class Source:
+    """A stream of :class:`Packet` (base class).
+
+    Subclasses implement :meth:`from_url`, :meth:`recv` and optionally :meth:`close`; they
+    set ``rate`` (frames per second, or None when the stream does not say) and ``finished``
+    (True once a finite source has sent everything).
+    """
+
+    rate: float | None = None
+    finished: bool = False
+    #: What the ``listening`` line says (e.g. ``udp 127.0.0.1:9000``).
+    address: str = ""
+
+    @classmethod
+    def from_url(cls, url: str, markers: tuple[str, ...]) -> Source:
+        """Open the source named by ``url`` for these markers (in this order)."""
+        raise NotImplementedError
+
+    def recv(self, timeout: float) -> list:
+        """What arrived within ``timeout`` seconds: a list of :class:`Packet` and
+        :class:`Reject` (empty when nothing did)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the socket / file."""
+
+
+def parse_host_port(netloc: str, what: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); ValueError naming ``what`` otherwise."""
+    host, sep, port = netloc.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise ValueError(f"{what} must be HOST:PORT (e.g. 127.0.0.1:9000), got {netloc!r}")
+    return host.strip("[]"), int(port)
+
+
+def query(url: str) -> dict[str, str]:
+    """The last value of each ``?key=value`` of a URL."""
+    return {k: v[-1] for k, v in parse_qs(urlsplit(url).query, keep_blank_values=True).items()}
+
+
+def _registry() -> dict:
+    from .osc import OSCSource
+    from .replay import ReplaySource
+
+    return {"replay": ReplaySource, "osc": OSCSource}
+
+
+#: URL scheme -> Source class (``replay:``, ``osc://``); filled on first use.
+SOURCES: dict[str, type[Source]] = {}
+
+
+def open_source(url: str, markers: tuple[str, ...]) -> Source:
+    """The source of a URL.
+
+    Parameters
+    ----------
+    url : str
+        ``replay:PATH[?speed=N][&loop=1]`` (a take file, pushed at its rate) or
+        ``osc://HOST:PORT`` (``/facemocap/markers`` messages).
+    markers : tuple of str
+        The calibration's markers, in order (``calibration.alignment.markers``).
+
+    Raises
+    ------
+    ValueError
+        An unknown scheme (the message lists the known ones) or a bad URL.
+    """
+    if not SOURCES:
+        SOURCES.update(_registry())
+    if not isinstance(url, str):
+        raise ValueError(f"source must be a URL string, got {type(url).__name__}")
+    scheme = url.split(":", 1)[0].lower() if ":" in url else ""
+    if scheme not in SOURCES:
+        raise ValueError(f"source must start with one of {sorted(f'{s}:' for s in SOURCES)}, "
+                         f"got {url!r}")
+    return SOURCES[scheme].from_url(url, tuple(markers))
+
+
+def now() -> float:
+    """The clock of :attr:`Packet.received`."""
+    return time.perf_counter()
