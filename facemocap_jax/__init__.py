@@ -65,6 +65,11 @@ from .features import feature_points as feature_points
 from .features import marker_map as marker_map
 from .io import C3DFormatError as C3DFormatError
 from .io import MarkerFormatError as MarkerFormatError
+# live (calibrate once, solve each frame as it arrives)
+from .live import LiveBatch as LiveBatch
+from .live import LiveFrame as LiveFrame
+from .live import LiveSolver as LiveSolver
+from .live import OneEuro as OneEuro
 
 # io
 from .io import MeshFormatError as MeshFormatError
@@ -213,5 +218,6 @@ __all__ = [
     "RefinedMap", "refine_marker_map",
     "arkit", "Curves", "ArkitMap", "arkit_map", "to_arkit", "load_livelink", "save_livelink",
     "animation_from_curves",
+    "live", "LiveSolver", "LiveFrame", "LiveBatch", "OneEuro",
     "cache_dir",
 ]
