@@ -145,7 +145,8 @@ keep = np.sort(busiest.tolist() + [k for k in np.argsort(-np.abs(weights).max(ax
 light = fm.Animation(shapes.neutral, shapes.faces, shapes.basis[keep],
                      shapes.coefficients[:, keep], shapes.rate,
                      basis_names=[shapes.basis_names[k] for k in keep], valid=shapes.valid)
-fm.show(light, title="AnimFace Jaw on ICT (12 shapes)", height=420)"""),
+viewer = fm.show(light, title="AnimFace Jaw on ICT (12 shapes)", height=420)
+viewer"""),
     ("markdown", """\
 ## Blender: GLB morph targets
 
@@ -348,7 +349,7 @@ print(f"generic: {generic.n_vertices} vertices, {generic.n_faces} triangles; "
 vertices the cylindrical rays hit (`hit`; misses get a harmonic fill from their neighbours) and
 the landmark errors after the fit."""),
     ("code", """\
-fitted = {}
+fitted, hits = {}, {}
 (out / "bank").mkdir()
 t0 = time.perf_counter()
 for name in SCANS:
@@ -356,9 +357,10 @@ for name in SCANS:
     res = fm.parameterize(generic, generic_landmarks, scan,
                           np.asarray(scan.vertices)[landmark_ids])
     fitted[name] = res.mesh
+    hits[name] = float(np.asarray(res.hit).mean())
     fm.save_mesh(res.mesh, out / "bank" / f"{name}.obj")
     width = float(np.ptp(np.asarray(res.mesh.vertices)[:, 0]))
-    print(f"{name:>10}: {res.mesh.n_vertices:,} vertices, {np.asarray(res.hit).mean():.1%} hits, "
+    print(f"{name:>10}: {res.mesh.n_vertices:,} vertices, {hits[name]:.1%} hits, "
           f"landmark error median {np.median(np.asarray(res.landmark_error)) * 10:.2f} mm "
           f"(face width {width:.1f} cm)")
 parameterize_s = time.perf_counter() - t0
