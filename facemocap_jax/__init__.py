@@ -65,11 +65,6 @@ from .features import feature_points as feature_points
 from .features import marker_map as marker_map
 from .io import C3DFormatError as C3DFormatError
 from .io import MarkerFormatError as MarkerFormatError
-# live (calibrate once, solve each frame as it arrives)
-from .live import LiveBatch as LiveBatch
-from .live import LiveFrame as LiveFrame
-from .live import LiveSolver as LiveSolver
-from .live import OneEuro as OneEuro
 
 # io
 from .io import MeshFormatError as MeshFormatError
@@ -90,6 +85,12 @@ from .io import save_mesh as save_mesh
 from .io import save_obj_sequence as save_obj_sequence
 from .io import save_trc as save_trc
 from .io import save_usd as save_usd
+
+# live (calibrate once, solve each frame as it arrives)
+from .live import LiveBatch as LiveBatch
+from .live import LiveFrame as LiveFrame
+from .live import LiveSolver as LiveSolver
+from .live import OneEuro as OneEuro
 
 # markers
 from .markers import NormalizedTake as NormalizedTake

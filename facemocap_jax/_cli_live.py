@@ -66,8 +66,8 @@ def main(args) -> int:
         try:
             from .calibration import load_calibration
             from .live import LiveSolver
-            from .live.sinks import open_sink
-            from .live.sources import open_source, parse_host_port
+            from .live.registry import open_sink, open_source
+            from .live.sources import parse_host_port
 
             if args.rate is not None and not args.rate > 0:
                 raise ValueError(f"--rate must be > 0, got {args.rate}")

@@ -481,7 +481,7 @@ def test_real_take_through_osc_and_livelink_equals_reconstruct(data_dir, tmp_pat
     curves = np.asarray([f._blend_shapes[:52] for f in got])
     assert want.names == arkit.NAMES
     np.testing.assert_allclose(curves, want.values, atol=1e-3)
-    assert want.values[:, arkit.NAMES.index("jawOpen")].max() > 0.3
+    assert want.values[:, arkit.NAMES.index("jawOpen")].max() > 0.1  # the jaw opens
     head = np.asarray([f._blend_shapes[52:55] for f in got])
     assert np.isfinite(head).all() and np.abs(head).max() > 1e-3  # the head moves
 

@@ -38,7 +38,7 @@ function build(buf) {
   mesh.morphTargetInfluences = new Array(k).fill(0);
   scene.add(mesh);
   const s = geo.boundingSphere;
-  camera.position.set(s.center.x, s.center.y, s.center.z + 2.6 * s.radius);
+  camera.position.set(s.center.x, s.center.y, s.center.z + 1.1 * s.radius / Math.sin(Math.PI / 12));
   camera.lookAt(s.center);
   camera.updateMatrixWorld();
   state.ready = true;

@@ -3,7 +3,8 @@
 * :class:`LiveSolver` (``solver.py``): one frame at a time with a calibration, the offline
   math (``_frame.py``);
 * sources (``sources.py``: ``replay:PATH``, ``osc://HOST:PORT``) and sinks (``sinks.py``:
-  ``livelink://HOST:PORT``, ``osc://HOST:PORT``, the live viewer), one file per protocol;
+  ``livelink://HOST:PORT``, ``osc://HOST:PORT``, the live viewer), one file per protocol,
+  opened by URL (``registry.py``);
 * :func:`run` (``session.py``): source -> solver -> sinks with counters, what ``facemocap
   live`` runs.
 

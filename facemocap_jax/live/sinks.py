@@ -8,7 +8,7 @@ the live viewer (``_view.py``, ``--view``).
 
 from __future__ import annotations
 
-__all__ = ["Sink", "SINKS", "open_sink"]
+__all__ = ["Sink"]
 
 
 class Sink:
@@ -28,36 +28,3 @@ class Sink:
 
     def close(self) -> None:
         """Release the socket / server."""
-
-
-def _registry() -> dict:
-    from ._view import ViewSink
-    from .livelink import LiveLinkSink
-    from .osc import OSCSink
-
-    return {"livelink": LiveLinkSink, "osc": OSCSink, "view": ViewSink}
-
-
-#: URL scheme -> Sink class; filled on first use.
-SINKS: dict[str, type[Sink]] = {}
-
-
-def open_sink(url: str, solver) -> Sink:
-    """The sink of a URL (``livelink://HOST:PORT[?subject=NAME]``, ``osc://HOST:PORT``,
-    ``view://HOST:PORT``).
-
-    Raises
-    ------
-    ValueError
-        An unknown scheme (the message lists the known ones), a bad URL, or curves asked of a
-        bank that does not map onto ARKit.
-    """
-    if not SINKS:
-        SINKS.update(_registry())
-    if not isinstance(url, str):
-        raise ValueError(f"sink must be a URL string, got {type(url).__name__}")
-    scheme = url.split("://", 1)[0].lower() if "://" in url else ""
-    if scheme not in SINKS:
-        raise ValueError(f"sink must start with one of {sorted(f'{s}://' for s in SINKS)}, "
-                         f"got {url!r}")
-    return SINKS[scheme].from_url(url, solver)

@@ -210,21 +210,25 @@ class LiveSolver:
 
     # -- input ------------------------------------------------------------------------------
 
-    def _markers(self, markers) -> np.ndarray:
+    def _markers(self, markers, batch: bool = False) -> np.ndarray:
+        """A float copy of one frame (M, 3) (or ``batch``: (T, M, 3)) with non-finite and
+        implausible samples set to NaN."""
         n = len(self.markers)
+        want = f"(T, {n}, 3)" if batch else f"({n}, 3)"
         try:
             x = np.array(markers, dtype=self._dtype, copy=True)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"markers must be a ({n}, 3) float array, got "
+            raise ValueError(f"markers must be a {want} float array, got "
                              f"{type(markers).__name__}: {err}") from None
-        if x.shape != (n, 3):
-            raise ValueError(f"markers must have shape ({n}, 3) (the calibration's markers in "
+        if x.shape[-2:] != (n, 3) or x.ndim != (3 if batch else 2):
+            raise ValueError(f"markers must have shape {want} (the calibration's markers in "
                              f"order: calibration.alignment.markers), got {x.shape}")
         bad = ~np.isfinite(x)
         if bad.any():
-            x[bad.any(1)] = np.nan
+            x[bad.any(-1)] = np.nan
         with np.errstate(invalid="ignore"):
-            far = point_distances(x[None], self._center)[0] > self._far
+            far = point_distances(x.reshape(-1, n, 3), self._center).reshape(x.shape[:-1]) \
+                > self._far
         if far.any():
             x[far] = np.nan
         return x
@@ -331,9 +335,7 @@ class LiveSolver:
         LiveBatch
         """
         n = len(self.markers)
-        xs = np.asarray(markers)
-        if xs.ndim != 3 or xs.shape[1:] != (n, 3):
-            raise ValueError(f"markers must have shape (T, {n}, 3), got {xs.shape}")
+        xs = self._markers(markers, batch=True)
         fr = np.asarray(frames)
         if fr.shape != (xs.shape[0],) or fr.dtype.kind not in "iu":
             raise ValueError(f"frames must be {xs.shape[0]} ints, got {fr.dtype} {fr.shape}")
@@ -353,7 +355,7 @@ class LiveSolver:
         for a in range(0, t, BLOCK):
             b = min(a + BLOCK, t)
             x = np.full((BLOCK, n, 3), np.nan, self._dtype)
-            x[:b - a] = [self._markers(xs[i]) for i in range(a, b)]
+            x[:b - a] = xs[a:b]
             f = np.full(BLOCK, fr[b - 1], np.int32)  # padding frames: NaN, after the last
             f[:b - a] = fr[a:b]
             f[b - a:] += np.arange(1, BLOCK - (b - a) + 1, dtype=np.int32)

@@ -3,7 +3,7 @@
 A source is opened on a URL (``replay:PATH``, ``osc://HOST:PORT``) for a calibration's markers
 and handed to :func:`~facemocap_jax.live.session.run`, which calls :meth:`Source.recv` in a
 loop. A new protocol (Qualisys, Vicon, NatNet) is one more file: a :class:`Source` subclass
-with ``from_url`` and a line in :data:`SOURCES`.
+with ``from_url`` and a line in ``registry.SOURCES``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-__all__ = ["Packet", "Reject", "Source", "SOURCES", "open_source", "parse_host_port"]
+__all__ = ["Packet", "Reject", "Source", "parse_host_port", "query", "now"]
 
 
 class Packet(NamedTuple):
@@ -81,44 +81,6 @@ def parse_host_port(netloc: str, what: str) -> tuple[str, int]:
 def query(url: str) -> dict[str, str]:
     """The last value of each ``?key=value`` of a URL."""
     return {k: v[-1] for k, v in parse_qs(urlsplit(url).query, keep_blank_values=True).items()}
-
-
-def _registry() -> dict:
-    from .osc import OSCSource
-    from .replay import ReplaySource
-
-    return {"replay": ReplaySource, "osc": OSCSource}
-
-
-#: URL scheme -> Source class (``replay:``, ``osc://``); filled on first use.
-SOURCES: dict[str, type[Source]] = {}
-
-
-def open_source(url: str, markers: tuple[str, ...]) -> Source:
-    """The source of a URL.
-
-    Parameters
-    ----------
-    url : str
-        ``replay:PATH[?speed=N][&loop=1]`` (a take file, pushed at its rate) or
-        ``osc://HOST:PORT`` (``/facemocap/markers`` messages).
-    markers : tuple of str
-        The calibration's markers, in order (``calibration.alignment.markers``).
-
-    Raises
-    ------
-    ValueError
-        An unknown scheme (the message lists the known ones) or a bad URL.
-    """
-    if not SOURCES:
-        SOURCES.update(_registry())
-    if not isinstance(url, str):
-        raise ValueError(f"source must be a URL string, got {type(url).__name__}")
-    scheme = url.split(":", 1)[0].lower() if ":" in url else ""
-    if scheme not in SOURCES:
-        raise ValueError(f"source must start with one of {sorted(f'{s}:' for s in SOURCES)}, "
-                         f"got {url!r}")
-    return SOURCES[scheme].from_url(url, tuple(markers))
 
 
 def now() -> float:
