@@ -3,7 +3,7 @@
 ``docs/conf.py`` writes one page per group from :data:`GROUPS` (``docs/api/<slug>.rst``) and
 ``tests/test_docs.py`` compares the built pages with ``__all__``. A public name missing here, or
 a name here that is not public, fails the build (:func:`check`): add a new name to its group's
-section below. A group with no section names yet (``live``) gets no page.
+section below. A group with no names gets no page.
 """
 
 from __future__ import annotations
@@ -90,7 +90,10 @@ GROUPS: list[tuple[str, str, str, list[tuple[str, tuple[str, ...]]]]] = [
     ("viewer", "Viewer",
      "A take in the browser or a notebook: one self-contained page. Guide: :doc:`../viewer`.",
      [("", ("viewer_html", "save_viewer", "show"))]),
-    ("live", "Live", "Solving a stream of marker frames as they arrive.", []),
+    ("live", "Live",
+     "Calibrate once, then solve each marker frame as it arrives (sources, filters, sinks). "
+     "Guide: :doc:`../live`.",
+     [("", ("LiveSolver", "LiveFrame", "LiveBatch", "OneEuro", "live"))]),
 ]
 
 

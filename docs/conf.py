@@ -147,8 +147,15 @@ def _entry(name: str) -> list[str]:
 
     value = getattr(fm, name)
     if isinstance(value, types.ModuleType):
-        return [f".. automodule:: facemocap_jax.{name}", "   :members:", "   :imported-members:",
-                "", ".. currentmodule:: facemocap_jax", ""]
+        # members also exported at the top level are documented there (once)
+        top = sorted(n for n in getattr(value, "__all__", ())
+                     if n in fm.__all__ and getattr(fm, n) is getattr(value, n, None))
+        lines = [f".. automodule:: facemocap_jax.{name}", "   :members:", "   :imported-members:"]
+        if top:
+            lines.append(f"   :exclude-members: {', '.join(top)}")
+            lines += ["", "   Also here: " + ", ".join(f":obj:`facemocap_jax.{n}`" for n in top)
+                      + " (documented with the top-level names)."]
+        return lines + ["", ".. currentmodule:: facemocap_jax", ""]
     if inspect.isclass(value):
         return [f".. autoclass:: {name}", "   :members:", ""]
     if callable(value):
