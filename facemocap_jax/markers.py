@@ -180,25 +180,29 @@ def _top_eigvec4(A):
 
 
 def _fit_components(a, b, w, collinear_tol):
-    """Weighted rigid fit of one frame. a, b: (K, 3) with zeros where w == 0; w: (K,) float.
+    """Weighted rigid fit of a batch of frames. a, b: (..., K, 3) with zeros where w == 0;
+    w: (..., K) float. Written on the whole batch (no vmap): each op is traced once for all
+    frames, which keeps the trace (paid by every process, cache or not) short.
 
-    Returns (R as 3x3 nested list, ca, cb as 3-lists, wsum, planarity ratio).
+    Returns (R as 3x3 nested list, ca, cb as 3-lists, wsum, planarity ratio, ok), each entry
+    of shape (...).
     """
     # Two stacked reductions over K (one for the centroids, one for all second moments)
     # instead of ~30 separate ones: less to compile, same numbers as a two-pass sum.
-    m1 = jnp.sum(jnp.concatenate([w[:, None], w[:, None] * a, w[:, None] * b], axis=1), axis=0)
-    wsum = m1[0]
+    wc = w[..., None]
+    m1 = jnp.sum(jnp.concatenate([wc, wc * a, wc * b], axis=-1), axis=-2)
+    wsum = m1[..., 0]
     inv = 1 / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum))
-    ca = [m1[1] * inv, m1[2] * inv, m1[3] * inv]
-    cb = [m1[4] * inv, m1[5] * inv, m1[6] * inv]
-    pa = [a[:, 0] - ca[0], a[:, 1] - ca[1], a[:, 2] - ca[2]]
-    pb = [b[:, 0] - cb[0], b[:, 1] - cb[1], b[:, 2] - cb[2]]
+    ca = [m1[..., 1] * inv, m1[..., 2] * inv, m1[..., 3] * inv]
+    cb = [m1[..., 4] * inv, m1[..., 5] * inv, m1[..., 6] * inv]
+    pa = [a[..., i] - ca[i][..., None] for i in range(3)]
+    pb = [b[..., i] - cb[i][..., None] for i in range(3)]
     prods = ([pa[i] * pb[j] for i in range(3) for j in range(3)]
              + [pa[i] * pa[j] for i, j in _UPPER] + [pb[i] * pb[j] for i, j in _UPPER])
-    m2 = jnp.sum(w[:, None] * jnp.stack(prods, axis=1), axis=0)
-    S = [[m2[3 * i + j] for j in range(3)] for i in range(3)]
-    caa = {ij: m2[9 + k] for k, ij in enumerate(_UPPER)}
-    cbb = {ij: m2[15 + k] for k, ij in enumerate(_UPPER)}
+    m2 = jnp.sum(wc * jnp.stack(prods, axis=-1), axis=-2)
+    S = [[m2[..., 3 * i + j] for j in range(3)] for i in range(3)]
+    caa = {ij: m2[..., 9 + k] for k, ij in enumerate(_UPPER)}
+    cbb = {ij: m2[..., 15 + k] for k, ij in enumerate(_UPPER)}
     (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = S
     # Horn (1987): the unit quaternion maximizing sum w b.(R a) is the top eigenvector of N.
     N = ((sxx + syy + szz, syz - szy, szx - sxz, sxy - syx),
@@ -217,15 +221,20 @@ def _fit_components(a, b, w, collinear_tol):
         return i2 / jnp.where(tr > 0, tr * tr, jnp.ones_like(tr))
 
     ratio = jnp.minimum(flatness(caa), flatness(cbb))
-    ok = (jnp.sum((w > 0).astype(jnp.int32)) >= 3) & (ratio > collinear_tol)
+    ok = (jnp.sum((w > 0).astype(jnp.int32), axis=-1) >= 3) & (ratio > collinear_tol)
     return R, ca, cb, wsum, ratio, ok
 
 
 def _apply(R, t, x):
-    """R @ x + t for x (..., 3) in components."""
+    """R @ x + t for points x (..., N, 3), R and t in components of shape (...)."""
     x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
-    return jnp.stack([R[i][0] * x0 + R[i][1] * x1 + R[i][2] * x2 + t[i] for i in range(3)],
-                     axis=-1)
+    return jnp.stack([R[i][0][..., None] * x0 + R[i][1][..., None] * x1
+                      + R[i][2][..., None] * x2 + t[i][..., None] for i in range(3)], axis=-1)
+
+
+def _stack_rt(R, t):
+    """(..., 3, 3) and (..., 3) arrays of R and t in components."""
+    return jnp.stack([jnp.stack(r, axis=-1) for r in R], axis=-2), jnp.stack(t, axis=-1)
 
 
 def _identity_where(ok, R, t):
@@ -236,19 +245,21 @@ def _identity_where(ok, R, t):
     return R, t
 
 
-def _fit_one(a, b, w, collinear_tol):
+def _fit_batch(a, b, w, collinear_tol):
+    """fit_rigid of (N, K, 3) point sets."""
     present = (w > 0) & ~jnp.isnan(a).any(-1) & ~jnp.isnan(b).any(-1)
     w = jnp.where(present, w, jnp.zeros_like(w))
-    a0 = jnp.where(present[:, None], a, jnp.zeros_like(a))
-    b0 = jnp.where(present[:, None], b, jnp.zeros_like(b))
+    a0 = jnp.where(present[..., None], a, jnp.zeros_like(a))
+    b0 = jnp.where(present[..., None], b, jnp.zeros_like(b))
     R, ca, cb, wsum, _, ok = _fit_components(a0, b0, w, collinear_tol)
     t = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
     R, t = _identity_where(ok, R, t)
     d = _apply(R, t, a0) - b0
-    sq = jnp.sum(w * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]))
+    sq = jnp.sum(w * (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]),
+                 axis=-1)
     rms = jnp.sqrt(sq / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum)))
     rms = jnp.where(ok, rms, jnp.full_like(rms, jnp.nan))
-    return (jnp.stack([jnp.stack(r) for r in R]), jnp.stack(t), rms, ok)
+    return (*_stack_rt(R, t), rms, ok)
 
 
 @jax.jit
@@ -258,7 +269,7 @@ def _fit_rigid_kernel(source, target, weights, collinear_tol):
     s = source.reshape((-1, K, 3))
     g = target.reshape((-1, K, 3))
     w = weights.reshape((-1, K))
-    R, t, rms, ok = jax.vmap(_fit_one, in_axes=(0, 0, 0, None))(s, g, w, collinear_tol)
+    R, t, rms, ok = _fit_batch(s, g, w, collinear_tol)
     return R.reshape(B + (3, 3)), t.reshape(B + (3,)), rms.reshape(B), ok.reshape(B)
 
 
@@ -313,24 +324,26 @@ def fit_rigid(source, target, weights=None, *, collinear_tol=1e-6) -> RigidFit:
 # normalize_markers
 
 
-def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol,
+def _normalize_block(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol,
                      use_nose):
-    a = x[rigid_idx]
-    present = ~jnp.isnan(a).any(-1) & ~jnp.isnan(ref_rigid).any(-1)
+    """A block of frames x (B, M, 3) against the reference's rigid markers (R, 3) and nose
+    (3,), written on the whole block (no vmap: each op is traced once)."""
+    a = jnp.take(x, rigid_idx, axis=-2)
+    present = ~jnp.isnan(a).any(-1) & ~jnp.isnan(ref_rigid).any(-1)[None]
     w = present.astype(x.dtype)
-    a0 = jnp.where(present[:, None], a, jnp.zeros_like(a))
-    b0 = jnp.where(present[:, None], ref_rigid, jnp.zeros_like(ref_rigid))
+    a0 = jnp.where(present[..., None], a, jnp.zeros_like(a))
+    b0 = jnp.where(present[..., None], ref_rigid[None], jnp.zeros_like(a))
     R, ca, cb, wsum, ratio, ok = _fit_components(a0, b0, w, collinear_tol)
-    n_present = jnp.sum(present.astype(jnp.int32))
+    n_present = jnp.sum(present.astype(jnp.int32), axis=-1)
     status = jnp.where(n_present < 3, Status.too_few_rigid,
                        jnp.where(ratio <= collinear_tol, Status.collinear_rigid, Status.ok))
     # Both translation rules are computed (a few flops) and one is selected by a traced flag,
     # so switching rules does not recompile.
-    nose = x[nose_idx]
-    has_nose = ~jnp.isnan(nose).any()
-    nose0 = jnp.where(has_nose, nose, jnp.zeros_like(nose))
-    t_nose = [ref_nose[i] - (R[i][0] * nose0[0] + R[i][1] * nose0[1] + R[i][2] * nose0[2])
-              for i in range(3)]
+    nose = jnp.take(x, nose_idx, axis=-2)
+    has_nose = ~jnp.isnan(nose).any(-1)
+    nose0 = jnp.where(has_nose[..., None], nose, jnp.zeros_like(nose))
+    n0, n1, n2 = nose0[..., 0], nose0[..., 1], nose0[..., 2]
+    t_nose = [ref_nose[i] - (R[i][0] * n0 + R[i][1] * n1 + R[i][2] * n2) for i in range(3)]
     t_rigid = [cb[i] - (R[i][0] * ca[0] + R[i][1] * ca[1] + R[i][2] * ca[2]) for i in range(3)]
     t = [jnp.where(use_nose, t_nose[i], t_rigid[i]) for i in range(3)]
     status = jnp.where((status == Status.ok) & use_nose & ~has_nose, Status.no_nose, status)
@@ -338,12 +351,13 @@ def _normalize_frame(x, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collin
     ok = status == Status.ok
     R, t = _identity_where(ok, R, t)
     y = _apply(R, t, x)
-    y = jnp.where(ok, y, jnp.full_like(y, jnp.nan))
+    y = jnp.where(ok[..., None, None], y, jnp.full_like(y, jnp.nan))
     d = _apply(R, t, a0) - b0
-    sq = jnp.sum(w * (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]))
+    sq = jnp.sum(w * (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]),
+                 axis=-1)
     res = jnp.sqrt(sq / jnp.where(wsum > 0, wsum, jnp.ones_like(wsum)))
     res = jnp.where(ok, res, jnp.full_like(res, jnp.nan))
-    return y, jnp.stack([jnp.stack(r) for r in R]), jnp.stack(t), ok, res, status
+    return (y, *_stack_rt(R, t), ok, res, status)
 
 
 def _reference_ok(ref_rigid, collinear_tol):
@@ -369,9 +383,8 @@ def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose,
     ref_rigid = ref[rigid_idx]
     ref_nose = ref[nose_idx]
     ref_ok = _reference_ok(ref_rigid, collinear_tol) & (~use_nose | ~jnp.isnan(ref_nose).any())
-    return jax.vmap(
-        _normalize_frame, in_axes=(0, None, None, None, None, None, None, None))(
-        positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx, collinear_tol, use_nose)
+    return _normalize_block(positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx,
+                            collinear_tol, use_nose)
 
 
 def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
