@@ -94,12 +94,14 @@ def push_rows(cal, take, what, quick: bool) -> list[dict]:
                 p99_ms=float(p99))]
 
 
-def _stream(port_in: int, rx: socket.socket, x: np.ndarray, rate: float, n: int):
-    """Send ``n`` frames at ``rate`` Hz; the per-frame latencies (s) of what came back."""
+def _stream(port_in: int, rx: socket.socket, x: np.ndarray, rate: float, n: int,
+            start: int = 0):
+    """Send ``n`` frames (numbers ``start``, ``start + 1``, ...) at ``rate`` Hz; the per-frame
+    latencies (s) of what came back (NaN: never came back)."""
     from facemocap_jax.live.osc import markers_message
 
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    msgs = [markers_message(i, x[i % len(x)]) for i in range(n)]
+    msgs = [markers_message(start + i, x[i % len(x)]) for i in range(n)]
     sent = np.full(n, np.nan)
     got = np.full(n, np.nan)
     rx.setblocking(False)
@@ -117,7 +119,7 @@ def _stream(port_in: int, rx: socket.socket, x: np.ndarray, rate: float, n: int)
                 time.sleep(min(2e-4, due - now))
                 continue
             name_at = name_at or 45 + struct.unpack(">i", data[41:45])[0]
-            f = struct.unpack(">i", data[name_at:name_at + 4])[0]
+            f = struct.unpack(">i", data[name_at:name_at + 4])[0] - start
             if 0 <= f < n:
                 got[f] = time.perf_counter()
         sent[i] = time.perf_counter()
@@ -130,7 +132,7 @@ def _stream(port_in: int, rx: socket.socket, x: np.ndarray, rate: float, n: int)
             time.sleep(2e-4)
             continue
         name_at = name_at or 45 + struct.unpack(">i", data[41:45])[0]
-        f = struct.unpack(">i", data[name_at:name_at + 4])[0]
+        f = struct.unpack(">i", data[name_at:name_at + 4])[0] - start
         if 0 <= f < n:
             got[f] = time.perf_counter()
     tx.close()
@@ -182,7 +184,7 @@ def e2e_rows(cal, take, what, quick: bool) -> list[dict]:
                 start_s = time.perf_counter() - t0
                 try:
                     _stream(port, rx, x, rate, 30)  # warm up (first frames, caches)
-                    lat = _stream(port, rx, x, rate, n)
+                    lat = _stream(port, rx, x, rate, n, start=30)
                 finally:
                     proc.terminate()
                     proc.wait(5)

@@ -24,6 +24,8 @@ import jax
 import numpy as np
 import pytest
 from _compile import compile_log, compiled
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import facemocap_jax as fm
 from facemocap_jax import arkit, mpeg4
@@ -297,6 +299,20 @@ def test_livelink_packet_is_what_pylivelinkface_decodes():
     assert [FaceBlendShape(52 + i).name for i in range(9)] == list(arkit.LIVELINK_POSE)
     ok, face = PyLiveLinkFace.decode(livelink_packet(7, vals, rate=60000 / 1001))
     assert (face.fps, face._denominator) == (60000, 1001)
+
+
+@settings(max_examples=40)
+@given(frame=st.integers(-2**31, 2**31 - 1), subject=st.text(max_size=24),
+       vals=st.lists(st.floats(-1e6, 1e6, width=32), min_size=61, max_size=61),
+       rate=st.sampled_from([24, 25, 30, 50, 60, 120, 60000 / 1001]))
+def test_any_livelink_packet_decodes_to_what_was_sent(frame, subject, vals, rate):
+    from pylivelinkface import PyLiveLinkFace
+
+    ok, face = PyLiveLinkFace.decode(livelink_packet(frame, vals, subject=subject, rate=rate))
+    assert ok and face._frames == frame and face.name == subject
+    assert face.fps / face._denominator == pytest.approx(rate, rel=1e-9)
+    np.testing.assert_array_equal(np.asarray(face._blend_shapes, np.float32),
+                                  np.asarray(vals, np.float32))
 
 
 def test_osc_source_counts_what_is_not_a_frame():

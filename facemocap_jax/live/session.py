@@ -8,7 +8,6 @@ counted (:class:`Stats`) and skipped; nothing a sender does can stop the loop.
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -138,9 +137,3 @@ def run(solver, source: Source, sinks, *, stop: threading.Event | None = None,
                 break
     return stats
 
-
-def sleep_until(t: float) -> None:
-    """Sleep until ``time.perf_counter()`` reaches ``t``."""
-    d = t - time.perf_counter()
-    if d > 0:
-        time.sleep(d)
