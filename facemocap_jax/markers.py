@@ -375,16 +375,30 @@ def _reference_ok(ref_rigid, collinear_tol):
     return (n >= 3) & (ratio > collinear_tol)
 
 
+def _far(x, center, limit):
+    """(..., M) finite samples farther than ``limit`` from ``center`` (the implausible-sample
+    gate of :func:`implausible_samples`, applied to the samples; in components)."""
+    f = jnp.isfinite(x)
+    d0, d1, d2 = x[..., 0] - center[0], x[..., 1] - center[1], x[..., 2] - center[2]
+    sq = d0 * d0 + d1 * d1 + d2 * d2
+    return f[..., 0] & f[..., 1] & f[..., 2] & (jnp.sqrt(sq) > limit)  # sqrt(inf) = inf
+
+
 @jax.jit
-def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose, positions):
-    """One block of frames against the reference frame's markers ``ref`` (M, 3); ``offset``
-    (the block's first frame) is unused: frames are independent."""
+def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose, center, limit,
+                      positions):
+    """One block of frames against the reference frame's markers ``ref`` (M, 3); samples
+    farther than ``limit`` from ``center`` are missing (counted per frame, last output);
+    ``offset`` (the block's first frame) is unused: frames are independent."""
     del offset
+    far = _far(positions, center, limit)
+    positions = jnp.where(far[..., None], jnp.full_like(positions, jnp.nan), positions)
     ref_rigid = ref[rigid_idx]
     ref_nose = ref[nose_idx]
     ref_ok = _reference_ok(ref_rigid, collinear_tol) & (~use_nose | ~jnp.isnan(ref_nose).any())
-    return _normalize_block(positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx,
-                            collinear_tol, use_nose)
+    return (*_normalize_block(positions, ref_rigid, ref_nose, ref_ok, rigid_idx, nose_idx,
+                              collinear_tol, use_nose),
+            jnp.sum(far.astype(jnp.int32), axis=-1))
 
 
 def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
@@ -427,7 +441,7 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
 
 
 def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref_rigid, rate: float,
-                 max_gap: float) -> None:
+                 max_gap: float, gate=None) -> None:
     """Interpolate the head pose across short runs of frames that lack rigid markers.
 
     A run of frames with status ``too_few_rigid`` or ``no_nose``, at most
@@ -435,7 +449,8 @@ def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref_rigid, rate: floa
     rotations and the linear blend of the two translations; its markers are stabilized with that
     pose and the frames get status ``interpolated`` (valid). Runs touching the take's ends are
     not extrapolated.
-    Works in place on the host arrays of :func:`normalize_markers` (``pos``: the positions).
+    Works in place on the host arrays of :func:`normalize_markers` (``pos``: the positions,
+    ``gate``: the implausible-sample gate's ``(center, limit)`` applied to them, or None).
     """
     from scipy.spatial.transform import Rotation, Slerp
 
@@ -452,7 +467,10 @@ def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref_rigid, rate: floa
         frac = (np.arange(a, b) - (a - 1)) / (b - (a - 1))
         rot = Slerp([0.0, 1.0], key)(frac).as_matrix()
         tr = (1 - frac)[:, None] * t[a - 1] + frac[:, None] * t[b]
-        yy = np.einsum("tij,tmj->tmi", rot, pos[a:b].astype(np.float64)) + tr[:, None]
+        p = pos[a:b]
+        if gate is not None:
+            p = np.where(_host_far(p, *gate)[..., None], np.nan, p)
+        yy = np.einsum("tij,tmj->tmi", rot, p.astype(np.float64)) + tr[:, None]
         y[a:b] = yy
         R[a:b], t[a:b], ok[a:b], status[a:b] = rot, tr, True, Status.interpolated
         d = np.linalg.norm(yy[:, rigid_idx] - ref_rigid[None], axis=-1)
@@ -488,17 +506,32 @@ def implausible_samples(positions) -> np.ndarray:
     (T, M) bool numpy array
     """
     x = np.asarray(positions)
-    ok = finite_points(x)
-    if not ok.any():
+    gate = _gate(x)
+    if gate is None:
         return np.zeros(x.shape[:2], bool)
+    return _host_far(x, *gate)
+
+
+def _gate(x: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """``(center, limit)`` of :func:`implausible_samples` (None: no finite sample): the median
+    position and ``IMPLAUSIBLE_EXTENT`` times the 90th percentile distance from it, plus 1,
+    over at most ``_ROBUST_FRAMES`` evenly spaced frames."""
     step = max(1, -(-x.shape[0] // _ROBUST_FRAMES))
-    xs, oks = x[::step], ok[::step]
-    if not oks.any():  # the frames with data fell between the samples
-        xs, oks = x, ok
+    xs = x[::step]
+    oks = finite_points(xs)
+    if not oks.any():  # the frames with data fell between the samples (or there are none)
+        xs, oks = x, finite_points(x)
+        if not oks.any():
+            return None
     pts = xs[oks].astype(np.float64)
     c = np.median(pts, axis=0)
     extent = float(np.percentile(point_distances(pts[None], c)[0], 90))
-    return ok & (point_distances(x, c) > IMPLAUSIBLE_EXTENT * extent + 1.0)
+    return c, IMPLAUSIBLE_EXTENT * extent + 1.0
+
+
+def _host_far(x: np.ndarray, center, limit: float) -> np.ndarray:
+    """(..., M) the gate on the host (numpy)."""
+    return finite_points(x) & (point_distances(x, center) > limit)
 
 
 #: Frames of a take that :func:`implausible_samples` takes its median and percentile over.
@@ -602,13 +635,17 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
             raise ValueError(f"reference is not a valid pose: {why} (rigid={list(rigid)})")
         if translation == "nose" and np.isnan(ext[nose_idx]).any():
             raise ValueError(f"reference is not a valid pose: the nose tip {nose!r} is missing")
-    if is_concrete(pos):
-        far = implausible_samples(np.asarray(pos))
-        n_far = int(far.sum())
-        if n_far:  # e.g. 1e30 from a broken writer: a missing sample, never a position
-            pos = np.where(far[..., None], np.nan, np.asarray(pos)).astype(np.asarray(pos).dtype)
+    # the implausible-sample gate (e.g. 1e30 from a broken writer: a missing sample, never a
+    # position): its two statistics on the host, the test of every sample in the kernel
+    gate = _gate(np.asarray(pos)) if is_concrete(pos) else None
+    dt = np.asarray(pos).dtype if is_concrete(pos) else pos.dtype
+    center = np.zeros(3) if gate is None else gate[0]
+    limit = np.inf if gate is None else gate[1]
     if is_concrete(pos) and reference is None:
         ref_pts = np.asarray(pos)[ref]
+        if gate is not None:
+            ref_pts = np.where(_host_far(ref_pts[None], *gate)[0][:, None], np.nan,
+                               ref_pts).astype(dt)
         ok, why = _numpy_frame_ok(ref_pts[rigid_idx], tol)
         if not ok:
             raise ValueError(f"reference_frame {ref} is not valid: {why} (rigid={list(rigid)}); "
@@ -620,18 +657,20 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     if reference is not None:
         ref_pos = ext
     else:
-        ref_pos = np.asarray(pos)[ref] if is_concrete(pos) else pos[ref]
+        ref_pos = ref_pts if is_concrete(pos) else pos[ref]
     # frames padded to a bucket / run in fixed chunks (_batching): NaN frames are invalid
-    y, R, t, ok, res, status = map_frames(
+    y, R, t, ok, res, status, far = map_frames(
         _normalize_kernel, (jnp.asarray(ref_pos), jnp.asarray(rigid_idx),
-                            jnp.asarray(nose_idx, jnp.int32), jnp.asarray(tol, pos.dtype),
-                            jnp.asarray(translation == "nose")),
+                            jnp.asarray(nose_idx, jnp.int32), jnp.asarray(tol, dt),
+                            jnp.asarray(translation == "nose"), jnp.asarray(center, dt),
+                            jnp.asarray(limit, dt)),
         (pos,), fill=np.nan, host=True, fixed=bool(fixed_chunks), progress=progress)
     if isinstance(y, np.ndarray):  # concrete input: bridge gaps and finish on the host
+        n_far = int(far.sum())
         base = np.asarray(ref_pos) if reference is not None else y[ref]
         if max_gap > 0:
             _bridge_gaps(y, R, t, ok, res, status, np.asarray(pos), rigid_idx, base[rigid_idx],
-                         take.rate, max_gap)
+                         take.rate, max_gap, gate)
         motion = y - base[None]
         out = [y, motion, R, t, ok, res, status]
         for i in range(len(out)):  # one array at a time: each host copy is freed after it
