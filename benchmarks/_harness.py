@@ -114,7 +114,12 @@ def environment() -> dict:
                 mem = round(int(line.split()[1]) / 2**20, 1)
     except OSError:
         pass
-    return {"cpu": cpu_model(), "cores": os.cpu_count(), "memory_gib": mem,
+    import facemocap_jax
+
+    # compile_s columns: a first call compiles, or reads the program from this persistent
+    # compilation cache when an earlier process wrote it (FACEMOCAP_CACHE_DIR= turns it off)
+    return {"compilation_cache": facemocap_jax.cache_dir(),
+            "cpu": cpu_model(), "cores": os.cpu_count(), "memory_gib": mem,
             "device": f"{dev.platform}:{dev.device_kind}", "n_devices": jax.device_count(),
             "blas": blas, "python": platform.python_version(), "platform": platform.platform(),
             "loadavg_start": os.getloadavg(), "versions": versions()}
