@@ -65,15 +65,28 @@ class RefinedMap(NamedTuple):
     frames: np.ndarray
 
 
-def _ridge_weights(design, motion, mask, ridge):
-    """Per frame ``argmin |mask (D w - m)|^2 + ridge * md |w|^2``, by lineax (implicit
-    derivative). ``design (M, 3, K)``, ``motion (T, M, 3)``, ``mask (T, M)``."""
+_N_RIGID = 6  # the design's last columns: the rigid motion (not penalised)
+
+
+def _penalty(design, ridge):
+    """The ridge's diagonal (K + 6,): ``ridge * md`` on the shapes, ``1e-6 * md`` on the
+    rigid columns."""
     k = design.shape[-1]
-    md = jnp.mean(jnp.sum(design ** 2, axis=(0, 1))) + 1e-30  # mean diagonal of D^T D
+    md = jnp.mean(jnp.sum(design[..., :k - _N_RIGID] ** 2, axis=(0, 1))) + 1e-30
+    return jnp.concatenate([jnp.full(k - _N_RIGID, ridge, design.dtype),
+                            jnp.full(_N_RIGID, 1e-6, design.dtype)]) * md
+
+
+def _ridge_weights(design, motion, mask, ridge):
+    """Per frame ``argmin |mask (D w - m)|^2 + ridge * md |w_shapes|^2`` (``md`` the mean
+    diagonal of the shapes' ``D^T D``; the rigid columns get 1e-6 of it, for conditioning
+    only), by lineax (implicit derivative). ``design (M, 3, K + 6)``, ``motion (T, M, 3)``,
+    ``mask (T, M)``."""
+    pen = _penalty(design, ridge)
 
     def one(m, ok):
         dm = jnp.where(ok[:, None, None], design, 0.0)
-        a = jnp.einsum("mck,mcl->kl", dm, design) + ridge * md * jnp.eye(k, dtype=design.dtype)
+        a = jnp.einsum("mck,mcl->kl", dm, design) + jnp.diag(pen)
         b = jnp.einsum("mck,mc->k", dm, jnp.where(ok[:, None], m, 0.0))
         op = lx.MatrixLinearOperator(a, lx.positive_semidefinite_tag)
         return lx.linear_solve(op, b, lx.Cholesky()).value
@@ -83,9 +96,16 @@ def _ridge_weights(design, motion, mask, ridge):
 
 def _design(params, origin, e1, e2, corners, corner_deltas):
     """The databank's deltas ``(M, 3, K)`` at the points ``origin + e1 a + e2 b`` (barycentric
-    coordinates of the point's projection on its triangle, not clipped: linear in ``a, b``)."""
-    q = origin + e1 * params[:, :1] + e2 * params[:, 1:]
+    coordinates of the point's projection on its triangle, not clipped: linear in ``a, b``),
+    then six rigid-motion columns. A round's step is bounded (``a, b = r tanh(params / r)``,
+    ``r`` half the triangle's longest edge): the triangle's linear extrapolation is only
+    trusted near it; the next round continues from the point put back on the face."""
     a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    edge = jnp.sqrt(jnp.max(jnp.stack([jnp.sum((b - a) ** 2, -1), jnp.sum((c - b) ** 2, -1),
+                                       jnp.sum((a - c) ** 2, -1)], -1), -1, keepdims=True))
+    r = 0.5 * edge
+    step = r * jnp.tanh(params / r)
+    q = origin + e1 * step[:, :1] + e2 * step[:, 1:]
     v0, v1, v2 = b - a, c - a, q - a
     d00, d01, d11 = (jnp.sum(v0 * v0, -1), jnp.sum(v0 * v1, -1), jnp.sum(v1 * v1, -1))
     d20, d21 = jnp.sum(v2 * v0, -1), jnp.sum(v2 * v1, -1)
@@ -93,7 +113,14 @@ def _design(params, origin, e1, e2, corners, corner_deltas):
     bv = (d11 * d20 - d01 * d21) / den
     bw = (d00 * d21 - d01 * d20) / den
     bary = jnp.stack([1.0 - bv - bw, bv, bw], axis=-1)  # (M, 3)
-    return jnp.einsum("kmjc,mj->mck", corner_deltas, bary), q
+    shapes = jnp.einsum("kmjc,mj->mck", corner_deltas, bary)
+    # and a small rigid motion (the stabilization's error: forehead markers slide with the
+    # brows): 3 translations and 3 rotations about the points' centre, as the Hybrid's
+    # rigid fields model it (at the round's starting points: the same columns all round)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), (q.shape[0], 3, 3))
+    arm = origin - jnp.mean(origin, axis=0, keepdims=True)
+    rot = jnp.stack([jnp.cross(eye[:, :, i], arm) for i in range(3)], axis=-1)  # (M, 3, 3)
+    return jnp.concatenate([shapes, eye, rot], axis=-1), q
 
 
 def refine_loss(params, origin, e1, e2, corners, corner_deltas, motion, mask, start, ridge,
@@ -243,9 +270,8 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
     for _ in range(int(rounds)):
         sol = optx.minimise(fn, solver, jnp.zeros((len(ids), 2), dt), args=args,
                             max_steps=int(max_steps), throw=False)
-        y = np.asarray(sol.value, np.float64)
-        e1, e2 = np.asarray(args[1], np.float64), np.asarray(args[2], np.float64)
-        ids, bw, points = _snap(points + e1 * y[:, :1] + e2 * y[:, 1:], neutral, faces, allowed)
+        _, q = _design(sol.value, *args[:5])
+        ids, bw, points = _snap(np.asarray(q, np.float64), neutral, faces, allowed)
         args = round_args(points, ids)
         history.append(_residual(args))
     refined = MarkerMap(marker_map.names, ids.astype(np.int32), bw,

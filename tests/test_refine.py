@@ -51,7 +51,7 @@ def test_the_solve_is_inside_the_objective(bank, x64):
     # the data term is the ridge solve's residual: at the optimum of w the envelope theorem
     # holds, so the gradient equals the gradient with w held fixed (a check of the implicit
     # derivative's value, not only of its consistency)
-    from facemocap_jax.refine import _design, _ridge_weights
+    from facemocap_jax.refine import _design, _penalty, _ridge_weights
 
     rng = np.random.default_rng(1)
     args, m = _setup(bank, rng)
@@ -62,18 +62,16 @@ def test_the_solve_is_inside_the_objective(bank, x64):
     def fixed_w(yy):
         d, q = _design(yy, origin, e1, e2, corners, cd)
         r = jnp.einsum("mck,tk->tmc", d, w) - motion
-        md = jnp.mean(jnp.sum(d ** 2, axis=(0, 1)))
         data = jnp.sum(jnp.where(mask[..., None], r, 0.0) ** 2) / jnp.sum(mask).astype(y.dtype)
-        # the ridge scale md depends on y too: keep that dependence with w fixed
-        pen = ridge * md * jnp.sum(w ** 2) / jnp.sum(mask).astype(y.dtype)
+        # the ridge's scale depends on y too: keep that dependence with w fixed
+        pen = jnp.sum(_penalty(d, ridge)[None] * w ** 2) / jnp.sum(mask).astype(y.dtype)
         return data + pen + stiff * jnp.mean(jnp.sum((q - start) ** 2, -1))
 
     def with_pen(yy):
         d, _ = _design(yy, origin, e1, e2, corners, cd)
         ww = _ridge_weights(d, motion, mask, ridge)
-        md = jnp.mean(jnp.sum(d ** 2, axis=(0, 1)))
         n = jnp.sum(mask).astype(y.dtype)
-        return refine_loss(yy, *args) + ridge * md * jnp.sum(ww ** 2) / n
+        return refine_loss(yy, *args) + jnp.sum(_penalty(d, ridge)[None] * ww ** 2) / n
 
     np.testing.assert_allclose(np.asarray(jax.grad(with_pen)(y)),
                                np.asarray(jax.grad(fixed_w)(y)), rtol=1e-6, atol=1e-9)
