@@ -170,10 +170,11 @@ def test_the_default_solver_compiles_nothing_after_the_first_frame(synth, bank):
         for t in range(1, 40):
             live.push(bad if t % 9 == 0 else x[t], t)
         live.push(np.full_like(x[0], np.nan), 40)  # nothing present
-        live.push(np.full_like(x[0], 1e30), 41)  # implausible samples: missing
+        far, _ = live.push(np.full_like(x[0], 1e30), 41)  # implausible samples: missing
         live.reset()
         live.push(x[3], 3)
     assert compiled(log) == [], compiled(log)
+    assert not far.valid and far.status == fm.Status.too_few_markers  # the pose held, no face
 
 
 def test_bad_input_raises_before_any_work(live_lsq, synth, cal_lsq):

@@ -3,7 +3,8 @@
 One jitted step does what the offline stages do to one frame, by calling their kernels:
 
 1. ``markers._normalize_kernel`` (what :func:`~facemocap_jax.normalize_markers` runs over the
-   frames) against the calibration's reference pose; a frame lacking its rigid markers (or
+   frames) against the calibration's reference pose, with its implausible-sample gate
+   (``markers._gate`` of the reference pose: a live stream has no take to take the median of); a frame lacking its rigid markers (or
    the nose tip) within ``max_gap`` seconds of the last fitted frame keeps the last fitted head
    pose (``Status.interpolated``: the offline stage interpolates between the fitted frames on
    both sides, which a live stream cannot see, so it holds the pose of the left side);
@@ -31,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..blending import lsq_blend
-from ..markers import _apply, _normalize_kernel
+from ..markers import _apply, _far, _normalize_kernel
 from ..pipeline import MIN_MARKERS
 from ..solvers import LSQ, Hybrid
 from ..solvers._base import feature_bank
@@ -49,6 +50,8 @@ class Params(NamedTuple):
     nose_idx: jax.Array        # () int32
     tol: jax.Array             # () collinearity tolerance
     use_nose: jax.Array        # () bool
+    center: jax.Array          # (3,) the implausible-sample gate (markers._gate of the
+    limit: jax.Array           # ()   reference pose): farther samples are missing
     model: jax.Array           # (M, 3) the databank's neutral feature points
     columns: jax.Array         # (M,) int32 marker column of each feature point (0 where none)
     have: jax.Array            # (M,) bool
@@ -149,9 +152,12 @@ FRAME_SOLVERS: dict[type, tuple] = {Hybrid: (_hybrid_arrays, _hybrid_solve),
 
 def _targets(params: Params, x, frame, carry: Carry):
     """Stabilize one frame ``x`` (N, 3) and map it into databank space."""
+    # the kernel's implausible-sample gate, here too: a held pose moves the gated markers
+    x = jnp.where(_far(x, params.center, params.limit)[:, None], jnp.full((), jnp.nan, x.dtype),
+                  x)
     y, rot, tr, ok, res, status = (a[0] for a in _normalize_kernel(
         jnp.int32(0), params.reference, params.rigid_idx, params.nose_idx, params.tol,
-        params.use_nose, x[None]))
+        params.use_nose, params.center, params.limit, x[None])[:6])
     gap = (status == Status.too_few_rigid) | (status == Status.no_nose)
     hold = gap & carry.fitted & (frame - carry.frame <= params.longest)
     yh = _apply(carry.rotation, carry.translation, x)

@@ -18,10 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import arkit
-from .._memory import point_distances
 from .._validate import check_positive
 from ..calibration import Calibration
-from ..markers import IMPLAUSIBLE_EXTENT, _numpy_frame_ok
+from ..markers import _gate, _numpy_frame_ok
 from ..solvers import Solver
 from ..types import Status
 from . import _frame
@@ -169,9 +168,12 @@ class LiveSolver:
         else:
             spec, sarrays, self._solve = None, (), None
         self._spec = spec
+        # the implausible-sample rule of normalize_markers, with the reference pose's statistics
+        center, limit = _gate(ref[None])
         self.params = _frame.Params(
             jnp.asarray(ref.astype(dt)), jnp.asarray(rigid_idx), jnp.asarray(nose_idx, jnp.int32),
             jnp.asarray(1e-6, dt), jnp.asarray(al.nose is not None),
+            jnp.asarray(np.asarray(center, dt)), jnp.asarray(limit, dt),
             jnp.asarray(np.asarray(fp.neutral, dt)),
             jnp.asarray(np.where(cols >= 0, cols, 0).astype(np.int32)), jnp.asarray(cols >= 0),
             jnp.asarray(al.scale, dt), jnp.asarray(np.asarray(al.rotation, dt)), jnp.asarray(fb),
@@ -180,11 +182,6 @@ class LiveSolver:
         self._dtype = dt
         self._n_corr = fb.shape[0] - self.n_shapes
         self._n_curves = a.shape[0]
-        # the implausible-sample rule of normalize_markers, with the reference pose's statistics
-        pts = ref[np.isfinite(ref).all(1)]
-        self._center = np.median(pts, axis=0)
-        self._far = IMPLAUSIBLE_EXTENT * float(np.percentile(
-            point_distances(pts[None], self._center)[0], 90)) + 1.0
         self.reset()
         self._program = self._compile()
         self._scan = None
@@ -211,8 +208,8 @@ class LiveSolver:
     # -- input ------------------------------------------------------------------------------
 
     def _markers(self, markers, batch: bool = False) -> np.ndarray:
-        """A float copy of one frame (M, 3) (or ``batch``: (T, M, 3)) with non-finite and
-        implausible samples set to NaN."""
+        """A float copy of one frame (M, 3) (or ``batch``: (T, M, 3)) with non-finite samples
+        set to NaN (the program treats implausible ones as missing)."""
         n = len(self.markers)
         want = f"(T, {n}, 3)" if batch else f"({n}, 3)"
         try:
@@ -226,11 +223,6 @@ class LiveSolver:
         bad = ~np.isfinite(x)
         if bad.any():
             x[bad.any(-1)] = np.nan
-        with np.errstate(invalid="ignore"):
-            far = point_distances(x.reshape(-1, n, 3), self._center).reshape(x.shape[:-1]) \
-                > self._far
-        if far.any():
-            x[far] = np.nan
         return x
 
     def _frame_number(self, frame) -> int:
