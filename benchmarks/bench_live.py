@@ -16,11 +16,13 @@ Rows (issue 19):
   packet of that frame number) timed by the same client in the same run. Target: no drops and
   p99 within 1 ms of the echo's.
 
-``--quick``: 300 frames per row (else 1,200 latency frames, 10 s of stream per rate).
+``--quick`` (a smoke run): the synthetic bank, 200 push frames and 120 streamed frames per rate
+(else 1,200 push frames and 10 s of stream per rate).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import struct
@@ -55,7 +57,7 @@ while True:
 def _calibration(quick: bool):
     root = data_dir()
     ict = None if root is None else root / "ict" / "ict_facekit_face.npz"
-    if ict is not None and ict.is_file() and (root / "mocap").is_dir():
+    if not quick and ict is not None and ict.is_file() and (root / "mocap").is_dir():
         bank = fm.databank_from_ict(ict, bank="shapes53")
         take = fm.datasets.load_animface(root, take="Jaw")
         cal = fm.calibrate(take, bank, marker_map=fm.animface_ict_map(),
@@ -64,7 +66,8 @@ def _calibration(quick: bool):
     face = fm.datasets.synthetic_face()
     bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
     take = fm.datasets.synthetic_take(n_frames=600, face=face, noise=0.01).take
-    return fm.calibrate(take, bank), take, "synthetic bank (no data folder)"
+    return fm.calibrate(take, bank), take, "synthetic bank" + ("" if quick else
+                                                              " (no data folder)")
 
 
 def _frames(take, cal):
@@ -79,7 +82,7 @@ def push_rows(cal, take, what, quick: bool) -> list[dict]:
     live = LiveSolver(cal, rate=take.rate)
     compile_s = time.perf_counter() - t0
     x = _frames(take, cal)
-    n = 300 if quick else 1_200
+    n = 200 if quick else 1_200
     lat = np.empty(n)
     for i in range(n):
         t0 = time.perf_counter()
@@ -165,8 +168,14 @@ def e2e_rows(cal, take, what, quick: bool) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "cal.npz"
         fm.save_calibration(cal, path)
+        extra = []
+        if fm.arkit.find_arkit_map(cal.basis_names) is None:  # the synthetic bank: any curves
+            mp = Path(tmp) / "mapping.json"
+            mp.write_text(json.dumps({c: [n] for c, n in zip(fm.arkit.NAMES,
+                                                              cal.basis_names[:cal.n_shapes])}))
+            extra = ["--mapping", str(mp)]
         for rate in (60.0, 120.0):
-            n = 300 if quick else int(10 * rate)
+            n = 120 if quick else int(10 * rate)
             res = {}
             for kind in ("echo", "live"):
                 rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -178,7 +187,8 @@ def e2e_rows(cal, take, what, quick: bool) -> list[dict]:
                 else:
                     cmd = [sys.executable, "-m", "facemocap_jax._cli_live", "--calibration",
                            str(path), "--source", f"osc://127.0.0.1:{port}", "--send",
-                           f"livelink://127.0.0.1:{rx.getsockname()[1]}", "--rate", str(rate)]
+                           f"livelink://127.0.0.1:{rx.getsockname()[1]}", "--rate", str(rate),
+                           *extra]
                 t0 = time.perf_counter()
                 proc = _start(cmd, env)
                 start_s = time.perf_counter() - t0
