@@ -14,7 +14,7 @@ one run, side by side:
 
 Targets: warm within import + 2 s, cold within import + 8 s (the rows' reference is that budget,
 so ratio >= 1 is met). Medians of ``repeat`` runs each (cold: a new empty directory each time).
-``--quick``: 1,000 frames, the synthetic bank, one run each.
+``--quick``: 1,000 frames, the synthetic bank, ``--solver lsq``, one run each.
 """
 
 from __future__ import annotations
@@ -83,8 +83,9 @@ def rows(quick: bool = False) -> list[dict]:
         off = _env("")  # import: no cache involved
         imp = [_wall([sys.executable, "-c", "import facemocap_jax"], off, tmp)
                for _ in range(repeat)]
+        solver = "lsq" if quick else "hybrid"  # the smoke run: the cheaper compile
         cmd = _cli() + ["reconstruct", str(take), "--databank", bank, "-o",
-                        str(tmp / "out.npz"), "--format", "npz"]
+                        str(tmp / "out.npz"), "--format", "npz", "--solver", solver]
         cold, warm = [], []
         for i in range(repeat):
             cache = tmp / f"cache{i}"
@@ -99,7 +100,7 @@ def rows(quick: bool = False) -> list[dict]:
     def runs(x):
         return ", ".join(f"{w:.1f}" for w, _ in x)
 
-    case = f"T={frames} M=41 {bank.split(':')[0]} hybrid"
+    case = f"T={frames} M=41 {bank.split(':')[0]} {'lsq' if quick else 'hybrid'}"
     out.append(row("startup: import facemocap_jax", "fresh process", 0.0, imp_s * 1e3,
                    note=f"runs {runs(imp)} s; CPU {imp_c:.2f} s"))
     out.append(row("startup: reconstruct cold", case, 0.0, cold_s * 1e3,
