@@ -451,6 +451,49 @@ def test_cli_counts_and_skips_bad_packets(cal_file, mapping_file, cal_lsq, live_
     assert "latency p50" in line
 
 
+def test_cli_replays_a_take_file_to_livelink_and_osc(cal_file, mapping_file, cal_lsq, synth,
+                                                      tmp_path):
+    """``replay:PATH?speed=N`` through the command: every frame reaches both sinks (the Live
+    Link packets and python-osc's reading of the ``/facemocap/curves`` messages agree with the
+    in-process solver), and the end of the take ends the command with its stats line."""
+    from pythonosc.osc_message import OscMessage
+
+    take = synth.frames(0, 40)
+    path = tmp_path / "take.trc"
+    fm.save_markers(take, path)
+    back = fm.load_markers(path)
+    want = LiveSolver(cal_lsq, mapping=SYNTH_MAP, rate=take.rate)
+    x = _in_order(back, cal_lsq)
+    curves = np.stack([want.push(x[t], t)[0].curves for t in range(back.n_frames)])
+    osc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    osc.bind(("127.0.0.1", 0))
+    osc.settimeout(20)
+    ll = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ll.bind(("127.0.0.1", 0))
+    ll.settimeout(20)
+    r = subprocess.run(
+        [sys.executable, "-m", "facemocap_jax._cli_live", "--calibration", str(cal_file),
+         "--source", f"replay:{path}?speed=4", "--mapping", str(mapping_file),
+         "--send", f"osc://127.0.0.1:{osc.getsockname()[1]}",
+         "--send", f"livelink://127.0.0.1:{ll.getsockname()[1]}"],
+        cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.splitlines()
+    assert "listening" in out[0] and "replay" in out[0] and out[-1].startswith("stats:"), out
+    assert _stat(out[-1], "frames") == back.n_frames, out[-1]
+    from pylivelinkface import PyLiveLinkFace
+
+    msgs = [OscMessage(osc.recv(65536)) for _ in range(back.n_frames)]
+    faces = [PyLiveLinkFace.decode(ll.recv(65536))[1] for _ in range(back.n_frames)]
+    osc.close()
+    ll.close()
+    assert {m.address for m in msgs} == {"/facemocap/curves"}
+    assert [m.params[0] for m in msgs] == list(range(back.n_frames))
+    np.testing.assert_allclose([m.params[1:] for m in msgs], curves, atol=1e-6)
+    np.testing.assert_allclose([f._blend_shapes[:52] for f in faces], curves, atol=1e-6)
+    assert [f.fps for f in faces] == [60] * back.n_frames
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_cli_ends_within_a_second_on_a_signal(cal_file, mapping_file, live_lsq, sig):
     live = _Live(cal_file, "--mapping", str(mapping_file))
