@@ -36,7 +36,6 @@ from ..markers import _apply, _far, _normalize_kernel
 from ..pipeline import MIN_MARKERS
 from ..solvers import LSQ, Hybrid
 from ..solvers._base import feature_bank
-from ..solvers.hybrid import _pseudo_rows
 from ..types import Status
 
 __all__: list[str] = []
@@ -89,13 +88,11 @@ def _hybrid_arrays(solver: Hybrid, state, features):
     p = solver._problem(state, features)
     dt = p.neutral.dtype
     used = np.asarray(state.used)
-    pseudo = _pseudo_rows(p.ext.shape[0], p.pairs, state.symmetry * p.md, dt)
-    d = np.concatenate([np.where(used[None, :, None], p.ext, 0).astype(dt), pseudo], axis=1)
-    nb = np.concatenate([p.neutral, np.zeros((pseudo.shape[1], 3), dt)])
+    bank, _ = Hybrid._blend_bank(p, used, state.symmetry)
     ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
     k = np.asarray(features.deltas).shape[0]
     spec = _HybridSpec(k, bool(solver.rigid_fields), len(ids), p.constraint)
-    arrays = (feature_bank(nb, d), jnp.asarray(state.ridge * p.md, dt), jnp.asarray(p.neutral),
+    arrays = (bank, jnp.asarray(state.ridge * p.md, dt), jnp.asarray(p.neutral),
               jnp.asarray(p.ext), jnp.asarray(used), jnp.asarray(1 - state.mix, dt),
               jnp.asarray(ids, jnp.int32))
     return spec, arrays

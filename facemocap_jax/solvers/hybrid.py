@@ -249,14 +249,22 @@ class Hybrid(Solver):
                         self.constraint)
 
     @staticmethod
-    def _blend(p: _Problem, targets, use, ridge, symmetry, *, fixed, mesh=None, progress=None):
-        """(T, K [+ 12]) weights of the extended bank (markers outside ``use`` left out)."""
+    def _blend_bank(p: _Problem, use, symmetry):
+        """``(bank, rows)``: the extended bank that :meth:`_blend` solves (markers outside
+        ``use`` zeroed, then ``rows`` zero-target rows of the symmetry penalty); the live
+        solver's per-frame program solves the same bank."""
         dt = p.neutral.dtype
         pseudo = _pseudo_rows(p.ext.shape[0], p.pairs, symmetry * p.md, dt)
         d = np.concatenate([np.where(use[None, :, None], p.ext, 0).astype(dt), pseudo], axis=1)
         nb = np.concatenate([p.neutral, np.zeros((pseudo.shape[1], 3), dt)])
-        res = lsq_blend(feature_bank(nb, d),
-                        masked_targets(targets, p.neutral, use, pseudo.shape[1]),
+        return feature_bank(nb, d), pseudo.shape[1]
+
+    @staticmethod
+    def _blend(p: _Problem, targets, use, ridge, symmetry, *, fixed, mesh=None, progress=None):
+        """(T, K [+ 12]) weights of the extended bank (markers outside ``use`` left out)."""
+        dt = p.neutral.dtype
+        bank, rows = Hybrid._blend_bank(p, use, symmetry)
+        res = lsq_blend(bank, masked_targets(targets, p.neutral, use, rows),
                         constraint=p.constraint, ridge=np.asarray(ridge * p.md, dt),
                         min_markers=0, fixed_chunks=fixed,
                         devices=mesh, progress=progress)
