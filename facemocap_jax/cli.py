@@ -16,6 +16,8 @@
         [--scheduler local|ADDRESS]
     facemocap reconstruct TAKE ict:PATH [...] -o take.csv --format livelink   (ARKit curves)
     facemocap view anim.glb|anim.npz
+    facemocap live --calibration cal.npz --source osc://HOST:PORT|replay:PATH
+        --send livelink://HOST:PORT [--send osc://HOST:PORT] [--view] [--filter one-euro]
     facemocap evaluate TAKE --databank ict:PATH#shapes53 [--marker-map animface] [...]
     facemocap bench [--quick] [...]
 
@@ -679,6 +681,10 @@ def _parser() -> argparse.ArgumentParser:
                    "<machine>-<date>.json)")
     b.add_argument("--machine", help="machine name in the JSON file name")
     b.set_defaults(func=_cmd_bench)
+
+    from ._cli_live import add_parser as add_live  # facemocap live (its own module)
+
+    add_live(sub)
     return p
 
 

@@ -347,7 +347,7 @@ def _free_port(kind=socket.SOCK_DGRAM) -> int:
 
 
 class _Live:
-    """``python -m facemocap_jax._cli_live`` with an OSC source and a Live Link receiver."""
+    """``facemocap live`` with an OSC source and a Live Link receiver."""
 
     def __init__(self, cal_path, *extra, timeout=180.0):
         self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -357,7 +357,7 @@ class _Live:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "facemocap_jax._cli_live", "--calibration", str(cal_path),
+            [sys.executable, "-m", "facemocap_jax.cli", "live", "--calibration", str(cal_path),
              "--source", f"osc://127.0.0.1:{self.in_port}", "--send",
              f"livelink://127.0.0.1:{self.rx.getsockname()[1]}?subject=test", *extra],
             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
