@@ -35,9 +35,10 @@ from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["Calibration", "calibrate", "save_calibration", "load_calibration"]
 
-#: The ``format`` member of a calibration file and the layout version this library writes.
+#: The ``format`` member of a calibration file and the layout version this library writes
+#: (2: the Hybrid's rigid fields are the head pose's correction, no longer basis elements).
 CALIBRATION_FORMAT = "facemocap_jax.calibration"
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
 
 
 class Calibration(NamedTuple):

@@ -27,7 +27,7 @@ from ._memory import device_array, finite_points, host_blocks, release_memory
 from .calibration import Calibration, _calibrate
 from .features import MarkerMap
 from .markers import MAX_GAP_SECONDS
-from .solvers import Solver, coefficients
+from .solvers import Solver, coefficients, pose_displacement, pose_rotation
 from .targets import Targets, take_targets
 from .types import Animation, Databank, MarkerTake, Mesh, Reconstruction, Status
 
@@ -58,13 +58,15 @@ def solve_targets(calibration: Calibration, targets: Targets, rate: float, *, me
     (animation, performer)
         The motion on the databank face, and on the performer's (None without one).
     """
-    return _solve(calibration, [targets], rate, mesh=mesh, progress=progress)
+    return _solve(calibration, [targets], rate, mesh=mesh, progress=progress, owned=False)
 
 
-def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None):
+def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None,
+           owned: bool = True):
     """:func:`solve_targets` on the Targets in ``box`` (taken out of it: with no other
     reference, each host array is freed once its device copy exists, so a long take holds one
-    copy of its (T, M, 3) and (T, J) arrays at a time)."""
+    copy of its (T, M, 3) and (T, J) arrays at a time). ``owned``: the targets array may be
+    changed in place (the caller's Targets are not the user's)."""
     targets = box.pop()
     fp = cal.features
     t = targets.targets
@@ -79,6 +81,7 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
     enough = present >= MIN_MARKERS
     valid = tvalid & enough & np.asarray(sol.valid)
     solver_status = np.asarray(sol.status)
+    pose = None if sol.pose is None else np.asarray(sol.pose)
     fb = np.asarray(cal.feature_basis)
     j = fb.shape[0]
     coef = coefficients(sol)  # one (T, J) host array (the solver's own when it gives one)
@@ -89,6 +92,15 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
     if coef.dtype != dt:
         coef = coef.astype(dt)
     coef[~valid] = 0
+    if pose is not None:  # the stabilization's error: out of the markers, into the head pose
+        pose = np.where(valid[:, None], pose, 0).astype(dt)
+        if not owned:
+            t = np.array(t)
+        for b in host_blocks(n):
+            t[b] -= pose_displacement(pose[b], model).astype(dt)
+        if head is not None:
+            head = (np.asarray(head, np.float64) @ pose_rotation(pose.astype(np.float64))
+                    ).astype(np.asarray(head).dtype)
     # one host array at a time: each is freed once its device copy exists (the device copy of
     # the coefficients is read back as a view for the solved markers)
     coef_d = jax.device_put(coef)

@@ -28,9 +28,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from . import mpeg4
 from ._topology import barycentric, closest_points
@@ -83,6 +81,8 @@ def _ridge_weights(design, motion, mask, ridge):
     only), by lineax (implicit derivative). ``design (M, 3, K + 6)``, ``motion (T, M, 3)``,
     ``mask (T, M)``."""
     pen = _penalty(design, ridge)
+
+    import lineax as lx  # deferred: its import is slow and only refining needs it
 
     def one(m, ok):
         dm = jnp.where(ok[:, None, None], design, 0.0)
@@ -255,6 +255,8 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
     start = np.einsum("mjc,mj->mc", neutral[ids], bw)
     # a point on a real triangle (a vertex id's (v, v, v) has no plane to move in)
     ids, bw, points = _snap(start, neutral, faces, allowed)
+    import optimistix as optx  # deferred: its import takes most of a second
+
     solver = optx.BFGS(rtol=1e-7, atol=1e-10)
     data = (jnp.asarray(motion, dt), jnp.asarray(mask), jnp.asarray(start, dt), ridge, stiffness)
 

@@ -569,7 +569,7 @@ class Animation(eqx.Module):
 
     def shapes_only(self) -> Animation:
         """The databank shapes alone: the basis elements whose names do not start with
-        ``corrective:`` (a solver's corrective layer, e.g. the hybrid's rigid and feature-point
+        ``corrective:`` (a solver's corrective layer, e.g. the hybrid's feature-point
         fields), with their coefficients unchanged: a pure rig animation."""
         keep = [i for i, n in enumerate(self.basis_names) if not n.startswith(CORRECTIVE)]
         if len(keep) == self.n_basis:
@@ -610,7 +610,7 @@ class Reconstruction(NamedTuple):
     animation : Animation
         The motion on the databank face: ``neutral``, ``basis`` = the databank shapes' deltas
         (``examples - neutral``) then the solver's corrective layer (``corrective:...``, e.g.
-        the hybrid's rigid and feature-point fields); ``coefficients`` = the shapes' own
+        the hybrid's feature-point fields); ``coefficients`` = the shapes' own
         weights (never scaled), then the corrective coefficients; ``markers`` = the targets and
         ``solved_markers`` = the surface at the feature points (databank space), ``fitness``,
         ``status`` and ``valid`` per frame. ``animation.shapes_only()``: the shapes alone.

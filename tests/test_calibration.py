@@ -68,7 +68,7 @@ def test_calibration_file_layout_and_errors(face, bank, tmp_path):
         assert not any(n.endswith(".pkl") for n in zf.namelist())
     z = np.load(p, allow_pickle=False)  # no pickle anywhere
     meta = json.loads(bytes(z["meta.json"]).decode())
-    assert meta["format"] == fm.calibration.CALIBRATION_FORMAT and meta["version"] == 1
+    assert meta["format"] == fm.calibration.CALIBRATION_FORMAT and meta["version"] == 2
     assert meta["solver"]["name"] == "ga" and meta["alignment"]["markers"] == list(
         cal.alignment.markers)
     back = fm.load_calibration(p)
@@ -85,7 +85,7 @@ def test_calibration_file_layout_and_errors(face, bank, tmp_path):
     bad = dict(z)
     bad["meta.json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     np.savez(tmp_path / "v99.npz", **bad)
-    with pytest.raises(ValueError, match="version 99.*reads version 1"):
+    with pytest.raises(ValueError, match="version 99.*reads version 2"):
         fm.load_calibration(tmp_path / "v99.npz")
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="lacks|not a facemocap_jax calibration"):

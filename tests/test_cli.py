@@ -461,7 +461,7 @@ def test_calibrate_info_reconstruct_with_the_calibration(animface_c3d, tmp_path,
     assert "solver: Hybrid(" in out and "53 shapes" in out
     assert main(["info", str(cal)]) == 0
     out = capsys.readouterr().out
-    assert out.startswith(f"{cal}: calibration (format facemocap_jax.calibration v1)")
+    assert out.startswith(f"{cal}: calibration (format facemocap_jax.calibration v2)")
     assert "rigid: ForeHead_L, ForeHead_R, NoseTop; translation: rigid markers" in out
     # the file the command wrote is the API's calibration
     api = rec.calibration

@@ -214,7 +214,7 @@ def test_memory_stays_flat_over_100k_frames(cal_lsq, synth, monkeypatch):
     monkeypatch.setitem(_frame.FRAME_SOLVERS, _Zero, (
         lambda s, st, fp: (np.asarray(fp.deltas).shape[0], ()),
         lambda k, arrays, t: (jax.numpy.zeros(k, t.dtype), jax.numpy.int32(0),
-                              jax.numpy.ones((), bool))))
+                              jax.numpy.ones((), bool), None)))
     live = LiveSolver(cal_lsq._replace(solver=_Zero()), mapping=SYNTH_MAP)
     x = _in_order(synth, cal_lsq)
     block = np.tile(x, (-(-10_000 // len(x)), 1, 1))[:10_000]

@@ -11,6 +11,7 @@ import pytest
 
 import facemocap_jax as fm
 from facemocap_jax import datasets
+from facemocap_jax.solvers import pose_displacement, pose_rotation
 from facemocap_jax.solvers.hybrid import deal_folds, mirror_pairs
 
 
@@ -34,10 +35,11 @@ def test_hybrid_is_the_exact_blend_on_exact_data(bank, exact):
     assert fit.state.mix == 1.0 and fit.state.ridge == 0.0 and fit.state.symmetry == 0.0
     assert np.abs(_dense(fit, bank) - dense).max() < 2e-3  # cm, float32
     assert {(r[0], r[1]) for r in fit.state.cv} >= {(0.2, 0.0), (0.0, 0.0)}  # the whole path
-    # mix = 1: the corrective layer is the rigid fields alone, near zero on exact data
+    # mix = 1: no corrective layer; the rigid fields are the pose, near zero on exact data
     _, names = fit.basis(np.asarray(bank.examples - bank.neutral[None]), np.asarray(bank.neutral))
-    assert names == tuple(f"corrective:rigid_{a}" for a in ("tx", "ty", "tz", "rx", "ry", "rz"))
-    assert np.abs(fit.solution.corrective).max() < 1e-2
+    assert names == ()
+    assert fit.solution.pose.shape == (len(markers), 6)
+    assert np.abs(fit.solution.pose).max() < 1e-3
 
 
 def test_feature_point_field_alone_is_rbf_deform(bank, exact):
@@ -63,17 +65,19 @@ def test_hybrid_is_linear_and_mixes(bank, exact):
     fit = fm.fit_markers(fp, noisy, solver=fm.Hybrid(mix=0.4, ridge=0.01, symmetry=0.0))
     basis, names = fit.basis(fp.deltas, fp.neutral)
     coef = fit.coefficients()
-    at = np.asarray(fp.neutral)[None] + np.einsum("tj,jmk->tmk", coef, basis)
+    face = np.asarray(fp.neutral)[None] + np.einsum("tj,jmk->tmk", coef, basis)
     k = bank.n_examples
-    rigid = coef[:, k:k + 6]
+    move = pose_displacement(fit.solution.pose, np.asarray(fp.neutral))
     blend = np.asarray(fp.neutral)[None] + np.einsum("tk,kmj->tmj", fit.weights,
                                                      np.asarray(fp.deltas))
-    blend = blend + np.einsum("tr,rmj->tmj", rigid, basis[k:k + 6])
-    np.testing.assert_allclose(at, 0.4 * blend + 0.6 * noisy, atol=3e-4)
+    # posed, the surface at the markers is the published mix of the posed blend and the capture
+    np.testing.assert_allclose(face + move, 0.4 * (blend + move) + 0.6 * noisy, atol=3e-4)
+    np.testing.assert_allclose(fit.surface(fp.deltas, fp.neutral), face + move, atol=1e-6)
+    np.testing.assert_allclose(fit.surface(fp.deltas, fp.neutral, posed=False), face, atol=1e-6)
     m = fp.neutral.shape[0]
-    assert names[0] == "corrective:rigid_tx" and names[6].startswith("corrective:field_")
+    assert names[0].startswith("corrective:field_")
     assert names[-1] == f"corrective:smooth_{bank.example_names[-1]}"
-    assert len(names) == 6 + 3 * m + k
+    assert len(names) == 3 * m + k
     # the shape weights are the blend's own, not scaled by the mix
     box = fm.Hybrid(mix=1.0, ridge=0.01, symmetry=0.0)
     np.testing.assert_allclose(fit.weights, fm.fit_markers(fp, noisy, solver=box).weights,
@@ -96,7 +100,13 @@ def test_rigid_fields_absorb_a_residual_head_motion(bank, exact):
                                                        rigid_fields=False))
     rigid = fm.fit_markers(fp, moved, solver=fm.Hybrid(mix=1.0, ridge=0.0, symmetry=0.0))
     assert rms(rigid) < 0.2 * rms(plain)
-    assert abs(np.median(rigid.solution.corrective[:, 4]) - ang / 0.1) < 0.05  # ry, 0.1 rad
+    # the pose is the head motion: its rotation vector about y, its translation at the centre
+    pose = rigid.solution.pose
+    np.testing.assert_allclose(np.median(pose[:, :3], axis=0), [0, ang, 0], atol=2e-3)
+    at_c = pose_displacement(pose, c[None].astype(np.float64))[:, 0]
+    np.testing.assert_allclose(np.median(at_c, axis=0), [0.05, 0, 0], atol=5e-3)
+    np.testing.assert_allclose(pose_rotation(pose[:1] * 0 + [[0, ang, 0, 0, 0, 0]])[0], rot,
+                               atol=1e-9)
 
 
 def test_missing_markers_and_held_out_columns(bank, exact):
@@ -177,7 +187,7 @@ def test_reconstruct_default_is_the_hybrid(face, bank):
     err = np.abs(np.asarray(rec.frames) - np.asarray(st.dense)).max()
     assert err < 5e-3  # exact data: the cross-validation picks the plain blend
     assert rec.animation.basis_names[:bank.n_examples] == bank.example_names
-    assert rec.animation.basis_names[bank.n_examples] == "corrective:rigid_tx"
+    assert rec.animation.basis_names == bank.example_names  # exact data: no layer
     assert isinstance(rec.calibration.solver, fm.Hybrid)
 
 

@@ -35,7 +35,8 @@ from ..blending import lsq_blend
 from ..markers import _apply, _far, _normalize_kernel
 from ..pipeline import MIN_MARKERS
 from ..solvers import LSQ, Hybrid
-from ..solvers._base import feature_bank
+from ..solvers._base import feature_bank, pose_displacement, pose_rotation
+from ..solvers.hybrid import rigid_pose
 from ..types import Status
 
 __all__: list[str] = []
@@ -94,13 +95,15 @@ def _hybrid_arrays(solver: Hybrid, state, features):
     spec = _HybridSpec(k, bool(solver.rigid_fields), len(ids), p.constraint)
     arrays = (bank, jnp.asarray(state.ridge * p.md, dt), jnp.asarray(p.neutral),
               jnp.asarray(p.ext), jnp.asarray(used), jnp.asarray(1 - state.mix, dt),
-              jnp.asarray(ids, jnp.int32))
+              jnp.asarray(ids, jnp.int32), jnp.asarray(state.rigid_center, dt),
+              jnp.asarray(state.rigid_scale, dt))
     return spec, arrays
 
 
 def _hybrid_solve(spec: _HybridSpec, arrays, t):
-    """``Hybrid.solve`` of one frame's targets ``t`` (M, 3): ``(coef (J,), status, valid)``."""
-    bank, ridge, neutral, ext, used, one_minus_mix, ids = arrays
+    """``Hybrid.solve`` of one frame's targets ``t`` (M, 3): ``(coef (J,), status, valid,
+    pose (6,) or None)``."""
+    bank, ridge, neutral, ext, used, one_minus_mix, ids, center, scale = arrays
     m = neutral.shape[0]
     extra = bank.neutral.shape[0] - m
     # masked_targets: unused markers at the neutral, zero rows for the symmetry penalty
@@ -110,14 +113,15 @@ def _hybrid_solve(spec: _HybridSpec, arrays, t):
     wx = res.weights[0]
     k = spec.k
     parts = [wx[:k]]
-    if spec.rigid:
-        parts.append(wx[k:k + 6] - wx[k + 6:])
+    pose = None
+    if spec.rigid:  # the head pose's correction (Hybrid.solve's Solution.pose)
+        pose = rigid_pose((wx[k:k + 6] - wx[k + 6:])[None], center, scale, jnp)[0]
     if spec.n_ids:  # Hybrid._residual at the used markers, then the smoothing fields
         r = t - neutral - jnp.einsum("k,kmj->mj", wx, ext)
         r = jnp.where(used[:, None] & jnp.isfinite(r), r, jnp.zeros((), r.dtype))
         parts.append(one_minus_mix * r[ids].reshape(-1))
         parts.append(one_minus_mix * wx[:k])
-    return jnp.concatenate(parts), res.status[0], jnp.ones((), bool)
+    return jnp.concatenate(parts), res.status[0], jnp.ones((), bool), pose
 
 
 def _lsq_arrays(solver: LSQ, state, features):
@@ -134,11 +138,12 @@ def _lsq_solve(constraint: str, arrays, t):
     bank, ridge, neutral, use = arrays
     res = lsq_blend(bank, jnp.where(use[:, None], t, neutral)[None], constraint=constraint,
                     ridge=ridge, min_markers=0)
-    return res.weights[0], res.status[0], res.valid[0]
+    return res.weights[0], res.status[0], res.valid[0], None
 
 
 #: Solver class -> (host arrays builder ``(solver, state, features) -> (static, arrays)``,
-#: traced solve ``(static, arrays, targets (M, 3)) -> (coef (J,), status, valid)``).
+#: traced solve ``(static, arrays, targets (M, 3)) -> (coef (J,), status, valid, pose (6,) or
+#: None)``).
 FRAME_SOLVERS: dict[type, tuple] = {Hybrid: (_hybrid_arrays, _hybrid_solve),
                                     LSQ: (_lsq_arrays, _lsq_solve)}
 
@@ -184,6 +189,15 @@ def _targets(params: Params, x, frame, carry: Carry):
     return targets, head, valid, status, res.astype(dt), new
 
 
+def posed(params: Params, targets, head, pose):
+    """pipeline._solve's pose step for one frame: the stabilization's error out of the
+    targets, into the head's rotation (``xp`` follows the inputs: traced or host)."""
+    xp = jnp if isinstance(targets, jax.Array) else np
+    p = pose[None].astype(targets.dtype)
+    targets = targets - pose_displacement(p, xp.asarray(params.model), xp)[0]
+    return targets, (head @ pose_rotation(p, xp)[0]).astype(head.dtype)
+
+
 def _finish(params: Params, targets, head, valid_n, status_n, res, coef, s_status, s_valid):
     """pipeline._solve for one frame, packed: coef, curves, head (9), residual, fitness,
     status, valid, the normalization's status."""
@@ -215,7 +229,10 @@ def _finish(params: Params, targets, head, valid_n, status_n, res, coef, s_statu
 def step(params: Params, x, frame, carry: Carry, *, solve, spec):
     """One frame: ``(packed (P,), carry)``."""
     targets, head, valid, status, res, new = _targets(params, x, frame, carry)
-    coef, s_status, s_valid = solve(spec, params.solver, targets)
+    coef, s_status, s_valid, pose = solve(spec, params.solver, targets)
+    if pose is not None:  # zero where the frame is not solved (pipeline._solve)
+        pose = jnp.where(valid & jnp.isfinite(pose).all(), pose, jnp.zeros((), pose.dtype))
+        targets, head = posed(params, targets, head, pose)
     return _finish(params, targets, head, valid, status, res, coef, s_status, s_valid), new
 
 

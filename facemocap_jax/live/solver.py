@@ -277,6 +277,8 @@ class LiveSolver:
         from ..solvers import coefficients
 
         coef = coefficients(sol)[0]
+        if sol.pose is not None and bool(valid):
+            tg, head = _frame.posed(self.params, tg, head, jnp.asarray(sol.pose[0]))
         packed = _frame.finish_step(self.params, tg, head, valid, status, res,
                                     jnp.asarray(coef.astype(self._dtype)),
                                     jnp.int32(int(sol.status[0])), jnp.asarray(bool(sol.valid[0])))

@@ -25,6 +25,8 @@ from ._base import Solver as Solver
 from ._base import coefficients as coefficients
 from ._base import feature_bank as feature_bank
 from ._base import masked_targets as masked_targets
+from ._base import pose_displacement as pose_displacement
+from ._base import pose_rotation as pose_rotation
 from .ga import GA as GA
 from .hybrid import RIDGE_GRID as RIDGE_GRID
 from .hybrid import SYMMETRY_GRID as SYMMETRY_GRID
@@ -115,12 +117,17 @@ class MarkerFit(NamedTuple):
                                              np.asarray(d))
         return np.concatenate([np.asarray(d, corr.dtype), corr]), names
 
-    def surface(self, deltas, points) -> np.ndarray:
+    def surface(self, deltas, points, *, posed: bool = True) -> np.ndarray:
         """(T, Q, 3) the solved surface at the query points (``points + coefficients @
-        basis``)."""
+        basis``), moved by the solution's ``pose`` when ``posed`` (where the markers are: the
+        targets hold the stabilization's error that the pose models)."""
         b, _ = self.basis(deltas, points)
         c = self.coefficients()
-        return np.asarray(points)[None] + np.einsum("tj,jqk->tqk", c, b)
+        out = np.asarray(points)[None] + np.einsum("tj,jqk->tqk", c, b)
+        if posed and self.solution.pose is not None:
+            out = out + pose_displacement(self.solution.pose, np.asarray(points)).astype(
+                out.dtype)
+        return out
 
 
 def fit_markers(features: FeaturePoints, targets, *, solver: Solver | None = None,

@@ -6,8 +6,10 @@ coefficients of a linear surface::
     face(t) = neutral + weights[t] @ deltas  +  corrective[t] @ corrective_basis
 
 ``weights`` are the databank shapes' own weights (what their names say: ``jawOpen`` is the jaw's
-opening); ``corrective`` is an optional layer of extra fields (the hybrid's rigid fields and
-feature-point field), named ``corrective:...`` in every output.
+opening); ``corrective`` is an optional layer of extra fields (the hybrid's feature-point
+field), named ``corrective:...`` in every output; ``pose`` an optional small rigid motion of the
+head that the stabilization left in the targets (the hybrid's rigid fields), which is not the
+face's: the pipeline composes it into the head's rotation.
 
 A solver is an immutable :class:`equinox.Module` whose fields are its settings, with three
 methods:
@@ -64,12 +66,47 @@ class Solution(NamedTuple):
         Frames the solver solved.
     status : (T,) int32
         Per-frame :class:`~facemocap_jax.Status` code.
+    pose : (T, 6) float or None
+        The small rigid head motion the stabilization left in the targets (forehead and
+        nose-bridge markers slide with the brows), fitted with the weights: a rotation vector
+        ``omega`` (radians) and a translation ``tau`` (databank units) in the databank's axes,
+        moving a point ``x`` by ``cross(omega, x) + tau`` (:func:`pose_displacement`). Not part
+        of the face: the pipeline adds it to the head's rotation (``Animation.head_rotation``)
+        and takes it out of the markers. None: the solver fits none.
     """
 
     weights: np.ndarray
     corrective: np.ndarray | None
     valid: np.ndarray
     status: np.ndarray
+    pose: np.ndarray | None = None
+
+
+def pose_displacement(pose, points, xp=np):
+    """``cross(omega, x) + tau`` per frame: (T, Q, 3) from ``pose`` (T, 6) and ``points``
+    (Q, 3) (``xp``: numpy, or jax.numpy inside a trace)."""
+    w, tau = pose[:, None, :3], pose[:, None, 3:]
+    x = points[None]
+    cross = xp.stack([w[..., 1] * x[..., 2] - w[..., 2] * x[..., 1],
+                      w[..., 2] * x[..., 0] - w[..., 0] * x[..., 2],
+                      w[..., 0] * x[..., 1] - w[..., 1] * x[..., 0]], axis=-1)
+    return cross + tau
+
+
+def pose_rotation(pose, xp=np):
+    """(T, 3, 3) the rotations ``exp([omega]x)`` of ``pose`` (T, 6) (Rodrigues' formula)."""
+    w = pose[:, :3]
+    theta = xp.sqrt(xp.sum(w * w, axis=-1))[:, None, None]
+    zero = xp.zeros_like(w[:, 0])
+    k = xp.stack([xp.stack([zero, -w[:, 2], w[:, 1]], -1),
+                  xp.stack([w[:, 2], zero, -w[:, 0]], -1),
+                  xp.stack([-w[:, 1], w[:, 0], zero], -1)], axis=-2)
+    small = theta < 1e-8
+    safe = xp.where(small, xp.ones_like(theta), theta)
+    a = xp.where(small, 1 - theta ** 2 / 6, xp.sin(safe) / safe)
+    b = xp.where(small, 0.5 - theta ** 2 / 24, (1 - xp.cos(safe)) / safe ** 2)
+    eye = xp.eye(3, dtype=w.dtype)[None]
+    return eye + a * k + b * (k @ k)
 
 
 class NoState(NamedTuple):

@@ -3,29 +3,32 @@
 Per frame, the surface is::
 
     face(t) = neutral + sum_k w_k(t) delta_k                  the databank shapes (unscaled)
-                      + rigid(t)                              corrective: six rigid fields
                       + (1 - a) u_t(x)                        corrective: the residual field
                       + (1 - a) sum_k w_k(t) s_k(x)           corrective: shape smoothing
+    markers(t) ~ pose(t)(face(t))                             the head pose's correction
 
 ``w`` are box-constrained blend weights with a ridge and a mirror-symmetry penalty (``sum over
-_L/_R example pairs of (w_L - w_R)^2``), fitted together with the coefficients of the six rigid
-fields (the residual head motion that stabilisation leaves). ``u_t`` is the thin-plate
+_L/_R example pairs of (w_L - w_R)^2``), fitted together with the coefficients of six rigid
+fields: the residual head motion that stabilisation leaves (the forehead and nose-bridge markers
+slide with the brows). That motion is not the face's: :meth:`Hybrid.solve` returns it as the
+:class:`~facemocap_jax.Solution`'s ``pose`` (the pipeline adds it to the head's rotation and
+takes it out of the markers), and the face is left without it. ``u_t`` is the thin-plate
 interpolant (``fm.rbf_deform``'s kernel) of the markers' residuals (what the blend leaves
 unexplained at each marker) and ``s_k`` = the thin-plate interpolant of shape ``k``'s delta at
 the markers minus the shape's delta, both evaluated on the face warped onto the performer's
 neutral markers. Summed, this is ``a * (blend + rigid) + (1 - a) * field(captured
-displacements)``: the blend mixed with the feature-point animation of the captured markers,
-with weight ``a`` (``mix``); at a marker the surface is ``a * blend + (1 - a) * captured``.
-Written this way the shapes keep their own weights (an animator's ``jawOpen`` is the jaw's
-opening) and everything the mix adds is a separate corrective layer (``corrective:rigid_*``,
-``corrective:field_<marker>_<axis>``, ``corrective:smooth_<shape>``).
+displacements)`` with the rigid part moved into the pose: the blend mixed with the
+feature-point animation of the captured markers, with weight ``a`` (``mix``); at a marker the
+posed surface is ``a * blend + (1 - a) * captured``. Written this way the shapes keep their own
+weights (an animator's ``jawOpen`` is the jaw's opening) and everything the mix adds is a
+separate corrective layer (``corrective:field_<marker>_<axis>``, ``corrective:smooth_<shape>``).
 
 ``ridge``, ``symmetry`` and ``a`` are picked in :meth:`Hybrid.fit` by leave-markers-out
 cross-validation over the calibration take's own markers: folds of markers dealt round-robin
 from top to bottom, each predicted from the others over a subset of frames; ``a`` is the
 least-squares weight of the pooled predictions, clipped to [0, 1]. On markers that the bank
 reproduces exactly (synthetic or real-driven ground truth) the CV picks ``a = 1`` and no ridge:
-the plain blend, with the rigid fields as the only corrective layer.
+the plain blend, with no corrective layer (the rigid fields go to the pose).
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ from ..blending import lsq_blend
 from ..features import FeaturePoints
 from ..rbf import _solve as _rbf_solve
 from ..rbf import rbf_apply, rbf_deform
-from ._base import Solution, Solver, feature_bank, masked_targets
+from ._base import Solution, Solver, feature_bank, masked_targets, pose_displacement
 
 __all__ = ["Hybrid", "HybridState", "RIDGE_GRID", "SYMMETRY_GRID", "deal_folds"]
 
@@ -60,7 +63,6 @@ SYMMETRY_GRID: tuple[float, ...] = (0.0, 0.25)
 _CHUNK = 128
 
 _ROT = 0.1  # rad: unit of the rigid rotation fields; the translation unit is 0.1 x RMS radius
-_RIGID_NAMES = ("rigid_tx", "rigid_ty", "rigid_tz", "rigid_rx", "rigid_ry", "rigid_rz")
 
 
 class HybridState(NamedTuple):
@@ -110,6 +112,18 @@ def rigid_fields(points: np.ndarray, center, scale) -> np.ndarray:
     trans = np.broadcast_to(scale * eye[:, None, :], (3,) + points.shape)
     rot = np.cross(_ROT * eye[:, None, :], (points - center[None])[None])
     return np.concatenate([trans.astype(dt), rot.astype(dt)], axis=0)
+
+
+def rigid_pose(coefficients, center, scale, xp=np):
+    """(T, 6) :class:`~facemocap_jax.Solution` poses ``(omega, tau)`` of the rigid fields'
+    coefficients (T, 6): the fields move ``x`` by ``scale c_t + cross(0.1 c_r, x - center)`` =
+    ``cross(omega, x) + tau`` with ``omega = 0.1 c_r``, ``tau = scale c_t - cross(omega,
+    center)`` (``xp``: numpy, or jax.numpy inside a trace)."""
+    c = coefficients
+    omega = _ROT * c[:, 3:]
+    tau = scale * c[:, :3] - pose_displacement(xp.concatenate([omega, 0 * omega], axis=1),
+                                               center[None], xp)[:, 0]
+    return xp.concatenate([omega, tau], axis=1)
 
 
 def mirror_pairs(names: Sequence[str]) -> list[tuple[int, int]]:
@@ -362,15 +376,17 @@ class Hybrid(Solver):
         wx, status = self._blend(p, t, used, state.ridge, state.symmetry, fixed=_CHUNK, mesh=mesh,
                                  progress=progress)
         ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
-        n_rigid = 6 if self.rigid_fields else 0
         n_field = 3 * len(ids)
         n_smooth = k if len(ids) else 0
         # one (T, K + E) array: the weights and the corrective coefficients are views of it
-        coef = np.empty((t.shape[0], k + n_rigid + n_field + n_smooth), p.neutral.dtype)
+        coef = np.empty((t.shape[0], k + n_field + n_smooth), p.neutral.dtype)
         coef[:, :k] = wx[:, :k]
-        if self.rigid_fields:
-            np.subtract(wx[:, k:k + 6], wx[:, k + 6:], out=coef[:, k:k + 6])
-        c = k + n_rigid
+        pose = None
+        if self.rigid_fields:  # the rigid fields' coefficients are the head pose's correction
+            pose = rigid_pose(np.asarray(wx[:, k:k + 6] - wx[:, k + 6:], np.float64),
+                              np.asarray(state.rigid_center, np.float64),
+                              float(state.rigid_scale)).astype(p.neutral.dtype)
+        c = k
         for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of one block at a time
             if len(ids):
                 r = self._residual(p, t[b], wx[b], used)[:, ids]
@@ -379,11 +395,11 @@ class Hybrid(Solver):
             np.multiply(1 - state.mix, wx[:, :k], out=coef[:, c + n_field:], casting="unsafe")
         del wx
         valid = np.ones(t.shape[0], bool)
-        return Solution(coef[:, :k], coef[:, k:], valid, status)
+        return Solution(coef[:, :k], coef[:, k:], valid, status, pose)
 
     def corrective(self, state: HybridState, features: FeaturePoints, points, deltas):
-        """The rigid fields, then per used marker and axis the thin-plate cardinal field, then
-        per shape its smoothing field (the thin-plate interpolant of the
+        """Per used marker and axis the thin-plate cardinal field, then per shape its
+        smoothing field (the thin-plate interpolant of the
         shape's delta at the markers minus the shape's delta), at ``points`` (the databank
         neutral at the query points; ``deltas`` the shapes' deltas there), carried onto the
         performer's geometry by the thin-plate warp of the markers' feature points onto
@@ -391,10 +407,6 @@ class Hybrid(Solver):
         nq = np.asarray(points)
         dt = nq.dtype
         basis, names = [], []
-        if self.rigid_fields:
-            basis.append(rigid_fields(nq, np.asarray(state.rigid_center, dt),
-                                      np.asarray(state.rigid_scale, dt)))
-            names += [f"corrective:{n}" for n in _RIGID_NAMES]
         if state.mix < 1:
             use = np.asarray(state.used)
             ids = np.flatnonzero(use)
