@@ -29,7 +29,7 @@ import _harness  # noqa: E402
 
 #: Stage name -> module; each module has ``rows(quick=False, ...) -> list[dict]``.
 STAGES = ("markers", "rbf", "subdivision", "projection", "blending", "retarget", "pipeline",
-          "memory", "startup")
+          "memory", "startup", "live")
 
 
 def _machine_slug(env: dict) -> str:
