@@ -17,6 +17,7 @@ import json
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -28,7 +29,7 @@ from .io._common import read_npz
 from .markers import MAX_GAP_SECONDS
 from .refine import refine_marker_map
 from .retarget import clone_motion
-from .solvers import Solver, check_solver, solver_from_settings
+from .solvers import Hybrid, Solver, check_solver, solver_from_settings
 from .solvers._base import state_from_npz, state_to_npz
 from .targets import Alignment, Targets, align_take
 from .types import Databank, MarkerTake, Mesh
@@ -170,6 +171,10 @@ def _with_performer(cal: Calibration, performer: Mesh) -> Calibration:
         cloned - np.asarray(performer.vertices, cloned.dtype)[None]))
 
 
+#: The ridge of :func:`refine_marker_map`'s inner solve, kept by a refined calibration's hybrid.
+REFINE_RIDGE = 0.01
+
+
 def _refined_map(take, databank, marker_map, **kw) -> MarkerMap:
     """:func:`refine_marker_map` from ``marker_map`` (default: the feature vertices), the
     eyelids excluded when the databank has blink examples."""
@@ -178,7 +183,8 @@ def _refined_map(take, databank, marker_map, **kw) -> MarkerMap:
                                                np.asarray(databank.feature_idx))
     blinks = {"eyeBlink_L", "eyeBlink_R"} <= set(databank.example_names)
     exclude = eyelid_vertices(databank) if blinks else None
-    return refine_marker_map(take, databank, marker_map, exclude=exclude, **kw).marker_map
+    return refine_marker_map(take, databank, marker_map, exclude=exclude, ridge=REFINE_RIDGE,
+                             **kw).marker_map
 
 
 def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mpeg4.HEAD_MARKERS,
@@ -227,8 +233,11 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
         ``"markers"``: first move each marker's point on the databank face so the databank
         explains this take's motion best (:func:`~facemocap_jax.refine_marker_map`, from
         ``marker_map`` or the databank's feature vertices; the eyelids, where no skin marker
-        sits, are left out when the databank has ``eyeBlink_L``/``_R`` examples). Worth it on a
-        range-of-motion take; docs/evaluation.md measures it on takes it was not refined on.
+        sits, are left out when the databank has ``eyeBlink_L``/``_R`` examples). A
+        :class:`~facemocap_jax.Hybrid` with ``ridge=None`` then gets the refinement's ridge
+        (0.01) instead of one cross-validated on the take the points were fitted to (which picks
+        too small a one). Worth it on a range-of-motion take; docs/evaluation.md measures it
+        on takes it was not refined on.
     progress : object with ``update(n)``, optional
 
     Returns
@@ -242,6 +251,12 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
         marker_map = _refined_map(take, databank, marker_map, rigid=rigid, nose=nose,
                                   reference_frame=reference_frame, scale_pairs=scale_pairs,
                                   max_gap=max_gap)
+        solver = check_solver(solver)
+        if isinstance(solver, Hybrid) and solver.ridge is None:
+            # points fitted to this take's motion make the cross-validation on the same take
+            # choose too small a ridge (docs/evaluation.md): keep the refinement's own
+            solver = eqx.tree_at(lambda h: h.ridge, solver, REFINE_RIDGE,
+                                 is_leaf=lambda x: x is None)
     return _calibrate(take, databank, rigid=rigid, marker_map=marker_map, solver=solver,
                       nose=nose, reference_frame=reference_frame, scale=scale,
                       scale_pairs=scale_pairs, align=align, performer_neutral=performer_neutral,

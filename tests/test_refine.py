@@ -159,6 +159,13 @@ def test_calibrate_refine_markers_solves_other_takes_better(face, bank, misplace
     e = [float(np.nanmean(np.asarray(fm.reconstruct(other.take, c).fitness)))
          for c in (plain, refined)]
     assert e[1] < 0.7 * e[0]
+    # the default hybrid keeps the refinement's ridge (not one cross-validated on the take the
+    # points were fitted to); a ridge the user gives is kept
+    h = fm.calibrate(st.take, bank, marker_map=start, reference_frame=st.reference_frame,
+                     refine="markers")
+    assert isinstance(h.solver, fm.Hybrid) and h.state.ridge == fm.calibration.REFINE_RIDGE
+    assert fm.calibrate(st.take, bank, marker_map=start, reference_frame=st.reference_frame,
+                        refine="markers", solver=fm.Hybrid(ridge=0.2)).state.ridge == 0.2
     with pytest.raises(ValueError, match="refine"):
         fm.calibrate(st.take, bank, refine="everything", **kw)
 
