@@ -47,7 +47,7 @@ from ._validate import check_positive
 __all__ = ["NAMES", "API_NAMES", "LIVELINK_NAMES", "LIVELINK_CSV_ORDER", "LIVELINK_UDP_ORDER",
            "LIVELINK_POSE", "LIVELINK_CSV_COLUMNS", "ICT_SPLIT", "MIN_CURVES", "Curves",
            "ArkitMap", "arkit_name", "livelink_name", "arkit_map", "find_arkit_map",
-           "to_arkit", "head_matrix", "head_angles"]
+           "to_arkit", "head_matrix", "head_angles", "check_curves"]
 
 #: The 52 ARKit curves in Apple's ``ARFaceAnchor.BlendShapeLocation`` order (= Live Link Face's
 #: UDP order), in ARKit's underscore spelling (Face Cap, ICT-FaceKit).
@@ -182,6 +182,34 @@ class Curves(NamedTuple):
     values: np.ndarray
     rate: float
     timecodes: tuple[str, ...] | None = None
+
+
+def check_curves(curves, name: str = "curves") -> tuple[tuple[str, ...], np.ndarray, float]:
+    """``(names, values, rate)`` of a :class:`Curves`, checked: values (T, N) real and finite
+    with T >= 1 and one column per name, names unique, rate > 0.
+
+    Raises
+    ------
+    ValueError
+        Naming ``name`` and what is wrong.
+    """
+    if not isinstance(curves, Curves):
+        raise ValueError(f"{name} must be a facemocap_jax.Curves (e.g. fm.load_livelink(path)), "
+                         f"got {type(curves).__name__}")
+    names = tuple(curves.names)
+    v = np.asarray(curves.values)
+    if v.ndim != 2 or v.shape[1] != len(names) or v.shape[0] == 0:
+        raise ValueError(f"{name}.values must have shape (T, {len(names)}) with T >= 1 (one "
+                         f"column per name), got {v.shape}")
+    if not np.issubdtype(v.dtype, np.number) or np.issubdtype(v.dtype, np.complexfloating):
+        raise ValueError(f"{name}.values must be a real float array, got dtype {v.dtype}")
+    if not np.isfinite(v).all():
+        raise ValueError(f"{name}.values must be finite; found {int((~np.isfinite(v)).sum())} "
+                         "NaN or inf values")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"{name}.names must be unique, got duplicates {dup}")
+    return names, v, check_positive(curves.rate, f"{name}.rate")
 
 
 class ArkitMap(NamedTuple):

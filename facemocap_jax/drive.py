@@ -13,32 +13,11 @@ from collections.abc import Mapping
 import numpy as np
 
 from . import arkit
-from ._validate import check_positive
 from .types import Animation, Databank
 
 __all__ = ["animation_from_curves"]
 
 _HEAD = arkit.LIVELINK_POSE[:3]  # HeadYaw, HeadPitch, HeadRoll
-
-
-def _check_curves(curves) -> tuple[tuple[str, ...], np.ndarray, float]:
-    if not isinstance(curves, arkit.Curves):
-        raise ValueError(f"curves must be a facemocap_jax.Curves (e.g. fm.load_livelink(path)), "
-                         f"got {type(curves).__name__}")
-    names = tuple(curves.names)
-    v = np.asarray(curves.values)
-    if v.ndim != 2 or v.shape[1] != len(names) or v.shape[0] == 0:
-        raise ValueError(f"curves.values must have shape (T, {len(names)}) with T >= 1 (one "
-                         f"column per name), got {v.shape}")
-    if not np.issubdtype(v.dtype, np.number) or np.issubdtype(v.dtype, np.complexfloating):
-        raise ValueError(f"curves.values must be a real float array, got dtype {v.dtype}")
-    if not np.isfinite(v).all():
-        raise ValueError(f"curves.values must be finite; found {int((~np.isfinite(v)).sum())} "
-                         "NaN or inf values")
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ValueError(f"curves.names must be unique, got duplicates {dup}")
-    return names, v, check_positive(curves.rate, "curves.rate")
 
 
 def _curve_columns(names: tuple[str, ...]) -> dict[int, int]:
@@ -95,7 +74,7 @@ def animation_from_curves(databank: Databank, curves, *, mapping: Mapping | None
     if not isinstance(databank, Databank):
         raise ValueError(f"databank must be a facemocap_jax.Databank, got "
                          f"{type(databank).__name__}")
-    names, values, rate = _check_curves(curves)
+    names, values, rate = arkit.check_curves(curves)
     m = arkit.arkit_map(databank.example_names, mapping)
     cols = _curve_columns(names)
     used = [c for c in cols if m.from_arkit[:, c].any()]

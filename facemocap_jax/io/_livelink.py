@@ -355,16 +355,7 @@ def _table(data) -> tuple[np.ndarray, float, tuple[str, ...] | None]:
     if not isinstance(data, arkit.Curves):
         raise ValueError(f"data must be a facemocap_jax.Curves or Animation, got "
                          f"{type(data).__name__}")
-    names = tuple(data.names)
-    v = np.asarray(data.values)
-    if v.ndim != 2 or v.shape[1] != len(names) or v.shape[0] == 0:
-        raise ValueError(f"data.values must have shape (T, {len(names)}) with T >= 1, got "
-                         f"{v.shape}")
-    if not np.issubdtype(v.dtype, np.floating) and not np.issubdtype(v.dtype, np.integer):
-        raise ValueError(f"data.values must be a float array, got dtype {v.dtype}")
-    if not np.isfinite(v).all():
-        raise ValueError(f"data.values must be finite (a Live Link file holds numbers); found "
-                         f"{int((~np.isfinite(v)).sum())} NaN or inf values")
+    names, v, _ = arkit.check_curves(data, "data")
     where: dict[str, int] = {}
     for j, n in enumerate(names):
         key = _column_key(n) if isinstance(n, str) else None
