@@ -194,10 +194,12 @@ def _cmd_info(args) -> int:
             except ValueError:
                 describe(p, load_markers(p))
         else:
-            if suffix in (".glb", ".gltf"):
+            if suffix in (".glb", ".gltf", ".usd", ".usda", ".usdc"):
                 try:
                     anim = load_animation(p)
                 except ValueError:  # a static glTF mesh: described as a mesh below
+                    if suffix not in (".glb", ".gltf"):
+                        raise
                     anim = None
                 if anim is not None and anim.n_frames > 0:
                     print(f"{p}: animation, {_animation_summary(anim)}, {anim.rate:g} fps, "

@@ -661,3 +661,14 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     # export clips the (here negative) weights its import kept on the curves
     np.testing.assert_allclose(np.asarray(theirs.coefficients), np.clip(w, 0, 1), atol=1e-6)
     assert (w < 0).any()
+
+
+def test_cli_info_describes_a_usd_animation(synthetic, tmp_path, capsys):
+    from facemocap_jax.cli import main
+
+    p = tmp_path / "face.usdc"
+    fm.save_animation(synthetic, p)
+    assert main(["info", str(p)]) == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith(f"{p}: animation, 24 frames x {synthetic.n_vertices} vertices, "
+                          f"{synthetic.n_basis} morph targets (11 shapes + 3 corrective), 30 fps")
