@@ -89,9 +89,11 @@ def test_normalize_padded_and_chunked_equal_whole(short, n):
     _, rigid_idx, nose_idx = markers._resolve_names(take, mpeg4.HEAD_MARKERS, mpeg4.NOSE_TIP,
                                                     "nose")
     # the kernel on the whole, unpadded take in one call
+    # (no implausible-sample gate: centre 0, limit inf)
     y, R, t, ok, res, status = markers._normalize_kernel(
         0, pos[3], jnp.asarray(rigid_idx), jnp.asarray(nose_idx, jnp.int32),
-        jnp.float32(1e-6), jnp.asarray(True), pos)
+        jnp.float32(1e-6), jnp.asarray(True), jnp.zeros(3, jnp.float32), jnp.float32(jnp.inf),
+        pos)[:6]
     np.testing.assert_allclose(out.stabilized, y, atol=2e-5)
     np.testing.assert_allclose(out.motion, y - y[3][None], atol=2e-5)
     np.testing.assert_allclose(out.rotation, R, atol=1e-6)

@@ -173,8 +173,10 @@ def test_lsq_convex_matches_slsqp(seed, noise, x64):
     db = make_bank(seed, k=k, m=12, dtype=np.float64)
     a, n0 = feature_matrix(db)
     rng = np.random.default_rng(seed + 3)
-    w_true = rng.normal(size=(5, k))
-    w_true /= w_true.sum(-1, keepdims=True)
+    # affine weights (sum 1) in [-1, 2], off the simplex: normal weights divided by their sum
+    # blew up when the sum came near 0 (seed 293), and the implausible-target gate then
+    # rightly refused the frame
+    w_true = 2 * rng.dirichlet(np.ones(k), 5) - rng.dirichlet(np.ones(k), 5)
     d = w_true @ a.T + noise * rng.normal(size=(5, a.shape[0]))
     res = fm.lsq_blend(db, (d + n0).reshape(5, -1, 3), constraint="convex")
     w = np.asarray(res.weights)

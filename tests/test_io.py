@@ -929,7 +929,7 @@ def test_a_registered_writer_and_reader_are_chosen_by_suffix(tmp_path, monkeypat
         fm.io.register_marker_reader(".x", "not a function")
     monkeypatch.undo()
     with pytest.raises(ValueError, match=r"path must end in one of \.glb, \.gltf, \.npz, \.csv, "
-                       r"\.c3d or name an existing folder"):
+                       r"\.c3d, \.usd, \.usda, \.usdc or name an existing folder"):
         fm.save_animation(anim, tmp_path / "u.abc")
 
 
