@@ -219,7 +219,8 @@ class Hybrid(Solver):
         chosen by cross-validation over :data:`RIDGE_GRID` (a path from the largest down) x
         :data:`SYMMETRY_GRID`.
     rigid_fields : bool
-        Fit the six rigid fields with the blend (corrective ``rigid_*`` channels).
+        Fit the six rigid fields with the blend (the solution's ``pose``: the head pose's
+        correction, not part of the face).
     cv_folds : int
         Marker folds of the cross-validation.
     cv_frames : int
