@@ -7,7 +7,6 @@ shape weights of an :class:`~facemocap_jax.Animation` on the bank's shapes.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 
 import numpy as np
@@ -90,8 +89,7 @@ def animation_from_curves(databank: Databank, curves, *, mapping: Mapping | None
     neutral = np.asarray(databank.neutral)
     basis = np.asarray(databank.examples) - neutral[None]
     kw = {}
-    if all(h in names for h in _HEAD) and "head_rotation" in {
-            f.name for f in dataclasses.fields(Animation)}:
+    if all(h in names for h in _HEAD):
         ypr = np.stack([values[:, names.index(h)] for h in _HEAD], -1)
         kw["head_rotation"] = arkit.head_matrix(ypr).astype(dt)
     return Animation(neutral, databank.faces, basis, weights, rate,
