@@ -180,13 +180,13 @@ def run(argv=None) -> dict:
                 csv, npz = tmp / f"{name}.csv", tmp / f"{name}.npz"
                 if args.split:
                     cal = tmp / f"{name}.cal.npz"
-                    _cli("calibrate", first, "--databank", spec, "--marker-map", "animface", *flags,
-                         *(["--refine", refine] if refine else []), "-o", cal)
+                    _cli("calibrate", first, "--databank", spec, "--marker-map", "animface",
+                         *flags, *(["--refine", refine] if refine else []), "-o", cal)
                     src, skip, a, w = ["--calibration", cal], 0, ark[half:], weights[half:]
                     c3d = second
                 else:
-                    src, skip, a, w = ["--databank", spec, "--marker-map", "animface", *flags], n0, ark, weights
-                    c3d = whole
+                    src = ["--databank", spec, "--marker-map", "animface", *flags]
+                    skip, a, w, c3d = n0, ark, weights, whole
                 wall = _cli("reconstruct", c3d, *src, "--out", csv, "--format", "livelink")
                 _cli("reconstruct", c3d, *src, "--out", npz)
                 r = out["runs"][name] = _score(csv, npz, a, w, bank, skip) | {"cli_seconds": wall}
