@@ -401,16 +401,29 @@ def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose,
             jnp.sum(far.astype(jnp.int32), axis=-1))
 
 
+def _frames_ok(pts: np.ndarray, collinear_tol: float) -> np.ndarray:
+    """(T,) the reference-frame check of :func:`_numpy_frame_ok` for a block of frames' rigid
+    markers ``pts`` (T, R, 3) at once (numpy, float64): 3 or more present and not collinear."""
+    x = np.asarray(pts, np.float64)
+    ok = ~np.isnan(x).any(-1)  # (T, R)
+    cnt = ok.sum(1)
+    x = np.where(ok[..., None], x, 0.0)
+    mean = x.sum(1) / np.maximum(cnt, 1)[:, None]
+    d = np.where(ok[..., None], x - mean[:, None], 0.0)
+    c = np.einsum("tri,trj->tij", d, d)
+    tr = np.trace(c, axis1=1, axis2=2)
+    i2 = 0.5 * (tr * tr - np.sum(c * c, axis=(1, 2)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        spread = np.where(tr > 0, i2 / np.where(tr > 0, tr * tr, 1.0), 0.0)
+    return (cnt >= 3) & (tr > 0) & (spread > collinear_tol)
+
+
 def _numpy_frame_ok(pts: np.ndarray, collinear_tol: float) -> tuple[bool, str]:
     """Reference-frame check in numpy (before tracing), mirroring the kernel's test."""
-    p = pts[~np.isnan(pts).any(-1)].astype(np.float64)
-    if len(p) < 3:
-        return False, f"only {len(p)} of its {len(pts)} rigid markers are present (need 3)"
-    p = p - p.mean(0)
-    c = p.T @ p
-    tr = np.trace(c)
-    i2 = 0.5 * (tr * tr - np.sum(c * c))
-    if tr <= 0 or i2 / (tr * tr) <= collinear_tol:
+    n = int((~np.isnan(np.asarray(pts)).any(-1)).sum())
+    if n < 3:
+        return False, f"only {n} of its {len(pts)} rigid markers are present (need 3)"
+    if not _frames_ok(np.asarray(pts)[None], collinear_tol)[0]:
         return False, "its rigid markers are collinear"
     return True, ""
 

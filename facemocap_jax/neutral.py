@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._validate import check_positive
-from .markers import HEAD_MARKERS, _numpy_frame_ok, _resolve_names, normalize_markers
+from .markers import HEAD_MARKERS, _frames_ok, _resolve_names, normalize_markers
 from .types import MarkerTake
 
 __all__ = ["select_reference_frame", "select_neutral_frame"]
@@ -90,7 +90,8 @@ def select_reference_frame(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARK
     _, rigid_idx, _ = _resolve_names(take, rigid, None, "rigid")
     n = int(min(take.n_frames, max(1, round(window * take.rate))))
     sub = np.asarray(take.positions)[:n]  # on the host: no slice program per take length
-    first = next((i for i in range(n) if _numpy_frame_ok(sub[i][rigid_idx], tol)[0]), None)
+    ok = _frames_ok(sub[:, rigid_idx], tol)
+    first = int(np.argmax(ok)) if ok.any() else None
     if first is None:
         raise ValueError(f"no valid frame (3 non-collinear rigid markers {list(rigid)}) in the "
                          f"first {window} s ({n} frames) of the take")
@@ -218,7 +219,7 @@ def select_neutral_frame(take: MarkerTake, neutral, names: Sequence[str], *,
     else:  # host copy: a device gather would compile one program per number of candidates
         sub = np.asarray(positions)[cand]
     sub = sub.astype(np.float64)
-    valid = np.asarray([_numpy_frame_ok(p[rigid_idx], tol)[0] for p in sub])
+    valid = _frames_ok(sub[:, rigid_idx], tol)
     if not valid.any():
         raise ValueError(f"no valid frame (3 non-collinear rigid markers {list(rigid)}) among "
                          f"the {len(cand)} candidate frames of the take")

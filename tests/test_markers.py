@@ -545,3 +545,32 @@ def test_select_neutral_frame_finds_a_short_neutral_at_the_start():
         select_neutral_frame(st.take, fp.neutral[:3], fp.names[:3])
     with pytest.raises(ValueError, match="neutral and names go together"):
         fm.select_reference_frame(st.take, neutral=fp.neutral)
+
+
+def _frame_ok_reference(pts, tol):
+    """The per-frame check as it was written before the batched one (the reference)."""
+    p = pts[~np.isnan(pts).any(-1)].astype(np.float64)
+    if len(p) < 3:
+        return False
+    p = p - p.mean(0)
+    c = p.T @ p
+    tr = np.trace(c)
+    i2 = 0.5 * (tr * tr - np.sum(c * c))
+    return not (tr <= 0 or i2 / (tr * tr) <= tol)
+
+
+@given(seed=st.integers(0, 10_000), r=st.integers(1, 6))
+@settings(max_examples=30, deadline=None)
+def test_batched_frame_check_equals_the_per_frame_one(seed, r):
+    from facemocap_jax.markers import _frames_ok, _numpy_frame_ok
+
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(40, r, 3))
+    pts[rng.random((40, r)) < 0.25] = np.nan  # missing markers
+    line = rng.normal(size=3)
+    pts[::5] = np.arange(r)[None, :, None] * line + 1e-9 * rng.normal(size=(8, r, 3))  # collinear
+    pts[::7] = pts[::7, :1]  # all at one point
+    got = _frames_ok(pts, 1e-6)
+    want = np.array([_frame_ok_reference(p, 1e-6) for p in pts])
+    np.testing.assert_array_equal(got, want)
+    assert [bool(_numpy_frame_ok(p, 1e-6)[0]) for p in pts] == want.tolist()
