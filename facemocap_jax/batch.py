@@ -56,7 +56,8 @@ def _output_paths(paths: list[str], out, fmt: str) -> list[Path | None]:
             raise ValueError(f"takes share the file names {dup}; give them different names or "
                              "pass one output path per take")
         o.mkdir(parents=True, exist_ok=True)
-        return [(o / f"{s}.{fmt}").resolve() for s in stems]
+        ext = "csv" if fmt == "livelink" else fmt
+        return [(o / f"{s}.{ext}").resolve() for s in stems]
     if isinstance(out, Sequence) and not isinstance(out, (bytes, bytearray)):
         outs = list(out)
         if len(outs) != len(paths) or not all(isinstance(x, (str, os.PathLike)) for x in outs):
@@ -88,7 +89,8 @@ def _record(path, **kw) -> dict:
 
 
 def _reconstruct_take(path: str, source, output: Path | None, rename: str,
-                      report: bool, options: dict, topic: str | None = None) -> dict:
+                      report: bool, options: dict, topic: str | None = None,
+                      writer: str | None = None) -> dict:
     """One task, on a worker: read, reconstruct, write; never raises for a bad take. With a
     ``topic``, a start event is sent to the client (``Client.subscribe_topic``)."""
     from .io import load_markers, save_animation
@@ -118,7 +120,7 @@ def _reconstruct_take(path: str, source, output: Path | None, rename: str,
         if output is None:
             extra["animation"] = anim
         else:
-            save_animation(anim, output)
+            save_animation(anim, output, format=writer)
             if report:
                 save_report(rep, output.with_name(output.stem + "_report.json"))
         return _record(path, frames=take.n_frames, valid=float(np.asarray(rec.valid).mean()),
@@ -165,8 +167,10 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
         output path per take. ``None``: nothing is written and each record holds the result's
         ``animation`` (sent back to this process).
     fmt : str
-        Output format when ``out`` is a folder: a suffix of the writer registry
-        (``fm.io.animation_formats("write")``: glb, gltf, npz, csv, c3d, ...).
+        Output format: a suffix of the writer registry (``fm.io.animation_formats("write")``:
+        glb, gltf, npz, csv, c3d, usdc, ...) for the files of a folder ``out``, or
+        ``"livelink"``: Live Link Face CSVs of the ARKit curves (``<take stem>.csv``, also for
+        file paths in ``out``; the bank's shapes must map onto ARKit).
     client : dask.distributed.Client, str or None
         The cluster to use: a client, or a scheduler address (``"tcp://host:8786"``) to connect
         to (closed afterwards). ``None``: a ``LocalCluster`` of ``n_workers`` worker processes
@@ -222,7 +226,8 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
         if fixed:
             raise ValueError(f"{', '.join(fixed)}: fixed by the calibration (pass them to "
                              "fm.calibrate)")
-    check_option(fmt, "fmt", [f for f in animation_formats("write", dot=False) if f != "<folder>"])
+    check_option(fmt, "fmt", [f for f in animation_formats("write", dot=False) if f != "<folder>"]
+                 + ["livelink"])
     check_option(rename, "rename", ("none", "animface"))
     if n_workers is not None and (isinstance(n_workers, bool) or not isinstance(n_workers, int)
                                   or n_workers < 1):
@@ -262,9 +267,10 @@ def reconstruct_many(paths, source: Databank | Calibration, *, out=None, fmt: st
                 owned.append(_Unsubscribe(client, topic))
             except Exception:  # no topics on this client: finish lines only
                 topic = None
+        writer = "livelink" if fmt == "livelink" else None
         futures = [client.submit(_reconstruct_take, t, bank, o, rename, report,
-                                 reconstruct_options, topic, key=f"facemocap-take-{tag}-{i}",
-                                 pure=False)
+                                 reconstruct_options, topic, writer,
+                                 key=f"facemocap-take-{tag}-{i}", pure=False)
                    for i, (t, o) in enumerate(zip(takes, outputs))]
         where = {f.key: i for i, f in enumerate(futures)}
         records: list[dict | None] = [None] * len(paths)

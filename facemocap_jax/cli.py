@@ -401,7 +401,7 @@ def _cmd_reconstruct(args) -> int:
     if args.scheduler:
         for flag, name in ((args.report_png, "--report-png"), (args.shapes_only,
                                                                 "--shapes-only"),
-                           (named, f"--format {named}")):
+                           (named not in (None, "livelink"), f"--format {named}")):
             if flag:
                 raise ValueError(f"{name} is not available with --scheduler")
         _need("distributed", "--scheduler")
@@ -440,6 +440,7 @@ def _cmd_reconstruct(args) -> int:
             args.take, source, out=outs, client=None if args.scheduler == "local" else
             args.scheduler, n_workers=args.workers, rename=args.rename,
             report=bool(args.report), progress=sys.stderr.isatty(),
+            fmt="livelink" if named == "livelink" else "glb",
             log=lambda line: print(f"facemocap reconstruct: {line}", file=sys.stderr,
                                    flush=True), **opts)
         for r in records:

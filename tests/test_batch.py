@@ -138,3 +138,36 @@ def test_reconstruct_many_checks_arguments_first(takes, bank, tmp_path):
     same = [takes[0], takes[0]]
     with pytest.raises(ValueError, match="share the file names"):
         fm.reconstruct_many(same, bank, out=tmp_path, **OPTIONS)
+
+
+@pytest.mark.real_data
+def test_reconstruct_many_writes_live_link_csv(cluster, data_dir, tmp_path, capsys):
+    """fmt="livelink" (and the CLI's --format livelink --scheduler): the workers write the
+    Live Link Face CSV of each take, equal to the serial one."""
+    take = fm.datasets.load_animface(data_dir, take="Jaw").frames(0, 150)
+    c3d = tmp_path / "jaw.c3d"
+    fm.save_c3d(take, c3d)
+    ict = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="shapes53")
+    opts = dict(solver=fm.LSQ(constraint="box"), marker_map=fm.animface_ict_map(),
+                rigid=fm.mpeg4.ANIMFACE_RIGID, scale_pairs=fm.ANIMFACE_SCALE_PAIRS)
+    out = tmp_path / "out"
+    recs = fm.reconstruct_many([c3d], ict, out=out, fmt="livelink",
+                               client=cluster.scheduler_address, progress=False, **opts)
+    assert recs[0]["status"] == "ok" and recs[0]["output"] == str((out / "jaw.csv").resolve())
+    got = fm.load_livelink(out / "jaw.csv")
+    serial = tmp_path / "serial.csv"
+    fm.save_animation(fm.reconstruct(fm.load_c3d(c3d), ict, **opts).animation, serial,
+                      format="livelink")
+    want = fm.load_livelink(serial)
+    assert got.names == want.names == fm.arkit.LIVELINK_CSV_COLUMNS
+    np.testing.assert_allclose(got.values, want.values, atol=1e-5)
+    assert np.abs(got.values[:, got.names.index("JawOpen")]).max() > 0.1
+    # the command line: --format livelink with --scheduler
+    cli_out = tmp_path / "cli"
+    rc = main(["reconstruct", str(c3d), f"ict:{data_dir / 'ict' / 'ict_facekit_face.npz'}",
+               "--marker-map", "animface", "--solver", "lsq", "--constraint", "box",
+               "-o", str(cli_out), "--format", "livelink",
+               "--scheduler", cluster.scheduler_address])
+    assert rc == 0, capsys.readouterr().err
+    np.testing.assert_allclose(fm.load_livelink(cli_out / "jaw.csv").values, want.values,
+                               atol=1e-5)

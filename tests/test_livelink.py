@@ -460,7 +460,4 @@ def test_reconstruct_livelink_errors_come_before_any_work(animface_c3d, tmp_path
     assert main(["reconstruct", str(c3d), spec, "--databank", spec, "-o", str(out),
                  "--format", "livelink"]) == 2
     assert "give one databank" in capsys.readouterr().err
-    assert main(["reconstruct", str(c3d), spec, "-o", str(out), "--format", "livelink",
-                 "--scheduler", "local"]) == 2
-    assert "--format livelink is not available with --scheduler" in capsys.readouterr().err
-    assert not out.exists()
+    assert not out.exists()  # (--format livelink with --scheduler: tests/test_batch.py)
