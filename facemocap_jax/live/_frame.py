@@ -36,7 +36,7 @@ from ..markers import _apply, _far, _normalize_kernel
 from ..pipeline import MIN_MARKERS
 from ..solvers import LSQ, Hybrid
 from ..solvers._base import feature_bank, pose_displacement, pose_rotation
-from ..solvers.hybrid import rigid_pose
+from ..solvers.hybrid import layer, rigid_pose
 from ..types import Status
 
 __all__: list[str] = []
@@ -116,11 +116,9 @@ def _hybrid_solve(spec: _HybridSpec, arrays, t):
     pose = None
     if spec.rigid:  # the head pose's correction (Hybrid.solve's Solution.pose)
         pose = rigid_pose((wx[k:k + 6] - wx[k + 6:])[None], center, scale, jnp)[0]
-    if spec.n_ids:  # Hybrid._residual at the used markers, then the smoothing fields
-        r = t - neutral - jnp.einsum("k,kmj->mj", wx, ext)
-        r = jnp.where(used[:, None] & jnp.isfinite(r), r, jnp.zeros((), r.dtype))
-        parts.append(one_minus_mix * r[ids].reshape(-1))
-        parts.append(one_minus_mix * wx[:k])
+    if spec.n_ids:  # the corrective layer, as Hybrid.solve assembles it
+        parts.append(layer(t[None], wx[None], neutral, ext, used, ids, one_minus_mix, k,
+                           jnp)[0])
     return jnp.concatenate(parts), res.status[0], jnp.ones((), bool), pose
 
 

@@ -126,6 +126,23 @@ def rigid_pose(coefficients, center, scale, xp=np):
     return xp.concatenate([omega, tau], axis=1)
 
 
+def residual(targets, wx, neutral, ext, use, xp=np):
+    """(T, M, 3) what the blend ``wx`` (T, K [+ 12]) of the extended bank ``ext`` leaves
+    unexplained at each marker (0 where missing or not in ``use``; ``xp``: numpy, or
+    jax.numpy inside a trace)."""
+    r = targets - neutral[None] - xp.einsum("tk,kmj->tmj", wx, ext)
+    return xp.where(use[None, :, None] & xp.isfinite(r), r, xp.zeros((), r.dtype))
+
+
+def layer(targets, wx, neutral, ext, use, ids, one_minus_mix, k, xp=np):
+    """(T, 3 L + K) the corrective layer's coefficients of :meth:`Hybrid.solve`: ``(1 - a)``
+    times the residual at the L used markers ``ids``, then ``(1 - a)`` times the K weights (the
+    smoothing fields); the live solver's per-frame program computes the same."""
+    r = residual(targets, wx, neutral, ext, use, xp)[:, ids]
+    return xp.concatenate([one_minus_mix * r.reshape(r.shape[0], -1),
+                           one_minus_mix * wx[:, :k]], axis=1)
+
+
 def mirror_pairs(names: Sequence[str]) -> list[tuple[int, int]]:
     """Example pairs that are mirror images by name (``x_L``/``x_R``, ``xLeft``/``xRight``)."""
     names = list(names)
@@ -285,12 +302,6 @@ class Hybrid(Solver):
                         devices=mesh, progress=progress)
         return np.asarray(res.weights), np.asarray(res.status, np.int32)
 
-    @staticmethod
-    def _residual(p: _Problem, targets, wx, use):
-        """Per marker what the blend leaves unexplained (0 where missing or unused)."""
-        r = targets - p.neutral[None] - np.einsum("tk,kmj->tmj", wx, p.ext)
-        return np.where(use[None, :, None] & np.isfinite(r), r, 0.0).astype(p.neutral.dtype)
-
     # -- the protocol ---------------------------------------------------------------------
 
     def fit(self, features: FeaturePoints, targets, positions) -> HybridState:
@@ -349,8 +360,8 @@ class Hybrid(Solver):
                     sel = ok[:, held]
                     pred = np.einsum("tk,kmj->tmj", wx, p.ext)
                     bs.append(pred[:, held][sel])
-                    rs.append(np.einsum("qm,tmj->tqj", card, self._residual(p, targets, wx,
-                                                                            use))[sel])
+                    left = residual(targets, wx, p.neutral, p.ext, use).astype(p.neutral.dtype)
+                    rs.append(np.einsum("qm,tmj->tqj", card, left)[sel])
                     seen = np.where(use[None, :, None], pred, 0.0)  # the blend's interpolant
                     ss.append(np.einsum("qm,tmj->tqj", card, seen)[sel] - pred[:, held][sel])
                     ys.append((targets[:, held] - p.neutral[None, held])[sel])
@@ -377,23 +388,18 @@ class Hybrid(Solver):
         wx, status = self._blend(p, t, used, state.ridge, state.symmetry, fixed=_CHUNK, mesh=mesh,
                                  progress=progress)
         ids = np.flatnonzero(used) if state.mix < 1 else np.zeros(0, np.int64)
-        n_field = 3 * len(ids)
-        n_smooth = k if len(ids) else 0
         # one (T, K + E) array: the weights and the corrective coefficients are views of it
-        coef = np.empty((t.shape[0], k + n_field + n_smooth), p.neutral.dtype)
+        n_layer = 3 * len(ids) + k if len(ids) else 0  # field per marker and axis, smoothing
+        coef = np.empty((t.shape[0], k + n_layer), p.neutral.dtype)
         coef[:, :k] = wx[:, :k]
         pose = None
         if self.rigid_fields:  # the rigid fields' coefficients are the head pose's correction
             pose = rigid_pose(np.asarray(wx[:, k:k + 6] - wx[:, k + 6:], np.float64),
                               np.asarray(state.rigid_center, np.float64),
                               float(state.rigid_scale)).astype(p.neutral.dtype)
-        c = k
-        for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of one block at a time
-            if len(ids):
-                r = self._residual(p, t[b], wx[b], used)[:, ids]
-                coef[b, c:c + n_field] = (1 - state.mix) * r.reshape(r.shape[0], -1)
-        if n_smooth:
-            np.multiply(1 - state.mix, wx[:, :k], out=coef[:, c + n_field:], casting="unsafe")
+        if len(ids):
+            for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of a block at a time
+                coef[b, k:] = layer(t[b], wx[b], p.neutral, p.ext, used, ids, 1 - state.mix, k)
         del wx
         valid = np.ones(t.shape[0], bool)
         return Solution(coef[:, :k], coef[:, k:], valid, status, pose)
