@@ -37,6 +37,16 @@ __all__ = ["reconstruct", "solve_targets"]
 MIN_MARKERS = 3
 
 
+def marker_fitness(solved, targets, xp=np):
+    """(T,) RMS distance of the solved surface to the targets over the markers present in both
+    (``xp``: numpy, or jax.numpy inside a trace: the live solver's per-frame program)."""
+    d = solved - targets
+    ok = finite_points(d) if xp is np else xp.isfinite(d).all(-1)
+    sq = xp.sum(xp.where(ok[..., None], d, xp.zeros((), d.dtype)) ** 2, -1)
+    n = xp.maximum(ok.sum(-1), 1)
+    return xp.sqrt(sq.sum(-1) / (n if xp is np else n.astype(d.dtype)))
+
+
 def solve_targets(calibration: Calibration, targets: Targets, rate: float, *, mesh=None,
                   progress=None) -> tuple[Animation, Animation | None]:
     """Solve a take's :class:`~facemocap_jax.targets.Targets` with a calibration (the solve
@@ -112,10 +122,7 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
     flat = fb.reshape(j, -1)
     for b in host_blocks(n):  # neutral + coefficients @ basis at the markers, and its RMS
         solved[b] = model[None] + (cv[b] @ flat).reshape(-1, *model.shape)
-        d = solved[b] - t[b]
-        ok = finite_points(d)
-        sq = np.where(ok, np.sum(np.nan_to_num(d) ** 2, -1), 0.0)
-        fitness[b] = np.sqrt(sq.sum(1) / np.maximum(ok.sum(1), 1))
+        fitness[b] = marker_fitness(solved[b], t[b])
     del cv
     fitness[~valid] = np.nan
     status = np.where(tvalid, np.where(enough, solver_status, int(Status.too_few_markers)),

@@ -194,15 +194,21 @@ def _to_databank(norm, al: Alignment, model, n_frames: int, cols) -> Targets:
     rot = np.asarray(al.rotation, np.float64)
     targets = np.empty((n_frames, len(cols), 3), model.dtype)
     for b in host_blocks(n_frames):
-        mo = np.where(have[None, :, None], motion[b][:, c], np.nan)
-        targets[b] = (model[None] + al.scale * np.einsum("ij,tmj->tmi", rot, mo)).astype(
-            model.dtype)
+        targets[b] = in_databank(motion[b], c, have, model, al.scale, rot).astype(model.dtype)
     return Targets(targets, np.asarray(norm.valid), np.asarray(norm.status, np.int32),
                    np.asarray(norm.residual), int(norm.implausible_samples),
                    head_rotation(norm.rotation, rot))
 
 
-def head_rotation(stabilizing, rotation) -> np.ndarray:
+def in_databank(motion, cols, have, model, scale, rotation, xp=np):
+    """``model + S R motion[:, cols]`` (T, M, 3): the feature points' targets in databank space
+    from the stabilized take's motion (T, N, 3); NaN where ``have`` is False (``xp``: numpy, or
+    jax.numpy inside a trace: the live solver's per-frame program)."""
+    mo = xp.where(have[None, :, None], motion[:, cols], xp.full((), xp.nan, motion.dtype))
+    return model[None] + scale * xp.einsum("ij,tmj->tmi", rotation, mo.astype(model.dtype))
+
+
+def head_rotation(stabilizing, rotation, xp=np) -> np.ndarray:
     """The head's rotation relative to the reference pose, in the databank's axes.
 
     ``normalize_markers`` stabilizes a frame by ``R[t] @ x + t[t]``, so a rigid head point at
@@ -217,13 +223,19 @@ def head_rotation(stabilizing, rotation) -> np.ndarray:
     rotation : (3, 3) float
         ``Alignment.rotation``.
 
+    xp : module
+        numpy (float64 arithmetic, float32 result) or jax.numpy inside a trace (the inputs'
+        dtype).
+
     Returns
     -------
     (T, 3, 3) float32
     """
-    r = np.asarray(stabilizing, np.float64)
-    a = np.asarray(rotation, np.float64)
-    return np.einsum("ij,tkj,lk->til", a, r, a).astype(np.float32)
+    if xp is np:
+        r, a = np.asarray(stabilizing, np.float64), np.asarray(rotation, np.float64)
+        return np.einsum("ij,tkj,lk->til", a, r, a).astype(np.float32)
+    a = rotation.astype(stabilizing.dtype)
+    return xp.einsum("ij,tkj,lk->til", a, stabilizing, a)
 
 
 def _take_columns(take: MarkerTake, al: Alignment) -> np.ndarray:

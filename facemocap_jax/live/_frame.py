@@ -33,10 +33,11 @@ import numpy as np
 
 from ..blending import lsq_blend
 from ..markers import _apply, _far, _normalize_kernel
-from ..pipeline import MIN_MARKERS
+from ..pipeline import MIN_MARKERS, marker_fitness
 from ..solvers import LSQ, Hybrid
 from ..solvers._base import feature_bank, pose_displacement, pose_rotation
 from ..solvers.hybrid import layer, rigid_pose
+from ..targets import head_rotation, in_databank
 from ..types import Status
 
 __all__: list[str] = []
@@ -155,9 +156,9 @@ def _targets(params: Params, x, frame, carry: Carry):
     # the kernel's implausible-sample gate, here too: a held pose moves the gated markers
     x = jnp.where(_far(x, params.center, params.limit)[:, None], jnp.full((), jnp.nan, x.dtype),
                   x)
-    y, rot, tr, ok, res, status = (a[0] for a in _normalize_kernel(
+    y, rot, tr, ok, res, status = (a[0] for a in _normalize_kernel(  # (gated above)
         jnp.int32(0), params.reference, params.rigid_idx, params.nose_idx, params.tol,
-        params.use_nose, params.center, params.limit, x[None])[:6])
+        params.use_nose, params.center, jnp.full((), jnp.inf, x.dtype), x[None])[:6])
     gap = (status == Status.too_few_rigid) | (status == Status.no_nose)
     hold = gap & carry.fitted & (frame - carry.frame <= params.longest)
     yh = _apply(carry.rotation, carry.translation, x)
@@ -177,13 +178,10 @@ def _targets(params: Params, x, frame, carry: Carry):
     new = Carry(jnp.where(fitted, rot, carry.rotation), jnp.where(fitted, tr, carry.translation),
                 jnp.where(fitted, frame, carry.frame).astype(jnp.int32), carry.fitted | fitted)
     valid = fitted | hold
-    motion = y - params.reference
-    mo = jnp.where(params.have[:, None], motion[params.columns], jnp.full((), jnp.nan, y.dtype))
     dt = params.model.dtype
-    targets = (params.model + params.scale * jnp.einsum("ij,mj->mi", params.rotation,
-                                                        mo.astype(dt))).astype(dt)
-    a = params.rotation
-    head = a @ rot.T.astype(dt) @ a.T  # targets.head_rotation
+    targets = in_databank((y - params.reference)[None], params.columns, params.have,
+                          params.model, params.scale, params.rotation, jnp)[0].astype(dt)
+    head = head_rotation(rot[None].astype(dt), params.rotation, jnp)[0]
     return targets, head, valid, status, res.astype(dt), new
 
 
@@ -210,11 +208,7 @@ def _finish(params: Params, targets, head, valid_n, status_n, res, coef, s_statu
     status = jnp.where(valid_n & enough & ~finite, jnp.int32(Status.non_finite), status)
     fb = params.feature_basis
     solved = params.model + (coef @ fb.reshape(fb.shape[0], -1)).reshape(params.model.shape)
-    d = solved - targets
-    ok = jnp.isfinite(d).all(-1)
-    sq = jnp.where(ok, jnp.sum(jnp.where(ok[:, None], d, jnp.zeros((), dt)) ** 2, -1),
-                   jnp.zeros((), dt))
-    fit = jnp.sqrt(jnp.sum(sq) / jnp.maximum(jnp.sum(ok.astype(jnp.int32)), 1).astype(dt))
+    fit = marker_fitness(solved[None], targets[None], jnp)[0]
     fit = jnp.where(valid, fit, jnp.full((), jnp.nan, dt))
     curves = jnp.clip(coef @ params.to_arkit.T.astype(dt), 0.0, 1.0)
     curves = jnp.where(valid, curves, jnp.zeros((), dt))
