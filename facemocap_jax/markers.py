@@ -413,8 +413,7 @@ def _frames_ok(pts: np.ndarray, collinear_tol: float) -> np.ndarray:
     c = np.einsum("tri,trj->tij", d, d)
     tr = np.trace(c, axis1=1, axis2=2)
     i2 = 0.5 * (tr * tr - np.sum(c * c, axis=(1, 2)))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        spread = np.where(tr > 0, i2 / np.where(tr > 0, tr * tr, 1.0), 0.0)
+    spread = i2 / np.where(tr > 0, tr * tr, 1.0)
     return (cnt >= 3) & (tr > 0) & (spread > collinear_tol)
 
 
