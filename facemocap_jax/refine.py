@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
+from ._memory import finite_points
 from ._topology import barycentric, closest_points
 from ._validate import check_positive
 from .features import MarkerMap, feature_points
@@ -149,11 +150,22 @@ def refine_loss(params, origin, e1, e2, corners, corner_deltas, motion, mask, st
         ``mean |D w - m|^2`` over present samples ``+ stiffness * mean |q - start|^2``.
     """
     design, q = _design(params, origin, e1, e2, corners, corner_deltas)
+    return (_mean_square(design, motion, mask, ridge)
+            + stiffness * jnp.mean(jnp.sum((q - start) ** 2, -1)))
+
+
+def _mean_square(design, motion, mask, ridge):
+    """The data term: mean squared residual of the ridge solve over the present samples."""
     w = _ridge_weights(design, motion, mask, ridge)
     r = jnp.einsum("mck,tk->tmc", design, w) - motion
     n = jnp.maximum(jnp.sum(mask).astype(r.dtype), 1.0)
-    data = jnp.sum(jnp.where(mask[..., None], r, 0.0) ** 2) / n
-    return data + stiffness * jnp.mean(jnp.sum((q - start) ** 2, -1))
+    return jnp.sum(jnp.where(mask[..., None], r, jnp.zeros((), r.dtype)) ** 2) / n
+
+
+def _objective(params, args):
+    """:func:`refine_loss` as optimistix calls it (one function: its compiled program is reused
+    by every round and every call)."""
+    return refine_loss(params, *args)
 
 
 def _frame(corners):
@@ -248,7 +260,7 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
         bad[np.asarray(exclude, np.int64)] = True
         allowed = ~bad[faces].any(1)
     motion = np.asarray(tg.targets, np.float64)[use] - np.asarray(fp.neutral, np.float64)[None]
-    mask = np.isfinite(motion).all(-1)
+    mask = finite_points(motion)
     motion = np.where(mask[..., None], motion, 0.0)
     ids = np.asarray(marker_map.vertices, np.int64)
     bw = np.asarray(marker_map.weights, np.float64)
@@ -266,11 +278,10 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
         return tuple(jnp.asarray(x, dt) for x in (points, e1, e2, corners,
                                                   deltas[:, ids])) + data
 
-    fn = lambda y, a: refine_loss(y, *a)  # noqa: E731
     args = round_args(points, ids)
     history = [_residual(args)]
     for _ in range(int(rounds)):
-        sol = optx.minimise(fn, solver, jnp.zeros((len(ids), 2), dt), args=args,
+        sol = optx.minimise(_objective, solver, jnp.zeros((len(ids), 2), dt), args=args,
                             max_steps=int(max_steps), throw=False)
         _, q = _design(sol.value, *args[:5])
         ids, bw, points = _snap(np.asarray(q, np.float64), neutral, faces, allowed)
@@ -282,13 +293,14 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
                       use)
 
 
-def _residual(args) -> float:
-    """RMS of the ridge solve's residual at the points (the data term, no prior)."""
+@jax.jit
+def _rms(args):
     points, e1, e2, corners, corner_deltas, motion, mask, _, ridge, _ = args
     design, _ = _design(jnp.zeros((points.shape[0], 2), points.dtype), points, e1, e2,
                         corners, corner_deltas)
-    w = _ridge_weights(design, motion, mask, ridge)
-    r = jnp.einsum("mck,tk->tmc", design, w) - motion
-    n = jnp.maximum(jnp.sum(mask).astype(r.dtype), 1.0)
-    sq = jnp.sum(jnp.where(mask[..., None], r, 0.0) ** 2) / n
-    return float(jnp.sqrt(sq))
+    return jnp.sqrt(_mean_square(design, motion, mask, ridge))
+
+
+def _residual(args) -> float:
+    """RMS of the ridge solve's residual at the points (the data term, no prior)."""
+    return float(_rms(args))
