@@ -47,7 +47,7 @@ from ._validate import check_positive
 __all__ = ["NAMES", "API_NAMES", "LIVELINK_NAMES", "LIVELINK_CSV_ORDER", "LIVELINK_UDP_ORDER",
            "LIVELINK_POSE", "LIVELINK_CSV_COLUMNS", "ICT_SPLIT", "MIN_CURVES", "Curves",
            "ArkitMap", "arkit_name", "livelink_name", "arkit_map", "find_arkit_map",
-           "to_arkit", "head_matrix", "head_angles", "check_curves"]
+           "to_arkit", "head_matrix", "head_angles", "check_curves", "curve_columns"]
 
 #: The 52 ARKit curves in Apple's ``ARFaceAnchor.BlendShapeLocation`` order (= Live Link Face's
 #: UDP order), in ARKit's underscore spelling (Face Cap, ICT-FaceKit).
@@ -182,6 +182,21 @@ class Curves(NamedTuple):
     values: np.ndarray
     rate: float
     timecodes: tuple[str, ...] | None = None
+
+
+def curve_columns(names, what: str = "curves.names") -> dict[int, int]:
+    """``{index in NAMES: column}`` for the columns of ``names`` that are ARKit curves in any
+    spelling (other names are skipped); two columns naming one curve are a ``ValueError``."""
+    out: dict[int, int] = {}
+    for j, n in enumerate(names):
+        c = _INDEX.get(_SPELLINGS.get(n)) if isinstance(n, str) else None
+        if c is None:
+            continue
+        if c in out:
+            raise ValueError(f"{what} holds the curve {NAMES[c]!r} twice: "
+                             f"{names[out[c]]!r} and {n!r}")
+        out[c] = j
+    return out
 
 
 def check_curves(curves, name: str = "curves") -> tuple[tuple[str, ...], np.ndarray, float]:

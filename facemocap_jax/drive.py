@@ -19,22 +19,6 @@ __all__ = ["animation_from_curves"]
 _HEAD = arkit.LIVELINK_POSE[:3]  # HeadYaw, HeadPitch, HeadRoll
 
 
-def _curve_columns(names: tuple[str, ...]) -> dict[int, int]:
-    """``{ARKit index (NAMES order): column of curves}`` for the columns that are ARKit curves
-    in any spelling; two columns naming one curve are an error."""
-    out: dict[int, int] = {}
-    for j, n in enumerate(names):
-        try:
-            c = arkit.NAMES.index(arkit.arkit_name(n))
-        except ValueError:
-            continue
-        if c in out:
-            raise ValueError(f"curves.names holds the curve {arkit.NAMES[c]!r} twice: "
-                             f"{names[out[c]]!r} and {n!r}")
-        out[c] = j
-    return out
-
-
 def animation_from_curves(databank: Databank, curves, *, mapping: Mapping | None = None
                           ) -> Animation:
     """An animation of a databank's shapes driven by ARKit curves.
@@ -75,7 +59,7 @@ def animation_from_curves(databank: Databank, curves, *, mapping: Mapping | None
                          f"{type(databank).__name__}")
     names, values, rate = arkit.check_curves(curves)
     m = arkit.arkit_map(databank.example_names, mapping)
-    cols = _curve_columns(names)
+    cols = arkit.curve_columns(names)
     used = [c for c in cols if m.from_arkit[:, c].any()]
     if not used:
         raise ValueError(f"curves.names holds none of the bank's mapped ARKit curves (got "

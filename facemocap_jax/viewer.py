@@ -280,15 +280,18 @@ def _checked_curves(curves: Any, n_frames: int) -> tuple[tuple[str, ...], np.nda
     NAMES order, after checking them (``ValueError`` naming what is wrong)."""
     from . import arkit
 
-    names = []
-    for name in curves.names:
-        try:
-            names.append(arkit.arkit_name(str(name)))
-        except ValueError:
-            raise ValueError(f"curves.names must be ARKit curve names (fm.arkit.NAMES, in any "
-                             f"of its spellings), got {name!r}") from None
-    missing = [x for x in arkit.NAMES if x not in names]
-    if missing or len(set(names)) != len(names):
+    names = tuple(str(n) for n in curves.names)
+    try:
+        cols = arkit.curve_columns(names)
+    except ValueError as err:
+        raise ValueError(f"curves.names must name each of the {len(arkit.NAMES)} ARKit curves "
+                         f"once: {err}") from None
+    other = [n for j, n in enumerate(names) if j not in cols.values()]
+    if other:
+        raise ValueError(f"curves.names must be ARKit curve names (fm.arkit.NAMES, in any "
+                         f"of its spellings), got {other[0]!r}")
+    missing = [x for c, x in enumerate(arkit.NAMES) if c not in cols]
+    if missing:
         raise ValueError(f"curves.names must name each of the {len(arkit.NAMES)} ARKit curves "
                          f"once; missing {missing}, given {len(names)} names")
     values = np.asarray(curves.values, dtype=np.float64)
@@ -299,7 +302,7 @@ def _checked_curves(curves: Any, n_frames: int) -> tuple[tuple[str, ...], np.nda
         raise ValueError("curves.values must be finite and in [0, 1] (what arkit.to_arkit "
                          f"gives), got values from {np.nanmin(values)} to {np.nanmax(values)}"
                          f"{' and NaN or infinity' if not np.isfinite(values).all() else ''}")
-    return tuple(arkit.NAMES), values[:, [names.index(x) for x in arkit.NAMES]]
+    return tuple(arkit.NAMES), values[:, [cols[c] for c in range(len(arkit.NAMES))]]
 
 
 def _curves_block(names: tuple[str, ...], values: np.ndarray) -> tuple[str, str]:
