@@ -102,9 +102,11 @@ def select_reference_frame(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARK
     return int(np.argmin(dist))
 
 
-def _similarity_residuals(x, y):
-    """RMS residual of the best similarity (rotation, scale, translation; Umeyama) from each
-    ``x[f]`` (F, n, 3) onto ``y`` (n, 3), in the units of ``y`` (numpy, float64)."""
+def similarity_fit(x, y):
+    """The best similarity (rotation, scale, translation; Umeyama, reflection-safe) from each
+    ``x[f]`` (F, n, 3) onto ``y`` (n, 3) (numpy, float64): ``(rotation (F, 3, 3), scale (F,),
+    rms (F,))`` with ``y - mean(y) ~ s R (x - mean(x))`` and the RMS residual in ``y``'s units.
+    The rotation is also the rigid (Kabsch) one: a uniform scale does not change it."""
     xc = x - x.mean(1, keepdims=True)
     yc = y - y.mean(0)
     n = x.shape[1]
@@ -117,7 +119,7 @@ def _similarity_residuals(x, y):
     s = np.sum(sig * d, axis=1) / np.maximum(var_x, 1e-300)
     rot = np.einsum("fij,fj,fjk->fik", u, d, vt)
     r = yc[None] - s[:, None, None] * np.einsum("fij,fnj->fni", rot, xc)
-    return np.sqrt(np.sum(r * r, axis=(1, 2)) / n)
+    return rot, s, np.sqrt(np.sum(r * r, axis=(1, 2)) / n)
 
 
 def select_neutral_frame(take: MarkerTake, neutral, names: Sequence[str], *,
@@ -234,7 +236,7 @@ def select_neutral_frame(take: MarkerTake, neutral, names: Sequence[str], *,
     else:
         raise ValueError("no valid frame holds 4 or more of the neutral's markers")
     score = np.full(len(cand), np.inf)
-    score[ok] = _similarity_residuals(x[ok][:, keep], neutral[rows][keep])
+    score[ok] = similarity_fit(x[ok][:, keep], neutral[rows][keep])[2]
     best = int(np.argmin(score))
     if rest is not None:
         r = int(np.searchsorted(cand, rest))

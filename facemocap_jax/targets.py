@@ -19,7 +19,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
@@ -28,11 +27,10 @@ from ._validate import check_positive, float_array
 from .features import FeaturePoints
 from .markers import (
     MAX_GAP_SECONDS,
-    fit_rigid,
     normalize_markers,
     scale_factor,
 )
-from .neutral import select_neutral_frame
+from .neutral import select_neutral_frame, similarity_fit
 from .types import MarkerTake
 
 __all__ = ["Alignment", "Targets", "align_take", "take_targets", "align_to_databank"]
@@ -111,8 +109,9 @@ class Targets(NamedTuple):
 def align_to_databank(mocap_neutral, model_neutral):
     """Rotation ``R`` that best maps the mocap neutral markers onto the model's (no scale).
 
-    :func:`~facemocap_jax.fit_rigid` (least-squares proper rotation about the centroids) on the
-    markers present in both (rows with NaN are ignored).
+    The least-squares proper rotation about the centroids (Kabsch, reflection-safe; on the host:
+    one 3 x 3 fit is not worth a compiled program) on the markers present in both (rows with NaN
+    are ignored).
 
     Parameters
     ----------
@@ -135,12 +134,13 @@ def align_to_databank(mocap_neutral, model_neutral):
     if ok.sum() < 3:
         raise ValueError(f"need at least 3 markers present in the neutral frame to align the take to "
                          f"the databank, got {int(ok.sum())}")
-    dt = jnp.result_type(float)  # float64 under x64, else float32
-    fit = fit_rigid(jnp.asarray(a[ok], dt), jnp.asarray(b[ok], dt))
-    if not bool(fit.valid):
-        raise ValueError("the neutral-frame markers present in both are collinear: cannot align "
-                         "the take to the databank (pass align=False)")
-    return np.asarray(fit.rotation, dtype=np.float64)
+    a, b = a[ok], b[ok]
+    for p in (a, b):  # fit_rigid's test: second to first principal extent above 1e-3
+        sv = np.linalg.svd(p - p.mean(0), compute_uv=False)
+        if not sv[1] > 1e-3 * sv[0]:
+            raise ValueError("the neutral-frame markers present in both are collinear: cannot "
+                             "align the take to the databank (pass align=False)")
+    return similarity_fit(a[None], b)[0][0]
 
 
 def performer_positions(mocap_neutral, model, scale, rotation) -> np.ndarray:

@@ -217,3 +217,20 @@ def test_ga_one_example_bank_says_two_are_needed(face, bank):
     t = np.asarray(bank.examples)[:1, np.asarray(bank.feature_idx)]
     with pytest.raises(ValueError, match="at least 2 examples"):
         fm.ga_blend(one, t, key=jax.random.key(0))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_align_to_databank_matches_scipy_kabsch(seed):
+    # The rotation onto the databank (host Kabsch, no compiled program) against scipy's
+    # align_vectors on the centred point sets, with a missing marker and a mirrored cloud
+    # (a best-fit reflection must never be returned).
+    rng = np.random.default_rng(seed)
+    model = rng.normal(size=(20, 3)) * [3.0, 2.0, 1.0]
+    rot = Rotation.random(random_state=seed)
+    mocap = rot.apply(model) * 0.7 + rng.normal(size=3) + rng.normal(scale=0.01, size=model.shape)
+    mocap[5] = np.nan
+    ok = np.isfinite(mocap).all(1)
+    ref, _ = Rotation.align_vectors(model[ok] - model[ok].mean(0), mocap[ok] - mocap[ok].mean(0))
+    got = fm.align_to_databank(mocap, model)
+    np.testing.assert_allclose(got, ref.as_matrix(), atol=1e-9)
+    assert np.linalg.det(fm.align_to_databank(mocap * [-1, 1, 1], model)) == pytest.approx(1.0)
