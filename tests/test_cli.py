@@ -276,16 +276,39 @@ _DEFAULT_SIGINT = "import signal\nsignal.signal(signal.SIGINT, signal.default_in
 def _cli(args, cwd, *, hook: str | None = None):
     """The CLI's main on ARGS in a fresh ``python`` in ``cwd``, importing this checkout's
     package, SIGINT reset to KeyboardInterrupt (with ``hook``: that code runs before main)."""
-    import os
-    from pathlib import Path
-
-    root = str(Path(fm.__file__).resolve().parent.parent)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    env = _child_env()
     code = (_DEFAULT_SIGINT + (hook or "") +
             "\nimport sys\nfrom facemocap_jax.cli import main\nsys.exit(main())")
     return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _child_env() -> dict:
+    import os
+    from pathlib import Path
+
+    root = str(Path(fm.__file__).resolve().parent.parent)
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+
+
+#: A child that runs the CLI's main on each argument list in turn: [(exit status, stderr)].
+_CASES_RUNNER = """
+import contextlib, io, json, sys
+from facemocap_jax.cli import main
+
+def run(cases):
+    out = []
+    for args in cases:
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            try:
+                code = main(args)
+            except SystemExit as e:
+                code = e.code
+        out.append((code, err.getvalue()))
+    return out
+"""
 
 
 def _refusing_folder(tmp_path):
@@ -341,14 +364,19 @@ def test_bad_input_in_subprocesses_is_one_line_exit_2(tmp_path, take_csv):
     if ro is not None:
         cases["a read-only output folder"] = (["convert", take, f"{ro}/x.c3d"],
                                               f"cannot write '{ro}/x.c3d'")
-    procs = {name: _cli(args, tmp_path) for name, (args, _) in cases.items()}
-    for name, proc in procs.items():
-        out, err = proc.communicate(timeout=300)
+    # One fresh process runs every case through the real main, one after the other (a process
+    # each would pay the import 13 times): its exit status and stderr per case.
+    runner = (_CASES_RUNNER + f"\nprint(json.dumps(run({json.dumps([a for a, _ in cases.values()])})))")
+    proc = subprocess.run([sys.executable, "-c", runner], cwd=tmp_path, env=_child_env(),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    for (name, (_, expected)), (code, err) in zip(cases.items(), results, strict=True):
         lines = err.strip().splitlines()
-        assert proc.returncode == 2, (name, proc.returncode, err)
+        assert code == 2, (name, code, err)
         assert len(lines) == 1 and lines[0].startswith("facemocap ") and "error: " in lines[0], \
             (name, err)
-        assert cases[name][1] in lines[0], (name, err)
+        assert expected in lines[0], (name, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty_rate.npz", "folder", "ro"]
     assert list(folder.iterdir()) == []
 
