@@ -39,6 +39,10 @@ from .calibration import Calibration as Calibration
 from .calibration import calibrate as calibrate
 from .calibration import load_calibration as load_calibration
 from .calibration import save_calibration as save_calibration
+
+# corrective
+from .corrective import Corrective as Corrective
+from .corrective import learn_corrective as learn_corrective
 from .databank import PAPER25_RECIPES as PAPER25_RECIPES
 from .databank import databank_from_ict as databank_from_ict
 from .databank import databank_from_meshes as databank_from_meshes
@@ -216,7 +220,7 @@ __all__ = [
     "load_calibration", "Alignment", "Targets", "CORRECTIVE", "solve_targets", "align_take",
     "take_targets",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
-    "RefinedMap", "refine_marker_map",
+    "RefinedMap", "refine_marker_map", "Corrective", "learn_corrective",
     "arkit", "Curves", "ArkitMap", "arkit_map", "to_arkit", "load_livelink", "save_livelink",
     "animation_from_curves",
     "live", "LiveSolver", "LiveFrame", "LiveBatch", "OneEuro",
