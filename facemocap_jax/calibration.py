@@ -24,6 +24,7 @@ import numpy as np
 from . import mpeg4
 from ._files import _atomic_target, _write_path
 from ._validate import check_surface
+from .corrective import PERFORMER_PREFIX, check_corrective, learn_corrective
 from .features import FeaturePoints, MarkerMap, eyelid_vertices, feature_points
 from .io._common import read_npz
 from .markers import MAX_GAP_SECONDS
@@ -88,6 +89,12 @@ class Calibration(NamedTuple):
         """K, the databank shapes (the first K basis elements)."""
         return len(self.features.example_names)
 
+    @property
+    def n_performer(self) -> int:
+        """Shapes of a per-performer corrective (``calibrate(corrective=r)``: ``2 r``) among
+        the K databank shapes."""
+        return sum(n.startswith(PERFORMER_PREFIX) for n in self.features.example_names)
+
     def describe(self) -> str:
         """A few lines: markers in order, solver and settings, scale, reference, bank."""
         al = self.alignment
@@ -106,7 +113,9 @@ class Calibration(NamedTuple):
             f"  databank: {self.neutral.shape[0]} vertices, {self.faces.shape[0]} faces, "
             f"{self.n_shapes} shapes ({', '.join(self.features.example_names[:6])}"
             f"{', ...' if self.n_shapes > 6 else ''}), "
-            f"{len(self.basis_names) - self.n_shapes} corrective elements",
+            f"{len(self.basis_names) - self.n_shapes} corrective elements"
+            + (f"; {self.n_performer} of the shapes are a per-performer corrective "
+               f"({PERFORMER_PREFIX}...)" if self.n_performer else ""),
             f"  feature points: {len(self.features.names)}",
             "  performer: " + ("none" if self.performer is None else
                                f"{self.performer.n_vertices} vertices (cloned basis)"),
@@ -192,7 +201,8 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
               nose: str | None = None, reference_frame: int | str = "auto",
               scale_pairs=None, scale: float | None = None, align: bool = True,
               performer_neutral: Mesh | None = None, max_gap: float = MAX_GAP_SECONDS,
-              refine: str | None = None, progress=None) -> Calibration:
+              refine: str | None = None, corrective: int | None = None,
+              progress=None) -> Calibration:
     """Calibrate a performer on one take (typically a range-of-motion take).
 
     Parameters
@@ -238,15 +248,28 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
         (0.01) instead of one cross-validated on the take the points were fitted to (which picks
         too small a one). Worth it on a range-of-motion take; docs/evaluation.md measures it
         on takes it was not refined on.
+    corrective : int, optional
+        ``r``: first learn a rank-``r`` per-performer correction of the bank from this take
+        (:func:`~facemocap_jax.learn_corrective`, with the refined map when ``refine`` is
+        given) and calibrate on the augmented bank (``K + 2 r`` shapes, named
+        ``performer:pc<i>+`` / ``-``; not ARKit curves). Default None: the bank as given.
+        docs/evaluation.md measures it on takes it was not learned on.
     progress : object with ``update(n)``, optional
 
     Returns
     -------
     Calibration
     """
+    if refine is not None and refine != "markers":
+        raise ValueError(f"refine must be None or 'markers', got {refine!r}")
+    if corrective is not None:
+        if isinstance(corrective, bool) or not isinstance(corrective, (int, np.integer)) \
+                or corrective < 1:
+            raise ValueError(f"corrective must be None or an int >= 1 (the rank), got "
+                             f"{corrective!r}")
+        _check_inputs(take, databank, marker_map, performer_neutral)
+        check_corrective(take, databank, marker_map, int(corrective), name="corrective")
     if refine is not None:
-        if refine != "markers":
-            raise ValueError(f"refine must be None or 'markers', got {refine!r}")
         _check_inputs(take, databank, marker_map, performer_neutral)
         marker_map = _refined_map(take, databank, marker_map, rigid=rigid, nose=nose,
                                   reference_frame=reference_frame, scale_pairs=scale_pairs,
@@ -257,6 +280,11 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
             # choose too small a ridge (docs/evaluation.md): keep the refinement's own
             solver = eqx.tree_at(lambda h: h.ridge, solver, REFINE_RIDGE,
                                  is_leaf=lambda x: x is None)
+    if corrective is not None:
+        databank = learn_corrective(take, databank, rank=int(corrective), marker_map=marker_map,
+                                    rigid=rigid, nose=nose, reference_frame=reference_frame,
+                                    scale_pairs=scale_pairs, scale=scale, align=align,
+                                    max_gap=max_gap).databank
     return _calibrate(take, databank, rigid=rigid, marker_map=marker_map, solver=solver,
                       nose=nose, reference_frame=reference_frame, scale=scale,
                       scale_pairs=scale_pairs, align=align, performer_neutral=performer_neutral,

@@ -9,7 +9,8 @@
     facemocap calibrate TAKE [--databank synthetic|ict:PATH[#paper25|#shapes53]]
         [--marker-map animface] [--rename animface] [--rigid A B C] [--nose N]
         [--solver hybrid|lsq|ga] [--constraint C] [--seed S] [--reference auto|K]
-        [--scale-pairs animface|mpeg4] [--performer MESH] [--refine markers] -o cal.npz
+        [--scale-pairs animface|mpeg4] [--performer MESH] [--refine markers]
+        [--corrective R] -o cal.npz
     facemocap reconstruct TAKE... --calibration cal.npz -o anim.glb|FOLDER [--shapes-only] [...]
     facemocap reconstruct TAKE... [--databank SPEC] [the calibrate options] -o anim.glb|FOLDER
         [--shapes-only] [--format F|livelink] [--report r.json] [--report-png r.png]
@@ -329,7 +330,7 @@ def _cmd_calibrate(args) -> int:
     opts = _take_options(args)
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
     t0 = time.perf_counter()
-    cal = calibrate(take, bank, refine=args.refine, **opts)
+    cal = calibrate(take, bank, refine=args.refine, corrective=args.corrective, **opts)
     save_calibration(cal, args.out)
     print(f"{args.take}: {take.n_frames} frames x {take.n_markers} markers calibrated in "
           f"{time.perf_counter() - t0:.1f} s")
@@ -613,6 +614,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="markers: move each marker's point on the databank face so the bank "
                    "explains this take's motion best (fm.refine_marker_map; for a range of "
                    "motion take)")
+    k.add_argument("--corrective", type=int, default=None,
+                   metavar="R", help="learn a rank-R per-performer correction of the bank from "
+                   "this take (fm.learn_corrective; 2 R shapes performer:pc<i>+/-, after "
+                   "--refine) and calibrate on the augmented bank")
     k.set_defaults(func=_cmd_calibrate)
 
     r = sub.add_parser("reconstruct", help="dense animation from takes")
