@@ -22,6 +22,7 @@ the databank's frame, head motion removed), both after the neutral second; the d
 full reconstruction (shapes + corrective layer) and of the shape weights alone.
 
     python benchmarks/roundtrip_livelink.py [--placement real|map] [--noise-mm 0.3] [--frames N]
+        [--split [--corrective R]]
 """
 
 from __future__ import annotations
@@ -147,6 +148,9 @@ def run(argv=None) -> dict:
     ap.add_argument("--split", action="store_true",
                     help="calibrate on the first half (facemocap calibrate, with and without "
                     "--refine markers), reconstruct the second half with the calibration")
+    ap.add_argument("--corrective", type=int, default=None, metavar="R",
+                    help="with --split: also calibrate with --corrective R (a rank-R "
+                    "per-performer corrective of the bank), without and with --refine markers")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     data = _data()
@@ -174,14 +178,19 @@ def run(argv=None) -> dict:
         for solver in args.solvers.split(","):
             flags = ["--solver", "lsq", "--constraint", "box"] if solver == "lsq" else [
                 "--solver", solver]
-            runs = [("", None)] if not args.split else [("", None), (" refined", "markers")]
-            for label, refine in runs:
+            runs = [("", None, None)] if not args.split else [("", None, None),
+                                                              (" refined", "markers", None)]
+            if args.split and args.corrective:
+                r = args.corrective
+                runs += [(f" corrective {r}", None, r), (f" refined, corrective {r}", "markers", r)]
+            for label, refine, corr in runs:
                 name = solver + label
                 csv, npz = tmp / f"{name}.csv", tmp / f"{name}.npz"
                 if args.split:
                     cal = tmp / f"{name}.cal.npz"
                     _cli("calibrate", first, "--databank", spec, "--marker-map", "animface",
-                         *flags, *(["--refine", refine] if refine else []), "-o", cal)
+                         *flags, *(["--refine", refine] if refine else []),
+                         *(["--corrective", corr] if corr else []), "-o", cal)
                     src, skip, a, w = ["--calibration", cal], 0, ark[half:], weights[half:]
                     c3d = second
                 else:
