@@ -574,3 +574,44 @@ def test_batched_frame_check_equals_the_per_frame_one(seed, r):
     want = np.array([_frame_ok_reference(p, 1e-6) for p in pts])
     np.testing.assert_array_equal(got, want)
     assert [bool(_numpy_frame_ok(p, 1e-6)[0]) for p in pts] == want.tolist()
+
+
+def _gate_reference(x):
+    """The implausible-sample gate's statistics as first written: np.median and np.percentile
+    over the float64 sampled points (the reference of the faster markers._gate)."""
+    from facemocap_jax._memory import finite_points, point_distances
+
+    step = max(1, -(-x.shape[0] // mk._ROBUST_FRAMES))
+    xs = x[::step]
+    oks = finite_points(xs)
+    if not oks.any():
+        xs, oks = x, finite_points(x)
+        if not oks.any():
+            return None
+    pts = xs[oks].astype(np.float64)
+    c = np.median(pts, axis=0)
+    extent = float(np.percentile(point_distances(pts[None], c)[0], 90))
+    return c, mk.IMPLAUSIBLE_EXTENT * extent + 1.0
+
+
+@given(seed=st.integers(0, 10_000), frames=st.integers(1, 5000), markers=st.integers(1, 12),
+       f64=st.booleans(), kind=st.sampled_from(["plain", "gaps", "far", "ties", "sparse"]))
+@settings(max_examples=40, deadline=None)
+def test_gate_statistics_equal_median_and_percentile(seed, frames, markers, f64, kind):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(frames, markers, 3)) * 10.0 ** rng.uniform(-3, 3)
+    if kind == "ties":
+        x = np.round(x)
+    if kind in ("gaps", "far", "sparse"):
+        x[rng.random((frames, markers)) < (0.995 if kind == "sparse" else 0.3)] = np.nan
+    if kind == "far":
+        x[rng.random((frames, markers)) < 0.01] = 1e30
+        x[rng.random((frames, markers)) < 0.01, 1] = np.inf
+    x = x.astype(np.float64 if f64 else np.float32)
+    want, got = _gate_reference(x), mk._gate(x)
+    if want is None:
+        assert got is None
+        return
+    np.testing.assert_array_equal(got[0], want[0])  # bit-identical: same flagged samples
+    assert got[1] == want[1]
+    np.testing.assert_array_equal(mk.implausible_samples(x), mk._host_far(x, *want))
