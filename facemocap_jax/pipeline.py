@@ -27,7 +27,7 @@ from ._memory import device_array, finite_points, host_blocks, release_memory
 from .calibration import Calibration, _calibrate
 from .features import MarkerMap
 from .markers import MAX_GAP_SECONDS
-from .solvers import Solver, coefficients, pose_displacement, pose_rotation
+from .solvers import Solver, coefficients, pose_remove, pose_rotation
 from .targets import Targets, take_targets
 from .types import Animation, Databank, MarkerTake, Mesh, Reconstruction, Status
 
@@ -106,8 +106,8 @@ def _solve(cal: Calibration, box: list, rate: float, *, mesh=None, progress=None
         pose = np.where(valid[:, None], pose, 0).astype(dt)
         if not owned:
             t = np.array(t)
-        for b in host_blocks(n):
-            t[b] -= pose_displacement(pose[b], model).astype(dt)
+        for b in host_blocks(n):  # the exact inverse of the solver's rigid motion
+            t[b] = pose_remove(pose[b], t[b]).astype(dt)
         if head is not None:
             head = (np.asarray(head, np.float64) @ pose_rotation(pose.astype(np.float64))
                     ).astype(np.asarray(head).dtype)

@@ -11,7 +11,7 @@ import pytest
 
 import facemocap_jax as fm
 from facemocap_jax import datasets
-from facemocap_jax.solvers import pose_displacement, pose_rotation
+from facemocap_jax.solvers import pose_apply, pose_displacement, pose_rotation
 from facemocap_jax.solvers.hybrid import deal_folds, mirror_pairs
 
 
@@ -67,12 +67,14 @@ def test_hybrid_is_linear_and_mixes(bank, exact):
     coef = fit.coefficients()
     face = np.asarray(fp.neutral)[None] + np.einsum("tj,jmk->tmk", coef, basis)
     k = bank.n_examples
-    move = pose_displacement(fit.solution.pose, np.asarray(fp.neutral))
+    pose = fit.solution.pose  # the exact rigid motion x -> R x + tau
     blend = np.asarray(fp.neutral)[None] + np.einsum("tk,kmj->tmj", fit.weights,
                                                      np.asarray(fp.deltas))
     # posed, the surface at the markers is the published mix of the posed blend and the capture
-    np.testing.assert_allclose(face + move, 0.4 * (blend + move) + 0.6 * noisy, atol=3e-4)
-    np.testing.assert_allclose(fit.surface(fp.deltas, fp.neutral), face + move, atol=1e-6)
+    np.testing.assert_allclose(pose_apply(pose, face), 0.4 * pose_apply(pose, blend) + 0.6 * noisy,
+                               atol=3e-4)
+    np.testing.assert_allclose(fit.surface(fp.deltas, fp.neutral), pose_apply(pose, face),
+                               atol=1e-6)
     np.testing.assert_allclose(fit.surface(fp.deltas, fp.neutral, posed=False), face, atol=1e-6)
     m = fp.neutral.shape[0]
     assert names[0].startswith("corrective:field_")

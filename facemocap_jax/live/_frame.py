@@ -35,7 +35,7 @@ from ..blending import lsq_blend
 from ..markers import _apply, _far, _normalize_kernel
 from ..pipeline import MIN_MARKERS, marker_fitness
 from ..solvers import LSQ, Hybrid
-from ..solvers._base import feature_bank, pose_displacement, pose_rotation
+from ..solvers._base import feature_bank, pose_remove, pose_rotation
 from ..solvers.hybrid import layer, rigid_pose
 from ..targets import head_rotation, in_databank
 from ..types import Status
@@ -87,6 +87,10 @@ class _HybridSpec(NamedTuple):  # static (hashable)
 def _hybrid_arrays(solver: Hybrid, state, features):
     """The bank of ``Hybrid._blend`` (extended bank, pseudo rows of the symmetry penalty) and
     what ``Hybrid.solve`` assembles the coefficients from."""
+    if solver.pose != "fields":
+        raise ValueError(f"the live per-frame program solves Hybrid(pose='fields') only: the "
+                         f"calibration's solver has pose={solver.pose!r} (the Levenberg-Marquardt "
+                         f"pose refinement runs offline, in reconstruct)")
     p = solver._problem(state, features)
     dt = p.neutral.dtype
     used = np.asarray(state.used)
@@ -115,11 +119,13 @@ def _hybrid_solve(spec: _HybridSpec, arrays, t):
     k = spec.k
     parts = [wx[:k]]
     pose = None
+    back = t  # the targets with the pose taken out (what the layer reads)
     if spec.rigid:  # the head pose's correction (Hybrid.solve's Solution.pose)
         pose = rigid_pose((wx[k:k + 6] - wx[k + 6:])[None], center, scale, jnp)[0]
+        back = pose_remove(pose[None], t, jnp)[0]
     if spec.n_ids:  # the corrective layer, as Hybrid.solve assembles it
-        parts.append(layer(t[None], wx[None], neutral, ext, used, ids, one_minus_mix, k,
-                           jnp)[0])
+        parts.append(layer(back[None], wx[None, :k], neutral, ext[:k], used, ids,
+                           one_minus_mix, k, jnp)[0])
     return jnp.concatenate(parts), res.status[0], jnp.ones((), bool), pose
 
 
@@ -190,7 +196,7 @@ def posed(params: Params, targets, head, pose):
     targets, into the head's rotation (``xp`` follows the inputs: traced or host)."""
     xp = jnp if isinstance(targets, jax.Array) else np
     p = pose[None].astype(targets.dtype)
-    targets = targets - pose_displacement(p, xp.asarray(params.model), xp)[0]
+    targets = pose_remove(p, targets, xp)[0]
     return targets, (head @ pose_rotation(p, xp)[0]).astype(head.dtype)
 
 

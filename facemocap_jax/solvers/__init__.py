@@ -25,7 +25,9 @@ from ._base import Solver as Solver
 from ._base import coefficients as coefficients
 from ._base import feature_bank as feature_bank
 from ._base import masked_targets as masked_targets
+from ._base import pose_apply as pose_apply
 from ._base import pose_displacement as pose_displacement
+from ._base import pose_remove as pose_remove
 from ._base import pose_rotation as pose_rotation
 from .ga import GA as GA
 from .hybrid import RIDGE_GRID as RIDGE_GRID
@@ -125,8 +127,7 @@ class MarkerFit(NamedTuple):
         c = self.coefficients()
         out = np.asarray(points)[None] + np.einsum("tj,jqk->tqk", c, b)
         if posed and self.solution.pose is not None:
-            out = out + pose_displacement(self.solution.pose, np.asarray(points)).astype(
-                out.dtype)
+            out = pose_apply(self.solution.pose, out).astype(out.dtype)
         return out
 
 

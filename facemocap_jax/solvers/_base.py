@@ -46,7 +46,8 @@ from .._memory import finite_points, host_blocks
 from ..features import FeaturePoints
 from ..types import Databank
 
-__all__ = ["Solver", "Solution", "NoState", "feature_bank", "masked_targets"]
+__all__ = ["Solver", "Solution", "NoState", "feature_bank", "masked_targets", "pose_apply",
+           "pose_remove", "pose_displacement", "pose_rotation"]
 
 
 class Solution(NamedTuple):
@@ -70,9 +71,13 @@ class Solution(NamedTuple):
         The small rigid head motion the stabilization left in the targets (forehead and
         nose-bridge markers slide with the brows), fitted with the weights: a rotation vector
         ``omega`` (radians) and a translation ``tau`` (databank units) in the databank's axes,
-        moving a point ``x`` by ``cross(omega, x) + tau`` (:func:`pose_displacement`). Not part
-        of the face: the pipeline adds it to the head's rotation (``Animation.head_rotation``)
-        and takes it out of the markers. None: the solver fits none.
+        the exact rigid motion ``x -> R(omega) x + tau`` (``R`` = Rodrigues' rotation,
+        :func:`pose_apply`; the targets are ``pose(face)``). ``Hybrid(pose="fields")`` fits it
+        linearised (its six rigid fields, rotations about ``rigid_center``: the pose is the
+        rigid motion whose linearisation they are), ``Hybrid(pose="lm")`` exactly. Not part of
+        the face: the pipeline takes it out of the markers (:func:`pose_remove`, the exact
+        inverse) and composes its rotation into the head's (``Animation.head_rotation``). None:
+        the solver fits none.
     """
 
     weights: np.ndarray
@@ -82,31 +87,50 @@ class Solution(NamedTuple):
     pose: np.ndarray | None = None
 
 
-def pose_displacement(pose, points, xp=np):
-    """``cross(omega, x) + tau`` per frame: (T, Q, 3) from ``pose`` (T, 6) and ``points``
-    (Q, 3) (``xp``: numpy, or jax.numpy inside a trace)."""
-    w, tau = pose[:, None, :3], pose[:, None, 3:]
-    x = points[None]
-    cross = xp.stack([w[..., 1] * x[..., 2] - w[..., 2] * x[..., 1],
-                      w[..., 2] * x[..., 0] - w[..., 0] * x[..., 2],
-                      w[..., 0] * x[..., 1] - w[..., 1] * x[..., 0]], axis=-1)
-    return cross + tau
-
-
 def pose_rotation(pose, xp=np):
-    """(T, 3, 3) the rotations ``exp([omega]x)`` of ``pose`` (T, 6) (Rodrigues' formula)."""
+    """(T, 3, 3) the rotations ``exp([omega]x)`` of ``pose`` (T, 6) (Rodrigues' formula, written
+    with ``1 - cos = 2 sin^2(theta / 2)`` for float32 accuracy at small angles, and
+    differentiable at ``omega = 0``: ``jax.jacfwd`` of it is finite there)."""
     w = pose[:, :3]
-    theta = xp.sqrt(xp.sum(w * w, axis=-1))[:, None, None]
+    theta2 = xp.sum(w * w, axis=-1)[:, None, None]
     zero = xp.zeros_like(w[:, 0])
     k = xp.stack([xp.stack([zero, -w[:, 2], w[:, 1]], -1),
                   xp.stack([w[:, 2], zero, -w[:, 0]], -1),
                   xp.stack([-w[:, 1], w[:, 0], zero], -1)], axis=-2)
-    small = theta < 1e-8
-    safe = xp.where(small, xp.ones_like(theta), theta)
-    a = xp.where(small, 1 - theta ** 2 / 6, xp.sin(safe) / safe)
-    b = xp.where(small, 0.5 - theta ** 2 / 24, (1 - xp.cos(safe)) / safe ** 2)
+    small = theta2 < 1e-12
+    theta = xp.sqrt(xp.where(small, xp.ones_like(theta2), theta2))  # no sqrt'(0) in a gradient
+    half = xp.sin(theta / 2) / theta
+    a = xp.where(small, 1 - theta2 / 6, xp.sin(theta) / theta)
+    b = xp.where(small, 0.5 - theta2 / 24, 2 * half * half)
     eye = xp.eye(3, dtype=w.dtype)[None]
     return eye + a * k + b * (k @ k)
+
+
+def _frames(points, n, xp):
+    """``points`` (Q, 3) or (T, Q, 3) as (T, Q, 3) (a broadcast view)."""
+    return xp.broadcast_to(points, (n,) + tuple(points.shape[-2:]))
+
+
+def pose_apply(pose, points, xp=np):
+    """(T, Q, 3) ``R(omega) x + tau``: the rigid motion of :class:`Solution` ``pose`` (T, 6)
+    applied to ``points`` (Q, 3) or (T, Q, 3) (``xp``: numpy, or jax.numpy inside a trace)."""
+    r = pose_rotation(pose, xp)
+    x = _frames(points, pose.shape[0], xp)
+    return xp.einsum("tij,tqj->tqi", r, x) + pose[:, None, 3:]
+
+
+def pose_remove(pose, points, xp=np):
+    """(T, Q, 3) ``R(omega)^T (y - tau)``: the inverse of :func:`pose_apply` (the targets with
+    the pose taken out; NaN points stay NaN, the others stay finite)."""
+    r = pose_rotation(pose, xp)
+    y = _frames(points, pose.shape[0], xp) - pose[:, None, 3:]
+    return xp.einsum("tji,tqj->tqi", r, y)
+
+
+def pose_displacement(pose, points, xp=np):
+    """(T, Q, 3) ``R(omega) x + tau - x``: how far the pose moves ``points`` (Q, 3) or
+    (T, Q, 3) (:func:`pose_apply` minus the points)."""
+    return pose_apply(pose, points, xp) - _frames(points, pose.shape[0], xp)
 
 
 class NoState(NamedTuple):

@@ -41,12 +41,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._memory import finite_points, host_blocks
+from .._status import Status
 from .._validate import check_option, check_positive
 from ..blending import lsq_blend
 from ..features import FeaturePoints
 from ..rbf import _solve as _rbf_solve
 from ..rbf import rbf_apply, rbf_deform
-from ._base import Solution, Solver, feature_bank, masked_targets, pose_displacement
+from ._base import Solution, Solver, feature_bank, masked_targets, pose_remove, pose_rotation
+from ._posefit import refine_pose
 
 __all__ = ["Hybrid", "HybridState", "RIDGE_GRID", "SYMMETRY_GRID", "deal_folds"]
 
@@ -61,6 +63,11 @@ SYMMETRY_GRID: tuple[float, ...] = (0.0, 0.25)
 #: Frames per chunk of the blend solves, in the cross-validation (its 96 frames padded to one
 #: chunk) and in the solve of a take: one compiled program for both (issue 22).
 _CHUNK = 128
+
+#: Rounds of ``pose="lm"``: Levenberg-Marquardt over the pose and the weights (a weight clipped
+#: at its bound holds still), then the exact bounded weights for that pose (the next round
+#: starts from their active set).
+POSE_ROUNDS = 3
 
 _ROT = 0.1  # rad: unit of the rigid rotation fields; the translation unit is 0.1 x RMS radius
 
@@ -115,14 +122,16 @@ def rigid_fields(points: np.ndarray, center, scale) -> np.ndarray:
 
 
 def rigid_pose(coefficients, center, scale, xp=np):
-    """(T, 6) :class:`~facemocap_jax.Solution` poses ``(omega, tau)`` of the rigid fields'
-    coefficients (T, 6): the fields move ``x`` by ``scale c_t + cross(0.1 c_r, x - center)`` =
-    ``cross(omega, x) + tau`` with ``omega = 0.1 c_r``, ``tau = scale c_t - cross(omega,
-    center)`` (``xp``: numpy, or jax.numpy inside a trace)."""
+    """(T, 6) :class:`~facemocap_jax.Solution` poses ``(omega, tau)`` (the exact rigid motion
+    ``x -> R(omega) x + tau``) of the rigid fields' coefficients (T, 6): the rotation by
+    ``omega = 0.1 c_r`` about ``center`` and the translation ``scale c_t``, ``x -> R (x -
+    center) + center + scale c_t``, so ``tau = center - R center + scale c_t``; the fields are
+    its linearisation, ``cross(omega, x - center) + scale c_t`` (``xp``: numpy, or jax.numpy
+    inside a trace)."""
     c = coefficients
     omega = _ROT * c[:, 3:]
-    tau = scale * c[:, :3] - pose_displacement(xp.concatenate([omega, 0 * omega], axis=1),
-                                               center[None], xp)[:, 0]
+    r = pose_rotation(xp.concatenate([omega, 0 * omega], axis=1), xp)
+    tau = center[None] - xp.einsum("tij,j->ti", r, center) + scale * c[:, :3]
     return xp.concatenate([omega, tau], axis=1)
 
 
@@ -238,6 +247,13 @@ class Hybrid(Solver):
     rigid_fields : bool
         Fit the six rigid fields with the blend (the solution's ``pose``: the head pose's
         correction, not part of the face).
+    pose : {"fields", "lm"}
+        How the pose is fitted: ``"fields"``, the linear solve's rigid fields (linearised
+        rotations about ``rigid_center``), taken as the rigid motion they linearise;
+        ``"lm"``, then each frame's exact rigid motion refined jointly with the weights by
+        Levenberg-Marquardt on the same objective (ridge and symmetry rows included), and the
+        weights solved exactly (bounded) for the refined pose (``solvers/_posefit.py``). Needs
+        ``rigid_fields=True``. The cross-validation of :meth:`fit` uses the fields either way.
     cv_folds : int
         Marker folds of the cross-validation.
     cv_frames : int
@@ -251,6 +267,7 @@ class Hybrid(Solver):
     ridge: float | None = None
     symmetry: float | None = None
     rigid_fields: bool = True
+    pose: str = "fields"
     cv_folds: int = 4
     cv_frames: int = 96
 
@@ -264,6 +281,10 @@ class Hybrid(Solver):
             raise ValueError(f"mix must be in [0, 1], got {self.mix}")
         if not isinstance(self.rigid_fields, (bool, np.bool_)):
             raise ValueError(f"rigid_fields must be a bool, got {self.rigid_fields!r}")
+        check_option(self.pose, "pose", ("fields", "lm"))
+        if self.pose == "lm" and not self.rigid_fields:
+            raise ValueError("pose='lm' refines the rigid fields' pose: it needs "
+                             "rigid_fields=True, got rigid_fields=False")
         check_positive(self.cv_folds, "cv_folds", integer=True)
         check_positive(self.cv_frames, "cv_frames", integer=True)
 
@@ -393,16 +414,59 @@ class Hybrid(Solver):
         coef = np.empty((t.shape[0], k + n_layer), p.neutral.dtype)
         coef[:, :k] = wx[:, :k]
         pose = None
+        back = t  # the targets in the face's pose (the pose taken out): what the layer reads
         if self.rigid_fields:  # the rigid fields' coefficients are the head pose's correction
-            pose = rigid_pose(np.asarray(wx[:, k:k + 6] - wx[:, k + 6:], np.float64),
-                              np.asarray(state.rigid_center, np.float64),
-                              float(state.rigid_scale)).astype(p.neutral.dtype)
+            c = np.asarray(wx[:, k:k + 6] - wx[:, k + 6:], np.float64)
+            del wx
+            for _ in range(POSE_ROUNDS if self.pose == "lm" else 0):
+                c, back, status = self._refine(p, state, t, c, coef[:, :k], status, mesh)
+            pose = self._pose(state, c, p.neutral.dtype)
+            if self.pose == "fields":
+                back = self._back(pose, t)
+        else:
+            del wx
         if len(ids):
             for b in host_blocks(t.shape[0]):  # the (T, M, 3) residuals of a block at a time
-                coef[b, k:] = layer(t[b], wx[b], p.neutral, p.ext, used, ids, 1 - state.mix, k)
-        del wx
+                coef[b, k:] = layer(back[b], coef[b, :k], p.neutral, p.ext[:k], used, ids,
+                                    1 - state.mix, k)
         valid = np.ones(t.shape[0], bool)
         return Solution(coef[:, :k], coef[:, k:], valid, status, pose)
+
+    @staticmethod
+    def _pose(state: HybridState, c, dtype):
+        return rigid_pose(c, np.asarray(state.rigid_center, np.float64),
+                          float(state.rigid_scale)).astype(dtype)
+
+    @staticmethod
+    def _back(pose, targets):
+        back = np.empty_like(targets)
+        for b in host_blocks(targets.shape[0]):
+            back[b] = pose_remove(pose[b], targets[b])
+        return back
+
+    def _refine(self, p: _Problem, state: HybridState, targets, c, w, status, mesh):
+        """One round of ``pose="lm"`` on the frames the linear solve solved (``status`` ok;
+        the others keep theirs): the rigid fields' coefficients ``c`` (T, 6) refined jointly
+        with the weights ``w`` (T, K) (the exact motion, ``solvers/_posefit.py``), then the
+        weights solved exactly for that pose (written into ``w``). Returns ``(c, the targets
+        with the pose taken out, status)``."""
+        k = w.shape[1]
+        dt = p.neutral.dtype
+        used = np.asarray(state.used)
+        y, _ = refine_pose(targets, np.concatenate([c, w], axis=1).astype(dt),
+                           neutral=p.neutral, deltas=p.ext[:k], used=used,
+                           center=np.asarray(state.rigid_center, dt), scale=state.rigid_scale,
+                           rot=_ROT, ridge=state.ridge * p.md,
+                           sym_rows=_pseudo_rows(k, p.pairs, state.symmetry * p.md, dt),
+                           constraint=p.constraint, chunk=_CHUNK, mesh=mesh)
+        ok = status == int(Status.ok)
+        c = np.where(ok[:, None], y[:, :6].astype(np.float64), c)
+        back = self._back(self._pose(state, c, dt), targets)
+        # the weights exactly optimal (bounded) for the refined pose
+        wb, st = self._blend(p._replace(ext=p.ext[:k]), back, used, state.ridge,
+                             state.symmetry, fixed=_CHUNK, mesh=mesh)
+        w[...] = np.where(ok[:, None], wb, w)
+        return c, back, np.where(ok, st, status).astype(np.int32)
 
     def corrective(self, state: HybridState, features: FeaturePoints, points, deltas):
         """Per used marker and axis the thin-plate cardinal field, then per shape its
