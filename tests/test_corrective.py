@@ -75,9 +75,10 @@ def test_dense_shapes_read_at_the_markers_are_the_directions(hidden):
     np.testing.assert_array_equal(np.asarray(learned.databank.neutral), np.asarray(bank.neutral))
 
 
-def test_surface_point_map_reads_back_exactly(face, bank):
+def test_surface_point_map_reads_back_exactly(hidden):
     # markers on surface points (barycentric), not vertices: the dense shape read through the
-    # map is still the direction
+    # map is still the direction (the hidden fixture's bank and take: its programs are compiled)
+    bank, a, _, _ = hidden
     rng = np.random.default_rng(3)
     faces = np.asarray(bank.faces)
     neutral = np.asarray(bank.neutral, np.float64)
@@ -89,21 +90,23 @@ def test_surface_point_map_reads_back_exactly(face, bank):
         ws.append(w)
     mm = fm.MarkerMap(bank.feature_names, np.asarray(ids, np.int32), np.asarray(ws),
                       np.zeros(len(ids)))
-    take = datasets.synthetic_take(n_frames=60, seed=4, face=face, noise=0.02)
-    c = fm.learn_corrective(take.take, bank, rank=2, marker_map=mm, reference_frame=0)
-    assert c.databank.example_names[-4:] == ("performer:pc0+", "performer:pc0-",
-                                             "performer:pc1+", "performer:pc1-")
+    c = fm.learn_corrective(a.take, bank, rank=1, marker_map=mm, reference_frame=0)
     d = np.asarray(fm.feature_points(c.databank, mm).deltas, np.float64)[bank.n_examples:]
-    for i in range(2):
-        u = c.directions[i]
-        for j in range(2):
-            np.testing.assert_allclose(d[2 * i + j], np.sum(d[2 * i + j] * u) * u, atol=1e-5)
-    assert np.linalg.norm(neutral) > 0
+    u = c.directions[0]
+    for j in range(2):
+        np.testing.assert_allclose(d[j], np.sum(d[j] * u) * u, atol=1e-5)
+    # read at the vertices instead, the shape is not the direction: the map's points count
+    at_vertex = np.asarray(fm.feature_points(c.databank).deltas, np.float64)[bank.n_examples]
+    assert np.abs(at_vertex - np.sum(d[0] * u) * u).max() > 1e-3
+    assert c.explained[0] > 0.5 and np.linalg.norm(neutral) > 0
 
 
 def test_a_bank_that_explains_the_take_gets_a_negligible_corrective(face, bank):
     take = datasets.synthetic_take(n_frames=80, seed=5, face=face, noise=0.0)
     c = fm.learn_corrective(take.take, bank, rank=2, reference_frame=0)
+    assert c.databank.example_names[-4:] == ("performer:pc0+", "performer:pc0-",
+                                             "performer:pc1+", "performer:pc1-")
+    assert c.directions.shape == (2, bank.n_features, 3)
     d = np.asarray(c.databank.examples[bank.n_examples:]) - np.asarray(bank.neutral)[None]
     typical = np.abs(np.asarray(bank.examples) - np.asarray(bank.neutral)[None]).max()
     assert c.residual_rms[0] < 1e-3
