@@ -570,6 +570,10 @@ def _host_far(x: np.ndarray, center, limit: float) -> np.ndarray:
 
 #: Frames of a take that :func:`implausible_samples` takes its median and percentile over.
 _ROBUST_FRAMES = 2048
+#: Frames per chunk of :func:`normalize_markers` (measured on 10,000 x 41 frames, CPU time of
+#: the call: 23.1 / 20.6 / 21.3 ms float32 and 53.7 / 38.2 / 43.0 ms float64 in chunks of
+#: 4096 / 2048 / 1024, load ~6: 4096 pads 10,000 frames to 12,288, 2048 to 10,240).
+_CHUNK = 2048
 
 
 def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
@@ -596,7 +600,7 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
     ``translation`` zero, and ``stabilized``, ``motion`` and ``residual`` are NaN. Markers
     missing in a valid frame stay NaN. Jitted and vmapped over frames; ``reference_frame``
     and ``translation`` are traced (changing them does not recompile). Every take runs in
-    chunks of 4096 frames (the last one padded with missing frames), so any take length runs
+    chunks of 2048 frames (the last one padded with missing frames), so any take length runs
     the one compiled program (``fixed_chunks``).
 
     Parameters
@@ -628,9 +632,9 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         the take's markers in order: the head pose and ``motion`` are measured against it
         instead of ``reference_frame`` (which is then ignored). Its rigid markers must be valid.
     fixed_chunks : bool, default True
-        Run every take in full chunks of 4096 frames: one compiled program for any take
-        length (a short take costs the compute of 4096 frames, ~10 ms, instead of a
-        compilation of its own); False pads a short take to its frame-count bucket instead.
+        Run every take in full chunks of 2048 frames: one compiled program for any take
+        length (a short take costs the compute of 2048 frames instead of a compilation of
+        its own); False pads a short take to its frame-count bucket instead.
     progress : object with ``update(n)``, optional
         Advanced by the frames of each chunk (e.g. a tqdm bar).
 
@@ -698,7 +702,8 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
                             jnp.asarray(nose_idx, jnp.int32), jnp.asarray(tol, dt),
                             jnp.asarray(translation == "nose"), jnp.asarray(center, dt),
                             jnp.asarray(limit, dt)),
-        (pos,), fill=np.nan, host=True, fixed=bool(fixed_chunks), progress=progress)
+        (pos,), fill=np.nan, chunk=_CHUNK, host=True, fixed=bool(fixed_chunks),
+        progress=progress)
     if isinstance(y, np.ndarray):  # concrete input: bridge gaps and finish on the host
         n_far = int(far.sum())
         base = np.asarray(ref_pos) if reference is not None else y[ref]
