@@ -7,7 +7,7 @@ benchmarks/accuracy_evaluation.py), then ``fm.evaluate`` of take B != A with the
 plain bank. Held-out RMS in mm of the performer.
 
     python benchmarks/accuracy_corrective.py [--pairs Cheeks:Jaw ...] [--ranks 1 2 4 8]
-        [--iterations 1]
+        [--iterations 1] [--kind pairs|shapes]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ TAKES = ("Cheeks", "Eyebrows", "Jaw")
 METHODS = ("hybrid", "lsq box")
 
 
-def run(data: Path, pairs, ranks, iterations: int = 1) -> dict:
+def run(data: Path, pairs, ranks, iterations: int = 1, kind: str = "pairs") -> dict:
     bank = fm.databank_from_ict(data / "ict" / "ict_facekit_face.npz", bank="shapes53")
     common = dict(marker_map=fm.animface_ict_map(), rigid=mpeg4.ANIMFACE_RIGID,
                   scale_pairs=fm.ANIMFACE_SCALE_PAIRS)
@@ -39,7 +39,7 @@ def run(data: Path, pairs, ranks, iterations: int = 1) -> dict:
         for r in (0,) + tuple(ranks):
             t0 = time.perf_counter()
             aug = bank if r == 0 else fm.learn_corrective(takes[a], bank, rank=r,
-                                                          iterations=iterations,
+                                                          iterations=iterations, kind=kind,
                                                           **common).databank
             t1 = time.perf_counter()
             ev = fm.evaluate(takes[b], aug, methods=list(METHODS), **common)
@@ -50,7 +50,7 @@ def run(data: Path, pairs, ranks, iterations: int = 1) -> dict:
                   + f" (learn {t1 - t0:.1f} s, evaluate {time.perf_counter() - t1:.1f} s, load "
                   f"{os.getloadavg()[0]:.1f})", flush=True)
     head = " | ".join(f"rank {r}" for r in ranks)
-    print(f"\nheld-out RMS (mm), hybrid / lsq box; iterations {iterations}\n")
+    print(f"\nheld-out RMS (mm), hybrid / lsq box; kind {kind!r}, iterations {iterations}\n")
     print(f"| learned on | evaluated on | rbf | plain bank | {head} |")
     print("|---|---|---|---|" + "---|" * len(ranks))
     for a, b in pairs:
@@ -67,6 +67,7 @@ def main():
                     help="A:B pairs: learn on take A, evaluate on take B")
     ap.add_argument("--ranks", nargs="+", type=int, default=[1, 2, 4, 8])
     ap.add_argument("--iterations", type=int, default=1)
+    ap.add_argument("--kind", choices=("pairs", "shapes"), default="pairs")
     args = ap.parse_args()
     pairs = []
     for p in args.pairs:
@@ -77,7 +78,7 @@ def main():
     root = data_dir()
     if root is None:
         ap.error("the AnimFace takes and ICT are needed: set FACEMOCAP_DATA")
-    run(root, pairs, args.ranks, args.iterations)
+    run(root, pairs, args.ranks, args.iterations, args.kind)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,10 @@ take every marker is seen, so that residual is known there. :func:`learn_correct
    [0, 1]), each scaled so that the calibration take's coefficients along it span [0, 1]:
    ``performer:pc<i>+`` and ``performer:pc<i>-``.
 
+``kind="shapes"`` instead corrects the bank's own K shapes: a rank-``r`` addition to their
+deltas, ``delta_k + sum_i mix_ki direction_i``, by reduced-rank ridge regression of the residual
+on the solve's weights (the correction moves with the shapes it belongs to; names unchanged).
+
 The result is an ordinary :class:`~facemocap_jax.Databank` with ``K + 2 rank`` shapes: every
 solver, :func:`~facemocap_jax.evaluate` and :func:`~facemocap_jax.calibrate` take it as is. The
 new names are not ARKit curves (``fm.arkit`` maps by name and ignores them) and do not start with
@@ -39,7 +43,7 @@ import numpy as np
 
 from . import mpeg4
 from ._memory import finite_points
-from ._validate import check_positive
+from ._validate import check_option, check_positive
 from .features import MarkerMap, feature_points
 from .markers import MAX_GAP_SECONDS
 from .solvers import Hybrid, Solver, check_solver, fit_markers
@@ -53,6 +57,10 @@ __all__ = ["Corrective", "learn_corrective", "PERFORMER_PREFIX"]
 #: Prefix of the shapes :func:`learn_corrective` adds (``performer:pc0+``, ``performer:pc0-``).
 PERFORMER_PREFIX = "performer:"
 
+#: Ridge of :func:`learn_corrective`'s ``kind="shapes"`` regression, times the mean squared
+#: weight (the mean diagonal of ``W^T W``).
+_SHAPES_RIDGE = 0.01
+
 #: The smaller side of a direction is scaled to at least this fraction of the larger (a side
 #: the calibration take never uses would otherwise be a zero shape).
 _MIN_SIDE = 0.1
@@ -64,7 +72,8 @@ class Corrective(NamedTuple):
     Attributes
     ----------
     databank : Databank
-        The bank with ``2 rank`` shapes appended (``performer:pc<i>+``, ``performer:pc<i>-``).
+        The bank with ``2 rank`` shapes appended (``performer:pc<i>+``, ``performer:pc<i>-``),
+        or (``kind="shapes"``) its K shapes corrected.
     directions : (rank, M, 3) float64
         The unit principal directions of the residual at the markers (databank units), in the
         marker map's order (``names``).
@@ -78,18 +87,22 @@ class Corrective(NamedTuple):
         with the plain bank and with the augmented bank (the same solver).
     names : tuple of str, length M
         The markers (feature points) the directions are given at.
+    mix : (K, rank) float64 or None
+        ``kind="shapes"``: shape k's delta gains ``sum_i mix[k, i] directions[i]`` at the
+        markers (None for ``"pairs"``).
     """
 
     databank: Databank
     directions: np.ndarray
     singular_values: np.ndarray
     explained: np.ndarray
-    residual_rms: np.ndarray
+    residual_rms: tuple
     names: tuple
+    mix: np.ndarray | None = None
 
 
 def check_corrective(take, databank, marker_map, rank, iterations=1, solver=None, *,
-                     name="rank"):
+                     name="rank", kind="pairs"):
     """The arguments of :func:`learn_corrective` checked (``(rank, iterations, solver)``),
     before any work (:func:`~facemocap_jax.calibrate` checks them before refining)."""
     if not isinstance(take, MarkerTake):
@@ -111,6 +124,10 @@ def check_corrective(take, databank, marker_map, rank, iterations=1, solver=None
     if rank > top:
         raise ValueError(f"{name} must be <= min(markers = {m}, frames - 1 = {take.n_frames - 1}) "
                          f"= {top}, got {rank}")
+    check_option(kind, "kind", ("pairs", "shapes"))
+    if kind == "shapes" and rank > databank.n_examples:
+        raise ValueError(f"{name} must be <= the bank's K = {databank.n_examples} shapes with "
+                         f"kind='shapes', got {rank}")
     solver = Hybrid(mix=1.0) if solver is None else check_solver(solver)
     solver.check()
     return rank, iterations, solver
@@ -156,7 +173,7 @@ def learn_corrective(take: MarkerTake, databank: Databank, *, rank: int = 2,
                      reference_frame: int | str = "auto", scale_pairs=None,
                      scale: float | None = None, align: bool = True,
                      max_gap: float = MAX_GAP_SECONDS, solver: Solver | None = None,
-                     iterations: int = 1) -> Corrective:
+                     iterations: int = 1, kind: str = "pairs") -> Corrective:
     """Learn a rank-``rank`` correction of the bank from a calibration take (module docstring).
 
     Parameters
@@ -179,11 +196,18 @@ def learn_corrective(take: MarkerTake, databank: Databank, *, rank: int = 2,
     iterations : int
         1: the directions of the plain bank's residual; more: alternate, re-solving with the
         augmented bank and re-learning from the bank shapes' residual in that solve.
+    kind : {"pairs", "shapes"}
+        ``"pairs"``: the directions are new shapes, a ``+`` / ``-`` pair each (``K + 2 rank``
+        shapes). ``"shapes"``: a rank-``rank`` correction of the K shapes' own deltas, ``delta_k
+        + sum_i mix_ki direction_i``, fitted by reduced-rank ridge regression of the residual on
+        the weights (the corrections move with the shapes' weights; no new shape, names
+        unchanged; ``1 <= rank <= K``).
 
     Returns
     -------
     Corrective
-        ``.databank`` is the augmented bank (``K + 2 rank`` shapes, float as the bank's).
+        ``.databank`` is the augmented bank (``K + 2 rank`` shapes, or the K corrected
+        shapes with ``kind="shapes"``; float as the bank's).
 
     Raises
     ------
@@ -191,7 +215,8 @@ def learn_corrective(take: MarkerTake, databank: Databank, *, rank: int = 2,
         A bad argument (before any work), a take without the markers, or fewer markers with
         data than ``rank``.
     """
-    rank, iterations, solver = check_corrective(take, databank, marker_map, rank, iterations, solver)
+    rank, iterations, solver = check_corrective(take, databank, marker_map, rank, iterations,
+                                                solver, kind=kind)
     fp = feature_points(databank, marker_map)
     fp = fp._replace(neutral=np.asarray(fp.neutral), deltas=np.asarray(fp.deltas))
     al, tg = align_take(take, fp, rigid=rigid, nose=nose, reference_frame=reference_frame,
@@ -207,9 +232,33 @@ def learn_corrective(take: MarkerTake, databank: Databank, *, rank: int = 2,
     pos = al.positions.astype(dt)
     n64 = np.asarray(fp.neutral, np.float64)
     d64 = np.asarray(fp.deltas, np.float64)
-    res = _shape_residual(fit_markers(fp, targets, solver=solver, positions=pos), targets, n64,
-                          d64)
+    k = d64.shape[0]
+
+    def solve(deltas, names, own=False):
+        """The bank shapes' residual (or, ``own``, all of ``deltas``') and their weights."""
+        f = fit_markers(fp._replace(deltas=deltas.astype(dt), example_names=names), targets,
+                        solver=solver, positions=pos)
+        return (_shape_residual(f, targets, n64, deltas if own else d64),
+                np.asarray(f.weights, np.float64)[:, :k])
+
+    res, w = solve(d64, fp.example_names)
     rms = [_rms(res)]
+    names = tuple(fp.example_names) + (_names(rank) if kind == "pairs" else ())
+    for it in range(iterations):
+        if kind == "pairs":
+            dirs, s, explained, c = _directions(res, rank)
+            dirs[:, ~used] = 0.0
+            plus = c.max(0)
+            minus = np.maximum(-c.min(0), _MIN_SIDE * plus)
+            plus = np.maximum(plus, _MIN_SIDE * minus)
+            steps = np.stack([plus, -minus], 1).reshape(-1)  # (2 r,): +, - per direction
+            at = np.concatenate([d64, np.repeat(dirs, 2, axis=0) * steps[:, None, None]])
+        else:
+            dirs, s, explained, mix = _shape_directions(res, w, rank)
+            dirs[:, ~used] = 0.0
+            at = d64 + np.einsum("kr,rmj->kmj", mix, dirs)
+        if it + 1 < iterations:  # solve with the corrected bank; keep the shapes' residual
+            res, w = solve(at, names)
     neutral = np.asarray(databank.neutral, np.float64)
     if marker_map is None:
         idx = np.asarray(databank.feature_idx)
@@ -217,31 +266,35 @@ def learn_corrective(take: MarkerTake, databank: Databank, *, rank: int = 2,
     else:
         readout = lambda v: np.einsum(  # noqa: E731
             "mkn,mk->mn", v[marker_map.vertices], marker_map.weights)
-    for it in range(iterations):
-        dirs, s, explained, c = _directions(res, rank)
-        dirs[:, ~used] = 0.0
-        plus = c.max(0)
-        minus = np.maximum(-c.min(0), _MIN_SIDE * plus)
-        plus = np.maximum(plus, _MIN_SIDE * minus)
-        steps = np.stack([plus, -minus], 1).reshape(-1)  # (2 r,): +, - per direction
-        at = np.repeat(dirs, 2, axis=0) * steps[:, None, None]  # (2 r, M, 3) at the markers
-        if it + 1 < iterations:  # solve with the augmented bank; keep the shapes' residual
-            aug = fp._replace(deltas=np.concatenate([fp.deltas, at.astype(dt)]),
-                              example_names=fp.example_names + _names(rank))
-            res = _shape_residual(fit_markers(aug, targets, solver=solver, positions=pos),
-                                  targets, n64, d64)
     unit = _dense(dirs, n64, used, neutral, readout)  # (r, V, 3)
-    dense = np.repeat(unit, 2, axis=0) * steps[:, None, None]
-    examples = np.concatenate([np.asarray(databank.examples),
-                               (neutral[None] + dense).astype(np.asarray(databank.examples).dtype)])
+    ex = np.asarray(databank.examples)
+    if kind == "pairs":
+        dense = np.repeat(unit, 2, axis=0) * steps[:, None, None]
+        examples = np.concatenate([ex, (neutral[None] + dense).astype(ex.dtype)])
+    else:
+        examples = (ex + np.einsum("kr,rvj->kvj", mix, unit)).astype(ex.dtype)
     bank = Databank(databank.neutral, examples, databank.faces, databank.feature_idx,
-                    databank.feature_names, tuple(databank.example_names) + _names(rank))
+                    databank.feature_names, names)
     aug = feature_points(bank, marker_map)
-    fit = fit_markers(aug._replace(neutral=np.asarray(aug.neutral),
-                                   deltas=np.asarray(aug.deltas)), targets, solver=solver,
-                      positions=pos)
-    rms.append(_rms(_shape_residual(fit, targets, n64, np.asarray(aug.deltas, np.float64))))
-    return Corrective(bank, dirs, s, explained, (rms[0], rms[1]), tuple(fp.names))
+    rms.append(_rms(solve(np.asarray(aug.deltas, np.float64), names, own=True)[0]))
+    return Corrective(bank, dirs, s, explained, (rms[0], rms[1]), tuple(fp.names),
+                      mix if kind == "shapes" else None)
+
+
+def _shape_directions(res, w, rank, ridge=_SHAPES_RIDGE):
+    """Reduced-rank ridge regression of the residuals (T, M, 3) on the bank's weights (T, K):
+    ``res ~ w @ B`` with ``B = mix @ directions`` of rank ``rank``: ``(directions (r, M, 3),
+    singular values (r,), explained (r,), mix (K, r))``."""
+    r = np.where(np.isfinite(res), res, 0.0).reshape(res.shape[0], -1)
+    g = w.T @ w
+    k = g.shape[0]
+    lam = ridge * max(float(np.trace(g)) / k, 1e-12)
+    b = np.linalg.solve(g + lam * np.eye(k), w.T @ r)  # (K, 3M)
+    _, s, vt = np.linalg.svd(w @ b, full_matrices=False)
+    vt, s = vt[:rank], s[:rank]
+    total = float(np.sum(r * r))
+    explained = s ** 2 / total if total > 0 else np.zeros_like(s)
+    return vt.reshape(rank, *res.shape[1:]), s, explained, b @ vt.T
 
 
 def _rms(res) -> float:

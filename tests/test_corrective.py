@@ -113,6 +113,39 @@ def test_a_bank_that_explains_the_take_gets_a_negligible_corrective(face, bank):
     assert np.abs(d).max() < 1e-3 * typical
 
 
+def test_shapes_kind_corrects_a_shape_that_moves_differently(face):
+    # the performer's jaw_open moves the lips like the bank's jaw_open plus half a pucker: the
+    # bank given has the plain jaw_open; kind="shapes" learns the difference on the shape itself
+    names = list(face.expression_names)
+    j, p = names.index("jaw_open"), names.index("lip_pucker")
+    keep = np.asarray([i for i in range(len(names)) if i != p])
+    deltas = np.asarray(face.deltas)
+    performer = deltas.copy()
+    performer[j] = deltas[j] + 0.5 * deltas[p]
+    given = face._replace(expressions=face.expressions[keep],
+                          expression_names=tuple(names[i] for i in keep))
+    performer = performer[keep]  # the performer's take moves only the bank's expressions
+    perf_face = given._replace(expressions=np.asarray(face.neutral.vertices)[None] + performer)
+    bank = fm.databank_from_synthetic(given, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+    a = datasets.synthetic_take(n_frames=120, seed=1, face=perf_face, noise=0.01)
+    c = fm.learn_corrective(a.take, bank, rank=1, reference_frame=0, kind="shapes")
+    assert c.databank.example_names == bank.example_names  # no new shape
+    assert c.mix.shape == (bank.n_examples, 1)
+    # the correction sits on jaw_open (its row of mix dominates)
+    jaw = list(bank.example_names).index("jaw_open")
+    assert np.abs(c.mix[jaw, 0]) > 5 * np.delete(np.abs(c.mix[:, 0]), jaw).max()
+    assert c.residual_rms[1] < 0.6 * c.residual_rms[0] and c.residual_rms[1] < 0.025  # noise
+    fv = np.asarray([face.feature_vertices[n] for n in fm.mpeg4.DEFAULT_MARKERS])
+    got = np.asarray(fm.feature_points(c.databank).deltas)[jaw]
+    want = performer[list(given.expression_names).index("jaw_open")][fv]
+    before = np.asarray(fm.feature_points(bank).deltas)[jaw]
+    assert np.linalg.norm(got - want) < 0.65 * np.linalg.norm(before - want)
+    with pytest.raises(ValueError, match="kind"):
+        fm.learn_corrective(a.take, bank, kind="nope")
+    with pytest.raises(ValueError, match="K = 10 shapes"):
+        fm.learn_corrective(a.take, bank, kind="shapes", rank=11)
+
+
 def test_bad_arguments_raise_before_any_work(face, bank, hidden):
     take = datasets.synthetic_take(n_frames=20, seed=6, face=face).take
     for rank, want in ((0, "rank"), (-1, "rank"), (1.5, "rank"), ("2", "rank"), (True, "rank"),
