@@ -17,9 +17,9 @@ take every marker is seen, so that residual is known there. :func:`learn_correct
    (alternating least squares of a rank-``r`` addition to the bank: with box-bounded weights
    the first residual is the missing motion minus what the bank's shapes absorb of it);
 4. extends each direction from the markers to the whole face by the thin-plate interpolant over
-   the databank neutral (the kernel of the Hybrid's fields, :func:`~facemocap_jax.solvers.
-   hybrid.cardinals`), solved so that the dense shape read at the markers' feature points is
-   the direction exactly;
+   the databank neutral (the cardinal functions of the Hybrid's fields,
+   ``solvers.hybrid.cardinals``), solved so that the dense shape read at the markers' feature
+   points is the direction exactly;
 5. adds every direction as a ``+`` / ``-`` pair of shapes (the solvers bound weights to
    [0, 1]), each scaled so that the calibration take's coefficients along it span [0, 1]:
    ``performer:pc<i>+`` and ``performer:pc<i>-``.
