@@ -197,6 +197,35 @@ def test_calibration_carries_the_corrective_and_round_trips(hidden, tmp_path):
     assert np.nanmean(np.asarray(r0.fitness)) < 0.3 * np.nanmean(np.asarray(plain.fitness))
 
 
+def test_refine_first_then_the_corrective_with_the_refined_map(hidden, monkeypatch):
+    # calibrate(refine="markers", corrective=r): the corrective is learned with the map the
+    # refinement returns (the refinement itself is tested in test_refine.py; stubbed here)
+    from facemocap_jax import calibration
+
+    bank, a, _, _ = hidden
+    names = bank.feature_names
+    ids = np.asarray(bank.feature_idx)
+    faces = np.asarray(bank.faces)
+    tri = np.asarray([faces[np.flatnonzero((faces == v).any(1))[0]] for v in ids], np.int32)
+    moved = fm.MarkerMap(names, tri, np.full((len(ids), 3), 1 / 3), np.zeros(len(ids)))
+    seen = []
+
+    def refined(take, databank, marker_map, **kw):
+        seen.append(marker_map)
+        return moved
+
+    monkeypatch.setattr(calibration, "_refined_map", refined)
+    cal = fm.calibrate(a.take, bank, refine="markers", corrective=1, reference_frame=0,
+                       solver=fm.Hybrid(mix=1.0))
+    assert seen == [None]
+    want = fm.learn_corrective(a.take, bank, rank=1, marker_map=moved, reference_frame=0)
+    np.testing.assert_allclose(np.asarray(cal.features.deltas)[-2:],
+                               np.asarray(fm.feature_points(want.databank, moved).deltas)[-2:],
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(cal.features.neutral),
+                               np.asarray(moved.positions(bank.neutral)), atol=1e-6)
+
+
 def test_arkit_export_ignores_performer_shapes():
     rng = np.random.default_rng(0)
     names = tuple(fm.arkit.NAMES) + ("performer:pc0+", "performer:pc0-")
