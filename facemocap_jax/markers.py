@@ -27,6 +27,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import mpeg4 as _mpeg4
 from ._batching import map_frames
+from ._export import exported
 from ._memory import finite_points, point_distances
 from ._validate import check_option, check_positive, check_shape, float_array, is_concrete
 from .types import MarkerTake, Status
@@ -264,6 +265,7 @@ def _fit_batch(a, b, w, collinear_tol):
     return (*_stack_rt(R, t), rms, ok)
 
 
+@exported  # its traced program kept in the cache directory (_export.py)
 @jax.jit
 def _fit_rigid_kernel(source, target, weights, collinear_tol):
     B = source.shape[:-2]
@@ -386,6 +388,7 @@ def _far(x, center, limit):
     return f[..., 0] & f[..., 1] & f[..., 2] & (jnp.sqrt(sq) > limit)  # sqrt(inf) = inf
 
 
+@exported  # its traced program kept in the cache directory (_export.py)
 @jax.jit
 def _normalize_kernel(offset, ref, rigid_idx, nose_idx, collinear_tol, use_nose, center, limit,
                       positions):
@@ -466,12 +469,14 @@ def _bridge_gaps(y, R, t, ok, res, status, pos, rigid_idx, ref_rigid, rate: floa
     Works in place on the host arrays of :func:`normalize_markers` (``pos``: the positions,
     ``gate``: the implausible-sample gate's ``(center, limit)`` applied to them, or None).
     """
-    from scipy.spatial.transform import Rotation, Slerp
-
     longest = int(np.floor(max_gap * rate + 1e-9))
     gap = np.isin(status, (Status.too_few_rigid, Status.no_nose))
     if longest < 1 or not gap.any():
         return
+    # imported only for a take with gaps: scipy.spatial's import is ~0.2-0.6 s of a warm
+    # `facemocap reconstruct` otherwise
+    from scipy.spatial.transform import Rotation, Slerp
+
     m = np.concatenate([[False], gap, [False]])
     edges = np.flatnonzero(m[1:] != m[:-1])
     for a, b in zip(edges[::2], edges[1::2]):

@@ -242,3 +242,108 @@ def test_unwritable_dir_warns_once_and_runs_without_a_cache(tmp_path):
     assert len(out["warnings"]) == 1 and "not writable" in out["warnings"][0]
     assert str(blocker / "cache") in out["warnings"][0]
     assert sorted(p.name for p in _files(tmp_path)) == ["a_file"]
+
+
+# ----------------------------------------------------------------------------------------------
+# traced programs kept across processes (facemocap_jax/_export.py)
+
+# normalize_markers and fit_rigid in a fresh process, counting how often the kernels' Python
+# bodies run (each runs once per trace); prints one JSON line.
+_KERNELS = """
+import json, sys
+import numpy as np
+import facemocap_jax as fm
+from facemocap_jax import markers as mk
+counts = {"normalize": 0, "fit_rigid": 0}
+block, fit = mk._normalize_block, mk._fit_batch
+def counted_block(*a, **k):
+    counts["normalize"] += 1
+    return block(*a, **k)
+def counted_fit(*a, **k):
+    counts["fit_rigid"] += 1
+    return fit(*a, **k)
+mk._normalize_block, mk._fit_batch = counted_block, counted_fit
+syn = fm.datasets.synthetic_take(n_frames=120, seed=1, noise=0.01)
+out = fm.normalize_markers(syn.take, translation="rigid")
+pos = np.asarray(syn.take.positions)
+r = fm.fit_rigid(pos[:40, :6], np.repeat(pos[:1, :6], 40, axis=0))
+print(json.dumps({"dir": fm.cache_dir(), "counts": counts,
+                  "y": np.asarray(out.stabilized).tolist(), "R": np.asarray(r.rotation).tolist()},
+                 allow_nan=True))
+"""
+
+
+def _exported_files(cache: Path) -> dict[str, bytes]:
+    d = cache / "exported"
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())} if d.is_dir() else {}
+
+
+def test_second_process_traces_nothing_for_the_exported_kernels(tmp_path):
+    pytest.importorskip("flatbuffers")  # jax.export's serialization
+    cache = tmp_path / "jaxcache"
+    env = _env(FACEMOCAP_CACHE_DIR=cache, HOME=tmp_path / "home")
+    cold = _json(_run(_KERNELS, env, tmp_path))
+    assert cold["counts"] == {"normalize": 1, "fit_rigid": 1}  # traced, then kept
+    files = _exported_files(cache)
+    assert sorted(n.split("-")[0] for n in files) == ["fit_rigid_kernel", "normalize_kernel"]
+    warm = _json(_run(_KERNELS, env, tmp_path))
+    assert warm["counts"] == {"normalize": 0, "fit_rigid": 0}  # nothing traced
+    assert warm["y"] == cold["y"] and warm["R"] == cold["R"]  # bit for bit
+    assert _exported_files(cache) == files  # read, not rewritten
+    # the user's own JAX cache directory (here the same folder): used, nothing traced
+    mine = _env(JAX_COMPILATION_CACHE_DIR=cache, FACEMOCAP_CACHE_DIR=tmp_path / "ours",
+                HOME=tmp_path / "home")
+    theirs = _json(_run(_KERNELS, mine, tmp_path))
+    assert theirs["dir"] == str(cache) and theirs["counts"] == warm["counts"]
+    assert not (tmp_path / "ours").exists()
+    # corrupt and foreign entries are ignored: traced again, same numbers, written anew
+    names = sorted(files)
+    (cache / "exported" / names[0]).write_bytes(b"not a program")
+    (cache / "exported" / names[1]).write_bytes(files[names[0]])  # another kernel's program
+    again = _json(_run(_KERNELS, env, tmp_path))
+    assert again["counts"] == {"normalize": 1, "fit_rigid": 1}
+    assert again["y"] == cold["y"] and again["R"] == cold["R"]
+    assert _exported_files(cache) == files
+    assert not [p for p in (cache / "exported").iterdir() if p.name.startswith(".")]  # no temps
+    assert not (tmp_path / "home").exists()
+
+
+def test_no_cache_dir_no_exported_programs(tmp_path):
+    env = _env(FACEMOCAP_CACHE_DIR="", HOME=tmp_path / "home", XDG_CACHE_HOME=tmp_path / "xdg")
+    out = _json(_run(_KERNELS, env, tmp_path))
+    assert out["dir"] is None and out["counts"] == {"normalize": 1, "fit_rigid": 1}
+    assert _files(tmp_path) == []
+
+
+def test_exported_key_changes_with_versions_and_sources(monkeypatch):
+    import jax
+
+    import facemocap_jax
+    from facemocap_jax import _export
+
+    mod = "facemocap_jax.markers"
+    sig = _export._signature((np.zeros((4, 3), np.float32), np.int32(0)))
+    sig = (*sig, _export._static({"mode": "a"}))
+    base = _export._key("_k", sig, mod)
+    assert _export._key("_k", sig, mod) == base  # stable
+    assert _export._key("_other", sig, mod) != base
+    assert _export._key("_k", (*sig[:2], _export._static({"mode": "b"})), mod) != base
+    wider = _export._signature((np.zeros((5, 3), np.float32), np.int32(0)))
+    assert _export._key("_k", (*wider, sig[2]), mod) != base
+    monkeypatch.setattr(facemocap_jax, "__version__", "0.0.0-other")
+    assert _export._key("_k", sig, mod) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(jax, "__version__", "0.0.0-other")
+    assert _export._key("_k", sig, mod) != base
+    monkeypatch.undo()
+    assert "facemocap_jax.types" in _export._package_modules(mod)  # Status: traced too
+    _export._source_hash(mod)
+    monkeypatch.setitem(_export._state["source"], mod, "an edited source file")
+    assert _export._key("_k", sig, mod) != base
+    monkeypatch.undo()
+    assert _export._key("_k", sig, mod) == base
+    # traced arguments and unstable static values are never exported
+    assert _export._static({"f": print}) is None
+    seen = []
+    jax.jit(lambda x: seen.append(_export._signature((x,))) or x)(np.zeros(2, np.float32))
+    assert seen == [None]
