@@ -60,9 +60,21 @@ def numpy_svd(pos, ref):
     return np.einsum("tij,tmj->tmi", R, pos - ca) + cb
 
 
+def gate_reference(x):
+    """The gate's statistics as numpy's median and percentile give them (float64 points)."""
+    from facemocap_jax._memory import finite_points, point_distances
+    from facemocap_jax.markers import _ROBUST_FRAMES, IMPLAUSIBLE_EXTENT
+
+    xs = x[:: max(1, -(-x.shape[0] // _ROBUST_FRAMES))]
+    pts = xs[finite_points(xs)].astype(np.float64)
+    c = np.median(pts, axis=0)
+    return c, IMPLAUSIBLE_EXTENT * float(np.percentile(point_distances(pts[None], c)[0], 90)) + 1
+
+
 def rows(quick: bool = False) -> list[dict]:
     """normalize_markers and fit_rigid rows, float32 and float64 (quick: float32, 1,000 frames)."""
     import facemocap_jax as fm
+    from facemocap_jax.markers import _gate
 
     frames = 1_000 if quick else T
     out = []
@@ -87,6 +99,13 @@ def rows(quick: bool = False) -> list[dict]:
             ref_n, ref_out2 = time_ref(numpy_svd, pos, 0, repeat=3 if quick else 5)
             out.append(row("normalize_markers", case, c, ms, "numpy batched SVD", ref_n,
                            float(np.abs(res - ref_out2).max()), dtype=dt))
+            if dt == "float32":  # the implausible-sample gate's two statistics (host)
+                g_ms, g = time_ref(_gate, pos, repeat=5 if quick else 11)
+                r_ms, r = time_ref(gate_reference, pos, repeat=5 if quick else 11)
+                out.append(row("normalize: gate statistics", f"T={frames} M={M}", 0.0, g_ms,
+                               "np.median + np.percentile", r_ms,
+                               float(np.abs(g[0] - r[0]).max() + abs(g[1] - r[1])), dtype=dt,
+                               note="median position, 90th-percentile extent (same numbers)"))
             a = pos[:, list(RIGID)]
             b = np.broadcast_to(pos[0][list(RIGID)], a.shape)
             c2, ms2, _ = time_jax(lambda x, y: fm.fit_rigid(x, y).rotation, a, b)

@@ -10,7 +10,8 @@ one run, side by side:
   written as C3D) on the ICT paper25 bank (the synthetic face without the data folder), default
   solver (Hybrid), ``--format npz``: *cold* with an empty ``FACEMOCAP_CACHE_DIR`` (every program
   compiled and written to the persistent compilation cache), then *warm* with the same directory
-  (every program read from it).
+  (every program read from it, and the traced programs of the kernels that keep them,
+  ``facemocap_jax/_export.py``, so those are not traced again).
 
 Targets: warm within import + 2 s, cold within import + 8 s (the rows' reference is that budget,
 so ratio >= 1 is met). Medians of ``repeat`` runs each (cold: a new empty directory each time).
@@ -91,8 +92,11 @@ def rows(quick: bool = False) -> list[dict]:
             cache = tmp / f"cache{i}"
             cold.append(_wall(cmd, _env(cache), tmp))
             warm.append(_wall(cmd, _env(cache), tmp))
-        n_entries = len(list((tmp / "cache0").iterdir()))
-        size_mb = sum(p.stat().st_size for p in (tmp / "cache0").iterdir()) / 1e6
+        files = [p for p in (tmp / "cache0").iterdir() if p.is_file()]
+        n_entries = len(files)
+        size_mb = sum(p.stat().st_size for p in files) / 1e6
+        exp_dir = tmp / "cache0" / "exported"  # traced programs (facemocap_jax/_export.py)
+        n_exported = len(list(exp_dir.iterdir())) if exp_dir.is_dir() else 0
     med = statistics.median
     imp_s, cold_s, warm_s = (med([w for w, _ in x]) for x in (imp, cold, warm))
     imp_c, cold_c, warm_c = (med([c for _, c in x]) for x in (imp, cold, warm))
@@ -107,7 +111,8 @@ def rows(quick: bool = False) -> list[dict]:
                    f"import + {COLD_BUDGET_S:g} s", (imp_s + COLD_BUDGET_S) * 1e3, target=1,
                    target_text=f"<=import+{COLD_BUDGET_S:g}s",
                    note=f"empty cache dir; runs {runs(cold)} s; CPU {cold_c:.1f} s (import "
-                   f"{imp_c:.1f}); wrote {n_entries} programs, {size_mb:.1f} MB"))
+                   f"{imp_c:.1f}); wrote {n_entries} programs, {size_mb:.1f} MB, "
+                   f"{n_exported} traced programs"))
     out.append(row("startup: reconstruct warm", case, 0.0, warm_s * 1e3,
                    f"import + {WARM_BUDGET_S:g} s", (imp_s + WARM_BUDGET_S) * 1e3, target=1,
                    target_text=f"<=import+{WARM_BUDGET_S:g}s",
