@@ -2,8 +2,9 @@
 
 JAX's persistent compilation cache (:mod:`._cache`) keeps compiled executables, but a fresh
 process still traces every jitted kernel in Python and lowers it to StableHLO before it can look
-the executable up (issue 22: ~0.3 s of tracing and lowering for ``_normalize_kernel`` and
-``_fit_rigid_kernel`` together in a warm ``facemocap reconstruct``). :func:`exported` wraps a
+the executable up (issue 22; measured in fresh processes with a warm cache, load ~10 on 2 cores:
+the first ``_normalize_kernel`` call 0.63-0.94 s traced, 0.23-0.31 s deserialized;
+``_fit_rigid_kernel`` 0.35-0.46 s against 0.13-0.20 s). :func:`exported` wraps a
 jitted kernel so that a process serializes its traced program (``jax.export``) into the cache
 directory once, and later processes deserialize it instead of tracing: calling the deserialized
 program lowers a call to the stored module (no Python tracing of the kernel) and its executable

@@ -179,9 +179,10 @@ def test_reference_frame_is_traced():
     pos, _, _ = _rigid_take(rng, drop=False)
     take = fm.MarkerTake(pos.astype(np.float32), NAMES, 60.0)
     fm.normalize_markers(take, rigid=RIGID, nose=NOSE, reference_frame=0)
-    n0 = mk._normalize_kernel._cache_size()
+    # the jitted kernel's traces, and the programs kept by _export (one per signature)
+    n0 = (mk._normalize_kernel._cache_size(), len(mk._normalize_kernel._calls))
     out = fm.normalize_markers(take, rigid=RIGID, nose=NOSE, reference_frame=5)
-    assert mk._normalize_kernel._cache_size() == n0
+    assert (mk._normalize_kernel._cache_size(), len(mk._normalize_kernel._calls)) == n0
     assert out.reference_frame == 5
     assert float(np.abs(np.asarray(out.motion)[5]).max()) == 0.0
     np.testing.assert_allclose(out.rotation[5], np.eye(3), atol=1e-6)
