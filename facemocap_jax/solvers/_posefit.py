@@ -25,9 +25,12 @@ go down from the linear solve's (the LM steps are accepted only when they lower 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from .._batching import map_frames
 from ._base import pose_rotation
@@ -43,6 +46,39 @@ def _back(y, t, center, scale, rot):
     """The targets ``t`` (M, 3) with the pose of ``y``'s first six entries taken out."""
     r = pose_rotation(rot * y[None, 3:6], jnp)[0]
     return (t - (center + scale * y[:3])[None]) @ r + center[None]  # rows: R^T (t - c - s c_t)
+
+
+@functools.cache
+def _linear_solver():
+    """The LM step's linear solver: the damped normal equations ``(J'J + lambda I) d = J'r``
+    (``lineax.Normal``) factorised by ``_qp``'s plain-XLA Cholesky. Not optimistix's default
+    (``lineax.QR`` of the stacked ``[J; sqrt(lambda) I]``) nor ``lineax.Cholesky``: batched over
+    a chunk of frames both lower to jaxlib's LAPACK kernels, which split the batch over XLA's
+    thread pool from inside it (``_qp``'s module docstring: two such calls can deadlock), and
+    QR was 14x slower (128 frames, 41 markers, K = 53 on the 2-core CPU under load: 22 s
+    against 1.6 s for the normal equations with LAPACK's Cholesky; compiled in 62 against 14 s)."""
+    import lineax as lx
+
+    from .._qp import cho_solve, cholesky
+
+    class PlainCholesky(lx.Cholesky):
+        def init(self, operator, options):
+            del options
+            return cholesky(operator.as_matrix()), None
+
+        def compute(self, state, vector, options):
+            del options
+            flat, unflatten = ravel_pytree(vector)
+            x = cho_solve(state[0], flat[:, None])[:, 0]
+            return unflatten(x), lx.RESULTS.successful, {}
+
+        def transpose(self, state, options):
+            return state, options  # self-adjoint, real
+
+        def conj(self, state, options):
+            return state, options
+
+    return lx.Normal(PlainCholesky())
 
 
 def _residual(y, args):
@@ -63,7 +99,7 @@ def _refine_chunk(offset, shared, targets, start):
     neutral, used = shared[0], shared[-1]
     dt = neutral.dtype
     tol = 1e-6 if dt == jnp.float32 else 1e-11
-    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
+    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=_linear_solver())
 
     def one(t, y0):
         mask = used & jnp.isfinite(t).all(-1)

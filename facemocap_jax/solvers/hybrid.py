@@ -64,9 +64,10 @@ SYMMETRY_GRID: tuple[float, ...] = (0.0, 0.25)
 #: chunk) and in the solve of a take: one compiled program for both (issue 22).
 _CHUNK = 128
 
-#: Rounds of ``pose="lm"``: Levenberg-Marquardt over the pose and the weights (a weight clipped
-#: at its bound holds still), then the exact bounded weights for that pose (the next round
-#: starts from their active set).
+#: Rounds of ``pose="lm"`` at most: Levenberg-Marquardt over the pose and the weights (a weight
+#: clipped at its bound holds still), then the exact bounded weights for that pose (the next
+#: round starts from their active set); the rounds stop once a round leaves the pose where it
+#: was (to 100 eps).
 POSE_ROUNDS = 3
 
 _ROT = 0.1  # rad: unit of the rigid rotation fields; the translation unit is 0.1 x RMS radius
@@ -419,7 +420,11 @@ class Hybrid(Solver):
             c = np.asarray(wx[:, k:k + 6] - wx[:, k + 6:], np.float64)
             del wx
             for _ in range(POSE_ROUNDS if self.pose == "lm" else 0):
+                last = c
                 c, back, status = self._refine(p, state, t, c, coef[:, :k], status, mesh)
+                if np.abs(c - last).max(initial=0) <= 100 * np.finfo(t.dtype).eps * (
+                        1 + np.abs(last).max(initial=0)):
+                    break  # the pose no longer moves: the weights are the last round's
             pose = self._pose(state, c, p.neutral.dtype)
             if self.pose == "fields":
                 back = self._back(pose, t)
