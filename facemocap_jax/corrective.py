@@ -9,9 +9,10 @@ take every marker is seen, so that residual is known there. :func:`learn_correct
    (:func:`~facemocap_jax.targets.align_take`) and solves it with the bank (default
    ``fm.Hybrid(mix=1.0)``: the regularised blend and the head pose's correction, no
    feature-point field, whose interpolant would explain the residual away);
-2. takes each frame's residual at the markers, ``targets - (neutral + w @ deltas + pose)``,
-   and its ``rank`` leading principal directions (an uncentred SVD over the frames: a
-   correction is 0 at the neutral);
+2. takes each frame's residual at the markers, ``pose^-1(targets) - (neutral + w @
+   deltas)`` (in the face's frame: the solve's head-pose correction taken out), and its
+   ``rank`` leading principal directions (an uncentred SVD over the frames: a correction is 0
+   at the neutral);
 3. with ``iterations > 1``, solves the take again with the bank augmented by those directions
    and takes the directions of what the *bank's own shapes* leave in that joint solve
    (alternating least squares of a rank-``r`` addition to the bank: with box-bounded weights
@@ -47,7 +48,7 @@ from ._validate import check_option, check_positive
 from .features import MarkerMap, feature_points
 from .markers import MAX_GAP_SECONDS
 from .solvers import Hybrid, Solver, check_solver, fit_markers
-from .solvers._base import pose_displacement
+from .solvers._base import pose_remove
 from .solvers.hybrid import cardinals
 from .targets import align_take
 from .types import Databank, MarkerTake
@@ -134,14 +135,16 @@ def check_corrective(take, databank, marker_map, rank, iterations=1, solver=None
 
 
 def _shape_residual(fit, targets, neutral, deltas):
-    """(T, M, 3) what the fit's first K weights (the bank's shapes) and its pose leave at the
-    markers (NaN where a target is missing)."""
+    """(T, M, 3) what the fit's first K weights (the bank's shapes) leave at the markers, in
+    the face's frame: the targets with the fit's pose taken out (the posed surface is the pose
+    applied to the face, so a correction of the face is measured there; NaN where a target is
+    missing)."""
     k = deltas.shape[0]
     w = np.asarray(fit.weights, np.float64)[:, :k]
-    pred = neutral[None] + np.einsum("tk,kmj->tmj", w, deltas)
+    t = np.asarray(targets, np.float64)
     if fit.solution.pose is not None:
-        pred = pred + pose_displacement(np.asarray(fit.solution.pose, np.float64), neutral)
-    return np.asarray(targets, np.float64) - pred
+        t = pose_remove(np.asarray(fit.solution.pose, np.float64), t)
+    return t - (neutral[None] + np.einsum("tk,kmj->tmj", w, deltas))
 
 
 def _directions(res, rank):
