@@ -83,10 +83,12 @@ def _jitter(anim, valid: np.ndarray) -> float | None:
     ok = valid[2:] & valid[1:-1] & valid[:-2]
     if not ok.any():
         return None
-    b = np.asarray(anim.basis, np.float64).reshape(anim.n_basis, -1)
-    gram = b @ b.T
+    # |d B|^2 through the (J, J) gram of the basis: float32 for the product over the vertices
+    # (a third of the float64 time; 1e-6 relative here), float64 for the frames.
+    b = np.asarray(anim.basis, np.float32).reshape(anim.n_basis, -1)
+    gram = (b @ b.T).astype(np.float64)
     d = d2[ok]
-    sse = float(np.einsum("tj,jk,tk->", d, gram, d))
+    sse = float(((d @ gram) * d).sum())
     return float(np.sqrt(max(sse, 0.0) / (d.shape[0] * anim.n_vertices)))
 
 

@@ -141,3 +141,21 @@ def test_viewer_embeds_hostile_labels_as_valid_json(short_rec):
     assert list(json.loads(raw)["markers"]) == HOSTILE  # JSON.parse reads the same
     assert page.count("<script") == page.count("</script>")
     assert "<!--" not in page
+
+
+def test_jitter_is_the_dense_second_difference(bank):
+    # The report's jitter through the basis' gram equals the RMS of the dense frames' second
+    # difference over the valid interior frames (frame 4 invalid: 3, 4 and 5 drop out).
+    st_ = datasets.synthetic_take(n_frames=12, seed=2, weights="convex", noise=0.05)
+    pos = np.asarray(st_.take.positions).copy()
+    pos[4] = np.nan
+    rec = fm.reconstruct(fm.MarkerTake(pos, st_.take.names, st_.take.rate), bank,
+                         solver=fm.LSQ(), reference_frame=0)
+    valid = np.asarray(rec.valid)
+    assert not valid[4] and valid.sum() == 11
+    x = np.asarray(rec.frames, np.float64)
+    d2 = x[2:] - 2 * x[1:-1] + x[:-2]
+    ok = valid[2:] & valid[1:-1] & valid[:-2]
+    want = 10.0 * np.sqrt(np.mean(np.sum(d2[ok] ** 2, axis=-1)))  # cm -> mm
+    got = take_report(rec)["jitter_mm"]["databank"]
+    assert want > 0.01 and got == pytest.approx(want, rel=1e-4)
