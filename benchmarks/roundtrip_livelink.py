@@ -108,7 +108,7 @@ def make_take(bank, curves: fm.Curves, where: fm.MarkerMap, *, noise_mm: float, 
     rng = np.random.default_rng(seed)
     moved = moved + rng.normal(0.0, noise_mm / 10.0, moved.shape)
     take = fm.MarkerTake(moved.astype(np.float32), where.names, curves.rate)  # cm
-    return ark, weights, take
+    return ark, weights, take, rot
 
 
 def _cli(*args) -> float:
@@ -139,6 +139,33 @@ def _score(csv: Path, npz: Path, ark, weights, bank, skip: int) -> dict:
             "dense_rms_mm": dense(anim), "dense_rms_mm_shapes_only": dense(anim.shapes_only())}
 
 
+def _head_error(npz: Path, cal: Path, rot, first: int) -> dict:
+    """The head rotation's error (degrees) against the true head motion: ``Animation.head_rotation``
+    (databank axes, relative to the calibration's reference frame) against ``rot[t] @
+    rot[ref].T`` seen in the databank's axes (``Alignment.rotation``); ``first``: the take's
+    first frame in ``rot``."""
+    al = fm.load_calibration(cal).alignment
+    a = np.asarray(al.rotation, np.float64)
+    anim = fm.load_animation(npz)
+    est = np.asarray(anim.head_rotation, np.float64)
+    rel = rot[first:first + len(est)] @ rot[al.reference_frame].T
+    true = np.einsum("ij,tjk,lk->til", a, rel, a)
+    cos = (np.einsum("tij,tij->t", est, true) - 1) / 2
+    ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))[np.asarray(anim.valid)]
+    return {"head_rms_deg": float(np.sqrt(np.mean(ang ** 2))),
+            "head_p99_deg": float(np.percentile(ang, 99))}
+
+
+def _with_pose(cal: Path, pose: str) -> Path:
+    """A copy of a Hybrid calibration whose solver has ``pose`` (the fitted state is the same:
+    ``Hybrid.fit`` does not depend on it)."""
+    c = fm.load_calibration(cal)
+    out = cal.with_name(cal.stem.replace(".cal", "") + f".{pose}.cal.npz")
+    fm.save_calibration(c._replace(solver=fm.Hybrid(**(c.solver.settings() | {"pose": pose}))),
+                        out)
+    return out
+
+
 def run(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--placement", choices=("real", "map"), default="real")
@@ -151,6 +178,11 @@ def run(argv=None) -> dict:
     ap.add_argument("--corrective", type=int, default=None, metavar="R",
                     help="with --split: also calibrate with --corrective R (a rank-R "
                     "per-performer corrective of the bank), without and with --refine markers")
+    ap.add_argument("--solver-pose", choices=("fields", "lm"), default=None,
+                    help="also run the hybrid with Hybrid(pose=...) through a calibration file "
+                    "(facemocap calibrate, the solver's pose option set, reconstruct "
+                    "--calibration), with the head rotation's error against the true head "
+                    "motion; the fields run goes through the same path")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     data = _data()
@@ -163,7 +195,7 @@ def run(argv=None) -> dict:
                                  timecodes=None if curves.timecodes is None
                                  else curves.timecodes[:args.frames])
     where = placement(bank, data, args.placement)
-    ark, weights, take = make_take(bank, curves, where, noise_mm=args.noise_mm)
+    ark, weights, take, rot = make_take(bank, curves, where, noise_mm=args.noise_mm)
     n0 = int(round(curves.rate))
     out = {"placement": args.placement, "noise_mm": args.noise_mm, "frames": take.n_frames,
            "rate": take.rate, "split": args.split, "runs": {}}
@@ -180,25 +212,40 @@ def run(argv=None) -> dict:
                 "--solver", solver]
             runs = [("", None, None)] if not args.split else [("", None, None),
                                                               (" refined", "markers", None)]
+            if args.solver_pose and solver == "hybrid":
+                runs += [(" pose fields", None, None), (f" pose {args.solver_pose}", None, None)]
             if args.split and args.corrective:
                 r = args.corrective
                 runs += [(f" corrective {r}", None, r), (f" refined, corrective {r}", "markers", r)]
             for label, refine, corr in runs:
                 name = solver + label
                 csv, npz = tmp / f"{name}.csv", tmp / f"{name}.npz"
-                if args.split:
+                pose = label.split("pose ")[1] if "pose " in label else None
+                if pose and not args.split:  # through a calibration on the whole take
+                    cal = tmp / f"{name}.cal.npz"
+                    _cli("calibrate", whole, "--databank", spec, "--marker-map", "animface",
+                         *flags, "-o", cal)
+                    cal = _with_pose(cal, pose)
+                    src, skip, a, w, c3d, first = ["--calibration", cal], n0, ark, weights, whole, 0
+                elif args.split:
                     cal = tmp / f"{name}.cal.npz"
                     _cli("calibrate", first, "--databank", spec, "--marker-map", "animface",
                          *flags, *(["--refine", refine] if refine else []),
                          *(["--corrective", corr] if corr else []), "-o", cal)
+                    if pose:
+                        cal = _with_pose(cal, pose)
                     src, skip, a, w = ["--calibration", cal], 0, ark[half:], weights[half:]
-                    c3d = second
+                    c3d, first = second, half
                 else:
                     src = ["--databank", spec, "--marker-map", "animface", *flags]
                     skip, a, w, c3d = n0, ark, weights, whole
                 wall = _cli("reconstruct", c3d, *src, "--out", csv, "--format", "livelink")
                 _cli("reconstruct", c3d, *src, "--out", npz)
                 r = out["runs"][name] = _score(csv, npz, a, w, bank, skip) | {"cli_seconds": wall}
+                if pose:
+                    r |= _head_error(npz, cal, rot, first)
+                    print(f"{name}: head rotation error RMS {r['head_rms_deg']:.3f} deg, p99 "
+                          f"{r['head_p99_deg']:.3f} deg", flush=True)
                 print(f"{name}: curve RMS {r['curve_rms']:.3f}, dense {r['dense_rms_mm']:.2f} mm "
                       f"(shapes only {r['dense_rms_mm_shapes_only']:.2f} mm), reconstruct CLI "
                       f"{wall:.1f} s", flush=True)
