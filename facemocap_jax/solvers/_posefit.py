@@ -20,7 +20,14 @@ any take length). The weights are clipped to their box inside ``r``: a clipped w
 gradient and holds still. :meth:`Hybrid.solve` then solves the weights exactly (the bounded
 ``lsq_blend`` of the linear solve, on ``back(t)`` with the refined pose fixed), so the returned
 weights are the exact box-constrained optimum for the returned pose and the objective can only
-go down from the linear solve's (the LM steps are accepted only when they lower it).
+go down from the linear solve's (the LM steps are accepted only when they lower it); the next
+round (``hybrid.POSE_ROUNDS``) starts LM from those weights' active set, which lets a weight
+leave a bound it was clipped at.
+
+Measured (docs/evaluation.md): on the real AnimFace takes the residual head motion is a fraction
+of a degree and the held-out error moves by 0.001-0.003 mm; on the Live Link round trip the
+exact pose absorbs some of the bank's misfit and the head rotation's error grows (0.255 -> 0.288
+degrees RMS); a 1,000-frame solve costs ~50x the linear one. Hence an option, not the default.
 """
 
 from __future__ import annotations
