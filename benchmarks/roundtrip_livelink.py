@@ -226,7 +226,7 @@ def run(argv=None) -> dict:
                     _cli("calibrate", whole, "--databank", spec, "--marker-map", "animface",
                          *flags, "-o", cal)
                     cal = _with_pose(cal, pose)
-                    src, skip, a, w, c3d, first = ["--calibration", cal], n0, ark, weights, whole, 0
+                    src, skip, a, w, c3d, start = ["--calibration", cal], n0, ark, weights, whole, 0
                 elif args.split:
                     cal = tmp / f"{name}.cal.npz"
                     _cli("calibrate", first, "--databank", spec, "--marker-map", "animface",
@@ -235,7 +235,7 @@ def run(argv=None) -> dict:
                     if pose:
                         cal = _with_pose(cal, pose)
                     src, skip, a, w = ["--calibration", cal], 0, ark[half:], weights[half:]
-                    c3d, first = second, half
+                    c3d, start = second, half
                 else:
                     src = ["--databank", spec, "--marker-map", "animface", *flags]
                     skip, a, w, c3d = n0, ark, weights, whole
@@ -243,7 +243,7 @@ def run(argv=None) -> dict:
                 _cli("reconstruct", c3d, *src, "--out", npz)
                 r = out["runs"][name] = _score(csv, npz, a, w, bank, skip) | {"cli_seconds": wall}
                 if pose:
-                    r |= _head_error(npz, cal, rot, first)
+                    r |= _head_error(npz, cal, rot, start)
                     print(f"{name}: head rotation error RMS {r['head_rms_deg']:.3f} deg, p99 "
                           f"{r['head_p99_deg']:.3f} deg", flush=True)
                 print(f"{name}: curve RMS {r['curve_rms']:.3f}, dense {r['dense_rms_mm']:.2f} mm "
