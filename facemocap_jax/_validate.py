@@ -108,6 +108,15 @@ def check_option(value, name: str, allowed: Sequence[str]) -> str:
     return value
 
 
+def check_instance(value, name: str, cls: type, *, optional: bool = False):
+    """Raise ``ValueError`` unless ``value`` is a ``cls`` (or None when ``optional``): "NAME
+    must be a facemocap_jax.CLS [or None], got TYPE"."""
+    if not (isinstance(value, cls) or (optional and value is None)):
+        raise ValueError(f"{name} must be a facemocap_jax.{cls.__name__}"
+                         f"{' or None' if optional else ''}, got {type(value).__name__}")
+    return value
+
+
 def check_known(items, known, message: str) -> None:
     """Raise ``ValueError(message.format(bad=..., known=...))`` when some of ``items`` are not
     in ``known`` (``bad``: those items, in order; ``known``: ``list(known)``)."""

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import mpeg4
 from ._files import _atomic_target, _write_path
-from ._validate import check_surface
+from ._validate import check_instance, check_surface
 from .corrective import PERFORMER_PREFIX, check_corrective, learn_corrective
 from .features import FeaturePoints, MarkerMap, eyelid_vertices, feature_points
 from .io._common import read_npz
@@ -124,14 +124,9 @@ class Calibration(NamedTuple):
 
 
 def _check_inputs(take, databank, marker_map, performer_neutral):
-    if not isinstance(take, MarkerTake):
-        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
-    if marker_map is not None and not isinstance(marker_map, MarkerMap):
-        raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap or None, got "
-                         f"{type(marker_map).__name__}")
+    check_instance(take, "take", MarkerTake)
+    check_instance(databank, "databank", Databank)
+    check_instance(marker_map, "marker_map", MarkerMap, optional=True)
     if performer_neutral is not None:
         if not isinstance(performer_neutral, Mesh):
             raise ValueError(f"performer_neutral must be a facemocap_jax.Mesh or None, got "
@@ -304,9 +299,7 @@ def save_calibration(calibration: Calibration, path) -> None:
     path : str or os.PathLike
         Destination, ``.npz``.
     """
-    if not isinstance(calibration, Calibration):
-        raise ValueError(f"calibration must be a facemocap_jax.Calibration, got "
-                         f"{type(calibration).__name__}")
+    check_instance(calibration, "calibration", Calibration)
     p = _write_path(path)
     if p.suffix.lower() != ".npz":
         raise ValueError(f"path must end in .npz, got {str(path)!r}")

@@ -44,7 +44,7 @@ import numpy as np
 
 from . import mpeg4
 from ._memory import finite_points
-from ._validate import check_option, check_positive
+from ._validate import check_instance, check_option, check_positive
 from .features import MarkerMap, feature_points
 from .markers import MAX_GAP_SECONDS
 from .solvers import Hybrid, Solver, check_solver, fit_markers
@@ -106,14 +106,9 @@ def check_corrective(take, databank, marker_map, rank, iterations=1, solver=None
                      name="rank", kind="pairs"):
     """The arguments of :func:`learn_corrective` checked (``(rank, iterations, solver)``),
     before any work (:func:`~facemocap_jax.calibrate` checks them before refining)."""
-    if not isinstance(take, MarkerTake):
-        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
-    if marker_map is not None and not isinstance(marker_map, MarkerMap):
-        raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap or None, got "
-                         f"{type(marker_map).__name__}")
+    check_instance(take, "take", MarkerTake)
+    check_instance(databank, "databank", Databank)
+    check_instance(marker_map, "marker_map", MarkerMap, optional=True)
     have = [n for n in databank.example_names if n.startswith(PERFORMER_PREFIX)]
     if have:
         raise ValueError(f"databank already holds a performer corrective ({have[:4]}): learn "

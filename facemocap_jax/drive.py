@@ -12,6 +12,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from . import arkit
+from ._validate import check_instance
 from .types import Animation, Databank
 
 __all__ = ["animation_from_curves"]
@@ -54,9 +55,7 @@ def animation_from_curves(databank: Databank, curves, *, mapping: Mapping | None
         :class:`~facemocap_jax.Curves` with finite (T, N) values, or no column of ``curves``
         is a mapped ARKit curve.
     """
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
+    check_instance(databank, "databank", Databank)
     names, values, rate = arkit.check_curves(curves)
     m = arkit.arkit_map(databank.example_names, mapping)
     cols = arkit.curve_columns(names)

@@ -37,7 +37,7 @@ import numpy as np
 
 from . import mpeg4
 from ._files import _atomic_target, _write_path
-from ._validate import check_known, check_option, check_positive
+from ._validate import check_instance, check_known, check_option, check_positive
 from .features import MarkerMap, feature_points
 from .neutral import select_neutral_frame
 from .rbf import rbf_apply, rbf_deform, rbf_fit
@@ -335,11 +335,8 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
     """
 
     t_start = time.perf_counter()
-    if not isinstance(take, MarkerTake):
-        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
+    check_instance(take, "take", MarkerTake)
+    check_instance(databank, "databank", Databank)
     folds = check_positive(folds, "folds", integer=True)
     if folds < 2:
         raise ValueError(f"folds must be >= 2, got {folds}")

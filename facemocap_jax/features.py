@@ -32,7 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mpeg4
-from ._validate import check_known, check_positive, float_array, index_array, is_concrete
+from ._validate import (
+    check_instance,
+    check_known,
+    check_positive,
+    float_array,
+    index_array,
+    is_concrete,
+)
 from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["MarkerMap", "marker_map", "eyelid_vertices", "feature_points", "FeaturePoints",
@@ -208,9 +215,7 @@ def feature_points(databank: Databank, marker_map: MarkerMap | None = None) -> F
     FeaturePoints
         ``neutral (M, 3)``, ``deltas (K, M, 3)`` in the databank's dtype.
     """
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
+    check_instance(databank, "databank", Databank)
     if marker_map is None:
         if is_concrete(databank.examples):  # on the host: a gather, no device program
             idx = np.asarray(databank.feature_idx)
@@ -248,9 +253,7 @@ def eyelid_vertices(databank: Databank, *, examples: Sequence[str] = ("eyeBlink_
     ids : (N,) int64 numpy array
         Vertex ids, sorted (empty when the bank has none of ``examples``).
     """
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
+    check_instance(databank, "databank", Databank)
     threshold = check_positive(threshold, "threshold")
     ks = [databank.example_names.index(e) for e in examples if e in databank.example_names]
     if not ks:

@@ -24,6 +24,7 @@ import numpy as np
 from . import mpeg4
 from ._batching import frame_mesh
 from ._memory import device_array, finite_points, host_blocks, release_memory
+from ._validate import check_instance
 from .calibration import Calibration, _calibrate
 from .features import MarkerMap
 from .markers import MAX_GAP_SECONDS
@@ -187,8 +188,7 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
     alive at a time. What is kept is linear in ``T`` (a 1-hour take at 120 Hz with 41 markers
     stays under 2 GB; docs/scaling.md).
     """
-    if not isinstance(take, MarkerTake):
-        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    check_instance(take, "take", MarkerTake)
     given = {"solver": solver, "rigid": rigid, "marker_map": marker_map, "nose": nose,
              "reference_frame": None if reference_frame == "auto" else reference_frame,
              "scale_pairs": scale_pairs, "performer_neutral": performer_neutral,

@@ -33,7 +33,7 @@ import numpy as np
 from . import mpeg4
 from ._memory import finite_points
 from ._topology import barycentric, closest_points
-from ._validate import check_positive
+from ._validate import check_instance, check_positive
 from .features import MarkerMap, feature_points
 from .markers import MAX_GAP_SECONDS
 from .targets import align_take
@@ -232,12 +232,8 @@ def refine_marker_map(take: MarkerTake, databank: Databank, marker_map: MarkerMa
     -------
     RefinedMap
     """
-    if not isinstance(databank, Databank):
-        raise ValueError(f"databank must be a facemocap_jax.Databank, got "
-                         f"{type(databank).__name__}")
-    if not isinstance(marker_map, MarkerMap):
-        raise ValueError(f"marker_map must be a facemocap_jax.MarkerMap, got "
-                         f"{type(marker_map).__name__}")
+    check_instance(databank, "databank", Databank)
+    check_instance(marker_map, "marker_map", MarkerMap)
     for name, v in (("frames", frames), ("rounds", rounds), ("max_steps", max_steps)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be an int >= 1, got {v!r}")

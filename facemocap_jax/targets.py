@@ -23,7 +23,7 @@ import numpy as np
 
 from . import mpeg4
 from ._memory import host_blocks, release_memory
-from ._validate import check_positive, float_array
+from ._validate import check_instance, check_positive, float_array
 from .features import FeaturePoints
 from .markers import (
     MAX_GAP_SECONDS,
@@ -284,8 +284,7 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     -------
     (Alignment, Targets)
     """
-    if not isinstance(take, MarkerTake):
-        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    check_instance(take, "take", MarkerTake)
     names = _check_names(take, rigid, nose, features)
     if not isinstance(align, (bool, np.bool_)):
         raise ValueError(f"align must be a bool, got {type(align).__name__}: {align!r}")
@@ -336,8 +335,7 @@ def take_targets(take: MarkerTake, alignment: Alignment, features: FeaturePoints
     ValueError
         The take lacks markers of the calibration (named in the message).
     """
-    if not isinstance(take, MarkerTake):
-        raise ValueError(f"take must be a facemocap_jax.MarkerTake, got {type(take).__name__}")
+    check_instance(take, "take", MarkerTake)
     missing = [n for n in alignment.markers if n not in take.names]
     if missing:
         raise ValueError(f"take lacks markers of the calibration: {missing} (the calibration "
