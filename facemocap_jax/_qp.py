@@ -6,13 +6,14 @@ Hessian ``H`` (K, K) shared by every frame or one per frame (T, K, K):
 * :func:`bounded_lsq`: Jacobi scaling, a warm start and :func:`bounded_qp` for the ``"convex"``,
   ``"box"`` and ``"nonneg"`` constraints;
 * :func:`bounded_qp`: ADMM screening of all frames at once, one exact solve per frame on the
-  guessed free set checked against the KKT conditions, and the primal active-set method
-  (:func:`active_set_fast` then :func:`active_set`) for the frames that fail;
+  guessed free set checked against the KKT conditions, a few primal-dual active-set guesses
+  for the frames that fail, and the primal active-set method (:func:`active_set_fast` then
+  :func:`active_set`) for the frames that still fail;
 * :func:`smooth_admm`: the same constraints with a temporal second-difference penalty, by ADMM
   on the joint system of the take (:func:`temporal_system`).
 
 One of each shared piece: :func:`kkt_step` (the Newton step on a free set, with or without the
-sum constraint), :func:`kkt_violation` (the optimality test of a point), :func:`project`
+sum constraint), :func:`free_solve` (the free block's solve, compacted to the free variables), :func:`kkt_violation` (the optimality test of a point), :func:`project`
 (simplex / box / non-negative orthant), :func:`second_difference`.
 
 No LAPACK on the per-frame path: the small (K <= ~100) factorisations are :func:`cholesky` and
@@ -44,8 +45,14 @@ __all__: list[str] = []
 _TIGHT = 10
 #: Frames per batch of the exact active-set fallback in ``bounded_qp`` (compacted).
 FALLBACK_CHUNK = 64
+#: Frames per chunk of the batched free-set solves (:func:`free_solve`): the chunk's factors
+#: stay in cache and its loops stop at the chunk's largest free set.
+FREE_CHUNK = 64
 #: ADMM penalty of the screening phase, relative to the unit diagonal of the scaled Hessian.
 _SCREEN_RHO = {False: 0.1, True: 3.0}
+#: Rounds of primal-dual active-set guesses (:func:`_pdas_sets`) after the screened guess, for
+#: the frames whose exact free-set solution is not optimal, before the active-set fallback.
+_PDAS_ROUNDS = 3
 #: Ridge (in eps) on the unit diagonal of the Jacobi-scaled Hessian: the free blocks of a
 #: rank-deficient bank stay positive definite in floating point.
 _RIDGE_EPS = 30
@@ -55,51 +62,112 @@ _RIDGE_EPS = 30
 # linear algebra in plain XLA ops
 
 
-def _cholesky1(a):
-    """Lower Cholesky factor of one SPD (K, K) matrix by a left-looking (Crout) column loop.
+def _cholesky1(a, n=None):
+    """Upper Cholesky factor ``u`` (``u' u = a``) of one SPD (K, K) matrix by a left-looking
+    (Crout) column loop over its leading ``n`` columns (all K by default).
 
     Plain XLA ops (a ``lax.fori_loop`` over the columns), never jaxlib's LAPACK kernel:
     batched over frames, ``jax.scipy.linalg.cho_factor`` splits the batch over XLA's intra-op
-    thread pool from inside a pool thread (module docstring). Column ``j`` is
-    ``a[:, j] - L L[j, :]'`` from the finished columns, kept as the rows of ``L'`` so each step
+    thread pool from inside a pool thread (module docstring). Column ``j`` of ``L = u'`` is
+    ``a[:, j] - L L[j, :]'`` from the finished columns, kept as row ``j`` of ``u`` so each step
     reads the factor once and writes one row; the right-looking form rewrote the whole (K, K)
     trailing matrix twice per column (measured batched over 1,000 frames: K=53 211 -> 52 ms,
-    K=25 19.5 -> 7.0 ms, with a smaller error against LAPACK). Where the matrix is not
-    positive definite in floating point the factor is NaN from the failing column on (callers
-    test it).
+    K=25 19.5 -> 7.0 ms, with a smaller error against LAPACK). With ``n < K`` (traced is fine)
+    the trailing block of ``a`` must be the identity, uncoupled from the leading one (a free
+    block compacted to the front, :func:`free_solve`): its rows of ``u`` are the identity and
+    the loop stops at ``n``. Where the matrix is not positive definite in floating point the
+    factor is NaN from the failing column on (callers test it).
     """
     k = a.shape[-1]
     idx = jnp.arange(k)
     zero = jnp.zeros((), a.dtype)
+    n = k if n is None else n
 
-    def column(j, u):  # u = L': row i holds column i of L (zero for the columns not done)
+    def column(j, u):  # row i of u holds column i of L (zero for the columns not done)
         v = a[j] - u[:, j] @ u  # a[:, j] - L @ L[j, :] (a symmetric)
         d = jnp.sqrt(v[j])
         row = jnp.where(idx > j, v / d, jnp.where(idx == j, d, zero))
         return jax.lax.dynamic_update_index_in_dim(u, row, j, 0)
 
-    return jax.lax.fori_loop(0, k, column, jnp.zeros_like(a)).T
+    u = jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+    return u + jnp.where((idx >= n)[:, None] & (idx[:, None] == idx[None, :]),
+                         jnp.ones((), a.dtype), zero)
 
 
-def _cho_solve1(l, b):
-    """Solve ``L L' x = b`` (b (K, n)) by forward and back substitution in plain ops."""
-    k = l.shape[-1]
+def _cho_solve1(u, b, n=None):
+    """Solve ``u' u x = b`` (b (K, m)) by forward and back substitution in plain ops; with
+    ``n`` (the factor of :func:`_cholesky1` with ``n``) only the leading ``n`` rows, ``b`` zero
+    beyond them."""
+    n = u.shape[-1] if n is None else n
 
     def forward(i, y):
-        return y.at[i].set((b[i] - l[i] @ y) / l[i, i])
+        return y.at[i].set((b[i] - u[:, i] @ y) / u[i, i])
 
-    y = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(b))
+    y = jax.lax.fori_loop(0, n, forward, jnp.zeros_like(b))
 
     def backward(r, x):
-        i = k - 1 - r
-        return x.at[i].set((y[i] - l[:, i] @ x) / l[i, i])
+        i = n - 1 - r
+        return x.at[i].set((y[i] - u[i] @ x) / u[i, i])
 
-    return jax.lax.fori_loop(0, k, backward, jnp.zeros_like(b))
+    return jax.lax.fori_loop(0, n, backward, jnp.zeros_like(b))
 
 
-#: (..., K, K) -> (..., K, K) and ((..., K, K), (..., K, n)) -> (..., K, n), any batch axes.
+#: (..., K, K) -> (..., K, K) and ((..., K, K), (..., K, m)) -> (..., K, m), any batch axes.
 cholesky = jnp.vectorize(_cholesky1, signature="(k,k)->(k,k)")
-cho_solve = jnp.vectorize(_cho_solve1, signature="(k,k),(k,n)->(k,n)")
+cho_solve = jnp.vectorize(_cho_solve1, signature="(k,k),(k,m)->(k,m)")
+
+
+def _free_solve1(h, free, rhs, n):
+    """``x_F = H_FF^-1 rhs_F`` and ``x = 0`` off the free set F, for one frame (rhs (K, m)).
+
+    The free variables are moved to the front (a stable permutation), the rest of the matrix
+    set to the identity, so the factorisation and both substitutions stop after ``n >= |F|``
+    columns (a bound shared by a batch of frames, or this frame's ``|F|``): the free sets of
+    bounded blends are small (convex K=53: 5 of 53 variables on average, 20 at most, on the
+    benchmark's noisy ICT frames). A free block that is not positive definite in floating
+    point gives NaN (callers test it).
+    """
+    k = h.shape[-1]
+    zero = jnp.zeros((), h.dtype)
+    perm = jnp.argsort(~free, stable=True)  # free variables first, in their order
+    fp = free[perm]
+    hp = jnp.where(fp[:, None] & fp[None, :], h[perm][:, perm], jnp.eye(k, dtype=h.dtype))
+    u = _cholesky1(hp, n)
+    xp = _cho_solve1(u, jnp.where(fp[:, None], rhs[perm], zero), n)
+    return jnp.zeros_like(xp).at[perm].set(xp)
+
+
+def free_solve(h, free, rhs, chunk: int = FREE_CHUNK):
+    """:func:`_free_solve1` for every frame: h (K, K) shared or (T, K, K), free (T, K),
+    rhs (T, K, m) -> (T, K, m).
+
+    The frames run in a ``lax.map`` over chunks of ``chunk`` frames (padded with frames that
+    have no free variable), each chunk's loops as long as its largest free set: a chunk's
+    factors stay in cache (measured on the benchmark's 1,000 screened frames, CPU time: box
+    K=53 70 -> 34 ms, convex K=53 69 -> 16 ms, K=25 10 -> 5 ms, against one batched
+    factorisation of the full (K, K) free blocks).
+    """
+    tt, k = free.shape
+    c = min(chunk, tt)
+    nc = -(-tt // c)
+    pad = nc * c - tt
+    shared = h.ndim == 2
+
+    def padded(x, fill):
+        x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)]) if pad else x
+        return x.reshape((nc, c) + x.shape[1:])
+
+    def one_chunk(hh, ff, rr):  # hh (K, K) shared or (c, K, K)
+        n = ff.sum(axis=1).max()
+        return jax.vmap(_free_solve1, in_axes=(None if shared else 0, 0, 0, None))(hh, ff, rr,
+                                                                                   n)
+
+    ff, rr = padded(free, False), padded(rhs, 0)
+    if shared:  # the Hessian a constant of the loop
+        out = jax.lax.map(lambda x: one_chunk(h, *x), (ff, rr))
+    else:
+        out = jax.lax.map(lambda x: one_chunk(*x), (padded(h, 0), ff, rr))
+    return out.reshape((nc * c,) + rhs.shape[1:])[:tt]
 
 
 def mv(m, x):
@@ -111,31 +179,27 @@ def mv(m, x):
 
 
 def kkt_step(solve, free, rhs, a, r0, use_eq):
-    """The Newton step ``p`` of one frame on the free set (zero elsewhere) and its multiplier.
+    """The Newton step ``p`` on the free set (zero elsewhere) and its multiplier, for one frame
+    (rhs (K,)) or a batch (rhs (..., K), r0 (...)).
 
     Solves ``H_FF p_F = rhs_F`` and, with ``use_eq``, also ``a_F' p_F = r0`` (``nu`` the
     multiplier of the sum constraint: ``p = H^-1 (rhs - nu a)``). ``solve(x)`` applies the free
-    block's inverse to the columns of ``x`` (K, n): a Cholesky solve or an updated inverse.
+    block's inverse to the columns of ``x`` (..., K, m): a Cholesky solve, :func:`free_solve`
+    or an updated inverse.
     """
     zero, one = jnp.zeros((), rhs.dtype), jnp.ones((), rhs.dtype)
     rhs = jnp.where(free, rhs, zero)
     if use_eq:
         af = jnp.where(free, a, zero)
-        x = solve(jnp.stack([rhs, af], axis=1))
-        den = af @ x[:, 1]
+        x = solve(jnp.stack([rhs, af], axis=-1))
+        den = (af * x[..., 1]).sum(-1)
         ok = den > zero
-        nu = jnp.where(ok, (af @ x[:, 0] - r0) / jnp.where(ok, den, one), zero)
-        p = x[:, 0] - nu * x[:, 1]
+        nu = jnp.where(ok, ((af * x[..., 0]).sum(-1) - r0) / jnp.where(ok, den, one), zero)
+        p = x[..., 0] - nu[..., None] * x[..., 1]
     else:
-        p = solve(rhs[:, None])[:, 0]
-        nu = zero
+        p = solve(rhs[..., None])[..., 0]
+        nu = jnp.zeros(rhs.shape[:-1], rhs.dtype)
     return jnp.where(free, p, zero), nu
-
-
-def free_block(h, free):
-    """The free block of ``h`` with the identity elsewhere (positive definite where H_FF is)."""
-    ff = free[..., :, None] & free[..., None, :]
-    return jnp.where(ff, h, jnp.eye(h.shape[-1], dtype=h.dtype))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -304,7 +368,7 @@ def active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     """Primal active-set QP for one frame: min 0.5 w'Hw - g'w, lo <= w <= hi, (a'w = 1).
 
     Starts from a feasible ``w0`` with the bounds in ``atlo0`` / ``athi0`` active; each
-    iteration factorises the free block (:func:`free_block`, :func:`cholesky`), takes the
+    iteration factorises the free block (:func:`_free_solve1`), takes the
     :func:`kkt_step` or the step to the first blocking bound (which becomes active), refines a
     free block that is not yet stationary, and at a stationary point releases the bound with the
     most negative multiplier (Lawson-Hanson style). Returns w, iterations, converged, atlo,
@@ -321,9 +385,9 @@ def active_set(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     def body(state):
         w, atlo, athi, it, _ = state
         free = ~(atlo | athi)
-        chol = cholesky(free_block(h, free))
         r0 = one - a @ w  # the step also restores a'(w + p) = 1 where rounding moved w off it
-        p, _ = kkt_step(lambda x: cho_solve(chol, x), free, g - h @ w, a, r0, use_eq)
+        p, _ = kkt_step(lambda x: _free_solve1(h, free, x, free.sum()), free, g - h @ w, a, r0,
+                        use_eq)
         bad = ~jnp.isfinite(p).all()  # the free block's Cholesky broke down
         p = jnp.where(bad, zero, p)
         w_new, atlo_n, athi_n, _, _, blocked, opt, _ = _step_and_release(
@@ -354,9 +418,7 @@ def active_set_fast(h, g, lo, hi, a, use_eq, w0, atlo0, athi0, max_iter):
     zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
     ar = jnp.arange(k)
     free0 = ~(atlo0 | athi0)
-    ff = free0[:, None] & free0[None, :]
-    minv0 = jnp.where(ff, cho_solve(cholesky(free_block(h, free0)), jnp.eye(k, dtype=dtype)),
-                      zero)
+    minv0 = _free_solve1(h, free0, jnp.eye(k, dtype=dtype), free0.sum())  # zero off F x F
 
     def cond(state):
         return (~state[4]) & (state[3] < max_iter)
@@ -424,6 +486,33 @@ def _screen(h, g, lo, hi, a, v0, *, use_eq, iterations):
     return z
 
 
+def _free_set_solve(h, habs, g, lo, hi, a, w, atlo, athi, active, *, use_eq):
+    """The exact step of every frame from ``w`` (on its bounds ``atlo`` / ``athi``) on the free
+    set, and :func:`kkt_violation` at the result: (v, feasible, optimal), all (T, ...).
+    Frames outside ``active`` (None: all frames) get no step (their free set is empty: no
+    work in :func:`free_solve`)."""
+    zero, one = jnp.zeros((), g.dtype), jnp.ones((), g.dtype)
+    free = ~(atlo | athi)
+    fa = free if active is None else free & active[:, None]
+    v = w + kkt_step(lambda x: free_solve(h, fa, x), fa, g - mv(h, w), a,
+                     one - (a * w).sum(1), use_eq)[0]
+    feas = ((v >= lo) & (v <= hi)).all(1) & jnp.isfinite(v).all(1)
+    viol, _, stationary = kkt_violation(h, habs, v, g, a, free, atlo, athi, use_eq, _TIGHT)
+    return v, feas, feas & (viol <= zero) & stationary
+
+
+def _pdas_sets(h, habs, v, g, lo, hi, a, atlo, athi, use_eq):
+    """The next guess of the active bounds from an exact free-set solution ``v`` (a primal-dual
+    active-set step): a bound stays active while its multiplier has the right sign (to the
+    tolerance of :func:`kkt_violation`), a free variable outside its bounds becomes active."""
+    free = ~(atlo | athi)
+    gr = mv(h, v) - g
+    nua = _multiplier(gr, free, a, use_eq)[:, None] * a
+    grn = gr + nua
+    tol = _kkt_tol(habs, v, g, nua, _TIGHT)
+    return (atlo & (grn >= -tol)) | (free & (v < lo)), (athi & (grn <= tol)) | (free & (v > hi))
+
+
 def bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
     """Exact bounded QPs for all frames: min 0.5 v'Hv - g'v, lo <= v <= hi (, a'v = 1).
 
@@ -432,57 +521,66 @@ def bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
     1. Screening (``screen`` > 0 iterations, :func:`_screen`): its bounds at the end are a guess
        of each frame's active set.
     2. One exact solve per frame on the guessed free set (a :func:`kkt_step` from the screened
-       point) and :func:`kkt_violation` at the result: frames that pass are exact optima.
-    3. The other frames (all of them when ``screen == 0``) continue from a feasible point in
+       point, :func:`free_solve`) and :func:`kkt_violation` at the result: frames that pass
+       are exact optima.
+    3. The other frames (all of them when ``screen == 0``), compacted into batches of
+       ``FALLBACK_CHUNK`` frames: up to ``_PDAS_ROUNDS`` primal-dual active-set guesses
+       (:func:`_pdas_sets`, each solved and tested as in 2; on the benchmark's noisy ICT
+       frames two rounds leave no frame of box K=53 or convex K=53 to the next step, where
+       the screened guess failed for 40 and 516 of 1,000), then, from the last feasible point,
        the exact primal active-set method (:func:`active_set_fast` then :func:`active_set`),
-       compacted into batches of ``FALLBACK_CHUNK`` frames so that the loop runs only as long
-       as the slowest frame of each batch.
+       which runs only as long as the slowest frame of its batch.
 
-    Returns v (T, K), iterations (T,) int32 (exact factorising solves + active-set
-    iterations; the screening iterations are the same for every frame and not counted) and
+    Returns v (T, K), iterations (T,) int32 (exact factorising solves, guesses included, +
+    active-set iterations; the screening iterations are the same for every frame and not counted) and
     converged (T,) bool.
     """
     tt, k = g.shape
     dtype = g.dtype
-    zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+    zero = jnp.zeros((), dtype)
     shared = h.ndim == 2
+    habs = jnp.abs(h)
+    c = min(tt, FALLBACK_CHUNK)
     if screen > 0:
         z = _screen(h, g, lo, hi, a, v0, use_eq=use_eq, iterations=screen)
         atlo = z <= lo
         athi = z >= hi
-        free = ~(atlo | athi)
-        hb = jnp.broadcast_to(h, (tt, k, k))
-
-        def exact_step(hh, gg, zz, aa, ff):
-            chol = cholesky(free_block(hh, ff))
-            return kkt_step(lambda x: cho_solve(chol, x), ff, gg - hh @ zz, aa, one - aa @ zz,
-                            use_eq)[0]
-
-        v = z + jax.vmap(exact_step)(hb, g, z, a, free)
-        feas = ((v >= lo) & (v <= hi)).all(1) & jnp.isfinite(v).all(1)
-        viol, _, stationary = kkt_violation(h, jnp.abs(h), v, g, a, free, atlo, athi, use_eq,
-                                            _TIGHT)
-        ok = feas & (viol <= zero) & stationary
+        v, feas, ok = _free_set_solve(h, habs, g, lo, hi, a, z, atlo, athi, None,
+                                      use_eq=use_eq)
         # fallback start: the exact free-set solution where feasible, else the screened point
         # (for a'v = 1 projected onto the simplex of the unscaled weights w = a * v)
+        st_lo, st_hi = atlo, athi
         if use_eq:
             zp = project_simplex(z * a) / a
             zp = jnp.where(zp > zero, zp, zero)
-            atlo = jnp.where(feas[:, None], atlo, zp <= zero)
+            st_lo = jnp.where(feas[:, None], atlo, zp <= zero)
             z = zp
         start = jnp.where(feas[:, None], v, z)
-        v_out = jnp.where(ok[:, None], v, z)
+        v_out = jnp.where(ok[:, None], v, start)
         iters = jnp.ones((tt,), jnp.int32)
         remaining = ~ok
     else:
-        start, atlo, athi = v0, atlo0, athi0
-        v_out = v0
+        v = start = v_out = v0
+        atlo = st_lo = atlo0
+        athi = st_hi = athi0
         iters = jnp.zeros((tt,), jnp.int32)
         remaining = jnp.ones((tt,), bool)
     conv = ~remaining
-    c = min(tt, FALLBACK_CHUNK)
     fast = jax.vmap(partial(active_set_fast, use_eq=use_eq, max_iter=max_iter))
     exact = jax.vmap(partial(active_set, use_eq=use_eq, max_iter=max_iter))
+
+    def pdas(hh, hha, gc, loc, hic, ac, state):  # one guess update and exact solve
+        r, vc, al, ah, okc, st, sl, sh, itc = state
+        upd = ~okc
+        nlo, nhi = _pdas_sets(hh, hha, vc, gc, loc, hic, ac, al, ah, use_eq)
+        w = jnp.where(nlo, loc, jnp.where(nhi, hic, vc))
+        vn, fn, okn = _free_set_solve(hh, hha, gc, loc, hic, ac, w, nlo, nhi, upd,
+                                      use_eq=use_eq)
+        keep = lambda old, new, m=upd: jnp.where(m[:, None], new, old)  # noqa: E731
+        newst = upd & fn
+        return (r + 1, keep(vc, vn), keep(al, nlo), keep(ah, nhi), okc | (upd & okn),
+                keep(st, vn, newst), keep(sl, nlo, newst), keep(sh, nhi, newst),
+                itc + upd.astype(jnp.int32))
 
     def chunk(state):
         rem, vv, it, cv = state
@@ -490,11 +588,26 @@ def bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
         gi = jnp.minimum(idx, tt - 1)
         hc = jnp.broadcast_to(h, (c, k, k)) if shared else h[gi]
         args = (hc, g[gi], lo[gi], hi[gi], a[gi])
-        v1, lo1, hi1, it1 = fast(*args, w0=start[gi], atlo0=atlo[gi], athi0=athi[gi])
-        v2, it2, cv2, _, _ = exact(*args, w0=v1, atlo0=lo1, athi0=hi1)
-        vv = vv.at[idx].set(v2, mode="drop")
-        it = it.at[idx].set(it[gi] + it1 + it2, mode="drop")
-        cv = cv.at[idx].set(cv2, mode="drop")
+        okc = jnp.zeros((c,), bool)
+        vc, w0, lo0, hi0, itc = v[gi], start[gi], st_lo[gi], st_hi[gi], it[gi]
+        if screen > 0:  # primal-dual active-set rounds on the chunk first
+            hh, hha = (h, habs) if shared else (hc, habs[gi])
+            body = partial(pdas, hh, hha, *args[1:])
+            st = (jnp.zeros((), jnp.int32), vc, atlo[gi], athi[gi], okc, w0, lo0, hi0, itc)
+            _, vc, _, _, okc, w0, lo0, hi0, itc = jax.lax.while_loop(
+                lambda st: (st[0] < _PDAS_ROUNDS) & ~st[4].all(), body, st)
+
+        def fallback(_):  # the exact active-set method for the frames still not optimal
+            v1, lo1, hi1, it1 = fast(*args, w0=w0, atlo0=lo0, athi0=hi0)
+            v2, it2, cv2, _, _ = exact(*args, w0=v1, atlo0=lo1, athi0=hi1)
+            return v2, it1 + it2, cv2
+
+        v2, it2, cv2 = jax.lax.cond(
+            (~okc).any(), fallback,
+            lambda _: (vc, jnp.zeros((c,), jnp.int32), jnp.ones((c,), bool)), None)
+        vv = vv.at[idx].set(jnp.where(okc[:, None], vc, v2), mode="drop")
+        it = it.at[idx].set(itc + jnp.where(okc, 0, it2), mode="drop")
+        cv = cv.at[idx].set(okc | cv2, mode="drop")
         return rem.at[idx].set(False, mode="drop"), vv, it, cv
 
     _, v_out, iters, conv = jax.lax.while_loop(lambda st: st[0].any(), chunk,
