@@ -227,6 +227,35 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
             np.testing.assert_allclose(screened.weights[i], ref.x, atol=1e-6)
 
 
+@pytest.mark.parametrize("shared", [True, False])
+def test_free_solve_matches_numpy_on_the_free_block(shared, x64):
+    """_qp.free_solve (free variables compacted to the front, chunks of frames padded, loops
+    stopped at each chunk's largest free set) equals numpy's solve of H_FF, zero off F; free
+    sets from empty to full, 70 frames (two chunks of 64, the second padded)."""
+    from facemocap_jax import _qp
+
+    dtype = np.float64 if x64 else np.float32
+    rng = np.random.default_rng(7)
+    tt, k, m = 70, 9, 2
+    x = rng.normal(size=(tt, k, 12))
+    h = x @ x.transpose(0, 2, 1) + 0.1 * np.eye(k)
+    if shared:
+        h = h[0]
+    free = rng.random((tt, k)) < rng.random((tt, 1))
+    free[0], free[1] = False, True
+    rhs = rng.normal(size=(tt, k, m))
+    got = np.asarray(_qp.free_solve(jnp.asarray(h, dtype), jnp.asarray(free),
+                                    jnp.asarray(rhs, dtype)))
+    for i in range(tt):
+        hi = h if shared else h[i]
+        f = free[i]
+        ref = np.zeros((k, m))
+        ref[f] = np.linalg.solve(hi[np.ix_(f, f)], rhs[i][f])
+        np.testing.assert_allclose(got[i], ref, rtol=0, atol=(1e-10 if x64 else 2e-4)
+                                   * max(1.0, np.abs(ref).max()))
+    assert np.all(got[0] == 0)
+
+
 @pytest.mark.parametrize("masked", [False, True])
 def test_lsq_rank_deficient_real_bank_matches_scipy(data_dir, masked):
     """The paper25 ICT bank is rank-deficient (a zero neutral column and 4 near-null directions
