@@ -40,6 +40,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._batching import CHUNK, DENSE_CHUNK, frame_mesh, map_frames
+from ._export import exported
 from ._memory import device_array, point_distances
 from ._qp import bounded_lsq, project, smooth_admm, temporal_system
 from ._validate import check_option, check_positive, float_array, is_concrete
@@ -649,6 +650,9 @@ def _lsq_impl(databank, t, ridge, smoothness, min_markers, *, constraint, masked
     return LSQResult(jnp.where(valid[:, None], w, zero), jnp.where(valid, fit, nan), valid,
                      status, iters.astype(jnp.int32))
 
+
+# its traced program kept in the cache directory (_export.py): a warm process skips the trace
+_lsq_impl = exported(_lsq_impl, namedtuples=(LSQResult,))
 
 #: Frames per chunk of lsq_blend (a long take, or every take in reconstruct's fixed chunks): the
 #: frames of a chunk iterate the active set together, so a smaller chunk pads a short take less
