@@ -51,8 +51,13 @@ FREE_CHUNK = 64
 #: ADMM penalty of the screening phase, relative to the unit diagonal of the scaled Hessian.
 _SCREEN_RHO = {False: 0.1, True: 3.0}
 #: Rounds of primal-dual active-set guesses (:func:`_pdas_sets`) after the screened guess, for
-#: the frames whose exact free-set solution is not optimal, before the active-set fallback.
-_PDAS_ROUNDS = 3
+#: the frames whose exact free-set solution is not optimal, before the active-set fallback; by
+#: sum constraint (False: box / nonneg, True: convex). Measured side by side: the rounds take
+#: convex K=53 from ~200 to ~97 CPU ms per 1,000 frames (20-50% of its frames fail the screened
+#: guess), box K=25 not at all (3% fail), box K=53 from ~78 to ~56 ms, and add ~1 s to a cold
+#: ``facemocap reconstruct`` (the compile of the box program the default solver runs: 10.6 against
+#: 9.6 s), so the box solves go straight to the fallback.
+_PDAS_ROUNDS = {False: 0, True: 3}
 #: Ridge (in eps) on the unit diagonal of the Jacobi-scaled Hessian: the free blocks of a
 #: rank-deficient bank stay positive definite in floating point.
 _RIDGE_EPS = 30
@@ -590,12 +595,12 @@ def bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
         args = (hc, g[gi], lo[gi], hi[gi], a[gi])
         okc = jnp.zeros((c,), bool)
         vc, w0, lo0, hi0, itc = v[gi], start[gi], st_lo[gi], st_hi[gi], it[gi]
-        if screen > 0:  # primal-dual active-set rounds on the chunk first
+        if screen > 0 and _PDAS_ROUNDS[use_eq]:  # primal-dual active-set rounds first
             hh, hha = (h, habs) if shared else (hc, habs[gi])
             body = partial(pdas, hh, hha, *args[1:])
             st = (jnp.zeros((), jnp.int32), vc, atlo[gi], athi[gi], okc, w0, lo0, hi0, itc)
             _, vc, _, _, okc, w0, lo0, hi0, itc = jax.lax.while_loop(
-                lambda st: (st[0] < _PDAS_ROUNDS) & ~st[4].all(), body, st)
+                lambda st: (st[0] < _PDAS_ROUNDS[use_eq]) & ~st[4].all(), body, st)
 
         def fallback(_):  # the exact active-set method for the frames still not optimal
             v1, lo1, hi1, it1 = fast(*args, w0=w0, atlo0=lo0, athi0=hi0)
