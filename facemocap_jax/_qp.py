@@ -529,10 +529,10 @@ def bounded_qp(h, g, lo, hi, a, v0, atlo0, athi0, *, use_eq, max_iter, screen):
        point, :func:`free_solve`) and :func:`kkt_violation` at the result: frames that pass
        are exact optima.
     3. The other frames (all of them when ``screen == 0``), compacted into batches of
-       ``FALLBACK_CHUNK`` frames: up to ``_PDAS_ROUNDS`` primal-dual active-set guesses
-       (:func:`_pdas_sets`, each solved and tested as in 2; on the benchmark's noisy ICT
-       frames two rounds leave no frame of box K=53 or convex K=53 to the next step, where
-       the screened guess failed for 40 and 516 of 1,000), then, from the last feasible point,
+       ``FALLBACK_CHUNK`` frames: for the convex solves, up to ``_PDAS_ROUNDS`` primal-dual
+       active-set guesses (:func:`_pdas_sets`, each solved and tested as in 2; on the
+       benchmark's noisy ICT frames two rounds leave no frame of convex K=53 to the next step,
+       where the screened guess failed for 516 of 1,000), then, from the last feasible point,
        the exact primal active-set method (:func:`active_set_fast` then :func:`active_set`),
        which runs only as long as the slowest frame of its batch.
 
