@@ -16,8 +16,8 @@ Rows (issue 19):
   packet of that frame number) timed by the same client in the same run. Target: no drops and
   p99 within 1 ms of the echo's.
 
-``--quick`` (a smoke run): the synthetic bank, 200 push frames and 120 streamed frames per rate
-(else 1,200 push frames and 10 s of stream per rate).
+``--quick`` (a smoke run): the synthetic bank, 200 push frames and 120 streamed frames at 120 Hz
+only (else 1,200 push frames and 10 s of stream at 60 and at 120 Hz).
 """
 
 from __future__ import annotations
@@ -174,7 +174,7 @@ def e2e_rows(cal, take, what, quick: bool) -> list[dict]:
             mp.write_text(json.dumps({c: [n] for c, n in zip(fm.arkit.NAMES,
                                                               cal.basis_names[:cal.n_shapes])}))
             extra = ["--mapping", str(mp)]
-        for rate in (60.0, 120.0):
+        for rate in (120.0,) if quick else (60.0, 120.0):  # the smoke run: one rate
             n = 120 if quick else int(10 * rate)
             res = {}
             for kind in ("echo", "live"):
