@@ -101,7 +101,7 @@ def test_normalize_padded_and_chunked_equal_whole(short, n):
     np.testing.assert_array_equal(out.valid, ok)
 
 
-@pytest.mark.parametrize("n", [300, 2600])  # 2600: three chunks of 1024, the last one padded
+@pytest.mark.parametrize("n", [300, 5000])
 def test_lsq_padded_and_chunked_equal_whole(bank, n):
     t = targets_for(bank, n, seed=n)
     t[::7, 3] = np.nan  # missing markers: the masked solver
