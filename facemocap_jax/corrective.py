@@ -145,15 +145,24 @@ def _shape_residual(fit, targets, neutral, deltas):
 def _directions(res, rank):
     """Uncentred principal directions of the residuals (T, M, 3), missing entries as 0:
     ``(directions (r, M, 3), singular values (r,), explained (r,), coefficients (T, r))``."""
-    r = np.where(np.isfinite(res), res, 0.0).reshape(res.shape[0], -1)
+    r = _flat(res)
     _, s, vt = np.linalg.svd(r, full_matrices=False)
     vt, s = vt[:rank], s[:rank]
     c = r @ vt.T
     flip = np.where(c.max(0) >= -c.min(0), 1.0, -1.0)  # the larger side is "+"
     vt, c = vt * flip[:, None], c * flip[None]
+    return vt.reshape(rank, *res.shape[1:]), s, _explained(s, r), c
+
+
+def _flat(res):
+    """(T, 3 M) the residuals (T, M, 3), missing entries as 0."""
+    return np.where(np.isfinite(res), res, 0.0).reshape(res.shape[0], -1)
+
+
+def _explained(s, r):
+    """Fraction of the energy of ``r`` that each singular value ``s`` carries."""
     total = float(np.sum(r * r))
-    explained = s ** 2 / total if total > 0 else np.zeros_like(s)
-    return vt.reshape(rank, *res.shape[1:]), s, explained, c
+    return s ** 2 / total if total > 0 else np.zeros_like(s)
 
 
 def _dense(directions, fp_neutral, used, neutral, readout):
@@ -283,16 +292,14 @@ def _shape_directions(res, w, rank, ridge=_SHAPES_RIDGE):
     """Reduced-rank ridge regression of the residuals (T, M, 3) on the bank's weights (T, K):
     ``res ~ w @ B`` with ``B = mix @ directions`` of rank ``rank``: ``(directions (r, M, 3),
     singular values (r,), explained (r,), mix (K, r))``."""
-    r = np.where(np.isfinite(res), res, 0.0).reshape(res.shape[0], -1)
+    r = _flat(res)
     g = w.T @ w
     k = g.shape[0]
     lam = ridge * max(float(np.trace(g)) / k, 1e-12)
     b = np.linalg.solve(g + lam * np.eye(k), w.T @ r)  # (K, 3M)
     _, s, vt = np.linalg.svd(w @ b, full_matrices=False)
     vt, s = vt[:rank], s[:rank]
-    total = float(np.sum(r * r))
-    explained = s ** 2 / total if total > 0 else np.zeros_like(s)
-    return vt.reshape(rank, *res.shape[1:]), s, explained, b @ vt.T
+    return vt.reshape(rank, *res.shape[1:]), s, _explained(s, r), b @ vt.T
 
 
 def _rms(res) -> float:
