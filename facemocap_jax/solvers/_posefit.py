@@ -40,19 +40,38 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .._batching import map_frames
-from ._base import pose_rotation
+from ._base import pose_remove, pose_rotation
 
-__all__ = ["refine_pose", "pose_objective"]
+__all__ = ["refine_pose", "pose_objective", "rigid_pose", "ROT"]
 
 #: Levenberg-Marquardt iterations per frame at most (the refinement starts at the linear
 #: solve's optimum, a few steps from the exact one).
 MAX_STEPS = 64
 
 
+#: Radians per unit coefficient of the hybrid's rigid rotation fields (their translation unit
+#: is the state's ``rigid_scale``).
+ROT = 0.1
+
+
+def rigid_pose(coefficients, center, scale, xp=np, rot=ROT):
+    """(T, 6) :class:`~facemocap_jax.Solution` poses ``(omega, tau)`` (the exact rigid motion
+    ``x -> R(omega) x + tau``) of the rigid fields' coefficients (T, 6): the rotation by
+    ``omega = rot c_r`` about ``center`` and the translation ``scale c_t``, ``x -> R (x -
+    center) + center + scale c_t``, so ``tau = center - R center + scale c_t``; the fields are
+    its linearisation, ``cross(omega, x - center) + scale c_t`` (``xp``: numpy, or jax.numpy
+    inside a trace)."""
+    c = coefficients
+    omega = rot * c[:, 3:]
+    r = pose_rotation(xp.concatenate([omega, 0 * omega], axis=1), xp)
+    tau = center[None] - xp.einsum("tij,j->ti", r, center) + scale * c[:, :3]
+    return xp.concatenate([omega, tau], axis=1)
+
+
 def _back(y, t, center, scale, rot):
-    """The targets ``t`` (M, 3) with the pose of ``y``'s first six entries taken out."""
-    r = pose_rotation(rot * y[None, 3:6], jnp)[0]
-    return (t - (center + scale * y[:3])[None]) @ r + center[None]  # rows: R^T (t - c - s c_t)
+    """The targets ``t`` (M, 3) with the pose of ``y``'s first six entries (the fields'
+    coefficients) taken out: ``R^T (t - c - s c_t) + c``."""
+    return pose_remove(rigid_pose(y[None, :6], center, scale, jnp, rot), t[None], jnp)[0]
 
 
 @functools.cache

@@ -47,8 +47,9 @@ from ..blending import lsq_blend
 from ..features import FeaturePoints
 from ..rbf import _solve as _rbf_solve
 from ..rbf import rbf_apply, rbf_deform
-from ._base import Solution, Solver, feature_bank, masked_targets, pose_remove, pose_rotation
-from ._posefit import refine_pose
+from ._base import Solution, Solver, feature_bank, masked_targets, pose_remove
+from ._posefit import ROT as _ROT  # the rigid rotation fields' unit
+from ._posefit import refine_pose, rigid_pose
 
 __all__ = ["Hybrid", "HybridState", "RIDGE_GRID", "SYMMETRY_GRID", "deal_folds"]
 
@@ -70,7 +71,6 @@ _CHUNK = 128
 #: was (to 100 eps).
 POSE_ROUNDS = 3
 
-_ROT = 0.1  # rad: unit of the rigid rotation fields; the translation unit is 0.1 x RMS radius
 
 
 class HybridState(NamedTuple):
@@ -120,20 +120,6 @@ def rigid_fields(points: np.ndarray, center, scale) -> np.ndarray:
     trans = np.broadcast_to(scale * eye[:, None, :], (3,) + points.shape)
     rot = np.cross(_ROT * eye[:, None, :], (points - center[None])[None])
     return np.concatenate([trans.astype(dt), rot.astype(dt)], axis=0)
-
-
-def rigid_pose(coefficients, center, scale, xp=np):
-    """(T, 6) :class:`~facemocap_jax.Solution` poses ``(omega, tau)`` (the exact rigid motion
-    ``x -> R(omega) x + tau``) of the rigid fields' coefficients (T, 6): the rotation by
-    ``omega = 0.1 c_r`` about ``center`` and the translation ``scale c_t``, ``x -> R (x -
-    center) + center + scale c_t``, so ``tau = center - R center + scale c_t``; the fields are
-    its linearisation, ``cross(omega, x - center) + scale c_t`` (``xp``: numpy, or jax.numpy
-    inside a trace)."""
-    c = coefficients
-    omega = _ROT * c[:, 3:]
-    r = pose_rotation(xp.concatenate([omega, 0 * omega], axis=1), xp)
-    tau = center[None] - xp.einsum("tij,j->ti", r, center) + scale * c[:, :3]
-    return xp.concatenate([omega, tau], axis=1)
 
 
 def residual(targets, wx, neutral, ext, use, xp=np):
