@@ -184,19 +184,27 @@ class Curves(NamedTuple):
     timecodes: tuple[str, ...] | None = None
 
 
-def curve_columns(names, what: str = "curves.names") -> dict[int, int]:
-    """``{index in NAMES: column}`` for the columns of ``names`` that are ARKit curves in any
-    spelling (other names are skipped); two columns naming one curve are a ``ValueError``."""
-    out: dict[int, int] = {}
+def unique_keys(names, key, duplicate) -> dict:
+    """``{key(name): column}`` in column order for the ``names`` whose ``key`` is not None;
+    a key met twice raises ``duplicate(key, first column, second column)``."""
+    out: dict = {}
     for j, n in enumerate(names):
-        c = _INDEX.get(_SPELLINGS.get(n)) if isinstance(n, str) else None
+        c = key(n)
         if c is None:
             continue
         if c in out:
-            raise ValueError(f"{what} holds the curve {NAMES[c]!r} twice: "
-                             f"{names[out[c]]!r} and {n!r}")
+            raise duplicate(c, out[c], j)
         out[c] = j
     return out
+
+
+def curve_columns(names, what: str = "curves.names") -> dict[int, int]:
+    """``{index in NAMES: column}`` for the columns of ``names`` that are ARKit curves in any
+    spelling (other names are skipped); two columns naming one curve are a ``ValueError``."""
+    return unique_keys(
+        names, lambda n: _INDEX.get(_SPELLINGS.get(n)) if isinstance(n, str) else None,
+        lambda c, a, b: ValueError(f"{what} holds the curve {NAMES[c]!r} twice: "
+                                   f"{names[a]!r} and {names[b]!r}"))
 
 
 def check_curves(curves, name: str = "curves") -> tuple[tuple[str, ...], np.ndarray, float]:

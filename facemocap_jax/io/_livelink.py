@@ -228,19 +228,13 @@ def _header_columns(header: list[str], p) -> dict:
     if len(header) > _MAX_COLUMNS:
         raise LiveLinkFormatError(f"{str(p)!r}: the header has {len(header)} columns; a Live "
                                   f"Link Face file has {_COUNT + 2}")
-    seen: dict[str, int] = {}
-    values, keys = [], []
-    for j, name in enumerate(header):
-        key = _column_key(name) if name not in ("Timecode", "BlendShapeCount") else name
-        if key is None:
-            continue
-        if key in seen:
-            raise LiveLinkFormatError(f"{str(p)!r}: the header names {key!r} twice (columns "
-                                      f"{seen[key] + 1} and {j + 1})")
-        seen[key] = j
-        if key not in ("Timecode", "BlendShapeCount"):
-            values.append(j)
-            keys.append(key)
+    fixed = ("Timecode", "BlendShapeCount")
+    seen = arkit.unique_keys(
+        header, lambda name: name if name in fixed else _column_key(name),
+        lambda key, a, b: LiveLinkFormatError(f"{str(p)!r}: the header names {key!r} twice "
+                                              f"(columns {a + 1} and {b + 1})"))
+    keys = [key for key in seen if key not in fixed]
+    values = [seen[key] for key in keys]
     if "Timecode" not in seen:
         raise LiveLinkFormatError(f"{str(p)!r} is not a Live Link Face CSV: the header has no "
                                   f"'Timecode' column (it starts {_short(header[:4])})")
