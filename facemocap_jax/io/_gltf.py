@@ -13,7 +13,18 @@ Layout written (one binary buffer):
   ``LINEAR``; a missing sample holds the last position and the node's ``scale`` drops to 0 over
   the gap, ``STEP``);
 * ``scenes[0].extras.facemocap``: ``rate``, ``n_frames``, the source ``units``, the ranges of
-  invalid frames and the library version, so :func:`read_gltf` restores the animation.
+  invalid frames, the basis and marker names and the library version, so :func:`read_gltf`
+  restores the animation.
+
+Weights in client range: clients clamp morph-target weights (Blender's importer gives every
+shape key the slider range [0, 1] and evaluates the clamped value), so the targets written are
+those of :func:`._client_range.client_range`: an element whose coefficients leave [0, 1] (the
+hybrid's signed ``corrective:*`` fields) is written as ``<name>+`` / ``<name>-`` targets with
+power-of-two-scaled deltas and weights in [0, 1], the others as they are; every client shows
+the solved face. ``extras.facemocap.client_range`` (``source``: the element of each target,
+``scale``: its signed factor) records that mapping, and :func:`read_gltf` merges the targets
+back into the animation's own elements (bit for bit); another reader sees the targets, the
+same face.
 
 glTF's unit is the metre: positions are scaled from the animation's ``units``.
 
@@ -40,6 +51,7 @@ from .._files import LazyPart, _part_data, _part_size
 from .._memory import finite_points, release_memory
 from .._topology import vertex_normals
 from ..types import Animation, _check_animation
+from ._client_range import client_range, merge_client_range
 
 __all__: list[str] = []
 
@@ -134,6 +146,9 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
                          "morph targets; a dense animation (J = 0) can be saved as .npz or "
                          "an OBJ folder")
     s = _TO_METRES[anim.units]
+    source = anim
+    cr = client_range(anim)  # every weight a client sees in [0, 1] (clients clamp to it)
+    anim = cr.animation
     t, j = anim.n_frames, anim.n_basis
     blob = _Blob()
     neutral = (np.asarray(anim.neutral, np.float64) * s).astype(np.float32)
@@ -193,8 +208,10 @@ def gltf_document(anim: Animation, *, markers: bool = True, name: str = "face"
             nodes.append({"name": "markers", "children": children})
     roots = [0] + ([len(nodes) - 1] if len(nodes) > 1 else [])
     info = {"rate": float(anim.rate), "n_frames": t, "units": anim.units,
-            "invalid": _runs(~np.asarray(anim.valid)), "basis_names": list(anim.basis_names),
+            "invalid": _runs(~np.asarray(anim.valid)), "basis_names": list(source.basis_names),
             "marker_names": list(anim.marker_names), "generator": f"facemocap_jax {__version__}"}
+    if cr.changed:  # how the morph targets map back onto the animation's basis
+        info["client_range"] = {"source": cr.source.tolist(), "scale": cr.scale.tolist()}
     doc = {
         "asset": {"version": "2.0", "generator": f"facemocap_jax {__version__}"},
         "scene": 0,
@@ -444,6 +461,28 @@ def _accessor(doc: dict, data: bytes, i: int) -> np.ndarray:
     return out.reshape(count, n) if n > 1 else out.reshape(count)
 
 
+def _merged(info: dict, coeff: np.ndarray, basis: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """Coefficients, basis and names of the animation a file's client-range morph targets were
+    made from (``extras.facemocap.client_range``, see ``_client_range``), or None when the file
+    has no such record or one that does not fit its targets (the targets alone are the same
+    face)."""
+    rec, names = info.get("client_range"), info.get("basis_names")
+    if not (isinstance(rec, dict) and isinstance(names, list)
+            and all(isinstance(n, str) for n in names) and len(set(names)) == len(names)):
+        return None
+    src, scale = rec.get("source"), rec.get("scale")
+    if not (isinstance(src, list) and all(_is_int(x) for x in src) and isinstance(scale, list)
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in scale)):
+        return None
+    try:
+        c, b = merge_client_range(coeff, basis, np.asarray(src, np.int64).reshape(-1),
+                                  np.asarray(scale, np.float64).reshape(-1), len(names))
+    except (ValueError, OverflowError):
+        return None
+    return c, b, names
+
+
 def read_gltf(path: Path, error) -> Animation:
     """An :class:`Animation` from a glTF/GLB written by :func:`write_gltf` (or any glTF whose
     first mesh has morph targets and whose first animation drives their weights)."""
@@ -477,6 +516,9 @@ def read_gltf(path: Path, error) -> Animation:
         for a, b in info.get("invalid", []):
             valid[a:b] = False
         names = mesh.get("extras", {}).get("targetNames")
+        merged = _merged(info, coeff, basis)
+        if merged is not None:  # the morph targets are client-range parts of these elements
+            coeff, basis, names = merged
         markers = solved = None
         mnames = info.get("marker_names") or None
         if mnames:
