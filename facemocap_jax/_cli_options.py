@@ -80,6 +80,16 @@ def _load_databank(spec: str):
     raise ValueError(f"--databank must be 'synthetic', 'ict:PATH[#paper25|#shapes53]', got {spec!r}")
 
 
+def _did_you_mean(value: str, names) -> str:
+    """``"; did you mean 'X'?"`` with the name of NAMES nearest VALUE (difflib, ignoring case),
+    or ``""`` when none is near."""
+    import difflib
+
+    lower = {str(n).lower(): str(n) for n in names}
+    hit = difflib.get_close_matches(str(value).lower(), list(lower), n=1, cutoff=0.6)
+    return f"; did you mean {lower[hit[0]]!r}?" if hit else ""
+
+
 def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
             generations: int | None = None):
     """The registered solver ``--solver`` (``fm.SOLVERS``), with the options it has as settings:
@@ -92,7 +102,8 @@ def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
     from .solvers import SOLVERS
 
     if name not in SOLVERS:
-        raise ValueError(f"--solver must be one of {', '.join(SOLVERS)}, got {name!r}")
+        raise ValueError(f"--solver must be one of {', '.join(SOLVERS)}, got {name!r}"
+                         f"{_did_you_mean(name, SOLVERS)}")
     cls = SOLVERS[name]
     fields = {f.name for f in dataclasses.fields(cls)}
     kw = {}
@@ -150,8 +161,9 @@ def _add_take_options(s, *, calibrate: bool = True) -> None:
                    help="marker pairs of the scale S (default animface with --marker-map "
                    "animface, else mpeg4)")
     if calibrate:
-        s.add_argument("--solver", choices=tuple(_solver_names()), default=None,
-                       help="hybrid (default, see docs/evaluation.md), ga (the paper) or lsq")
+        s.add_argument("--solver", default=None, metavar="NAME",
+                       help="a solver of fm.SOLVERS: hybrid (default, see docs/evaluation.md), "
+                       "ga (the paper) or lsq")
         s.add_argument("--constraint", choices=("convex", "box", "none", "nonneg"),
                        default=None, help="weight constraint (default per solver: hybrid box, "
                        "lsq and ga convex)")

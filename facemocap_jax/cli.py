@@ -40,7 +40,6 @@ never as a traceback.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -55,6 +54,7 @@ from ._cli_options import (  # noqa: F401 (_solver, _rename: tested through this
     _check_input,
     _check_parent,
     _databank_in_takes,
+    _did_you_mean,
     _file_out,
     _int_arg,
     _is_livelink,
@@ -64,7 +64,6 @@ from ._cli_options import (  # noqa: F401 (_solver, _rename: tested through this
     _need,
     _rename,
     _solver,
-    _solver_names,
     _take_options,
 )
 
@@ -106,10 +105,14 @@ def _cmd_demo(args) -> int:
     from .io import save_animation
     from .pipeline import reconstruct
     from .report import save_report
+    from .solvers import SOLVERS
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
+    if args.solver not in (*SOLVERS, "both", "all"):
+        raise ValueError(f"--solver must be one of {', '.join((*SOLVERS, 'both', 'all'))}, got "
+                         f"{args.solver!r}{_did_you_mean(args.solver, (*SOLVERS, 'both', 'all'))}")
     t0 = time.perf_counter()
     face = datasets.synthetic_face(identity=0)
     bank = databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
@@ -227,12 +230,15 @@ def _is_calibration(path) -> bool:
 
 
 def _cmd_normalize(args) -> int:
+    from . import mpeg4
     from .io import load_markers, save_markers
     from .markers import normalize_markers
     from .neutral import select_reference_frame
     from .types import MarkerTake
 
     _file_out(args.out, "--out", ".c3d, .trc or .csv")
+    args.rigid = args.rigid or list(mpeg4.HEAD_MARKERS)
+    args.nose = args.nose or mpeg4.NOSE_TIP
     take = load_markers(args.take)
     ref = select_reference_frame(take, rigid=args.rigid) if args.reference == "auto" \
         else _int_arg(args.reference, "--reference")
@@ -261,24 +267,36 @@ def _cmd_normalize(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    from .io import load_animation, load_markers, save_animation, save_markers
+    from .io import animation_formats, load_animation, load_markers, save_animation, save_markers
 
     src, dst = Path(args.input), Path(args.output)
     _check_input(args.input)
     if not dst.is_dir():
         _check_parent(args.output, "the output")
+    named = None
+    if args.format is not None:
+        if args.format not in _NAMED_FORMATS:
+            raise ValueError(f"convert --format must be one of {', '.join(_NAMED_FORMATS)} (else "
+                             f"the output's suffix says the format), got {args.format!r}"
+                             f"{_did_you_mean(args.format, _NAMED_FORMATS)}")
+        named = args.format
+        if dst.suffix.lower() not in _NAMED_FORMATS[named]:
+            raise ValueError(f"--format {named} writes {' or '.join(_NAMED_FORMATS[named])} "
+                             f"files, got the output {args.output!r}")
     anim = None
-    if src.suffix.lower() in (".glb", ".gltf"):
+    if src.suffix.lower() in animation_formats("read") and src.suffix.lower() != ".npz":
         anim = load_animation(src)
     elif src.suffix.lower() == ".npz":
         try:  # an animation npz (to .c3d: its virtual markers; to .csv: its curves)
             anim = load_animation(src)
         except ValueError:  # an npz take converts to .c3d/.trc/.csv only
-            if dst.suffix.lower() not in _MARKER_SUFFIXES:
+            if dst.suffix.lower() not in _MARKER_SUFFIXES or named:
                 raise
     if anim is None:
-        if args.dense:
-            raise ValueError("--dense is for animations written to .npz")
+        if args.dense or named:
+            raise ValueError(f"{'--dense' if args.dense else '--format ' + named} is for "
+                             f"animations ({', '.join(animation_formats('read'))}), got the "
+                             f"marker take {args.input!r}")
         _file_out(args.output, "the output", ".c3d, .trc or .csv")
         take = load_markers(src)
         save_markers(take, dst)
@@ -287,9 +305,11 @@ def _cmd_convert(args) -> int:
     if not dst.is_dir() and dst.suffix.lower() not in _ANIMATION_SUFFIXES:
         raise ValueError(f"the output must end in one of {', '.join(_ANIMATION_SUFFIXES)} or "
                          f"name an existing folder (OBJ frames), got {args.output!r}")
-    files = save_animation(anim, dst, dense=args.dense)
+    files = save_animation(anim, dst, dense=args.dense, format=named)
     where = args.output if len(files) == 1 else f"{len(files)} files in {args.output}"
-    print(f"wrote {where}: {_written(anim, dst, dense=args.dense)}")
+    what = (f"{anim.n_frames} frames of ARKit curves (Live Link Face CSV)" if named == "livelink"
+            else _written(anim, dst, dense=args.dense))
+    print(f"wrote {where}: {what}")
     return 0
 
 
@@ -339,29 +359,61 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
-def _outputs(takes: list[str], out: str, fmt: str) -> list[Path]:
-    """One output path per take: OUT is a file for one take, else a folder (created by the
-    caller once everything is checked). Every path is checked here, before any work."""
-    o = Path(out)
-    named = _NAMED_FORMATS.get(fmt)
-    if len(takes) == 1 and o.suffix and not o.is_dir():
-        if named is not None and o.suffix.lower() not in named:
-            raise ValueError(f"--format {fmt} writes {' or '.join(named)} files: --out must "
-                             f"end in {' or '.join(named)} (or name a folder), got {out!r}")
-        if o.suffix.lower() not in _ANIMATION_SUFFIXES:
-            raise ValueError(f"--out must end in one of {', '.join(_ANIMATION_SUFFIXES)} (or "
-                             f"name a folder), got {out!r}")
-        _check_parent(o, "--out")
-        return [o]
-    if o.exists() and not o.is_dir():
-        raise ValueError(f"--out must be a folder for {len(takes)} takes, got the file {out!r}")
-    _check_folder(o, "--out")
-    stems = [Path(t).stem for t in takes]
-    dup = sorted({x for x in stems if stems.count(x) > 1})
-    if dup:
-        raise ValueError(f"takes share the file names {dup}; give them different names")
-    ext = named[0] if named is not None else "." + fmt
-    return [o / f"{st}{ext}" for st in stems]
+def _formats(fmts: list[str] | None) -> list[str]:
+    """``--format`` (repeatable; default glb), each checked against the io registry."""
+    fmts = fmts or ["glb"]
+    for f in fmts:
+        if f not in _ANIMATION_FORMATS:
+            raise ValueError(f"--format must be one of {', '.join(_ANIMATION_FORMATS)}, got "
+                             f"{f!r}{_did_you_mean(f, _ANIMATION_FORMATS)}")
+    return list(dict.fromkeys(fmts))
+
+
+def _outputs(takes: list[str], outs: list[str], fmts: list[str]) -> list[list[tuple]]:
+    """The outputs of each take, ``[(path, named format or None), ...]``: each ``-o`` is a file
+    for one take (its suffix says the format; a named ``--format`` such as livelink claims the
+    files of its suffixes), else a folder with one file per take and ``--format`` (created by
+    the caller once everything is checked). Every path is checked here, before any work."""
+    named = [f for f in fmts if f in _NAMED_FORMATS]
+    per_take: list[list[tuple]] = [[] for _ in takes]
+    used = set()
+    for out in outs:
+        o = Path(out)
+        if len(takes) == 1 and o.suffix and not o.is_dir():
+            claim = [f for f in named if o.suffix.lower() in _NAMED_FORMATS[f]]
+            if named and not claim and len(outs) == 1:
+                sx = " or ".join(_NAMED_FORMATS[named[0]])
+                raise ValueError(f"--format {named[0]} writes {sx} files: --out must end in "
+                                 f"{sx} (or name a folder), got {out!r}")
+            if o.suffix.lower() not in _ANIMATION_SUFFIXES:
+                raise ValueError(f"--out must end in one of {', '.join(_ANIMATION_SUFFIXES)} (or "
+                                 f"name a folder), got {out!r}")
+            _check_parent(o, "--out")
+            per_take[0].append((o, claim[0] if claim else None))
+            used.update(claim)
+            continue
+        if o.exists() and not o.is_dir():
+            raise ValueError(f"--out must be a folder for {len(takes)} takes, got the file "
+                             f"{out!r}")
+        _check_folder(o, "--out")
+        stems = [Path(t).stem for t in takes]
+        dup = sorted({x for x in stems if stems.count(x) > 1})
+        if dup:
+            raise ValueError(f"takes share the file names {dup}; give them different names")
+        for f in fmts:
+            ext = _NAMED_FORMATS[f][0] if f in _NAMED_FORMATS else "." + f
+            for i, st in enumerate(stems):
+                per_take[i].append((o / f"{st}{ext}", f if f in _NAMED_FORMATS else None))
+        used.update(named)
+    unused = [f for f in named if f not in used]
+    if unused:
+        raise ValueError(f"--format {unused[0]} writes {' or '.join(_NAMED_FORMATS[unused[0]])} "
+                         f"files: no --out ends so (or names a folder), got {', '.join(outs)}")
+    paths = [str(p.resolve()) for take in per_take for p, _ in take]
+    twice = sorted({p for p in paths if paths.count(p) > 1})
+    if twice:
+        raise ValueError(f"--out: the output {twice[0]!r} is given twice")
+    return per_take
 
 
 def _progress(total: int, desc: str):
@@ -394,15 +446,17 @@ def _cmd_reconstruct(args) -> int:
             raise ValueError(f"{', '.join(given)}: fixed by --calibration (give "
                              f"{'it' if len(given) == 1 else 'them'} to facemocap calibrate)")
     _databank_in_takes(args)
-    named = args.format if args.format in _NAMED_FORMATS else None
+    fmts = _formats(args.format)
     # every check before any work: the takes, each output path, the optional dependencies
     for path in args.take:
         _check_input(path)
-    outs = _outputs(args.take, args.out, args.format)
+    outputs = _outputs(args.take, args.out, fmts)
+    named = {f for take in outputs for _, f in take if f is not None}
     if args.scheduler:
         for flag, name in ((args.report_png, "--report-png"), (args.shapes_only,
                                                                 "--shapes-only"),
-                           (named not in (None, "livelink"), f"--format {named}")):
+                           (any(len(o) > 1 for o in outputs), "more than one output per take"),
+                           (named - {"livelink"}, f"--format {', '.join(sorted(named))}")):
             if flag:
                 raise ValueError(f"{name} is not available with --scheduler")
         _need("distributed", "--scheduler")
@@ -416,8 +470,9 @@ def _cmd_reconstruct(args) -> int:
         _need("matplotlib", "--report-png")
     if args.calibration:
         _check_input(args.calibration)
-    if len(outs) > 1 or outs[0] != Path(args.out):
-        Path(args.out).mkdir(parents=True, exist_ok=True)
+    for out in args.out:  # the output folders (a file output is one of the paths itself)
+        if not any(Path(out) == p for take in outputs for p, _ in take):
+            Path(out).mkdir(parents=True, exist_ok=True)
     if args.calibration:
         from .calibration import load_calibration
 
@@ -432,16 +487,16 @@ def _cmd_reconstruct(args) -> int:
         opts["solver"].check()  # e.g. a GA without a key: before any take is read
         source = _load_databank(args.databank or DEFAULT_DATABANK)
         rigid, nose = opts["rigid"], opts["nose"]
-    if named == "livelink":  # the bank's shapes must map onto ARKit: before any solve
+    if "livelink" in named:  # the bank's shapes must map onto ARKit: before any solve
         _check_arkit(source, args, DEFAULT_DATABANK)
     if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
         from .batch import _summary_table, reconstruct_many
 
         records = reconstruct_many(
-            args.take, source, out=outs, client=None if args.scheduler == "local" else
+            args.take, source, out=[o[0][0] for o in outputs], client=None if args.scheduler == "local" else
             args.scheduler, n_workers=args.workers, rename=args.rename,
             report=bool(args.report), progress=sys.stderr.isatty(),
-            fmt="livelink" if named == "livelink" else "glb",
+            fmt="livelink" if "livelink" in named else "glb",
             log=lambda line: print(f"facemocap reconstruct: {line}", file=sys.stderr,
                                    flush=True), **opts)
         for r in records:
@@ -451,7 +506,8 @@ def _cmd_reconstruct(args) -> int:
         return 1 if any(r["status"] != "ok" for r in records) else 0
     rows, failed = [], 0
     bar = _progress(len(args.take), "takes")
-    for path, out in zip(args.take, outs):
+    for path, outs in zip(args.take, outputs):
+        out = outs[0][0]  # the reports go next to the first output
         t0 = time.perf_counter()
         try:
             take = _load_take(path, args, rigid, nose)
@@ -461,7 +517,8 @@ def _cmd_reconstruct(args) -> int:
             anim = rec.performer if rec.performer is not None else rec.animation
             if args.shapes_only:
                 anim = anim.shapes_only()
-            save_animation(anim, out, format=named)
+            for file, fmt in outs:  # one solve, every output
+                save_animation(anim, file, format=fmt)
             report = rec.report()
             if args.report:
                 save_report(report, _side(args.report, out, len(args.take), ".json"))
@@ -469,7 +526,8 @@ def _cmd_reconstruct(args) -> int:
                 save_report_png(rec, _side(args.report_png, out, len(args.take), ".png"),
                                 report=report)
             rows.append((path, "ok", take.n_frames, float(np.asarray(rec.valid).mean()),
-                         report["residual_mm"]["rms"], time.perf_counter() - t0, str(out)))
+                         report["residual_mm"]["rms"], time.perf_counter() - t0,
+                         ", ".join(str(p) for p, _ in outs)))
         except (ValueError, OSError) as err:
             failed += 1
             print(f"facemocap reconstruct: {path}: error: {_message(err)}", file=sys.stderr)
@@ -570,132 +628,6 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _parser() -> argparse.ArgumentParser:
-    from . import mpeg4
-
-    p = argparse.ArgumentParser(prog="facemocap", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
-
-    d = sub.add_parser("demo", help="run the whole method on the embedded synthetic face and take")
-    d.add_argument("--out", default="facemocap_demo_out", help="output folder")
-    d.add_argument("--frames", type=int, default=120)
-    d.add_argument("--solver", choices=(*_solver_names(), "both", "all"), default="both",
-                   help="fm.Hybrid(), fm.GA(key=...) (the paper), fm.LSQ(); both: ga and lsq "
-                   "(default); all three")
-    d.add_argument("--noise", type=float, default=0.02, help="marker noise, cm")
-    d.add_argument("--missing", type=float, default=0.02, help="fraction of missing markers")
-    d.add_argument("--seed", type=int, default=0)
-    d.set_defaults(func=_cmd_demo)
-
-    i = sub.add_parser("info", help="describe mesh, marker, animation and calibration files")
-    i.add_argument("files", nargs="+")
-    i.set_defaults(func=_cmd_info)
-
-    n = sub.add_parser("normalize", help="remove head motion from a take")
-    n.add_argument("take", help=".c3d, .trc, .csv or AnimFace-style .npz")
-    n.add_argument("--rigid", nargs="+", default=list(mpeg4.HEAD_MARKERS))
-    n.add_argument("--nose", default=mpeg4.NOSE_TIP)
-    n.add_argument("--reference", default="auto", help="reference frame index or 'auto' "
-                   "(picked from the data)")
-    n.add_argument("--translation", choices=("nose", "rigid"), default="rigid",
-                   help="head translation from the rigid markers (default) or the paper's "
-                   "nose-tip rule")
-    n.add_argument("-o", "--out", required=True, help="output file (.c3d, .trc or .csv)")
-    n.add_argument("--motion", action="store_true",
-                   help="write motion (frame - reference) instead of stabilized positions")
-    n.set_defaults(func=_cmd_normalize)
-
-    k = sub.add_parser("calibrate", help="calibrate a performer on one take (a range of motion): "
-                       "a calibration file for reconstruct --calibration")
-    k.add_argument("take", help=".c3d, .trc, .csv or AnimFace .npz")
-    _add_take_options(k)
-    k.add_argument("-o", "--out", required=True, help="calibration file to write (.npz)")
-    k.add_argument("--refine", choices=("markers",), default=None,
-                   help="markers: move each marker's point on the databank face so the bank "
-                   "explains this take's motion best (fm.refine_marker_map; for a range of "
-                   "motion take)")
-    k.add_argument("--corrective", type=int, default=None,
-                   metavar="R", help="learn a rank-R per-performer correction of the bank from "
-                   "this take (fm.learn_corrective; 2 R shapes performer:pc<i>+/-, after "
-                   "--refine) and calibrate on the augmented bank")
-    k.set_defaults(func=_cmd_calibrate)
-
-    r = sub.add_parser("reconstruct", help="dense animation from takes")
-    r.add_argument("take", nargs="+", help="takes: .c3d, .trc, .csv or AnimFace .npz")
-    r.add_argument("--calibration", help="a calibration file (facemocap calibrate): every take "
-                   "is solved with it; the calibrate options are then left out")
-    _add_take_options(r)
-    r.add_argument("-o", "--out", required=True,
-                   help="output file (one take) or folder (many takes)")
-    r.add_argument("--shapes-only", action="store_true",
-                   help="write the databank shapes alone (their weights, without the solver's "
-                   "corrective layer): a pure rig animation")
-    r.add_argument("--format", default="glb", choices=_ANIMATION_FORMATS,
-                   help="output format when --out is a folder; livelink: a Live Link Face "
-                   "CSV of the ARKit curves (also for --out x.csv; the bank's shapes must map "
-                   "onto ARKit, e.g. ict:PATH#shapes53)")
-    r.add_argument("--report", help="write the take report (JSON) here (with "
-                   "--scheduler: next to each output)")
-    r.add_argument("--report-png", help="write a summary figure (PNG) here; needs matplotlib "
-                   "(pip install matplotlib, or the facemocap_jax[docs] extra)")
-    r.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run one task per take on a Dask cluster: 'local' (worker "
-                   "processes on this machine) or a scheduler address "
-                   "(tcp://host:8786); needs dask.distributed (the facemocap_jax[cluster] "
-                   "extra)")
-    r.add_argument("--workers", type=int, default=None,
-                   help="worker processes of --scheduler local (default: one per core)")
-    r.set_defaults(func=_cmd_reconstruct)
-
-    e = sub.add_parser("evaluate", help="leave-markers-out evaluation of the solvers on a take")
-    e.add_argument("take", help=".c3d, .trc, .csv or AnimFace .npz")
-    _add_take_options(e, calibrate=False)
-    e.add_argument("--folds", type=int, default=5)
-    e.add_argument("--step", type=int, default=5, help="evaluate every STEP-th frame")
-    e.add_argument("--grouping", choices=("height", "mirror"), default="height",
-                   help="'mirror': hold out mirror pairs together")
-    e.add_argument("--methods", nargs="+", default=None,
-                   help="method names of fm.METHODS (default: fm.DEFAULT_METHODS)")
-    e.add_argument("--seed", type=int, default=0, help="GA key")
-    e.add_argument("--per-marker", action="store_true", help="also print the per-marker table")
-    e.add_argument("--json", help="write the evaluation as JSON here")
-    e.add_argument("--png", help="write the per-marker figure here; needs matplotlib (pip "
-                   "install matplotlib, or the facemocap_jax[docs] extra)")
-    e.set_defaults(func=_cmd_evaluate)
-
-    c = sub.add_parser("convert", help="convert a marker take between .c3d, .trc and .csv, or "
-                       "an animation (.glb, .gltf, .npz) to .glb, .gltf, .npz, .csv, .c3d or a "
-                       "folder of OBJ frames")
-    c.add_argument("input")
-    c.add_argument("output")
-    c.add_argument("--dense", action="store_true",
-                   help="animation to .npz: dense vertices per frame instead of the linear form")
-    c.set_defaults(func=_cmd_convert)
-
-    v = sub.add_parser("view", help="open an animation (.glb or .npz) in a browser viewer")
-    v.add_argument("file")
-    v.add_argument("--out", help="HTML page to write (default next to the file)")
-    v.add_argument("--no-browser", action="store_true", help="only write the page")
-    v.add_argument("--report", help="a take report (JSON) to show in the page")
-    v.set_defaults(func=_cmd_view)
-
-    b = sub.add_parser("bench", help="run the benchmarks: one table and a JSON file (python -m "
-                       "benchmarks in a source checkout)")
-    b.add_argument("--quick", action="store_true", help="smoke run, small sizes (< 1 minute)")
-    b.add_argument("--only", help="comma-separated stages (markers,rbf,subdivision,projection,"
-                   "blending,retarget,pipeline,memory)")
-    b.add_argument("--devices", help="also run the reconstruct rows on N host devices, e.g. 1,2,4")
-    b.add_argument("--json", help="JSON file to write (default benchmarks/results/"
-                   "<machine>-<date>.json)")
-    b.add_argument("--machine", help="machine name in the JSON file name")
-    b.set_defaults(func=_cmd_bench)
-
-    from ._cli_live import add_parser as add_live  # facemocap live (its own module)
-
-    add_live(sub)
-    return p
-
-
 def _cmd_bench(args) -> int:
     folder = Path(__file__).resolve().parents[1] / "benchmarks"
     if not (folder / "__main__.py").is_file():
@@ -714,6 +646,13 @@ def _cmd_bench(args) -> int:
     return mod.run(argv)
 
 
+#: ``facemocap SUB`` -> the function that runs it (``live`` is ``_cli_live.main``).
+_COMMANDS = {"demo": _cmd_demo, "info": _cmd_info, "normalize": _cmd_normalize,
+             "calibrate": _cmd_calibrate, "reconstruct": _cmd_reconstruct,
+             "evaluate": _cmd_evaluate, "convert": _cmd_convert, "view": _cmd_view,
+             "bench": _cmd_bench}
+
+
 def _message(err: Exception) -> str:
     """One line for a ValueError or OSError (no errno prefix; the file when the OS names it)."""
     if isinstance(err, OSError) and err.strerror:
@@ -722,9 +661,18 @@ def _message(err: Exception) -> str:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    """Run ``facemocap`` on ARGV (default ``sys.argv[1:]``); returns the exit status."""
+    from ._cli_parser import build_parser
+
+    return run(build_parser().parse_args(argv))
+
+
+def run(args) -> int:
+    """Run a parsed ``facemocap`` command (``facemocap_jax_cli`` parses before importing the
+    library); ValueError and OSError are one line on stderr, exit status 2."""
+    func = _COMMANDS.get(args.command) or args.func  # live: its own module's main
     try:
-        return args.func(args)
+        return func(args)
     except (ValueError, OSError) as err:
         print(f"facemocap {args.command}: error: {_message(err)}", file=sys.stderr)
         return 2
