@@ -5,8 +5,9 @@ Paths and atomic writes are in :mod:`facemocap_jax._files`.
 
 from __future__ import annotations
 
+import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +58,93 @@ def _cut(text: str, limit: int = 200) -> str:
 def _fmt_for(dtype) -> str:
     return "%.17g" if np.dtype(dtype) == np.float64 else "%.9g"
 
+
+
+# ----------------------------------------------------------------------------------------------
+# text files: strict UTF-8, bounded lines, blank lines skipped at C speed
+
+_NONBLANK = re.compile(rb"[^ \t\r\n\f\v]")
+_CHUNK = 1 << 16
+
+
+def _decode(raw: bytes, p: Path, error, offset: int = 0, line: int | None = None) -> str:
+    """``raw`` as UTF-8; bytes that are not UTF-8 are an ``error`` naming the file, the byte
+    offset in it (``offset`` is that of ``raw[0]``) and the line when known."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        at = f" line {line}," if line is not None else ""
+        raise error(f"{str(p)!r}{at} byte {offset + err.start}: {raw[err.start:err.end]!r} is "
+                    f"not UTF-8 text ({err.reason}); save the file as UTF-8") from None
+
+
+def read_text(p: Path, error) -> str:
+    """The whole text of a UTF-8 file (a leading BOM dropped), strictly decoded (:func:`_decode`)."""
+    raw = p.read_bytes()
+    bom = raw.startswith(b"\xef\xbb\xbf")
+    return _decode(raw[3:] if bom else raw, p, error, 3 if bom else 0)
+
+
+class TextLines:
+    """The non-blank lines of a UTF-8 text file, read in pieces of bounded size.
+
+    Iterating yields each line that holds something other than whitespace, with its ``\n``
+    (what :func:`csv.reader` takes); :attr:`line` is the 1-based number of the last line
+    yielded. A UTF-8 BOM is dropped. Runs of blank lines are skipped without a Python step per
+    line (a file of blank lines costs about what reading it costs); a line longer than
+    ``max_line`` bytes is an ``error`` before it is held whole (memory stays within
+    ``max_line`` plus one piece), and so are bytes that are not UTF-8 (naming the byte offset).
+    Only ``\n`` ends a line (LF or CRLF files; a CR-only file reads as one long line).
+    """
+
+    def __init__(self, p: Path, error, *, max_line: int, what: str = "line"):
+        self.p, self.error, self.max_line, self.what = p, error, int(max_line), what
+        self.line = 0
+
+    def __iter__(self) -> Iterator[str]:
+        buf, base, lineno, eof, first = b"", 0, 0, False, True
+        with open(self.p, "rb") as fh:
+            while not eof:
+                piece = fh.read(_CHUNK)
+                eof = not piece
+                buf += piece
+                if first and (len(buf) >= 3 or eof):
+                    first = False
+                    if buf.startswith(b"\xef\xbb\xbf"):
+                        buf, base = buf[3:], 3
+                pos = 0
+                while True:
+                    m = _NONBLANK.search(buf, pos)
+                    if m is None:  # blank to the end: count the lines, keep the last partial one
+                        last = buf.rfind(b"\n", pos)
+                        if last >= 0:
+                            lineno += buf.count(b"\n", pos, last + 1)
+                            pos = last + 1
+                        break
+                    start = max(pos, buf.rfind(b"\n", pos, m.start()) + 1)
+                    lineno += buf.count(b"\n", pos, start)
+                    end = buf.find(b"\n", m.start())
+                    if end < 0 and not eof:
+                        pos = start  # a partial line: read on
+                        break
+                    stop = len(buf) - 1 if end < 0 else end  # the last line may have no end
+                    if stop + 1 - start > self.max_line:
+                        self._too_long(lineno + 1, base + start)
+                    self.line = lineno = lineno + 1
+                    if end < 0:
+                        yield _decode(buf[start:], self.p, self.error, base + start, lineno)
+                        pos = len(buf)
+                        break
+                    yield _decode(buf[start:end + 1], self.p, self.error, base + start, lineno)
+                    pos = end + 1
+                buf, base = buf[pos:], base + pos
+                if len(buf) > self.max_line:
+                    self._too_long(lineno + 1, base)
+
+    def _too_long(self, line: int, at: int):
+        raise self.error(f"{str(self.p)!r} line {line} (from byte {at}) is longer than "
+                         f"{self.max_line} bytes, the longest {self.what} this reader takes (not "
+                         "a file of this format, or no LF line ends?)")
 
 
 # ----------------------------------------------------------------------------------------------

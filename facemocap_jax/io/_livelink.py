@@ -23,6 +23,11 @@ shifts the rows after it by one frame (the timecodes are kept, :attr:`Curves.tim
 place them exactly). A take shorter than a second with its frame field at another rate than 60
 needs ``rate=``.
 
+Timecodes are times of day: a take that runs past midnight goes from ``23:59:59:..`` to
+``00:00:00:..``. A step back is read as that day wrap only when going on across midnight takes
+at most an hour (``_WRAP``: from 23:30:00 to 00:20:00, say); any other step back (a jump of
+more than 12 hours included) is an error naming the line.
+
 The writer writes the curves' own timecodes when they have them (read -> write gives the
 original file back line for line), else timecodes from ``start_timecode`` at the row rate with
 the frame field counting at 60, as the app's (a 30 fps take steps by 2 frames, a 120 fps take by
@@ -43,7 +48,7 @@ from .. import arkit
 from .._files import _atomic_write_bytes, _read_path, _write_path
 from .._validate import check_positive
 from ..types import Animation
-from ._common import _short
+from ._common import TextLines, _short
 
 __all__ = ["load_livelink", "save_livelink"]
 
@@ -52,12 +57,15 @@ class LiveLinkFormatError(ValueError):
     """A Live Link Face CSV file whose content does not match the format."""
 
 
-_TIMECODE = re.compile(r"(\d{2}):(\d{2}):(\d{2})[:;](\d{2,3})(\.\d+)?")
+_TIMECODE = re.compile(r"([0-9]{2}):([0-9]{2}):([0-9]{2})[:;]([0-9]{2,3})(\.[0-9]+)?")
 _COUNT = len(arkit.LIVELINK_CSV_COLUMNS)  # 61, the BlendShapeCount the app writes
 _POSE = frozenset(arkit.LIVELINK_POSE)
 _MAX_COLUMNS = 4096  # a header longer than this is not a Live Link file
 _COMMON_RATES = (60, 100, 120)  # timecode rates tried when the take never rolls over a second
 _SNAP = 0.0015  # timecode frames: the frame field's 3 decimals round each step by up to 0.001
+_MAX_LINE = 1 << 20  # bytes: a row of _MAX_COLUMNS numbers of 10 decimals fits 16 times over
+_WRAP = 3600  # seconds: a backward step is a day wrap when it crosses midnight in at most this
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def _column_key(name: str) -> str | None:
@@ -98,12 +106,15 @@ def _timecode_base(secs: np.ndarray, frames: np.ndarray) -> int:
 def _seconds(secs, frames, where: str, at) -> tuple[np.ndarray, int]:
     """Seconds of each row from its timecode (whole seconds since midnight, frame field; a take
     past midnight keeps increasing), and the timecode rate; a timecode that does not increase is
-    an error naming ``where`` and ``at(row)``."""
+    an error naming ``where`` and ``at(row)``.
+
+    A step back is a day wrap only when going on across midnight takes at most ``_WRAP`` (one
+    hour: from 23:xx to 00:xx, say 23:59:59 -> 00:00:00); any other step back is an error."""
     secs = np.array(secs, np.int64)
     frames = np.asarray(frames, np.float64)
-    back = np.flatnonzero(np.diff(secs) < -43200)  # midnight
-    for i in back:
-        secs[i + 1:] += 86400
+    step = np.diff(secs)
+    wrap = (step < 0) & (step + 86400 <= _WRAP)
+    secs[1:] += 86400 * np.cumsum(wrap)
     base = _timecode_base(secs, frames)
     bad = np.flatnonzero(frames >= base)
     if bad.size:
@@ -114,8 +125,11 @@ def _seconds(secs, frames, where: str, at) -> tuple[np.ndarray, int]:
     stop = np.flatnonzero(np.diff(t) <= 0)
     if stop.size:
         i = int(stop[0]) + 1
+        hint = (f"; it goes back {-int(step[i - 1])} s, and a timecode goes back only at "
+                f"midnight, when going on across it takes at most {_WRAP // 60} minutes: "
+                "23:59:59 -> 00:00:00") if step[i - 1] < 0 else ""
         raise LiveLinkFormatError(f"{where} {at(i)}: the timecode does not increase (the row "
-                                  f"before, {at(i - 1)}, is at the same time or later)")
+                                  f"before, {at(i - 1)}, is at the same time or later{hint})")
     return t, base
 
 
@@ -188,29 +202,31 @@ def load_livelink(path, *, rate: float | None = None) -> arkit.Curves:
         An empty file or one with no data rows; no ``Timecode`` column, missing ARKit curves
         (named), a column named twice; and, naming the line: a row with another number of
         columns than the header, a bad or non-increasing timecode, a BlendShapeCount other than
-        61 or the file's number of value columns, an empty, non-numeric, NaN or infinite value.
+        61 or the file's number of value columns, an empty, non-numeric (ASCII digits only),
+        NaN or infinite value or one beyond the float32 range, a line longer than 1 MiB, bytes
+        that are not UTF-8 (naming the byte offset).
     """
     p = _read_path(path, "Live Link CSV file")
     if rate is not None:
         rate = check_positive(rate, "rate")
-    with open(p, newline="", encoding="utf-8-sig", errors="replace") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = None
-            for row in reader:
-                if any(c.strip() for c in row):
-                    header = [c.strip() for c in row]
-                    break
-            if header is None:
-                raise LiveLinkFormatError(f"{str(p)!r} is empty; expected a Live Link Face "
-                                          "header 'Timecode,BlendShapeCount,EyeBlinkLeft,...'")
-            while header and not header[-1]:
-                header.pop()
-            cols = _header_columns(header, p)
-            secs, frames, lines, stamps, flat = _read_rows(reader, header, cols, p)
-        except csv.Error as err:
-            raise LiveLinkFormatError(f"{str(p)!r} line {reader.line_num}: not valid CSV "
-                                      f"({err})") from None
+    text = TextLines(p, LiveLinkFormatError, max_line=_MAX_LINE, what="Live Link CSV row")
+    reader = csv.reader(text)
+    try:
+        header = None
+        for row in reader:
+            if any(c.strip() for c in row):
+                header = [c.strip() for c in row]
+                break
+        if header is None:
+            raise LiveLinkFormatError(f"{str(p)!r} is empty; expected a Live Link Face "
+                                      "header 'Timecode,BlendShapeCount,EyeBlinkLeft,...'")
+        while header and not header[-1]:
+            header.pop()
+        cols = _header_columns(header, p)
+        secs, frames, lines, stamps, flat = _read_rows(reader, text, header, cols, p)
+    except csv.Error as err:
+        raise LiveLinkFormatError(f"{str(p)!r} line {text.line}: not valid CSV ({err})") \
+            from None
     if not stamps:
         raise LiveLinkFormatError(f"{str(p)!r} has a header but no data rows")
     t, base = _seconds(secs, frames, repr(str(p)), lambda i: f"line {lines[i]}")
@@ -247,7 +263,7 @@ def _header_columns(header: list[str], p) -> dict:
             "values": values, "counts": counts}
 
 
-def _read_rows(reader, header, cols, p):
+def _read_rows(reader, text, header, cols, p):
     """The rows, parsed one at a time into compact arrays (memory a small multiple of the
     file's size: no count in the file is trusted): whole seconds, frame fields, line numbers,
     the timecodes' text and the values (float32, row after row)."""
@@ -257,7 +273,7 @@ def _read_rows(reader, header, cols, p):
     for row in reader:
         if not any(c.strip() for c in row):
             continue
-        line = reader.line_num
+        line = text.line
         while len(row) > n and not row[-1].strip():
             row.pop()
         if len(row) != n:
@@ -270,7 +286,7 @@ def _read_rows(reader, header, cols, p):
                                       "not HH:MM:SS:FF or HH:MM:SS:FF.fff")
         if ccol is not None:
             cell = row[ccol].strip()
-            if not cell.isdigit() or int(cell) not in cols["counts"]:
+            if not (cell.isascii() and cell.isdigit()) or int(cell) not in cols["counts"]:
                 other = sorted(cols["counts"] - {_COUNT})
                 also = f" (or {' or '.join(map(str, other))}, the file's value columns)" \
                     if other else ""
@@ -278,13 +294,17 @@ def _read_rows(reader, header, cols, p):
                     f"{str(p)!r} line {line} (data row {len(stamps) + 1}): BlendShapeCount is "
                     f"{_short(cell)}, expected {_COUNT}{also}")
         cells = [row[j] for j in vcols]
-        try:
-            vals = np.array(cells, dtype=np.float64)
-        except ValueError:
-            vals = None
+        vals = None
+        joined = "".join(cells)
+        if joined.isascii() and "_" not in joined:  # float() takes other digits and 1_000
+            try:
+                with np.errstate(over="ignore"):
+                    vals = np.array(cells, dtype=np.float64).astype(np.float32)
+            except ValueError:
+                pass
         if vals is None or not np.isfinite(vals).all():
             _bad_cell(cells, vcols, header, p, line)
-        flat.frombytes(vals.astype(np.float32).tobytes())
+        flat.frombytes(vals.tobytes())
         secs.append(tc[0])
         frames.append(tc[1])
         lines.append(line)
@@ -294,14 +314,21 @@ def _read_rows(reader, header, cols, p):
 
 def _bad_cell(cells, vcols, header, p, line) -> None:
     for cell, j in zip(cells, vcols):
+        where = f"{str(p)!r} line {line}, column {j + 1} ({header[j]})"
         try:
+            if not cell.isascii() or "_" in cell:
+                raise ValueError
             x = float(cell)
         except ValueError:
-            raise LiveLinkFormatError(f"{str(p)!r} line {line}, column {j + 1} ({header[j]}): "
-                                      f"{_short(cell.strip())} is not a number") from None
+            raise LiveLinkFormatError(f"{where}: {_short(cell.strip())} is not a number (ASCII "
+                                      "digits, '.', 'e', a sign)") from None
         if not math.isfinite(x):
-            raise LiveLinkFormatError(f"{str(p)!r} line {line}, column {j + 1} ({header[j]}): "
-                                      f"{_short(cell.strip())} is not finite")
+            raise LiveLinkFormatError(f"{where}: {_short(cell.strip())} is not finite")
+        with np.errstate(over="ignore"):
+            big = bool(np.isinf(np.float32(x)))
+        if big:
+            raise LiveLinkFormatError(f"{where}: {_short(cell.strip())} is beyond the float32 "
+                                      f"range (|x| <= {_F32_MAX:.7g}) the curves are read in")
     raise AssertionError("unreachable: a row failed to parse but every cell is a number")
 
 

@@ -13,6 +13,7 @@ from ..types import MarkerTake
 from ._common import (
     _UNITS_TO_CM,
     MarkerFormatError,
+    TextLines,
     _check_take,
     _finish,
     _fmt_for,
@@ -20,7 +21,10 @@ from ._common import (
     _short,
     _unique_names,
     _unit_factor,
+    read_text,
 )
+
+_MAX_CSV_LINE = 64 << 20  # bytes: a row of about two million marker coordinates
 
 
 def _number_rows(flat: np.ndarray, rate: float, g: str, sep: str, *, frame_column: bool) -> str:
@@ -113,11 +117,11 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
     ------
     MarkerFormatError
         Missing header fields, name/column count mismatch, a frame count different from
-        ``NumFrames``, or a non-numeric cell.
+        ``NumFrames``, a non-numeric cell, or bytes that are not UTF-8.
     """
     check_option(units, "units", tuple(_UNITS_TO_CM))
     p = _read_path(path, "TRC file")
-    lines = p.read_text(encoding="utf-8", errors="replace").splitlines()
+    lines = read_text(p, MarkerFormatError).splitlines()
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise MarkerFormatError(f"{str(p)!r} is not a TRC file (expected 'PathFileType' on line 1 "
                                 "and at least 5 header lines)")
@@ -266,16 +270,15 @@ def load_marker_csv(path, *, rate: float | None = None, units: str = "cm",
     p = _read_path(path, "CSV file")
     factor = _unit_factor(file_units, units, p)
     rows, lines = [], []
-    with open(p, newline="", encoding="utf-8", errors="replace") as fh:
-        reader = csv.reader(fh, skipinitialspace=True)
-        try:
-            for r in reader:
-                if r and any(c.strip() for c in r):
-                    rows.append([c.rstrip() for c in r])
-                    lines.append(reader.line_num)
-        except csv.Error as err:
-            raise MarkerFormatError(f"{str(p)!r} line {reader.line_num}: not valid CSV ({err})") \
-                from None
+    text = TextLines(p, MarkerFormatError, max_line=_MAX_CSV_LINE, what="marker CSV row")
+    reader = csv.reader(text, skipinitialspace=True)
+    try:
+        for r in reader:
+            if r and any(c.strip() for c in r):
+                rows.append([c.rstrip() for c in r])
+                lines.append(text.line)
+    except csv.Error as err:
+        raise MarkerFormatError(f"{str(p)!r} line {text.line}: not valid CSV ({err})") from None
     if not rows:
         raise MarkerFormatError(f"{str(p)!r} is empty; expected a header row "
                                 "'time,<name>_x,<name>_y,<name>_z,...'")

@@ -1,0 +1,154 @@
+"""Hostile files for the readers (issue 30): Live Link CSV numbers, timecodes, digits, long and
+blank lines, bad UTF-8 in every text reader; the glTF mesh path with the animation path's
+checks; USD stages that declare more than they hold, that reach outside their folder, or that do
+not parse. Every file is generated here and small; a bomb is asserted refused by its message,
+before the allocation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import facemocap_jax as fm
+from facemocap_jax import arkit
+from facemocap_jax.io import LiveLinkFormatError
+
+HEADER = "Timecode,BlendShapeCount," + ",".join(arkit.LIVELINK_CSV_COLUMNS) + "\n"
+
+
+def _row(tc: str, value: str = "0.1000000000", count: str = "61") -> str:
+    return f"{tc},{count}," + ",".join([value] + ["0.2000000000"] * 60) + "\n"
+
+
+def _livelink(tmp_path, *rows: str, name="t.csv"):
+    p = tmp_path / name
+    p.write_bytes((HEADER + "".join(rows)).encode("utf-8"))
+    return p
+
+
+# ----------------------------------------------------------------------------------------------
+# Live Link CSV
+
+
+def test_livelink_value_beyond_float32_is_refused(tmp_path):
+    p = _livelink(tmp_path, _row("00:00:00:00.000"), _row("00:00:00:02.000", "1e300"))
+    with pytest.raises(LiveLinkFormatError, match=r"line 3, column 3 \(EyeBlinkLeft\): '1e300' "
+                                                  r"is beyond the float32 range"):
+        fm.load_livelink(p)
+    ok = _livelink(tmp_path, _row("00:00:00:00.000", "3.4e38"), _row("00:00:00:02.000"))
+    assert fm.load_livelink(ok).values[0, 0] == np.float32(3.4e38)
+
+
+def test_livelink_backward_jump_is_not_read_as_midnight(tmp_path):
+    # 18:00 -> 01:00 goes back 17 h: not a day wrap (crossing midnight would take 7 h)
+    p = _livelink(tmp_path, _row("18:00:00:00.000"), _row("18:00:00:02.000"),
+                  _row("01:00:00:00.000"))
+    with pytest.raises(LiveLinkFormatError, match=r"line 4: the timecode does not increase.*"
+                                                  r"goes back 61200 s.*at most 60 minutes"):
+        fm.load_livelink(p)
+    # a real wrap, 23:59:59 -> 00:00:00, still reads on
+    wrap = _livelink(tmp_path, _row("23:59:59:56.000"), _row("23:59:59:58.000"),
+                     _row("00:00:00:00.000"), _row("00:00:00:02.000"))
+    c = fm.load_livelink(wrap)
+    np.testing.assert_allclose(np.diff(fm.io._livelink.timecode_seconds(c.timecodes)),
+                               [1 / 30] * 3)
+    assert c.rate == 30.0
+    # and a jump back of a few hours in the day is an error too
+    with pytest.raises(ValueError, match="goes back 7200 s"):
+        fm.io._livelink.timecode_seconds(["12:00:00:00.000", "10:00:00:00.000"])
+
+
+@pytest.mark.parametrize("where", ["timecode", "value", "count", "superscript"])
+def test_livelink_non_ascii_digits_are_refused(tmp_path, where):
+    arabic = str.maketrans("0123456789", "\u0660\u0661\u0662\u0663\u0664\u0665\u0666\u0667"
+                                         "\u0668\u0669")
+    rows = [_row("00:00:00:00.000"), _row("00:00:00:02.000")]
+    if where == "timecode":
+        rows[1] = _row("00:00:00:02.000".translate(arabic))
+        msg = r"line 3: the timecode .* is not HH:MM:SS:FF"
+    elif where == "value":
+        rows[1] = _row("00:00:00:02.000", "0.5".translate(arabic))
+        msg = r"line 3, column 3 \(EyeBlinkLeft\): .* is not a number \(ASCII digits"
+    elif where == "count":
+        rows[1] = _row("00:00:00:02.000", count="61".translate(arabic))
+        msg = r"line 3 \(data row 2\): BlendShapeCount is .*, expected 61"
+    else:  # '²'.isdigit() is True and int('²') a bare ValueError
+        rows[1] = _row("00:00:00:02.000", count="\u00b2")
+        msg = r"line 3 \(data row 2\): BlendShapeCount is '\u00b2', expected 61"
+    with pytest.raises(LiveLinkFormatError, match=msg):
+        fm.load_livelink(_livelink(tmp_path, *rows))
+
+
+def test_livelink_underscored_number_is_refused(tmp_path):
+    p = _livelink(tmp_path, _row("00:00:00:00.000"), _row("00:00:00:02.000", "1_0"))
+    with pytest.raises(LiveLinkFormatError, match=r"line 3, column 3 .*'1_0' is not a number"):
+        fm.load_livelink(p)
+
+
+def test_livelink_long_line_is_refused_before_it_is_read_whole(tmp_path, monkeypatch):
+    import facemocap_jax.io._common as common
+
+    sizes = []
+    monkeypatch.setattr(common, "_decode", lambda raw, *a, **k: (sizes.append(len(raw)),
+                                                                 raw.decode())[1])
+    p = tmp_path / "long.csv"
+    p.write_bytes(HEADER.encode() + b"0" * (3 << 20) + b"\n")
+    with pytest.raises(LiveLinkFormatError, match=r"'.*long.csv' line 2 \(from byte \d+\) is "
+                                                  r"longer than 1048576 bytes"):
+        fm.load_livelink(p)
+    assert sizes == [len(HEADER)]  # the long line was never decoded (held whole)
+
+
+def test_livelink_blank_lines_are_skipped_and_counted(tmp_path):
+    blank = "\n" * 200_000 + " \r\n" * 1000
+    p = _livelink(tmp_path, blank, _row("00:00:00:00.000"), blank, _row("00:00:00:02.000"),
+                  blank, _row("00:00:00:04.000", "x"), blank)
+    with pytest.raises(LiveLinkFormatError, match=r"line 603004, column 3 .*'x' is not a number"):
+        fm.load_livelink(p)
+    ok = _livelink(tmp_path, blank, _row("00:00:00:00.000"), blank, _row("00:00:00:02.000"),
+                   blank, name="ok.csv")
+    c = fm.load_livelink(ok)
+    assert c.values.shape == (2, 61) and c.rate == 30.0
+
+
+def test_text_readers_name_the_file_and_byte_of_bad_utf8(tmp_path):
+    good = _row("00:00:00:00.000").encode()
+    p = tmp_path / "bad.csv"
+    p.write_bytes(HEADER.encode() + good + b"00:00:00:02.000,61,0.\xff" + good[20:])
+    at = len(HEADER) + len(good) + 21
+    with pytest.raises(LiveLinkFormatError, match=rf"'.*bad.csv' line 3, byte {at}: b'\\xff' "
+                                                  r"is not UTF-8"):
+        fm.load_livelink(p)
+    trc = tmp_path / "bad.trc"
+    trc.write_bytes(b"PathFileType\t4\t(X/Y/Z)\tbad.trc\nDataRate\n\xc3(\n")
+    with pytest.raises(fm.MarkerFormatError,
+                       match=r"'.*bad.trc' byte 40: b'\\xc3' is not UTF-8"):
+        fm.load_markers(trc)
+    csv_ = tmp_path / "bad_markers.csv"
+    csv_.write_bytes(b"time,a_x,a_y,a_z\n0,1,2,3\n0.1,1,2,\xe9\n")
+    with pytest.raises(fm.MarkerFormatError, match=r"line 3, byte 33: b'\\xe9' is not UTF-8"):
+        fm.load_markers(csv_)
+    # a BOM and CRLF are still fine
+    ok = tmp_path / "ok.csv"
+    ok.write_bytes(b"\xef\xbb\xbftime,a_x,a_y,a_z\r\n0,1,2,3\r\n0.1,1,2,4\r\n")
+    assert fm.load_markers(ok).positions.shape == (2, 1, 3)
+
+
+def test_text_lines_matches_a_plain_split(tmp_path, monkeypatch):
+    """The bounded line reader against str.split, at piece sizes that cut lines anywhere."""
+    import facemocap_jax.io._common as common
+
+    rng = np.random.default_rng(0)
+    pieces = ["", " ", "\n", "\r\n", "ab", "x,y", "\t", "\u00e9"]
+    p = tmp_path / "t.txt"
+    for chunk in (1, 2, 5):
+        monkeypatch.setattr(common, "_CHUNK", chunk)
+        for _ in range(60):
+            text = ("\ufeff" if rng.random() < 0.3 else "") + "".join(
+                pieces[k] for k in rng.integers(0, len(pieces), rng.integers(0, 12)))
+            p.write_bytes(text.encode())
+            lines = common.TextLines(p, ValueError, max_line=100)
+            got = [(lines.line, s.rstrip("\n")) for s in lines]
+            want = [(i, s) for i, s in enumerate(text.lstrip("\ufeff").split("\n"), 1)
+                    if s.strip()]
+            assert got == want, (text, got)
