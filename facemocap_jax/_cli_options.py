@@ -208,6 +208,29 @@ def _rename(take, rename: str, rigid, nose=None):
     return rename_take(take, rename, rigid=rigid, nose=nose)
 
 
+def _check_marker_map(take, args, feature_names, path=None) -> None:
+    """Without ``--marker-map`` / ``--rename``: a take whose labels are a known map's (the 41
+    AnimFace markers) rather than the databank's feature points is refused in one line that
+    names the option to add, before any solve (instead of the list of MPEG-4 numbers missing)."""
+    from .features import ANIMFACE_ICT_MAP
+
+    if args.marker_map not in (None, "none") or args.rename != "none":
+        return
+    names = set(take.names)
+    if len(names & set(feature_names)) >= 3:
+        return
+    for key, known in {"animface": tuple(ANIMFACE_ICT_MAP)}.items():  # the known maps
+        hit = [n for n in known if n in names]
+        if len(hit) >= max(3, len(known) // 2):
+            who = f"{path}: its" if path else "the take's"
+            raise ValueError(
+                f"{who} labels are the {key} markers ({len(hit)} of {len(known)}: "
+                f"{', '.join(hit[:3])}, ...), not the databank's feature points "
+                f"({', '.join(list(feature_names)[:3])}, ...): use --marker-map {key} (all "
+                f"{len(known)} onto the ICT face, --databank ict:PATH#shapes53), or --rename "
+                f"{key} for the MPEG-4-named subset")
+
+
 def _load_take(path, args, rigid, nose=None):
     from .io import load_markers
 

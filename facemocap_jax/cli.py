@@ -52,6 +52,7 @@ from ._cli_options import (  # noqa: F401 (_solver, _rename: tested through this
     _check_arkit,
     _check_folder,
     _check_input,
+    _check_marker_map,
     _check_parent,
     _databank_in_takes,
     _did_you_mean,
@@ -340,15 +341,26 @@ def _written(anim, dst: Path, *, dense: bool = False) -> str:
 DEFAULT_DATABANK = "synthetic"
 
 
+def _databank(args, command: str):
+    """``--databank``'s bank; without one, the embedded synthetic face, said in one line on
+    stderr (a real take needs a real bank: ``--databank ict:PATH#shapes53``)."""
+    if args.databank is None:
+        print(f"facemocap {command}: note: no --databank given: solving on the embedded "
+              f"synthetic face (--databank {DEFAULT_DATABANK}); for a real take give the ICT "
+              "face, --databank ict:PATH#shapes53", file=sys.stderr, flush=True)
+    return _load_databank(args.databank or DEFAULT_DATABANK)
+
+
 def _cmd_calibrate(args) -> int:
     from .calibration import calibrate, save_calibration
 
     _file_out(args.out, "--out", ".npz")
     if Path(args.out).suffix.lower() != ".npz":
         raise ValueError(f"--out must be an .npz file (the calibration), got {args.out!r}")
-    bank = _load_databank(args.databank or DEFAULT_DATABANK)
+    bank = _databank(args, "calibrate")
     opts = _take_options(args)
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
+    _check_marker_map(take, args, bank.feature_names, args.take)
     t0 = time.perf_counter()
     cal = calibrate(take, bank, refine=args.refine, corrective=args.corrective, **opts)
     save_calibration(cal, args.out)
@@ -485,7 +497,7 @@ def _cmd_reconstruct(args) -> int:
     else:
         opts = _take_options(args)
         opts["solver"].check()  # e.g. a GA without a key: before any take is read
-        source = _load_databank(args.databank or DEFAULT_DATABANK)
+        source = _databank(args, "reconstruct")
         rigid, nose = opts["rigid"], opts["nose"]
     if "livelink" in named:  # the bank's shapes must map onto ARKit: before any solve
         _check_arkit(source, args, DEFAULT_DATABANK)
@@ -511,6 +523,8 @@ def _cmd_reconstruct(args) -> int:
         t0 = time.perf_counter()
         try:
             take = _load_take(path, args, rigid, nose)
+            if not args.calibration:
+                _check_marker_map(take, args, source.feature_names)
             # within a take: tqdm bars over the frames of each stage on a terminal
             rec = reconstruct(take, source, progress=sys.stderr.isatty(), **opts)
             print(_solve_summary(path, rec, args))
@@ -606,9 +620,10 @@ def _cmd_evaluate(args) -> int:
     if args.png:
         _check_parent(args.png, "--png")
         _need("matplotlib", "--png")
-    bank = _load_databank(args.databank or DEFAULT_DATABANK)
+    bank = _databank(args, "evaluate")
     opts = _take_options(args, calibrate=False)
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
+    _check_marker_map(take, args, bank.feature_names, args.take)
     ev = evaluate(take, bank, methods=args.methods, folds=args.folds, step=args.step,
                   grouping=args.grouping, key=jax.random.key(args.seed), **opts)
     print(f"{args.take}: {len(ev.frames)} frames (every {args.step}th), {len(ev.folds)} folds of "
