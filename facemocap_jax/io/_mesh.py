@@ -185,7 +185,9 @@ def _ply_header(raw: bytes, path: Path) -> tuple[str | None, list[_PlyElement], 
                                       f"{_short(line.strip())}; expected one of {tuple(_PLY_FORMATS)}")
             fmt = tok[1]
         elif tok[0] == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
+            # ASCII digits only (int() takes other scripts' digits), at most 18 of them (int()
+            # refuses over 4300 with a ValueError that names no file)
+            if len(tok) != 3 or not (tok[2].isascii() and tok[2].isdigit()) or len(tok[2]) > 18:
                 raise bad
             elems.append(_PlyElement(tok[1], int(tok[2]), []))
         elif tok[0] == "property":

@@ -1,0 +1,79 @@
+"""Mutation fuzz of every reader, in worker processes under a memory cap and a timeout.
+
+Seeds: small valid files written by the library (C3D, TRC, CSV and npz takes; OBJ, OFF, PLY,
+STL, GLB and glTF meshes; GLB, glTF, npz and CSV animations; a calibration; USD text, dense and
+crate; Live Link CSV). Mutants: ``FACEMOCAP_FUZZ_N`` (default 24) per seed from
+``numpy.random.default_rng(0)``: byte flips, insertions, deletions, truncations, chunk copies,
+integer and float fields set to extremes; for text, numbers replaced by ``1e300``, ``nan``,
+``-0``, huge integers or non-ASCII digits, lines repeated, deleted or swapped, invalid UTF-8;
+for JSON (glTF, GLB's JSON chunk, a calibration's ``meta.json``) nodes replaced, removed or
+repeated and nesting bombs; for npz, member headers (shapes, dtypes, order), data, members
+removed or repeated. Each mutant either loads (and the result is usable) or raises the
+library's ``ValueError`` naming the file; anything else (another exception type, a foreign
+``ValueError`` such as ``UnicodeDecodeError``, a crash, a hang past ``FACEMOCAP_FUZZ_TIMEOUT``
+(20 s), a ``MemoryError`` under ``RLIMIT_DATA`` = ``FACEMOCAP_FUZZ_MEM_MB`` (2048 MB) fails the
+test, listing every failing mutant with its format, mutation and outcome, and the folder where
+the mutants lie to reproduce (``python -c "import facemocap_jax as fm; fm.load_mesh('...')"``).
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from _fuzz import make_cases, run_cases, write_seeds
+
+OK = {"loaded", "error"}
+
+
+def test_readers_survive_mutation_fuzz(tmp_path):
+    n = int(os.environ.get("FACEMOCAP_FUZZ_N", "24"))
+    timeout = float(os.environ.get("FACEMOCAP_FUZZ_TIMEOUT", "20"))
+    seeds_dir, cases_dir = tmp_path / "seeds", tmp_path / "cases"
+    seeds_dir.mkdir()
+    cases_dir.mkdir()
+    seeds = write_seeds(seeds_dir)
+    jobs = make_cases(seeds_dir, seeds, cases_dir, n, np.random.default_rng(0))
+    results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=timeout)
+    assert len(results) == len(jobs) == n * len(seeds)
+    bad = sorted((r for r in results if r["outcome"] not in OK), key=lambda r: r["id"])
+    if bad:  # keep the failing mutants where they can be read again
+        keep = Path(tempfile.mkdtemp(prefix="facemocap_fuzz_"))
+        for r in bad:
+            shutil.copytree(Path(r["mutant"]).parent, keep / Path(r["mutant"]).parent.name)
+        lines = [f"{r['label']} ({r['reader']}): {r['mutation']}\n    -> {r['outcome']} "
+                 f"{r['type']}: {r['message']}\n    {keep / Path(r['path']).parent.name / Path(r['path']).name}"
+                 for r in bad]
+        raise AssertionError(f"{len(bad)} of {len(results)} mutants failed (mutants kept in "
+                             f"{keep}):\n" + "\n".join(lines))
+    by_label = collections.defaultdict(collections.Counter)
+    for r in results:
+        by_label[r["label"]][r["outcome"]] += 1
+    for label, c in by_label.items():  # each seed's mutants are read, not all refused at once
+        assert c["loaded"] + c["error"] == n, (label, c)
+    assert sum(c["loaded"] for c in by_label.values()) > len(seeds)  # some mutants still load
+    assert stats["peak_mb"] < int(os.environ.get("FACEMOCAP_FUZZ_MEM_MB", "2048"))
+
+
+def test_ply_element_counts_are_ascii_and_bounded(tmp_path):
+    """Found by the fuzz: a PLY element count of 100,000 digits gave int()'s ValueError
+    ("Exceeds the limit (4300 digits)"), naming no file; non-ASCII digits were read as a count."""
+    import pytest
+
+    import facemocap_jax as fm
+
+    for name, count in (("long.ply", "1" * 100_000), ("arabic.ply", "\u0663"),
+                        ("super.ply", "\u00b3")):
+        (tmp_path / name).write_bytes(
+            f"ply\nformat ascii 1.0\nelement vertex {count}\nproperty float x\nproperty float "
+            "y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+            "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n".encode())
+        with pytest.raises(fm.MeshFormatError, match=f"{name}' header line 3: cannot read"):
+            fm.load_mesh(tmp_path / name)
+    ok = (tmp_path / "arabic.ply").read_text().replace("\u0663", "3")
+    (tmp_path / "ok.ply").write_text(ok)
+    assert fm.load_mesh(tmp_path / "ok.ply").n_vertices == 3
