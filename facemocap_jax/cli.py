@@ -207,8 +207,10 @@ def _cmd_info(args) -> int:
                         raise
                     anim = None
                 if anim is not None and anim.n_frames > 0:
+                    units = (f"units m (glTF's; read back in {anim.units}, the source's)"
+                             if suffix in (".glb", ".gltf") else f"units {anim.units}")
                     print(f"{p}: animation, {_animation_summary(anim)}, {anim.rate:g} fps, "
-                          f"{anim.duration:.3g} s, units {anim.units}")
+                          f"{anim.duration:.3g} s, {units}")
                     continue
             m = load_mesh(p)
             v = np.asarray(m.vertices)
@@ -351,18 +353,41 @@ def _databank(args, command: str):
     return _load_databank(args.databank or DEFAULT_DATABANK)
 
 
+def _stage(command: str):
+    """``stage(text)``: one line ``facemocap CMD: [i] text`` on stderr per stage when stderr is
+    not a terminal (a log file, CI), where no progress bar shows; a no-op on a terminal."""
+    count = [0]
+
+    def stage(text: str) -> None:
+        if sys.stderr.isatty():
+            return
+        count[0] += 1
+        print(f"facemocap {command}: [{count[0]}] {text}", file=sys.stderr, flush=True)
+
+    return stage
+
+
 def _cmd_calibrate(args) -> int:
     from .calibration import calibrate, save_calibration
 
     _file_out(args.out, "--out", ".npz")
     if Path(args.out).suffix.lower() != ".npz":
         raise ValueError(f"--out must be an .npz file (the calibration), got {args.out!r}")
+    stage = _stage("calibrate")
+    stage(f"databank {args.databank or DEFAULT_DATABANK}: loading")
     bank = _databank(args, "calibrate")
     opts = _take_options(args)
+    stage(f"take {args.take}: reading")
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
     _check_marker_map(take, args, bank.feature_names, args.take)
     t0 = time.perf_counter()
+    steps = (["refining the marker map (fm.refine_marker_map)"] if args.refine else []) + \
+        ([f"learning a rank-{args.corrective} corrective (fm.learn_corrective)"]
+         if args.corrective else []) + [f"fitting {opts['solver'].name}"]
+    stage(f"calibrating {take.n_frames} frames x {take.n_markers} markers: "
+          + ", then ".join(steps))
     cal = calibrate(take, bank, refine=args.refine, corrective=args.corrective, **opts)
+    stage(f"writing {args.out}")
     save_calibration(cal, args.out)
     print(f"{args.take}: {take.n_frames} frames x {take.n_markers} markers calibrated in "
           f"{time.perf_counter() - t0:.1f} s")
@@ -661,6 +686,12 @@ def _cmd_bench(args) -> int:
     return mod.run(argv)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning on the command line: ``facemocap: warning: MESSAGE`` (one line)."""
+    text = " ".join(str(message).split())
+    print(f"facemocap: warning: {text}", file=sys.stderr if file is None else file, flush=True)
+
+
 #: ``facemocap SUB`` -> the function that runs it (``live`` is ``_cli_live.main``).
 _COMMANDS = {"demo": _cmd_demo, "info": _cmd_info, "normalize": _cmd_normalize,
              "calibrate": _cmd_calibrate, "reconstruct": _cmd_reconstruct,
@@ -685,9 +716,13 @@ def main(argv=None) -> int:
 def run(args) -> int:
     """Run a parsed ``facemocap`` command (``facemocap_jax_cli`` parses before importing the
     library); ValueError and OSError are one line on stderr, exit status 2."""
+    import warnings
+
     func = _COMMANDS.get(args.command) or args.func  # live: its own module's main
     try:
-        return func(args)
+        with warnings.catch_warnings():  # one line each, not the library's file and line
+            warnings.showwarning = _show_warning
+            return func(args)
     except (ValueError, OSError) as err:
         print(f"facemocap {args.command}: error: {_message(err)}", file=sys.stderr)
         return 2
