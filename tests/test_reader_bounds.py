@@ -6,6 +6,8 @@ before the allocation."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -152,3 +154,116 @@ def test_text_lines_matches_a_plain_split(tmp_path, monkeypatch):
             want = [(i, s) for i, s in enumerate(text.lstrip("\ufeff").split("\n"), 1)
                     if s.strip()]
             assert got == want, (text, got)
+
+
+# ----------------------------------------------------------------------------------------------
+# glTF through load_mesh: the checks of load_animation
+
+
+def _glb(path, doc: dict, blob: bytes):
+    import json
+    import struct
+
+    blob += b"\0" * ((-len(blob)) % 4)
+    doc = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": len(blob)}], **doc}
+    js = json.dumps(doc).encode()
+    js += b" " * ((-len(js)) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    path.write_bytes(struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON")
+                     + js + struct.pack("<I4s", len(blob), b"BIN\0") + blob)
+    return path
+
+
+_TRI = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32)
+
+
+def _tri_doc(*, count=4, stride=None, view=True, mode=4, node=None, indices=True):
+    bv = {"buffer": 0, "byteOffset": 0, "byteLength": 48}
+    if stride is not None:
+        bv["byteStride"] = stride
+    pos = {"componentType": 5126, "count": count, "type": "VEC3"}
+    if view:
+        pos["bufferView"] = 0
+    prim = {"attributes": {"POSITION": 0}, "mode": mode}
+    accs = [pos]
+    if indices:
+        prim["indices"] = 1
+        accs.append({"bufferView": 1, "componentType": 5125, "count": 6, "type": "SCALAR"})
+    doc = {"meshes": [{"primitives": [prim]}], "accessors": accs,
+           "bufferViews": [bv, {"buffer": 0, "byteOffset": 48, "byteLength": 24}],
+           "nodes": [node or {"mesh": 0}], "scenes": [{"nodes": [0]}], "scene": 0}
+    return doc, _TRI.tobytes() + np.array([0, 1, 2, 1, 3, 2], np.uint32).tobytes()
+
+
+def test_load_mesh_glb_matches_trimesh_and_places_nodes(tmp_path):
+    node = {"mesh": 0, "translation": [1.0, 2.0, 3.0], "rotation": [0, 0, 0.7071068, 0.7071068],
+            "scale": [2.0, 2.0, 2.0]}
+    p = _glb(tmp_path / "t.glb", *_tri_doc(node=node))
+    m = fm.load_mesh(p)
+    want = _TRI.astype(np.float64) * 2 @ np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]]) + [1, 2, 3]
+    np.testing.assert_allclose(np.asarray(m.vertices), want, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(m.faces), [[0, 1, 2], [1, 3, 2]])
+    import trimesh
+
+    ref = trimesh.load(str(p), force="mesh", process=False)
+    np.testing.assert_allclose(np.asarray(m.vertices), ref.vertices, atol=1e-6)
+    # a strip: the spec's winding {i, i + 1 + i % 2, i + 2 - i % 2}, corners as trimesh gives
+    doc, blob = _tri_doc(mode=5, indices=False)
+    s = fm.load_mesh(_glb(tmp_path / "s.glb", doc, blob))
+    np.testing.assert_array_equal(np.asarray(s.faces), [[0, 1, 2], [3, 2, 1]])
+    ref = trimesh.load(str(tmp_path / "s.glb"), force="mesh", process=False)
+    np.testing.assert_array_equal(np.asarray(s.faces), ref.faces)
+
+
+def test_load_mesh_refuses_what_load_animation_refuses(tmp_path):
+    # an accessor stride shorter than its element (rows overlap)
+    p = _glb(tmp_path / "stride.glb", *_tri_doc(count=3, stride=4))
+    with pytest.raises(fm.MeshFormatError, match=r"bufferView 0 \(of accessor 0\)\.byteStride "
+                                                 r"is 4, expected an integer from 12"):
+        fm.load_mesh(p)
+    # a count beyond its view: refused before the allocation (3.8 KB took 7.5 GB)
+    p = _glb(tmp_path / "count.glb", *_tri_doc(count=2**30))
+    with pytest.raises(fm.MeshFormatError, match=r"accessor 0: 1073741824 x VEC3 float32 .* "
+                                                 r"its bufferView 0 \(of accessor 0\) has 48"):
+        fm.load_mesh(p)
+    # an accessor with no buffer view (all zeros, of any count)
+    p = _glb(tmp_path / "zeros.glb", *_tri_doc(count=2**30, view=False))
+    with pytest.raises(fm.MeshFormatError, match="accessor 0 is sparse or has no bufferView"):
+        fm.load_mesh(p)
+    # a node tree with a cycle
+    doc, blob = _tri_doc()
+    doc["nodes"] = [{"mesh": 0, "children": [1]}, {"children": [0]}]
+    with pytest.raises(fm.MeshFormatError, match="node 0 is reached twice"):
+        fm.load_mesh(_glb(tmp_path / "cycle.glb", doc, blob))
+
+
+
+def test_facemocap_info_reads_glb_meshes_through_the_checks(tmp_path, capsys):
+    from facemocap_jax.cli import main
+
+    ok = _glb(tmp_path / "ok.glb", *_tri_doc())
+    assert main(["info", str(ok)]) == 0
+    assert "mesh, 4 vertices, 2 triangles" in capsys.readouterr().out
+    bomb = _glb(tmp_path / "count.glb", *_tri_doc(count=2**30))
+    assert main(["info", str(bomb)]) == 2
+    assert re.search(r"count.glb' is not a glTF mesh this library can read: accessor 0: "
+                     r"1073741824 x VEC3", capsys.readouterr().err)
+
+
+def test_load_mesh_gltf_beside_the_wrong_bin(tmp_path):
+    def anim(seed):
+        rng = np.random.default_rng(seed)
+        m = fm.load_mesh(_glb(tmp_path / "base.glb", *_tri_doc()))
+        return fm.Animation(m.vertices, m.faces, rng.normal(size=(2, 4, 3)).astype(np.float32),
+                            rng.uniform(size=(3, 2)).astype(np.float32), 30.0)
+
+    fm.save_animation(anim(0), tmp_path / "a.gltf")
+    fm.save_animation(anim(1), tmp_path / "b.gltf")
+    (tmp_path / "a.bin").write_bytes((tmp_path / "b.bin").read_bytes())  # same size, other data
+    with pytest.raises(fm.MeshFormatError, match=r"a.gltf' and '.*a.bin' do not belong together"):
+        fm.load_animation(tmp_path / "a.gltf")
+    with pytest.raises(fm.MeshFormatError, match=r"a.gltf' and '.*a.bin' do not belong together"):
+        fm.load_mesh(tmp_path / "a.gltf")
+    (tmp_path / "b.bin").write_bytes((tmp_path / "b.bin").read_bytes()[:-8])  # shorter
+    with pytest.raises(fm.MeshFormatError, match=r"the .gltf says its buffer holds \d+ bytes"):
+        fm.load_mesh(tmp_path / "b.gltf")

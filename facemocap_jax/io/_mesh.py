@@ -1,4 +1,5 @@
-"""Meshes: OBJ, OFF, PLY and STL (own readers; own OBJ/OFF/PLY writers), GLB/glTF (trimesh)."""
+"""Meshes: OBJ, OFF, PLY, STL and GLB/glTF (own readers; glTF through the animation reader's
+checked accessors, :mod:`._gltf_mesh`); own OBJ/OFF/PLY writers, GLB/STL written by trimesh."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from .._files import _atomic_write_bytes, _read_path, _write_path
 from .._validate import default_float
 from ..types import Mesh
 from ._common import MeshFormatError, _fmt_for, _short, _suffix
+from ._gltf_mesh import read_gltf_mesh
 
 _MESH_FORMATS = ("obj", "off", "ply", "glb", "gltf", "stl")
 _MESH_WRITE_FORMATS = ("obj", "off", "ply", "glb", "stl")
@@ -489,35 +491,6 @@ def _stl_ascii(text: str, path: Path) -> np.ndarray:
     return np.asarray(corners, np.float64).reshape(-1, 3)
 
 
-def _from_trimesh(obj, path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    if isinstance(obj, trimesh.Scene):
-        parts = []
-        for name, geom in obj.geometry.items():
-            if not isinstance(geom, trimesh.Trimesh):
-                continue
-            nodes = obj.graph.geometry_nodes.get(name, [])
-            if len(nodes) > 1:
-                raise MeshFormatError(
-                    f"{str(path)!r}: geometry {name!r} is instanced {len(nodes)} times in the "
-                    "scene; only scenes whose geometries are each placed once can be read")
-            v = np.asarray(geom.vertices, dtype=np.float64)
-            if len(nodes) == 1:
-                mat, _ = obj.graph.get(nodes[0])
-                if not np.allclose(mat, np.eye(4)):
-                    v = trimesh.transform_points(v, mat)
-            parts.append((v, np.asarray(geom.faces, dtype=np.int64)))
-        if not parts:
-            raise MeshFormatError(f"{str(path)!r} holds no triangle mesh")
-        offs = np.cumsum([0] + [p[0].shape[0] for p in parts])
-        return (np.concatenate([p[0] for p in parts]),
-                np.concatenate([p[1] + o for p, o in zip(parts, offs)]))
-    if not isinstance(obj, trimesh.Trimesh):
-        raise MeshFormatError(f"{str(path)!r} holds a {type(obj).__name__}, not a triangle mesh")
-    return np.asarray(obj.vertices, dtype=np.float64), np.asarray(obj.faces, dtype=np.int64)
-
-
 def load_mesh(path) -> Mesh:
     """Read a triangle mesh, keeping the file's vertex count and order.
 
@@ -527,9 +500,11 @@ def load_mesh(path) -> Mesh:
         ``.obj``, ``.off``, ``.ply``, ``.glb``, ``.gltf`` or ``.stl``. OBJ/OFF/PLY/STL are read
         by small readers of our own (OBJ ``v``/``f`` lines: texture/normal indices are ignored,
         negative indices allowed; PLY ASCII or binary of either byte order; polygons
-        fan-triangulated), GLB/glTF through ``trimesh.load(..., process=False,
-        maintain_order=True)``: a scene with several meshes is concatenated in the order of its
-        geometries, node transforms applied. STL has no shared vertices: bit-identical corner
+        fan-triangulated), GLB/glTF by the reader :func:`~facemocap_jax.load_animation` uses
+        (the same checks of the buffer, a ``.bin`` only beside its ``.gltf``, and of every
+        accessor against the bytes present): a scene with several meshes is concatenated in the
+        order of its meshes and primitives, node transforms applied (as trimesh reads it). STL
+        has no shared vertices: bit-identical corner
         positions are merged in order of first use, and triangles that come out degenerate (two
         corners at one point) are dropped with a ``UserWarning``.
 
@@ -553,14 +528,7 @@ def load_mesh(path) -> Mesh:
     if ext in readers:
         v, f = readers[ext](p)
     else:
-        import trimesh
-
-        try:
-            obj = trimesh.load(str(p), process=False, maintain_order=True, file_type=ext)
-        except Exception as err:  # trimesh raises many kinds
-            raise MeshFormatError(f"{str(p)!r} could not be read as {ext.upper()}: "
-                                  f"{type(err).__name__}: {err}") from None
-        v, f = _from_trimesh(obj, p)
+        v, f = read_gltf_mesh(p, MeshFormatError)
     if v.shape[0] == 0:
         raise MeshFormatError(f"{str(p)!r} holds no vertices")
     if f.shape[0] == 0:
