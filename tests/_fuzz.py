@@ -60,7 +60,6 @@ class Seed(NamedTuple):
 
 def write_seeds(d: Path) -> list[Seed]:
     """Write the seed files into ``d`` with the library's own writers; return their specs."""
-    import jax
     import trimesh
 
     import facemocap_jax as fm
@@ -99,14 +98,19 @@ def write_seeds(d: Path) -> list[Seed]:
     fm.save_animation(anim, d / "dn.npz", dense=True)
     fm.save_animation(anim, d / "an.csv")
     fm.save_animation(anim, d / "an.c3d")
-    fm.save_usd(anim, d / "an.usda")
-    fm.save_usd(anim, d / "an.usdc")
-    fm.save_usd(anim, d / "dn.usda", dense=True)
+    try:
+        import pxr  # noqa: F401 - usd-core is in the test extra; without it, no USD seeds
+        has_usd = True
+    except ImportError:
+        has_usd = False
+    if has_usd:
+        fm.save_usd(anim, d / "an.usda")
+        fm.save_usd(anim, d / "an.usdc")
+        fm.save_usd(anim, d / "dn.usda", dense=True)
     vals = rng.uniform(0, 1, size=(4, 61)).astype(np.float32)
     vals[:, 52:] -= np.float32(0.5)
     fm.save_livelink(fm.Curves(fm.arkit.LIVELINK_CSV_COLUMNS, vals, 30.0), d / "ll.csv")
-    del jax
-    return [
+    seeds = [
         Seed("C3D (float, cm)", "load_c3d", "take.c3d", "binary", "take.c3d"),
         Seed("C3D (float, mm)", "load_c3d", "small_mm.c3d", "binary", "small_mm.c3d"),
         Seed("C3D (virtual markers)", "load_markers", "an.c3d", "binary", "an.c3d"),
@@ -134,6 +138,7 @@ def write_seeds(d: Path) -> list[Seed]:
         Seed("Live Link CSV", "load_livelink", "ll.csv", "text", "ll.csv"),
         Seed("Live Link CSV (load_animation)", "load_animation", "ll.csv", "text", "ll.csv"),
     ]
+    return [s for s in seeds if has_usd or s.reader != "load_usd"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -416,6 +421,8 @@ MUTATORS = {"binary": _binary, "text": _text, "json": _json_text, "glb": _glb, "
 
 def _check_result(obj) -> str | None:
     """What a reader returned is usable: no inf anywhere, finite geometry, faces in range."""
+    if isinstance(obj, np.ndarray):  # the self-test's reader (no need to import JAX)
+        return f"inf in an array of shape {obj.shape}" if np.isinf(obj).any() else None
     import jax
 
     import facemocap_jax as fm
@@ -439,6 +446,28 @@ def _check_result(obj) -> str | None:
     return None
 
 
+def _selftest(path: Path):
+    """A reader that does what its file says, to check that the harness sees each failure."""
+    what = path.read_text().strip()
+    if what == "hang":
+        time.sleep(3600)
+    elif what == "abort":
+        os.abort()
+    elif what == "memory":
+        return bytearray(3 << 30)  # over the default 2 GB cap
+    elif what == "keyerror":
+        raise KeyError("x")
+    elif what == "foreign":
+        b"\xff".decode()
+    elif what == "unnamed":
+        raise ValueError("a message without the file's name")
+    elif what == "inf":
+        return np.array([np.inf])
+    elif what == "named":
+        raise ValueError(f"{str(path)!r} is bad")
+    return np.zeros(3)
+
+
 def _worker() -> None:
     import faulthandler
     import resource
@@ -448,9 +477,7 @@ def _worker() -> None:
     resource.setrlimit(resource.RLIMIT_DATA, (mem, mem))
     faulthandler.enable()
     timeout = float(os.environ.get("FACEMOCAP_FUZZ_TIMEOUT", "20"))
-    import facemocap_jax as fm
-
-    readers = {name: getattr(fm, name) for name in READERS}
+    readers = {"selftest": _selftest}
     warnings.simplefilter("ignore")
     out = sys.stdout
     print(json.dumps({"ready": True}), file=out, flush=True)
@@ -461,6 +488,10 @@ def _worker() -> None:
         t0 = time.perf_counter()
         res = {"id": job["id"], "type": None, "message": None}
         try:
+            if job["reader"] not in readers:  # facemocap_jax imported on first use
+                import facemocap_jax as fm
+
+                readers.update({name: getattr(fm, name) for name in READERS})
             obj = readers[job["reader"]](path)
             problem = _check_result(obj)
             res["outcome"] = "loaded" if problem is None else "bad-result"
@@ -630,5 +661,21 @@ def make_cases(seed_dir: Path, seeds: list[Seed], case_dir: Path, n: int, rng) -
     return jobs
 
 
+def _read_once(reader: str, path: str) -> None:
+    """``python tests/_fuzz.py --read READER PATH``: read one mutant as a worker does (same
+    memory cap; no timeout) and show the full traceback."""
+    import resource
+
+    mem = int(os.environ.get("FACEMOCAP_FUZZ_MEM_MB", "2048")) << 20
+    resource.setrlimit(resource.RLIMIT_DATA, (mem, mem))
+    import facemocap_jax as fm
+
+    obj = getattr(fm, reader)(path)
+    print(f"loaded {type(obj).__name__}; check: {_check_result(obj) or 'ok'}")
+
+
 if __name__ == "__main__" and sys.argv[1:] == ["--worker"]:
     _worker()
+elif __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "--read":
+    sys.path.insert(0, str(ROOT))
+    _read_once(sys.argv[2], sys.argv[3])

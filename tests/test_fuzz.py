@@ -13,7 +13,8 @@ library's ``ValueError`` naming the file; anything else (another exception type,
 ``ValueError`` such as ``UnicodeDecodeError``, a crash, a hang past ``FACEMOCAP_FUZZ_TIMEOUT``
 (20 s), a ``MemoryError`` under ``RLIMIT_DATA`` = ``FACEMOCAP_FUZZ_MEM_MB`` (2048 MB) fails the
 test, listing every failing mutant with its format, mutation and outcome, and the folder where
-the mutants lie to reproduce (``python -c "import facemocap_jax as fm; fm.load_mesh('...')"``).
+the mutants are kept, with the command that reads one again (``python tests/_fuzz.py --read
+READER PATH``, under the same memory cap, with the full traceback).
 """
 
 from __future__ import annotations
@@ -39,17 +40,18 @@ def test_readers_survive_mutation_fuzz(tmp_path):
     seeds = write_seeds(seeds_dir)
     jobs = make_cases(seeds_dir, seeds, cases_dir, n, np.random.default_rng(0))
     results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=timeout)
-    assert len(results) == len(jobs) == n * len(seeds)
+    assert len(results) == len(jobs) == n * len(seeds) and len(seeds) >= 22
     bad = sorted((r for r in results if r["outcome"] not in OK), key=lambda r: r["id"])
     if bad:  # keep the failing mutants where they can be read again
         keep = Path(tempfile.mkdtemp(prefix="facemocap_fuzz_"))
         for r in bad:
             shutil.copytree(Path(r["mutant"]).parent, keep / Path(r["mutant"]).parent.name)
-        lines = [f"{r['label']} ({r['reader']}): {r['mutation']}\n    -> {r['outcome']} "
-                 f"{r['type']}: {r['message']}\n    {keep / Path(r['path']).parent.name / Path(r['path']).name}"
-                 for r in bad]
+        lines = [f"{r['label']}: {r['mutation']}\n    -> {r['outcome']} {r['type']}: "
+                 f"{r['message']}\n    python tests/_fuzz.py --read {r['reader']} "
+                 f"{keep / Path(r['path']).parent.name / Path(r['path']).name}" for r in bad]
         raise AssertionError(f"{len(bad)} of {len(results)} mutants failed (mutants kept in "
-                             f"{keep}):\n" + "\n".join(lines))
+                             f"{keep}; each line ends with the command that reads it again):\n"
+                             + "\n".join(lines))
     by_label = collections.defaultdict(collections.Counter)
     for r in results:
         by_label[r["label"]][r["outcome"]] += 1
@@ -77,3 +79,26 @@ def test_ply_element_counts_are_ascii_and_bounded(tmp_path):
     ok = (tmp_path / "arabic.ply").read_text().replace("\u0663", "3")
     (tmp_path / "ok.ply").write_text(ok)
     assert fm.load_mesh(tmp_path / "ok.ply").n_vertices == 3
+
+
+def test_fuzz_harness_sees_every_kind_of_failure(tmp_path):
+    """The harness itself: a hang, an abort, a memory bomb, another exception type, a foreign
+    or unnamed ValueError and an inf result are each reported as such (and the workers that
+    died are replaced); a named ValueError and a clean result pass."""
+    kinds = {"hang": "hang", "abort": "crash", "memory": "exception", "keyerror": "exception",
+             "foreign": "foreign-error", "unnamed": "unnamed-error", "inf": "bad-result",
+             "named": "error", "fine": "loaded"}
+    jobs = []
+    for i, what in enumerate(kinds):
+        p = tmp_path / f"case{i}.txt"
+        p.write_text(what)
+        jobs.append({"id": i, "reader": "selftest", "path": str(p), "label": what,
+                     "mutation": "-", "mutant": str(p)})
+    results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=3.0)
+    got = {r["label"]: r["outcome"] for r in results}
+    assert got == kinds
+    by = {r["label"]: r for r in results}
+    assert by["memory"]["type"] == "MemoryError" and by["keyerror"]["type"] == "KeyError"
+    assert "SIGABRT" in by["abort"]["type"] or "-6" in by["abort"]["type"]
+    assert "time.sleep" in by["hang"]["message"] or "_selftest" in by["hang"]["message"]
+    assert stats["workers_started"] == 4  # the two first, one after the hang, one after abort
