@@ -18,6 +18,7 @@ from hypothesis import given, settings
 
 import facemocap_jax as fm
 from facemocap_jax import mpeg4
+from facemocap_jax.io._client_range import client_range
 from facemocap_jax.io._usd import SPARSE_TOLERANCE, load_usd, save_usd, usd_name
 
 pxr = pytest.importorskip("pxr")
@@ -160,9 +161,20 @@ def _face_size(neutral) -> float:
     return float(np.linalg.norm(n.max(0) - n.min(0)))
 
 
+def _as_written(anim: fm.Animation) -> fm.Animation:
+    """What the file holds: the client-range form of ``anim`` (every weight in [0, 1]; an element
+    whose weights leave it as ``<name>_pos`` / ``<name>_neg`` shapes, docs/usd.md), which
+    load_usd reads as it is (the same frames)."""
+    return client_range(anim).animation
+
+
 def _check_read_back(anim: fm.Animation, back: fm.Animation):
     """Neutral exact, every blend shape's offsets to SPARSE_TOLERANCE of the face size (exact
-    where written), every frame's weights exact (float32), the frames to 1e-5 relative."""
+    where written), every frame's weights exact (float32) and in [0, 1], the frames (of the
+    animation given) to 1e-5 relative."""
+    source, anim = anim, _as_written(anim)
+    c = np.asarray(back.coefficients)
+    assert c.size == 0 or (c.min() >= 0 and c.max() <= 1)
     np.testing.assert_array_equal(np.asarray(back.neutral), np.asarray(anim.neutral, np.float32))
     np.testing.assert_array_equal(np.asarray(back.faces), np.asarray(anim.faces))
     assert back.basis_names == anim.basis_names
@@ -173,7 +185,7 @@ def _check_read_back(anim: fm.Animation, back: fm.Animation):
     np.testing.assert_array_equal(np.asarray(back.coefficients), w)
     np.testing.assert_array_equal(np.asarray(back.valid), np.asarray(anim.valid))
     assert back.rate == anim.rate and back.units == anim.units
-    a, b = anim.frames(), back.frames()
+    a, b = source.frames(), back.frames()
     assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()
     return err.max(initial=0) / size
 
@@ -219,7 +231,7 @@ def test_float64_in_float64_out(synthetic, tmp_path, x64):
     back = load_usd(tmp_path / "f64.usdc")
     assert back.neutral.dtype == back.basis.dtype == back.coefficients.dtype == np.float64
     np.testing.assert_array_equal(np.asarray(back.coefficients),
-                                  np.asarray(a.coefficients).astype(np.float32))
+                                  np.asarray(_as_written(a).coefficients).astype(np.float32))
 
 
 def test_the_stage_layout(synthetic, tmp_path):
@@ -242,20 +254,30 @@ def test_the_stage_layout(synthetic, tmp_path):
     np.testing.assert_allclose(np.asarray(mesh.GetExtentAttr().Get()), [n.min(0), n.max(0)])
     binding = UsdSkel.BindingAPI(mesh.GetPrim())
     assert mesh.GetPrim().HasAPI(UsdSkel.BindingAPI)
-    tokens = [usd_name(x) for x in synthetic.basis_names]
+    written = _as_written(synthetic)  # the signed weights as _pos / _neg shapes
+    tokens = [usd_name(x) for x in written.basis_names]
     assert list(binding.GetBlendShapesAttr().Get()) == tokens
-    assert tokens[-4:] == ["_3_l_vres", "corrective__rigid_tx", "corrective__feature_2_1",
-                           "corrective__unused"]
+    assert tokens[-8:] == ["_3_l_vres_pos", "_3_l_vres_neg", "corrective__rigid_tx_pos",
+                           "corrective__rigid_tx_neg", "corrective__feature_2_1_pos",
+                           "corrective__feature_2_1_neg", "corrective__unused_pos",
+                           "corrective__unused_neg"]
+    prim = mesh.GetPrim()  # how they map back onto the animation's own basis
+    assert list(prim.GetAttribute("facemocap:clientRange:sourceNames").Get()) == \
+        list(synthetic.basis_names)
+    src = np.asarray(prim.GetAttribute("facemocap:clientRange:source").Get())
+    scale = np.asarray(prim.GetAttribute("facemocap:clientRange:scale").Get())
+    assert src[-2:].tolist() == [synthetic.n_basis - 1] * 2 and scale[-1] < 0 < scale[-2]
     targets = binding.GetBlendShapeTargetsRel().GetTargets()
     assert [str(t) for t in targets] == [f"/Face/Mesh/{t}" for t in tokens]
     v = synthetic.n_vertices
     shape = {t: UsdSkel.BlendShape(stage.GetPrimAtPath(f"/Face/Mesh/{t}")) for t in tokens}
     # the rigid field moves every vertex: all offsets, no pointIndices; the local one 40 of them
-    assert not shape["corrective__rigid_tx"].GetPointIndicesAttr().HasAuthoredValue()
-    assert len(shape["corrective__rigid_tx"].GetOffsetsAttr().Get()) == v
+    assert not shape["corrective__rigid_tx_pos"].GetPointIndicesAttr().HasAuthoredValue()
+    assert len(shape["corrective__rigid_tx_neg"].GetOffsetsAttr().Get()) == v
     np.testing.assert_array_equal(
-        np.asarray(shape["corrective__feature_2_1"].GetPointIndicesAttr().Get()), np.arange(40))
-    assert len(shape["corrective__unused"].GetOffsetsAttr().Get()) == 1
+        np.asarray(shape["corrective__feature_2_1_pos"].GetPointIndicesAttr().Get()),
+        np.arange(40))
+    assert len(shape["corrective__unused_neg"].GetOffsetsAttr().Get()) == 1
     skel = UsdSkel.Skeleton(stage.GetPrimAtPath(binding.GetSkeletonRel().GetTargets()[0]))
     assert list(skel.GetJointsAttr().Get()) == ["root"]
     src = UsdSkel.BindingAPI(skel.GetPrim()).GetAnimationSourceRel().GetTargets()
@@ -265,7 +287,10 @@ def test_the_stage_layout(synthetic, tmp_path):
     assert weights.GetTimeSamples() == [float(t) for t in range(24)]
     assert not np.asarray(weights.Get(4)).any() and not np.asarray(weights.Get(17)).any()
     np.testing.assert_array_equal(np.asarray(weights.Get(5)),
-                                  np.asarray(synthetic.coefficients)[5])
+                                  np.asarray(written.coefficients)[5])
+    assert (np.asarray(synthetic.coefficients) < 0).any()  # and no weight a client clamps:
+    for t in range(24):
+        assert 0 <= np.asarray(weights.Get(t)).min() <= np.asarray(weights.Get(t)).max() <= 1
 
 
 def test_head_rotation_turns_the_face_in_usd(synthetic, tmp_path):
@@ -293,7 +318,7 @@ def test_shapes_only_leaves_the_correctives_out(synthetic, validators, tmp_path,
     assert _errors(validators, path) == []
     back = load_usd(path)
     rig = synthetic.shapes_only()
-    assert back.basis_names == rig.basis_names and not back.corrective_names
+    assert back.basis_names == _as_written(rig).basis_names and not back.corrective_names
     _check_read_back(rig, back)
 
 
@@ -520,7 +545,7 @@ def test_real_ict_reconstruction_is_valid_usd_and_reads_back(ict_rec, validators
     sparse = [t for t in tokens if UsdSkel.BlendShape(stage.GetPrimAtPath(
         f"/Face/Mesh/{t}")).GetPointIndicesAttr().HasAuthoredValue()]
     assert len(sparse) > 40, len(sparse)
-    dense_bytes = (anim.n_basis * anim.n_vertices * 12)
+    dense_bytes = (_as_written(anim).n_basis * anim.n_vertices * 12)
     assert (tmp_path / "jaw.usdc").stat().st_size < dense_bytes
 
 
@@ -626,10 +651,11 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
         pytest.skip(f"Blender {got['version']} ({which}) is built without USD "
                     "(bpy.app.build_options.usd is False): it has no USD importer")
     assert got["n_vertices"] == anim.n_vertices and got["n_faces"] == anim.faces.shape[0]
-    tokens = [usd_name(n) for n in anim.basis_names]
+    written = _as_written(anim)  # what the file holds: every weight in [0, 1]
+    tokens = [usd_name(n) for n in written.basis_names]
     assert got["shape_keys"] == ["Basis", *tokens]
-    np.testing.assert_allclose(got["key1_v0"], np.asarray(anim.neutral[0] + anim.basis[0, 0]),
-                               atol=1e-5)
+    np.testing.assert_allclose(got["key1_v0"],
+                               np.asarray(written.neutral[0] + written.basis[0, 0]), atol=1e-5)
     assert got["range"] == [0.0, 9.0]
     # the head turns in Blender: its Z-up world is USD's Y-up one turned +90 deg about x
     y_to_z = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)
@@ -637,7 +663,7 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     for f in (0, 9):
         np.testing.assert_allclose(got["root_matrix"][str(f)],
                                    y_to_z @ np.asarray(short.head_rotation[f]), atol=1e-5)
-    w = np.asarray(anim.coefficients)
+    w = np.asarray(written.coefficients)
     for k, tok in enumerate(tokens):
         curve = got["curves"][f'key_blocks["{tok}"].value']
         np.testing.assert_allclose(curve, w[[0, 5, 9], k], atol=1e-6)
@@ -650,17 +676,21 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     assert theirs.basis_names == tuple("corrective:" + t[12:] if t.startswith("corrective__")
                                        else t for t in tokens)
     assert theirs.basis_names[-3:] == ("corrective:rigid_tx", "corrective:feature_2_1",
-                                       "corrective:unused")
+                                       "corrective:unused")  # in [0, 1] over these frames
+    assert theirs.basis_names[-5:-3] == ("_3_l_vres_pos", "_3_l_vres_neg")  # signed: as two
     np.testing.assert_array_equal(np.asarray(theirs.faces), np.asarray(anim.faces))
     scale = np.abs(np.asarray(anim.neutral)).max()
     np.testing.assert_allclose(np.asarray(theirs.neutral), np.asarray(anim.neutral),
                                atol=1e-6 * scale)
-    np.testing.assert_allclose(np.asarray(theirs.basis), np.asarray(anim.basis),  # + sparsity
+    np.testing.assert_allclose(np.asarray(theirs.basis), np.asarray(written.basis),  # sparsity
                                atol=SPARSE_TOLERANCE * _face_size(anim.neutral) + 1e-6 * scale)
-    # Blender evaluates a shape key's value within its slider range, [0, 1] by default: its
-    # export clips the (here negative) weights its import kept on the curves
-    np.testing.assert_allclose(np.asarray(theirs.coefficients), np.clip(w, 0, 1), atol=1e-6)
-    assert (w < 0).any()
+    # Blender evaluates a shape key's value within its slider range, [0, 1] by default (its
+    # export clips the weights its import kept on the curves): the signed weights were written
+    # as _pos / _neg shapes with weights in [0, 1], so nothing is clipped and the face survives
+    assert (np.asarray(anim.coefficients) < 0).any() and 0 <= w.min() <= w.max() <= 1
+    np.testing.assert_allclose(np.asarray(theirs.coefficients), w, atol=1e-6)
+    np.testing.assert_allclose(theirs.frames(), anim.frames(),
+                               atol=1e-4 * _face_size(anim.neutral))
 
 
 def test_cli_info_describes_a_usd_animation(synthetic, tmp_path, capsys):
@@ -670,5 +700,7 @@ def test_cli_info_describes_a_usd_animation(synthetic, tmp_path, capsys):
     fm.save_animation(synthetic, p)
     assert main(["info", str(p)]) == 0
     out = capsys.readouterr().out.strip()
+    w = _as_written(synthetic)  # the file's shapes: each signed one as _pos and _neg
+    assert (w.n_basis, len(w.corrective_names)) == (28, 6)
     assert out.startswith(f"{p}: animation, 24 frames x {synthetic.n_vertices} vertices, "
-                          f"{synthetic.n_basis} morph targets (11 shapes + 3 corrective), 30 fps")
+                          f"{w.n_basis} morph targets (22 shapes + 6 corrective), 30 fps")

@@ -17,6 +17,18 @@ Stage metadata: ``upAxis`` Y, ``metersPerUnit`` from ``anim.units`` (cm -> 0.01)
 T - 1. The mesh also holds two custom attributes, ``facemocap:basisNames`` (the basis names as
 given) and ``facemocap:valid`` (the solved frames), so that :func:`load_usd` restores both.
 
+Weights in client range: UsdSkel weights are unbounded, but clients clamp them (Blender's
+importer gives every shape key the slider range [0, 1] and evaluates the clamped value), so the
+blend shapes written are those of :func:`._client_range.client_range`: an element whose
+coefficients leave [0, 1] (the hybrid's signed ``corrective:*`` fields) becomes
+``<name>_pos`` / ``<name>_neg`` shapes with power-of-two-scaled offsets and weights in [0, 1],
+the others are written as they are; the face is the same. ``facemocap:basisNames`` holds the
+names written; when any element was split, three more custom attributes record how the shapes
+map back onto the animation's own basis: ``facemocap:clientRange:sourceNames`` (string[]),
+``facemocap:clientRange:source`` (int[], the source element of each shape) and
+``facemocap:clientRange:scale`` (double[], its signed factor: ``offsets = scale * delta`` and
+``coefficient = sum of scale * weight`` over the shapes of one element).
+
 A dense animation (``anim.offsets`` set), or ``dense=True``, cannot be blend shapes: the mesh
 then holds time-sampled ``points`` (and ``extent``), one sample per frame, under an ``Xform``
 ``/Face`` (no skeleton).
@@ -44,6 +56,7 @@ import numpy as np
 from .._files import _atomic_target, _read_path, _write_path
 from .._validate import check_positive, default_float
 from ..types import CORRECTIVE, DEFAULT_CHUNK, Animation, _check_animation
+from ._client_range import client_range
 from ._common import MeshFormatError
 
 __all__ = ["save_usd", "load_usd", "usd_name", "SPARSE_TOLERANCE", "USD_SUFFIXES"]
@@ -56,6 +69,8 @@ USD_SUFFIXES = (".usd", ".usda", ".usdc")
 _METERS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 _ROOT, _MESH, _SKEL, _ANIM = "/Face", "/Face/Mesh", "/Face/Skeleton", "/Face/Animation"
 _NAMES_ATTR, _VALID_ATTR = "facemocap:basisNames", "facemocap:valid"
+_CR_NAMES, _CR_SOURCE, _CR_SCALE = ("facemocap:clientRange:sourceNames",
+                                    "facemocap:clientRange:source", "facemocap:clientRange:scale")
 _SPARSE_KEEP = 0.75  # pointIndices only when it leaves out at least 1 - this of the vertices
 _BAD = re.compile(r"[^A-Za-z0-9_]")
 
@@ -207,6 +222,18 @@ def _build_blend_shapes(stage, anim: Animation, tokens: list[str], chunk: int, t
         tick(block.shape[0])
 
 
+def _client_range_record(prim, source_names, cr, Sdf, Vt) -> None:
+    """How the blend shapes map onto the animation's own basis (``_client_range``): the source
+    names, and per blend shape its source element and signed power-of-two scale."""
+    for name, kind, value in (
+            (_CR_NAMES, Sdf.ValueTypeNames.StringArray, list(source_names)),
+            (_CR_SOURCE, Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(
+                cr.source.astype(np.int32))),
+            (_CR_SCALE, Sdf.ValueTypeNames.DoubleArray, Vt.DoubleArray.FromNumpy(cr.scale))):
+        prim.CreateAttribute(name, kind, custom=True, variability=Sdf.VariabilityUniform
+                             ).Set(value)
+
+
 def _build_points(stage, anim: Animation, chunk: int, tick) -> None:
     Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
     root = UsdGeom.Xform.Define(stage, _ROOT)
@@ -285,6 +312,10 @@ def _save_usd(anim: Animation, path: Path, *, markers: bool = True, dense: bool 
     if shapes_only or not correctives:
         anim = anim.shapes_only()
     points = bool(dense) or anim.offsets is not None
+    source_names = anim.basis_names
+    cr = None if points else client_range(anim)  # weights in [0, 1]: clients clamp to it
+    if cr is not None:
+        anim = cr.animation
     tokens = [] if points else _tokens(anim.basis_names)  # name errors before any work
     tick = _tick(progress)
 
@@ -294,6 +325,8 @@ def _save_usd(anim: Animation, path: Path, *, markers: bool = True, dense: bool 
         _build_points(stage, anim, chunk, tick)
     else:
         _build_blend_shapes(stage, anim, tokens, chunk, tick)
+        if cr.changed:
+            _client_range_record(stage.GetPrimAtPath(_MESH), source_names, cr, Sdf, Vt)
     if getattr(anim, "head_rotation", None) is not None:
         _head_rotation(stage.GetPrimAtPath(_ROOT), anim.head_rotation, UsdGeom, Usd, Gf)
     args = {"format": "usdc"} if ext == ".usd" else {}
@@ -313,7 +346,9 @@ def save_usd(anim: Animation, path, *, shapes_only: bool = False, correctives: b
     anim : Animation
         ``neutral`` (V, 3), ``faces`` (F, 3), ``basis`` (J, V, 3) -> one BlendShape each,
         ``coefficients`` (T, J) -> T time samples of ``blendShapeWeights`` (0 on invalid
-        frames), ``rate`` -> time codes per second, ``units`` -> ``metersPerUnit``.
+        frames), ``rate`` -> time codes per second, ``units`` -> ``metersPerUnit``. An element
+        whose coefficients leave [0, 1] is written as ``<name>_pos`` / ``<name>_neg`` shapes
+        with weights in [0, 1] (what clients clamp to; module notes): the same face.
     path : str or os.PathLike
         ``.usda`` (text), ``.usdc`` or ``.usd`` (crate); the folder must exist. Written
         atomically (a temporary file in the folder replaces ``path`` once complete).
