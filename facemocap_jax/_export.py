@@ -20,9 +20,17 @@ Rules (those of the compilation cache):
   jaxlib versions, the package version and a hash of the sources of the package modules the
   kernel's module reaches through its globals (transitively): a new package or jax version, or
   an edited source file the kernel can trace, never reuses an old entry.
-* Entries are written atomically (:mod:`._files`); an entry that cannot be read or
-  deserialized, or whose stored signature is not the call's, is ignored (the kernel is traced
-  as without this module, and the entry written anew).
+* Entries are written atomically (:mod:`._files`), each with the SHA-256 of its bytes in a
+  sidecar file ``<entry>.sha256``, written after it. The digest is checked before the bytes reach
+  ``jax.export.deserialize`` (a flipped bit never reaches the StableHLO parser, which can crash).
+  An entry with no digest or another one (damaged, half-written by an old writer, replaced),
+  that cannot be deserialized, whose stored signature is not the call's, or whose program fails
+  on its first call while the kernel itself runs is ignored with one ``RuntimeWarning`` naming
+  it: the kernel is traced as without this module, and the entry and its digest written anew
+  (not in a read-only cache, :func:`._cache.read_only`). An entry is written only once its
+  program has run. The digest catches damage, not a writer who can also rewrite the sidecar:
+  as for JAX's own cache, whoever can write the cache directory can make the process run code
+  of their choosing (keep a shared cache read-only, ``FACEMOCAP_CACHE_READONLY=1``).
 * Traced arguments (an outer ``jit``, ``vmap``, ``shard_map``), a keyword argument that is not
   plain hashable configuration, or no
   ``flatbuffers`` package (``jax.export``'s serialization needs it) call the jitted kernel
@@ -40,6 +48,7 @@ import importlib.util
 import sys
 import threading
 import types
+import warnings
 from pathlib import Path
 
 import jax
@@ -49,6 +58,12 @@ __all__ = ["exported"]
 
 #: Folder of the serialized programs inside the cache directory.
 SUBDIR = "exported"
+#: Suffix of an entry's digest file (``<entry>.sha256``: 64 hex digits of its SHA-256).
+DIGEST = ".sha256"
+#: Largest entry read (bytes): a bigger file is not one of ours.
+MAX_ENTRY = 1 << 28
+
+_NOTHING = object()
 
 _lock = threading.Lock()
 _state: dict = {"source": {}, "ok": None}
@@ -216,36 +231,107 @@ class _Exported:
             with _lock:
                 call = self._calls.get(sig)
                 if call is None:
-                    call = self._load_or_export(folder, sig, args, static)
+                    call, out = self._load_or_export(folder, sig, args, static)
                     self._calls[sig] = call
+                    if out is not _NOTHING:
+                        return out
         if call is self._fn:
             return self._fn(*args, **static)
         return call(*args)
 
     def _load_or_export(self, folder: Path, sig: tuple, args, static: dict):
+        """``(call, output of this first call)``: the stored program when its entry is sound
+        and its first call runs, else the kernel traced (and its entry written anew)."""
         from jax import export
 
         path = folder / f"{self._name.lstrip('_')}-{_key(self._name, sig, self._module)}.jaxexport"
-        try:
-            exp = export.deserialize(bytearray(path.read_bytes()))
-            if _matches(exp, self._name, args):
-                return _named_call(exp, self._name)
-        except Exception:  # missing, half-written by an old writer, corrupt, foreign: ignored
-            pass
+        data, why = _read_entry(path)
+        if data is not None:
+            try:
+                exp = export.deserialize(bytearray(data))
+                ok = _matches(exp, self._name, args)
+                why = None if ok else "holds another program (its signature is not the call's)"
+            except Exception as err:  # foreign bytes with a digest of their own
+                ok, why = False, f"cannot be deserialized ({type(err).__name__}: {err})"
+            if ok:
+                call = _named_call(exp, self._name)
+                try:
+                    return call, call(*args)
+                except Exception as err:  # e.g. "Failed to deserialize StableHLO"
+                    first = err
+                out = self._fn(*args, **static)  # raises when the input is at fault
+                why = f"failed on its first call ({type(first).__name__}: {first})"
+                return self._export(path, sig, args, static, why, out)
+        return self._export(path, sig, args, static, why, _NOTHING)
+
+    def _export(self, path: Path, sig: tuple, args, static: dict, why: str | None, out):
+        """Trace the kernel into a program, run it once (unless ``out`` is the kernel's output
+        already) and write its entry; ``why``: what was wrong with the entry there (warned)."""
+        from jax import export
+
+        from ._cache import read_only
+
+        if why is not None:
+            warnings.warn(f"facemocap_jax: the cached program {str(path)!r} {why}; ignored and "
+                          + ("traced again (read-only cache: left as it is)" if read_only()
+                             else "traced again; the entry is rewritten"),
+                          RuntimeWarning, stacklevel=4)
         try:
             exp = export.export(_flat(self._fn, sig[0], static, self._name))(
                 *jax.tree_util.tree_leaves(args))
-            data = exp.serialize()
+            data = bytes(exp.serialize())
         except Exception:  # a program jax.export cannot serialize: the kernel as it is
-            return self._fn
-        try:
-            from ._files import _atomic_write_bytes
+            return self._fn, (self._fn(*args, **static) if out is _NOTHING else out)
+        call = _named_call(exp, self._name)
+        if out is _NOTHING:
+            try:
+                out = call(*args)
+            except Exception:  # the re-lowered program does not run: the kernel as it is
+                return self._fn, self._fn(*args, **static)
+        if not read_only():
+            _write_entry(path, data)
+        return call, out
 
-            folder.mkdir(parents=True, exist_ok=True)
-            _atomic_write_bytes(path, bytes(data))
-        except OSError:  # read-only or full: this process still uses the program
-            pass
-        return _named_call(exp, self._name)
+
+def _digest_path(path: Path) -> Path:
+    return path.with_name(path.name + DIGEST)
+
+
+def _read_entry(path: Path) -> tuple[bytes | None, str | None]:
+    """``(bytes, None)`` of an entry whose SHA-256 is the one in its digest file, else
+    ``(None, why not)`` (``why`` None: there is no entry)."""
+    try:
+        size = path.stat().st_size
+    except OSError:
+        return None, None
+    if size > MAX_ENTRY:
+        return None, f"is {size} bytes, more than any program kept ({MAX_ENTRY})"
+    try:
+        data = path.read_bytes()
+        with open(_digest_path(path), "rb") as fh:
+            want = fh.read(65).decode("ascii", "replace").strip()
+    except FileNotFoundError:
+        return None, f"has no digest file ({_digest_path(path).name})"
+    except OSError as err:
+        return None, f"cannot be read ({type(err).__name__}: {err})"
+    got = hashlib.sha256(data).hexdigest()
+    if got != want:
+        return None, (f"does not match its digest ({_digest_path(path).name}: sha256 "
+                      f"{want[:16]!r}..., the bytes {got[:16]!r}...): damaged or replaced")
+    return data, None
+
+
+def _write_entry(path: Path, data: bytes) -> None:
+    """The entry, then its digest (each atomically; a reader of the entry alone, or of a new
+    entry with the old digest, sees a mismatch and traces again)."""
+    from ._files import _atomic_write_bytes
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write_bytes(path, data)
+        _atomic_write_bytes(_digest_path(path), hashlib.sha256(data).hexdigest().encode())
+    except OSError:  # read-only or full: this process still uses the program
+        pass
 
 
 _registry: list = []

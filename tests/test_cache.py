@@ -274,8 +274,13 @@ print(json.dumps({"dir": fm.cache_dir(), "counts": counts,
 
 
 def _exported_files(cache: Path) -> dict[str, bytes]:
+    """The entries (``*.jaxexport``; each has a ``.sha256`` digest file beside it)."""
     d = cache / "exported"
-    return {p.name: p.read_bytes() for p in sorted(d.iterdir())} if d.is_dir() else {}
+    if not d.is_dir():
+        return {}
+    out = {p.name: p.read_bytes() for p in sorted(d.glob("*.jaxexport"))}
+    assert sorted(p.name for p in d.iterdir()) == sorted([*out, *(n + ".sha256" for n in out)])
+    return out
 
 
 def test_second_process_traces_nothing_for_the_exported_kernels(tmp_path):
@@ -347,3 +352,228 @@ def test_exported_key_changes_with_versions_and_sources(monkeypatch):
     seen = []
     jax.jit(lambda x: seen.append(_export._signature((x,))) or x)(np.zeros(2, np.float32))
     assert seen == [None]
+
+
+# ----------------------------------------------------------------------------------------------
+# damaged, replaced and read-only caches (issue 30)
+
+def _toy(x, y):
+    return x * 2.0 + y
+
+
+def _evil(x, y):
+    return x * 2.0 + y + 1.0  # the same signature, other numbers
+
+
+@pytest.fixture
+def toy(tmp_path, monkeypatch):
+    """(kernel, args, entries folder): an exported toy kernel whose entries go to a temporary
+    folder (the process's own cache directory is never touched)."""
+    pytest.importorskip("flatbuffers")
+    import jax
+
+    from facemocap_jax import _export
+
+    folder = tmp_path / "exported"
+    monkeypatch.setattr(_export, "_folder", lambda: folder)
+    kernel = _export.exported(jax.jit(_toy))
+    monkeypatch.setattr(_export, "_registry", [kernel])
+    args = (np.arange(6, dtype=np.float32).reshape(2, 3), np.float32(0.5))
+    return kernel, args, folder
+
+
+def _entry(folder: Path) -> Path:
+    (path,) = folder.glob("*.jaxexport")
+    return path
+
+
+def _assert_sound(kernel, args, path: Path, want) -> None:
+    """The entry was rewritten with its digest: a fresh load runs it without a warning."""
+    import hashlib
+    import warnings
+
+    from facemocap_jax import _export
+
+    data = path.read_bytes()
+    assert (path.parent / (path.name + ".sha256")).read_text() == hashlib.sha256(
+        data).hexdigest()
+    _export.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(np.asarray(kernel(*args)), want)
+
+
+def _warned(record) -> list[str]:
+    return [str(w.message) for w in record if "facemocap_jax" in str(w.message)]
+
+
+def test_exported_entry_replaced_with_another_program_is_not_run(toy):
+    import jax
+
+    from facemocap_jax import _export
+
+    kernel, args, folder = toy
+    want = np.asarray(_toy(*args))
+    np.testing.assert_array_equal(np.asarray(kernel(*args)), want)
+    path = _entry(folder)
+    sig = _export._signature(args)
+    evil = jax.export.export(_export._flat(jax.jit(_evil), sig[0], {}, "_toy"))(*args)
+    path.write_bytes(bytes(evil.serialize()))  # same name, devices, platform and shapes
+    _export.clear()
+    with pytest.warns(RuntimeWarning) as record:
+        got = np.asarray(kernel(*args))
+    np.testing.assert_array_equal(got, want)  # not want + 1
+    (msg,) = _warned(record)
+    assert str(path) in msg and "does not match its digest" in msg and "rewritten" in msg
+    _assert_sound(kernel, args, path, want)
+
+
+def test_exported_entry_with_a_flipped_bit_never_reaches_the_parser(toy, monkeypatch):
+    import jax
+
+    from facemocap_jax import _export
+
+    kernel, args, folder = toy
+    want = np.asarray(kernel(*args))
+    path = _entry(folder)
+    good = path.read_bytes()
+    bad = bytearray(good)
+    bad[len(bad) // 2] ^= 0x10
+    path.write_bytes(bytes(bad))
+    seen = []
+    deserialize = jax.export.deserialize
+    monkeypatch.setattr(jax.export, "deserialize",
+                        lambda b: seen.append(bytes(b)) or deserialize(b))
+    _export.clear()
+    with pytest.warns(RuntimeWarning, match="does not match its digest"):
+        np.testing.assert_array_equal(np.asarray(kernel(*args)), want)
+    assert bytes(bad) not in seen
+    _assert_sound(kernel, args, path, want)  # rewritten: the next process loads it
+    assert seen[-1] == path.read_bytes()
+
+
+def test_exported_program_failing_on_first_use_falls_back_and_is_rewritten(toy, monkeypatch):
+    from facemocap_jax import _export
+
+    kernel, args, folder = toy
+    want = np.asarray(kernel(*args))
+    path = _entry(folder)
+    inode = path.stat().st_ino
+    named = _export._named_call
+    calls = []
+
+    def broken_once(exp, name):
+        calls.append(name)
+        if len(calls) > 1:
+            return named(exp, name)
+
+        def fail(*a):
+            raise RuntimeError("Failed to deserialize StableHLO module")
+        return fail
+
+    monkeypatch.setattr(_export, "_named_call", broken_once)
+    _export.clear()
+    with pytest.warns(RuntimeWarning, match="failed on its first call"):
+        np.testing.assert_array_equal(np.asarray(kernel(*args)), want)
+    assert path.stat().st_ino != inode  # written anew
+    np.testing.assert_array_equal(np.asarray(kernel(*args)), want)  # the new program
+
+
+def test_exported_entries_in_a_read_only_cache_are_read_not_written(toy, monkeypatch):
+    import facemocap_jax._cache as c
+    from facemocap_jax import _export
+
+    kernel, args, folder = toy
+    want = np.asarray(kernel(*args))
+    path = _entry(folder)
+    monkeypatch.setattr(c, "read_only", lambda: True)
+    path.write_bytes(b"damaged")
+    _export.clear()
+    with pytest.warns(RuntimeWarning, match="read-only cache: left as it is"):
+        np.testing.assert_array_equal(np.asarray(kernel(*args)), want)
+    assert path.read_bytes() == b"damaged"
+    other = (np.zeros((4, 3), np.float32), np.float32(1.0))  # a new signature: not written
+    np.testing.assert_array_equal(np.asarray(kernel(*other)), np.full((4, 3), 1.0, np.float32))
+    assert sorted(p.name for p in folder.iterdir()) == [path.name, path.name + ".sha256"]
+
+
+_LAMBDA = """
+import json, logging, warnings
+msgs = []
+class H(logging.Handler):
+    def emit(self, record):
+        msgs.append(record.getMessage())
+lg = logging.getLogger("jax._src.compiler")
+lg.addHandler(H(level=logging.DEBUG))
+lg.setLevel(logging.DEBUG)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    import jax
+    import facemocap_jax as fm
+    y = float(jax.jit(lambda x: x * 2.0 + 1.0)(3.0))
+    if {other}:
+        y += float(jax.jit(lambda x: x * 3.0)(1.0))
+read_only = getattr(fm._cache, "read_only", lambda: None)()  # (None: a version without it)
+print(json.dumps({{"dir": fm.cache_dir(), "y": y, "read_only": read_only,
+                  "hits": [m for m in msgs if m.startswith("Persistent compilation cache hit")],
+                  "warnings": [str(w.message) for w in caught]}}))
+"""
+
+
+def test_half_written_jax_cache_entry_is_replaced_once(tmp_path):
+    import zlib
+
+    cache = tmp_path / "jaxcache"
+    env = _env(FACEMOCAP_CACHE_DIR=cache, HOME=tmp_path / "home")
+    first = _json(_run(_LAMBDA.format(other=False), env, tmp_path))
+    assert first["warnings"] == [] and first["y"] == 7.0
+    (entry,) = cache.glob("*-cache")
+    good = entry.read_bytes()
+    for damaged in (good[:len(good) // 2],  # a kill or a full disk mid-write
+                    zlib.compress(b"\0\0\0\1" + b"junk" * 64)):  # decompresses, JAX refuses it
+        entry.write_bytes(damaged)
+        again = _json(_run(_LAMBDA.format(other=False), env, tmp_path))
+        assert again["y"] == 7.0 and len(again["warnings"]) == 1 and not again["hits"]
+        assert entry.read_bytes() == good  # replaced by the recompiled program
+        healed = _json(_run(_LAMBDA.format(other=False), env, tmp_path))
+        assert healed["warnings"] == [] and len(healed["hits"]) == 1  # not poisoned for good
+    assert not [p for p in cache.iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_read_only_prefilled_cache_is_read_and_never_written(tmp_path):
+    cache = tmp_path / "jaxcache"
+    env = _env(FACEMOCAP_CACHE_DIR=cache, HOME=tmp_path / "home")
+    _json(_run(_LAMBDA.format(other=False), env, tmp_path))
+    before = {p.name: p.read_bytes() for p in cache.iterdir()}
+    # tests run as root, who may write anyway: FACEMOCAP_CACHE_READONLY=1 is the library's
+    # own switch (what a render farm's workers set; a directory they cannot write is detected)
+    os.chmod(cache, 0o555)
+    try:
+        out = _json(_run(_LAMBDA.format(other=True), _env(FACEMOCAP_CACHE_READONLY=1, **{
+            "FACEMOCAP_CACHE_DIR": cache, "HOME": tmp_path / "home"}), tmp_path))
+    finally:
+        os.chmod(cache, 0o755)
+    assert out["dir"] == str(cache) and out["read_only"] is True and out["y"] == 10.0
+    assert len(out["hits"]) == 1 and out["warnings"] == []  # read, no warning storm
+    assert {p.name: p.read_bytes() for p in cache.iterdir()} == before  # nothing written
+
+
+def test_unwritable_but_readable_dir_is_used_read_only(tmp_path, monkeypatch):
+    from facemocap_jax import _cache as c
+
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    monkeypatch.delenv(c.ENV_READONLY, raising=False)
+    # root writes anywhere: the probe's failure on a read-only mount, simulated
+    monkeypatch.setattr(c, "_writable", lambda path: "OSError: [Errno 30] Read-only file system")
+    with pytest.warns(RuntimeWarning, match="using it read-only") as record:
+        assert c._choose(shared) is True
+    assert len(record) == 1 and str(shared) in str(record[0].message)
+    with pytest.warns(RuntimeWarning, match="without a persistent compilation cache"):
+        assert c._choose(tmp_path / "missing") is None
+    monkeypatch.setenv(c.ENV_READONLY, "1")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # asked for: silent
+        assert c._choose(shared) is True
