@@ -115,7 +115,9 @@ def test_convert_and_info_say_what_the_files_hold(tmp_path, take_csv, capsys):
     glb = fm.load_animation(tmp_path / "a.glb")
     assert line.startswith(f"{tmp_path / 'a.glb'}: animation, {glb.n_frames} frames x "
                            f"{glb.n_vertices} vertices, {glb.n_basis} morph targets"), line
-    assert f"{glb.rate:g} fps" in line and f"units {glb.units}" in line
+    assert f"{glb.rate:g} fps" in line
+    # the file's own unit (glTF's metre), and the unit it reads back in (the source's)
+    assert f"units m (glTF's; read back in {glb.units}, the source's)" in line
     # an unknown output suffix is refused before the animation is read
     assert main(["convert", str(anim_npz), str(tmp_path / "a.xyz")]) == 2
     assert "the output must end in one of" in capsys.readouterr().err
@@ -520,3 +522,327 @@ def test_calibrate_info_reconstruct_with_the_calibration(animface_c3d, tmp_path,
     assert err.strip() == ("facemocap reconstruct: error: --marker-map, --nose: fixed by "
                            "--calibration (give them to facemocap calibrate)")
     assert not bad.exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 32: a fast parser, errors that name the fix, one solve for several outputs, stage lines
+
+#: A child that parses with the real entry point (facemocap_jax_cli) and reports, per argument
+#: list, the exit status, stderr, and whether JAX (or the library's __init__) was imported.
+_PARSE_ONLY = """
+import contextlib, io, json, sys
+from facemocap_jax_cli import main
+out = []
+for argv in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except SystemExit as e:
+            rc = e.code
+    out.append([rc, err.getvalue()])
+print(json.dumps({"cases": out, "jax": "jax" in sys.modules,
+                  "library": "facemocap_jax.types" in sys.modules}))
+"""
+
+
+def test_help_and_usage_errors_import_no_jax(tmp_path):
+    """facemocap --help, SUB --help and argparse's usage errors end before the library (and
+    JAX) is imported; a usage error is one line naming the help, exit 2, with the choice the
+    user most likely meant."""
+    cases = [["--help"], ["reconstruct", "--help"], ["live", "--help"], ["calibrate", "--help"],
+             ["evaluate", "take.c3d", "--grouping", "hieght"], ["reconstruct"], [],
+             ["calibrate", "t.c3d", "-o", "c.npz", "--marker-map", "AnimFace"]]
+    r = subprocess.run([sys.executable, "-c", _PARSE_ONLY, json.dumps(cases)], cwd=tmp_path,
+                       env=_child_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["jax"] is False and got["library"] is False
+    rcs = [c[0] for c in got["cases"]]
+    assert rcs == [0, 0, 0, 0, 2, 2, 2, 2]
+    errs = [c[1] for c in got["cases"][4:]]
+    assert all(len(e.strip().splitlines()) == 1 for e in errs), errs
+    assert errs[0].strip() == ("facemocap evaluate: error: argument --grouping: invalid choice: "
+                               "'hieght' (choose from 'height', 'mirror'); did you mean "
+                               "'height'?; see facemocap evaluate --help")
+    assert errs[1].startswith("facemocap reconstruct: error: the following arguments are "
+                              "required: take, -o/--out") and \
+        errs[1].strip().endswith("; see facemocap reconstruct --help")
+    assert errs[2].strip() == ("facemocap: error: the following arguments are required: "
+                               "command; see facemocap --help")
+    assert "did you mean 'animface'?" in errs[3]
+
+
+def test_the_console_script_is_the_fast_entry_point():
+    from importlib.metadata import entry_points
+
+    (ep,) = [e for e in entry_points(group="console_scripts") if e.name == "facemocap"]
+    assert ep.value == "facemocap_jax_cli:main"
+
+
+def test_the_help_lists_the_registries_names():
+    """The parser's lists (for the help; the commands check against the registries) are the
+    registries' own; every solver of fm.SOLVERS is named in --solver's help."""
+    from facemocap_jax import _cli_parser
+
+    assert _cli_parser.ANIMATION_FORMATS == (*fm.io.animation_formats("write", dot=False),
+                                             *fm.io.named_animation_formats())
+    p = _cli_parser.build_parser()
+    help_text = p._subparsers._group_actions[0].choices["reconstruct"].format_help()
+    for name in fm.SOLVERS:
+        assert name in help_text
+    assert p.parse_args(["demo"]).solver == "hybrid"  # the library's default solver
+
+
+def test_registry_names_are_checked_with_a_did_you_mean(tmp_path, take_csv, capsys):
+    path = str(take_csv[0])
+    cases = [(["reconstruct", path, "-o", str(tmp_path / "a.glb"), "--solver", "Hybird"],
+              "facemocap reconstruct: error: --solver must be one of hybrid, lsq, ga, got "
+              "'Hybird'; did you mean 'hybrid'?"),
+             (["reconstruct", path, "-o", str(tmp_path), "--format", "usdz"],
+              "facemocap reconstruct: error: --format must be one of glb, gltf, npz, csv, c3d, "
+              "usd, usda, usdc, livelink, got 'usdz'; did you mean 'usd'?"),
+             (["demo", "--out", str(tmp_path / "d"), "--solver", "lsx"],
+              "facemocap demo: error: --solver must be one of hybrid, lsq, ga, both, all, got "
+              "'lsx'; did you mean 'lsq'?"),
+             (["reconstruct", path, "-o", str(tmp_path / "a.glb"), "-o",
+               str(tmp_path / "a.glb")], "facemocap reconstruct: error: --out: the output "),
+             (["reconstruct", path, "-o", str(tmp_path / "a.glb"), "--format", "livelink"],
+              "facemocap reconstruct: error: --format livelink writes .csv files")]
+    for argv, want in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and err.startswith(want), (argv, err)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _animface_csv(tmp_path):
+    """A small take labelled with the 41 AnimFace names (the synthetic face's motion)."""
+    names = tuple(fm.ANIMFACE_ICT_MAP)
+    pos = np.random.default_rng(0).normal(size=(4, len(names), 3)).astype(np.float32)
+    path = tmp_path / "animface.csv"
+    fm.save_marker_csv(fm.MarkerTake(pos, names, 30.0), path)
+    return path
+
+
+def test_an_animface_take_without_marker_map_names_the_option(tmp_path, capsys):
+    path = _animface_csv(tmp_path)
+    want = ("the take's labels are the animface markers (41 of 41: ForeHead_M, ForeHead_L, "
+            "ForeHead_R, ...), not the databank's feature points (")
+    assert main(["reconstruct", str(path), "--databank", "synthetic", "-o",
+                 str(tmp_path / "a.glb")]) == 1
+    err = capsys.readouterr().err
+    assert f"facemocap reconstruct: {path}: error: {want}" in err
+    assert "use --marker-map animface" in err and "'4.1'" not in err
+    assert main(["calibrate", str(path), "-o", str(tmp_path / "c.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    # no --databank: a note that the synthetic face is used (among the stage lines), then the
+    # one error line
+    assert [e for e in err if "note:" in e] == [
+        "facemocap calibrate: note: no --databank given: solving on the embedded synthetic face "
+        "(--databank synthetic); for a real take give the ICT face, --databank "
+        "ict:PATH#shapes53"]
+    assert err[-1].startswith(f"facemocap calibrate: error: {path}: its labels are the "
+                              "animface markers") and "use --marker-map animface" in err[-1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["animface.csv"]
+
+
+def test_a_rigid_marker_typo_names_the_closest_label(tmp_path, take_csv, capsys):
+    path = str(take_csv[0])
+    assert main(["calibrate", path, "--databank", "synthetic", "--rigid", "Jig_Top",
+                 "jig_left", "jig_right", "-o", str(tmp_path / "c.npz")]) == 2
+    err = [e for e in capsys.readouterr().err.splitlines() if " error: " in e]
+    assert len(err) == 1 and "Jig_Top" in err[0]
+    err = err[0]
+    assert "closest to 'Jig_Top': 'jig_top'" in err or "did you mean 'jig_top'" in err, err
+
+
+def test_one_solve_writes_several_outputs_equal_to_separate_runs(tmp_path, take_csv, capsys):
+    """-o a.glb -o a.npz -o a.usda: one solve; each file equals its own run's; a folder with
+    two --format gets both files per take."""
+    path, st = take_csv
+    opts = ["--solver", "lsq", "--reference", str(st.reference_frame)]
+    names = ("a.glb", "a.npz", "a.usda")
+    argv = ["reconstruct", str(path), *opts]
+    for n in names:
+        argv += ["-o", str(tmp_path / n)]
+    assert main(argv) == 0
+    out = capsys.readouterr()
+    assert out.out.count(f"{path}: solver LSQ(") == 1  # one solve
+    assert "note: no --databank given" in out.err
+    assert ", ".join(str(tmp_path / n) for n in names) in out.out
+    sep = tmp_path / "sep"
+    sep.mkdir()
+    for n in names:
+        assert main(["reconstruct", str(path), *opts, "-o", str(sep / n)]) == 0
+        one = fm.load_animation(tmp_path / n)
+        alone = fm.load_animation(sep / n)
+        assert one.n_frames == alone.n_frames == 30 and one.basis_names == alone.basis_names
+        np.testing.assert_array_equal(np.asarray(one.coefficients),
+                                      np.asarray(alone.coefficients))
+    folder = tmp_path / "many"
+    assert main(["reconstruct", str(path), *opts, "-o", str(folder), "--format", "npz",
+                 "--format", "csv"]) == 0
+    assert sorted(p.name for p in folder.iterdir()) == ["take.csv", "take.npz"]
+    np.testing.assert_array_equal(np.asarray(fm.load_animation(folder / "take.npz")
+                                             .coefficients),
+                                  np.asarray(fm.load_animation(tmp_path / "a.npz").coefficients))
+
+
+def _arkit_animation():
+    names = tuple(fm.arkit.NAMES)  # a shape per ARKit curve (ICT's names)
+    rng = np.random.default_rng(3)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    neutral = rng.normal(size=(4, 3)).astype(np.float32)
+    basis = rng.normal(size=(len(names), 4, 3)).astype(np.float32)
+    coef = rng.uniform(0, 1, size=(12, len(names))).astype(np.float32)
+    return fm.Animation(neutral, faces, basis, coef, 30.0, basis_names=names)
+
+
+def test_convert_goes_between_the_result_formats(tmp_path, capsys):
+    """GLB -> Live Link CSV, npz -> usda -> glb: the weights survive each step."""
+    from facemocap_jax.io._livelink import is_livelink_csv
+
+    anim = _arkit_animation()
+    npz, glb = tmp_path / "a.npz", tmp_path / "a.glb"
+    fm.save_animation(anim, npz)
+    fm.save_animation(anim, glb)
+    csv = tmp_path / "a.csv"
+    assert main(["convert", str(glb), str(csv), "--format", "livelink"]) == 0
+    assert capsys.readouterr().out.startswith(f"wrote {csv}: 12 frames of ARKit curves")
+    assert is_livelink_csv(csv)
+    curves = fm.load_livelink(csv)
+    for shape, n in (("jawOpen", "JawOpen"), ("eyeBlink_L", "EyeBlinkLeft"),
+                     ("eyeBlink_R", "EyeBlinkRight")):
+        col, j = list(curves.names).index(n), anim.basis_names.index(shape)
+        np.testing.assert_allclose(curves.values[:, col], np.asarray(anim.coefficients)[:, j],
+                                   atol=1e-4)
+    usda, glb2 = tmp_path / "a.usda", tmp_path / "b.glb"
+    assert main(["convert", str(npz), str(usda)]) == 0
+    assert main(["convert", str(usda), str(glb2)]) == 0
+    for f in (usda, glb2):
+        np.testing.assert_allclose(np.asarray(fm.load_animation(f).coefficients),
+                                   np.asarray(anim.coefficients), atol=1e-5)
+    capsys.readouterr()
+    assert main(["convert", str(npz), str(tmp_path / "x.glb"), "--format", "livelink"]) == 2
+    assert "--format livelink writes .csv files" in capsys.readouterr().err
+
+
+def test_calibrate_prints_stage_lines_when_not_a_terminal(tmp_path, take_csv, capsys):
+    path, st = take_csv
+    cal = tmp_path / "cal.npz"
+    assert main(["calibrate", str(path), "--databank", "synthetic", "--solver", "lsq",
+                 "-o", str(cal)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()  # captured: not a terminal
+    assert err == [
+        "facemocap calibrate: [1] databank synthetic: loading",
+        f"facemocap calibrate: [2] take {path}: reading",
+        "facemocap calibrate: [3] calibrating 30 frames x 35 markers: fitting lsq",
+        f"facemocap calibrate: [4] writing {cal}"]
+    assert cal.is_file()
+
+
+def test_warnings_are_one_line(capsys):
+    import argparse
+    import warnings
+
+    from facemocap_jax import cli
+
+    def warns(args):
+        warnings.warn("a take\nin metres?", UserWarning, stacklevel=1)
+        return 0
+
+    assert cli.run(argparse.Namespace(command="test", func=warns)) == 0
+    assert capsys.readouterr().err == "facemocap: warning: a take in metres?\n"
+
+
+# the guides' commands: every `facemocap ...` line of README.md and docs/*.md parses, and the
+# ones that run on the embedded synthetic data run in a temporary folder
+
+def _doc_commands():
+    """(file, command) for each ``facemocap SUB ...`` line in a code block of the guides
+    (backslash continuations joined, comments dropped)."""
+    import re
+    from pathlib import Path
+
+    root = Path(fm.__file__).resolve().parent.parent
+    out = []
+    for f in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        block, cont = False, ""
+        for line in f.read_text(encoding="utf-8").splitlines():
+            if line.strip().startswith("```"):
+                block, cont = not block, ""
+                continue
+            if not block:
+                continue
+            text = (cont + " " + line.strip()) if cont else line.strip()
+            if text.endswith("\\"):
+                cont = text[:-1]
+                continue
+            cont = ""
+            text = re.sub(r"\s+#.*$", "", text.removeprefix("$ "))
+            if re.match(r"facemocap [a-z]+\b", text):
+                out.append((f.name, text))
+    return out
+
+
+def _concrete(cmd: str) -> list[str]:
+    """A guide's synopsis as an argument list: optional [...] groups dropped, a|b -> a,
+    placeholders -> names."""
+    import re
+    import shlex
+
+    while re.search(r"\[[^\[\]]*\]", cmd):
+        cmd = re.sub(r"\s*\[[^\[\]]*\]", "", cmd)
+    words = []
+    for w in shlex.split(cmd.replace("$FACEMOCAP_DATA", "DATA"))[1:]:
+        w = w.split("|")[0].replace("...", "")
+        words.append(w)
+    return [w for w in words if w]
+
+
+def test_every_guide_command_parses():
+    from facemocap_jax._cli_parser import build_parser
+
+    cmds = _doc_commands()
+    assert len(cmds) >= 20 and {c.split()[1] for _, c in cmds} >= {
+        "demo", "info", "convert", "normalize", "calibrate", "reconstruct", "evaluate", "view",
+        "live", "bench"}
+    p = build_parser()
+    for where, cmd in cmds:
+        try:
+            p.parse_args(_concrete(cmd))
+        except SystemExit:
+            pytest.fail(f"{where}: {cmd!r} does not parse as {_concrete(cmd)}")
+
+
+def test_the_readme_commands_run_on_the_synthetic_data(tmp_path, take_csv, capsys):
+    """The README's concrete commands, on the embedded synthetic face and a small synthetic
+    take (its MPEG-4 names; the ICT bank and AnimFace markers need the data folder)."""
+    import shutil
+
+    path, st = take_csv
+    shutil.copy(path, tmp_path / "take.csv")
+    table = [  # the README's lines, with the synthetic bank for ict:PATH
+        "convert take.csv take.c3d",
+        "convert take.c3d take.trc",
+        "info take.c3d",
+        "normalize take.c3d --reference auto --out stabilized.csv --motion",
+        "calibrate take.c3d --databank synthetic --solver lsq -o cal.npz",
+        "info cal.npz",
+        "reconstruct take.c3d --calibration cal.npz -o anim.glb -o anim.npz",
+        "reconstruct take.c3d --calibration cal.npz --shapes-only -o anim_rig.glb",
+        "info anim.glb",
+        "convert anim.npz anim.usda",
+    ]
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        for line in table:
+            assert main(line.split()) == 0, (line, capsys.readouterr().err)
+    finally:
+        os.chdir(cwd)
+    for f in ("stabilized.csv", "cal.npz", "anim.glb", "anim.npz", "anim_rig.glb", "anim.usda"):
+        assert (tmp_path / f).is_file(), f
