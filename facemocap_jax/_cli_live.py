@@ -4,12 +4,15 @@
 
     facemocap live --calibration cal.npz --source osc://127.0.0.1:9000|replay:take.c3d[?speed=N]
         --send livelink://127.0.0.1:11111 [--send osc://HOST:PORT] [--view [HOST:PORT]]
-        [--filter one-euro] [--rate HZ]
+        [--filter one-euro] [--rate HZ] [--max-latency MS]
 
 Prints one line containing ``listening`` once it accepts frames, and on SIGINT or SIGTERM (or
 the end of a replay) one ``stats:`` line (frames, dropped, late, malformed, short,
-unknown_address, all_nan, out_of_order, repeated, errors, latency p50/p99) within a second.
-Bad input (a missing calibration, an unknown URL scheme) is one line on stderr, exit status 2.
+unknown_address, all_nan, out_of_order, repeated, errors, stale, restarts, latency p50/p99)
+within a second. Skipped packets are counted, never logged one by one: stderr gets at most one
+``skipped in the last 10 s: ...`` line per 10 s, written by a thread of its own (a stderr pipe
+nobody reads cannot block the loop). Bad input (a missing calibration, an unknown URL scheme) is
+one line on stderr, exit status 2.
 Run it as ``python -m facemocap_jax._cli_live`` too.
 """
 
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import queue
 import signal
 import sys
 import threading
@@ -50,6 +54,9 @@ def _options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, help="the stream's frames per second (default: the "
                    "replay's rate, else 60)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--max-latency", type=float, default=100.0, metavar="MS",
+                   help="a frame that waited longer than this while a newer one is queued is "
+                   "skipped (counted stale; the newest frame is always solved; default 100)")
 
 
 def main(args) -> int:
@@ -71,6 +78,8 @@ def main(args) -> int:
 
             if args.rate is not None and not args.rate > 0:
                 raise ValueError(f"--rate must be > 0, got {args.rate}")
+            if not args.max_latency > 0:
+                raise ValueError(f"--max-latency must be > 0 ms, got {args.max_latency}")
             if args.max_frames is not None and args.max_frames < 1:
                 raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
             if args.view is not None:
@@ -91,7 +100,8 @@ def main(args) -> int:
         print(f"listening: {source.address} at {rate:g} Hz -> "
               + (", ".join(s.address for s in sinks) or "no sinks"), flush=True)
         stats = Stats(rate=rate)
-        run(solver, source, sinks, stop=stop, stats=stats, max_frames=args.max_frames)
+        run(solver, source, sinks, stop=stop, stats=stats, max_frames=args.max_frames,
+            max_age=args.max_latency / 1e3, log=_stderr_lines())
         print(stats.line(), flush=True)
         return 0
     finally:
@@ -116,6 +126,30 @@ def _mapping(path: str) -> dict:
     if not isinstance(m, dict):
         raise ValueError(f"--mapping must hold a JSON object, got {type(m).__name__}")
     return m
+
+
+def _stderr_lines():
+    """``log(line)``: queue a line for a daemon thread that writes it to stderr (a full queue
+    drops it), so a stderr pipe nobody reads blocks that thread only, never the loop."""
+    q: queue.Queue = queue.Queue(maxsize=16)
+
+    def write():
+        while True:
+            line = q.get()
+            try:
+                print(f"facemocap live: {line}", file=sys.stderr, flush=True)
+            except (OSError, ValueError):
+                return
+
+    threading.Thread(target=write, daemon=True, name="facemocap-live-log").start()
+
+    def log(line: str) -> None:
+        try:
+            q.put_nowait(line)
+        except queue.Full:
+            pass
+
+    return log
 
 
 def _close(thing) -> None:

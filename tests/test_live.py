@@ -426,7 +426,8 @@ def mapping_file(tmp_path_factory):
 
 def test_cli_counts_and_skips_bad_packets(cal_file, mapping_file, cal_lsq, live_lsq, synth):
     x = _in_order(synth, cal_lsq)
-    live = _Live(cal_file, "--mapping", str(mapping_file))
+    # every frame counted, none skipped as stale however slow this machine is right now
+    live = _Live(cal_file, "--mapping", str(mapping_file), "--max-latency", "60000")
     from facemocap_jax.live.osc import curves_message
 
     for t in range(5):
@@ -599,3 +600,281 @@ def test_view_page_streams_the_face_and_the_mouth_moves(synth, cal_lsq, live_lsq
     mouth = diff[max(y0 - pad, 0):y1 + pad, max(x0 - pad, 0):x1 + pad]
     assert mouth.sum() > 30, (mouth.sum(), diff.sum())
     assert (shots[0] > 40).mean() > 0.05  # the face is drawn (the background is 0x20)
+
+
+# ----------------------------------------------------------------------------------------------
+# under abuse (issue 30): floods, restarts, junk, slow DNS, the viewer's clients and origins
+
+
+def _fast_messages(x, frames):
+    """Marker datagrams for these frame numbers, built by patching one message's frame field
+    (python-osc's builder is too slow to make 20,000 of them)."""
+    import struct
+
+    base = markers_message(0, x)
+    at = len(base) - 4 - 4 * x.size
+    return [base[:at] + struct.pack(">i", int(f)) + base[at + 4:] for f in frames]
+
+
+def test_cli_osc_flood_is_dropped_and_later_frames_are_answered(cal_file, mapping_file, cal_lsq,
+                                                                 synth):
+    """20,000 datagrams as fast as loopback takes them, then 10 good frames: the backlog is
+    skipped (``stale``, newest frame wins) instead of replayed, the frames after it are
+    answered and SIGINT still ends the command (within stop()'s limits)."""
+    x = _in_order(synth, cal_lsq)
+    live = _Live(cal_file, "--mapping", str(mapping_file))
+    for m in _fast_messages(x[0], range(20_000)):
+        live.send(m)
+    for m in _fast_messages(x[1], range(100_000, 100_010)):
+        time.sleep(0.02)
+        live.send(m)
+    got = live.received(20_000, timeout=3.0)
+    after = [f._frames for f in got if f._frames >= 100_000]
+    line, rc, took = live.stop(signal.SIGINT)
+    assert rc == 0, (line, took)
+    assert _stat(line, "stale") > 0, line  # the backlog was skipped, not solved
+    assert _stat(line, "frames") < 20_000, line
+    assert len(after) >= 8, (after, line)  # the frames after the flood came out
+
+
+def test_cli_python_osc_warnings_never_reach_an_unread_stderr_pipe(cal_file, mapping_file,
+                                                                   cal_lsq, synth):
+    """Junk that makes python-osc log a warning per argument (``Unhandled parameter type``):
+    300 KB of warnings would fill a stderr pipe nobody reads (64 KB) and block the loop. They
+    are counted (``short``), the later good frames answered, and stderr holds no such line."""
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    x = _in_order(synth, cal_lsq)
+    junk = OscMessageBuilder("/facemocap/markers")
+    junk.add_arg(1, "i")
+    junk = junk.build().dgram.replace(b",i\x00\x00", b",i" + b"x" * 250 + b"\x00" * 4)
+    live = _Live(cal_file, "--mapping", str(mapping_file))
+    for _ in range(30):
+        live.send(junk)
+    for m in _fast_messages(x[2], range(20)):
+        time.sleep(0.01)
+        live.send(m)
+    got = live.received(20)
+    line, rc, took = live.stop(signal.SIGINT)
+    assert rc == 0, (line, took)
+    assert _stat(line, "short") == 30, line
+    assert len(got) >= 15, (len(got), line)
+    assert "Unhandled parameter type" not in live.proc.stderr.read()
+
+
+class _ListSource:
+    """A source handing out one prepared packet per receive (then finished)."""
+
+    rate = None
+    address = "list"
+
+    def __init__(self, packets):
+        self.items = list(packets)
+        self.finished = False
+
+    def recv(self, timeout):
+        if not self.items:
+            self.finished = True
+            return []
+        return [self.items.pop(0)]
+
+    def close(self):
+        pass
+
+
+class _Collect:
+    address = "collect"
+
+    def __init__(self):
+        self.frames = []
+
+    def send(self, frame):
+        self.frames.append(frame.frame)
+
+
+def test_a_large_backward_jump_starts_a_new_stream(live_lsq, cal_lsq, synth):
+    """One frame number 2^31 - 1, then a sender that restarts at 0: both are new streams
+    (``restarts`` 2, the solver reset), nothing after them is lost; small backward steps are
+    still out of order / repeated."""
+    from facemocap_jax.live.session import run
+    from facemocap_jax.live.sources import now
+
+    x = _in_order(synth, cal_lsq)
+    frames = list(range(10)) + [2**31 - 1] + list(range(15)) + [12, 14, 15]
+    live_lsq.reset()
+    sink = _Collect()
+    stats = run(live_lsq, _ListSource([Packet(f, x[f % 40], now()) for f in frames]), [sink])
+    assert sink.frames == list(range(10)) + [2**31 - 1] + list(range(16))
+    assert (stats.restarts, stats.out_of_order, stats.repeated, stats.dropped) == (2, 1, 1, 0)
+    assert stats.stale == 0 and stats.frames == 27
+    live_lsq.reset()
+
+
+def test_held_pose_gap_check_does_not_wrap_in_int32(live_lsq, cal_lsq, synth):
+    """The gap since the last fitted frame, from a negative frame number to a large positive
+    one, is 2^32 - 110 frames (not -110): the pose is not held."""
+    x = _in_order(_with_gaps(synth, cal_lsq.alignment.rigid, [1]), cal_lsq)
+    live_lsq.reset()
+    fitted, _ = live_lsq.push(x[0], -2**31 + 10)
+    near, _ = live_lsq.push(x[1], -2**31 + 12)  # a short gap: held
+    far, _ = live_lsq.push(x[1], 2**31 - 100)
+    live_lsq.reset()
+    assert fitted.normalize_status == fm.Status.ok
+    assert near.normalize_status == fm.Status.interpolated and near.valid
+    assert far.normalize_status == fm.Status.too_few_rigid and not far.valid
+
+
+def test_sinks_resolve_a_host_name_once(live_lsq, cal_lsq, synth, monkeypatch):
+    """A name only the resolver knows (a stub for DNS): looked up once when the sink opens,
+    every frame sent to that address; a name that does not resolve is a ValueError naming the
+    sink and the host."""
+    from facemocap_jax.live.livelink import LiveLinkSink
+    from facemocap_jax.live.osc import OSCSink
+
+    real = socket.getaddrinfo
+    calls = []
+
+    def stub(host, port, *args, **kw):
+        calls.append(host)
+        if host == "facemocap-test.invalid":
+            return real("127.0.0.1", port, *args, **kw)
+        raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+
+    monkeypatch.setattr(socket, "getaddrinfo", stub)
+    x = _in_order(synth, cal_lsq)
+    live_lsq.reset()
+    out = [live_lsq.push(x[t], t)[0] for t in range(5)]
+    live_lsq.reset()
+    for cls in (LiveLinkSink, OSCSink):
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(5)
+        calls.clear()
+        sink = cls("facemocap-test.invalid", rx.getsockname()[1])
+        for f in out:
+            sink.send(f)
+        got = [rx.recv(65536) for _ in out]
+        sink.close()
+        rx.close()
+        assert calls == ["facemocap-test.invalid"], (cls, calls)
+        assert len(got) == 5
+        with pytest.raises(ValueError, match="sink: cannot resolve host 'nowhere.invalid'"):
+            cls("nowhere.invalid", 9)
+
+
+def _http_status(port, path, host, headers=(), family=socket.AF_INET, addr="127.0.0.1"):
+    """The status code of one raw HTTP/1.1 request (its Host header as given)."""
+    s = socket.socket(family, socket.SOCK_STREAM)
+    s.settimeout(10)
+    s.connect((addr, port))
+    req = [f"GET {path} HTTP/1.1", f"Host: {host}", *headers, "", ""]
+    s.sendall("\r\n".join(req).encode())
+    data = b""
+    while b"\r\n" not in data:
+        chunk = s.recv(4096)
+        if not chunk:
+            break
+        data += chunk
+    s.close()
+    return int(data.split(b" ", 2)[1])
+
+
+_UPGRADE = ("Upgrade: websocket", "Connection: Upgrade", "Sec-WebSocket-Version: 13",
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==")
+
+
+def test_view_accepts_its_own_page_only(live_lsq):
+    """The websocket needs the session's token and, from a browser, the page's origin; any
+    request needs a Host naming this server (DNS rebinding)."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from facemocap_jax.live._view import ViewSink
+
+    sink = ViewSink(live_lsq, "127.0.0.1", 0)
+    p, tok = sink.port, sink.token
+    try:
+        assert sink.url == f"http://127.0.0.1:{p}/?token={tok}" and len(tok) >= 32
+        with connect(f"ws://127.0.0.1:{p}/ws?token={tok}", origin=f"http://localhost:{p}") as c:
+            assert '"n_shapes"' in c.recv(timeout=10)
+        for url, origin in [(f"ws://127.0.0.1:{p}/ws?token={tok}", "http://evil.example.com"),
+                            (f"ws://127.0.0.1:{p}/ws?token={tok}", f"http://evil.example.com:{p}"),
+                            (f"ws://127.0.0.1:{p}/ws", None),
+                            (f"ws://127.0.0.1:{p}/ws?token=x{tok}", None)]:
+            with pytest.raises(InvalidStatus) as err:
+                connect(url, origin=origin)
+            assert err.value.response.status_code == 403, (url, origin)
+        ok = f"/?token={tok}"
+        assert _http_status(p, ok, f"127.0.0.1:{p}") == 200
+        assert _http_status(p, ok, f"localhost:{p}") == 200
+        assert _http_status(p, "/", f"127.0.0.1:{p}") == 403  # no token
+        assert _http_status(p, ok, f"evil.example.com:{p}") == 403  # a rebound name
+        assert _http_status(p, ok, "127.0.0.1:1") == 403  # another port
+        assert _http_status(p, f"/ws?token={tok}", f"evil.example.com:{p}", _UPGRADE) == 403
+        assert _http_status(p, f"/ws?token={tok}", f"127.0.0.1:{p}", _UPGRADE) == 101
+    finally:
+        sink.close()
+
+
+def test_view_bounds_its_clients_and_closes_idle_ones(live_lsq):
+    """At most 8 pages (the 9th gets 503 until one leaves), a connection that sends no
+    request is closed after the open timeout, and a page stuck in a send is disconnected."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from facemocap_jax.live._view import ViewSink
+
+    from contextlib import ExitStack
+
+    sink = ViewSink(live_lsq, "127.0.0.1", 0, open_timeout=0.5)
+    url = f"ws://127.0.0.1:{sink.port}/ws?token={sink.token}"
+    pages = []
+    stack = ExitStack()
+    try:
+        idle = socket.create_connection(("127.0.0.1", sink.port), timeout=20)
+        for _ in range(8):
+            pages.append(stack.enter_context(connect(url)))
+            pages[-1].recv(timeout=10)
+        with pytest.raises(InvalidStatus) as err:
+            connect(url)
+        assert err.value.response.status_code == 503
+        assert b"too many viewers" in err.value.response.body
+        pages.pop().close()
+        deadline = time.monotonic() + 10
+        while sink.clients > 7 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        pages.append(stack.enter_context(connect(url)))  # a slot is free again
+        assert idle.recv(1) == b""  # closed by the server (else: a timeout error)
+        idle.close()
+        # a page whose send has been under way too long (it stopped reading) is cut off
+        with sink._lock:
+            victim = next(iter(sink._clients.values()))
+            victim.busy = time.monotonic() - 1e3
+        sink._cut_stuck()
+        deadline = time.monotonic() + 10
+        while sink.clients > 7 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert sink.clients == 7
+    finally:
+        stack.close()
+        sink.close()
+
+
+def test_view_ipv6_url_has_brackets(live_lsq):
+    from facemocap_jax.live._view import ViewSink
+    from facemocap_jax.live.sources import netloc, parse_host_port
+
+    assert netloc(*parse_host_port("[::1]:8765", "--view")) == "[::1]:8765"
+    assert netloc("127.0.0.1", 8765) == "127.0.0.1:8765"
+    try:
+        sink = ViewSink(live_lsq, "::1", 0)
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    try:
+        p = sink.port
+        assert sink.url == f"http://[::1]:{p}/?token={sink.token}"
+        assert f"ws://[::1]:{p}/ws?token={sink.token}" in sink._page
+        assert _http_status(p, f"/?token={sink.token}", f"[::1]:{p}", family=socket.AF_INET6,
+                            addr="::1") == 200
+    finally:
+        sink.close()

@@ -166,7 +166,12 @@ def _targets(params: Params, x, frame, carry: Carry):
         jnp.int32(0), params.reference, params.rigid_idx, params.nose_idx, params.tol,
         params.use_nose, params.center, jnp.full((), jnp.inf, x.dtype), x[None])[:6])
     gap = (status == Status.too_few_rigid) | (status == Status.no_nose)
-    hold = gap & carry.fitted & (frame - carry.frame <= params.longest)
+    # frames since the last fitted one: frames increase, so the difference is in [1, 2^32)
+    # and fits uint32 (in int32 it wraps from a negative frame to a large positive one)
+    u32 = jnp.uint32
+    since = (jax.lax.bitcast_convert_type(jnp.asarray(frame, jnp.int32), u32)
+             - jax.lax.bitcast_convert_type(carry.frame, u32))
+    hold = gap & carry.fitted & (since <= params.longest.astype(u32))
     yh = _apply(carry.rotation, carry.translation, x)
     d = yh[params.rigid_idx] - params.reference[params.rigid_idx]
     d2 = jnp.sum(d * d, -1)

@@ -30,7 +30,7 @@ import numpy as np
 
 from .. import arkit
 from .sinks import Sink
-from .sources import parse_host_port, query
+from .sources import netloc, parse_host_port, query, resolve
 
 __all__ = ["LiveLinkSink", "livelink_packet", "VERSION", "N_VALUES"]
 
@@ -87,6 +87,8 @@ class LiveLinkSink(Sink):
     Parameters
     ----------
     host, port : str, int
+        Where to send; a host name is looked up once, here
+        (:func:`~facemocap_jax.live.sources.resolve`).
     rate : float
         The stream's frames per second.
     subject : str
@@ -94,9 +96,8 @@ class LiveLinkSink(Sink):
     """
 
     def __init__(self, host: str, port: int, *, rate: float = 60.0, subject: str = "facemocap"):
-        self.target = (host, port)
-        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
-                                  socket.SOCK_DGRAM)
+        family, self.target = resolve(host, port, "livelink sink")  # once: not per frame
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.device_id = "$" + str(uuid.uuid4())
         name = subject.encode("utf-8")
         num, den = _rate(rate)
@@ -104,7 +105,7 @@ class LiveLinkSink(Sink):
                       + struct.pack(">i", len(name)) + name)
         self._rate = (num, den)
         self._values = np.zeros(N_VALUES, np.float32)
-        self.address = f"livelink {host}:{port} subject {subject!r}"
+        self.address = f"livelink {netloc(host, port)} subject {subject!r}"
 
     @classmethod
     def from_url(cls, url: str, solver) -> LiveLinkSink:

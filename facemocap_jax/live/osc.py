@@ -8,13 +8,15 @@ NaN where missing. Sink: ``/facemocap/curves`` with the frame number and the 52 
 
 from __future__ import annotations
 
+import logging
+import os
 import socket
 from urllib.parse import urlsplit
 
 import numpy as np
 
 from .sinks import Sink
-from .sources import Packet, Reject, Source, now, parse_host_port
+from .sources import Packet, Reject, Source, netloc, now, parse_host_port, resolve
 
 __all__ = ["OSCSource", "OSCSink", "MARKERS_ADDRESS", "CURVES_ADDRESS", "markers_message",
            "curves_message"]
@@ -52,8 +54,38 @@ def curves_message(frame: int, curves) -> bytes:
     return _message(CURVES_ADDRESS, frame, curves)
 
 
+class _QuietPythonOSC(logging.Filter):
+    """Drop python-osc's per-packet warnings (``Unhandled parameter type``, ``Could not identify
+    content type``): they go to the root logger, i.e. one stderr line per bad packet, and a
+    stderr pipe nobody reads then blocks the loop. The packets are counted instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return f"{os.sep}pythonosc{os.sep}" not in record.pathname
+
+
+_QUIET = _QuietPythonOSC()
+
+#: Datagrams one :meth:`OSCSource.recv` reads at most (then the loop checks ``stop``).
+MAX_BATCH = 4096
+#: Seconds one :meth:`OSCSource.recv` keeps draining a busy socket at most.
+DRAIN_SECONDS = 0.02
+
+
+def _padded(b: bytes) -> bytes:
+    """An OSC string: NUL-terminated, padded to a multiple of 4 bytes."""
+    return b + b"\0" * (4 - len(b) % 4)
+
+
 class OSCSource(Source):
-    """Marker frames from OSC over UDP (``osc://HOST:PORT``: binds HOST:PORT)."""
+    """Marker frames from OSC over UDP (``osc://HOST:PORT``: binds HOST:PORT).
+
+    A receive reads what is queued, at most :data:`MAX_BATCH` datagrams or
+    :data:`DRAIN_SECONDS` of a busy socket (a flood cannot keep it from returning: what it leaves
+    stays queued or is dropped by the kernel when the socket's buffer is full). A datagram laid
+    out as :func:`markers_message` writes it is read with one ``numpy.frombuffer``; anything else
+    goes through python-osc (bundles, other type tags), whose per-packet log warnings are
+    dropped (the packets are counted as rejects instead).
+    """
 
     def __init__(self, host: str, port: int, markers: tuple[str, ...]):
         self.n = len(markers)
@@ -63,6 +95,11 @@ class OSCSource(Source):
         self.sock.bind((host, port))
         self.address = "udp {}:{}".format(*self.sock.getsockname()[:2])
         self.port = self.sock.getsockname()[1]
+        addr = MARKERS_ADDRESS.encode("ascii")
+        self._prefix = _padded(addr) + _padded(b",i" + b"f" * (3 * self.n))
+        self._size = len(self._prefix) + 4 + 12 * self.n
+        self._addr = addr
+        logging.getLogger().addFilter(_QUIET)  # python-osc logs through the root logger
 
     @classmethod
     def from_url(cls, url: str, markers: tuple[str, ...]) -> OSCSource:
@@ -73,23 +110,40 @@ class OSCSource(Source):
         self.sock.settimeout(max(timeout, 1e-4))
         try:
             data = self.sock.recv(65536)
-        except TimeoutError:
-            return []
-        except OSError:
+        except OSError:  # TimeoutError included
             return []
         t = now()
-        out = []
+        raw = [(data, t)]
+        end = t + DRAIN_SECONDS
         self.sock.settimeout(0.0)
-        while True:
-            out.extend(self._parse(data, t))
+        while len(raw) < MAX_BATCH and t < end:
             try:  # drain what is queued (bundles of frames, bursts) without waiting
                 data = self.sock.recv(65536)
-            except (BlockingIOError, TimeoutError, OSError):
+            except OSError:  # BlockingIOError: nothing more queued
                 break
             t = now()
+            raw.append((data, t))
+        out = []
+        for data, t in raw:
+            out.extend(self._parse(data, t))
         return out
 
     def _parse(self, data: bytes, t: float) -> list:
+        if len(data) == self._size and data.startswith(self._prefix):  # the common case
+            p = len(self._prefix)
+            frame = int.from_bytes(data[p:p + 4], "big", signed=True)
+            x = np.frombuffer(data, ">f4", 3 * self.n, p + 4).astype(np.float32)
+            return [Packet(frame, x.reshape(self.n, 3), t)]
+        if data[:1] == b"/":  # a message: its address decides without python-osc
+            end = data.find(b"\0")
+            addr = data[:end] if end >= 0 else data
+            if addr != self._addr:
+                return [Reject("unknown_address", addr[:80].decode("ascii", "replace"))]
+        elif not data.startswith(b"#bundle\0"):
+            return [Reject("malformed", "neither an OSC message nor a bundle")]
+        return self._parse_osc(data, t)
+
+    def _parse_osc(self, data: bytes, t: float) -> list:
         from pythonosc.osc_packet import OscPacket
 
         try:
@@ -115,13 +169,13 @@ class OSCSource(Source):
 
 
 class OSCSink(Sink):
-    """Curves to OSC over UDP (``osc://HOST:PORT``: sends to HOST:PORT)."""
+    """Curves to OSC over UDP (``osc://HOST:PORT``: sends to HOST:PORT, the name looked up
+    once when the sink opens: :func:`~facemocap_jax.live.sources.resolve`)."""
 
     def __init__(self, host: str, port: int):
-        self.target = (host, port)
-        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
-                                  socket.SOCK_DGRAM)
-        self.address = f"osc {host}:{port}"
+        family, self.target = resolve(host, port, "osc sink")  # once: not per frame
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        self.address = f"osc {netloc(host, port)}"
 
     @classmethod
     def from_url(cls, url: str, solver) -> OSCSink:

@@ -8,13 +8,15 @@ with ``from_url`` and a line in ``registry.SOURCES``.
 
 from __future__ import annotations
 
+import socket
 import time
 from typing import NamedTuple
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-__all__ = ["Packet", "Reject", "Source", "parse_host_port", "query", "now"]
+__all__ = ["Packet", "Reject", "Source", "parse_host_port", "resolve", "netloc", "query",
+           "now"]
 
 
 class Packet(NamedTuple):
@@ -76,6 +78,34 @@ def parse_host_port(netloc: str, what: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
         raise ValueError(f"{what} must be HOST:PORT (e.g. 127.0.0.1:9000), got {netloc!r}")
     return host.strip("[]"), int(port)
+
+
+def resolve(host: str, port: int, what: str) -> tuple[int, tuple]:
+    """The address a UDP sink sends to, looked up once (``socket.getaddrinfo``, the first
+    answer): ``(family, sockaddr)``.
+
+    A sink that sent to a host *name* would look it up again on every frame (``sendto`` with a
+    name), and a slow DNS server would then stall the loop; resolved here, a name that later
+    points elsewhere keeps the address it had when the sink was opened (until a restart).
+
+    Raises
+    ------
+    ValueError
+        The name does not resolve (the message names ``what`` and the host).
+    """
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as err:
+        raise ValueError(f"{what}: cannot resolve host {host!r}: {err}") from None
+    if not infos:
+        raise ValueError(f"{what}: host {host!r} resolves to no address")
+    family, _, _, _, sockaddr = infos[0]
+    return family, sockaddr
+
+
+def netloc(host: str, port: int) -> str:
+    """``HOST:PORT`` for a URL (an IPv6 address in brackets: ``[::1]:8765``)."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
 def query(url: str) -> dict[str, str]:
