@@ -819,12 +819,12 @@ def test_view_accepts_its_own_page_only(live_lsq):
 def test_view_bounds_its_clients_and_closes_idle_ones(live_lsq):
     """At most 8 pages (the 9th gets 503 until one leaves), a connection that sends no
     request is closed after the open timeout, and a page stuck in a send is disconnected."""
+    from contextlib import ExitStack
+
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
 
     from facemocap_jax.live._view import ViewSink
-
-    from contextlib import ExitStack
 
     sink = ViewSink(live_lsq, "127.0.0.1", 0, open_timeout=0.5)
     url = f"ws://127.0.0.1:{sink.port}/ws?token={sink.token}"
