@@ -20,6 +20,12 @@ rows of ``V``). ``window.facemocap`` lets a script drive it: ``setFrame(i)``, ``
 ``pause()``, ``setMarkers(bool)``, ``setColourMode("none" | "displacement" | "error")``,
 ``ready``, ``nFrames``, ``rate``, ``frame``, ``markerCount``, ``influences()``, ``errors``.
 
+The weights played are the GLB's, which :func:`~facemocap_jax.save_animation` writes in client
+range (every weight in [0, 1]; a signed element, such as the hybrid's ``corrective:*`` fields,
+as ``<name>_pos`` / ``<name>_neg`` targets): three.js does not clamp ``morphTargetInfluences``,
+Blender clamps shape keys to [0, 1], and both show the solved face. ``influences()`` are those
+targets' weights.
+
 When the shape names have an ARKit mapping (:func:`facemocap_jax.arkit.find_arkit_map`), the
 page also shows the 52 ARKit curves of the current frame as bars in a column on the right
 (grouped eyes, jaw, mouth, brows, cheeks, nose, tongue; the ``c`` key or the "ARKit" button
@@ -50,7 +56,7 @@ import numpy as np
 
 from ._files import _atomic_write_bytes
 from .io import to_glb_bytes
-from .io._gltf import _accessor, _Bad
+from .io._gltf import _accessor, _Bad, _merged
 from .report import _json_ready
 from .types import Animation
 
@@ -268,6 +274,9 @@ def _curves_arrays(glb_bytes: bytes, doc: Any, data: bytes, curves: Any
             take = _glb_take(doc, data, found[2], timing)
             if not np.isfinite(take.coefficients).all():
                 raise _Bad("its weights are not all finite")
+            merged = _merged(timing[4], take.coefficients, None)
+            if merged is not None:  # client-range targets: the curves of the solved shapes
+                take = take._replace(basis_names=tuple(merged[2]), coefficients=merged[0])
     except (_Bad, KeyError, IndexError, TypeError, AttributeError, ValueError) as err:
         raise ValueError(f"viewer_html could not read the GLB's animation for the ARKit curves "
                          f"({type(err).__name__}: {err}); pass curves=False to leave the "
