@@ -117,6 +117,10 @@ from .parameterize import snap_landmarks as snap_landmarks
 from .pipeline import reconstruct as reconstruct
 from .pipeline import solve_targets as solve_targets
 
+# plausibility (a take read in the wrong unit)
+from .plausibility import TakeUnitsError as TakeUnitsError
+from .plausibility import marker_extent as marker_extent
+
 # projection
 from .projection import CylIndex as CylIndex
 from .projection import ProjectionInfo as ProjectionInfo
@@ -172,6 +176,11 @@ from .subdivision import loop_reference_permutation as loop_reference_permutatio
 from .subdivision import loop_subdivide as loop_subdivide
 from .subdivision import loop_subdivision_operator as loop_subdivision_operator
 
+# subjects (Vicon Subject:Marker labels)
+from .subjects import resolve_subject as resolve_subject
+from .subjects import strip_subject as strip_subject
+from .subjects import take_subjects as take_subjects
+
 # targets
 from .targets import Alignment as Alignment
 from .targets import Targets as Targets
@@ -218,7 +227,8 @@ __all__ = [
     "MarkerFit", "fit_markers", "SOLVERS", "RIDGE_GRID", "SYMMETRY_GRID", "Solver", "Solution",
     "Hybrid", "HybridState", "LSQ", "GA", "Calibration", "calibrate", "save_calibration",
     "load_calibration", "Alignment", "Targets", "CORRECTIVE", "solve_targets", "align_take",
-    "take_targets",
+    "take_targets", "strip_subject", "resolve_subject", "take_subjects", "TakeUnitsError",
+    "marker_extent",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
     "RefinedMap", "refine_marker_map", "Corrective", "learn_corrective",
     "arkit", "Curves", "ArkitMap", "arkit_map", "to_arkit", "load_livelink", "save_livelink",

@@ -160,6 +160,13 @@ def _add_take_options(s, *, calibrate: bool = True) -> None:
     s.add_argument("--scale-pairs", choices=("mpeg4", "animface"), default=None,
                    help="marker pairs of the scale S (default animface with --marker-map "
                    "animface, else mpeg4)")
+    s.add_argument("--subject", default=None, metavar="NAME",
+                   help="Vicon labels Subject:Marker: keep this subject's markers, named "
+                   "without the prefix (default: one subject's prefix is matched without it, "
+                   "with a warning; several subjects are an error that names them)")
+    s.add_argument("--file-units", choices=("mm", "cm", "m"), default=None,
+                   help="the unit of the take file's numbers (default the file's own: C3D "
+                   "POINT:UNITS, TRC Units; cm for .npz and .csv)")
     if calibrate:
         s.add_argument("--solver", default=None, metavar="NAME",
                        help="a solver of fm.SOLVERS: hybrid (default, see docs/evaluation.md), "
@@ -234,7 +241,15 @@ def _check_marker_map(take, args, feature_names, path=None) -> None:
 def _load_take(path, args, rigid, nose=None):
     from .io import load_markers
 
-    return _rename(load_markers(path), args.rename, rigid, nose)
+    kw = {} if getattr(args, "file_units", None) is None else {"file_units": args.file_units}
+    take = load_markers(path, subject=getattr(args, "subject", None), **kw)
+    if args.rename != "none":  # Vicon's Subject:Marker labels, before the AnimFace names
+        from .mpeg4 import ANIMFACE_TO_MPEG4
+        from .subjects import resolve_subject
+
+        take = resolve_subject(take, [*ANIMFACE_TO_MPEG4, *rigid, *([nose] if nose else [])],
+                               name=str(path))
+    return _rename(take, args.rename, rigid, nose)
 
 
 def _int_arg(value: str, name: str) -> int:

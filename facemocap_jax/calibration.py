@@ -14,6 +14,7 @@ format name and version checked on load.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -28,11 +29,12 @@ from .corrective import PERFORMER_PREFIX, check_corrective, learn_corrective
 from .features import FeaturePoints, MarkerMap, eyelid_vertices, feature_points
 from .io._common import read_npz
 from .markers import MAX_GAP_SECONDS
+from .plausibility import check_extent, marker_extent, marker_fitness, sample_frames
 from .refine import refine_marker_map
 from .retarget import clone_motion
-from .solvers import Hybrid, Solver, check_solver, solver_from_settings
+from .solvers import Hybrid, Solver, check_solver, coefficients, pose_remove, solver_from_settings
 from .solvers._base import state_from_npz, state_to_npz
-from .targets import Alignment, Targets, align_take
+from .targets import Alignment, Targets, _subject_take, align_take
 from .types import Databank, MarkerTake, Mesh
 
 __all__ = ["Calibration", "calibrate", "save_calibration", "load_calibration"]
@@ -70,6 +72,15 @@ class Calibration(NamedTuple):
         The performer's neutral face.
     performer_basis : (K + E, V', 3) float or None
         ``basis`` cloned onto the performer (expression cloning, Noh & Neumann).
+    marker_extent : float or None
+        The calibration take's :func:`~facemocap_jax.marker_extent` over ``alignment.markers``
+        (take units): :func:`~facemocap_jax.reconstruct` refuses a take a power of ten away
+        from it (:class:`~facemocap_jax.TakeUnitsError`). Files without it: the reference
+        pose's.
+    fit_residual : float or None
+        The median feature-point residual of the solve of the calibration take (databank
+        units, up to 1024 evenly spaced frames): a take more than 10 times above it gets a
+        warning. None in files written without it.
     """
 
     alignment: Alignment
@@ -83,6 +94,8 @@ class Calibration(NamedTuple):
     feature_basis: np.ndarray
     performer: Mesh | None = None
     performer_basis: jax.Array | None = None
+    marker_extent: float | None = None
+    fit_residual: float | None = None
 
     @property
     def n_shapes(self) -> int:
@@ -117,6 +130,10 @@ class Calibration(NamedTuple):
             + (f"; {self.n_performer} of the shapes are a per-performer corrective "
                f"({PERFORMER_PREFIX}...)" if self.n_performer else ""),
             f"  feature points: {len(self.features.names)}",
+            "  take: marker extent " + ("unknown" if self.marker_extent is None else
+                                        f"{self.marker_extent:.4g} (take units)")
+            + "; median residual " + ("unknown" if self.fit_residual is None else
+                                      f"{self.fit_residual:.4g} (databank units)"),
             "  performer: " + ("none" if self.performer is None else
                                f"{self.performer.n_vertices} vertices (cloned basis)"),
         ]
@@ -134,12 +151,52 @@ def _check_inputs(take, databank, marker_map, performer_neutral):
         check_surface(performer_neutral.vertices, performer_neutral.faces, "performer_neutral")
 
 
+def _subject(take, databank, marker_map, rigid, nose):
+    """The take's labels matched to the names the calibration looks up (Vicon's
+    ``Subject:Marker``, :func:`~facemocap_jax.resolve_subject`)."""
+    names = (marker_map.names if isinstance(marker_map, MarkerMap) else
+             databank.feature_names if isinstance(databank, Databank) else ())
+    return _subject_take(take, rigid, nose, names) if isinstance(take, MarkerTake) else take
+
+
+def extent_note(take: MarkerTake, cal: Calibration) -> str | None:
+    """The calibration take's marker extent against the databank's feature points (the
+    markers at feature points only): a warning's text when a power of ten apart
+    (:func:`~facemocap_jax.plausibility.check_extent`), else None."""
+    al = cal.alignment
+    cols = np.asarray(al.feature_columns)
+    have = [m for m, c in enumerate(cols) if c >= 0]
+    return check_extent(marker_extent(take, [al.markers[cols[m]] for m in have]),
+                        marker_extent(np.asarray(cal.features.neutral)[have]),
+                        against="databank")
+
+
+def _fit_residual(cal: Calibration, targets: np.ndarray) -> float | None:
+    """The median feature-point RMS residual (databank units) of the calibration's solve of
+    its own take's targets, on up to 1024 evenly spaced frames (one solver chunk)."""
+    t = np.array(targets[sample_frames(targets.shape[0])])
+    fp = cal.features
+    sol = cal.solver.solve(cal.state, fp, t)
+    coef = coefficients(sol)
+    if sol.pose is not None:  # as reconstruct: the head pose's error out of the markers
+        t = pose_remove(np.asarray(sol.pose), t)
+    fb = np.asarray(cal.feature_basis)
+    model = np.asarray(fp.neutral)
+    solved = model[None] + (coef.astype(model.dtype) @ fb.reshape(fb.shape[0], -1)
+                            ).reshape(-1, *model.shape)
+    fit = marker_fitness(solved, t)[np.asarray(sol.valid, bool)]
+    fit = fit[np.isfinite(fit)]
+    return float(np.median(fit)) if fit.size else None
+
+
 def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_frame, scale,
-               scale_pairs, align, performer_neutral, max_gap, progress
+               scale_pairs, align, performer_neutral, max_gap, progress, checks=True
                ) -> tuple[Calibration, Targets]:
     """:func:`calibrate`, also returning the calibration take's targets (reconstruct's one
-    call solves them without normalizing the take twice)."""
+    call solves them without normalizing the take twice). ``checks=False``: no warning on the
+    take's extent and no ``fit_residual`` (reconstruct's one call has both from its solve)."""
     _check_inputs(take, databank, marker_map, performer_neutral)
+    take = _subject(take, databank, marker_map, rigid, nose)
     solver = check_solver(solver)
     solver.check()
     fp = feature_points(databank, marker_map)
@@ -159,7 +216,12 @@ def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_fra
     del deltas, corr
     cal = Calibration(al, fp, solver, state, databank.neutral, databank.faces, basis,
                       tuple(databank.example_names) + tuple(names),
-                      fbasis)
+                      fbasis, marker_extent=marker_extent(take, al.markers))
+    if checks:
+        note = extent_note(take, cal)
+        if note is not None:
+            warnings.warn(note, UserWarning, stacklevel=3)
+        cal = cal._replace(fit_residual=_fit_residual(cal, tg.targets))
     if performer_neutral is not None:
         cal = _with_performer(cal, performer_neutral)
     return cal, tg
@@ -257,6 +319,7 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
     """
     if refine is not None and refine != "markers":
         raise ValueError(f"refine must be None or 'markers', got {refine!r}")
+    take = _subject(take, databank, marker_map, rigid, nose)
     if corrective is not None:
         if isinstance(corrective, bool) or not isinstance(corrective, (int, np.integer)) \
                 or corrective < 1:
@@ -324,7 +387,10 @@ def save_calibration(calibration: Calibration, path) -> None:
             "features": {"names": list(c.features.names),
                          "example_names": list(c.features.example_names)},
             "solver": {"name": c.solver.name, "settings": c.solver.settings()},
-            "state": state_meta, "basis_names": list(c.basis_names)}
+            "state": state_meta, "basis_names": list(c.basis_names),
+            # optional (files written before them read as v2 too): the take checks' references
+            "take": {"marker_extent": _number(c.marker_extent),
+                     "fit_residual": _number(c.fit_residual)}}
     arrays["meta.json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     with _atomic_target(p) as tmp:
         with open(tmp, "wb") as fh:
@@ -385,6 +451,17 @@ def load_calibration(path) -> Calibration:
     if "performer.vertices" in z:
         performer = Mesh(z["performer.vertices"], z["performer.faces"])
         pbasis = jax.device_put(z["performer.basis"])
+    take = meta.get("take") if isinstance(meta.get("take"), dict) else {}
+    extent, resid = (_number(take.get(k)) for k in ("marker_extent", "fit_residual"))
+    if extent is None:  # written before the extent was kept: the reference pose's
+        extent = _number(marker_extent(np.asarray(al.reference, np.float64)))
     return Calibration(al, fp, solver, state, jax.device_put(z["neutral"]),
                        jax.device_put(z["faces"]), jax.device_put(z["basis"]),
-                       tuple(meta["basis_names"]), z["feature_basis"], performer, pbasis)
+                       tuple(meta["basis_names"]), z["feature_basis"], performer, pbasis,
+                       marker_extent=extent, fit_residual=resid)
+
+
+def _number(v) -> float | None:
+    """A positive finite float of the file's meta, else None."""
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and \
+        np.isfinite(v) and v > 0 else None

@@ -43,7 +43,7 @@ from .neutral import select_neutral_frame
 from .rbf import rbf_apply, rbf_deform, rbf_fit
 from .solvers import GA, LSQ, Hybrid, Solver, check_solver, fit_markers
 from .solvers.hybrid import HybridState, deal_folds
-from .targets import align_take
+from .targets import _subject_take, align_take
 from .types import Databank, MarkerTake
 
 __all__ = ["Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS"]
@@ -364,6 +364,7 @@ def evaluate(take: MarkerTake, databank: Databank, *, methods=None, folds: int =
                                  "a key of its own")
     fp = feature_points(databank, marker_map)
     fp = fp._replace(neutral=np.asarray(fp.neutral), deltas=np.asarray(fp.deltas))
+    take = _subject_take(take, rigid, nose, fp.names)  # Vicon's Subject:Marker labels
     if reference_frame == "auto":  # the rule of fm.calibrate, on the whole take
         reference_frame = select_neutral_frame(take, fp.neutral, fp.names, rigid=rigid)
     ref = int(reference_frame)

@@ -32,7 +32,9 @@ from ._gate import _ROBUST_FRAMES as _ROBUST_FRAMES  # noqa: F401  (tests, bench
 from ._gate import IMPLAUSIBLE_EXTENT as IMPLAUSIBLE_EXTENT
 from ._gate import _gate, _host_far
 from ._gate import implausible_samples as implausible_samples
+from ._names import names_hint
 from ._validate import check_option, check_positive, check_shape, float_array, is_concrete
+from .subjects import resolve_subject
 from .types import MarkerTake, Status
 
 __all__ = ["NormalizedTake", "RigidFit", "normalize_markers", "fit_rigid", "scale_factor"]
@@ -449,8 +451,8 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
         raise ValueError(f"rigid must name distinct markers, got {list(rigid)}")
     missing = [n for n in rigid if n not in take.names]
     if missing:
-        raise ValueError(f"rigid markers {missing} are not in the take; it has "
-                         f"{list(take.names)}")
+        raise ValueError(f"rigid markers {missing} are not in the take: "
+                         f"{names_hint(missing, take.names)}")
     rigid_idx = np.asarray([take.names.index(n) for n in rigid], dtype=np.int32)
     nose_idx = 0
     if translation == "nose":
@@ -458,8 +460,8 @@ def _resolve_names(take: MarkerTake, rigid, nose, translation):
             raise ValueError("nose must name the nose-tip marker when translation='nose', "
                              "got None (use translation='rigid' for takes without one)")
         if nose not in take.names:
-            raise ValueError(f"nose marker {nose!r} is not in the take; it has "
-                             f"{list(take.names)}")
+            raise ValueError(f"nose marker {nose!r} is not in the take: "
+                             f"{names_hint([nose], take.names)}")
         nose_idx = take.names.index(nose)
     return rigid, rigid_idx, nose_idx
 
@@ -584,6 +586,8 @@ def normalize_markers(take: MarkerTake, *, rigid: Sequence[str] = HEAD_MARKERS,
         raise ValueError(f"take must be a MarkerTake, got {type(take).__name__}")
     check_option(translation, "translation", ("nose", "rigid"))
     tol = check_positive(collinear_tol, "collinear_tol", allow_zero=True)
+    if not isinstance(rigid, str) and isinstance(rigid, Sequence):  # Vicon's Subject:Marker
+        take = resolve_subject(take, [n for n in (*rigid, nose) if isinstance(n, str)])
     rigid, rigid_idx, nose_idx = _resolve_names(take, rigid, nose, translation)
     T = take.n_frames
     if isinstance(reference_frame, bool) or not isinstance(reference_frame, (int, np.integer)):

@@ -16,6 +16,7 @@ is the one call: it calibrates on the take itself, then solves it, with the same
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 
 import jax
@@ -25,10 +26,18 @@ from . import mpeg4
 from ._batching import frame_mesh
 from ._memory import device_array, finite_points, host_blocks, release_memory
 from ._validate import check_instance
-from .calibration import Calibration, _calibrate
+from .calibration import Calibration, _calibrate, _subject, extent_note
 from .features import MarkerMap
 from .markers import MAX_GAP_SECONDS
+from .plausibility import (
+    check_extent,
+    check_residual,
+    marker_extent,
+    marker_fitness,
+    sample_frames,
+)
 from .solvers import Solver, coefficients, pose_remove, pose_rotation
+from .subjects import resolve_subject
 from .targets import Targets, take_targets
 from .types import Animation, Databank, MarkerTake, Mesh, Reconstruction, Status
 
@@ -36,16 +45,6 @@ __all__ = ["reconstruct", "solve_targets"]
 
 #: Frames with fewer present markers are not solved (``Status.too_few_markers``).
 MIN_MARKERS = 3
-
-
-def marker_fitness(solved, targets, xp=np):
-    """(T,) RMS distance of the solved surface to the targets over the markers present in both
-    (``xp``: numpy, or jax.numpy inside a trace: the live solver's per-frame program)."""
-    d = solved - targets
-    ok = finite_points(d) if xp is np else xp.isfinite(d).all(-1)
-    sq = xp.sum(xp.where(ok[..., None], d, xp.zeros((), d.dtype)) ** 2, -1)
-    n = xp.maximum(ok.sum(-1), 1)
-    return xp.sqrt(sq.sum(-1) / (n if xp is np else n.astype(d.dtype)))
 
 
 def solve_targets(calibration: Calibration, targets: Targets, rate: float, *, mesh=None,
@@ -203,6 +202,18 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
         raise ValueError(f"source must be a facemocap_jax.Calibration or Databank, got "
                          f"{type(source).__name__}")
     mesh = frame_mesh(devices)
+    notes = []
+    if isinstance(source, Calibration):  # a take read in another unit: refused before any work
+        take = resolve_subject(take, source.alignment.markers)
+        expected = source.marker_extent
+        if expected is None:
+            expected = marker_extent(np.asarray(source.alignment.reference, np.float64))
+        note = check_extent(marker_extent(take, source.alignment.markers), expected)
+        if note is not None:
+            notes.append(note)
+    else:
+        rigid = mpeg4.HEAD_MARKERS if rigid is None else rigid
+        take = _subject(take, source, marker_map, rigid, nose)  # Vicon's Subject:Marker
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -215,13 +226,15 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
             tg = take_targets(take, cal.alignment, cal.features, progress=bar)
         else:
             cal, tg = _calibrate(take, source, solver=solver,
-                                 rigid=mpeg4.HEAD_MARKERS if rigid is None else rigid,
-                                 marker_map=marker_map, nose=nose,
+                                 rigid=rigid, marker_map=marker_map, nose=nose,
                                  reference_frame=reference_frame, scale=None,
                                  scale_pairs=scale_pairs, align=True,
                                  performer_neutral=performer_neutral,
                                  max_gap=MAX_GAP_SECONDS if max_gap is None else max_gap,
-                                 progress=bar)
+                                 progress=bar, checks=False)
+            note = extent_note(take, cal)
+            if note is not None:
+                notes.append(note)
         t1 = time.perf_counter()
         if bar is not None:
             bar.reset(total=take.n_frames)
@@ -236,6 +249,22 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
         if bar is not None:
             bar.close()
     al = cal.alignment
+    fit = np.asarray(anim.fitness)
+    if isinstance(source, Calibration):
+        ok = fit[np.asarray(anim.valid, bool)]
+        ok = ok[np.isfinite(ok)]
+        if ok.size:
+            note = check_residual(float(np.median(ok)), cal.fit_residual,
+                                  mm_per_unit=10.0 / al.scale)
+            if note is not None:
+                notes.append(note)
+    else:  # the calibration's residual from this solve (calibrate's frames, not a second one)
+        idx = sample_frames(fit.shape[0])
+        sub = fit[idx][np.asarray(anim.valid, bool)[idx]]
+        sub = sub[np.isfinite(sub)]
+        cal = cal._replace(fit_residual=float(np.median(sub)) if sub.size else None)
+    for note in notes:
+        warnings.warn(note, UserWarning, stacklevel=2)
     return Reconstruction(animation=anim, performer=performer, fitness=anim.fitness,
                           valid=anim.valid, targets=anim.markers, scale=al.scale,
                           rotation=device_array(np.asarray(al.rotation, anim.neutral.dtype)),
@@ -243,4 +272,4 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
                           rigid_residual=device_array(residual),
                           normalize_status=device_array(nstatus),
                           timings={"targets": t1 - t0, "solve": t2 - t1},
-                          implausible_samples=n_far, calibration=cal)
+                          implausible_samples=n_far, calibration=cal, warnings=tuple(notes))

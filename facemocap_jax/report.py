@@ -181,6 +181,7 @@ def take_report(rec, *, active_threshold: float = 1e-3) -> dict:
         "active_shapes": {"mean": float(active[valid].mean()) if valid.any() else 0.0,
                           "max": int(active.max()), "threshold": active_threshold},
         "invalid": invalid,
+        "warnings": list(getattr(rec, "warnings", ())),
         "timings_s": dict(rec.timings),
         "versions": _versions(),
         "frames": {"fitness": fin(fit), "rigid_residual_mm": fin(rigid),

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import mpeg4
 from ._memory import host_blocks, release_memory
+from ._names import names_hint
 from ._validate import check_instance, check_positive, float_array
 from .features import FeaturePoints
 from .markers import (
@@ -31,6 +32,7 @@ from .markers import (
     scale_factor,
 )
 from .neutral import select_neutral_frame, similarity_fit
+from .subjects import resolve_subject
 from .types import MarkerTake
 
 __all__ = ["Alignment", "Targets", "align_take", "take_targets", "align_to_databank"]
@@ -176,10 +178,23 @@ def _check_names(take: MarkerTake, rigid, nose, features: FeaturePoints):
     present = [n for n in features.names if n in take.names]
     if len(present) < 3:
         missing = [n for n in features.names if n not in take.names]
-        raise ValueError(f"take must hold at least 3 of the databank's feature markers; missing "
-                         f"{missing} (take has {list(take.names)})")
+        raise ValueError(f"take must hold at least 3 of the databank's feature markers, it "
+                         f"holds {len(present)} of {len(features.names)}: "
+                         f"{names_hint(missing, take.names)}")
     wanted = set(rigid) | ({nose} if nose else set()) | set(features.names)
     return tuple(n for n in take.names if n in wanted)
+
+
+def _subject_take(take: MarkerTake, rigid, nose, names) -> MarkerTake:
+    """``take`` with its labels matched to the marker names looked up (Vicon's
+    ``Subject:Marker``: :func:`~facemocap_jax.resolve_subject`); bad ``rigid`` / ``nose`` are
+    left to the checks that name them."""
+    wanted = list(names)
+    if not isinstance(rigid, str) and isinstance(rigid, Sequence):
+        wanted += [n for n in rigid if isinstance(n, str)]
+    if isinstance(nose, str):
+        wanted.append(nose)
+    return resolve_subject(take, wanted)
 
 
 def _to_databank(norm, al: Alignment, model, n_frames: int, cols) -> Targets:
@@ -285,6 +300,7 @@ def align_take(take: MarkerTake, features: FeaturePoints, *,
     (Alignment, Targets)
     """
     check_instance(take, "take", MarkerTake)
+    take = _subject_take(take, rigid, nose, features.names)
     names = _check_names(take, rigid, nose, features)
     if not isinstance(align, (bool, np.bool_)):
         raise ValueError(f"align must be a bool, got {type(align).__name__}: {align!r}")
@@ -336,10 +352,11 @@ def take_targets(take: MarkerTake, alignment: Alignment, features: FeaturePoints
         The take lacks markers of the calibration (named in the message).
     """
     check_instance(take, "take", MarkerTake)
+    take = resolve_subject(take, alignment.markers)
     missing = [n for n in alignment.markers if n not in take.names]
     if missing:
-        raise ValueError(f"take lacks markers of the calibration: {missing} (the calibration "
-                         f"uses {list(alignment.markers)}; the take has {list(take.names)})")
+        raise ValueError(f"take lacks markers of the calibration ({len(missing)} of its "
+                         f"{len(alignment.markers)}): {names_hint(missing, take.names)}")
     norm = _normalize(take, alignment, progress)
     tg = _to_databank(norm, alignment, features.neutral, take.n_frames,
                       _take_columns(take, alignment))

@@ -25,6 +25,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import DENSE_CHUNK, frame_mesh, iter_chunks
+from ._names import names_hint
 from ._status import Status
 from ._validate import check_positive, float_array, index_array, is_concrete
 
@@ -155,7 +156,8 @@ class MarkerTake(eqx.Module):
         try:
             return self.names.index(name)
         except ValueError:
-            raise ValueError(f"marker {name!r} is not in this take; it has {list(self.names)}") \
+            raise ValueError(f"marker {name!r} is not in this take: "
+                             f"{names_hint([name], self.names, what='it')}") \
                 from None
 
     def select(self, names: Sequence[str]) -> MarkerTake:
@@ -640,6 +642,10 @@ class Reconstruction(NamedTuple):
     calibration : Calibration or None
         The calibration the take was solved with (made from the take itself when
         :func:`~facemocap_jax.reconstruct` was given a databank): reuse it for the next take.
+    warnings : tuple of str
+        What looked wrong with the take and was warned about (a marker extent unlike the
+        calibration's, a median residual far above the calibration take's); also the
+        report's ``warnings``.
 
     ``frames``, ``performer_frames`` (dense, materialised on access: prefer
     ``animation.iter_frames`` for long takes) and ``weights`` are kept as properties.
@@ -658,6 +664,7 @@ class Reconstruction(NamedTuple):
     timings: dict
     implausible_samples: int = 0
     calibration: object = None
+    warnings: tuple = ()
 
     @property
     def weights(self) -> jax.Array:

@@ -91,7 +91,8 @@ def test_calibration_file_layout_and_errors(face, bank, tmp_path):
     with pytest.raises(ValueError, match="lacks|not a facemocap_jax calibration"):
         fm.load_calibration(tmp_path / "other.npz")
     short = st.take.select([n for n in st.take.names if n != "2.1"])
-    with pytest.raises(ValueError, match=r"take lacks markers of the calibration: \['2.1'\]"):
+    with pytest.raises(ValueError,
+                       match=r"take lacks markers of the calibration \(1 of its .*missing '2.1'"):
         fm.reconstruct(short, cal)
     with pytest.raises(ValueError, match="must end in .npz"):
         fm.save_calibration(cal, tmp_path / "cal.json")

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from .._files import _read_path, _write_path
 from .._validate import check_option, check_positive
+from ..subjects import strip_subject
 from ..types import DEFAULT_CHUNK, Animation, MarkerTake, _check_animation
 from ._animation import (
     _load_gltf,
@@ -308,7 +309,7 @@ def load_animation(path) -> Animation:
     return reader(p)
 
 
-def load_markers(path, **kwargs) -> MarkerTake:
+def load_markers(path, *, subject: str | None = None, **kwargs) -> MarkerTake:
     """Read a marker take, choosing the reader by suffix.
 
     Parameters
@@ -317,6 +318,10 @@ def load_markers(path, **kwargs) -> MarkerTake:
         ``.c3d`` (:func:`load_c3d`), ``.trc`` (:func:`load_trc`), ``.csv``
         (:func:`load_marker_csv`) or ``.npz`` (AnimFace layout: ``markers`` (T, M, 3) cm,
         ``marker_names`` (M,), ``frame_rate`` ()); see :func:`marker_formats`.
+    subject : str, optional
+        Vicon's ``Subject:Marker`` labels: keep this subject's markers, named without the
+        prefix (:func:`~facemocap_jax.strip_subject`; the labels are kept as they are without
+        it, and the pipeline matches a single subject's labels without the prefix by itself).
     **kwargs
         Passed to the reader (``units``, ``file_units``, ``rate`` for CSV). For ``.npz``,
         ``units`` and ``file_units`` (default ``"cm"``).
@@ -328,7 +333,8 @@ def load_markers(path, **kwargs) -> MarkerTake:
     """
     p = _read_path(path, "marker file")
     ext = _suffix(p, marker_formats("read", dot=False), "marker")
-    return MARKER_READERS["." + ext](p, **kwargs)
+    take = MARKER_READERS["." + ext](p, **kwargs)
+    return take if subject is None else strip_subject(take, subject, name=repr(str(p)))
 
 
 def save_markers(take: MarkerTake, path, **kwargs) -> None:
