@@ -479,6 +479,14 @@ def _worker() -> None:
     timeout = float(os.environ.get("FACEMOCAP_FUZZ_TIMEOUT", "20"))
     readers = {"selftest": _selftest}
     warnings.simplefilter("ignore")
+    if os.environ.get("FACEMOCAP_FUZZ_PRELOAD") == "1":  # before "ready": not in a mutant's time
+        import facemocap_jax as fm
+
+        readers.update({name: getattr(fm, name) for name in READERS})
+        try:
+            from pxr import Usd  # noqa: F401
+        except ImportError:
+            pass
     out = sys.stdout
     print(json.dumps({"ready": True}), file=out, flush=True)
     for line in sys.stdin:
@@ -564,11 +572,13 @@ class _Lane:
 
 
 def run_cases(jobs: list[dict], workdir: Path, *, lanes: int = 2, timeout: float = 20.0,
-              startup: float = 120.0) -> tuple[list[dict], dict]:
+              startup: float = 120.0, preload: bool = True) -> tuple[list[dict], dict]:
     """Read every job (``{"id", "reader", "path", ...}``) in worker processes; return one
     result per job (the job's fields plus the worker's answer, or ``outcome`` "hang" /
-    "crash") and totals (``workers_started``, ``peak_mb``, ``slowest_s``)."""
+    "crash") and totals (``workers_started``, ``peak_mb``, ``slowest_s``). ``preload``: the
+    workers import facemocap_jax (and pxr) before they take a job."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", FACEMOCAP_FUZZ_TIMEOUT=str(timeout),
+               FACEMOCAP_FUZZ_PRELOAD="1" if preload else "0",
                PYTHONPATH=os.pathsep.join([str(ROOT)] + [
                    p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
     env.pop("XLA_FLAGS", None)

@@ -94,7 +94,7 @@ def test_fuzz_harness_sees_every_kind_of_failure(tmp_path):
         p.write_text(what)
         jobs.append({"id": i, "reader": "selftest", "path": str(p), "label": what,
                      "mutation": "-", "mutant": str(p)})
-    results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=3.0)
+    results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=3.0, preload=False)
     got = {r["label"]: r["outcome"] for r in results}
     assert got == kinds
     by = {r["label"]: r for r in results}
@@ -102,3 +102,26 @@ def test_fuzz_harness_sees_every_kind_of_failure(tmp_path):
     assert "SIGABRT" in by["abort"]["type"] or "-6" in by["abort"]["type"]
     assert "time.sleep" in by["hang"]["message"] or "_selftest" in by["hang"]["message"]
     assert stats["workers_started"] == 4  # the two first, one after the hang, one after abort
+
+
+def test_npz_strings_that_are_not_unicode_are_refused(tmp_path):
+    """Found by the fuzz: an npz take whose marker_names hold a 32-bit value past U+10FFFF gave
+    a SystemError from str(); every npz reader (takes, animations, calibrations) goes through
+    read_npz, which now refuses such arrays, and surrogates, naming the file and the array."""
+    import pytest
+
+    import facemocap_jax as fm
+
+    for name, code in (("past.npz", 0xFFFF0034), ("surrogate.npz", 0xD800)):
+        names = np.array(["a", "b"])
+        names.view(np.uint32)[1] = code
+        np.savez(tmp_path / name, markers=np.zeros((2, 2, 3)), marker_names=names,
+                 frame_rate=np.array(30.0))
+        with pytest.raises(fm.MarkerFormatError,
+                           match=f"{name}' .*'marker_names' holds 1 values that are not Unicode "
+                                 f"characters \\(first: code point {code:#x}\\)"):
+            fm.load_markers(tmp_path / name)
+    np.savez(tmp_path / "ok.npz", markers=np.zeros((2, 2, 3)),
+             marker_names=np.array(["\u00e9", "\U0001f600"]).astype(">U1"),
+             frame_rate=np.array(30.0))
+    assert fm.load_markers(tmp_path / "ok.npz").names == ("\u00e9", "\U0001f600")

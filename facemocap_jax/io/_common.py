@@ -187,9 +187,25 @@ def read_npz(p: Path, keys: Sequence[str], error=ValueError, *, optional: Sequen
         try:
             for k in names:
                 _check_npy_size(z.zip, k)
-            return {k: z[k] for k in names}
+            out = {k: z[k] for k in names}
+            for k, a in out.items():
+                _check_code_points(a, k)
+            return out
         except Exception as err:
             raise error(f"{pre}cannot read {str(p)!r} ({err})") from None
+
+
+def _check_code_points(a: np.ndarray, key: str) -> None:
+    """A unicode array holds Unicode characters only: numpy stores any 32-bit number, and one
+    past U+10FFFF makes ``str()`` raise ``SystemError``; a surrogate cannot be written as UTF-8."""
+    if a.dtype.kind != "U" or a.dtype.itemsize == 0 or a.size == 0:
+        return
+    codes = np.ascontiguousarray(a).reshape(-1).view(np.dtype("u4").newbyteorder(
+        a.dtype.byteorder))
+    bad = (codes > 0x10FFFF) | ((codes >= 0xD800) & (codes <= 0xDFFF))
+    if bad.any():
+        raise ValueError(f"the array {key!r} holds {int(bad.sum())} values that are not Unicode "
+                         f"characters (first: code point {int(codes[bad][0]):#x})")
 
 
 def _check_npy_size(zf, key: str) -> None:
