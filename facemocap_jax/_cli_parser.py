@@ -159,4 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--machine", help="machine name in the JSON file name")
 
     add_live(sub)
+    for action in sub._choices_actions:  # SUB --help opens with what SUB does
+        child = sub.choices[action.dest]
+        child.description = child.description or action.help
     return p
