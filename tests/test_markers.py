@@ -277,7 +277,8 @@ def test_bad_input():
     pos, _, _ = _rigid_take(rng, drop=False)
     pos = pos.astype(np.float32)
     take = fm.MarkerTake(pos, NAMES, 60.0)
-    with pytest.raises(ValueError, match=r"not in the take; it has \['r0'"):
+    with pytest.raises(ValueError,
+                       match=r"not in the take: missing 'bogus'; the take has 10 labels: 'r0'"):
         fm.normalize_markers(take, rigid=("r0", "r1", "bogus"), nose=NOSE)
     with pytest.raises(ValueError, match="nose marker 'bogus'"):
         fm.normalize_markers(take, rigid=RIGID, nose="bogus")
