@@ -35,7 +35,7 @@ from jaxtyping import Array, Float
 from ._batching import chunked_map
 from ._validate import check_option, check_positive, float_array, is_concrete
 
-__all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS"]
+__all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS", "COND_LIMIT"]
 
 #: Kernel names accepted by :func:`rbf_fit` (``phi(r)`` with ``r`` already scaled by epsilon).
 RBF_KERNELS = ("thin_plate_spline", "linear", "cubic", "gaussian", "multiquadric",
@@ -165,33 +165,126 @@ def _system(source, smoothing, epsilon, kernel):
     return jnp.concatenate([top, bot], axis=0), shift, scale, epsilon
 
 
-def _solve(source, target, smoothing, epsilon, kernel) -> RBFWarp:
-    """The warp of the landmarks (traceable, no value check: NaN where the system is
-    singular)."""
+#: A system is singular when ``cond * eps(dtype)`` exceeds this: its weights would not be
+#: resolved to 1 % (float32: a condition number above ~8.4e4; float64: above ~4.5e13). Real
+#: marker sets on a face measure 6e2-1.1e3 (the three AnimFace takes, 41 markers, every 50th
+#: frame); two of 16 landmarks 1e-3 of their extent apart, 1e6.
+COND_LIMIT = 1e-2
+
+
+def _probe(n: int, dt):
+    """A fixed, generic (n,) vector: the probe of the condition estimate."""
+    i = jnp.arange(n, dtype=dt)
+    return jnp.sin(i * jnp.asarray(2.3999632, dt) + jnp.asarray(0.5, dt)) \
+        + jnp.asarray(0.5, dt) * jnp.cos(i * i * jnp.asarray(0.6180340, dt)
+                                         + jnp.asarray(0.2, dt))
+
+
+def _solve_cond(source, target, smoothing, epsilon, kernel):
+    """The warp of the landmarks and an estimate of the system's condition number (traceable).
+
+    The kernel rows are equilibrated first (``D A D``, ``D_i = 1 / sqrt(max(1, |A_ii| / k))``
+    with ``k`` the largest off-diagonal kernel entry), so a huge smoothing that takes a landmark
+    out of the interpolant (the hybrid's fields) reads as a decoupled row, not as
+    ill-conditioning; without smoothing ``D = I`` and the solve is the plain one. The estimate
+    is ``||D A D||_F ||(D A D)^{-1} u||`` with ``u`` the normalized ``(D A D)^{-1} r`` of a
+    fixed generic probe ``r`` (one power step on the inverse, two more triangular solves with
+    the same LU factors, no other decomposition): the 2-norm condition number to within a
+    factor of about ``sqrt(L)`` either way (exact duplicates give ~1e15-1e18; inf or NaN where
+    the factorization breaks down).
+    """
     dt = source.dtype
     n = source.shape[0]
     lhs, shift, scale, epsilon = _system(source, smoothing, epsilon, kernel)
+    kk = lhs[:n, :n]
+    off = jnp.max(jnp.abs(kk - jnp.diag(jnp.diag(kk))))
+    off = jnp.where(off > 0, off, jnp.ones((), dt))
+    d = jnp.concatenate([jax.lax.rsqrt(jnp.maximum(jnp.abs(jnp.diag(kk)) / off,
+                                                   jnp.ones((), dt))), jnp.ones((4,), dt)])
+    a = d[:, None] * lhs * d[None, :]
+    r = _probe(n + 4, dt)
     rhs = jnp.concatenate([target - source, jnp.zeros((4, 3), dt)], axis=0)
-    coef = jnp.linalg.solve(lhs, rhs)
-    return RBFWarp(centers=source, weights=coef[:n], poly=coef[n:], shift=shift, scale=scale,
+    lu = jax.scipy.linalg.lu_factor(a)
+    sol = jax.scipy.linalg.lu_solve(lu, jnp.concatenate([d[:, None] * rhs, r[:, None]], axis=1))
+    coef = d[:, None] * sol[:, :3]
+    z = sol[:, 3] / jnp.sqrt(jnp.sum(sol[:, 3] * sol[:, 3]))
+    z = jax.scipy.linalg.lu_solve(lu, z)  # one power step on the inverse
+    cond = jnp.sqrt(jnp.sum(a * a)) * jnp.sqrt(jnp.sum(z * z))
+    warp = RBFWarp(centers=source, weights=coef[:n], poly=coef[n:], shift=shift, scale=scale,
                    epsilon=epsilon, kernel=kernel)
+    return warp, cond
 
 
-_SINGULAR = ("rbf_fit: the RBF system is singular (duplicate landmarks with smoothing=0, or "
-             "coplanar landmarks); use smoothing > 0 or non-coplanar landmarks")
+def _solve(source, target, smoothing, epsilon, kernel) -> RBFWarp:
+    """The warp of the landmarks (traceable, no value check; see :func:`_solve_cond`)."""
+    return _solve_cond(source, target, smoothing, epsilon, kernel)[0]
+
+
+def _singular(cond, dt):
+    """True where a condition estimate says the system is singular in ``dt`` (traceable)."""
+    return ~jnp.isfinite(cond) | (cond * jnp.asarray(np.finfo(dt).eps, dt)
+                                  > jnp.asarray(COND_LIMIT, dt))
+
+
+_SINGULAR = ("rbf_fit: the RBF system is singular: its condition number exceeds "
+             "COND_LIMIT / eps of the dtype (duplicate or nearly coincident landmarks with "
+             "smoothing=0, or coplanar landmarks); use smoothing > 0, drop one of each close "
+             "pair, or give non-coplanar landmarks")
+
+
+def check_conditioning(cond, source, *, what: str = "source landmarks", names=None,
+                       use=None, smoothed: bool = False) -> None:
+    """Raise a ``ValueError`` naming the closest landmark pair if ``cond`` says singular.
+
+    The host side of the conditioning test (concrete values), the same rule as under ``jit``.
+    ``cond``: estimates of :func:`_solve_cond` (any shape: the largest counts); ``source``
+    (L, 3) the landmarks, in the dtype that was solved; ``names`` their names (default: their
+    indices); ``use`` (L,) bool, the landmarks in the interpolant (the others are smoothed out
+    and never named); ``smoothed``: the system already had a smoothing > 0.
+    """
+    src = np.asarray(source)
+    dt = src.dtype
+    c = np.asarray(cond, np.float64)
+    worst = float(np.max(c)) if np.all(np.isfinite(c)) else float("inf")
+    limit = COND_LIMIT / float(np.finfo(dt).eps)
+    if worst <= limit:
+        return
+    ids = np.arange(src.shape[0]) if use is None else np.flatnonzero(np.asarray(use))
+    pts = src[ids].astype(np.float64)
+    extent = float(np.max(np.ptp(pts, axis=0))) if len(pts) else 0.0
+
+    def label(i):
+        return f"{int(i)}" if names is None else f"{int(i)} ({names[int(i)]!r})"
+
+    hint = ""
+    if len(pts) >= 2:
+        dist = np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1))
+        dist[np.diag_indices(len(pts))] = np.inf
+        i, j = sorted(np.unravel_index(int(np.argmin(dist)), dist.shape))
+        gap = float(dist[i, j])
+        rel = gap / extent if extent > 0 else float("nan")
+        hint = (f"; the closest pair is {what} {label(ids[i])} and {label(ids[j])}, "
+                f"{gap:.3g} apart ({rel:.3g} of their extent)")
+    raise ValueError(
+        f"the RBF system of the {what} is singular in {np.dtype(dt).name}: its condition "
+        f"number is about {worst:.3g}, above {limit:.3g} (COND_LIMIT {COND_LIMIT:g} / eps)"
+        f"{hint}; drop one landmark of a close pair, use "
+        f"{'a larger smoothing' if smoothed else 'smoothing > 0'}, or give non-coplanar "
+        "landmarks")
 
 
 @jax.jit(static_argnames=("kernel", "check"))
 def _fit(source, target, smoothing, epsilon, kernel, check=True):
-    """:func:`_solve`, jitted; ``check``: an ``eqx.error_if`` on a singular system (traced
-    input). Concrete input runs unchecked and is tested on the host (a program with the
-    error's host callback cannot go into the persistent compilation cache)."""
-    warp = _solve(source, target, smoothing, epsilon, kernel)
+    """:func:`_solve_cond`, jitted; ``check``: an ``eqx.error_if`` when the condition estimate
+    says singular (traced input). Concrete input runs unchecked and is tested on the host (a
+    program with the error's host callback cannot go into the persistent compilation cache)."""
+    warp, cond = _solve_cond(source, target, smoothing, epsilon, kernel)
     if check:
-        weights = eqx.error_if(warp.weights, ~(jnp.all(jnp.isfinite(warp.weights))
-                                               & jnp.all(jnp.isfinite(warp.poly))), _SINGULAR)
+        bad = _singular(cond, source.dtype) | ~(jnp.all(jnp.isfinite(warp.weights))
+                                                & jnp.all(jnp.isfinite(warp.poly)))
+        weights = eqx.error_if(warp.weights, bad, _SINGULAR)
         warp = eqx.tree_at(lambda w: w.weights, warp, weights)
-    return warp
+    return warp, cond
 
 
 def _eval_chunk(warp: RBFWarp, x):
@@ -324,19 +417,21 @@ def rbf_fit(source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,
     ------
     ValueError
         On bad shapes, ``L < 4``, mismatched lengths, negative smoothing, and, for concrete
-        input, coplanar/collinear landmarks or duplicate landmarks with zero smoothing (the
-        system is singular; use ``smoothing > 0``). Under ``jit`` the value checks cannot run
-        before tracing; a singular solve then raises an ``EqxRuntimeError`` instead of
-        returning NaN.
+        input, coplanar/collinear landmarks, duplicate landmarks with zero smoothing, and any
+        system whose condition number exceeds ``COND_LIMIT / eps`` of the dtype (nearly
+        coincident landmarks: the message names the closest pair). The system is judged by its
+        conditioning, never by NaN in the solve. Under ``jit`` the value checks cannot run
+        before tracing; a singular system then raises an ``EqxRuntimeError`` (same test).
     """
     check_option(kernel, "kernel", RBF_KERNELS)
     src, tgt, sm, eps = _prepare(source, target, smoothing, epsilon, kernel)
     if not all(is_concrete(x) for x in (src, tgt, sm, eps)):
-        return _fit(src, tgt, sm, eps, kernel, check=True)
-    warp = _fit(src, tgt, sm, eps, kernel, check=False)
+        return _fit(src, tgt, sm, eps, kernel, check=True)[0]
+    warp, cond = _fit(src, tgt, sm, eps, kernel, check=False)
     if not (np.isfinite(np.asarray(warp.weights)).all() and np.isfinite(np.asarray(warp.poly))
             .all()):
-        raise ValueError(_SINGULAR)
+        cond = np.inf
+    check_conditioning(cond, np.asarray(src), smoothed=bool(np.any(np.asarray(sm) > 0)))
     return warp
 
 

@@ -61,6 +61,28 @@ def tol(dtype, f32: float, f64: float) -> float:
     return f64 if np.dtype(dtype) == np.float64 else f32
 
 
+#: The relative tolerance each float dtype supports for one result computed along two paths
+#: (jit or not, chunked or whole, a file written and read back): a few units in the last place
+#: (float32's eps is 1.19e-7, so numpy's default rtol of 1e-7 is below its resolution: two
+#: float32 paths that differ by one rounding fail it).
+RTOL = {np.dtype(np.float16): 4e-3, np.dtype(np.float32): 2e-6, np.dtype(np.float64): 1e-12}
+
+
+def assert_close(actual, desired, *, rtol=None, atol=0.0, err_msg=""):
+    """``np.testing.assert_allclose`` at the tolerance the compared dtypes support.
+
+    ``rtol`` defaults to :data:`RTOL` of the least precise floating dtype among ``actual`` and
+    ``desired`` (integers and Python floats count as float64). Every float comparison in the
+    suite gives a tolerance, or goes through this helper (``tests/test_suite_rules.py``).
+    """
+    a, d = np.asarray(actual), np.asarray(desired)
+    if rtol is None:
+        floats = [x.dtype for x in (a, d) if np.issubdtype(x.dtype, np.floating)]
+        rtol = max((RTOL.get(np.dtype(t), 1e-12) for t in floats), default=RTOL[np.dtype(
+            np.float64)])
+    np.testing.assert_allclose(a, d, rtol=rtol, atol=atol, err_msg=err_msg)
+
+
 @pytest.fixture
 def x64():
     """Enable float64 for one test."""

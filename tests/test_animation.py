@@ -16,6 +16,7 @@ import jax
 import numpy as np
 import pytest
 from _compile import compile_log
+from conftest import assert_close
 from hypothesis import given, settings
 
 import facemocap_jax as fm
@@ -101,8 +102,8 @@ def test_animation_checks_its_arguments():
     with pytest.raises(ValueError, match="frame range"):
         a.frames(3, 99)
     assert a.slice(2, 5).n_frames == 3
-    np.testing.assert_allclose(a.slice(2, 5).frames(), a.frames(2, 5))
-    np.testing.assert_allclose(a.frame(-1), a.frames()[-1])
+    assert_close(a.slice(2, 5).frames(), a.frames(2, 5))
+    assert_close(a.frame(-1), a.frames()[-1])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import assert_close
 from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -322,8 +323,7 @@ def test_the_real_rom_drives_ict_and_comes_back(data_dir):
         want = np.clip(curves.values[:, col[arkit.livelink_name(curve)]], 0, 1)
         np.testing.assert_allclose(got, want, atol=1e-7, err_msg=curve)
     # the take's head columns are 0: the identity
-    np.testing.assert_allclose(np.asarray(anim.head_rotation), np.broadcast_to(np.eye(3),
-                                                                              (4030, 3, 3)))
+    assert_close(np.asarray(anim.head_rotation), np.broadcast_to(np.eye(3), (4030, 3, 3)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -345,9 +345,9 @@ def test_head_matrix_is_scipys_intrinsic_yxz_and_head_angles_inverts_it():
     # the signs: yaw turns the nose (+z) towards the performer's left (+x), pitch tips it down,
     # roll lifts the performer's left side (+x towards +y)
     s = np.sin(0.3)
-    np.testing.assert_allclose(arkit.head_matrix([0.3, 0, 0]) @ [0, 0, 1], [s, 0, np.cos(0.3)])
-    np.testing.assert_allclose(arkit.head_matrix([0, 0.3, 0]) @ [0, 0, 1], [0, -s, np.cos(0.3)])
-    np.testing.assert_allclose(arkit.head_matrix([0, 0, 0.3]) @ [1, 0, 0], [np.cos(0.3), s, 0])
+    assert_close(arkit.head_matrix([0.3, 0, 0]) @ [0, 0, 1], [s, 0, np.cos(0.3)])
+    assert_close(arkit.head_matrix([0, 0.3, 0]) @ [0, 0, 1], [0, -s, np.cos(0.3)])
+    assert_close(arkit.head_matrix([0, 0, 0.3]) @ [1, 0, 0], [np.cos(0.3), s, 0])
     # gimbal lock: roll 0, the matrix reproduced
     lock = arkit.head_matrix([[0.4, np.pi / 2, 0.1], [0.4, -np.pi / 2, 0.1]])
     ang = arkit.head_angles(lock)

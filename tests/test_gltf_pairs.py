@@ -10,6 +10,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from conftest import assert_close
 
 import facemocap_jax as fm
 from facemocap_jax import _files
@@ -97,7 +98,7 @@ def test_hostile_glb_sizes_raise_with_bounded_memory(tmp_path, case):
 
 def test_an_unedited_glb_still_reads(tmp_path):
     p = _glb_with(tmp_path, lambda doc: None)
-    np.testing.assert_allclose(fm.load_animation(p).coefficients, _anim().coefficients)
+    assert_close(fm.load_animation(p).coefficients, _anim().coefficients)
 
 
 def test_a_strided_view_within_bounds_reads(tmp_path):
@@ -191,8 +192,7 @@ def test_a_gltf_from_elsewhere_without_the_hash_still_reads(tmp_path):
     doc = json.loads((tmp_path / "a.gltf").read_text())
     del doc["buffers"][0]["extras"]
     (tmp_path / "a.gltf").write_text(json.dumps(doc))
-    np.testing.assert_allclose(fm.load_animation(tmp_path / "a.gltf").coefficients,
-                               a0.coefficients)
+    assert_close(fm.load_animation(tmp_path / "a.gltf").coefficients, a0.coefficients)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import ezc3d
 import numpy as np
 import pytest
 import trimesh
+from conftest import assert_close
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -635,7 +636,7 @@ def test_foreign_trc(tmp_path):
     want = np.array([[[10.5, 20, -30], [1, 2, 3]],
                      [[np.nan] * 3, [4, 5, 6]],
                      [[11, 21, -31], [np.nan] * 3]]) / 10.0
-    np.testing.assert_allclose(np.asarray(take.positions), want.astype(np.float32))
+    assert_close(np.asarray(take.positions), want.astype(np.float32))
     np.testing.assert_array_equal(np.asarray(take.valid), ~np.isnan(want).any(-1))
 
 

@@ -183,7 +183,10 @@ def test_duplicate_landmarks_need_smoothing():
     src[5] = src[2]
     with pytest.raises(ValueError, match=r"coincide.*smoothing"):
         fm.rbf_fit(src, tgt)
-    out = np.asarray(fm.rbf_deform(pts, src, tgt, smoothing=1e-3))
+    # a smoothing too small to resolve the pair in float32 is refused by the conditioning test
+    with pytest.raises(ValueError, match=r"condition number.*landmarks 2 and 5.*larger smoothing"):
+        fm.rbf_fit(src, tgt, smoothing=1e-4)
+    out = np.asarray(fm.rbf_deform(pts, src, tgt, smoothing=1e-2))
     assert np.isfinite(out).all()
 
 
@@ -209,12 +212,97 @@ def test_one_far_landmark_is_named_not_called_collinear():
         fm.rbf_fit(src, src + 0.1)
 
 
-def test_singular_system_under_jit_raises_not_nan():
+def _degenerate(case, dtype):
+    """20 landmarks (spread 3) made singular: an exact duplicate, a near-duplicate 1e-7 apart
+    (below float32's resolution at this scale, 1e-8 of the extent in float64), or all in one
+    plane."""
     src, tgt, _ = _problem(16)
-    src[3] = src[0]
+    if case == "duplicate":
+        src[3] = src[0]
+    elif case == "near-duplicate":
+        src[3] = src[0] + np.array([1e-7, 0.0, 0.0])
+    else:
+        src[:, 2] = 0.5 * src[:, 0] - 0.25 * src[:, 1] + 1.0
+    return src.astype(dtype), tgt.astype(dtype)
+
+
+@pytest.mark.parametrize("case", ["duplicate", "near-duplicate", "coplanar"])
+def test_singular_system_under_jit_raises_by_its_conditioning(case, dtype):
+    """Under jit the test is the system's condition estimate, not NaN in the solve (today's LU
+    returns finite weights of 2.4e15 on the duplicate)."""
+    src, tgt = _degenerate(case, dtype)
     f = jax.jit(lambda s, t: fm.rbf_fit(s, t).weights)
     with pytest.raises(Exception, match="singular"):
-        jax.block_until_ready(f(src.astype(np.float32), tgt.astype(np.float32)))
+        jax.block_until_ready(f(src, tgt))
+
+
+@pytest.mark.parametrize("case", ["duplicate", "near-duplicate", "coplanar"])
+def test_singular_system_on_the_host_names_the_landmarks(case, dtype):
+    src, tgt = _degenerate(case, dtype)
+    with pytest.raises(ValueError) as err:
+        fm.rbf_fit(src, tgt)
+    msg = str(err.value)
+    if case == "coplanar":
+        assert "coplanar" in msg
+    else:
+        # the pair is named: the duplicate check, or the conditioning test's closest pair
+        assert ("landmarks 0 and 3" in msg) or ("landmarks 0 and 3" in msg.replace(
+            "source landmarks ", "landmarks ")), msg
+
+
+def test_condition_estimate_tracks_the_true_condition_number(x64):
+    """The estimate of rbf._solve_cond against numpy's 2-norm condition number of the same
+    system (no smoothing: the equilibration is the identity): within sqrt(L + 4) either way,
+    from well conditioned to nearly singular."""
+    from facemocap_jax.rbf import _solve_cond, _system
+
+    src0, tgt, _ = _problem(16)
+    for gap in (1.0, 1e-2, 1e-4, 1e-6):
+        src = src0.copy()
+        src[3] = src[0] + np.array([gap, 0.0, 0.0])
+        s = jnp.asarray(src)
+        sm = jnp.zeros(len(src))
+        _, cond = _solve_cond(s, jnp.asarray(tgt), sm, jnp.ones(()), "thin_plate_spline")
+        true = np.linalg.cond(np.asarray(_system(s, sm, jnp.ones(()), "thin_plate_spline")[0]))
+        ratio = float(cond) / true
+        assert 1 / np.sqrt(24) <= ratio <= np.sqrt(24), (gap, float(cond), true)
+
+
+def test_well_conditioned_and_smoothed_systems_pass(dtype):
+    """What must not be refused: 20 random landmarks, a near-duplicate that smoothing
+    regularizes, a landmark smoothed out of the interpolant (the hybrid's fields), and the
+    real AnimFace-like spacing (markers 2 % of the extent apart)."""
+    src, tgt, pts = _problem(16)
+    fm.rbf_fit(src.astype(dtype), tgt.astype(dtype))
+    near = src.copy()
+    near[3] = near[0] + np.array([1e-7, 0.0, 0.0])
+    fm.rbf_fit(near.astype(dtype), tgt.astype(dtype), smoothing=0.1)
+    out = np.full(len(src), 0.0)
+    out[3] = 1e7 * 9.0
+    w = fm.rbf_fit(near.astype(dtype), tgt.astype(dtype), smoothing=out.astype(dtype))
+    assert np.isfinite(np.asarray(w.weights)).all()
+    close = src.copy()
+    close[3] = close[0] + np.array([0.12, 0.0, 0.0])  # 2 % of the extent of 6
+    fm.rbf_fit(close.astype(dtype), tgt.astype(dtype))
+
+
+def test_hybrid_fields_refuse_coincident_feature_points():
+    """The hybrid's cardinal fields (solvers.hybrid.cardinals) run the same conditioning test
+    on the feature points they use, and name the close pair."""
+    from facemocap_jax.solvers.hybrid import cardinals
+
+    src, _, pts = _problem(16)
+    src = src.astype(np.float32)
+    use = np.ones(len(src), bool)
+    out = cardinals(src, use, pts.astype(np.float32))
+    assert out.shape == (200, len(src)) and np.isfinite(out).all()
+    bad = src.copy()
+    bad[5] = bad[2] + np.float32(1e-6)
+    with pytest.raises(ValueError, match=r"feature points 2 and 5"):
+        cardinals(bad, use, pts.astype(np.float32))
+    use[5] = False  # the duplicate smoothed out: fine again
+    out = cardinals(bad, use, pts.astype(np.float32))
+    assert np.isfinite(out).all() and np.all(out[:, 5] == 0)
 
 
 def test_bad_inputs():

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
-from conftest import tol
+from conftest import assert_close, tol
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -245,7 +245,7 @@ def test_unused_vertex_is_copied_and_input_untouched():
     v = np.vstack([v, [[9.0, 9.0, 9.0]]])
     before = v.copy()
     out = np.asarray(fm.loop_subdivision_operator(f, len(v))(v.astype(np.float32)))
-    np.testing.assert_allclose(out[len(v) - 1], [9.0, 9.0, 9.0])
+    assert_close(out[len(v) - 1], np.full(3, 9.0, np.float32))
     np.testing.assert_array_equal(v, before)
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import hypothesis.strategies as st
 import numpy as np
 import pytest
+from conftest import assert_close
 from hypothesis import given, settings
 
 import facemocap_jax as fm
@@ -251,7 +252,7 @@ def test_the_stage_layout(synthetic, tmp_path):
     np.testing.assert_array_equal(np.asarray(mesh.GetFaceVertexIndicesAttr().Get()),
                                   np.asarray(synthetic.faces).reshape(-1))
     n = np.asarray(synthetic.neutral)
-    np.testing.assert_allclose(np.asarray(mesh.GetExtentAttr().Get()), [n.min(0), n.max(0)])
+    assert_close(np.asarray(mesh.GetExtentAttr().Get()), np.stack([n.min(0), n.max(0)]))
     binding = UsdSkel.BindingAPI(mesh.GetPrim())
     assert mesh.GetPrim().HasAPI(UsdSkel.BindingAPI)
     written = _as_written(synthetic)  # the signed weights as _pos / _neg shapes

@@ -45,8 +45,8 @@ from .._status import Status
 from .._validate import check_option, check_positive
 from ..blending import lsq_blend
 from ..features import FeaturePoints
-from ..rbf import _solve as _rbf_solve
-from ..rbf import rbf_apply, rbf_deform
+from ..rbf import _solve_cond as _rbf_solve_cond
+from ..rbf import check_conditioning, rbf_apply, rbf_deform
 from ._base import Solution, Solver, feature_bank, masked_targets, pose_remove
 from ._posefit import ROT as _ROT  # the rigid rotation fields' unit
 from ._posefit import refine_pose, rigid_pose
@@ -168,7 +168,8 @@ def deal_folds(heights, k: int, groups=None) -> list[np.ndarray]:
 def _field_fit(centers, use):
     """Thin-plate cardinal fields of ``centers``: warp l moves center l by (1, 0, 0). Centers
     with ``use = False`` get a huge smoothing, which takes them out of the interpolant (their
-    coefficient vanishes), so one compiled program serves every subset of the markers."""
+    coefficient vanishes), so one compiled program serves every subset of the markers. Returns
+    the batched warps and their condition estimates (:func:`facemocap_jax.rbf._solve_cond`)."""
     dt = centers.dtype
     n = centers.shape[0]
     half = jnp.max(jnp.max(centers, axis=0) - jnp.min(centers, axis=0)) / 2
@@ -178,7 +179,8 @@ def _field_fit(centers, use):
     # unchecked: never singular (huge smoothing off the used markers), and a program without
     # the check's host callback can go into the persistent compilation cache
     one = jnp.ones((), dt)
-    return jax.vmap(lambda tg: _rbf_solve(centers, tg, smooth, one, "thin_plate_spline"))(targets)
+    return jax.vmap(lambda tg: _rbf_solve_cond(centers, tg, smooth, one,
+                                               "thin_plate_spline"))(targets)
 
 
 @jax.jit
@@ -192,7 +194,9 @@ def cardinals(centers, use, queries) -> np.ndarray:
     """(Q, M) thin-plate cardinal functions of the used centers at the queries (unused columns
     are zero)."""
     c = jnp.asarray(centers)
-    out = np.asarray(_field_eval(_field_fit(c, jnp.asarray(use)), jnp.asarray(queries, c.dtype)))
+    warps, cond = _field_fit(c, jnp.asarray(use))
+    check_conditioning(cond, np.asarray(c), what="feature points", use=use)
+    out = np.asarray(_field_eval(warps, jnp.asarray(queries, c.dtype)))
     return np.where(np.asarray(use)[None], out, 0.0)
 
 
