@@ -125,3 +125,31 @@ def test_npz_strings_that_are_not_unicode_are_refused(tmp_path):
              marker_names=np.array(["\u00e9", "\U0001f600"]).astype(">U1"),
              frame_rate=np.array(30.0))
     assert fm.load_markers(tmp_path / "ok.npz").names == ("\u00e9", "\U0001f600")
+
+
+def test_text_takes_take_ascii_numbers_only(tmp_path):
+    """TRC and CSV cells and the TRC header's counts: float() and int() read other scripts'
+    digits ('\u0663' is 3) and underscores ('1_0' is 10); these readers, like Live Link's, take
+    ASCII numbers only and name the file, row, column and line of the first other one."""
+    import pytest
+
+    import facemocap_jax as fm
+
+    take = fm.MarkerTake(np.arange(12, dtype=np.float32).reshape(2, 2, 3) + 1, ["a", "b"], 30.0)
+    fm.save_trc(take, tmp_path / "t.trc")
+    fm.save_marker_csv(take, tmp_path / "t.csv")
+    trc = (tmp_path / "t.trc").read_text().splitlines(keepends=True)
+    csv = (tmp_path / "t.csv").read_text().splitlines(keepends=True)
+    cases = {"cell.trc": (trc, 6, "4", "\u0664", "data row 1, column 6 \\(line 7\\): '\u0664'"),
+             "under.trc": (trc, 6, "4", "4_0", "data row 1, column 6 \\(line 7\\): '4_0'"),
+             "count.trc": (trc, 2, "\t2\t2\t", "\t\u0662\t2\t", "bad DataRate/NumFrames"),
+             "cell.csv": (csv, 1, "2", "\u0662", "data row 1, column 3 \\(line 2\\): '\u0662'")}
+    for name, (lines, i, old, new, match) in cases.items():
+        bad = list(lines)
+        assert old in bad[i], (name, bad[i])
+        bad[i] = bad[i].replace(old, new, 1)
+        (tmp_path / name).write_text("".join(bad))
+        with pytest.raises(fm.MarkerFormatError, match=f"{name}'.*{match}"):
+            fm.load_markers(tmp_path / name)
+    for name in ("t.trc", "t.csv"):  # the files as written still read back exactly
+        np.testing.assert_array_equal(fm.load_markers(tmp_path / name).positions, take.positions)
