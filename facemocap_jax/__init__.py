@@ -15,6 +15,7 @@ from . import mpeg4 as mpeg4
 # the persistent compilation cache (docs/scaling.md), turned on at the end of the imports
 from ._cache import cache_dir as cache_dir
 from ._cache import enable_cache as _enable_cache
+from ._calfile import CalibrationFormatError as CalibrationFormatError
 
 # arkit (ARKit curves, Live Link Face)
 from .arkit import ArkitMap as ArkitMap
@@ -228,7 +229,7 @@ __all__ = [
     "Hybrid", "HybridState", "LSQ", "GA", "Calibration", "calibrate", "save_calibration",
     "load_calibration", "Alignment", "Targets", "CORRECTIVE", "solve_targets", "align_take",
     "take_targets", "strip_subject", "resolve_subject", "take_subjects", "TakeUnitsError",
-    "marker_extent",
+    "marker_extent", "CalibrationFormatError",
     "Evaluation", "evaluate", "METHODS", "DEFAULT_METHODS",
     "RefinedMap", "refine_marker_map", "Corrective", "learn_corrective",
     "arkit", "Curves", "ArkitMap", "arkit_map", "to_arkit", "load_livelink", "save_livelink",

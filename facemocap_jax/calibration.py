@@ -23,11 +23,11 @@ import jax
 import numpy as np
 
 from . import mpeg4
+from ._calfile import read_calibration
 from ._files import _atomic_target, _write_path
 from ._validate import check_instance, check_surface
 from .corrective import PERFORMER_PREFIX, check_corrective, learn_corrective
 from .features import FeaturePoints, MarkerMap, eyelid_vertices, feature_points
-from .io._common import read_npz
 from .markers import MAX_GAP_SECONDS
 from .plausibility import check_extent, marker_extent, marker_fitness, sample_frames
 from .refine import refine_marker_map
@@ -411,31 +411,16 @@ def load_calibration(path) -> Calibration:
 
     Raises
     ------
-    ValueError
-        Not a calibration file, or one of another layout version (the message says which).
+    CalibrationFormatError
+        (a ``ValueError``) Not a calibration file, one of another layout version, or a damaged
+        or inconsistent one: one line naming the file and the field (every invariant the solve
+        relies on is checked before anything is built; only the members the layout names are
+        read, their sizes checked first: ``facemocap_jax/_calfile.py``).
     """
     from ._files import _read_path
 
     p = _read_path(path, "calibration file")
-    z = read_npz(p, ["meta.json"], optional="*", what="load_calibration")
-    try:
-        meta = json.loads(bytes(np.asarray(z["meta.json"], np.uint8)).decode())
-    except (ValueError, UnicodeDecodeError) as err:
-        raise ValueError(f"load_calibration: {str(p)!r} has an unreadable meta.json ({err})") \
-            from None
-    if not isinstance(meta, dict) or meta.get("format") != CALIBRATION_FORMAT:
-        raise ValueError(f"load_calibration: {str(p)!r} is not a facemocap_jax calibration "
-                         f"(format {meta.get('format') if isinstance(meta, dict) else None!r})")
-    if meta.get("version") != CALIBRATION_VERSION:
-        raise ValueError(f"load_calibration: {str(p)!r} is calibration layout version "
-                         f"{meta.get('version')!r}; this facemocap_jax reads version "
-                         f"{CALIBRATION_VERSION} (calibrate again with this version)")
-    need = ["alignment.reference", "alignment.rotation", "alignment.feature_columns",
-            "alignment.positions", "features.neutral", "features.deltas", "neutral", "faces",
-            "basis", "feature_basis"]
-    missing = [k for k in need if k not in z]
-    if missing:
-        raise ValueError(f"load_calibration: {str(p)!r} lacks {missing}")
+    z, meta = read_calibration(p, CALIBRATION_FORMAT, CALIBRATION_VERSION)
     a = meta["alignment"]
     al = Alignment(tuple(a["markers"]), tuple(a["rigid"]), a["nose"], z["alignment.reference"],
                    int(a["reference_frame"]), float(a["scale"]), z["alignment.rotation"],

@@ -178,7 +178,7 @@ class LiveSolver:
             jnp.asarray(np.where(cols >= 0, cols, 0).astype(np.int32)), jnp.asarray(cols >= 0),
             jnp.asarray(al.scale, dt), jnp.asarray(np.asarray(al.rotation, dt)), jnp.asarray(fb),
             jnp.asarray(np.asarray(a, dt)),
-            jnp.asarray(int(np.floor(al.max_gap * self.rate + 1e-9)), jnp.int32), sarrays)
+            jnp.asarray(_gap_frames(al.max_gap, self.rate), jnp.int32), sarrays)
         self._dtype = dt
         self._n_corr = fb.shape[0] - self.n_shapes
         self._n_curves = a.shape[0]
@@ -394,6 +394,15 @@ def _stack(frames: list[LiveFrame], has_curves: bool) -> LiveBatch:
                      col("curves") if has_curves else None, col("head_rotation"),
                      col("status", np.int32), col("valid", bool), col("fitness"),
                      col("rigid_residual"), col("normalize_status", np.int32))
+
+
+def _gap_frames(max_gap: float, rate: float) -> int:
+    """``floor(max_gap * rate)`` frames, clamped to int32 (a gap longer than 2**31 - 1 frames,
+    or an infinite one, is bridged whatever its length; NaN or negative: none)."""
+    n = float(max_gap) * float(rate)
+    if not n > 0:
+        return 0
+    return int(min(np.floor(n + 1e-9), 2**31 - 1))
 
 
 def _check_filter(filter, rate: float):
