@@ -175,7 +175,7 @@ def test_damaged_meta_json_is_one_line(saved, tmp_path):
         assert "meta.json" in msg or "alignment.markers" in msg, (label, msg)
 
 
-def test_live_solver_refuses_nothing_it_was_given_and_never_overflows(saved):
+def test_live_solver_gap_is_clamped_to_int32():
     """An in-memory calibration with an enormous max_gap (a file is refused at load): the
     held-pose gap is clamped to int32, not an OverflowError."""
     from facemocap_jax.live.solver import _gap_frames
