@@ -153,3 +153,23 @@ def test_text_takes_take_ascii_numbers_only(tmp_path):
             fm.load_markers(tmp_path / name)
     for name in ("t.trc", "t.csv"):  # the files as written still read back exactly
         np.testing.assert_array_equal(fm.load_markers(tmp_path / name).positions, take.positions)
+
+
+def test_ascii_ply_nan_or_inf_in_a_face_row_names_the_line(tmp_path):
+    """Found by the fuzz: an ASCII PLY whose first face row's list length is NaN gave
+    "cannot convert float NaN to integer", naming no file."""
+    import pytest
+
+    import facemocap_jax as fm
+
+    head = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+            "end_header\n0 0 0\n1 0 0\n0 1 0\n")
+    for name, row in (("nan.ply", "NaN 0 1 2"), ("inf.ply", "inf 0 1 2"),
+                      ("vinf.ply", "3 0 1 inf")):
+        (tmp_path / name).write_text(head + row + "\n")
+        with pytest.raises(fm.MeshFormatError, match=f"{name}' line 13: face 0 of 1: cannot "
+                                                     "read"):
+            fm.load_mesh(tmp_path / name)
+    (tmp_path / "ok.ply").write_text(head + "3 0 1 2\n")
+    assert fm.load_mesh(tmp_path / "ok.ply").faces.tolist() == [[0, 1, 2]]

@@ -253,10 +253,11 @@ def _ply_uniform_ascii(toks: list, el: _PlyElement) -> dict | None:
             k += 1
         else:
             m = arr[0, k]
-            if m < 0 or m != int(m) or np.any(arr[:, k] != m) or k + 1 + int(m) > width:
-                return None
+            if not np.isfinite(m) or m < 0 or m != int(m) or np.any(arr[:, k] != m) \
+                    or k + 1 + int(m) > width:
+                return None  # a NaN / inf list length: the row-by-row path names the line
             vals = arr[:, k + 1:k + 1 + int(m)]
-            if np.any(vals != np.round(vals)):
+            if not np.isfinite(vals).all() or np.any(vals != np.round(vals)):
                 return None
             cols[n] = vals.astype(np.int64)
             k += 1 + int(m)
