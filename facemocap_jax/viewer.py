@@ -183,19 +183,30 @@ def _weights_channel(doc: dict) -> tuple[dict, dict, list[str]] | None:
     return None
 
 
-def _glb_timing(doc: dict, data: bytes) -> tuple[dict | None, float, float, int, dict]:
-    """What the page plays, worked out as viewer.js's ``onLoad`` does: the first ``weights``
-    channel (or None), the first key time ``t0``, the ``rate``, the frame count and the take's
-    ``extras.facemocap``. Frame ``i`` is shown at ``t0 + i / rate``."""
-    info: dict = {}
+def _facemocap_info(doc: dict) -> dict:
+    """The take's ``extras.facemocap`` (of the asset, else of the scene; ``{}`` when none)."""
     scenes = doc.get("scenes") if isinstance(doc.get("scenes"), list) else []
     scene = doc.get("scene") or 0
     for extras in ((doc.get("asset") or {}).get("extras"),
                    (scenes[scene] if isinstance(scene, int) and 0 <= scene < len(scenes)
                     else {}).get("extras")):
         if isinstance(extras, dict) and isinstance(extras.get("facemocap"), dict):
-            info = extras["facemocap"]
-            break
+            return extras["facemocap"]
+    return {}
+
+
+def _shape_names(doc: dict, targets: list[str]) -> list[str]:
+    """The solved shapes' names: the ``targetNames``, or, for client-range targets
+    (``extras.facemocap.client_range``), the names of the elements they were made from."""
+    merged = _merged(_facemocap_info(doc), np.zeros((1, len(targets)), np.float32), None)
+    return targets if merged is None else merged[2]
+
+
+def _glb_timing(doc: dict, data: bytes) -> tuple[dict | None, float, float, int, dict]:
+    """What the page plays, worked out as viewer.js's ``onLoad`` does: the first ``weights``
+    channel (or None), the first key time ``t0``, the ``rate``, the frame count and the take's
+    ``extras.facemocap``. Frame ``i`` is shown at ``t0 + i / rate``."""
+    info = _facemocap_info(doc)
     t0, t1, weights, weight_times = math.inf, -math.inf, None, None
     for anim in doc.get("animations") or []:
         for ch in anim.get("channels") or []:
@@ -262,7 +273,8 @@ def _curves_arrays(glb_bytes: bytes, doc: Any, data: bytes, curves: Any
         return None
     try:
         found = _weights_channel(doc) if isinstance(doc, dict) else None
-        if not given and (found is None or arkit.find_arkit_map(found[2]) is None):
+        if not given and (found is None or
+                          arkit.find_arkit_map(_shape_names(doc, found[2])) is None):
             return None  # nothing ARKit-named to show: no panel
         timing = _glb_timing(doc, data) if isinstance(doc, dict) else (None, 0.0, 30.0, 1, {})
         n_frames = timing[3]
