@@ -267,3 +267,108 @@ def test_load_mesh_gltf_beside_the_wrong_bin(tmp_path):
     (tmp_path / "b.bin").write_bytes((tmp_path / "b.bin").read_bytes()[:-8])  # shorter
     with pytest.raises(fm.MeshFormatError, match=r"the .gltf says its buffer holds \d+ bytes"):
         fm.load_mesh(tmp_path / "b.gltf")
+
+
+# ----------------------------------------------------------------------------------------------
+# USD: bounds before the stage is composed, assets outside the folder, parser messages
+
+_USD_HEAD = '#usda 1.0\n(\n    defaultPrim = "Face"\n{meta})\n'
+_USD_MESH = ('def Mesh "Face"\n{{\n    point3f[] points = [(0, 0, 0), (1, 0, 0), (0, 1, 0)]\n'
+             '    int[] faceVertexCounts = [3]\n    int[] faceVertexIndices = [0, 1, 2]\n'
+             '{extra}}}\n')
+
+
+def _usda(path, meta="", extra="", body=None):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(_USD_HEAD.format(meta=meta) + (body if body is not None else
+                                                   _USD_MESH.format(extra=extra)))
+    return path
+
+
+def _small_anim():
+    rng = np.random.default_rng(0)
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32)
+    return fm.Animation(v, np.array([[0, 1, 2], [1, 3, 2]], np.int32),
+                        rng.normal(size=(2, 4, 3)).astype(np.float32),
+                        rng.uniform(size=(3, 2)).astype(np.float32), 30.0)
+
+
+def test_usd_time_range_bomb_is_refused_before_allocating(tmp_path):
+    p = _usda(tmp_path / "t.usda", meta="    startTimeCode = 0\n    endTimeCode = 1e12\n",
+              extra="    point3f[] points.timeSamples = {0: [(0, 0, 0), (1, 0, 0), (0, 1, 0)]}\n")
+    assert p.stat().st_size < 400
+    with pytest.raises(fm.MeshFormatError, match=r"its time codes 0 to 1e\+12 \(step 1\) "
+                                                 r"declare \d+ frames or more, more than 10000000"):
+        fm.load_usd(p)
+    nan = _usda(tmp_path / "n.usda", meta="    timeCodesPerSecond = 0\n",
+                extra="    point3f[] points.timeSamples = {0: [(0, 0, 0), (1, 0, 0), (0, 1, 0)]}\n")
+    with pytest.raises(fm.MeshFormatError, match="timeCodesPerSecond 0.0 .* must be finite and"):
+        fm.load_usd(nan)
+
+
+def test_usd_blend_shapes_times_points_is_bounded(tmp_path, monkeypatch):
+    import facemocap_jax.io._usd as usd
+
+    v, j = 500, 100
+    path = tmp_path / "shapes.usda"
+    fm.save_usd(fm.Animation(np.random.default_rng(0).normal(size=(v, 3)).astype(np.float32),
+                             np.array([[0, 1, 2]], np.int32),
+                             np.zeros((j, v, 3), np.float32), np.zeros((2, j), np.float32),
+                             30.0), path)  # sparse shapes: one offset each, a small file
+    assert fm.load_usd(path).basis.shape == (j, v, 3)
+    monkeypatch.setattr(usd, "_FREE_BYTES", 1 << 20)  # v * j * 24 = 1.2 MB: over it
+    monkeypatch.setattr(usd, "_BYTES_RATIO", 16)  # and over 16 x the file's size
+    assert v * j * 24 > 16 * path.stat().st_size
+    with pytest.raises(fm.MeshFormatError, match=rf"declares {j} blend shapes x {v} points x 3: "
+                                                 rf"{j * v * 3} values"):
+        fm.load_usd(path)
+
+
+def test_usd_nested_references_are_refused_before_composing(tmp_path):
+    body = "".join(f'def Xform "P{i}"\n{{\n    def Xform "a" (references = </P{i + 1}>)\n    {{\n'
+                   f'    }}\n    def Xform "b" (references = </P{i + 1}>)\n    {{\n    }}\n}}\n'
+                   for i in range(40))
+    p = _usda(tmp_path / "nest.usda", body=body + _USD_MESH.format(extra="").replace(
+        '"Face"', '"P40"'))
+    assert p.stat().st_size < 6000
+    with pytest.raises(fm.MeshFormatError, match=r"composition arcs declare more than 250000 "
+                                                 r"prims"):
+        fm.load_usd(p)
+    cycle = _usda(tmp_path / "cycle.usda", body='def Xform "A" (references = </B>)\n{\n}\n'
+                  'def Xform "B" (references = </A>)\n{\n}\n' + _USD_MESH.format(extra=""))
+    with pytest.raises(fm.MeshFormatError, match="is composed from itself"):
+        fm.load_usd(cycle)
+
+
+@pytest.mark.parametrize("arc", ["sublayer", "reference", "payload"])
+def test_usd_assets_outside_the_folder_are_refused(tmp_path, arc):
+    (tmp_path / "other").mkdir()
+    fm.save_usd(_small_anim(), tmp_path / "other" / "face.usda")
+    meta = '    subLayers = [@../other/face.usda@]\n' if arc == "sublayer" else ""
+    body = {"sublayer": "",
+            "reference": 'def "Face" (prepend references = @../other/face.usda@)\n{\n}\n',
+            "payload": 'def "Face" (prepend payload = @../other/face.usda@)\n{\n}\n'}[arc]
+    p = _usda(tmp_path / "shot" / "root.usda", meta=meta, body=body)
+    with pytest.raises(fm.MeshFormatError, match=r"root.usda' names .* '../other/face.usda' "
+                                                 r"\(.*\), outside the file's folder"):
+        fm.load_usd(p)
+    with pytest.raises(fm.MeshFormatError, match="outside the file's folder"):
+        fm.load_animation(p)
+    anim = fm.load_usd(p, allow_external=True)
+    np.testing.assert_allclose(np.asarray(anim.neutral), np.asarray(_small_anim().neutral))
+    # the same file in a folder below is fine
+    (tmp_path / "shot" / "assets").mkdir()
+    fm.save_usd(_small_anim(), tmp_path / "shot" / "assets" / "face.usda")
+    inside = _usda(tmp_path / "shot" / "ok.usda", meta=meta.replace("../other", "assets"),
+                   body=body.replace("../other", "assets"))
+    assert fm.load_usd(inside).n_basis == 2
+
+
+def test_usd_parse_error_gives_the_parsers_message(tmp_path):
+    p = tmp_path / "bad.usda"
+    p.write_text('#usda 1.0\ndef Mesh "M"\n{\n    point3f[] points = [(0, 0, 0), (1, 0, 0]\n}\n')
+    with pytest.raises(fm.MeshFormatError, match=r"not a readable USD file \(.*bad.usda:4:\d+: "
+                                                 r"parse error"):
+        fm.load_usd(p)
+    with pytest.raises(ValueError, match="allow_external must be a bool"):
+        fm.load_usd(p, allow_external="yes")

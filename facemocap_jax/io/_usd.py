@@ -58,6 +58,7 @@ from .._validate import check_positive, default_float
 from ..types import CORRECTIVE, DEFAULT_CHUNK, Animation, _check_animation
 from ._client_range import client_range
 from ._common import MeshFormatError
+from ._usd_scan import scan_layers, tf_message
 
 __all__ = ["save_usd", "load_usd", "usd_name", "SPARSE_TOLERANCE", "USD_SUFFIXES"]
 
@@ -390,21 +391,31 @@ def _error(p: Path, msg: str) -> MeshFormatError:
     return MeshFormatError(f"{str(p)!r}: {msg}")
 
 
-def _open_stage(p: Path):
+_FREE_BYTES = 512 << 20  # float64 arrays a stage may declare whatever its size
+_BYTES_RATIO = 64  # beyond it, bytes of float64 arrays per byte of the stage's layers at most
+_MAX_FRAMES = 10_000_000
+
+
+def _open_stage(p: Path, allow_external: bool = False):
+    """The composed stage, after :func:`._usd_scan.scan_layers` checked its layers (replaced
+    files reloaded), and the bytes its arrays may take (:func:`_declared`)."""
     Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
+    layer, size = scan_layers(p, allow_external, Sdf)
     try:
-        layer = Sdf.Layer.Find(str(p))
-        if layer is not None:
-            layer.Reload(True)  # a file replaced since it was last opened in this process
-        else:
-            layer = Sdf.Layer.FindOrOpen(str(p))
-        stage = Usd.Stage.Open(layer) if layer is not None else None
+        stage = Usd.Stage.Open(layer)
     except Exception as err:  # noqa: BLE001 - Tf errors of a broken file
-        raise _error(p, f"not a readable USD file ({str(err).strip().splitlines()[-1]})") \
-            from None
+        raise _error(p, f"not a readable USD file ({tf_message(err)})") from None
     if stage is None:
         raise _error(p, "not a readable USD file")
-    return stage
+    return stage, max(_FREE_BYTES, _BYTES_RATIO * size)
+
+
+def _declared(p: Path, what: str, n: int, budget: int) -> None:
+    """``n`` float64 values (``what``) fit the budget of the stage's size, else an error before
+    they are allocated (a few bytes of USD can declare any time range or shape count)."""
+    if n * 8 > budget:
+        raise _error(p, f"it declares {what}: {n} values ({n * 8} bytes as float64), more than "
+                     f"the {budget} bytes a stage of its size may (is the file right?)")
 
 
 def _faces(p: Path, mesh, time) -> np.ndarray:
@@ -425,10 +436,15 @@ def _faces(p: Path, mesh, time) -> np.ndarray:
     return tri
 
 
-def _frame_times(stage, samples) -> tuple[list[float], float]:
-    """The frames' time codes and the rate (frames per second)."""
+def _frame_times(p: Path, stage, samples, width: int, budget: int
+                 ) -> tuple[list[float], float]:
+    """The frames' time codes and the rate (frames per second); ``width`` float64 values are
+    read per frame, within ``budget`` bytes (:func:`_declared`)."""
     tcps = stage.GetTimeCodesPerSecond()
     fps = stage.GetFramesPerSecond() if stage.HasAuthoredMetadata("framesPerSecond") else tcps
+    if not (np.isfinite(tcps) and np.isfinite(fps) and tcps > 0 and fps > 0):
+        raise _error(p, f"timeCodesPerSecond {tcps!r} and framesPerSecond {fps!r} must be "
+                     "finite and > 0")
     step = tcps / fps
     if stage.HasAuthoredTimeCodeRange():
         a, b = stage.GetStartTimeCode(), stage.GetEndTimeCode()
@@ -436,8 +452,14 @@ def _frame_times(stage, samples) -> tuple[list[float], float]:
         a, b = samples[0], samples[-1]
     else:
         return [None], fps
-    n = int(np.floor((b - a) / step + 1e-9)) + 1
-    return [a + i * step for i in range(max(n, 1))], fps
+    if not (np.isfinite(a) and np.isfinite(b)):
+        raise _error(p, f"the time codes {a!r} to {b!r} must be finite")
+    n = max(int(min(np.floor((b - a) / step + 1e-9), 2 * _MAX_FRAMES)) + 1, 1)
+    if n > _MAX_FRAMES:
+        raise _error(p, f"its time codes {a:g} to {b:g} (step {step:g}) declare {n} frames or "
+                     f"more, more than {_MAX_FRAMES}")
+    _declared(p, f"{n} frames of {width} values", n * max(width, 1), budget)
+    return [a + i * step for i in range(n)], fps
 
 
 def _rest_time(prim, Usd, UsdGeom):
@@ -500,7 +522,8 @@ def _pick_mesh(p: Path, stage, Usd, UsdGeom, UsdSkel):
     return mesh, None, None
 
 
-def _read_shapes(p: Path, prim, sq, v: int, UsdSkel) -> tuple[list[str], np.ndarray]:
+def _read_shapes(p: Path, prim, sq, v: int, UsdSkel, budget: int
+                 ) -> tuple[list[str], np.ndarray]:
     """Blend-shape tokens (binding order) and the (J, V, 3) scattered offsets."""
     query = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(prim))
     tokens = [str(t) for t in (sq.GetBlendShapeOrder() or [])]
@@ -508,6 +531,7 @@ def _read_shapes(p: Path, prim, sq, v: int, UsdSkel) -> tuple[list[str], np.ndar
     if j != len(tokens):
         raise _error(p, f"mesh {prim.GetPath()} lists {len(tokens)} skel:blendShapes but "
                      f"{j} skel:blendShapeTargets")
+    _declared(p, f"{j} blend shapes x {v} points x 3", j * v * 3, budget)
     indices = query.ComputeBlendShapePointIndices()
     basis = np.zeros((j, v, 3), np.float64)
     dropped = []
@@ -532,10 +556,10 @@ def _read_shapes(p: Path, prim, sq, v: int, UsdSkel) -> tuple[list[str], np.ndar
     return tokens, basis
 
 
-def _read_weights(stage, sq, skel_query, j: int, Usd):
+def _read_weights(p: Path, stage, sq, skel_query, j: int, Usd, budget: int):
     anim_query = skel_query.GetAnimQuery() if skel_query is not None else None
     samples = anim_query.GetBlendShapeWeightTimeSamples() if anim_query else []
-    times, rate = _frame_times(stage, samples)
+    times, rate = _frame_times(p, stage, samples, j, budget)
     coeff = np.zeros((len(times), j), np.float64)
     if anim_query:
         mapper = sq.GetBlendShapeMapper()
@@ -547,10 +571,10 @@ def _read_weights(stage, sq, skel_query, j: int, Usd):
     return coeff, times, rate
 
 
-def _load_usd(p: Path) -> Animation:
+def _load_usd(p: Path, *, allow_external: bool = False) -> Animation:
     """The registry's reader (``.usd``, ``.usda``, ``.usdc``); see :func:`load_usd`."""
     Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
-    stage = _open_stage(p)
+    stage, budget = _open_stage(p, allow_external)
     prim, sq, skel_query = _pick_mesh(p, stage, Usd, UsdGeom, UsdSkel)
     mesh = UsdGeom.Mesh(prim)
     pts_attr = mesh.GetPointsAttr()
@@ -570,11 +594,12 @@ def _load_usd(p: Path) -> Animation:
     units, scale = _units(stage, UsdGeom)
     offsets = None
     if sq is not None:
-        tokens, basis = _read_shapes(p, prim, sq, v, UsdSkel)
-        coeff, times, rate = _read_weights(stage, sq, skel_query, len(tokens), Usd)
+        tokens, basis = _read_shapes(p, prim, sq, v, UsdSkel, budget)
+        coeff, times, rate = _read_weights(p, stage, sq, skel_query, len(tokens), Usd, budget)
     else:
         tokens, basis = [], np.zeros((0, v, 3))
-        times, rate = _frame_times(stage, pts_attr.GetTimeSamples())
+        times, rate = _frame_times(p, stage, pts_attr.GetTimeSamples(),
+                                   3 * v if pts_attr.GetNumTimeSamples() else 0, budget)
         coeff = np.zeros((len(times), 0))
         if pts_attr.GetNumTimeSamples():
             offsets = np.stack([np.asarray(pts_attr.Get(Usd.TimeCode(t)), np.float64)
@@ -598,7 +623,7 @@ def _load_usd(p: Path) -> Animation:
         raise _error(p, str(err)) from None
 
 
-def load_usd(path) -> Animation:
+def load_usd(path, *, allow_external: bool = False) -> Animation:
     """Read a USD face animation: UsdSkel blend shapes, or a mesh with time-sampled points.
 
     Files of other tools read when they are valid UsdSkel: the first mesh with blend shapes
@@ -607,10 +632,21 @@ def load_usd(path) -> Animation:
     ``pointIndices``; polygons are fan-triangulated; ``upAxis`` Z is turned to Y and the
     mesh's transform (at the default time) applied.
 
+    Before the stage is composed every layer is opened on its own and checked
+    (:mod:`facemocap_jax.io._usd_scan`): sublayers, references, payloads and value clips must
+    lie in the file's folder (or below it), at most 256 layers, arcs nested at most 200 deep,
+    at most 250,000 prims once composed; and what the stage declares must fit its size (time
+    codes: at most 10,000,000 frames; frames x weights, blend shapes x points: at most 512 MiB
+    of float64, or 64 bytes per byte of the layers) before anything is allocated.
+
     Parameters
     ----------
     path : str or os.PathLike
         ``.usd``, ``.usda`` or ``.usdc``.
+    allow_external : bool, default False
+        Compose sublayers, references, payloads and value clips from other folders (or URIs)
+        too; by default they are an error naming the layer and the asset, as a ``.gltf``'s
+        buffer outside its folder is.
 
     Returns
     -------
@@ -626,7 +662,11 @@ def load_usd(path) -> Animation:
     Raises
     ------
     MeshFormatError
-        Not a USD file, no mesh, or inconsistent mesh / blend-shape data.
+        Not a USD file (the parser's message: file, line, column), an asset outside the folder,
+        a stage that declares more than the bounds above, no mesh, or inconsistent mesh /
+        blend-shape data.
     """
     p = _read_path(path, "USD file")
-    return _load_usd(p)
+    if not isinstance(allow_external, (bool, np.bool_)):
+        raise ValueError(f"allow_external must be a bool, got {type(allow_external).__name__}")
+    return _load_usd(p, allow_external=bool(allow_external))
