@@ -298,8 +298,15 @@ def test_usd_time_range_bomb_is_refused_before_allocating(tmp_path):
               extra="    point3f[] points.timeSamples = {0: [(0, 0, 0), (1, 0, 0), (0, 1, 0)]}\n")
     assert p.stat().st_size < 400
     with pytest.raises(fm.MeshFormatError, match=r"its time codes 0 to 1e\+12 \(step 1\) "
-                                                 r"declare \d+ frames or more, more than 10000000"):
+                                                 r"declare \d+ frames or more, for 1 time "
+                                                 r"samples: more than 10000000"):
         fm.load_usd(p)
+    # 200,000 frames held from one sample: within the bytes, but 4 frames a sample at most
+    held = _usda(tmp_path / "h.usda", meta="    startTimeCode = 0\n    endTimeCode = 199999\n",
+                 extra="    point3f[] points.timeSamples = {0: [(0, 0, 0), (1, 0, 0), (0, 1, 0)]}\n")
+    with pytest.raises(fm.MeshFormatError, match=r"declare 200000 frames or more, for 1 time "
+                                                 r"samples: .* than 100000 and 4 frames a sample"):
+        fm.load_usd(held)
     nan = _usda(tmp_path / "n.usda", meta="    timeCodesPerSecond = 0\n",
                 extra="    point3f[] points.timeSamples = {0: [(0, 0, 0), (1, 0, 0), (0, 1, 0)]}\n")
     with pytest.raises(fm.MeshFormatError, match="timeCodesPerSecond 0.0 .* must be finite and"):

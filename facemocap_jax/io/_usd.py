@@ -394,6 +394,7 @@ def _error(p: Path, msg: str) -> MeshFormatError:
 _FREE_BYTES = 512 << 20  # float64 arrays a stage may declare whatever its size
 _BYTES_RATIO = 64  # beyond it, bytes of float64 arrays per byte of the stage's layers at most
 _MAX_FRAMES = 10_000_000
+_FREE_FRAMES, _HELD = 100_000, 4  # beyond 100,000 frames, at most 4 frames per time sample
 
 
 def _open_stage(p: Path, allow_external: bool = False):
@@ -455,9 +456,10 @@ def _frame_times(p: Path, stage, samples, width: int, budget: int
     if not (np.isfinite(a) and np.isfinite(b)):
         raise _error(p, f"the time codes {a!r} to {b!r} must be finite")
     n = max(int(min(np.floor((b - a) / step + 1e-9), 2 * _MAX_FRAMES)) + 1, 1)
-    if n > _MAX_FRAMES:
+    if n > _MAX_FRAMES or (n > _FREE_FRAMES and n > _HELD * len(samples)):
         raise _error(p, f"its time codes {a:g} to {b:g} (step {step:g}) declare {n} frames or "
-                     f"more, more than {_MAX_FRAMES}")
+                     f"more, for {len(samples)} time samples: more than {_MAX_FRAMES}, or "
+                     f"than {_FREE_FRAMES} and {_HELD} frames a sample")
     _declared(p, f"{n} frames of {width} values", n * max(width, 1), budget)
     return [a + i * step for i in range(n)], fps
 
@@ -636,8 +638,9 @@ def load_usd(path, *, allow_external: bool = False) -> Animation:
     (:mod:`facemocap_jax.io._usd_scan`): sublayers, references, payloads and value clips must
     lie in the file's folder (or below it), at most 256 layers, arcs nested at most 200 deep,
     at most 250,000 prims once composed; and what the stage declares must fit its size (time
-    codes: at most 10,000,000 frames; frames x weights, blend shapes x points: at most 512 MiB
-    of float64, or 64 bytes per byte of the layers) before anything is allocated.
+    codes: at most 10,000,000 frames, and beyond 100,000 frames at most 4 per time sample;
+    frames x weights, blend shapes x points: at most 512 MiB of float64, or 64 bytes per byte
+    of the layers) before anything is allocated.
 
     Parameters
     ----------
