@@ -203,6 +203,20 @@ def test_glb_holds_weights_in_unit_range_and_reads_back_exactly(hybrid, tmp_path
     assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()
 
 
+def test_khronos_validator_zero_errors_on_client_range_targets(hybrid, tmp_path):
+    from test_animation import VALIDATOR, _validate
+
+    _need(shutil.which("node") is not None and VALIDATOR.is_dir(), "node + npm gltf-validator",
+          "npm ci")
+    for name in ("take.glb", "take.gltf"):
+        fm.save_animation(hybrid, tmp_path / name)
+        issues = _validate(tmp_path / name)
+        assert issues["numErrors"] == 0, (name, issues["messages"][:5])
+        assert issues["numWarnings"] == 0, (name, issues["messages"][:5])
+    first = hybrid.corrective_names[0]  # a signed element, as two targets
+    assert _glb_weights(tmp_path / "take.glb")[0][11:13] == [first + "_pos", first + "_neg"]
+
+
 def test_glb_whose_mapping_does_not_fit_reads_as_its_targets(hybrid, tmp_path):
     """A record that does not fit the targets (another tool's edit) is not used: the targets
     alone are the same face."""
