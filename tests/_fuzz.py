@@ -81,6 +81,7 @@ def write_seeds(d: Path) -> list[Seed]:
     tm = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces),
                          process=False)
     (d / "a.ply").write_bytes(trimesh.exchange.ply.export_ply(tm, encoding="ascii"))
+    (d / "a.stl").write_text(trimesh.exchange.stl.export_stl_ascii(tm))
 
     bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
     cal = fm.calibrate(take, bank, reference_frame=st.reference_frame, solver=fm.LSQ())
@@ -122,6 +123,7 @@ def write_seeds(d: Path) -> list[Seed]:
         Seed("PLY mesh (binary)", "load_mesh", "m.ply", "mixed", "m.ply"),
         Seed("PLY mesh (ASCII)", "load_mesh", "a.ply", "text", "a.ply"),
         Seed("STL mesh", "load_mesh", "m.stl", "binary", "m.stl"),
+        Seed("STL mesh (ASCII, trimesh)", "load_mesh", "a.stl", "text", "a.stl"),
         Seed("GLB mesh", "load_mesh", "m.glb", "glb", "m.glb"),
         Seed("glTF mesh", "load_mesh", "an.gltf", "json", "an.gltf", ("an.bin",)),
         Seed("GLB animation", "load_animation", "an.glb", "glb", "an.glb"),

@@ -157,7 +157,8 @@ def test_text_takes_take_ascii_numbers_only(tmp_path):
 
 def test_ascii_ply_nan_or_inf_in_a_face_row_names_the_line(tmp_path):
     """Found by the fuzz: an ASCII PLY whose first face row's list length is NaN gave
-    "cannot convert float NaN to integer", naming no file."""
+    "cannot convert float NaN to integer", naming no file; an index of 30 digits an
+    OverflowError."""
     import pytest
 
     import facemocap_jax as fm
@@ -166,7 +167,7 @@ def test_ascii_ply_nan_or_inf_in_a_face_row_names_the_line(tmp_path):
             "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
             "end_header\n0 0 0\n1 0 0\n0 1 0\n")
     for name, row in (("nan.ply", "NaN 0 1 2"), ("inf.ply", "inf 0 1 2"),
-                      ("vinf.ply", "3 0 1 inf")):
+                      ("vinf.ply", "3 0 1 inf"), ("huge.ply", "3 0 1 " + "9" * 30)):
         (tmp_path / name).write_text(head + row + "\n")
         with pytest.raises(fm.MeshFormatError, match=f"{name}' line 13: face 0 of 1: cannot "
                                                      "read"):

@@ -257,8 +257,8 @@ def _ply_uniform_ascii(toks: list, el: _PlyElement) -> dict | None:
                     or k + 1 + int(m) > width:
                 return None  # a NaN / inf list length: the row-by-row path names the line
             vals = arr[:, k + 1:k + 1 + int(m)]
-            if not np.isfinite(vals).all() or np.any(vals != np.round(vals)):
-                return None
+            if not (np.abs(vals) < 2**62).all() or np.any(vals != np.round(vals)):
+                return None  # NaN, inf, past int64 (the row-by-row path names the line)
             cols[n] = vals.astype(np.int64)
             k += 1 + int(m)
     return cols if k == width else None
@@ -283,7 +283,7 @@ def _ply_ascii_row(tok: list, el: _PlyElement, path: Path, where, j: int) -> lis
                 k += 1 + n
         if k != len(tok):
             raise ValueError(f"{len(tok)} values, expected {k}")
-    except (IndexError, ValueError) as err:
+    except (IndexError, ValueError, OverflowError) as err:  # Overflow: an index past int64
         why = "too few values" if isinstance(err, IndexError) else str(err)
         raise MeshFormatError(f"{str(path)!r} line {line}: {el.name} {j} of {el.count}: "
                               f"cannot read {text.strip()[:80]!r} ({why})") from None
