@@ -72,7 +72,7 @@ GROUPS: list[tuple[str, str, str, list[tuple[str, tuple[str, ...]]]]] = [
     ("pipeline", "Pipeline and calibration",
      "Calibrate once per performer, reconstruct every take. Guide: :doc:`../calibration`.",
      [("Calibration (calibration)", ("calibrate", "Calibration", "save_calibration",
-                                     "load_calibration")),
+                                     "load_calibration", "CalibrationFormatError")),
       ("Per-performer corrective (corrective)", ("learn_corrective", "Corrective")),
       ("Reconstruction (pipeline)", ("reconstruct", "solve_targets")),
       ("Many takes (batch)", ("reconstruct_many",)),
