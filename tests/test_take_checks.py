@@ -301,3 +301,18 @@ def test_cli_metres_labelled_mm(real, tmp_path, capsys):
                  "-o", str(out)]) == 0
     np.testing.assert_allclose(np.asarray(fm.load_animation(out).coefficients),
                                np.asarray(rec.animation.coefficients), atol=1e-4)
+
+
+@pytest.mark.real_data
+def test_live_replay_matches_prefixed_labels(real):
+    from facemocap_jax.live.replay import ReplaySource
+
+    takes, bank, jaw, cal, rec = real
+    markers = tuple(cal.alignment.markers)
+    with pytest.warns(UserWarning, match="'Anna:'"):
+        src = ReplaySource(_relabel(jaw.frames(0, 3), "Anna:"), markers, speed=1000.0)
+    got = src.recv(1.0)[0].markers
+    np.testing.assert_array_equal(got, np.asarray(jaw.positions)[0, list(jaw.index(markers))])
+    with pytest.raises(ValueError, match="replay: the take lacks markers of the calibration: "
+                                         "missing 'ForeHead_M'"):
+        ReplaySource(jaw.select([n for n in jaw.names if n != "ForeHead_M"]), markers)

@@ -7,6 +7,8 @@ from urllib.parse import unquote, urlsplit
 
 import numpy as np
 
+from .._names import names_hint
+from ..subjects import resolve_subject
 from .sources import Packet, Source, now, query
 
 __all__ = ["ReplaySource"]
@@ -29,9 +31,11 @@ class ReplaySource(Source):
 
     def __init__(self, take, markers: tuple[str, ...], *, speed: float = 1.0, loop: bool = False,
                  name: str = "take"):
+        take = resolve_subject(take, markers, name=name)  # Vicon's Subject:Marker labels
         missing = [n for n in markers if n not in take.names]
         if missing:
-            raise ValueError(f"replay: the take lacks markers of the calibration: {missing}")
+            raise ValueError(f"replay: the take lacks markers of the calibration: "
+                             f"{names_hint(missing, take.names)}")
         if not (np.isfinite(speed) and speed > 0):
             raise ValueError(f"replay: speed must be > 0, got {speed!r}")
         self._x = np.ascontiguousarray(np.asarray(take.positions)[:, list(take.index(list(markers)))],
