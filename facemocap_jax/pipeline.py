@@ -208,9 +208,10 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
         expected = source.marker_extent
         if expected is None:
             expected = marker_extent(np.asarray(source.alignment.reference, np.float64))
-        note = check_extent(marker_extent(take, source.alignment.markers), expected)
-        if note is not None:
-            notes.append(note)
+        if set(source.alignment.markers) <= set(take.names):  # else take_targets names them
+            note = check_extent(marker_extent(take, source.alignment.markers), expected)
+            if note is not None:
+                notes.append(note)
     else:
         rigid = mpeg4.HEAD_MARKERS if rigid is None else rigid
         take = _subject(take, source, marker_map, rigid, nose)  # Vicon's Subject:Marker
