@@ -636,12 +636,8 @@ def test_an_animface_take_without_marker_map_names_the_option(tmp_path, capsys):
     assert "use --marker-map animface" in err and "'4.1'" not in err
     assert main(["calibrate", str(path), "-o", str(tmp_path / "c.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    # no --databank: a note that the synthetic face is used (among the stage lines), then the
-    # one error line
-    assert [e for e in err if "note:" in e] == [
-        "facemocap calibrate: note: no --databank given: solving on the embedded synthetic face "
-        "(--databank synthetic); for a real take give the ICT face, --databank "
-        "ict:PATH#shapes53"]
+    # refused before the solve: the stage lines and the one error line, no synthetic-face note
+    assert not [e for e in err if "note:" in e]
     assert err[-1].startswith(f"facemocap calibrate: error: {path}: its labels are the "
                               "animface markers") and "use --marker-map animface" in err[-1]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["animface.csv"]
@@ -734,12 +730,18 @@ def test_calibrate_prints_stage_lines_when_not_a_terminal(tmp_path, take_csv, ca
     assert main(["calibrate", str(path), "--databank", "synthetic", "--solver", "lsq",
                  "-o", str(cal)]) == 0
     err = capsys.readouterr().err.strip().splitlines()  # captured: not a terminal
-    assert err == [
+    stages = [
         "facemocap calibrate: [1] databank synthetic: loading",
         f"facemocap calibrate: [2] take {path}: reading",
         "facemocap calibrate: [3] calibrating 30 frames x 35 markers: fitting lsq",
         f"facemocap calibrate: [4] writing {cal}"]
-    assert cal.is_file()
+    assert err == stages and cal.is_file()
+    # without --databank: the same, and the synthetic face said once every input is checked
+    assert main(["calibrate", str(path), "--solver", "lsq", "-o", str(cal)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [*stages[:2], "facemocap calibrate: note: no --databank given: solving on the "
+                   "embedded synthetic face (--databank synthetic); for a real take give the ICT "
+                   "face, --databank ict:PATH#shapes53", *stages[2:]]
 
 
 def test_warnings_are_one_line(capsys):
