@@ -193,6 +193,10 @@ def test_cli_subject(real, tmp_path, capsys):
     assert main(["reconstruct", str(plain), "--calibration", str(cal_path), "--subject", "Eve",
                  "-o", str(tmp_path / "e.npz")]) == 1
     assert "subject 'Eve' is not in" in capsys.readouterr().err
+    # the cluster path reads the takes itself: refused, not ignored
+    assert main(["reconstruct", str(two), "--calibration", str(cal_path), "--subject", "Bob",
+                 "--scheduler", "local", "-o", str(tmp_path / "s.npz")]) == 2
+    assert "--subject is not available with --scheduler" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------------------------
