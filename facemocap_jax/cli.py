@@ -343,14 +343,19 @@ def _written(anim, dst: Path, *, dense: bool = False) -> str:
 DEFAULT_DATABANK = "synthetic"
 
 
-def _databank(args, command: str):
-    """``--databank``'s bank; without one, the embedded synthetic face, said in one line on
-    stderr (a real take needs a real bank: ``--databank ict:PATH#shapes53``)."""
-    if args.databank is None:
+def _databank(args):
+    """``--databank``'s bank, or the embedded synthetic face (see :func:`_default_note`)."""
+    return _load_databank(args.databank or DEFAULT_DATABANK)
+
+
+def _default_note(args, command: str) -> None:
+    """Without ``--databank`` (and ``--calibration``): one line on stderr, once every input is
+    checked and the solve starts, that the embedded synthetic face is the bank (a real take
+    needs a real one: ``--databank ict:PATH#shapes53``)."""
+    if args.databank is None and not getattr(args, "calibration", None):
         print(f"facemocap {command}: note: no --databank given: solving on the embedded "
               f"synthetic face (--databank {DEFAULT_DATABANK}); for a real take give the ICT "
               "face, --databank ict:PATH#shapes53", file=sys.stderr, flush=True)
-    return _load_databank(args.databank or DEFAULT_DATABANK)
 
 
 def _stage(command: str):
@@ -375,7 +380,7 @@ def _cmd_calibrate(args) -> int:
         raise ValueError(f"--out must be an .npz file (the calibration), got {args.out!r}")
     stage = _stage("calibrate")
     stage(f"databank {args.databank or DEFAULT_DATABANK}: loading")
-    bank = _databank(args, "calibrate")
+    bank = _databank(args)
     opts = _take_options(args)
     stage(f"take {args.take}: reading")
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
@@ -384,6 +389,7 @@ def _cmd_calibrate(args) -> int:
     steps = (["refining the marker map (fm.refine_marker_map)"] if args.refine else []) + \
         ([f"learning a rank-{args.corrective} corrective (fm.learn_corrective)"]
          if args.corrective else []) + [f"fitting {opts['solver'].name}"]
+    _default_note(args, "calibrate")
     stage(f"calibrating {take.n_frames} frames x {take.n_markers} markers: "
           + ", then ".join(steps))
     cal = calibrate(take, bank, refine=args.refine, corrective=args.corrective, **opts)
@@ -523,10 +529,11 @@ def _cmd_reconstruct(args) -> int:
     else:
         opts = _take_options(args)
         opts["solver"].check()  # e.g. a GA without a key: before any take is read
-        source = _databank(args, "reconstruct")
+        source = _databank(args)
         rigid, nose = opts["rigid"], opts["nose"]
     if "livelink" in named:  # the bank's shapes must map onto ARKit: before any solve
         _check_arkit(source, args, DEFAULT_DATABANK)
+    _default_note(args, "reconstruct")
     if args.scheduler:  # one task per take on a Dask cluster (facemocap_jax.batch)
         from .batch import _summary_table, reconstruct_many
 
@@ -646,10 +653,11 @@ def _cmd_evaluate(args) -> int:
     if args.png:
         _check_parent(args.png, "--png")
         _need("matplotlib", "--png")
-    bank = _databank(args, "evaluate")
+    bank = _databank(args)
     opts = _take_options(args, calibrate=False)
     take = _load_take(args.take, args, opts["rigid"], opts["nose"])
     _check_marker_map(take, args, bank.feature_names, args.take)
+    _default_note(args, "evaluate")
     ev = evaluate(take, bank, methods=args.methods, folds=args.folds, step=args.step,
                   grouping=args.grouping, key=jax.random.key(args.seed), **opts)
     print(f"{args.take}: {len(ev.frames)} frames (every {args.step}th), {len(ev.folds)} folds of "
