@@ -142,13 +142,14 @@ def test_client_range_frames_and_carried_fields(hybrid):
                                                        hybrid.units)
 
 
-def test_client_range_cases():
-    n = np.zeros((3, 3), np.float32)
-    basis = np.ones((5, 3, 3), np.float32)
-    coeff = np.array([[0.25, -0.5, 3.0, 0.0, 0.5], [1.0, -0.125, 2.0, 0.0, -0.25]], np.float32)
+def test_client_range_cases(dtype):
+    n = np.zeros((3, 3), dtype)
+    basis = np.ones((5, 3, 3), dtype)
+    coeff = np.array([[0.25, -0.5, 3.0, 0.0, 0.5], [1.0, -0.125, 2.0, 0.0, -0.25]], dtype)
     names = ["jaw", "neg", "big", "zero", "x"]
     a = fm.Animation(n, [[0, 1, 2]], basis, coeff, 24.0, basis_names=names)
     cr = client_range(a)
+    assert cr.animation.coefficients.dtype == cr.animation.basis.dtype == dtype  # dtype kept
     assert cr.animation.basis_names == ("jaw", "neg_neg", "big_pos", "zero", "x_pos", "x_neg")
     # -0.5 is a power of two: its weight is exactly 1; 3.0 scales by 4
     np.testing.assert_array_equal(np.asarray(cr.animation.coefficients),
