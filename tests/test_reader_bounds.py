@@ -379,3 +379,10 @@ def test_usd_parse_error_gives_the_parsers_message(tmp_path):
         fm.load_usd(p)
     with pytest.raises(ValueError, match="allow_external must be a bool"):
         fm.load_usd(p, allow_external="yes")
+
+
+def test_usd_text_that_is_not_utf8_names_the_byte(tmp_path):
+    p = tmp_path / "bytes.usda"
+    p.write_bytes(b'#usda 1.0\ndef Mesh "M\xff"\n{\n}\n')
+    with pytest.raises(fm.MeshFormatError, match=r"bytes.usda' byte 21: b'\\xff' is not UTF-8"):
+        fm.load_usd(p)

@@ -574,7 +574,17 @@ def _read_weights(p: Path, stage, sq, skel_query, j: int, Usd, budget: int):
 
 
 def _load_usd(p: Path, *, allow_external: bool = False) -> Animation:
-    """The registry's reader (``.usd``, ``.usda``, ``.usdc``); see :func:`load_usd`."""
+    """The registry's reader (``.usd``, ``.usda``, ``.usdc``); see :func:`load_usd`. A Tf error
+    while the composed stage is read (a damaged crate's value) is a ``MeshFormatError``."""
+    from pxr import Tf
+
+    try:
+        return _read_usd(p, allow_external)
+    except Tf.ErrorException as err:
+        raise _error(p, f"not a readable USD file ({tf_message(err)})") from None
+
+
+def _read_usd(p: Path, allow_external: bool) -> Animation:
     Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
     stage, budget = _open_stage(p, allow_external)
     prim, sq, skel_query = _pick_mesh(p, stage, Usd, UsdGeom, UsdSkel)

@@ -23,7 +23,7 @@ import os
 import re
 from pathlib import Path
 
-from ._common import MeshFormatError
+from ._common import MeshFormatError, _decode
 
 __all__ = ["MAX_LAYERS", "MAX_DEPTH", "MAX_PRIMS"]
 
@@ -35,13 +35,17 @@ MAX_DEPTH = 200
 MAX_PRIMS = 250_000
 
 _TF = re.compile(r"Error in '[^']*' at line \d+ in file \S+ : '(.*?)'\s*(?=Error in '|$)", re.S)
+_NOT_UTF8 = "its message quotes bytes that are not UTF-8"
 _PXR_NS = re.compile(r"pxrInternal_v\d+_\d+(?:_\d+)?__pxrReserved__::")
 
 
 def tf_message(err: BaseException) -> str:
     """The messages of a ``Tf.ErrorException`` without the C++ location around them (a parse
     error reads ``'<file>:<line>:<column>: <what>'``)."""
-    text = str(err)
+    try:
+        text = str(err)
+    except UnicodeError:  # Tf quotes the file's bytes, and they are not UTF-8
+        return _NOT_UTF8
     found = [m.strip() for m in _TF.findall(text)] or [text.strip()]
     return _PXR_NS.sub("", "; ".join(f for f in found if f))[:1000] or type(err).__name__
 
@@ -94,7 +98,10 @@ class _Scan:
             else:
                 layer = self.Sdf.Layer.FindOrOpen(real)
         except Exception as err:  # noqa: BLE001 - Tf errors of a broken file
-            raise _error(self.p, f"not a readable USD file ({tf_message(err)})") from None
+            why = tf_message(err)
+            if why == _NOT_UTF8:  # name the byte, as the text readers do
+                _decode(Path(real).read_bytes(), Path(real), MeshFormatError)
+            raise _error(self.p, f"not a readable USD file ({why})") from None
         if layer is None:
             raise _error(self.p, f"not a readable USD file ({real!r} does not open as a layer)")
         self.layers[real] = layer
