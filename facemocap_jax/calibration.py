@@ -81,6 +81,9 @@ class Calibration(NamedTuple):
         The median feature-point residual of the solve of the calibration take (databank
         units, up to 1024 evenly spaced frames): a take more than 10 times above it gets a
         warning. None in files written without it.
+    refine : str or None
+        ``"markers"`` when :func:`calibrate` refined the marker map (``refine="markers"``),
+        else None (also in files written without it).
     """
 
     alignment: Alignment
@@ -96,6 +99,7 @@ class Calibration(NamedTuple):
     performer_basis: jax.Array | None = None
     marker_extent: float | None = None
     fit_residual: float | None = None
+    refine: str | None = None
 
     @property
     def n_shapes(self) -> int:
@@ -134,6 +138,9 @@ class Calibration(NamedTuple):
                                         f"{self.marker_extent:.4g} (take units)")
             + "; median residual " + ("unknown" if self.fit_residual is None else
                                       f"{self.fit_residual:.4g} (databank units)"),
+            "  steps: refine " + (self.refine or "none") + "; corrective rank "
+            + (f"{self.n_performer // 2} ({self.n_performer} shapes)" if self.n_performer
+               else "none"),
             "  performer: " + ("none" if self.performer is None else
                                f"{self.performer.n_vertices} vertices (cloned basis)"),
         ]
@@ -346,7 +353,7 @@ def calibrate(take: MarkerTake, databank: Databank, *, rigid: Sequence[str] = mp
     return _calibrate(take, databank, rigid=rigid, marker_map=marker_map, solver=solver,
                       nose=nose, reference_frame=reference_frame, scale=scale,
                       scale_pairs=scale_pairs, align=align, performer_neutral=performer_neutral,
-                      max_gap=max_gap, progress=progress)[0]
+                      max_gap=max_gap, progress=progress)[0]._replace(refine=refine)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -390,7 +397,8 @@ def save_calibration(calibration: Calibration, path) -> None:
             "state": state_meta, "basis_names": list(c.basis_names),
             # optional (files written before them read as v2 too): the take checks' references
             "take": {"marker_extent": _number(c.marker_extent),
-                     "fit_residual": _number(c.fit_residual)}}
+                     "fit_residual": _number(c.fit_residual)},
+            "steps": {"refine": c.refine}}  # optional too (v2 files without it: none)
     arrays["meta.json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     with _atomic_target(p) as tmp:
         with open(tmp, "wb") as fh:
@@ -443,7 +451,14 @@ def load_calibration(path) -> Calibration:
     return Calibration(al, fp, solver, state, jax.device_put(z["neutral"]),
                        jax.device_put(z["faces"]), jax.device_put(z["basis"]),
                        tuple(meta["basis_names"]), z["feature_basis"], performer, pbasis,
-                       marker_extent=extent, fit_residual=resid)
+                       marker_extent=extent, fit_residual=resid,
+                       refine=_refine(meta.get("steps")))
+
+
+def _refine(steps) -> str | None:
+    """The meta's ``steps.refine`` (``"markers"``), else None (files written before it)."""
+    r = steps.get("refine") if isinstance(steps, dict) else None
+    return r if r == "markers" else None
 
 
 def _number(v) -> float | None:

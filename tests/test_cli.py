@@ -848,3 +848,22 @@ def test_the_readme_commands_run_on_the_synthetic_data(tmp_path, take_csv, capsy
         os.chdir(cwd)
     for f in ("stabilized.csv", "cal.npz", "anim.glb", "anim.npz", "anim_rig.glb", "anim.usda"):
         assert (tmp_path / f).is_file(), f
+
+
+def test_info_shows_the_calibration_steps(tmp_path, take_csv, capsys):
+    """A calibration keeps calibrate's refine="markers" (file and info, with the corrective
+    rank); one without it says none. (calibrate(refine=...) sets the field: test_refine's CLI
+    test runs the refinement itself.)"""
+    path, st = take_csv
+    plain, refined = tmp_path / "plain.npz", tmp_path / "refined.npz"
+    assert main(["calibrate", str(path), "--databank", "synthetic", "--solver", "lsq",
+                 "--reference", str(st.reference_frame), "-o", str(plain)]) == 0
+    cal = fm.load_calibration(plain)
+    assert cal.refine is None
+    fm.save_calibration(cal._replace(refine="markers"), refined)
+    assert fm.load_calibration(refined).refine == "markers"
+    capsys.readouterr()
+    assert main(["info", str(plain), str(refined)]) == 0
+    steps = [line.strip() for line in capsys.readouterr().out.splitlines() if "steps:" in line]
+    assert steps == ["steps: refine none; corrective rank none",
+                     "steps: refine markers; corrective rank none"]
