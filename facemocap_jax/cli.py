@@ -5,13 +5,14 @@
     facemocap demo [--out DIR] [--frames N] [--solver hybrid|ga|lsq|both|all] [--seed S]
     facemocap info FILE...                      (takes, meshes, animations, calibrations)
     facemocap normalize TAKE --rigid A B C [--nose N] [--reference auto|K] --out OUT
-    facemocap convert IN OUT [--dense]
+    facemocap convert IN OUT [--dense] [--format livelink]   (any result format to any other)
     facemocap calibrate TAKE [--databank synthetic|ict:PATH[#paper25|#shapes53]]
         [--marker-map animface] [--rename animface] [--rigid A B C] [--nose N]
         [--solver hybrid|lsq|ga] [--constraint C] [--seed S] [--reference auto|K]
         [--scale-pairs animface|mpeg4] [--performer MESH] [--refine markers]
         [--corrective R] -o cal.npz
     facemocap reconstruct TAKE... --calibration cal.npz -o anim.glb|FOLDER [--shapes-only] [...]
+    facemocap reconstruct TAKE --calibration cal.npz -o a.glb -o a.usda -o a.csv   (one solve)
     facemocap reconstruct TAKE... [--databank SPEC] [the calibrate options] -o anim.glb|FOLDER
         [--shapes-only] [--format F|livelink] [--report r.json] [--report-png r.png]
         [--scheduler local|ADDRESS]
@@ -35,7 +36,10 @@ shapes must map onto ARKit, e.g. ICT shapes53; docs/arkit.md): ``-o take.csv`` f
 the takes instead of ``--databank``.
 
 Every command prints what it did; errors in the input are reported in one line (exit status 2),
-never as a traceback.
+never as a traceback; so are usage errors (``...; see facemocap SUB --help``) and warnings
+(``facemocap: warning: ...``). The parser is ``_cli_parser.py``; the ``facemocap`` script
+(``facemocap_jax_cli``) parses before it imports this module, so ``--help`` and usage errors
+need no JAX. ``calibrate`` prints one line per stage on stderr when stderr is not a terminal.
 """
 
 from __future__ import annotations
