@@ -11,11 +11,13 @@ in ``[0, 1]``. Per basis element ``k`` with coefficients ``c`` (over the take):
 
 * ``0 <= c <= 1`` everywhere: kept as it is (same name, delta and weights; the databank / ARKit
   shapes of a bounded solve always are);
-* else its positive part becomes ``<name>+`` (delta ``s+ * delta_k``, weights ``max(c, 0) / s+``)
-  and its negative part ``<name>-`` (delta ``-s- * delta_k``, weights ``max(-c, 0) / s-``); a
-  part that is zero over the whole take is left out. ``s+`` (``s-``) is the smallest power of
-  two at least the largest positive (negative) coefficient: the weights peak in ``(0.5, 1]``,
-  and scaling by a power of two is exact in floating point, so ``weights * delta`` is the very
+* else its positive part becomes ``<name>_pos`` (delta ``s+ * delta_k``, weights
+  ``max(c, 0) / s+``) and its negative part ``<name>_neg`` (delta ``-s- * delta_k``, weights
+  ``max(-c, 0) / s-``); a part that is zero over the whole take is left out. (Not ``+`` / ``-``:
+  USD tokens and Maya / Unreal names hold only ``[A-Za-z0-9_]``, where both would become
+  ``_``.) ``s+`` (``s-``) is the smallest power of two at least the largest positive
+  (negative) coefficient: the weights peak in ``(0.5, 1]``, and scaling by a power of two is
+  exact in floating point, so ``weights * delta`` is the very
   product ``c * delta_k`` and :func:`merge_client_range` gives back ``c`` and ``delta_k`` bit
   for bit.
 
@@ -68,7 +70,7 @@ def _pow2_at_least(x: float) -> float:
 def _unique(name: str, taken: set[str]) -> str:
     out, i = name, 2
     while out in taken:
-        out, i = f"{name}~{i}", i + 1
+        out, i = f"{name}_{i}", i + 1
     taken.add(out)
     return out
 
@@ -86,11 +88,11 @@ def client_range(anim: Animation) -> ClientRange:
     -------
     ClientRange
         ``animation``: the elements whose coefficients are in ``[0, 1]`` over the whole take
-        kept as they are; each other element ``name`` replaced, in place, by ``name+`` (its
-        positive part) and / or ``name-`` (its negative part), each scaled by a power of two
-        so that its weights peak in ``(0.5, 1]`` (module notes). Names stay unique (``~2`` is
-        appended to a generated name that is already taken). ``source`` / ``scale`` record
-        the mapping (:func:`merge_client_range` reverses it).
+        kept as they are; each other element ``name`` replaced, in place, by ``name_pos``
+        (its positive part) and / or ``name_neg`` (its negative part), each scaled by a power
+        of two so that its weights peak in ``(0.5, 1]`` (module notes). Names stay unique
+        (``_2``, ``_3``... is appended to a generated name that is already taken).
+        ``source`` / ``scale`` record the mapping (:func:`merge_client_range` reverses it).
 
     Examples
     --------
@@ -100,7 +102,7 @@ def client_range(anim: Animation) -> ClientRange:
     ...                  [[0.5, -0.3], [1.0, 0.2]], 30.0, basis_names=["jaw", "corrective:x"])
     >>> cr = client_range(a)
     >>> cr.animation.basis_names
-    ('jaw', 'corrective:x+', 'corrective:x-')
+    ('jaw', 'corrective:x_pos', 'corrective:x_neg')
     >>> np.asarray(cr.animation.coefficients).tolist()
     [[0.5, 0.0, 0.6000000238418579], [1.0, 0.800000011920929, 0.0]]
     >>> cr.scale.tolist()
@@ -125,7 +127,7 @@ def client_range(anim: Animation) -> ClientRange:
                 if top > 0:
                     s = _pow2_at_least(top)
                     w = np.maximum(sign * coeff[:, k], 0) / coeff.dtype.type(s)  # exact
-                    parts.append((_unique(name + ("+" if sign > 0 else "-"), taken),
+                    parts.append((_unique(name + ("_pos" if sign > 0 else "_neg"), taken),
                                   sign * s, w.astype(coeff.dtype)))
         for n, s, w in parts:
             names.append(n)
@@ -193,7 +195,8 @@ def merge_client_range(coefficients: np.ndarray, basis: np.ndarray | None, sourc
         raise ValueError(f"source must give every one of the {n_source} source elements a part, "
                          f"element {int(np.argmax(first < 0))} has none")
     out = np.zeros((c.shape[0], n_source), np.float64)
-    np.add.at(out.T, src, (c.astype(np.float64) * sc).T)
+    for p in range(jp):  # one column at a time: no (T, J') float64 copy
+        out[:, src[p]] += c[:, p].astype(np.float64) * sc[p]
     merged = None
     if basis is not None:
         b = np.asarray(basis)
