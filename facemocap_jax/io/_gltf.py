@@ -19,12 +19,12 @@ Layout written (one binary buffer):
 Weights in client range: clients clamp morph-target weights (Blender's importer gives every
 shape key the slider range [0, 1] and evaluates the clamped value), so the targets written are
 those of :func:`._client_range.client_range`: an element whose coefficients leave [0, 1] (the
-hybrid's signed ``corrective:*`` fields) is written as ``<name>+`` / ``<name>-`` targets with
-power-of-two-scaled deltas and weights in [0, 1], the others as they are; every client shows
-the solved face. ``extras.facemocap.client_range`` (``source``: the element of each target,
-``scale``: its signed factor) records that mapping, and :func:`read_gltf` merges the targets
-back into the animation's own elements (bit for bit); another reader sees the targets, the
-same face.
+hybrid's signed ``corrective:*`` fields) is written as ``<name>_pos`` / ``<name>_neg``
+targets with power-of-two-scaled deltas and weights in [0, 1], the others as they are; every
+client shows the solved face. ``extras.facemocap.client_range`` (``source``: the element of
+each target, ``scale``: its signed factor) records that mapping, and :func:`read_gltf` merges
+the targets back into the animation's own elements (bit for bit); another reader sees the
+targets, the same face.
 
 glTF's unit is the metre: positions are scaled from the animation's ``units``.
 
