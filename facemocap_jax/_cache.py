@@ -260,10 +260,14 @@ def _install_checked_cache() -> None:
     looked up at each cache initialization, wrapped once; other directories: JAX's own)."""
     if _state["patched"]:
         return
-    from jax._src import compilation_cache as cc
+    try:  # JAX internals: another JAX version without them keeps JAX's own cache
+        from jax._src import compilation_cache as cc
 
-    original = cc.get_file_cache
-    cls = _checked_cache_class()
+        original = cc.get_file_cache
+        cc.decompress_executable, cc._TIME_BYTES, cc.VerificationCache  # noqa: B018
+        cls = _checked_cache_class()
+    except (ImportError, AttributeError):
+        return
 
     def get_file_cache(path: str):
         if _state["dir"] is None or str(path) != _state["dir"]:
