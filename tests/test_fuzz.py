@@ -174,3 +174,49 @@ def test_ascii_ply_nan_or_inf_in_a_face_row_names_the_line(tmp_path):
             fm.load_mesh(tmp_path / name)
     (tmp_path / "ok.ply").write_text(head + "3 0 1 2\n")
     assert fm.load_mesh(tmp_path / "ok.ply").faces.tolist() == [[0, 1, 2]]
+
+
+def test_usd_files_the_fuzz_found(tmp_path):
+    """Text USD files made from the fuzz's findings (a seed written by save_usd, one edit each):
+    each is read or refused with the library's error naming the file."""
+    import pytest
+
+    import facemocap_jax as fm
+
+    pytest.importorskip("pxr")
+    import trimesh
+
+    tri = trimesh.creation.icosahedron()
+    v, f = np.asarray(tri.vertices, np.float32), np.asarray(tri.faces, np.int32)
+    rng = np.random.default_rng(0)
+    anim = fm.Animation(v, f, (rng.normal(size=(2, len(v), 3)) * 0.1).astype(np.float32),
+                        rng.uniform(size=(3, 2)).astype(np.float32), 30.0)
+    fm.save_usd(anim, tmp_path / "an.usda")
+    fm.save_usd(anim, tmp_path / "dn.usda", dense=True)
+    text = (tmp_path / "an.usda").read_text()
+    dense = (tmp_path / "dn.usda").read_text()
+    first_sample = dense[dense.index("points.timeSamples"):].split("\n")[1]
+    short = first_sample[:first_sample.index("[") + 1] + "(0, 0, 0), (1, 0, 0)],"
+    cases = {  # name: (text, what it gave)
+        "type.usda": (text.replace("point3f[] points", "point\u0663f[] points", 1),
+                      "TypeError: object of type 'UnregisteredValue' has no len()"),
+        "target.usda": (text.replace("/shape_01>", "/shape_1e300>", 1),
+                        "RuntimeError: Accessed schema on invalid prim"),
+        "valid.usda": (text.replace("uniform bool[] facemocap:valid = [1, 1, 1]",
+                                    "uniform bool facemocap:valid = 1", 1),
+                       "TypeError: object of type 'bool' has no len()"),
+        "short.usda": (dense.replace(first_sample, short, 1),
+                       "ValueError: cannot reshape array of size 6 into shape (12,3), no file"),
+    }
+    failed = []
+    for name, (body, then) in cases.items():
+        assert body != (dense if name == "short.usda" else text), name  # the edit applies
+        (tmp_path / name).write_text(body)
+        try:
+            fm.load_usd(tmp_path / name)
+        except ValueError as err:
+            if name not in str(err) or type(err).__module__.split(".")[0] != "facemocap_jax":
+                failed.append(f"{name} (was {then}): {type(err).__name__}: {err}")
+        except Exception as err:  # noqa: BLE001 - the defect this test is about
+            failed.append(f"{name} (was {then}): {type(err).__name__}: {err}")
+    assert not failed, "\n".join(failed)
