@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -25,12 +26,14 @@ def _load_parser_modules():
     if name in sys.modules or "facemocap_jax" in sys.modules:
         return importlib.import_module(name)
     spec = importlib.util.find_spec("facemocap_jax")  # finds the package, runs nothing of it
-    folder = list(spec.submodule_search_locations)[0]
+    folder = Path(list(spec.submodule_search_locations or [""])[0])
+    if not all((folder / f"{mod}.py").is_file() for mod in _PARSER_MODULES):
+        return importlib.import_module(name)  # not plain files (a zip): the slow way
     for mod in _PARSER_MODULES:
         full = f"facemocap_jax.{mod}"
         if full in sys.modules:
             continue
-        s = importlib.util.spec_from_file_location(full, f"{folder}/{mod}.py")
+        s = importlib.util.spec_from_file_location(full, folder / f"{mod}.py")
         m = importlib.util.module_from_spec(s)
         sys.modules[full] = m
         try:
