@@ -577,3 +577,31 @@ def test_unwritable_but_readable_dir_is_used_read_only(tmp_path, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # asked for: silent
         assert c._choose(shared) is True
+
+
+def test_checked_cache_full_disk_warns_once_and_leaves_no_entry(tmp_path, monkeypatch):
+    """A full disk: each put fails, one warning in all (not one per program), no partial entry
+    left, and the cache still reads what it holds."""
+    import zlib
+
+    from facemocap_jax import _cache as c
+    from facemocap_jax import _files
+
+    cache = c._checked_cache_class()(str(tmp_path), max_size=-1)
+    good = zlib.compress(b"\0\0\0\1" + b"executable" * 10)
+    cache.put("k0", good)
+    assert cache.get("k0") == good
+
+    def full(path, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(_files, "_atomic_write_bytes", full)
+    with pytest.warns(RuntimeWarning, match="cannot write to the compilation cache") as record:
+        for i in range(1, 6):
+            cache.put(f"k{i}", good)
+    assert len([w for w in record if "facemocap_jax" in str(w.message)]) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["k0-cache"]
+    (tmp_path / "k9-cache").write_bytes(good[:7])  # a kill mid-write by another writer
+    with pytest.warns(RuntimeWarning, match="is damaged"):
+        assert cache.get("k9") is None
+    assert not (tmp_path / "k9-cache").exists() and cache.get("k0") == good
