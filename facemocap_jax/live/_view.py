@@ -133,9 +133,11 @@ class ViewSink(Sink):
         self.stuck_timeout = float(stuck_timeout)
         self.token = secrets.token_urlsafe(24)
         self._closed = False
+        self._open_timeout = float(open_timeout)
+        self._pending: list[float] = []  # handshakes admitted, not yet pages (their times)
         self._server = serve(self._handler, host, port, process_request=self._request,
                              compression=None, max_size=1 << 16, open_timeout=open_timeout,
-                             ping_interval=10, ping_timeout=10)
+                             ping_interval=10, ping_timeout=10, close_timeout=1)
         self.host, self.port = self._server.socket.getsockname()[:2]
         self._names = {str(self.host).lower(), host.strip("[]").lower(), "localhost",
                        "127.0.0.1", "::1"}
@@ -225,7 +227,13 @@ class ViewSink(Sink):
             return refuse(HTTPStatus.FORBIDDEN, f"Origin {origin[:80]!r} is not this viewer's "
                           f"page")
         self._cut_stuck()
-        if self.clients >= self.max_clients:
+        t = time.monotonic()
+        with self._lock:  # a slot is reserved until the page starts (or the open timeout)
+            self._pending = [p for p in self._pending if t - p < self._open_timeout]
+            full = len(self._clients) + len(self._pending) >= self.max_clients
+            if not full:
+                self._pending.append(t)
+        if full:
             return refuse(HTTPStatus.SERVICE_UNAVAILABLE, f"too many viewers (at most "
                           f"{self.max_clients}); close one and reload")
         return None  # the websocket handshake
@@ -237,6 +245,8 @@ class ViewSink(Sink):
 
         client = _Client(conn)
         with self._lock:
+            if self._pending:
+                self._pending.pop(0)
             full = len(self._clients) >= self.max_clients
             if not full:
                 self._clients[id(client)] = client

@@ -71,6 +71,10 @@ MAX_BATCH = 4096
 DRAIN_SECONDS = 0.02
 
 
+#: OSC type tags of numbers (what python-osc returns as int or float).
+_NUMBERS = set(b"ifdh")
+
+
 def _padded(b: bytes) -> bytes:
     """An OSC string: NUL-terminated, padded to a multiple of 4 bytes."""
     return b + b"\0" * (4 - len(b) % 4)
@@ -81,10 +85,12 @@ class OSCSource(Source):
 
     A receive reads what is queued, at most :data:`MAX_BATCH` datagrams or
     :data:`DRAIN_SECONDS` of a busy socket (a flood cannot keep it from returning: what it leaves
-    stays queued or is dropped by the kernel when the socket's buffer is full). A datagram laid
-    out as :func:`markers_message` writes it is read with one ``numpy.frombuffer``; anything else
-    goes through python-osc (bundles, other type tags), whose per-packet log warnings are
-    dropped (the packets are counted as rejects instead).
+    stays queued or is dropped by the kernel when the socket's buffer is full). What was read is
+    parsed newest first for at most half the loop's latency budget (:attr:`Source.max_age`);
+    older datagrams left unparsed are ``stale``. A datagram laid out as :func:`markers_message`
+    writes it is read with one ``numpy.frombuffer``, another address or type tags that are not
+    numbers are rejected without parsing; the rest (bundles, doubles, int64) goes through
+    python-osc, whose per-packet log warnings are dropped (the packets are counted instead).
     """
 
     def __init__(self, host: str, port: int, markers: tuple[str, ...]):
@@ -123,9 +129,16 @@ class OSCSource(Source):
                 break
             t = now()
             raw.append((data, t))
+        # parse newest first within a budget (python-osc's path can cost milliseconds a
+        # datagram): what the budget leaves unread is older than what was read, so stale
         out = []
-        for data, t in raw:
-            out.extend(self._parse(data, t))
+        end = now() + (DRAIN_SECONDS if self.max_age is None else self.max_age / 2)
+        for k in range(len(raw) - 1, -1, -1):
+            if now() > end and out:
+                out.extend([Reject("stale", "not parsed in time")] * (k + 1))
+                break
+            out.extend(reversed(self._parse(*raw[k])))
+        out.reverse()
         return out
 
     def _parse(self, data: bytes, t: float) -> list:
@@ -134,11 +147,19 @@ class OSCSource(Source):
             frame = int.from_bytes(data[p:p + 4], "big", signed=True)
             x = np.frombuffer(data, ">f4", 3 * self.n, p + 4).astype(np.float32)
             return [Packet(frame, x.reshape(self.n, 3), t)]
-        if data[:1] == b"/":  # a message: its address decides without python-osc
+        if data[:1] == b"/":  # a message: its address and type tags decide without python-osc
             end = data.find(b"\0")
             addr = data[:end] if end >= 0 else data
             if addr != self._addr:
                 return [Reject("unknown_address", addr[:80].decode("ascii", "replace"))]
+            at = len(_padded(addr))
+            stop = data.find(b"\0", at)
+            tags = data[at:stop] if stop >= 0 else b""
+            if not tags.startswith(b","):
+                return [Reject("malformed", "no type tags")]
+            if not set(tags[1:]) <= _NUMBERS:  # strings, blobs, unknown tags: not a frame
+                return [Reject("short", f"type tags {tags[:40].decode('ascii', 'replace')!r}, "
+                                        f"expected ',i' and {3 * self.n} 'f'")]
         elif not data.startswith(b"#bundle\0"):
             return [Reject("malformed", "neither an OSC message nor a bundle")]
         return self._parse_osc(data, t)

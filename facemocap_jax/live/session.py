@@ -148,6 +148,7 @@ def run(solver, source: Source, sinks, *, stop: threading.Event | None = None,
     back = max(int(round(solver.rate)), 1) if restart is None else int(restart)
     ahead = int(FORWARD_RESTART_SECONDS * solver.rate)
     last = solver.last_frame
+    source.max_age = max_age  # what the source may skip unread
     logged, seen = now(), stats.skipped()
     cost = 0.0  # seconds a frame takes (solve + sinks): a running mean, the first frame's first
     while not stop.is_set() and not source.finished:

@@ -57,6 +57,9 @@ class Source:
     finished: bool = False
     #: What the ``listening`` line says (e.g. ``udp 127.0.0.1:9000``).
     address: str = ""
+    #: The latency budget (seconds) the loop runs under (:func:`~facemocap_jax.live.session.run`
+    #: sets it): a source may skip, as ``Reject("stale")``, what it could not read in time.
+    max_age: float | None = None
 
     @classmethod
     def from_url(cls, url: str, markers: tuple[str, ...]) -> Source:
