@@ -24,6 +24,7 @@ import jax
 import numpy as np
 import pytest
 from _compile import compile_log, compiled
+from conftest import need_tool
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -533,7 +534,7 @@ def test_real_take_through_osc_and_livelink_equals_reconstruct(data_dir, tmp_pat
     fm.save_calibration(cal, path)
     want = fm.reconstruct(take, cal).animation.to_arkit()
     x = _in_order(take, cal)
-    live = _Live(path, timeout=300)
+    live = _Live(path, "--max-latency", "60000", timeout=300)  # every frame, however loaded
     for t in range(take.n_frames):
         live.send(markers_message(t, x[t]))
         time.sleep(1 / 240)
@@ -554,14 +555,12 @@ def test_real_take_through_osc_and_livelink_equals_reconstruct(data_dir, tmp_pat
 
 
 def test_view_page_streams_the_face_and_the_mouth_moves(synth, cal_lsq, live_lsq):
-    from facemocap_jax._chromium import Chromium, find_chromium
+    from facemocap_jax._chromium import Chromium
     from facemocap_jax.live._view import ViewSink
     from facemocap_jax.live.replay import ReplaySource
     from facemocap_jax.live.session import run
 
-    if find_chromium() is None:
-        pytest.skip("no Chromium installed (Debian package `chromium`, or set "
-                    "FACEMOCAP_CHROMIUM)")
+    need_tool("chromium")
     from PIL import Image
 
     live_lsq.reset()
