@@ -35,7 +35,7 @@ from jaxtyping import Array, Float
 from ._batching import chunked_map
 from ._validate import check_option, check_positive, float_array, is_concrete
 
-__all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS", "COND_LIMIT"]
+__all__ = ["RBFWarp", "rbf_fit", "rbf_apply", "rbf_deform", "RBF_KERNELS"]
 
 #: Kernel names accepted by :func:`rbf_fit` (``phi(r)`` with ``r`` already scaled by epsilon).
 RBF_KERNELS = ("thin_plate_spline", "linear", "cubic", "gaussian", "multiquadric",
@@ -418,8 +418,8 @@ def rbf_fit(source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,
     ValueError
         On bad shapes, ``L < 4``, mismatched lengths, negative smoothing, and, for concrete
         input, coplanar/collinear landmarks, duplicate landmarks with zero smoothing, and any
-        system whose condition number exceeds ``COND_LIMIT / eps`` of the dtype (nearly
-        coincident landmarks: the message names the closest pair). The system is judged by its
+        system whose condition number exceeds ``facemocap_jax.rbf.COND_LIMIT / eps`` of the
+        dtype (nearly coincident landmarks: the message names the closest pair). The system is judged by its
         conditioning, never by NaN in the solve. Under ``jit`` the value checks cannot run
         before tracing; a singular system then raises an ``EqxRuntimeError`` (same test).
     """

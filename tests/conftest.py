@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import shutil
 from pathlib import Path
 
 import jax
@@ -100,3 +102,39 @@ def face():
 def bank(face):
     """The synthetic databank on the MPEG-4 default markers."""
     return fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+
+
+#: The client tools some tests drive, how to tell they are there, and the command that installs
+#: each one. Missing locally: the test skips with that command; in CI (FACEMOCAP_REQUIRE_TOOLS=1,
+#: .ci/run installs them all) it fails.
+def _has_validator() -> bool:
+    root = Path(__file__).resolve().parents[1]
+    return shutil.which("node") is not None and (root / "node_modules" / "gltf-validator").is_dir()
+
+
+def _has_chromium() -> bool:
+    from facemocap_jax._chromium import find_chromium
+
+    return find_chromium() is not None
+
+
+TOOLS = {
+    "gltf-validator": (_has_validator, "apt-get install -y nodejs npm, then `npm ci` in the "
+                       "repository root (the Khronos glTF validator)"),
+    "blender": (lambda: shutil.which("blender") is not None,
+                "apt-get install -y blender python3-numpy (Debian's Blender)"),
+    "chromium": (_has_chromium, "apt-get install -y chromium (or set FACEMOCAP_CHROMIUM)"),
+    "sphinx": (lambda: importlib.util.find_spec("sphinx") is not None
+               and importlib.util.find_spec("myst_nb") is not None, 'pip install -e ".[docs]"'),
+}
+
+
+def need_tool(name: str) -> None:
+    """Skip the calling test when client tool ``name`` (a key of :data:`TOOLS`) is missing,
+    naming the command that installs it; fail instead under ``FACEMOCAP_REQUIRE_TOOLS=1``."""
+    found, install = TOOLS[name]
+    if not found():
+        msg = f"{name} is not installed (install it with: {install})"
+        if os.environ.get("FACEMOCAP_REQUIRE_TOOLS") == "1":
+            pytest.fail(f"{msg}; CI requires it (FACEMOCAP_REQUIRE_TOOLS=1, .ci/run installs it)")
+        pytest.skip(msg)

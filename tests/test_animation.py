@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -16,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 from _compile import compile_log
-from conftest import assert_close
+from conftest import assert_close, need_tool
 from hypothesis import given, settings
 
 import facemocap_jax as fm
@@ -24,15 +23,8 @@ from facemocap_jax import datasets
 
 REPO = Path(__file__).resolve().parents[1]
 VALIDATOR = REPO / "node_modules" / "gltf-validator"
-REQUIRE_TOOLS = os.environ.get("FACEMOCAP_REQUIRE_TOOLS") == "1"
 
 
-def _need(ok: bool, what: str):
-    """Skip locally when a client tool is missing; fail in CI (FACEMOCAP_REQUIRE_TOOLS=1)."""
-    if not ok:
-        if REQUIRE_TOOLS:
-            pytest.fail(f"{what} is required in CI (installed by .ci/run)")
-        pytest.skip(f"{what} not installed")
 
 
 @pytest.fixture(scope="module")
@@ -273,8 +265,7 @@ def _validate(path: Path) -> dict:
 
 
 def test_khronos_validator_zero_errors(tmp_path, rec):
-    _need(shutil.which("node") is not None and VALIDATOR.is_dir(),
-          "node + npm gltf-validator (npm ci)")
+    need_tool("gltf-validator")
     r, _ = rec
     files = {"databank.glb": (r.animation, True), "bank_nomarkers.glb": (r.animation, False),
              "performer.glb": (r.performer, True), "databank.gltf": (r.animation, True)}
@@ -309,7 +300,7 @@ print("PROBE" + json.dumps(out))
 
 
 def test_blender_imports_shape_keys_and_frame_range(tmp_path, rec):
-    _need(shutil.which("blender") is not None, "Debian blender")
+    need_tool("blender")
     r, _ = rec
     a = r.animation
     fm.save_animation(a, tmp_path / "a.glb")

@@ -17,6 +17,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from conftest import need_tool
 
 import facemocap_jax as fm
 
@@ -36,11 +37,7 @@ def site(tmp_path_factory) -> Path:
     built = os.environ.get("FACEMOCAP_DOCS_HTML")
     if built and (Path(built) / "index.html").is_file():
         return Path(built)
-    if importlib.util.find_spec("sphinx") is None or importlib.util.find_spec("myst_nb") is None:
-        msg = 'Sphinx / myst-nb not installed (pip install -e ".[docs]")'
-        if os.environ.get("FACEMOCAP_REQUIRE_TOOLS"):
-            pytest.fail(msg)
-        pytest.skip(msg)
+    need_tool("sphinx")
     out = tmp_path_factory.mktemp("site")
     env = dict(os.environ, FACEMOCAP_DOCS_EXECUTE="0")
     proc = subprocess.run([str(DOCS / "build"), str(out)], env=env, capture_output=True,

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import hypothesis.strategies as st
 import numpy as np
 import pytest
-from conftest import assert_close
+from conftest import assert_close, need_tool
 from hypothesis import given, settings
 
 import facemocap_jax as fm
@@ -26,16 +25,9 @@ pxr = pytest.importorskip("pxr")
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdValidation, Vt  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-REQUIRE_TOOLS = os.environ.get("FACEMOCAP_REQUIRE_TOOLS") == "1"
 SUFFIXES = (".usda", ".usdc", ".usd")
 
 
-def _need(ok: bool, what: str):
-    """Skip locally when a client tool is missing; fail in CI (FACEMOCAP_REQUIRE_TOOLS=1)."""
-    if not ok:
-        if REQUIRE_TOOLS:
-            pytest.fail(f"{what} is required in CI (installed by .ci/run)")
-        pytest.skip(f"{what} not installed")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -630,7 +622,7 @@ def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     weight curves. Debian's 3.4.1 is built without USD (no ``wm.usd_import``): that case is
     skipped with its reason (docs/usd.md); PyPI's ``bpy`` 4.2 imports them."""
     if which == "debian-blender":
-        _need(shutil.which("blender") is not None, "Debian blender")
+        need_tool("blender")
     elif prefix is None:
         pytest.skip("FACEMOCAP_BPY_PYTHON (a Python with `pip install bpy`) not set")
     short = synthetic.slice(0, 10)

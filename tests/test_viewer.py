@@ -17,9 +17,10 @@ import re
 
 import numpy as np
 import pytest
+from conftest import need_tool
 
 from facemocap_jax import arkit, viewer
-from facemocap_jax._chromium import Chromium, find_chromium
+from facemocap_jax._chromium import Chromium
 
 RATE, N_FRAMES = 30.0, 60
 MOUTH = np.array([0.0, -0.055, 0.03])  # centre of the mouth target (metres)
@@ -264,9 +265,13 @@ def test_show_returns_an_iframe(glb):
 
 # ---------------------------------------------------------------- in headless Chromium
 
-requires_chromium = pytest.mark.skipif(
-    find_chromium() is None,
-    reason="no Chromium installed (Debian package `chromium`, or set FACEMOCAP_CHROMIUM)")
+@pytest.fixture
+def chromium_needed():
+    """Skip (with the install command) without Chromium; fail in CI (conftest.need_tool)."""
+    need_tool("chromium")
+
+
+requires_chromium = pytest.mark.usefixtures("chromium_needed")
 
 
 def _png(data: bytes) -> np.ndarray:
