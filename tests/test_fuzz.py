@@ -177,8 +177,10 @@ def test_ascii_ply_nan_or_inf_in_a_face_row_names_the_line(tmp_path):
 
 
 def test_usd_files_the_fuzz_found(tmp_path):
-    """Text USD files made from the fuzz's findings (a seed written by save_usd, one edit each):
-    each is read or refused with the library's error naming the file."""
+    """Text USD files made from the fuzz's findings (a seed written by save_usd, one edit each:
+    attributes of an unknown type, a blend-shape target that does not exist, a scalar
+    facemocap:valid, a dense sample of another point count): each is read or refused with the
+    library's error naming the file."""
     import pytest
 
     import facemocap_jax as fm
@@ -200,6 +202,9 @@ def test_usd_files_the_fuzz_found(tmp_path):
     cases = {  # name: (text, what it gave)
         "type.usda": (text.replace("point3f[] points", "point\u0663f[] points", 1),
                       "TypeError: object of type 'UnregisteredValue' has no len()"),
+        "offsets.usda": (text.replace("uniform vector3f[] offsets", "uniform vector0x10f[] "
+                                      "offsets", 1),
+                         "TypeError: float() argument must be ..., not 'UnregisteredValue'"),
         "target.usda": (text.replace("/shape_01>", "/shape_1e300>", 1),
                         "RuntimeError: Accessed schema on invalid prim"),
         "valid.usda": (text.replace("uniform bool[] facemocap:valid = [1, 1, 1]",
