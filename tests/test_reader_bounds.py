@@ -371,6 +371,26 @@ def test_usd_assets_outside_the_folder_are_refused(tmp_path, arc):
     assert fm.load_usd(inside).n_basis == 2
 
 
+def test_usd_search_path_asset_found_in_the_working_directory_is_refused(tmp_path, monkeypatch):
+    (tmp_path / "cwd").mkdir()
+    fm.save_usd(_small_anim(), tmp_path / "cwd" / "face.usda")
+    p = _usda(tmp_path / "shot" / "root.usda",
+              body='def "Face" (prepend references = @face.usda@)\n{\n}\n')
+    monkeypatch.chdir(tmp_path / "cwd")  # USD's resolver looks there for a search path
+    with pytest.raises(fm.MeshFormatError, match=r"names a reference 'face.usda' \('.*cwd/"
+                                                 r"face.usda'\), outside the file's folder"):
+        fm.load_usd(p)
+    assert fm.load_usd(p, allow_external=True).n_basis == 2
+    # behind the scan, the layers the composed stage used are checked too
+    import facemocap_jax.io._usd as usd
+
+    scan = usd.scan_layers
+    monkeypatch.setattr(usd, "scan_layers", lambda p, allow, Sdf: scan(p, True, Sdf))
+    with pytest.raises(fm.MeshFormatError, match=r"the composed stage uses '.*cwd/face.usda', "
+                                                 r"outside the file's folder"):
+        fm.load_usd(p)
+
+
 def test_usd_parse_error_gives_the_parsers_message(tmp_path):
     p = tmp_path / "bad.usda"
     p.write_text('#usda 1.0\ndef Mesh "M"\n{\n    point3f[] points = [(0, 0, 0), (1, 0, 0]\n}\n')

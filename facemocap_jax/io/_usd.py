@@ -58,7 +58,7 @@ from .._validate import check_positive, default_float
 from ..types import CORRECTIVE, DEFAULT_CHUNK, Animation, _check_animation
 from ._client_range import client_range
 from ._common import MeshFormatError
-from ._usd_scan import scan_layers, tf_message
+from ._usd_scan import check_used_layers, scan_layers, tf_message
 
 __all__ = ["save_usd", "load_usd", "usd_name", "SPARSE_TOLERANCE", "USD_SUFFIXES"]
 
@@ -408,6 +408,7 @@ def _open_stage(p: Path, allow_external: bool = False):
         raise _error(p, f"not a readable USD file ({tf_message(err)})") from None
     if stage is None:
         raise _error(p, "not a readable USD file")
+    check_used_layers(stage, p, allow_external)
     return stage, max(_FREE_BYTES, _BYTES_RATIO * size)
 
 

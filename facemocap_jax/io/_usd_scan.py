@@ -218,3 +218,17 @@ def scan_layers(p: Path, allow_external: bool, Sdf):
             if total > MAX_PRIMS:
                 raise _error(p, f"its composition arcs declare more than {MAX_PRIMS} prims")
     return root, sum(os.path.getsize(k) for k, v in scan.layers.items() if v is not None)
+
+
+def check_used_layers(stage, p: Path, allow_external: bool) -> None:
+    """After composing: every layer the stage used lies in the folder (a second line of defence
+    behind :func:`scan_layers`, should the resolver find a file the scan did not)."""
+    if allow_external:
+        return
+    folder = os.path.realpath(p.parent)
+    for layer in stage.GetUsedLayers():
+        real = os.path.realpath(layer.realPath) if layer.realPath else None
+        if real and real != folder and not real.startswith(folder.rstrip(os.sep) + os.sep):
+            raise _error(p, f"the composed stage uses {real!r}, outside the file's folder "
+                         f"{folder!r}; pass allow_external=True to compose files from other "
+                         "folders")
