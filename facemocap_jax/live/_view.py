@@ -162,7 +162,9 @@ class ViewSink(Sink):
         """Close sockets beyond :data:`MAX_CONNECTIONS` as they are accepted (each one would
         hold a thread of the server until its open timeout)."""
         server = self._server
-        inner = server.handler
+        inner = getattr(server, "handler", None)
+        if inner is None or not hasattr(server, "handler_threads"):  # another websockets
+            return
 
         def handler(sock, addr):
             with server.lock:

@@ -43,7 +43,8 @@ class Stats:
     frames : int
         Frames solved and sent.
     dropped : int
-        Frame numbers skipped by the sender (holes in the increasing sequence).
+        Holes in the solved frame numbers: frames the sender skipped, or that were ``stale``
+        here (a restart counts none).
     late : int
         Frames whose latency exceeded one frame period (``1 / rate``).
     malformed, short, unknown_address, all_nan, out_of_order, repeated : int
