@@ -341,6 +341,17 @@ def test_usd_nested_references_are_refused_before_composing(tmp_path):
     with pytest.raises(fm.MeshFormatError, match=r"composition arcs declare more than 250000 "
                                                  r"prims"):
         fm.load_usd(p)
+    # through an ancestor's arc: </Q1/x> composes x from under </P1>, which references twice
+    body = "".join(f'def Xform "Q{i}" (references = </P{i}>)\n{{\n}}\ndef Xform "P{i}"\n{{\n'
+                   f'    def Xform "x"\n    {{\n'
+                   f'        def Xform "a" (references = </Q{i + 1}/x>)\n        {{\n        }}\n'
+                   f'        def Xform "b" (references = </Q{i + 1}/x>)\n        {{\n        }}\n'
+                   f'    }}\n}}\n' for i in range(30))
+    p = _usda(tmp_path / "ancestral.usda", body=body + _USD_MESH.format(extra=""))
+    assert p.stat().st_size < 12000
+    with pytest.raises(fm.MeshFormatError, match=r"composition arcs declare more than 250000 "
+                                                 r"prims"):
+        fm.load_usd(p)
     cycle = _usda(tmp_path / "cycle.usda", body='def Xform "A" (references = </B>)\n{\n}\n'
                   'def Xform "B" (references = </A>)\n{\n}\n' + _USD_MESH.format(extra=""))
     with pytest.raises(fm.MeshFormatError, match="is composed from itself"):

@@ -154,7 +154,24 @@ class _Scan:
         for vset in spec.variantSets:
             for variant in vset.variants.values():
                 n += self.spec(layer, variant.primSpec.path, depth + 1)
-        home = self.owner.get(layer.identifier, layer)  # internal arcs: its layer stack
+        for target, at in self.arcs(layer, spec):
+            n += self.composed(target, at, depth + 1)
+            if n > MAX_PRIMS:
+                break
+        if spec.HasInfo("clips"):
+            self.clips(layer, spec.GetInfo("clips"))
+        self.busy.discard(key)
+        self.memo[key] = n
+        if n > MAX_PRIMS:
+            raise _error(self.p, f"its composition arcs declare more than {MAX_PRIMS} prims (at "
+                         f"{str(path)!r} of {layer.identifier!r}: nested references?)")
+        return n
+
+    def arcs(self, layer, spec) -> list:
+        """(layer stack root, prim path) of each reference, payload, inherit and specialize of
+        ``spec`` (internal ones in the layer stack of ``layer``)."""
+        home = self.owner.get(layer.identifier, layer)
+        out = []
         for kind, items in (("a reference", spec.referenceList), ("a payload", spec.payloadList)):
             for arc in _items(items):
                 target = self.asset(layer, arc.assetPath, kind) if arc.assetPath else home
@@ -163,16 +180,29 @@ class _Scan:
                 at = arc.primPath if not arc.primPath.isEmpty else (
                     self.Sdf.Path("/" + target.defaultPrim) if target.defaultPrim else None)
                 if at is not None and at.IsPrimPath():
-                    n += self.prims(target, at, depth + 1)
-            if n > MAX_PRIMS:
-                break
+                    out.append((target, at))
         for items in (spec.inheritPathList, spec.specializesList):
-            for at in _items(items):
-                if at.IsPrimPath():
-                    n += self.prims(home, at, depth + 1)
-        if spec.HasInfo("clips"):
-            self.clips(layer, spec.GetInfo("clips"))
-        self.busy.discard(key)
+            out.extend((home, at) for at in _items(items) if at.IsPrimPath())
+        return out
+
+    def composed(self, layer, path, depth: int) -> int:
+        """:meth:`prims` at ``path``, plus what the arcs of its ancestors bring under it (a
+        reference to ``/B/C`` composes ``C`` from under every target of ``/B``'s arcs too)."""
+        key = ("*", layer.identifier, str(path))
+        if key in self.memo:
+            return self.memo[key]
+        if depth > MAX_DEPTH:
+            raise _error(self.p, f"prims and composition arcs nest more than {MAX_DEPTH} deep "
+                         f"(at {str(path)!r} of {layer.identifier!r})")
+        n = self.prims(layer, path, depth)
+        anc = path.GetParentPath()
+        while anc.IsPrimPath() and n <= MAX_PRIMS:
+            rel = path.MakeRelativePath(anc)
+            for lay in self.stack(layer, depth):
+                spec = lay.GetPrimAtPath(anc)
+                for target, at in (self.arcs(lay, spec) if spec is not None else []):
+                    n += self.composed(target, at.AppendPath(rel), depth + 1)
+            anc = anc.GetParentPath()
         self.memo[key] = n
         if n > MAX_PRIMS:
             raise _error(self.p, f"its composition arcs declare more than {MAX_PRIMS} prims (at "
