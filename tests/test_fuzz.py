@@ -225,3 +225,73 @@ def test_usd_files_the_fuzz_found(tmp_path):
         except Exception as err:  # noqa: BLE001 - the defect this test is about
             failed.append(f"{name} (was {then}): {type(err).__name__}: {err}")
     assert not failed, "\n".join(failed)
+
+
+def test_calibration_and_glb_files_the_fuzz_found(tmp_path):
+    """Two more findings, for the owners of those readers: a calibration whose meta.json holds
+    an integer past int64 (``take.fit_residual`` = 10**26) gave a TypeError from np.isfinite;
+    a GLB animation whose marker translation is 3.4e38 m loaded with an inf marker (x 100 to
+    cm, in float32)."""
+    import io
+    import json
+    import struct
+    import zipfile
+
+    import facemocap_jax as fm
+
+    failed = []
+    face = fm.datasets.synthetic_face(n_rings=16, n_segments=16)
+    st = fm.datasets.synthetic_take(n_frames=8, face=face, seed=1)
+    bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+    cal = fm.calibrate(st.take, bank, reference_frame=st.reference_frame, solver=fm.LSQ())
+    fm.save_calibration(cal, tmp_path / "cal.npz")
+    with zipfile.ZipFile(tmp_path / "cal.npz") as zf:
+        members = {n: zf.read(n) for n in zf.namelist()}
+    meta = json.loads(np.load(io.BytesIO(members["meta.json.npy"])).tobytes())
+    meta.setdefault("take", {})["fit_residual"] = 10**26
+    buf = io.BytesIO()
+    np.save(buf, np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    members["meta.json.npy"] = buf.getvalue()
+    with zipfile.ZipFile(tmp_path / "bigint.npz", "w") as zf:
+        for n, b in members.items():
+            zf.writestr(n, b)
+    try:
+        fm.load_calibration(tmp_path / "bigint.npz")
+    except ValueError as err:
+        if "bigint.npz" not in str(err):
+            failed.append(f"bigint.npz: {type(err).__name__} naming no file: {err}")
+    except Exception as err:  # noqa: BLE001 - the defect this test is about
+        failed.append(f"bigint.npz (was TypeError from np.isfinite): {type(err).__name__}: "
+                      f"{err}")
+
+    rng = np.random.default_rng(0)
+    nv = face.neutral.n_vertices
+    pos = np.asarray(st.take.positions)[:3, :4]
+    anim = fm.Animation(face.neutral.vertices, face.neutral.faces,
+                        (rng.normal(size=(2, nv, 3)) * 0.1).astype(np.float32),
+                        rng.uniform(size=(3, 2)).astype(np.float32), 30.0, markers=pos,
+                        marker_names=st.take.names[:4])
+    fm.save_animation(anim, tmp_path / "an.glb")
+    raw = bytearray((tmp_path / "an.glb").read_bytes())
+    jlen = struct.unpack_from("<I", raw, 12)[0]
+    doc = json.loads(raw[20:20 + jlen])
+    bin_at = 20 + jlen + 8
+    marker_nodes = {i for i, n in enumerate(doc["nodes"]) if n.get("name", "").startswith(
+        "marker:")}
+    ch = next(c for a in doc["animations"] for c in a["channels"]
+              if c["target"].get("node") in marker_nodes and c["target"]["path"] == "translation")
+    smp = next(a for a in doc["animations"] if ch in a["channels"])["samplers"][ch["sampler"]]
+    acc = doc["accessors"][smp["output"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    struct.pack_into("<f", raw, bin_at + view.get("byteOffset", 0) + acc.get("byteOffset", 0),
+                     3.4e38)
+    (tmp_path / "huge.glb").write_bytes(bytes(raw))
+    try:
+        got = fm.load_animation(tmp_path / "huge.glb")
+        if np.isinf(np.asarray(got.markers)).any():
+            failed.append("huge.glb: loaded with an inf marker (a marker translation of 3.4e38 m "
+                          "x 100 overflows float32)")
+    except ValueError as err:
+        if "huge.glb" not in str(err):
+            failed.append(f"huge.glb: {type(err).__name__} naming no file: {err}")
+    assert not failed, "\n".join(failed)
