@@ -151,8 +151,8 @@ def test_text_lines_matches_a_plain_split(tmp_path, monkeypatch):
             p.write_bytes(text.encode())
             lines = common.TextLines(p, ValueError, max_line=100)
             got = [(lines.line, s.rstrip("\n")) for s in lines]
-            want = [(i, s) for i, s in enumerate(text.lstrip("\ufeff").split("\n"), 1)
-                    if s.strip()]
+            want = [(i, s.lstrip(" \t\r\f\v")) for i, s in
+                    enumerate(text.lstrip("\ufeff").split("\n"), 1) if s.strip()]
             assert got == want, (text, got)
 
 

@@ -88,8 +88,9 @@ def read_text(p: Path, error) -> str:
 class TextLines:
     """The non-blank lines of a UTF-8 text file, read in pieces of bounded size.
 
-    Iterating yields each line that holds something other than whitespace, with its ``\n``
-    (what :func:`csv.reader` takes); :attr:`line` is the 1-based number of the last line
+    Iterating yields each line that holds something other than whitespace, from its first
+    character that is not (leading whitespace dropped) to its ``\n`` (what :func:`csv.reader`
+    takes); :attr:`line` is the 1-based number of the last line
     yielded. A UTF-8 BOM is dropped. Runs of blank lines are skipped without a Python step per
     line (a file of blank lines costs about what reading it costs); a line longer than
     ``max_line`` bytes is an ``error`` before it is held whole (memory stays within
@@ -102,7 +103,8 @@ class TextLines:
         self.line = 0
 
     def __iter__(self) -> Iterator[str]:
-        buf, base, lineno, eof, first = b"", 0, 0, False, True
+        buf, base, lineno, eof, first = bytearray(), 0, 0, False, True
+        seek = 0  # where to look on for the end of a partial line (bytes already searched)
         with open(self.p, "rb") as fh:
             while not eof:
                 piece = fh.read(_CHUNK)
@@ -111,33 +113,31 @@ class TextLines:
                 if first and (len(buf) >= 3 or eof):
                     first = False
                     if buf.startswith(b"\xef\xbb\xbf"):
-                        buf, base = buf[3:], 3
+                        del buf[:3]
+                        base = 3
                 pos = 0
                 while True:
                     m = _NONBLANK.search(buf, pos)
-                    if m is None:  # blank to the end: count the lines, keep the last partial one
-                        last = buf.rfind(b"\n", pos)
-                        if last >= 0:
-                            lineno += buf.count(b"\n", pos, last + 1)
-                            pos = last + 1
-                        break
-                    start = max(pos, buf.rfind(b"\n", pos, m.start()) + 1)
-                    lineno += buf.count(b"\n", pos, start)
-                    end = buf.find(b"\n", m.start())
-                    if end < 0 and not eof:
-                        pos = start  # a partial line: read on
-                        break
-                    stop = len(buf) - 1 if end < 0 else end  # the last line may have no end
-                    if stop + 1 - start > self.max_line:
-                        self._too_long(lineno + 1, base + start)
-                    self.line = lineno = lineno + 1
-                    if end < 0:
-                        yield _decode(buf[start:], self.p, self.error, base + start, lineno)
+                    if m is None:  # blank to the end: count its lines, drop it
+                        lineno += buf.count(b"\n", pos)
                         pos = len(buf)
                         break
-                    yield _decode(buf[start:end + 1], self.p, self.error, base + start, lineno)
-                    pos = end + 1
-                buf, base = buf[pos:], base + pos
+                    start = m.start()  # a line's leading whitespace is dropped
+                    lineno += buf.count(b"\n", pos, start)
+                    end = buf.find(b"\n", max(start, seek))
+                    if end < 0 and not eof:  # a partial line: read on, searched up to here
+                        pos, seek = start, len(buf) - start
+                        break
+                    seek = 0
+                    stop = len(buf) if end < 0 else end + 1  # the last line may have no end
+                    if stop - start > self.max_line:
+                        self._too_long(lineno + 1, base + start)
+                    self.line = lineno = lineno + 1
+                    yield _decode(bytes(buf[start:stop]), self.p, self.error, base + start,
+                                  lineno)
+                    pos = stop
+                del buf[:pos]
+                base += pos
                 if len(buf) > self.max_line:
                     self._too_long(lineno + 1, base)
 
