@@ -326,6 +326,10 @@ def test_osc_source_counts_what_is_not_a_frame():
         nan = src._parse(markers_message(4, np.full((2, 3), np.nan)), 0.0)[0]
         assert np.isnan(nan.markers).all()
         assert src._parse(b"\x00garbage", 0.0)[0].kind == "malformed"
+        # every datagram is counted once at least: a bundle python-osc reads as empty too
+        assert src._parse(b"#bundle\x00" + bytes(8), 0.0)[0].kind == "malformed"
+        assert src._parse(markers_message(3, np.arange(6.0)).replace(b",iffffff", b",ifffffs"),
+                          0.0)[0].kind == "short"  # a string tag: refused without python-osc
         assert src._parse(markers_message(3, np.arange(3.0)), 0.0)[0].kind == "short"
         from facemocap_jax.live.osc import curves_message
 

@@ -171,6 +171,8 @@ class OSCSource(Source):
             msgs = [m.message for m in OscPacket(data).messages]
         except Exception as err:  # python-osc raises ParseError and others on garbage
             return [Reject("malformed", str(err)[:80])]
+        if not msgs:  # a bundle of nothing (or of content python-osc skipped): count it
+            return [Reject("malformed", "an OSC bundle without messages")]
         out = []
         for m in msgs:
             if m.address != MARKERS_ADDRESS:
