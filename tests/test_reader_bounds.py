@@ -417,3 +417,18 @@ def test_usd_text_that_is_not_utf8_names_the_byte(tmp_path):
     p.write_bytes(b'#usda 1.0\ndef Mesh "M\xff"\n{\n}\n')
     with pytest.raises(fm.MeshFormatError, match=r"bytes.usda' byte 21: b'\\xff' is not UTF-8"):
         fm.load_usd(p)
+
+
+def test_load_mesh_gltf_buffer_uri_is_percent_decoded(tmp_path):
+    import json
+
+    doc, blob = _tri_doc()
+    (tmp_path / "my face.bin").write_bytes(blob)
+    doc["buffers"] = [{"byteLength": len(blob), "uri": "my%20face.bin"}]
+    (tmp_path / "m.gltf").write_text(json.dumps({"asset": {"version": "2.0"}, **doc}))
+    assert fm.load_mesh(tmp_path / "m.gltf").n_faces == 2
+    doc["buffers"] = [{"byteLength": len(blob), "uri": "..%2Fmy%20face.bin"}]
+    (tmp_path / "up.gltf").write_text(json.dumps({"asset": {"version": "2.0"}, **doc}))
+    with pytest.raises(fm.MeshFormatError, match=r"its buffer '..%2Fmy%20face.bin' is not a "
+                                                 r"file next to it"):
+        fm.load_mesh(tmp_path / "up.gltf")

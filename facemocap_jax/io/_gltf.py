@@ -43,6 +43,7 @@ import os
 import struct
 from functools import partial
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 import pygltflib
@@ -347,8 +348,9 @@ def _parse(path: Path, error) -> tuple[dict, bytes]:
         if uri.startswith("data:"):
             data = g.decode_data_uri(uri)
         else:
-            bin_path = path.parent / uri
-            if "/" in uri or "\\" in uri or not bin_path.is_file():
+            name = unquote(uri)  # a URI: "my%20face.bin" names "my face.bin"
+            bin_path = path.parent / name
+            if "/" in name or "\\" in name or not bin_path.is_file():
                 raise error(f"{str(path)!r}: its buffer {uri!r} is not a file next to it")
             data = _read_bin(path, bin_path, doc["buffers"][0], error)
     return doc, data
