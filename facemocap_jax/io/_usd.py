@@ -420,10 +420,31 @@ def _declared(p: Path, what: str, n: int, budget: int) -> None:
                      f"the {budget} bytes a stage of its size may (is the file right?)")
 
 
+def _numbers(p: Path, attr, value, width: int = 1, dtype=np.float64) -> np.ndarray:
+    """``value`` of ``attr`` as an (N, width) array (N for width 1), else an error naming the
+    attribute (an attribute of an unknown type holds an ``UnregisteredValue``; a scalar where
+    an array belongs)."""
+    if value is None:
+        return np.zeros((0, width) if width > 1 else 0, dtype)
+    try:
+        if isinstance(value, (bool, int, float, str)) or not hasattr(value, "__len__"):
+            raise TypeError
+        out = np.asarray(value, dtype)
+    except (TypeError, ValueError):
+        raise _error(p, f"{attr.GetPath()} holds {type(value).__name__} {str(value)[:80]!r} "
+                     f"where an array of numbers belongs (type {attr.GetTypeName()})") from None
+    if width > 1:
+        if out.size % width:
+            raise _error(p, f"{attr.GetPath()} holds {out.size} numbers, not a multiple of "
+                         f"{width}")
+        return out.reshape(-1, width)
+    return out.reshape(-1)
+
+
 def _faces(p: Path, mesh, time) -> np.ndarray:
     """Triangles of a UsdGeom.Mesh: polygons fan-triangulated, left-handed winding flipped."""
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], np.int64)
-    idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], np.int64)
+    counts, idx = (_numbers(p, a, a.Get(time), dtype=np.int64) for a in (
+        mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()))
     if counts.size == 0 or (counts < 3).any() or counts.sum() != idx.size:
         raise _error(p, f"mesh {mesh.GetPath()} has faceVertexCounts {counts[:8].tolist()}... "
                      f"(sum {int(counts.sum())}) and {idx.size} faceVertexIndices: need faces "
@@ -540,7 +561,10 @@ def _read_shapes(p: Path, prim, sq, v: int, UsdSkel, budget: int
     dropped = []
     for k in range(j):
         shape = query.GetBlendShape(k)
-        off = np.asarray(shape.GetOffsetsAttr().Get() or [], np.float64).reshape(-1, 3)
+        if not shape.GetPrim().IsValid():
+            raise _error(p, f"mesh {prim.GetPath()}: skel:blendShapeTargets[{k}] is not a prim "
+                         "of the stage")
+        off = _numbers(p, shape.GetOffsetsAttr(), shape.GetOffsetsAttr().Get(), 3)
         idx = np.asarray(indices[k], np.int64)
         if idx.size == 0:
             idx = np.arange(off.shape[0])
@@ -576,13 +600,29 @@ def _read_weights(p: Path, stage, sq, skel_query, j: int, Usd, budget: int):
 
 def _load_usd(p: Path, *, allow_external: bool = False) -> Animation:
     """The registry's reader (``.usd``, ``.usda``, ``.usdc``); see :func:`load_usd`. A Tf error
-    while the composed stage is read (a damaged crate's value) is a ``MeshFormatError``."""
+    while the composed stage is read (a damaged crate's value), or any other failure of a
+    value the checks did not foresee, is a ``MeshFormatError`` naming the file."""
     from pxr import Tf
 
     try:
         return _read_usd(p, allow_external)
+    except MeshFormatError:
+        raise
     except Tf.ErrorException as err:
         raise _error(p, f"not a readable USD file ({tf_message(err)})") from None
+    except (TypeError, ValueError, RuntimeError, IndexError, AttributeError,
+            OverflowError) as err:  # what the checks above did not foresee: still one line
+        raise _error(p, f"not a USD face this library can read ({type(err).__name__}: "
+                     f"{str(err)[:300]})") from None
+
+
+def _sample(p: Path, attr, time, v: int) -> np.ndarray:
+    """The (V, 3) points of ``attr`` at ``time``: as many as the rest points."""
+    x = _numbers(p, attr, attr.Get(time), 3)
+    if x.shape[0] != v:
+        raise _error(p, f"{attr.GetPath()} has {x.shape[0]} points at time {time.GetValue():g}, "
+                     f"the mesh {v}")
+    return x
 
 
 def _read_usd(p: Path, allow_external: bool) -> Animation:
@@ -595,9 +635,9 @@ def _read_usd(p: Path, allow_external: bool) -> Animation:
     if rest is None:
         samples = pts_attr.GetTimeSamples()
         rest = pts_attr.Get(samples[0]) if samples else None
-    if rest is None or len(rest) == 0:
+    neutral = _numbers(p, pts_attr, rest, 3)
+    if len(neutral) == 0:
         raise _error(p, f"mesh {prim.GetPath()} has no points")
-    neutral = np.asarray(rest, np.float64).reshape(-1, 3)
     v = neutral.shape[0]
     faces = _faces(p, mesh, Usd.TimeCode.Default())
     if faces.max() >= v:
@@ -615,15 +655,18 @@ def _read_usd(p: Path, allow_external: bool) -> Animation:
                                    3 * v if pts_attr.GetNumTimeSamples() else 0, budget)
         coeff = np.zeros((len(times), 0))
         if pts_attr.GetNumTimeSamples():
-            offsets = np.stack([np.asarray(pts_attr.Get(Usd.TimeCode(t)), np.float64)
-                                .reshape(v, 3) - neutral for t in times]) @ lin * scale
+            offsets = np.stack([_sample(p, pts_attr, Usd.TimeCode(t), v) - neutral
+                                for t in times]) @ lin * scale
     stored = prim.GetAttribute(_NAMES_ATTR).Get() if prim.HasAttribute(_NAMES_ATTR) else None
+    if isinstance(stored, str) or not hasattr(stored, "__len__"):  # not a string array
+        stored = None
     names = ([str(n) for n in stored] if stored is not None and len(stored) == len(tokens)
              and [usd_name(str(n)) for n in stored] == tokens else
              [_unsanitize(t) for t in tokens])
     valid = prim.GetAttribute(_VALID_ATTR).Get() if prim.HasAttribute(_VALID_ATTR) else None
-    valid = (np.asarray(valid, bool) if valid is not None and len(valid) == len(times)
-             else None)
+    valid = None if valid is None else _numbers(p, prim.GetAttribute(_VALID_ATTR), valid,
+                                                dtype=bool)
+    valid = valid if valid is not None and len(valid) == len(times) else None
     head = _read_head_rotation(prim, times, Usd, UsdGeom, Gf)
     dt = default_float()
     try:
