@@ -553,6 +553,15 @@ def read_gltf(path: Path, error) -> Animation:
                 arrays[pre] = arr
             markers, solved = arrays.get("marker"), arrays.get("solved")
         dt = np.float32
+        for what, arr in (("the neutral", neutral), ("the morph targets", basis),
+                          ("the weights", coeff), ("the marker tracks", markers),
+                          ("the solved-marker tracks", solved)):
+            with np.errstate(over="ignore", invalid="ignore"):
+                big = None if arr is None else np.isinf(np.asarray(arr).astype(dt))
+            if big is not None and big.any():
+                raise _Bad(f"{what} hold {int(big.sum())} values beyond the float32 range once "
+                           f"in {units if units in _TO_METRES else 'm'} (first: "
+                           f"{np.asarray(arr)[big].flat[0]:.6g})")
         return Animation(neutral.astype(dt), faces, basis.astype(dt), coeff.astype(dt), rate,
                          basis_names=names, valid=valid,
                          markers=None if markers is None else markers.astype(dt),
