@@ -6,14 +6,16 @@ Used by ``tests/test_fuzz.py``. Every seed is a small valid file written by the 
 crash, a hang or a memory bomb is seen as such and does not take the test run down.
 
 The worker protocol is one JSON object a line: the parent writes ``{"id", "reader", "path"}``,
-the worker answers ``{"id", "outcome", "type", "message", "seconds", "peak_mb"}`` where
+the worker answers ``{"id", "outcome", "type", "message", "seconds", "grew_mb", "peak_mb"}``
+(``grew_mb``: how far this file's read raised the resident size, the peak reset before it) where
 ``outcome`` is ``"loaded"``, ``"error"`` (a library error naming the file), or a failure:
 ``"foreign-error"`` (a ValueError of another module, e.g. ``UnicodeDecodeError``),
 ``"unnamed-error"`` (the message does not name the file), ``"exception"`` (any other type,
 ``MemoryError`` and ``RecursionError`` included) or ``"bad-result"`` (loaded, but with inf or
 NaN geometry, faces out of range, ...). The parent adds ``"hang"`` (no answer within the
-timeout: the worker is killed; its stack, dumped by ``faulthandler``, is in the report) and
-``"crash"`` (the worker died: a signal, an abort, the kernel's OOM killer).
+timeout: the worker is killed; its stack, dumped by ``faulthandler``, is in the report),
+``"crash"`` (the worker died: a signal, an abort, the kernel's OOM killer) and ``"memory"``
+(one small file raised the resident size by more than ``FACEMOCAP_FUZZ_GROWTH_MB``, 512 MB).
 """
 
 from __future__ import annotations
@@ -457,6 +459,8 @@ def _selftest(path: Path):
         os.abort()
     elif what == "memory":
         return bytearray(3 << 30)  # over the default 2 GB cap
+    elif what == "grow":  # under the cap, but more than the harness test's growth limit
+        return np.ones(1 << 24)[:3] * 0  # 128 MiB touched, then freed
     elif what == "keyerror":
         raise KeyError("x")
     elif what == "foreign":
@@ -468,6 +472,24 @@ def _selftest(path: Path):
     elif what == "named":
         raise ValueError(f"{str(path)!r} is bad")
     return np.zeros(3)
+
+
+def _status_kb(key: str) -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    return 0
+
+
+def _reset_peak() -> int:
+    """Reset the peak resident size (``VmHWM``, Linux >= 4.0) and return the current one (kB)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+    return _status_kb("VmRSS")
 
 
 def _worker() -> None:
@@ -495,6 +517,7 @@ def _worker() -> None:
         job = json.loads(line)
         path = Path(job["path"])
         faulthandler.dump_traceback_later(max(1.0, timeout - 2), exit=False)
+        rss0 = _reset_peak()
         t0 = time.perf_counter()
         res = {"id": job["id"], "type": None, "message": None}
         try:
@@ -520,6 +543,7 @@ def _worker() -> None:
                 f"{Path(f.filename).name}:{f.lineno}" for f in reversed(tb)))
         faulthandler.cancel_dump_traceback_later()
         res["seconds"] = time.perf_counter() - t0
+        res["grew_mb"] = max(0, _status_kb("VmHWM") - rss0) / 1024  # this file's peak
         res["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps(res), file=out, flush=True)
 
@@ -574,11 +598,16 @@ class _Lane:
 
 
 def run_cases(jobs: list[dict], workdir: Path, *, lanes: int = 2, timeout: float = 20.0,
-              startup: float = 120.0, preload: bool = True) -> tuple[list[dict], dict]:
+              startup: float = 120.0, preload: bool = True,
+              growth: float | None = None) -> tuple[list[dict], dict]:
     """Read every job (``{"id", "reader", "path", ...}``) in worker processes; return one
     result per job (the job's fields plus the worker's answer, or ``outcome`` "hang" /
-    "crash") and totals (``workers_started``, ``peak_mb``, ``slowest_s``). ``preload``: the
-    workers import facemocap_jax (and pxr) before they take a job."""
+    "crash") and totals (``workers_started``, ``peak_mb``, ``grew_mb``, ``slowest_s``).
+    ``preload``: the workers import facemocap_jax (and pxr) before they take a job. A file
+    whose reading raises the worker's resident size by more than ``growth`` MB (default
+    ``FACEMOCAP_FUZZ_GROWTH_MB``, 512) is a failure, ``"memory"``, whatever it gave."""
+    if growth is None:
+        growth = float(os.environ.get("FACEMOCAP_FUZZ_GROWTH_MB", "512"))
     env = dict(os.environ, JAX_PLATFORMS="cpu", FACEMOCAP_FUZZ_TIMEOUT=str(timeout),
                FACEMOCAP_FUZZ_PRELOAD="1" if preload else "0",
                PYTHONPATH=os.pathsep.join([str(ROOT)] + [
@@ -586,7 +615,8 @@ def run_cases(jobs: list[dict], workdir: Path, *, lanes: int = 2, timeout: float
     env.pop("XLA_FLAGS", None)
     todo = list(reversed(jobs))
     results: list[dict] = []
-    stats = {"workers_started": 0, "peak_mb": 0.0, "slowest_s": 0.0, "slowest": None}
+    stats = {"workers_started": 0, "peak_mb": 0.0, "grew_mb": 0.0, "slowest_s": 0.0,
+             "slowest": None}
     pool = [_Lane(workdir / f"worker{i}.log") for i in range(lanes)]
 
     def fresh(lane):
@@ -626,6 +656,12 @@ def run_cases(jobs: list[dict], workdir: Path, *, lanes: int = 2, timeout: float
                             lane.ready = True
                             continue
                         assert r["id"] == lane.job["id"], (r, lane.job)
+                        if r["grew_mb"] > growth:
+                            r = dict(r, outcome="memory", type=f"{r['grew_mb']:.0f} MB",
+                                     message=f"reading it raised the worker's resident size by "
+                                     f"{r['grew_mb']:.0f} MB (> {growth:g} MB); it gave "
+                                     f"{r['outcome']} {r['type']}: {r['message']}")
+                        stats["grew_mb"] = max(stats["grew_mb"], r["grew_mb"])
                         results.append(dict(lane.job, **r))
                         stats["peak_mb"] = max(stats["peak_mb"], r["peak_mb"])
                         if r["seconds"] > stats["slowest_s"]:

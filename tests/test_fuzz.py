@@ -3,16 +3,18 @@
 Seeds: small valid files written by the library (C3D, TRC, CSV and npz takes; OBJ, OFF, PLY,
 STL, GLB and glTF meshes; GLB, glTF, npz and CSV animations; a calibration; USD text, dense and
 crate; Live Link CSV). Mutants: ``FACEMOCAP_FUZZ_N`` (default 24) per seed from
-``numpy.random.default_rng(0)``: byte flips, insertions, deletions, truncations, chunk copies,
-integer and float fields set to extremes; for text, numbers replaced by ``1e300``, ``nan``,
+``numpy.random.default_rng(FACEMOCAP_FUZZ_SEED)`` (default 0; ``FACEMOCAP_FUZZ_ONLY``, a regex
+of seed labels, keeps some seeds only): byte flips, insertions, deletions, truncations, chunk
+copies, integer and float fields set to extremes; for text, numbers replaced by ``1e300``, ``nan``,
 ``-0``, huge integers or non-ASCII digits, lines repeated, deleted or swapped, invalid UTF-8;
 for JSON (glTF, GLB's JSON chunk, a calibration's ``meta.json``) nodes replaced, removed or
 repeated and nesting bombs; for npz, member headers (shapes, dtypes, order), data, members
 removed or repeated. Each mutant either loads (and the result is usable) or raises the
 library's ``ValueError`` naming the file; anything else (another exception type, a foreign
 ``ValueError`` such as ``UnicodeDecodeError``, a crash, a hang past ``FACEMOCAP_FUZZ_TIMEOUT``
-(20 s), a ``MemoryError`` under ``RLIMIT_DATA`` = ``FACEMOCAP_FUZZ_MEM_MB`` (2048 MB) fails the
-test, listing every failing mutant with its format, mutation and outcome, and the folder where
+(20 s), a ``MemoryError`` under ``RLIMIT_DATA`` = ``FACEMOCAP_FUZZ_MEM_MB`` (2048 MB), one
+file raising the worker's resident size by more than ``FACEMOCAP_FUZZ_GROWTH_MB`` (512 MB)) fails
+the test, listing every failing mutant with its format, mutation and outcome, and the folder where
 the mutants are kept, with the command that reads one again (``python tests/_fuzz.py --read
 READER PATH``, under the same memory cap, with the full traceback).
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -34,13 +37,16 @@ OK = {"loaded", "error"}
 def test_readers_survive_mutation_fuzz(tmp_path):
     n = int(os.environ.get("FACEMOCAP_FUZZ_N", "24"))
     timeout = float(os.environ.get("FACEMOCAP_FUZZ_TIMEOUT", "20"))
+    only = os.environ.get("FACEMOCAP_FUZZ_ONLY", "")  # a regex of seed labels, e.g. "USD"
     seeds_dir, cases_dir = tmp_path / "seeds", tmp_path / "cases"
     seeds_dir.mkdir()
     cases_dir.mkdir()
-    seeds = write_seeds(seeds_dir)
-    jobs = make_cases(seeds_dir, seeds, cases_dir, n, np.random.default_rng(0))
+    seeds = [s for s in write_seeds(seeds_dir) if re.search(only, s.label)]
+    assert len(seeds) >= (1 if only else 26)
+    rng = np.random.default_rng(int(os.environ.get("FACEMOCAP_FUZZ_SEED", "0")))
+    jobs = make_cases(seeds_dir, seeds, cases_dir, n, rng)
     results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=timeout)
-    assert len(results) == len(jobs) == n * len(seeds) and len(seeds) >= 22
+    assert len(results) == len(jobs) == n * len(seeds)
     bad = sorted((r for r in results if r["outcome"] not in OK), key=lambda r: r["id"])
     if bad:  # keep the failing mutants where they can be read again
         keep = Path(tempfile.mkdtemp(prefix="facemocap_fuzz_"))
@@ -82,10 +88,12 @@ def test_ply_element_counts_are_ascii_and_bounded(tmp_path):
 
 
 def test_fuzz_harness_sees_every_kind_of_failure(tmp_path):
-    """The harness itself: a hang, an abort, a memory bomb, another exception type, a foreign
-    or unnamed ValueError and an inf result are each reported as such (and the workers that
-    died are replaced); a named ValueError and a clean result pass."""
-    kinds = {"hang": "hang", "abort": "crash", "memory": "exception", "keyerror": "exception",
+    """The harness itself: a hang, an abort, a memory bomb (past the cap, or 128 MB for one
+    file against a 64 MB growth limit), another exception type, a foreign or unnamed
+    ValueError and an inf result are each reported as such (and the workers that died are
+    replaced); a named ValueError and a clean result pass."""
+    kinds = {"hang": "hang", "abort": "crash", "memory": "exception", "grow": "memory",
+             "keyerror": "exception",
              "foreign": "foreign-error", "unnamed": "unnamed-error", "inf": "bad-result",
              "named": "error", "fine": "loaded"}
     jobs = []
@@ -94,7 +102,7 @@ def test_fuzz_harness_sees_every_kind_of_failure(tmp_path):
         p.write_text(what)
         jobs.append({"id": i, "reader": "selftest", "path": str(p), "label": what,
                      "mutation": "-", "mutant": str(p)})
-    results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=3.0, preload=False)
+    results, stats = run_cases(jobs, tmp_path, lanes=2, timeout=3.0, preload=False, growth=64)
     got = {r["label"]: r["outcome"] for r in results}
     assert got == kinds
     by = {r["label"]: r for r in results}
