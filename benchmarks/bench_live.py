@@ -29,8 +29,9 @@ Rows (issue 19):
   how many were answered and the stop time.
 
 ``--quick`` (a smoke run): the synthetic bank, 200 push frames and 120 streamed frames at 120 Hz
-only (else 1,200 push frames and 10 s of stream at 60 and at 120 Hz); the abuse rows flood 20,000
-datagrams (else 300,000).
+only (else 1,200 push frames and 10 s of stream at 60 and at 120 Hz); of the abuse rows the flood
+(20,000 datagrams, else 300,000), slow DNS and idle viewers (a 1 s open timeout) only.
+``--abuse``: the abuse rows only.
 """
 
 from __future__ import annotations
@@ -411,7 +412,7 @@ def _rss_mb() -> float:
     return float("nan")
 
 
-def _idle_viewers_row(cal) -> dict:
+def _idle_viewers_row(cal, open_timeout: float | None = None) -> dict:
     """100 TCP connections that send nothing and 20 websocket handshakes that never read."""
     import threading
 
@@ -419,7 +420,8 @@ def _idle_viewers_row(cal) -> dict:
     from facemocap_jax.live._view import OPEN_TIMEOUT, ViewSink
 
     live = LiveSolver(cal, rate=60.0)
-    sink = ViewSink(live, "127.0.0.1", 0)
+    open_timeout = OPEN_TIMEOUT if open_timeout is None else open_timeout
+    sink = ViewSink(live, "127.0.0.1", 0, open_timeout=open_timeout)
     th0, rss0 = threading.active_count(), _rss_mb()
     codes = []
     pages = []
@@ -442,7 +444,7 @@ def _idle_viewers_row(cal) -> dict:
     for _ in range(1000):
         sink.send(msg_frame)
     send_ms = (time.perf_counter() - t0)  # 1000 sends: seconds = ms per send
-    time.sleep(OPEN_TIMEOUT + 1.0)
+    time.sleep(open_timeout + 1.0)
     closed = 0
     for s in idle:
         s.settimeout(0.01)
@@ -462,7 +464,7 @@ def _idle_viewers_row(cal) -> dict:
                note=f"handshakes: {codes.count(101)} accepted, {codes.count(503)} refused 503, "
                     f"{len(codes) - codes.count(101) - codes.count(503)} cut; +{th1 - th0} "
                     f"threads and +{rss1 - rss0:.0f} MB RSS with all open, +{th2 - th0} threads "
-                    f"after the {OPEN_TIMEOUT:g} s open timeout; {closed} of 100 idle "
+                    f"after the {open_timeout:g} s open timeout; {closed} of 100 idle "
                     f"connections closed by the server; send() {send_ms * 1e3:.1f} us a frame "
                     f"with 8 pages not reading; close {close_s:.2f} s",
                accepted=codes.count(101), refused=codes.count(503), idle_closed=closed)
@@ -495,6 +497,9 @@ def abuse_rows(cal, take, what, quick: bool) -> list[dict]:
         out.append(_answered_row(f"flood {sent} datagrams, {what}", lat, took, line,
                                  f"flood {sent / secs:,.0f} datagrams/s for {secs:.1f} s",
                                  flood_rate=sent / secs))
+        if quick:  # the smoke run: one session (each costs a startup)
+            out += [_slow_dns_row(cal, take), _idle_viewers_row(cal, open_timeout=1.0)]
+            return out
         # SIGINT in the middle of a flood
         sess = _Session(path, extra, env)
         done = threading.Event()
