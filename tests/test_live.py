@@ -524,6 +524,9 @@ def test_cli_bad_arguments_are_one_line_exit_2(cal_file, tmp_path):
     rc, err = run("--calibration", str(cal_file), "--source", "osc://127.0.0.1:0", "--send",
                   "livelink://127.0.0.1:9")  # the synthetic bank's names are not ARKit's
     assert rc == 2 and len(err) == 1 and "ARKit" in err[0], err
+    rc, err = run("--calibration", str(cal_file), "--source", "osc://127.0.0.1:0",
+                  "--max-latency", "0")
+    assert rc == 2 and len(err) == 1 and "--max-latency must be > 0 ms, got 0.0" in err[0], err
 
 
 @pytest.mark.real_data
@@ -860,6 +863,21 @@ def test_view_bounds_its_clients_and_closes_idle_ones(live_lsq):
         assert sink.clients == 7
     finally:
         stack.close()
+        sink.close()
+
+
+def test_view_bound_to_all_interfaces_accepts_ip_hosts_only(live_lsq):
+    """Bound to 0.0.0.0 the machine's own addresses are Hosts too: any IP literal with the port
+    (a rebound DNS name is still refused)."""
+    from facemocap_jax.live._view import ViewSink
+
+    sink = ViewSink(live_lsq, "0.0.0.0", 0)
+    try:
+        p = sink.port
+        assert sink._host_ok(f"10.1.2.3:{p}") and sink._host_ok(f"localhost:{p}")
+        assert not sink._host_ok(f"evil.example.com:{p}") and not sink._host_ok("10.1.2.3:1")
+        assert not sink._host_ok(None) and not sink._host_ok("10.1.2.3:x")
+    finally:
         sink.close()
 
 
