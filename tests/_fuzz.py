@@ -60,8 +60,9 @@ class Seed(NamedTuple):
 # seeds
 
 
-def write_seeds(d: Path) -> list[Seed]:
-    """Write the seed files into ``d`` with the library's own writers; return their specs."""
+def write_seeds(d: Path, *, calibration: bool = True) -> list[Seed]:
+    """Write the seed files into ``d`` with the library's own writers; return their specs
+    (``calibration=False``: all but the calibration, which takes a calibrate call)."""
     import trimesh
 
     import facemocap_jax as fm
@@ -85,9 +86,10 @@ def write_seeds(d: Path) -> list[Seed]:
     (d / "a.ply").write_bytes(trimesh.exchange.ply.export_ply(tm, encoding="ascii"))
     (d / "a.stl").write_text(trimesh.exchange.stl.export_stl_ascii(tm))
 
-    bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
-    cal = fm.calibrate(take, bank, reference_frame=st.reference_frame, solver=fm.LSQ())
-    fm.save_calibration(cal, d / "cal.npz")
+    if calibration:
+        bank = fm.databank_from_synthetic(face, feature_names=fm.mpeg4.DEFAULT_MARKERS)
+        cal = fm.calibrate(take, bank, reference_frame=st.reference_frame, solver=fm.LSQ())
+        fm.save_calibration(cal, d / "cal.npz")
     rng = np.random.default_rng(0)
     nv = mesh.n_vertices
     pos = np.asarray(small.positions)[:3, :4]
@@ -142,7 +144,8 @@ def write_seeds(d: Path) -> list[Seed]:
         Seed("Live Link CSV", "load_livelink", "ll.csv", "text", "ll.csv"),
         Seed("Live Link CSV (load_animation)", "load_animation", "ll.csv", "text", "ll.csv"),
     ]
-    return [s for s in seeds if has_usd or s.reader != "load_usd"]
+    return [s for s in seeds if (has_usd or s.reader != "load_usd")
+            and (calibration or s.reader != "load_calibration")]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -474,6 +477,17 @@ def _selftest(path: Path):
     return np.zeros(3)
 
 
+def _pxr_open(path: Path):
+    """USD's own parser on the file (no facemocap_jax code): what a file costs pxr itself."""
+    from pxr import Sdf
+
+    try:
+        Sdf.Layer.FindOrOpen(str(path))
+    except Exception as err:  # noqa: BLE001 - pxr's error, as the library's would be
+        raise ValueError(f"{str(path)!r}: {err}") from None
+    return np.zeros(3)
+
+
 def _status_kb(key: str) -> int:
     with open("/proc/self/status") as fh:
         for line in fh:
@@ -501,7 +515,7 @@ def _worker() -> None:
     resource.setrlimit(resource.RLIMIT_DATA, (mem, mem))
     faulthandler.enable()
     timeout = float(os.environ.get("FACEMOCAP_FUZZ_TIMEOUT", "20"))
-    readers = {"selftest": _selftest}
+    readers = {"selftest": _selftest, "pxr_open": _pxr_open}
     warnings.simplefilter("ignore")
     if os.environ.get("FACEMOCAP_FUZZ_PRELOAD") == "1":  # before "ready": not in a mutant's time
         import facemocap_jax as fm

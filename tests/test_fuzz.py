@@ -303,3 +303,26 @@ def test_calibration_and_glb_files_the_fuzz_found(tmp_path):
         if "huge.glb" not in str(err):
             failed.append(f"huge.glb: {type(err).__name__} naming no file: {err}")
     assert not failed, "\n".join(failed)
+
+
+def test_usd_crate_memory_bomb_the_fuzz_found(tmp_path):
+    """Found by the fuzz (``FACEMOCAP_FUZZ_ONLY=usdc FACEMOCAP_FUZZ_SEED=1 FACEMOCAP_FUZZ_N=36``):
+    the fuzz's crate seed with 30 bytes deleted at 923 (2,694 bytes) makes USD's crate reader
+    allocate about 1.1 GB before it reports a read out of bounds; load_usd must refuse it
+    within the fuzz's growth limit. The first read (pxr alone) checks that the file is still
+    such a bomb for pxr (if save_usd's crate layout changes, find a new one with the fuzz)."""
+    import pytest
+
+    pytest.importorskip("pxr")
+    seeds = tmp_path / "seeds"
+    seeds.mkdir()
+    write_seeds(seeds, calibration=False)
+    src = (seeds / "an.usdc").read_bytes()
+    (tmp_path / "bomb.usdc").write_bytes(src[:923] + src[953:])
+    jobs = [{"id": i, "reader": r, "path": str(tmp_path / "bomb.usdc"), "label": r,
+             "mutation": "30 bytes deleted at 923", "mutant": str(tmp_path / "bomb.usdc")}
+            for i, r in enumerate(("pxr_open", "load_usd"))]
+    results, _ = run_cases(jobs, tmp_path, lanes=1)
+    by = {r["label"]: r for r in results}
+    assert by["pxr_open"]["outcome"] == "memory", by["pxr_open"]  # still a bomb for pxr
+    assert by["load_usd"]["outcome"] in OK, (by["load_usd"]["outcome"], by["load_usd"]["message"])
