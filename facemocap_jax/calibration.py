@@ -462,6 +462,12 @@ def _refine(steps) -> str | None:
 
 
 def _number(v) -> float | None:
-    """A positive finite float of the file's meta, else None."""
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and \
-        np.isfinite(v) and v > 0 else None
+    """A positive finite float of the file's meta, else None (an integer past float's range
+    too: json reads any number of digits)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if np.isfinite(f) and f > 0 else None
