@@ -115,7 +115,8 @@ def test_push_equals_reconstruct(which, synth, cal_hybrid, cal_lsq, live_hybrid,
                                np.asarray(anim.head_rotation), atol=1e-5)
     np.testing.assert_allclose([f.fitness for f in out], np.asarray(anim.fitness), atol=1e-5)
     curves = arkit.to_arkit(anim, mapping=SYNTH_MAP).values
-    np.testing.assert_allclose(np.stack([f.curves for f in out]), curves, atol=1e-5)
+    # the curves are a linear map of the coefficients: the coefficients' float32 tolerance
+    np.testing.assert_allclose(np.stack([f.curves for f in out]), curves, atol=2e-5)
     assert curves[:, arkit.NAMES.index("jawOpen")].max() > 0.1  # the curves move
     if which == "hybrid":
         assert cal.state.mix < 1 and len(out[0].corrective) > 6  # the field layer is there
