@@ -153,8 +153,8 @@ def write_seeds(d: Path, *, calibration: bool = True) -> list[Seed]:
 
 _INTS = (0, -1, 1, 2**15 - 1, 2**16 - 1, 2**31 - 1, 2**32 - 1, -2**31, 2**63 - 1)
 _PACK = ("<h", "<H", "<i", "<I", "<q", ">h", ">H", ">i", ">I", "<f", "<d", ">f")
-_FLOATS = (0.0, -0.0, 1e38, -1e38, float("inf"), float("-inf"), float("nan"), 1e-45)
-_NUMBER_TEXT = ("1e300", "-1e300", "1e39", "nan", "NaN", "inf", "-inf", "-0", "0", "-1",
+_FLOATS = (0.0, -0.0, 1e38, -1e38, 3.4e38, float("inf"), float("-inf"), float("nan"), 1e-45)
+_NUMBER_TEXT = ("1e300", "-1e300", "1e39", "3.4e38", "nan", "NaN", "inf", "-inf", "-0", "0", "-1",
                 "2147483647", "4294967295", "-2147483649", "99999999999999999999999999",
                 "1e-320", "0x10", "1_000", "\u0663", "\uff11\uff12", "\U0001d7d1", "", "1e",
                 "--1", "1.5.5", "9" * 400)
@@ -262,7 +262,8 @@ def _text(b: bytes, rng) -> tuple[bytes, str]:
 
 
 def _json_value(rng):
-    vals = [None, True, -1, 0, 2**31 - 1, 2**32 - 1, 2**63, 10**30, 1e300, -1e300, float("nan"),
+    vals = [None, True, -1, 0, 2**31 - 1, 2**32 - 1, 2**63, 10**30, 10**400, 1e300, -1e300,
+            3.4e38, float("nan"),
             "", "x", "../../../etc/passwd", "data:application/octet-stream;base64,AAAA", [],
             {}, [0] * 5, {"a": 1}]
     return vals[int(rng.integers(len(vals)))]
