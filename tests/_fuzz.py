@@ -473,6 +473,9 @@ def _selftest(path: Path):
         raise ValueError("a message without the file's name")
     elif what == "inf":
         return np.array([np.inf])
+    elif what == "prints":  # on stdout, at the C level too: the answers must not be garbled
+        print("noise")
+        os.write(1, b"{not json}\n")
     elif what == "named":
         raise ValueError(f"{str(path)!r} is bad")
     return np.zeros(3)
@@ -526,7 +529,9 @@ def _worker() -> None:
             from pxr import Usd  # noqa: F401
         except ImportError:
             pass
-    out = sys.stdout
+    # the answers go to a copy of stdout; what a reader prints (Python or C) goes to stderr
+    out = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
     print(json.dumps({"ready": True}), file=out, flush=True)
     for line in sys.stdin:
         job = json.loads(line)

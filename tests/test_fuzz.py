@@ -95,7 +95,7 @@ def test_fuzz_harness_sees_every_kind_of_failure(tmp_path):
     kinds = {"hang": "hang", "abort": "crash", "memory": "exception", "grow": "memory",
              "keyerror": "exception",
              "foreign": "foreign-error", "unnamed": "unnamed-error", "inf": "bad-result",
-             "named": "error", "fine": "loaded"}
+             "named": "error", "fine": "loaded", "prints": "loaded"}
     jobs = []
     for i, what in enumerate(kinds):
         p = tmp_path / f"case{i}.txt"
