@@ -493,10 +493,14 @@ def _pxr_open(path: Path):
 
 
 def _status_kb(key: str) -> int:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith(key + ":"):
-                return int(line.split()[1])
+    """A ``/proc/self/status`` size in kB (0 where there is no /proc: no growth check)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
     return 0
 
 
