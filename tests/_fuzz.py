@@ -514,13 +514,23 @@ def _reset_peak() -> int:
     return _status_kb("VmRSS")
 
 
+def _cap_memory() -> None:
+    """``RLIMIT_DATA`` = ``FACEMOCAP_FUZZ_MEM_MB`` (2048; never above the hard limit)."""
+    import resource
+
+    mem = int(os.environ.get("FACEMOCAP_FUZZ_MEM_MB", "2048")) << 20
+    hard = resource.getrlimit(resource.RLIMIT_DATA)[1]
+    if hard != resource.RLIM_INFINITY:
+        mem = min(mem, hard)
+    resource.setrlimit(resource.RLIMIT_DATA, (mem, hard))
+
+
 def _worker() -> None:
     import faulthandler
     import resource
     import warnings
 
-    mem = int(os.environ.get("FACEMOCAP_FUZZ_MEM_MB", "2048")) << 20
-    resource.setrlimit(resource.RLIMIT_DATA, (mem, mem))
+    _cap_memory()
     faulthandler.enable()
     timeout = float(os.environ.get("FACEMOCAP_FUZZ_TIMEOUT", "20"))
     readers = {"selftest": _selftest, "pxr_open": _pxr_open}
@@ -736,10 +746,7 @@ def make_cases(seed_dir: Path, seeds: list[Seed], case_dir: Path, n: int, rng) -
 def _read_once(reader: str, path: str) -> None:
     """``python tests/_fuzz.py --read READER PATH``: read one mutant as a worker does (same
     memory cap; no timeout) and show the full traceback."""
-    import resource
-
-    mem = int(os.environ.get("FACEMOCAP_FUZZ_MEM_MB", "2048")) << 20
-    resource.setrlimit(resource.RLIMIT_DATA, (mem, mem))
+    _cap_memory()
     import facemocap_jax as fm
 
     obj = getattr(fm, reader)(path)
