@@ -10,6 +10,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import assert_close
 
 import facemocap_jax as fm
 from facemocap_jax import arkit
@@ -52,8 +53,9 @@ def test_livelink_backward_jump_is_not_read_as_midnight(tmp_path):
     wrap = _livelink(tmp_path, _row("23:59:59:56.000"), _row("23:59:59:58.000"),
                      _row("00:00:00:00.000"), _row("00:00:00:02.000"))
     c = fm.load_livelink(wrap)
-    np.testing.assert_allclose(np.diff(fm.io._livelink.timecode_seconds(c.timecodes)),
-                               [1 / 30] * 3)
+    # differences of seconds near 86,400: float64 keeps ~1e-11 of them
+    assert_close(np.diff(fm.io._livelink.timecode_seconds(c.timecodes)), np.full(3, 1 / 30),
+                 rtol=1e-9)
     assert c.rate == 30.0
     # and a jump back of a few hours in the day is an error too
     with pytest.raises(ValueError, match="goes back 7200 s"):
@@ -373,7 +375,7 @@ def test_usd_assets_outside_the_folder_are_refused(tmp_path, arc):
     with pytest.raises(fm.MeshFormatError, match="outside the file's folder"):
         fm.load_animation(p)
     anim = fm.load_usd(p, allow_external=True)
-    np.testing.assert_allclose(np.asarray(anim.neutral), np.asarray(_small_anim().neutral))
+    assert_close(np.asarray(anim.neutral), np.asarray(_small_anim().neutral))
     # the same file in a folder below is fine
     (tmp_path / "shot" / "assets").mkdir()
     fm.save_usd(_small_anim(), tmp_path / "shot" / "assets" / "face.usda")

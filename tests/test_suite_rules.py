@@ -54,7 +54,7 @@ def test_assert_close_tolerance_follows_the_dtype():
     next_up = np.nextafter(one, np.float32(2.0))  # one rounding apart: 1.19e-7
     assert_close(np.array([next_up]), np.array([one]))
     with pytest.raises(AssertionError):
-        np.testing.assert_allclose(np.array([next_up]), np.array([one]))
+        np.testing.assert_allclose(np.array([next_up]), np.array([one]), rtol=1e-7)  # numpy's
     with pytest.raises(AssertionError):  # float32's 2e-6 is not a licence for 1e-5
         assert_close(np.array([1.00001], np.float32), np.array([1.0], np.float32))
     # float64 keeps a tight tolerance: 1e-9 apart is a difference
@@ -62,3 +62,48 @@ def test_assert_close_tolerance_follows_the_dtype():
         assert_close(np.array([1.0 + 1e-9]), np.array([1.0]))
     assert_close(np.array([1.0 + 1e-14]), np.array([1.0]))
     assert RTOL[np.dtype(np.float32)] > np.finfo(np.float32).eps
+
+
+def _is_slow(decorators) -> bool:
+    for d in decorators:
+        txt = ast.unparse(d)
+        if txt in ("pytest.mark.slow", "mark.slow") or txt.startswith("pytest.mark.slow("):
+            return True
+    return False
+
+
+def _quick_tests(source: str) -> list[str]:
+    """The test functions of a file that ``-m "not slow"`` keeps (a module-level
+    ``pytestmark`` holding ``pytest.mark.slow`` keeps none)."""
+    tree = ast.parse(source)
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "pytestmark"
+                                                for t in node.targets):
+            marks = node.value.elts if isinstance(node.value, ast.List | ast.Tuple) \
+                else [node.value]
+            if _is_slow(marks):
+                return []
+    out = []
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) \
+                and node.name.startswith("test_") and not _is_slow(node.decorator_list):
+            out.append(node.name)
+        elif isinstance(node, ast.ClassDef) and node.name.startswith("Test") \
+                and not _is_slow(node.decorator_list):
+            out += [f"{node.name}.{f.name}" for f in node.body
+                    if isinstance(f, ast.FunctionDef) and f.name.startswith("test_")
+                    and not _is_slow(f.decorator_list)]
+    return out
+
+
+def test_the_quick_subset_keeps_a_test_of_every_file():
+    """``pytest -m "not slow"`` (the README's quick subset, under 2 minutes) runs at least one
+    test of every test file, so every stage module is exercised by it."""
+    files = sorted(TESTS.glob("test_*.py"))
+    assert len(files) > 30
+    empty = [p.name for p in files if not _quick_tests(p.read_text(encoding="utf-8"))]
+    assert not empty, f"test files with no test outside -m slow: {empty}"
+    assert _quick_tests("import pytest\n@pytest.mark.slow\ndef test_a(): pass\n"
+                        "def test_b(): pass\n") == ["test_b"]
+    assert _quick_tests("import pytest\npytestmark = [pytest.mark.slow]\n"
+                        "def test_b(): pass\n") == []
