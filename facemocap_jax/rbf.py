@@ -166,10 +166,11 @@ def _system(source, smoothing, epsilon, kernel):
 
 
 #: A system is singular when ``cond * eps(dtype)`` exceeds this: its weights would not be
-#: resolved to 1 % (float32: a condition number above ~8.4e4; float64: above ~4.5e13). Real
+#: resolved to 10 % (float32: a condition number above ~8.4e5; float64: above ~4.5e14). Real
 #: marker sets on a face measure 6e2-1.1e3 (the three AnimFace takes, 41 markers, every 50th
-#: frame); two of 16 landmarks 1e-3 of their extent apart, 1e6.
-COND_LIMIT = 1e-2
+#: frame), the own-databank notebook's scan landmarks (two 0.55 % of their extent apart)
+#: 1.1e5; two of 16 landmarks 1e-3 of their extent apart, 1e6; 1e-7 apart, ~1e15.
+COND_LIMIT = 1e-1
 
 
 def _probe(n: int, dt):
