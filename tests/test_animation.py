@@ -102,6 +102,7 @@ def test_animation_checks_its_arguments():
 # the reconstruction in linear form
 
 
+@pytest.mark.slow
 def test_performer_from_cloned_basis_equals_cloning_dense_frames(rec, bank):
     r, _ = rec
     dense = r.frames
@@ -143,6 +144,7 @@ def test_report_measures_the_solve(rec):
     assert rep["versions"]["jax"] == jax.__version__
 
 
+@pytest.mark.slow
 def test_report_names_invalid_frames(bank):
     st_ = datasets.synthetic_take(n_frames=60, seed=5, weights="convex")
     pos = np.asarray(st_.take.positions).copy()
@@ -299,6 +301,7 @@ print("PROBE" + json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_blender_imports_shape_keys_and_frame_range(tmp_path, rec):
     need_tool("blender")
     r, _ = rec
@@ -322,6 +325,7 @@ def test_blender_imports_shape_keys_and_frame_range(tmp_path, rec):
 # long takes and the command line
 
 
+@pytest.mark.slow
 def test_100k_frame_take_to_glb_in_bounded_memory(tmp_path):
     """Reconstruct a 100,000-frame take to GLB in a fresh process; peak RSS under 2 GB."""
     script = textwrap.dedent(f"""
@@ -352,6 +356,7 @@ def test_100k_frame_take_to_glb_in_bounded_memory(tmp_path):
     assert back.n_frames == 100_000
 
 
+@pytest.mark.slow
 def test_cli_batch_skips_a_corrupt_take(tmp_path, capsys):
     from facemocap_jax.cli import main
 

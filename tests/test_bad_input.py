@@ -54,6 +54,7 @@ def test_apply_loop_operator_rejects_a_non_operator(sphere):
     _raises(lambda: fm.apply_loop_operator(None, sphere.vertices), r"op must be a LoopOperator")
 
 
+@pytest.mark.slow
 def test_loop_subdivide_under_jit_says_to_build_the_operator_outside(sphere):
     _raises(lambda: jax.jit(fm.loop_subdivide)(sphere), r"mesh\.faces must be concrete")
     # the documented jittable path works
@@ -98,6 +99,7 @@ def test_axis_strings_name_the_argument(sphere):
             r"axis_direction must be")
 
 
+@pytest.mark.slow
 def test_index_building_under_jit_is_a_clear_error(sphere):
     pts = np.full((3, 3), 0.3, np.float32)
     _raises(lambda: jax.jit(fm.cylindrical_index)(sphere), r"scan must be concrete")
@@ -168,6 +170,7 @@ def test_save_obj_sequence_argument_types(tmp_path, sphere):
 # retarget
 
 
+@pytest.mark.slow
 def test_apply_clone_zero_frames(faces_pair):
     f0, f1 = faces_pair
     cmap = fm.clone_map(f0.neutral, f1.neutral, warn=False)
@@ -222,6 +225,7 @@ def test_synthetic_take_key_and_seed(kw, match):
     _raises(lambda: fm.datasets.synthetic_take(n_frames=3, **kw), match)
 
 
+@pytest.mark.slow
 def test_synthetic_take_keys_agree():
     a = fm.datasets.synthetic_take(n_frames=3, key=jax.random.key(0)).take.positions
     b = fm.datasets.synthetic_take(n_frames=3, key=jax.random.PRNGKey(0)).take.positions
@@ -288,6 +292,7 @@ def test_calibrate_arguments(take, bank, kw, match):
 # read-only inputs are accepted and never modified
 
 
+@pytest.mark.slow
 def test_read_only_inputs_are_not_modified(sphere, faces_pair):
     rng = np.random.default_rng(0)
     src = rng.normal(size=(8, 3)).astype(np.float32)
@@ -319,6 +324,7 @@ def test_numeric_strings_are_not_numbers():
         fm.MarkerTake(positions=np.zeros((2, 1, 3)), names=["a"], rate="60")
 
 
+@pytest.mark.slow
 def test_blend_rejects_nan_weights_and_promotes_dtypes():
     bank = fm.databank_from_synthetic(fm.datasets.synthetic_face(n_rings=16, n_segments=16),
                                       feature_names=fm.mpeg4.DEFAULT_MARKERS)
@@ -383,6 +389,7 @@ def test_zero_area_performer_and_scan_are_refused(faces_pair, bank, take):
     fm.cylindrical_index(fm.Mesh(flat_z, f1.neutral.faces))
 
 
+@pytest.mark.slow
 def test_rbf_and_subdivision_refuse_inf_and_name_overflow(sphere):
     rng = np.random.default_rng(1)
     src = rng.normal(size=(12, 3)).astype(np.float32)

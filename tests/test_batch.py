@@ -47,6 +47,7 @@ def cluster():
         yield c
 
 
+@pytest.mark.slow
 def test_reconstruct_many_matches_serial_and_reports_the_bad_take(cluster, takes, bank,
                                                                   tmp_path):
     from distributed import Client
@@ -71,6 +72,7 @@ def test_reconstruct_many_matches_serial_and_reports_the_bad_take(cluster, takes
                                                    rel=1e-4)
 
 
+@pytest.mark.slow
 def test_cli_scheduler_address_and_no_output(cluster, takes, bank, tmp_path, capsys):
     rc = main(["reconstruct", *map(str, takes), "--databank", "synthetic", "-o", str(tmp_path),
                "--format", "glb", "--solver", "lsq", "--reference", "0",
@@ -140,6 +142,7 @@ def test_reconstruct_many_checks_arguments_first(takes, bank, tmp_path):
         fm.reconstruct_many(same, bank, out=tmp_path, **OPTIONS)
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_reconstruct_many_writes_live_link_csv(cluster, data_dir, tmp_path, capsys):
     """fmt="livelink" (and the CLI's --format livelink --scheduler): the workers write the

@@ -63,6 +63,7 @@ def _kernel(offset, scale, x, y):
     return {"a": x * scale + y.sum(-1, keepdims=True), "i": i}
 
 
+@pytest.mark.slow
 @settings(max_examples=15)
 @given(n=st.integers(1, 700), chunk=st.sampled_from([16, 64, 256]), fixed=st.booleans())
 def test_map_frames_equals_one_call(n, chunk, fixed):
@@ -81,6 +82,7 @@ def test_map_frames_equals_one_call(n, chunk, fixed):
 # padding and chunking never change a result
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [37, 1000, 4096, 4500, 9000])
 def test_normalize_padded_and_chunked_equal_whole(short, n):
     take = tiled(short, n)
@@ -101,6 +103,7 @@ def test_normalize_padded_and_chunked_equal_whole(short, n):
     np.testing.assert_array_equal(out.valid, ok)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [300, 5000])
 def test_lsq_padded_and_chunked_equal_whole(bank, n):
     t = targets_for(bank, n, seed=n)
@@ -117,6 +120,7 @@ def test_lsq_padded_and_chunked_equal_whole(bank, n):
                 np.testing.assert_array_equal(got.status[a:b], part.status)
 
 
+@pytest.mark.slow
 def test_ga_identical_bit_for_bit_across_chunks(bank):
     n = 2100  # three GA chunks (1024 frames), the last one padded
     t = targets_for(bank, n, seed=3)
@@ -145,6 +149,7 @@ def test_reconstruct_ga_bit_for_bit_on_prefixes(bank, short):
     np.testing.assert_array_equal(np.asarray(whole.fitness)[:700], np.asarray(part.fitness))
 
 
+@pytest.mark.slow
 def test_apply_clone_and_blend_chunked_equal(bank, face):
     rng = np.random.default_rng(4)
     w = rng.dirichlet(np.ones(bank.n_examples), size=600).astype(np.float32)
@@ -216,6 +221,7 @@ def test_reconstruct_progress_bar(bank, short, capsys):
 # devices
 
 
+@pytest.mark.slow
 def test_devices_argument_checks(bank, short):
     take = short.frames(0, 50)
     with pytest.raises(ValueError, match="devices must be between 1 and"):

@@ -12,9 +12,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_quick_benchmark_prints_one_table_and_writes_json(tmp_path):
     out = tmp_path / "quick.json"
     env = dict(os.environ)
@@ -47,3 +50,20 @@ def test_quick_benchmark_prints_one_table_and_writes_json(tmp_path):
             assert isinstance(r["met"], bool), r
     mem = [r for r in doc["rows"] if r["stage"].startswith("memory")]
     assert all(r["peak_rss_mb"] > 0 for r in mem)
+
+
+def test_a_results_file_renders_as_markdown():
+    """``python -m benchmarks --markdown FILE`` (docs/scaling.md's tables): every row of a
+    stored results file becomes one table row, with its stage, case and met/missed."""
+    results = sorted((REPO / "benchmarks" / "results").glob("*-2c-*.json"))
+    assert results, "no stored benchmark results"
+    rows = json.loads(results[-1].read_text())["rows"]
+    res = subprocess.run([sys.executable, "-m", "benchmarks", "--markdown", str(results[-1])],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    body = [line for line in res.stdout.splitlines() if line.startswith("| ")][1:]
+    assert len(body) == len(rows)
+    for line, row in zip(body, rows):
+        assert line.startswith(f"| {row['stage']} | {row['case']} |")
+        if row.get("met") is not None:
+            assert ("**missed**" in line) != bool(row["met"])

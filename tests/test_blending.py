@@ -104,6 +104,7 @@ def test_databank_validation():
         fm.Databank(n, e, db.faces, np.array([3, 3]), ("a", "b"), db.example_names)
 
 
+@pytest.mark.slow
 def test_blend_formula_and_features(dtype):
     db = make_bank(dtype=dtype)
     rng = np.random.default_rng(1)
@@ -130,6 +131,7 @@ def test_blend_formula_and_features(dtype):
 
 
 # shapes are fixed (K=8, M=12, T=5) so that hypothesis varies values, not compilations
+@pytest.mark.slow
 @given(seed=st.integers(0, 10_000), noise=st.floats(0.0, 0.3), spread=st.floats(0.0, 1.0))
 @settings(max_examples=15)
 def test_lsq_box_matches_scipy_bvls(seed, noise, spread, x64):
@@ -151,6 +153,7 @@ def test_lsq_box_matches_scipy_bvls(seed, noise, spread, x64):
         assert np.all(np.asarray(res.weights[i]) >= 0) and np.all(np.asarray(res.weights[i]) <= 1)
 
 
+@pytest.mark.slow
 @given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 2.0))
 @settings(max_examples=15)
 def test_lsq_nonneg_matches_scipy_nnls(seed, scale, x64):
@@ -166,6 +169,7 @@ def test_lsq_nonneg_matches_scipy_nnls(seed, scale, x64):
         np.testing.assert_allclose(res.weights[i], x, atol=1e-6)
 
 
+@pytest.mark.slow
 @given(seed=st.integers(0, 10_000), noise=st.floats(0.0, 0.5))
 @settings(max_examples=12)
 def test_lsq_convex_matches_slsqp(seed, noise, x64):
@@ -192,6 +196,7 @@ def test_lsq_convex_matches_slsqp(seed, noise, x64):
         np.testing.assert_allclose(w[i], x, atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("constraint", ["box", "convex"])
 def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
     """Screened path (ADMM guess + one exact solve + KKT check) and the exact active-set
@@ -227,6 +232,7 @@ def test_lsq_screening_and_compacted_fallback_agree(constraint, x64):
             np.testing.assert_allclose(screened.weights[i], ref.x, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shared", [True, False])
 def test_free_solve_matches_numpy_on_the_free_block(shared, x64):
     """_qp.free_solve (free variables compacted to the front, chunks of frames padded, loops
@@ -256,6 +262,7 @@ def test_free_solve_matches_numpy_on_the_free_block(shared, x64):
     assert np.all(got[0] == 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("masked", [False, True])
 def test_lsq_rank_deficient_real_bank_matches_scipy(data_dir, masked):
     """The paper25 ICT bank is rank-deficient (a zero neutral column and 4 near-null directions
@@ -295,6 +302,7 @@ def test_lsq_rank_deficient_real_bank_matches_scipy(data_dir, masked):
         assert worst <= 3e-3, (constraint, worst)
 
 
+@pytest.mark.slow
 def test_lsq_affine_matches_kkt(x64):
     db = make_bank(3, k=K, m=M, dtype=np.float64)
     a, n0 = feature_matrix(db)
@@ -309,6 +317,7 @@ def test_lsq_affine_matches_kkt(x64):
         np.testing.assert_allclose(res.weights[i], sol[:k], atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("constraint", ["none", "convex", "box", "nonneg"])
 def test_lsq_recovers_in_span_weights(constraint, dtype):
     db = make_bank(5, k=K, m=M, dtype=dtype, scale=1.0)
@@ -324,6 +333,7 @@ def test_lsq_recovers_in_span_weights(constraint, dtype):
     assert float(jnp.max(res.fitness)) < tol(dtype, 1e-4, 1e-10)
 
 
+@pytest.mark.slow
 def test_lsq_ill_conditioned_float32_objective():
     """float32 on a badly conditioned bank: weights may differ, the objective stays optimal."""
     rng = np.random.default_rng(7)
@@ -340,6 +350,7 @@ def test_lsq_ill_conditioned_float32_objective():
         assert rms_fit(db, res.weights[i], d[i] + n0) <= f_ref * (1 + 1e-3) + 1e-5
 
 
+@pytest.mark.slow
 def test_lsq_smoothness_matches_dense_reference(x64):
     db = make_bank(8, k=6, m=8, dtype=np.float64)
     a, n0 = feature_matrix(db)
@@ -365,6 +376,7 @@ def test_lsq_smoothness_matches_dense_reference(x64):
         fm.lsq_blend(db, (d + n0)[0].reshape(-1, 3), constraint="none", temporal_smoothness=1.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("constraint", ["box", "convex"])
 def test_lsq_smoothness_constrained_matches_slsqp(constraint, x64):
     db = make_bank(30, k=5, m=6, dtype=np.float64)
@@ -455,6 +467,7 @@ def test_nan_markers_are_left_out():
     assert np.all(np.isfinite(np.asarray(ga.weights)))
 
 
+@pytest.mark.slow
 def test_too_few_markers_flagged():
     db = make_bank(14, k=K, m=M)
     t = np.array(fm.blend_features(db, np.full((T, K), 1 / K, np.float32)))
@@ -534,6 +547,7 @@ def test_ga_vs_lsq_factor():
     assert r_strong < 1.1
 
 
+@pytest.mark.slow
 def test_ga_reproduces_an_example_and_keys():
     db = make_bank(19, k=K, m=M)
     t = db.examples[5][db.feature_idx]
@@ -573,6 +587,7 @@ def test_ga_vmap_equals_loop_and_jit():
         np.testing.assert_allclose(jitted.fitness, full.fitness, rtol=1e-2, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_ga_box_mutation_and_seeds():
     db = make_bank(23, k=K, m=M)
     rng = np.random.default_rng(24)
@@ -590,6 +605,7 @@ def test_ga_box_mutation_and_seeds():
     assert np.all(np.asarray(s.fitness) <= np.asarray(lsq.fitness) * (1 + 1e-5) + 1e-7)
 
 
+@pytest.mark.slow
 def test_ga_compiles_once():
     db = make_bank(25, k=K, m=M)
     rng = np.random.default_rng(26)
@@ -606,6 +622,7 @@ def test_ga_compiles_once():
 # bad input
 
 
+@pytest.mark.slow
 def test_bad_inputs():
     db = make_bank(27, k=K, m=M)
     t = np.zeros((M, 3), np.float32)
@@ -672,6 +689,7 @@ def test_databank_from_meshes(tmp_path):
         fm.databank_from_meshes(sorted(tmp_path.glob("expr*.obj")), feature_idx=[0])
 
 
+@pytest.mark.slow
 def test_databank_from_synthetic():
     from facemocap_jax import datasets
 

@@ -600,6 +600,7 @@ def _corrupt(rng, b: bytes) -> tuple[bytes, int]:
     return bytes(b), kind
 
 
+@pytest.mark.slow
 def test_fuzz_1000_corruptions(corpus, tmp_path):
     """Every outcome is a take or a C3DFormatError naming the file; each under 5 s."""
     rng = np.random.default_rng(2024)
@@ -751,6 +752,7 @@ except KeyboardInterrupt:  # the write has cleaned up: leave without the interpr
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_during_write_leaves_old_file(tmp_path, sig):
     p = tmp_path / "t.c3d"

@@ -144,6 +144,7 @@ def filled(tmp_path_factory):
     return tmp, cache, cold, warm
 
 
+@pytest.mark.slow
 def test_second_process_compiles_nothing_that_is_cached(filled):
     tmp, cache, cold, warm = filled
     assert cold["dir"] == warm["dir"] == str(cache)
@@ -166,6 +167,7 @@ def test_second_process_compiles_nothing_that_is_cached(filled):
     assert not (tmp / "home").exists() and not (tmp / "xdg").exists()
 
 
+@pytest.mark.slow
 def test_dask_worker_processes_use_the_shared_cache(filled):
     pytest.importorskip("distributed")
     tmp, cache, cold, _ = filled
@@ -203,6 +205,7 @@ def _files(root: Path) -> list[Path]:
     return [p for p in root.rglob("*") if p.is_file()] if root.exists() else []
 
 
+@pytest.mark.slow
 def test_empty_value_turns_the_cache_off_and_writes_nothing(tmp_path):
     env = _env(FACEMOCAP_CACHE_DIR="", HOME=tmp_path / "home", XDG_CACHE_HOME=tmp_path / "xdg")
     out = _json(_run(_SMALL, env, tmp_path))
@@ -211,6 +214,7 @@ def test_empty_value_turns_the_cache_off_and_writes_nothing(tmp_path):
     assert _files(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_xdg_cache_home_then_home(tmp_path):
     env = _env(FACEMOCAP_CACHE_DIR=None, HOME=tmp_path / "home", XDG_CACHE_HOME=tmp_path / "xdg")
     out = _json(_run(_SMALL, env, tmp_path))
@@ -224,6 +228,7 @@ def test_xdg_cache_home_then_home(tmp_path):
     assert len(_files(tmp_path / "home" / ".cache" / "facemocap_jax")) == 1
 
 
+@pytest.mark.slow
 def test_the_users_own_jax_cache_dir_is_left_alone(tmp_path):
     env = _env(JAX_COMPILATION_CACHE_DIR=tmp_path / "mine", FACEMOCAP_CACHE_DIR=tmp_path / "ours",
                HOME=tmp_path / "home")
@@ -233,6 +238,7 @@ def test_the_users_own_jax_cache_dir_is_left_alone(tmp_path):
     assert not (tmp_path / "ours").exists() and not (tmp_path / "home").exists()
 
 
+@pytest.mark.slow
 def test_unwritable_dir_warns_once_and_runs_without_a_cache(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")
@@ -283,6 +289,7 @@ def _exported_files(cache: Path) -> dict[str, bytes]:
     return out
 
 
+@pytest.mark.slow
 def test_second_process_traces_nothing_for_the_exported_kernels(tmp_path):
     pytest.importorskip("flatbuffers")  # jax.export's serialization
     cache = tmp_path / "jaxcache"
@@ -313,6 +320,7 @@ def test_second_process_traces_nothing_for_the_exported_kernels(tmp_path):
     assert not (tmp_path / "home").exists()
 
 
+@pytest.mark.slow
 def test_no_cache_dir_no_exported_programs(tmp_path):
     env = _env(FACEMOCAP_CACHE_DIR="", HOME=tmp_path / "home", XDG_CACHE_HOME=tmp_path / "xdg")
     out = _json(_run(_KERNELS, env, tmp_path))
@@ -520,6 +528,7 @@ print(json.dumps({{"dir": fm.cache_dir(), "y": y, "read_only": read_only,
 """
 
 
+@pytest.mark.slow
 def test_half_written_jax_cache_entry_is_replaced_once(tmp_path):
     import zlib
 
@@ -540,6 +549,7 @@ def test_half_written_jax_cache_entry_is_replaced_once(tmp_path):
     assert not [p for p in cache.iterdir() if p.name.startswith(".")]  # no temp files left
 
 
+@pytest.mark.slow
 def test_read_only_prefilled_cache_is_read_and_never_written(tmp_path):
     cache = tmp_path / "jaxcache"
     env = _env(FACEMOCAP_CACHE_DIR=cache, HOME=tmp_path / "home")

@@ -214,6 +214,7 @@ def test_unused_members_are_never_decompressed(saved, tmp_path, monkeypatch):
     assert (1 << 20,) not in seen  # junk.npy: listed in the zip directory, never read
 
 
+@pytest.mark.slow
 def test_decompression_bomb_in_a_named_member_is_refused_before_reading(saved, tmp_path,
                                                                         monkeypatch):
     path, arrays, meta, _ = saved

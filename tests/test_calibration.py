@@ -26,6 +26,7 @@ def ict(data_dir):
 ANIMFACE = dict(rigid=mpeg4.ANIMFACE_RIGID, scale_pairs=fm.ANIMFACE_SCALE_PAIRS)
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_calibrate_save_load_reconstruct_equals_the_one_call(data_dir, ict, tmp_path):
     """The issue's test: on a real AnimFace take, calibrate -> save -> load -> reconstruct equals
@@ -98,6 +99,7 @@ def test_calibration_file_layout_and_errors(face, bank, tmp_path):
         fm.save_calibration(cal, tmp_path / "cal.json")
 
 
+@pytest.mark.slow
 def test_shape_weights_are_unscaled_through_every_export(face, bank, tmp_path):
     """A take made from known bank weights gives them back, unscaled by the hybrid's mix, in
     the animation and in every file format that carries weights (GLB, glTF, npz, CSV), with the

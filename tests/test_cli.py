@@ -23,6 +23,7 @@ def take_csv(tmp_path_factory):
     return path, st
 
 
+@pytest.mark.slow
 def test_demo_writes_animations_and_reports_errors(tmp_path, capsys):
     rc = main(["demo", "--out", str(tmp_path), "--frames", "24", "--solver", "both"])
     out = capsys.readouterr().out
@@ -61,6 +62,7 @@ def test_info_convert_normalize(tmp_path, take_csv, capsys):
                                equal_nan=True)
 
 
+@pytest.mark.slow
 def test_reconstruct_command(tmp_path, take_csv, capsys):
     """--solver builds the solver object, --nose picks the paper's nose-tip rule: the file
     equals fm.reconstruct with the same options."""
@@ -123,6 +125,7 @@ def test_convert_and_info_say_what_the_files_hold(tmp_path, take_csv, capsys):
     assert "the output must end in one of" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_outputs_and_optional_dependencies_are_checked_before_any_work(tmp_path, take_csv,
                                                                        monkeypatch, capsys):
     """Every output path (suffix, folder), every take and the optional dependencies of
@@ -259,6 +262,7 @@ def test_calibration_bad_input_is_one_line_exit_2(tmp_path, take_csv, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.npz"]
 
 
+@pytest.mark.slow
 def test_console_script_entry_point():
     r = subprocess.run([sys.executable, "-m", "facemocap_jax.cli", "--help"], capture_output=True,
                        text=True, timeout=120)
@@ -331,6 +335,7 @@ def _refusing_folder(tmp_path):
     return None
 
 
+@pytest.mark.slow
 def test_bad_input_in_subprocesses_is_one_line_exit_2(tmp_path, take_csv):
     """Every case the issue lists, as a user runs them (all at once: each is mostly start-up)."""
     take = str(take_csv[0])
@@ -401,6 +406,7 @@ _animation._npz_dense = _slow
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("parent_ignores_sigint", [False, True])
 def test_sigint_during_a_long_write_exits_130_and_keeps_the_old_file(tmp_path,
                                                                      parent_ignores_sigint):
@@ -460,6 +466,7 @@ def animface_c3d(data_dir, tmp_path_factory):
     return c3d, f"ict:{ict}#shapes53", bank, rec
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_animface_c3d_through_the_cli_equals_the_api(animface_c3d, tmp_path, capsys):
     c3d, spec, bank, rec = animface_c3d
@@ -480,6 +487,7 @@ def test_animface_c3d_through_the_cli_equals_the_api(animface_c3d, tmp_path, cap
                                   np.asarray(anim.coefficients))
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_calibrate_info_reconstruct_with_the_calibration(animface_c3d, tmp_path, capsys):
     c3d, spec, bank, rec = animface_c3d

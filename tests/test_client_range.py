@@ -308,6 +308,7 @@ print("PROBE" + json.dumps({"version": bpy.app.version_string, "n_vertices": n,
 """
 
 
+@pytest.mark.slow
 def test_blender_shows_the_solved_face(hybrid, tmp_path):
     """Debian's Blender 3.4 imports the GLB (shape keys clamped to their [0, 1] sliders) and its
     evaluated mesh is Animation.frames() to 1e-4 of the face size; clamping the solve's own

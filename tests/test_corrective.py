@@ -28,6 +28,7 @@ def hidden(face):
     return bank, a, b, learned
 
 
+@pytest.mark.slow
 def test_the_missing_motion_is_learned_and_predicts_held_out_markers(face, hidden):
     bank, _, b, learned = hidden
     aug = learned.databank
@@ -55,6 +56,7 @@ def test_the_missing_motion_is_learned_and_predicts_held_out_markers(face, hidde
     assert got < 0.4 * plain and got < 0.5
 
 
+@pytest.mark.slow
 def test_dense_shapes_read_at_the_markers_are_the_directions(hidden):
     bank, a, _, learned = hidden
     fp = fm.feature_points(learned.databank)
@@ -101,6 +103,7 @@ def test_surface_point_map_reads_back_exactly(hidden):
     assert c.explained[0] > 0.5 and np.linalg.norm(neutral) > 0
 
 
+@pytest.mark.slow
 def test_a_bank_that_explains_the_take_gets_a_negligible_corrective(face, bank):
     take = datasets.synthetic_take(n_frames=80, seed=5, face=face, noise=0.0)
     c = fm.learn_corrective(take.take, bank, rank=2, reference_frame=0)
@@ -197,6 +200,7 @@ def test_calibration_carries_the_corrective_and_round_trips(hidden, tmp_path):
     assert np.nanmean(np.asarray(r0.fitness)) < 0.3 * np.nanmean(np.asarray(plain.fitness))
 
 
+@pytest.mark.slow
 def test_refine_first_then_the_corrective_with_the_refined_map(hidden, monkeypatch):
     # calibrate(refine="markers", corrective=r): the corrective is learned with the map the
     # refinement returns (the refinement itself is tested in test_refine.py; stubbed here)
@@ -238,6 +242,7 @@ def test_arkit_export_ignores_performer_shapes():
     assert not any(n.startswith(PERFORMER_PREFIX) for n in curves.names)
 
 
+@pytest.mark.slow
 def test_cli_calibrate_corrective_is_the_api(hidden, tmp_path, capsys):
     from facemocap_jax.cli import main
 
@@ -260,6 +265,7 @@ def test_cli_calibrate_corrective_is_the_api(hidden, tmp_path, capsys):
     assert "corrective" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_ict_bank_with_a_corrective_still_exports_arkit(data_dir):
     bank = fm.databank_from_ict(data_dir / "ict" / "ict_facekit_face.npz", bank="shapes53")

@@ -133,6 +133,7 @@ def test_synthetic_face_expressions_smooth_local(face):
                                atol=1e-5)
 
 
+@pytest.mark.slow
 def test_synthetic_face_dtype(dtype):
     f = ds.synthetic_face(n_rings=20, n_segments=20)
     assert f.neutral.vertices.dtype == dtype and f.expressions.dtype == dtype
@@ -164,6 +165,7 @@ def _ground_truth_markers(s):
     return np.einsum("tij,tmj->tmi", R, np.asarray(s.dense, np.float64)[:, idx]) + t[:, None]
 
 
+@pytest.mark.slow
 def test_synthetic_take_ground_truth(face):
     s = ds.synthetic_take(n_frames=90, face=face, seed=3)
     T, K = 90, len(face.expression_names)
@@ -202,6 +204,7 @@ def test_synthetic_take_ground_truth(face):
     np.testing.assert_allclose(dist, np.broadcast_to(dist[0], dist.shape), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_synthetic_take_options():
     a = ds.synthetic_take(n_frames=40, seed=1)
     b = ds.synthetic_take(n_frames=40, seed=1)
@@ -229,6 +232,7 @@ def test_synthetic_take_options():
     assert other.face.identity == 2
 
 
+@pytest.mark.slow
 @settings(max_examples=8)
 @given(st.integers(2, 30), st.integers(0, 10_000))
 def test_synthetic_take_property(n_frames, seed):
@@ -291,6 +295,7 @@ def test_loaders_missing_and_wrong_files(tmp_path):
         ds.load_animface(tmp_path, take="Lips")
 
 
+@pytest.mark.slow
 def test_load_ict(data_dir):
     m = ds.load_ict(data_dir)
     assert m == m  # NamedTuple
@@ -316,6 +321,7 @@ def test_load_ict(data_dir):
         m.expression("tongueOut")
 
 
+@pytest.mark.slow
 def test_ict_identity(data_dir, dtype):
     m = ds.load_ict(data_dir)
     z = np.load(data_dir / "ict" / "ict_facekit_face.npz")

@@ -61,6 +61,7 @@ print("OK", int(np.asarray(r.valid).sum()), float(np.nanmax(np.asarray(r.fitness
 """
 
 
+@pytest.mark.slow
 def test_convex_gap_case_finishes_in_fresh_processes(data_dir):
     """The exact case that hung, in 4 fresh processes at once (seed 1 is one that broke the float32 active set), each with a timeout."""
     data = str(data_dir)
@@ -80,6 +81,7 @@ def test_convex_gap_case_finishes_in_fresh_processes(data_dir):
         assert rc == 0 and out.startswith("OK 200"), err[-2000:]
 
 
+@pytest.mark.slow
 def test_one_bad_sample_never_sinks_a_take():
     """1e30 on a face marker and on a jig marker: those samples are missing, every frame's
     result is finite or flagged (issue 12 item 6)."""

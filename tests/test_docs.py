@@ -63,6 +63,7 @@ def test_build_script():
     assert "-W --keep-going" in text and "_build/html" in text
 
 
+@pytest.mark.slow
 def test_api_reference_covers_all(site):
     documented = _documented(site)
     public = set(fm.__all__)
@@ -82,6 +83,7 @@ def test_api_reference_covers_all(site):
                         in text), (slug, n)
 
 
+@pytest.mark.slow
 def test_api_entries_have_their_docstrings(site):
     text = (site / "api" / "pipeline.html").read_text(encoding="utf-8")
     # numpydoc rendered the sections of fm.calibrate (not raw underlines)

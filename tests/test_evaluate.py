@@ -24,6 +24,7 @@ def synthetic():
     return bank, st, ev
 
 
+@pytest.mark.slow
 def test_exact_take_is_predicted_by_the_blends(synthetic):
     bank, st, ev = synthetic
     s = ev.summary()
@@ -42,6 +43,7 @@ def test_exact_take_is_predicted_by_the_blends(synthetic):
     assert all(v["mix"] == 1.0 for v in ev.settings["hybrid"])
 
 
+@pytest.mark.slow
 def test_folds_span_the_face_and_mirror_grouping(synthetic):
     bank, st, ev = synthetic
     y = ev.positions[:, 1]

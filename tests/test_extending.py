@@ -44,6 +44,7 @@ def doc(tmp_path_factory):
         _registry.ANIMATION_WRITERS.pop(".tsv", None)
 
 
+@pytest.mark.slow
 def test_nnls_weights_are_the_nonnegative_least_squares_solution(doc):
     cal, take, st, w = doc["cal"], doc["take"], doc["st"], doc["weights"]
     assert type(cal.solver).__name__ == "NNLS" and cal.solver.name == "nnls"
@@ -65,6 +66,7 @@ def test_nnls_weights_are_the_nonnegative_least_squares_solution(doc):
     assert float(np.nanmax(np.asarray(doc["rec"].fitness))) < 1e-4
 
 
+@pytest.mark.slow
 def test_calibration_round_trip_gives_identical_coefficients(doc):
     cal, loaded = doc["cal"], doc["cal_loaded"]
     assert type(loaded.solver) is type(cal.solver)

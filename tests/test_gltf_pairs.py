@@ -220,6 +220,7 @@ def _age(path, seconds: float) -> None:
     os.utime(path, (t, t))
 
 
+@pytest.mark.slow
 def test_a_sigkilled_writers_temp_file_is_removed_on_the_next_write(tmp_path):
     target = tmp_path / "out.glb"
     proc = subprocess.run([sys.executable, "-c", _KILLED, str(target)], capture_output=True,

@@ -217,6 +217,7 @@ def test_mesh_errors(tmp_path):
     assert _files(tmp_path) == ["bad.obj", "g.ply", "x.xyz3"]
 
 
+@pytest.mark.slow
 def test_real_scan_ply(data_dir):
     z = np.load(data_dir / "scans" / "lee_perry_smith_head.npz")
     m = fm.load_mesh(data_dir / "scans" / "lee_perry_smith_head.ply")
@@ -229,6 +230,7 @@ def test_real_scan_ply(data_dir):
 # animations
 
 
+@pytest.mark.slow
 def test_animation_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="none.npz"):
         fm.load_animation(tmp_path / "none.npz")
@@ -244,6 +246,7 @@ def test_animation_errors(tmp_path):
         fm.load_animation(tmp_path / "g.npz")
 
 
+@pytest.mark.slow
 def test_animation_round_trip(tmp_path):
     """A dense animation (frames + faces) through fm.Animation.from_frames and .npz."""
     rng = np.random.default_rng(1)
@@ -298,6 +301,7 @@ class _Boom(RuntimeError):
     pass
 
 
+@pytest.mark.slow
 def test_failed_writes_leave_nothing(tmp_path, monkeypatch):
     rng = np.random.default_rng(3)
     take = _take(rng, 5, 3)
@@ -373,6 +377,7 @@ def _takes(draw, chars=_NAME_CHARS):
     return _take(np.random.default_rng(seed), T, len(names), names=names, gaps=gaps, rate=rate)
 
 
+@pytest.mark.slow
 @given(take=_takes())
 def test_c3d_round_trip(tmp_path_factory, take):
     p = tmp_path_factory.mktemp("c3d") / "t.c3d"
@@ -383,6 +388,7 @@ def test_c3d_round_trip(tmp_path_factory, take):
     assert back.positions.dtype == np.float32
 
 
+@pytest.mark.slow
 @given(take=_takes())
 def test_trc_round_trip(tmp_path_factory, take):
     p = tmp_path_factory.mktemp("trc") / "t.trc"
@@ -727,6 +733,7 @@ def test_marker_writer_errors(tmp_path):
 # real data
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("take_name", ["Jaw", "Eyebrows"])
 def test_animface_round_trips(tmp_path, data_dir, take_name):
     src = data_dir / "mocap" / f"animface_{take_name}MoCap.npz"
@@ -1042,6 +1049,7 @@ def _bomb_files(d: Path) -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_size_bombs_fail_fast_with_bounded_memory(tmp_path):
     for name, (reader, pattern) in _bomb_files(tmp_path).items():
         err, peak = _peak_mb(reader, tmp_path / name)
@@ -1051,6 +1059,7 @@ def test_size_bombs_fail_fast_with_bounded_memory(tmp_path):
         assert len(str(err)) < 600, (name, len(str(err)))
 
 
+@pytest.mark.slow
 def test_long_values_are_cut_in_messages(tmp_path):
     from facemocap_jax.io._common import _short
 

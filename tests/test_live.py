@@ -88,6 +88,7 @@ def _with_gaps(take, rigid, frames):
 # the solver: the offline numbers, frame by frame
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["hybrid", "lsq"])
 def test_push_equals_reconstruct(which, synth, cal_hybrid, cal_lsq, live_hybrid, live_lsq):
     cal, live = (cal_hybrid, live_hybrid) if which == "hybrid" else (cal_lsq, live_lsq)
@@ -122,6 +123,7 @@ def test_push_equals_reconstruct(which, synth, cal_hybrid, cal_lsq, live_hybrid,
         assert cal.state.mix < 1 and len(out[0].corrective) > 6  # the field layer is there
 
 
+@pytest.mark.slow
 def test_push_many_equals_push(synth, cal_hybrid, live_hybrid):
     x = _in_order(_with_gaps(synth, cal_hybrid.alignment.rigid, [40, 41, 42]), cal_hybrid)
     live_hybrid.reset()
@@ -135,6 +137,7 @@ def test_push_many_equals_push(synth, cal_hybrid, live_hybrid):
     assert (many.normalize_status[40:43] == fm.Status.interpolated).all()
 
 
+@pytest.mark.slow
 def test_short_gaps_hold_the_last_pose_long_ones_do_not(synth, cal_lsq, live_lsq):
     rigid = cal_lsq.alignment.rigid
     longest = int(np.floor(cal_lsq.alignment.max_gap * 60))  # 15 frames at 60 Hz
@@ -160,6 +163,7 @@ def test_short_gaps_hold_the_last_pose_long_ones_do_not(synth, cal_lsq, live_lsq
                                np.asarray(rec.animation.coefficients)[keep], atol=2e-5)
 
 
+@pytest.mark.slow
 def test_the_default_solver_compiles_nothing_after_the_first_frame(synth, bank):
     cal = fm.calibrate(synth.frames(0, 60), bank)  # fm.Hybrid(), all settings by CV
     assert type(cal.solver) is fm.Hybrid
@@ -179,6 +183,7 @@ def test_the_default_solver_compiles_nothing_after_the_first_frame(synth, bank):
     assert not far.valid and far.status == fm.Status.too_few_markers  # the pose held, no face
 
 
+@pytest.mark.slow
 def test_bad_input_raises_before_any_work(live_lsq, synth, cal_lsq):
     live_lsq.reset()
     x = _in_order(synth, cal_lsq)
@@ -210,6 +215,7 @@ class _Zero(fm.Solver):
                            np.zeros(n, np.int32))
 
 
+@pytest.mark.slow
 def test_memory_stays_flat_over_100k_frames(cal_lsq, synth, monkeypatch):
     import tracemalloc
 
@@ -233,6 +239,7 @@ def test_memory_stays_flat_over_100k_frames(cal_lsq, synth, monkeypatch):
     assert max(peaks) < 2e6 and peaks[-1] - peaks[1] < 2e5, peaks
 
 
+@pytest.mark.slow
 def test_push_memory_is_flat(live_lsq, synth, cal_lsq):
     import tracemalloc
 
@@ -269,6 +276,7 @@ def test_one_euro_matches_the_reference_package():
         assert np.std(np.diff(got[:, 0])) < np.std(np.diff(sig[:, 0]))
 
 
+@pytest.mark.slow
 def test_the_filter_smooths_the_stream(synth, cal_lsq):
     x = _in_order(synth, cal_lsq)
     x = x + np.random.default_rng(2).normal(0, 0.05, x.shape).astype(x.dtype)
@@ -304,6 +312,7 @@ def test_livelink_packet_is_what_pylivelinkface_decodes():
     assert (face.fps, face._denominator) == (60000, 1001)
 
 
+@pytest.mark.slow
 @settings(max_examples=40)
 @given(frame=st.integers(-2**31, 2**31 - 1), subject=st.text(max_size=24),
        vals=st.lists(st.floats(-1e6, 1e6, width=32), min_size=61, max_size=61),
@@ -430,6 +439,7 @@ def mapping_file(tmp_path_factory):
     return p
 
 
+@pytest.mark.slow
 def test_cli_counts_and_skips_bad_packets(cal_file, mapping_file, cal_lsq, live_lsq, synth):
     x = _in_order(synth, cal_lsq)
     # every frame counted, none skipped as stale however slow this machine is right now
@@ -458,6 +468,7 @@ def test_cli_counts_and_skips_bad_packets(cal_file, mapping_file, cal_lsq, live_
     assert "latency p50" in line
 
 
+@pytest.mark.slow
 def test_cli_replays_a_take_file_to_livelink_and_osc(cal_file, mapping_file, cal_lsq, synth,
                                                       tmp_path):
     """``replay:PATH?speed=N`` through the command: every frame reaches both sinks (the Live
@@ -501,6 +512,7 @@ def test_cli_replays_a_take_file_to_livelink_and_osc(cal_file, mapping_file, cal
     assert [f.fps for f in faces] == [60] * back.n_frames
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_cli_ends_on_a_signal(cal_file, mapping_file, live_lsq, sig):
     # The blocking receive is interrupted: the summary line and exit 0 come within stop()'s
@@ -512,6 +524,7 @@ def test_cli_ends_on_a_signal(cal_file, mapping_file, live_lsq, sig):
     assert "frames 0" in line
 
 
+@pytest.mark.slow
 def test_cli_bad_arguments_are_one_line_exit_2(cal_file, tmp_path):
     def run(*args):
         r = subprocess.run([sys.executable, "-m", "facemocap_jax._cli_live", *args], cwd=REPO,
@@ -530,6 +543,7 @@ def test_cli_bad_arguments_are_one_line_exit_2(cal_file, tmp_path):
     assert rc == 2 and len(err) == 1 and "--max-latency must be > 0 ms, got 0.0" in err[0], err
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_real_take_through_osc_and_livelink_equals_reconstruct(data_dir, tmp_path):
     """The issue's test: an AnimFace take streamed over OSC through ``facemocap live`` reaches
@@ -562,6 +576,7 @@ def test_real_take_through_osc_and_livelink_equals_reconstruct(data_dir, tmp_pat
 # the live viewer in headless Chromium
 
 
+@pytest.mark.slow
 def test_view_page_streams_the_face_and_the_mouth_moves(synth, cal_lsq, live_lsq):
     from facemocap_jax._chromium import Chromium
     from facemocap_jax.live._view import ViewSink
@@ -623,6 +638,7 @@ def _fast_messages(x, frames):
     return [base[:at] + struct.pack(">i", int(f)) + base[at + 4:] for f in frames]
 
 
+@pytest.mark.slow
 def test_cli_osc_flood_is_dropped_and_later_frames_are_answered(cal_file, mapping_file, cal_lsq,
                                                                  synth):
     """20,000 datagrams as fast as loopback takes them, then 10 good frames: the backlog is
@@ -644,6 +660,7 @@ def test_cli_osc_flood_is_dropped_and_later_frames_are_answered(cal_file, mappin
     assert len(after) >= 8, (after, line)  # the frames after the flood came out
 
 
+@pytest.mark.slow
 def test_cli_python_osc_warnings_never_reach_an_unread_stderr_pipe(cal_file, mapping_file,
                                                                    cal_lsq, synth):
     """Junk that makes python-osc log a warning per argument (``Unhandled parameter type``):

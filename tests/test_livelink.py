@@ -299,6 +299,7 @@ def test_bad_files_are_clear_errors_with_the_line(tmp_path):
         fm.load_livelink(tmp_path / "missing.csv")
 
 
+@pytest.mark.slow
 def test_reading_takes_memory_proportional_to_the_file(tmp_path):
     """No count in the file is trusted and rows are parsed one at a time into float32: the
     densest text (every value '0', 2 bytes a value for 4 bytes of float32) peaks below 4 bytes
@@ -406,6 +407,7 @@ def animface_c3d(data_dir, tmp_path_factory):
     return c3d, f"ict:{ict}#shapes53", rec
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_reconstruct_writes_live_link_csv_from_a_c3d(animface_c3d, rom, tmp_path, capsys):
     c3d, spec, rec = animface_c3d
@@ -441,6 +443,7 @@ def test_reconstruct_writes_live_link_csv_from_a_c3d(animface_c3d, rom, tmp_path
     assert (folder / "jaw.csv").read_bytes() == out.read_bytes()
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_reconstruct_livelink_errors_come_before_any_work(animface_c3d, tmp_path, capsys):
     c3d, spec, _ = animface_c3d

@@ -62,6 +62,7 @@ def _align_vectors(cur, ref):
 # normalize_markers: rigid motion removal against ground truth and scipy
 
 
+@pytest.mark.slow
 @settings(max_examples=15)
 @given(seed=st.integers(0, 2**31 - 1), rule=st.sampled_from(["nose", "rigid"]))
 def test_rigid_motion_removed_float64(x64, seed, rule):
@@ -107,6 +108,7 @@ def test_rigid_motion_removed(dtype):
         assert np.all(np.asarray(out.motion)[0][~np.isnan(pos[0]).any(-1)] == 0)
 
 
+@pytest.mark.slow
 def test_weighted_fit_matches_scipy(x64):
     """fit_rigid with general weights against scipy align_vectors(weights=...)."""
     rng = np.random.default_rng(7)
@@ -134,6 +136,7 @@ def test_weighted_fit_matches_scipy(x64):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_jit_equals_nojit(dtype):
     rng = np.random.default_rng(11)
     pos, _, _ = _rigid_take(rng)

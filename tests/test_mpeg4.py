@@ -254,6 +254,7 @@ def _table(V):
     return {f"p{i}": i for i in range(0, V, 3)}
 
 
+@pytest.mark.slow
 def test_marker_positions_matches_indexing(dtype):
     rng = np.random.default_rng(0)
     V = 40
@@ -273,6 +274,7 @@ def test_marker_positions_matches_indexing(dtype):
     np.testing.assert_array_equal(np.asarray(jax.jit(f)(verts)), np.asarray(out))
 
 
+@pytest.mark.slow
 @given(st.lists(st.integers(0, 29), min_size=1, max_size=10),
        st.lists(st.integers(1, 3), max_size=2))
 def test_marker_positions_property(ids, batch):
@@ -327,6 +329,7 @@ def _similarity_fit(A, B):
     return s * A0 @ (U @ D @ Vt) + mb
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("take", ["Cheeks", "Eyebrows", "Jaw"])
 def test_animface_mapping_on_data(data_dir, take):
     raw = _animface(data_dir, take)

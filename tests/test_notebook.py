@@ -87,6 +87,7 @@ def test_notebook_uses_the_whole_method():
     assert "identity=1" in code
 
 
+@pytest.mark.slow
 def test_notebook_errors_against_ground_truth(namespace):
     ns = namespace
     ok = ns["ok"]
@@ -116,6 +117,7 @@ def test_notebook_errors_against_ground_truth(namespace):
     assert abs(ns["rec"].scale - ns["S"]) < 1e-4
 
 
+@pytest.mark.slow
 def test_notebook_real_data_section(namespace, data_dir):
     # data_dir (the fixture) skips locally without the data; the notebook found it by itself
     ns = namespace
@@ -216,6 +218,7 @@ def session_databank(data_dir):
     return _run_session("own_databank")
 
 
+@pytest.mark.slow
 def test_session_take_to_blender_unreal(session_blender_unreal, data_dir):
     ns = session_blender_unreal
     take, rec, anim = ns["take"], ns["rec"], ns["anim"]
@@ -244,6 +247,7 @@ def test_session_take_to_blender_unreal(session_blender_unreal, data_dir):
     assert ns["usd_shapes"] == anim.n_basis and ns["usd_samples"] == anim.n_frames
 
 
+@pytest.mark.slow
 def test_session_is_the_face_right(session_evaluate):
     ns = session_evaluate
     s = ns["summary"]
@@ -257,6 +261,7 @@ def test_session_is_the_face_right(session_evaluate):
     assert ns["png"].suffix == ".png" and not ns["png"].exists()        # removed with `out`
 
 
+@pytest.mark.slow
 def test_session_own_databank(session_databank):
     ns = session_databank
     assert ns["same_topology"] and len(ns["fitted"]) == 6

@@ -132,6 +132,7 @@ def _small():
     return generic, ids, scan, np.asarray(s.vertices, np.float32)[[0, 3, 7, 11, 20, 30]]
 
 
+@pytest.mark.slow
 def test_parameterize_sphere_onto_sphere():
     generic, ids, scan, target = _small()
     res = fm.parameterize(generic, ids, scan, target, iterations=1, axis_origin=(0.0, 0.0, 0.0))

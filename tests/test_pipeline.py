@@ -32,6 +32,7 @@ def test_exact_take_is_reconstructed_exactly_by_lsq(face, bank, nose):
     np.testing.assert_allclose(np.asarray(rec.weights)[:, 1:], np.asarray(st.weights), atol=2e-3)
 
 
+@pytest.mark.slow
 def test_head_rotation_is_the_takes_head_motion_in_databank_axes(face, bank, tmp_path):
     st = _take(face, head_motion=True)
     # captured in a turned volume: the head's rotation still comes out in the bank's axes
@@ -66,6 +67,7 @@ def test_head_rotation_is_the_takes_head_motion_in_databank_axes(face, bank, tmp
     np.testing.assert_allclose(np.asarray(rec3.animation.head_rotation)[5], np.eye(3), atol=1e-7)
 
 
+@pytest.mark.slow
 def test_ga_is_worse_than_lsq_but_bounded(face, bank):
     st = _take(face)
     key = jax.random.key(0)
@@ -145,6 +147,7 @@ def test_bad_input(face, bank):
         fm.reconstruct(st.take, "bank.npz")
 
 
+@pytest.mark.slow
 def test_take_with_fewer_markers_than_the_databank(face, bank):
     """Feature points without a marker are left out of the fit, not an error."""
     st = _take(face)
@@ -168,6 +171,7 @@ def test_take_with_fewer_markers_than_the_databank(face, bank):
     assert rec.scale == pytest.approx(ref.scale, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_real_animface_take_on_the_ict_bank(data_dir):
     """AnimFace Jaw take (real markers, no jig) -> ICT 53-shape bank, end to end."""
     take = fm.datasets.load_animface(data_dir, take="Jaw").frames(0, 600)

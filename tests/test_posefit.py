@@ -44,6 +44,7 @@ def fp(bank):
     return fm.feature_points(bank)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 def test_lm_recovers_a_head_rotation_of_degrees_the_fields_cannot(bank, precision):
     with jax.enable_x64(precision == "float64"):
@@ -99,6 +100,7 @@ def _numpy_residual(y, t, fp, state):
     return np.concatenate([fit.ravel(), s * y[:6], s * w, w @ sym])
 
 
+@pytest.mark.slow
 def test_lm_objective_is_below_the_fields_and_matches_scipy(bank, x64):
     """Noisy data, the hybrid's ridge and symmetry: the lm solution's objective (the exact pose
     in the hybrid's own objective) is <= the fields' one in every frame, and equals the optimum
@@ -149,6 +151,7 @@ def test_rotation_jacobian_at_zero_is_the_skew_generators(x64):
     np.testing.assert_allclose(pose_remove(p, pose_apply(p, x)), x[None], atol=1e-14)
 
 
+@pytest.mark.slow
 def test_missing_markers_are_masked_and_weights_stay_in_the_box(fp):
     w, pose, targets, moves = _posed(fp, 20, 5.0, 3)
     t = targets.astype(np.float32)

@@ -102,6 +102,7 @@ def _near_surface(verts, n, seed, noise):
 
 # --- synthetic geometry -------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_tube_projects_to_radius(dtype):
     v, f = _tube(1.5, n_theta=64)
     rng = np.random.default_rng(0)
@@ -119,6 +120,7 @@ def test_tube_projects_to_radius(dtype):
     assert (rad >= 1.5 * np.cos(np.pi / 64) - 1e-5).all() and (rad <= 1.5 + 1e-5).all()
 
 
+@pytest.mark.slow
 def test_no_hit_keeps_position():
     v, f = _tube(1.0)
     pts = np.array([[0.5, 3.0, 0.2], [0.0, -5.0, 1.0], [0.3, 0.0, 0.4]], np.float32)
@@ -127,6 +129,7 @@ def test_no_hit_keeps_position():
     np.testing.assert_array_equal(np.asarray(proj)[:2], pts[:2])
 
 
+@pytest.mark.slow
 def test_multiple_hits_closest_radius_wins(dtype):
     v, f = _two_tubes()
     mesh = fm.Mesh(v.astype(dtype), f)
@@ -157,6 +160,7 @@ def test_points_on_axis_and_nan_are_flagged():
     assert np.isfinite(np.asarray(info.projected)[[0, 2]]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("phase", [0.0, np.pi / 24, 1e-7])
 def test_theta_wrap_around(phase):
     # tube seams exactly at and near theta = +-pi, points just either side of it
@@ -172,6 +176,7 @@ def test_theta_wrap_around(phase):
     assert (np.abs(rad - 1.0) < 0.01).all()
 
 
+@pytest.mark.slow
 def test_triangles_around_the_axis():
     # a horizontal cap pierced by the axis (its triangles surround the axis) plus a tube
     v, f = _tube(1.0, n_theta=12)
@@ -191,6 +196,7 @@ def test_triangles_around_the_axis():
     np.testing.assert_allclose(np.asarray(info.projected)[ref_hit], ref_loc[ref_hit], atol=1e-9)
 
 
+@pytest.mark.slow
 def test_barycentric_reconstructs_the_hit(dtype):
     v, f = _two_tubes()
     mesh = fm.Mesh(v.astype(dtype), f)
@@ -208,6 +214,7 @@ def test_barycentric_reconstructs_the_hit(dtype):
     assert (np.asarray(info.face)[~hit] == -1).all()
 
 
+@pytest.mark.slow
 @settings(max_examples=10)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_points_on_the_surface_stay_put(seed):
@@ -223,6 +230,7 @@ def test_points_on_the_surface_stay_put(seed):
     np.testing.assert_allclose(np.asarray(proj), pts, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_rotated_axis_equals_rotated_problem(x64):
     v, f = _two_tubes()
     pts = _near_surface(v, 200, 5, 0.3)
@@ -274,6 +282,7 @@ def test_inputs_not_modified():
 
 # --- real data ----------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_lee_perry_smith_against_trimesh(data_dir):
     v, f = _lee_perry_smith(data_dir)
     pts = _near_surface(v, 1500, 7, 0.05)

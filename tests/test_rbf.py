@@ -31,6 +31,7 @@ def _scipy(pts, src, tgt, kernel, smoothing=0.0, epsilon=1.0):
                                  epsilon=epsilon)(pts)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_reproduces_landmarks_exactly(x64, kernel):
     src, tgt, _ = _problem(1)
@@ -39,6 +40,7 @@ def test_reproduces_landmarks_exactly(x64, kernel):
     np.testing.assert_allclose(out, tgt, atol=1e-9, rtol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_matches_scipy_each_kernel(x64, kernel):
     src, tgt, pts = _problem(2, n_land=40, n_pts=500)
@@ -68,6 +70,7 @@ def test_matches_scipy_random(seed, n_land, kernel, smooth, epsilon, per_point):
         assert np.abs(out - ref).max() <= 1e-6 * scale
 
 
+@pytest.mark.slow
 def test_float32_path_close_to_scipy(dtype):
     src, tgt, pts = _problem(3, n_land=60, n_pts=1000, spread=10.0, noise=0.5)
     ref = _scipy(pts, src, tgt, "thin_plate_spline")
@@ -79,6 +82,7 @@ def test_float32_path_close_to_scipy(dtype):
     assert err <= tol(dtype, 3e-3, 1e-9) * np.abs(ref - pts).max()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_affine_maps_are_reproduced(dtype, kernel):
     rng = np.random.default_rng(4)
@@ -93,6 +97,7 @@ def test_affine_maps_are_reproduced(dtype, kernel):
     assert np.abs(np.asarray(warp.weights)).max() <= tol(dtype, 1e-2, 1e-8)
 
 
+@pytest.mark.slow
 def test_rigid_motion_in_rigid_motion_out(x64):
     rng = np.random.default_rng(5)
     src = rng.normal(size=(12, 3))
@@ -105,6 +110,7 @@ def test_rigid_motion_in_rigid_motion_out(x64):
     np.testing.assert_allclose(d_out, d_in, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_jit_equals_eager(dtype):
     src, tgt, pts = _problem(6)
     args = [a.astype(dtype) for a in (pts, src, tgt)]
@@ -116,6 +122,7 @@ def test_jit_equals_eager(dtype):
         np.testing.assert_allclose(jitted, eager, atol=tol(dtype, 1e-5, 1e-12), rtol=0)
 
 
+@pytest.mark.slow
 def test_numeric_hyperparameters_do_not_recompile():
     src, tgt, pts = _problem(7)
     src, tgt, pts = (a.astype(np.float32) for a in (src, tgt, pts))
@@ -127,6 +134,7 @@ def test_numeric_hyperparameters_do_not_recompile():
     assert not np.allclose(np.asarray(w1.weights), np.asarray(w2.weights))
 
 
+@pytest.mark.slow
 def test_vmap_over_landmark_sets_equals_loop(dtype):
     rng = np.random.default_rng(8)
     b, n_land = 4, 16
@@ -141,6 +149,7 @@ def test_vmap_over_landmark_sets_equals_loop(dtype):
         np.testing.assert_allclose(batched[i], single, atol=tol(dtype, 1e-4, 1e-12), rtol=0)
 
 
+@pytest.mark.slow
 def test_chunked_equals_unchunked(dtype):
     src, tgt, pts = _problem(9, n_pts=1001)
     args = [a.astype(dtype) for a in (pts, src, tgt)]
@@ -150,6 +159,7 @@ def test_chunked_equals_unchunked(dtype):
                                    atol=tol(dtype, 5e-5, 1e-13), rtol=0)
 
 
+@pytest.mark.slow
 def test_many_points_in_chunks():
     src, tgt, _ = _problem(10, n_land=50)
     pts = np.random.default_rng(11).uniform(-3, 3, (300_000, 3)).astype(np.float32)
@@ -159,6 +169,7 @@ def test_many_points_in_chunks():
     np.testing.assert_allclose(np.asarray(out[:2000]), ref, atol=2e-4)
 
 
+@pytest.mark.slow
 def test_gradient_at_landmarks_is_finite():
     src, tgt, _ = _problem(12)
     src, tgt = src.astype(np.float32), tgt.astype(np.float32)
@@ -226,6 +237,7 @@ def _degenerate(case, dtype):
     return src.astype(dtype), tgt.astype(dtype)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["duplicate", "near-duplicate", "coplanar"])
 def test_singular_system_under_jit_raises_by_its_conditioning(case, dtype):
     """Under jit the test is the system's condition estimate, not NaN in the solve (today's LU
@@ -250,6 +262,7 @@ def test_singular_system_on_the_host_names_the_landmarks(case, dtype):
             "source landmarks ", "landmarks ")), msg
 
 
+@pytest.mark.slow
 def test_condition_estimate_tracks_the_true_condition_number(x64):
     """The estimate of rbf._solve_cond against numpy's 2-norm condition number of the same
     system (no smoothing: the equilibration is the identity): within sqrt(L + 4) either way,
@@ -286,6 +299,7 @@ def test_well_conditioned_and_smoothed_systems_pass(dtype):
     fm.rbf_fit(close.astype(dtype), tgt.astype(dtype))
 
 
+@pytest.mark.slow
 def test_hybrid_fields_refuse_coincident_feature_points():
     """The hybrid's cardinal fields (solvers.hybrid.cardinals) run the same conditioning test
     on the feature points they use, and name the close pair."""

@@ -30,6 +30,7 @@ def _setup(bank, rng, n_frames=12):
     return tuple(jnp.asarray(a) if isinstance(a, np.ndarray) else a for a in args), m
 
 
+@pytest.mark.slow
 def test_gradient_through_the_solve_matches_finite_differences(bank, x64):
     rng = np.random.default_rng(0)
     args, m = _setup(bank, rng)
@@ -47,6 +48,7 @@ def test_gradient_through_the_solve_matches_finite_differences(bank, x64):
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_the_solve_is_inside_the_objective(bank, x64):
     # the data term is the ridge solve's residual: at the optimum of w the envelope theorem
     # holds, so the gradient equals the gradient with w held fixed (a check of the implicit
@@ -101,6 +103,7 @@ def misplaced(face, bank):
     return st, truth, start
 
 
+@pytest.mark.slow
 def test_refine_moves_misplaced_markers_toward_the_truth(bank, misplaced):
     st, truth, start = misplaced
     r = fm.refine_marker_map(st.take, bank, start, reference_frame=st.reference_frame,
@@ -124,6 +127,7 @@ def test_refine_moves_misplaced_markers_toward_the_truth(bank, misplaced):
     assert (r.marker_map.weights >= 0).all()
 
 
+@pytest.mark.slow
 def test_stiffness_keeps_points_near_the_start(bank, misplaced):
     st, _, start = misplaced
     free = fm.refine_marker_map(st.take, bank, start, reference_frame=st.reference_frame,
@@ -145,6 +149,7 @@ def test_bad_input(bank, misplaced):
         fm.refine_marker_map(st.take, bank, start, rigid=["nope", "nada", "nix"])
 
 
+@pytest.mark.slow
 def test_calibrate_refine_markers_solves_other_takes_better(face, bank, misplaced):
     st, _, start = misplaced
     kw = dict(marker_map=start, solver=fm.LSQ(constraint="box"),
@@ -170,6 +175,7 @@ def test_calibrate_refine_markers_solves_other_takes_better(face, bank, misplace
         fm.calibrate(st.take, bank, refine="everything", **kw)
 
 
+@pytest.mark.slow
 def test_cli_calibrate_refine_markers_is_the_api(face, bank, misplaced, tmp_path, capsys):
     from facemocap_jax.cli import main
 

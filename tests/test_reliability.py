@@ -286,6 +286,7 @@ for i in range(n):
 """
 
 
+@pytest.mark.slow
 def test_two_processes_writing_the_same_paths_leave_one_complete_file(tmp_path):
     c3d, glb, go = tmp_path / "t.c3d", tmp_path / "a.glb", tmp_path / "go"
     procs = [_python(_WRITER, k, c3d, glb, go, 60) for k in (1, 2)]

@@ -67,6 +67,7 @@ def _similarity(seed):
 # exactness and covariance properties
 # ---------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_identity_gives_source_motion_back(dtype):
     v, f = _grid(12, jitter=0.3)
     src = _mesh(v, f, dtype)
@@ -81,6 +82,7 @@ def test_identity_gives_source_motion_back(dtype):
     assert bool(cmap.valid.all())
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), scale=st.floats(0.2, 5.0),
        shift=st.lists(st.floats(-10, 10), min_size=3, max_size=3))
@@ -98,6 +100,7 @@ def test_similarity_target_rotates_and_scales_motion(x64, seed, scale, shift):
     np.testing.assert_allclose(np.asarray(cmap.scales), scale, rtol=1e-11)
 
 
+@pytest.mark.slow
 def test_local_frames_are_rotation_covariant(x64):
     v, f = _grid(12, jitter=0.3)
     r = _similarity(3)
@@ -113,6 +116,7 @@ def test_local_frames_are_rotation_covariant(x64):
     assert bool(ok.all()) and bool(ok2.all())
 
 
+@pytest.mark.slow
 def test_normals_match_libigl_area_weighted(dtype):
     v, f = _grid(12, jitter=0.4)
     fr, _, _ = fm.local_frames(_mesh(v, f, dtype))
@@ -157,6 +161,7 @@ def _numpy_reference_map(v_s, v_t, f, rings=2):
     return mats
 
 
+@pytest.mark.slow
 def test_matrices_match_numpy_reference(x64):
     v_s, f = _grid(9, jitter=0.3, seed=2)
     # a non-similar target: anisotropic stretch + bend
@@ -168,6 +173,7 @@ def test_matrices_match_numpy_reference(x64):
     np.testing.assert_allclose(np.asarray(cmap.matrix), ref, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_apply_matches_einsum_reference(dtype):
     v_s, f = _grid(10, jitter=0.3)
     v_t = v_s * np.array([1.2, 0.8, 1.0])[None]
@@ -182,6 +188,7 @@ def test_apply_matches_einsum_reference(dtype):
     assert np.abs(out - (v_t[None] + np.asarray(frames) - v_s[None])).max() > 1e-3
 
 
+@pytest.mark.slow
 def test_jit_vmap_single_frame_and_one_trace(dtype):
     v_s, f = _grid(10, jitter=0.3)
     src, tgt = _mesh(v_s, f, dtype), _mesh(1.5 * v_s, f, dtype)
@@ -202,6 +209,7 @@ def test_jit_vmap_single_frame_and_one_trace(dtype):
     assert rt._apply._cache_size() == before
 
 
+@pytest.mark.slow
 def test_inputs_not_modified(x64):
     v, f = _grid(8)
     frames = _frames(v, 2)
@@ -254,6 +262,7 @@ def _two_resolutions():
     return v_s, f_s, v_t, f_t, v_t[lm_t], lm_t
 
 
+@pytest.mark.slow
 def test_correspondence_matches_trimesh_closest_point(x64):
     v_s, f_s, v_t, f_t, lm_pts, lm_t = _two_resolutions()
     corr = fm.build_correspondence(fm.Mesh(v_s, f_s), fm.Mesh(v_t, f_t),
@@ -326,6 +335,7 @@ def test_different_topology_is_similarity_covariant(x64):
 # bad input
 # ---------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_bad_frames_shape_and_dtype():
     v, f = _grid(8)
     src = fm.Mesh(v.astype(np.float32), f)
@@ -385,6 +395,7 @@ def test_nan_frames_are_flagged(dtype):
     np.testing.assert_array_equal(np.delete(out, 2, axis=0), good)
 
 
+@pytest.mark.slow
 def test_degenerate_and_isolated_vertices_warn_and_stay_finite(x64):
     v, f = _grid(8)
     # an isolated vertex (in no face) and a degenerate triangle (repeated vertex positions)
@@ -409,6 +420,7 @@ def test_degenerate_and_isolated_vertices_warn_and_stay_finite(x64):
 # performer neutral from markers
 # ---------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_fit_neutral_from_markers_matches_scipy(x64):
     v, f = _grid(12)
     idx = np.array([0, 11, 132, 143, 66, 40, 100, 77])

@@ -86,6 +86,7 @@ def test_hybrid_is_linear_and_mixes(bank, exact):
                                atol=1e-5)
 
 
+@pytest.mark.slow
 def test_rigid_fields_absorb_a_residual_head_motion(bank, exact):
     _, _, markers = exact
     c = markers.mean(axis=(0, 1))
@@ -111,6 +112,7 @@ def test_rigid_fields_absorb_a_residual_head_motion(bank, exact):
                                atol=1e-9)
 
 
+@pytest.mark.slow
 def test_missing_markers_and_held_out_columns(bank, exact):
     _, dense, markers = exact
     fp = fm.feature_points(bank)
@@ -129,6 +131,7 @@ def test_missing_markers_and_held_out_columns(bank, exact):
         fm.fit_markers(fp, few)
 
 
+@pytest.mark.slow
 def test_lsq_and_ga_match_the_blending_solvers(bank, exact):
     _, _, markers = exact
     fp = fm.feature_points(bank)

@@ -117,6 +117,7 @@ def test_load_markers_subject(tmp_path):
         fm.load_markers(path, subject="Eve")
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_prefixed_take_reconstructs_as_the_original(real):
     takes, bank, jaw, cal, rec = real

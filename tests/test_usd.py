@@ -520,6 +520,7 @@ def ict_rec(data_dir):
     return rec.animation, bank
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_real_ict_reconstruction_is_valid_usd_and_reads_back(ict_rec, validators, tmp_path,
                                                              record_property):
@@ -546,6 +547,7 @@ def test_real_ict_reconstruction_is_valid_usd_and_reads_back(ict_rec, validators
 # the command line
 
 
+@pytest.mark.slow
 def test_cli_reconstruct_writes_usdc(tmp_path, validators):
     """``facemocap reconstruct`` in a subprocess: --out x.usdc and --format usdc into a folder."""
     sim = fm.datasets.synthetic_take(n_frames=20, seed=1, weights="convex", noise=0.005)
@@ -616,6 +618,7 @@ def _blenders():
             pytest.param("bpy-module", [py] if py else None, id="bpy-module")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which,prefix", _blenders())
 def test_blender_imports_the_usd_face(synthetic, tmp_path, which, prefix):
     """Blender's USD importer brings in the mesh and the blend shapes as shape keys with their

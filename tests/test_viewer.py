@@ -303,6 +303,7 @@ def tab(browser, glb):
     return tab
 
 
+@pytest.mark.slow
 @requires_chromium
 def test_chromium_loads_the_glb_cleanly(tab):
     fm = tab.evaluate("({n: facemocap.nFrames, rate: facemocap.rate,"
@@ -398,6 +399,7 @@ def test_chromium_colours_by_the_reports_vertex_error(browser, glb):
     assert tab.errors() == []
 
 
+@pytest.mark.slow
 @requires_chromium
 def test_chromium_runs_the_notebook_iframe(glb, tmp_path):
     pytest.importorskip("IPython")
@@ -415,6 +417,7 @@ def test_chromium_runs_the_notebook_iframe(glb, tmp_path):
         assert tab.console_errors() == []
 
 
+@pytest.mark.slow
 @requires_chromium
 def test_screenshot_writes_a_png(glb, tmp_path):
     png = viewer.screenshot(glb, tmp_path / "shot.png", frame=30, size=(320, 240),
@@ -613,6 +616,7 @@ def arkit_tab(browser, arkit_anim, tmp_path_factory):
     return tab
 
 
+@pytest.mark.slow
 @requires_chromium
 def test_chromium_shows_the_arkit_curves_of_the_frame(arkit_tab):
     tab, w = arkit_tab, _arkit_weights()
@@ -696,6 +700,7 @@ def test_chromium_no_curves_panel_for_unmapped_names(tab):
     assert tab.errors() == [] and tab.console_errors() == []
 
 
+@pytest.mark.slow
 @requires_chromium
 @pytest.mark.real_data
 def test_chromium_curves_of_a_real_ict_take(browser, data_dir):
