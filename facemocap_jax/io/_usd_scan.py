@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 from pathlib import Path
 
 from ._common import MeshFormatError, _decode
@@ -91,6 +92,7 @@ class _Scan:
             return None
         if len(self.layers) >= MAX_LAYERS:
             raise _error(self.p, f"the stage is composed of more than {MAX_LAYERS} layers")
+        check_crate(Path(real), self.p)
         try:
             layer = self.Sdf.Layer.Find(real)
             if layer is not None:
@@ -224,6 +226,42 @@ class _Scan:
                 a = str(getattr(a, "path", a))
                 if a:
                     self.where(layer, a, "a value clip")
+
+
+_CRATE_MAGIC = b"PXR-USDC"
+
+
+def check_crate(path: Path, p: Path) -> None:
+    """A crate (binary USD) file's bootstrap and table of contents, checked before USD reads it:
+    the table lies inside the file and every section starts and ends inside it. USD sizes its
+    section table from the count it finds at the table's offset and allocates before it checks
+    (30 bytes deleted ahead of the table made it read a count of 35.7 million: 1.1 GB). Other
+    files (text USD) pass unchecked."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(24)
+        if head[:8] != _CRATE_MAGIC:
+            return
+        if len(head) < 24:
+            raise _error(p, f"{str(path)!r} is a truncated USD crate ({size} bytes)")
+        toc = struct.unpack("<q", head[16:24])[0]
+        if not 24 <= toc <= size - 8:
+            raise _error(p, f"{str(path)!r} is a damaged USD crate: its table of contents at "
+                         f"byte {toc} is not inside the file ({size} bytes)")
+        f.seek(toc)
+        n = struct.unpack("<Q", f.read(8))[0]
+        if n > (size - toc - 8) // 32:
+            raise _error(p, f"{str(path)!r} is a damaged USD crate: its table of contents "
+                         f"declares {n} sections, the {size - toc - 8} bytes after it hold at "
+                         f"most {(size - toc - 8) // 32}")
+        table = f.read(32 * n)
+    for i in range(n):
+        name = table[32 * i:32 * i + 16].split(b"\0", 1)[0].decode("latin-1")
+        start, length = struct.unpack("<qq", table[32 * i + 16:32 * i + 32])
+        if start < 0 or length < 0 or start + length > size:
+            raise _error(p, f"{str(path)!r} is a damaged USD crate: section {name!r} "
+                         f"(bytes {start} to {start + length}) is not inside the file "
+                         f"({size} bytes)")
 
 
 def _items(list_op) -> list:
