@@ -233,7 +233,9 @@ def test_usd_files_the_fuzz_found(tmp_path):
 
 def test_calibration_and_glb_files_the_fuzz_found(tmp_path):
     """Two more findings, for the owners of those readers: a calibration whose meta.json holds
-    an integer past int64 (``take.fit_residual`` = 10**26) gave a TypeError from np.isfinite;
+    an integer past int64 (``take.fit_residual`` = 10**26) gave a TypeError from np.isfinite,
+    ``alignment.max_gap`` = 10**400 an OverflowError (every number of the meta is tried with
+    10**400, NaN and -1);
     a GLB animation whose marker translation is 3.4e38 m loaded with an inf marker (x 100 to
     cm, in float32)."""
     import io
@@ -267,6 +269,42 @@ def test_calibration_and_glb_files_the_fuzz_found(tmp_path):
     except Exception as err:  # noqa: BLE001 - the defect this test is about
         failed.append(f"bigint.npz (was TypeError from np.isfinite): {type(err).__name__}: "
                       f"{err}")
+    # every number of the meta set to 10**400 (alignment.max_gap gave an OverflowError), NaN, -1
+    meta = json.loads(np.load(io.BytesIO(members["meta.json.npy"])).tobytes())
+
+    def numbers(node, path=()):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                yield from numbers(v, path + (k,))
+        elif isinstance(node, list):
+            for i, v in enumerate(node[:3]):
+                yield from numbers(v, path + (i,))
+        elif isinstance(node, (int, float)) and not isinstance(node, bool):
+            yield path
+
+    paths = list(numbers(meta))
+    assert len(paths) >= 5, paths
+    for j, path in enumerate(paths):
+        for label, value in (("10**400", 10**400), ("NaN", float("nan")), ("-1", -1)):
+            doc = json.loads(json.dumps(meta))
+            node = doc
+            for k in path[:-1]:
+                node = node[k]
+            node[path[-1]] = value
+            buf = io.BytesIO()
+            np.save(buf, np.frombuffer(json.dumps(doc).encode(), np.uint8))
+            name = f"meta{j}.npz"
+            with zipfile.ZipFile(tmp_path / name, "w") as zf:
+                for n, b in members.items():
+                    zf.writestr(n, buf.getvalue() if n == "meta.json.npy" else b)
+            try:
+                fm.load_calibration(tmp_path / name)
+            except ValueError as err:
+                if name not in str(err):
+                    failed.append(f"meta {list(path)} = {label}: {type(err).__name__} naming "
+                                  f"no file: {err}")
+            except Exception as err:  # noqa: BLE001 - the defect this test is about
+                failed.append(f"meta {list(path)} = {label}: {type(err).__name__}: {err}")
 
     rng = np.random.default_rng(0)
     nv = face.neutral.n_vertices
