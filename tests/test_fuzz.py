@@ -339,12 +339,14 @@ def test_calibration_and_glb_files_the_fuzz_found(tmp_path):
     assert not failed, "\n".join(failed)
 
 
-def test_usd_crate_memory_bomb_the_fuzz_found(tmp_path):
-    """Found by the fuzz (``FACEMOCAP_FUZZ_ONLY=usdc FACEMOCAP_FUZZ_SEED=1 FACEMOCAP_FUZZ_N=36``):
-    the fuzz's crate seed with 30 bytes deleted at 923 (2,694 bytes) makes USD's crate reader
-    allocate about 1.1 GB before it reports a read out of bounds; load_usd must refuse it
-    within the fuzz's growth limit. The first read (pxr alone) checks that the file is still
-    such a bomb for pxr (if save_usd's crate layout changes, find a new one with the fuzz)."""
+def test_usd_crate_memory_bombs_the_fuzz_found(tmp_path):
+    """Found by the fuzz: the fuzz's crate seed (2,724 bytes) with 30 bytes deleted at 923
+    (``FACEMOCAP_FUZZ_ONLY=usdc FACEMOCAP_FUZZ_SEED=1 FACEMOCAP_FUZZ_N=36``), or its byte 2022
+    set from 233 to 6 (``FACEMOCAP_FUZZ_ONLY='GLB|glTF|calibration|USD|Live Link|CSV animation'
+    FACEMOCAP_FUZZ_SEED=3 FACEMOCAP_FUZZ_N=200``), makes USD's crate reader allocate about 1 GB
+    before it fails; load_usd must refuse each within the fuzz's growth limit. The reads by pxr
+    alone check that each file is still such a bomb for pxr (if save_usd's crate layout
+    changes, find new ones with the fuzz)."""
     import pytest
 
     pytest.importorskip("pxr")
@@ -352,11 +354,19 @@ def test_usd_crate_memory_bomb_the_fuzz_found(tmp_path):
     seeds.mkdir()
     write_seeds(seeds, calibration=False)
     src = (seeds / "an.usdc").read_bytes()
-    (tmp_path / "bomb.usdc").write_bytes(src[:923] + src[953:])
-    jobs = [{"id": i, "reader": r, "path": str(tmp_path / "bomb.usdc"), "label": r,
-             "mutation": "30 bytes deleted at 923", "mutant": str(tmp_path / "bomb.usdc")}
-            for i, r in enumerate(("pxr_open", "load_usd"))]
-    results, _ = run_cases(jobs, tmp_path, lanes=1)
+    assert len(src) == 2724 and src[2022] == 233, (len(src), src[2022])  # the seed of the fuzz
+    bombs = {"deleted.usdc": src[:923] + src[953:],
+             "byte.usdc": src[:2022] + bytes([6]) + src[2023:]}
+    jobs = []
+    for name, data in bombs.items():
+        (tmp_path / name).write_bytes(data)
+        for reader in ("pxr_open", "load_usd"):
+            jobs.append({"id": len(jobs), "reader": reader, "path": str(tmp_path / name),
+                         "label": f"{reader} {name}", "mutation": name,
+                         "mutant": str(tmp_path / name)})
+    results, _ = run_cases(jobs, tmp_path, lanes=2)
     by = {r["label"]: r for r in results}
-    assert by["pxr_open"]["outcome"] == "memory", by["pxr_open"]  # still a bomb for pxr
-    assert by["load_usd"]["outcome"] in OK, (by["load_usd"]["outcome"], by["load_usd"]["message"])
+    for name in bombs:
+        assert by[f"pxr_open {name}"]["outcome"] == "memory", by[f"pxr_open {name}"]
+        r = by[f"load_usd {name}"]
+        assert r["outcome"] in OK, (name, r["outcome"], r["message"])
