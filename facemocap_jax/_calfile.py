@@ -221,16 +221,21 @@ def _number(r, field: str, v, *, low: float | None = None, high: float | None = 
     if isinstance(v, bool) or not ok_type:
         kind = "an int" if integer else "a number"
         raise r.error(field, f"must be {kind}, got {_short(v)}")
-    f = float(v) if not integer else v
     rng = ""
+    try:  # json reads any number of digits: an integer past float's range is out of range
+        as_float = float(v)
+    except OverflowError:
+        as_float = float("inf")
+    f = as_float if not integer else v
     if low is not None:
         rng = f"{'>' if strict_low else '>='} {low:g}"
     if high is not None:
         rng += f"{' and ' if rng else ''}<= {high:g}"
-    bad = not np.isfinite(float(v)) or (low is not None and (f <= low if strict_low else f < low)
+    bad = not np.isfinite(as_float) or (low is not None and (f <= low if strict_low else f < low)
                                         ) or (high is not None and f > high)
     if bad:
-        raise r.error(field, f"must be finite{' and ' + rng if rng else ''}, got {v!r}")
+        got = repr(v) if len(repr(v)) <= 60 else _short(v)
+        raise r.error(field, f"must be finite{' and ' + rng if rng else ''}, got {got}")
     return f
 
 
