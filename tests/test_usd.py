@@ -66,7 +66,7 @@ def test_the_validators_are_loaded_and_find_a_broken_binding(validators, tmp_pat
     skel:blendShapes but no SkelBindingAPI, outside any SkelRoot."""
     _, names = validators
     record_property("usd_validators", ", ".join(names))
-    assert len(names) >= 30
+    assert len(names) >= 20  # usd-core 25.8: 24, 26.11: 30
     for need in ("usdSkelValidators:SkelBindingApiAppliedValidator",
                  "usdSkelValidators:SkelBindingApiValidator",
                  "usdGeomValidators:StageMetadataChecker"):
