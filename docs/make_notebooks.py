@@ -151,7 +151,10 @@ viewer"""),
 ## Blender: GLB morph targets
 
 `fm.save_animation(anim, "take.glb")` writes glTF 2.0: the neutral mesh, one morph target per
-basis shape and the weights as an animation (the markers as animated empties). Blender: *File >
+basis shape and the weights as an animation (the markers as animated empties). Blender clamps
+shape keys to [0, 1], so a basis element with weights outside it (the hybrid's signed
+`corrective:*` fields) is written as a `_pos` / `_neg` pair with weights in [0, 1]: the face
+Blender shows is the solved face (docs/animation.md). Blender: *File >
 Import > glTF 2.0*; the targets become shape keys, the weights their animation (the scene's fps
 is set to the take's rate by the importer's *Set frame rate* or by hand). three.js reads the same
 file (`morphTargetInfluences`). `fm.load_animation` reads it back."""),

@@ -243,8 +243,13 @@ def test_session_take_to_blender_unreal(session_blender_unreal, data_dir):
     assert len(lines) - 1 == anim.n_frames
     curves = np.array([[float(v) for v in line.split(",")[2:54]] for line in lines[1:]])
     assert curves.min() >= 0.0 and curves.max() <= 1.0 and curves.max() > 0.5
-    # USD: pxr reads one blend shape per basis shape and one time sample per frame
-    assert ns["usd_shapes"] == anim.n_basis and ns["usd_samples"] == anim.n_frames
+    # USD: pxr reads one blend shape per client-range element (each signed corrective as a
+    # _pos / _neg pair, docs/usd.md) and one time sample per frame
+    from facemocap_jax.io._client_range import client_range
+
+    written = client_range(anim).animation.n_basis
+    assert written > anim.n_basis  # the hybrid's signed correctives are split
+    assert ns["usd_shapes"] == written and ns["usd_samples"] == anim.n_frames
 
 
 @pytest.mark.slow
