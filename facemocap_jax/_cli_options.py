@@ -119,12 +119,6 @@ def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
     return cls(**kw)
 
 
-def _solver_names():
-    from .solvers import SOLVERS
-
-    return SOLVERS
-
-
 #: Options that make a calibration (``facemocap calibrate``; ``reconstruct --databank``):
 #: argparse destination -> the option's spelling.
 _CALIBRATE_OPTIONS = {"databank": "--databank", "marker_map": "--marker-map", "rigid": "--rigid",
