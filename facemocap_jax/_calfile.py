@@ -302,29 +302,31 @@ def _check(r: _Reader, meta: dict) -> dict:
     _finite(r, "features.neutral", fn)
     z["features.deltas"] = fd = r.array("features.deltas", (k, m, 3), "f")
     _finite(r, "features.deltas", fd)
-    v = r.header("neutral")[0]
-    if len(v) != 2 or v[1] != 3 or v[0] < 3:
-        raise r.error("neutral", f"must have shape (V, 3) with V >= 3, got {v}")
-    z["neutral"] = neu = r.array("neutral", v, "f")
-    _finite(r, "neutral", neu)
-    z["faces"] = _faces(r, "faces", v[0])
-    z["basis"] = basis = r.array("basis", (j, v[0], 3), "f")
-    _finite(r, "basis", basis)
+    z.update(_mesh(r, ("neutral", "faces", "basis"), j, "(V, 3) with V >= 3"))
     z["feature_basis"] = fb = r.array("feature_basis", (j, m, 3), "f")
     _finite(r, "feature_basis", fb)
     if not np.array_equal(fb[:k], fd):
         raise r.error("feature_basis", "must start with features.deltas (the shapes at the "
                                        "feature points)")
     if any(x in r.members for x in PERFORMER):
-        pv = r.header("performer.vertices")[0]
-        if len(pv) != 2 or pv[1] != 3 or pv[0] < 3:
-            raise r.error("performer.vertices", f"must have shape (V', 3), got {pv}")
-        z["performer.vertices"] = pverts = r.array("performer.vertices", pv, "f")
-        _finite(r, "performer.vertices", pverts)
-        z["performer.faces"] = _faces(r, "performer.faces", pv[0])
-        z["performer.basis"] = pb = r.array("performer.basis", (j, pv[0], 3), "f")
-        _finite(r, "performer.basis", pb)
+        z.update(_mesh(r, PERFORMER, j, "(V', 3)"))
     z.update(_state(r, meta, m))
+    return z
+
+
+def _mesh(r, keys: tuple, j: int, want: str) -> dict:
+    """The members ``keys`` = (vertices, faces, basis) of a mesh and its ``j``-element basis:
+    the vertex count ``V >= 3`` from the vertices' header (``want``: the shape, in messages),
+    finite vertices and basis, faces in range."""
+    vkey, fkey, bkey = keys
+    v = r.header(vkey)[0]
+    if len(v) != 2 or v[1] != 3 or v[0] < 3:
+        raise r.error(vkey, f"must have shape {want}, got {v}")
+    z = {vkey: r.array(vkey, v, "f")}
+    _finite(r, vkey, z[vkey])
+    z[fkey] = _faces(r, fkey, v[0])
+    z[bkey] = r.array(bkey, (j, v[0], 3), "f")
+    _finite(r, bkey, z[bkey])
     return z
 
 
