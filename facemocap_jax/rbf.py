@@ -169,7 +169,7 @@ def _system(source, smoothing, epsilon, kernel):
 #: resolved to 10 % (float32: a condition number above ~8.4e5; float64: above ~4.5e14). Real
 #: marker sets on a face measure 6e2-1.1e3 (the three AnimFace takes, 41 markers, every 50th
 #: frame), the own-databank notebook's scan landmarks (two 0.55 % of their extent apart)
-#: 1.1e5; two of 16 landmarks 1e-3 of their extent apart, 1e6; 1e-7 apart, ~1e15.
+#: 1.1e5; two of 20 landmarks 1e-3 of their extent apart, ~1e6-1e7; 1e-7 apart, ~2e15.
 COND_LIMIT = 1e-1
 
 
@@ -420,8 +420,8 @@ def rbf_fit(source, target, *, kernel: str = "thin_plate_spline", smoothing=0.0,
         On bad shapes, ``L < 4``, mismatched lengths, negative smoothing, and, for concrete
         input, coplanar/collinear landmarks, duplicate landmarks with zero smoothing, and any
         system whose condition number exceeds ``facemocap_jax.rbf.COND_LIMIT / eps`` of the
-        dtype (nearly coincident landmarks: the message names the closest pair). The system is judged by its
-        conditioning, never by NaN in the solve. Under ``jit`` the value checks cannot run
+        dtype (nearly coincident landmarks: the message names the closest pair). The system is
+        judged by its conditioning, never by NaN in the solve. Under ``jit`` the value checks cannot run
         before tracing; a singular system then raises an ``EqxRuntimeError`` (same test).
     """
     check_option(kernel, "kernel", RBF_KERNELS)

@@ -45,6 +45,7 @@ from .._status import Status
 from .._validate import check_option, check_positive
 from ..blending import lsq_blend
 from ..features import FeaturePoints
+from ..rbf import _solve as _rbf_solve
 from ..rbf import _solve_cond as _rbf_solve_cond
 from ..rbf import check_conditioning, rbf_apply, rbf_deform
 from ._base import Solution, Solver, feature_bank, masked_targets, pose_remove
@@ -169,7 +170,8 @@ def _field_fit(centers, use):
     """Thin-plate cardinal fields of ``centers``: warp l moves center l by (1, 0, 0). Centers
     with ``use = False`` get a huge smoothing, which takes them out of the interpolant (their
     coefficient vanishes), so one compiled program serves every subset of the markers. Returns
-    the batched warps and their condition estimates (:func:`facemocap_jax.rbf._solve_cond`)."""
+    the batched warps and the condition estimate of their one system
+    (:func:`facemocap_jax.rbf._solve_cond`: it does not depend on the targets)."""
     dt = centers.dtype
     n = centers.shape[0]
     half = jnp.max(jnp.max(centers, axis=0) - jnp.min(centers, axis=0)) / 2
@@ -179,8 +181,9 @@ def _field_fit(centers, use):
     # unchecked: never singular (huge smoothing off the used markers), and a program without
     # the check's host callback can go into the persistent compilation cache
     one = jnp.ones((), dt)
-    return jax.vmap(lambda tg: _rbf_solve_cond(centers, tg, smooth, one,
-                                               "thin_plate_spline"))(targets)
+    warps = jax.vmap(lambda tg: _rbf_solve(centers, tg, smooth, one, "thin_plate_spline"))(
+        targets)
+    return warps, _rbf_solve_cond(centers, centers, smooth, one, "thin_plate_spline")[1]
 
 
 @jax.jit
