@@ -9,29 +9,18 @@ import base64
 import json
 import os
 import re
-import shutil
 import subprocess
 
 import hypothesis.strategies as st
 import numpy as np
 import pytest
+from conftest import need_tool
 from hypothesis import given
 
 import facemocap_jax as fm
 from facemocap_jax import arkit, datasets, viewer
 from facemocap_jax.io._client_range import client_range, merge_client_range
 from facemocap_jax.io._gltf import _accessor, _parse, glb_bytes, gltf_document
-
-REQUIRE_TOOLS = os.environ.get("FACEMOCAP_REQUIRE_TOOLS") == "1"
-BLENDER_INSTALL = "apt-get install blender python3-numpy"
-
-
-def _need(ok: bool, what: str, install: str):
-    """Skip locally when a client tool is missing; fail in CI (FACEMOCAP_REQUIRE_TOOLS=1)."""
-    if not ok:
-        if REQUIRE_TOOLS:
-            pytest.fail(f"{what} is required in CI (installed by .ci/run)")
-        pytest.skip(f"{what} not installed (install it with: {install})")
 
 
 def _face_size(neutral) -> float:
@@ -205,10 +194,9 @@ def test_glb_holds_weights_in_unit_range_and_reads_back_exactly(hybrid, tmp_path
 
 
 def test_khronos_validator_zero_errors_on_client_range_targets(hybrid, tmp_path):
-    from test_animation import VALIDATOR, _validate
+    from test_animation import _validate
 
-    _need(shutil.which("node") is not None and VALIDATOR.is_dir(), "node + npm gltf-validator",
-          "npm ci")
+    need_tool("gltf-validator")
     for name in ("take.glb", "take.gltf"):
         fm.save_animation(hybrid, tmp_path / name)
         issues = _validate(tmp_path / name)
@@ -313,7 +301,7 @@ def test_blender_shows_the_solved_face(hybrid, tmp_path):
     """Debian's Blender 3.4 imports the GLB (shape keys clamped to their [0, 1] sliders) and its
     evaluated mesh is Animation.frames() to 1e-4 of the face size; clamping the solve's own
     weights would not be."""
-    _need(shutil.which("blender") is not None, "Debian blender", BLENDER_INSTALL)
+    need_tool("blender")
     assert float(hybrid.rate).is_integer()  # Blender's fps is an integer: frame i at i / rate
     c = np.asarray(hybrid.coefficients)
     frames = sorted({0, int(np.argmin(c.min(axis=1))), hybrid.n_frames - 1})
