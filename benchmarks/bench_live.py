@@ -174,20 +174,37 @@ def _start(cmd, env) -> subprocess.Popen:
     return p
 
 
-def e2e_rows(cal, take, what, quick: bool) -> list[dict]:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+def _cli_env() -> dict:
+    """The environment of a ``facemocap live`` subprocess: this checkout first on PYTHONPATH."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+
+
+def _any_mapping(cal) -> dict | None:
+    """None for a bank with ARKit names; else (the synthetic bank) any curve -> shape map."""
+    if fm.arkit.find_arkit_map(cal.basis_names) is not None:
+        return None
+    return {c: [n] for c, n in zip(fm.arkit.NAMES, cal.basis_names[:cal.n_shapes])}
+
+
+def _cli_inputs(cal, tmp) -> tuple[Path, list[str]]:
+    """The calibration written in ``tmp`` and the ``--mapping`` arguments it needs (if any)."""
+    path = Path(tmp) / "cal.npz"
+    fm.save_calibration(cal, path)
+    mapping = _any_mapping(cal)
+    if mapping is None:
+        return path, []
+    mp = Path(tmp) / "mapping.json"
+    mp.write_text(json.dumps(mapping))
+    return path, ["--mapping", str(mp)]
+
+
+def e2e_rows(cal, take, what, quick: bool) -> list[dict]:
+    env = _cli_env()
     x = _frames(take, cal)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "cal.npz"
-        fm.save_calibration(cal, path)
-        extra = []
-        if fm.arkit.find_arkit_map(cal.basis_names) is None:  # the synthetic bank: any curves
-            mp = Path(tmp) / "mapping.json"
-            mp.write_text(json.dumps({c: [n] for c, n in zip(fm.arkit.NAMES,
-                                                              cal.basis_names[:cal.n_shapes])}))
-            extra = ["--mapping", str(mp)]
+        path, extra = _cli_inputs(cal, tmp)
         for rate in (120.0,) if quick else (60.0, 120.0):  # the smoke run: one rate
             n = 120 if quick else int(10 * rate)
             res = {}
@@ -370,9 +387,7 @@ def _slow_dns_row(cal, take) -> dict:
             self.i += 1
             return [Packet(self.i - 1, self.x[self.i - 1], now())]
 
-    live = LiveSolver(cal, rate=60.0, mapping=None if fm.arkit.find_arkit_map(
-        cal.basis_names) else {c: [n] for c, n in zip(fm.arkit.NAMES,
-                                                     cal.basis_names[:cal.n_shapes])})
+    live = LiveSolver(cal, rate=60.0, mapping=_any_mapping(cal))
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(2)
@@ -474,19 +489,11 @@ def abuse_rows(cal, take, what, quick: bool) -> list[dict]:
     """The abuse cases of issue 30 (flood, restart, junk, slow DNS, idle viewers)."""
     import threading
 
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    env = _cli_env()
     x = _frames(take, cal)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "cal.npz"
-        fm.save_calibration(cal, path)
-        extra = []
-        if fm.arkit.find_arkit_map(cal.basis_names) is None:
-            mp = Path(tmp) / "mapping.json"
-            mp.write_text(json.dumps({c: [n] for c, n in zip(fm.arkit.NAMES,
-                                                              cal.basis_names[:cal.n_shapes])}))
-            extra = ["--mapping", str(mp)]
+        path, extra = _cli_inputs(cal, tmp)
         count = 20_000 if quick else 300_000
         # flood, then good frames
         sess = _Session(path, extra, env)
