@@ -55,6 +55,11 @@ def _error(p: Path, msg: str) -> MeshFormatError:
     return MeshFormatError(f"{str(p)!r}: {msg}")
 
 
+def _inside(real: str, folder: str) -> bool:
+    """Whether the real path ``real`` is ``folder`` or lies below it."""
+    return real == folder or real.startswith(folder.rstrip(os.sep) + os.sep)
+
+
 class _Scan:
     def __init__(self, p: Path, allow_external: bool, Sdf):
         self.p, self.allow, self.Sdf = p, allow_external, Sdf
@@ -75,8 +80,7 @@ class _Scan:
                              "in its folder; pass allow_external=True to compose it")
             return None
         real = os.path.realpath(layer.ComputeAbsolutePath(asset))
-        inside = real == self.folder or real.startswith(self.folder.rstrip(os.sep) + os.sep)
-        if not inside and not self.allow:
+        if not _inside(real, self.folder) and not self.allow:
             raise _error(self.p, f"{layer.identifier!r} names {what} {asset!r} ({real!r}), "
                          f"outside the file's folder {self.folder!r}; pass allow_external=True "
                          "to compose files from other folders")
@@ -145,9 +149,7 @@ class _Scan:
         key = (layer.identifier, str(path))
         if key in self.memo:
             return self.memo[key]
-        if depth > MAX_DEPTH:
-            raise _error(self.p, f"prims and composition arcs nest more than {MAX_DEPTH} deep "
-                         f"(at {str(path)!r} of {layer.identifier!r})")
+        self.deep(layer, path, depth)
         if key in self.busy:
             raise _error(self.p, f"{str(path)!r} of {layer.identifier!r} is composed from itself "
                          "(a cycle of composition arcs)")
@@ -163,6 +165,16 @@ class _Scan:
         if spec.HasInfo("clips"):
             self.clips(layer, spec.GetInfo("clips"))
         self.busy.discard(key)
+        return self.store(key, n, layer, path)
+
+    def deep(self, layer, path, depth: int) -> None:
+        """More than :data:`MAX_DEPTH` nested prims and arcs at ``path`` is an error."""
+        if depth > MAX_DEPTH:
+            raise _error(self.p, f"prims and composition arcs nest more than {MAX_DEPTH} deep "
+                         f"(at {str(path)!r} of {layer.identifier!r})")
+
+    def store(self, key, n: int, layer, path) -> int:
+        """``n`` memoized under ``key``; more than :data:`MAX_PRIMS` is an error."""
         self.memo[key] = n
         if n > MAX_PRIMS:
             raise _error(self.p, f"its composition arcs declare more than {MAX_PRIMS} prims (at "
@@ -193,9 +205,7 @@ class _Scan:
         key = ("*", layer.identifier, str(path))
         if key in self.memo:
             return self.memo[key]
-        if depth > MAX_DEPTH:
-            raise _error(self.p, f"prims and composition arcs nest more than {MAX_DEPTH} deep "
-                         f"(at {str(path)!r} of {layer.identifier!r})")
+        self.deep(layer, path, depth)
         n = self.prims(layer, path, depth)
         anc = path.GetParentPath()
         while anc.IsPrimPath() and n <= MAX_PRIMS:
@@ -205,11 +215,7 @@ class _Scan:
                 for target, at in (self.arcs(lay, spec) if spec is not None else []):
                     n += self.composed(target, at.AppendPath(rel), depth + 1)
             anc = anc.GetParentPath()
-        self.memo[key] = n
-        if n > MAX_PRIMS:
-            raise _error(self.p, f"its composition arcs declare more than {MAX_PRIMS} prims (at "
-                         f"{str(path)!r} of {layer.identifier!r}: nested references?)")
-        return n
+        return self.store(key, n, layer, path)
 
     def clips(self, layer, clips) -> None:
         """Value clips are opened by USD when their values are read: their files are only
@@ -296,7 +302,7 @@ def check_used_layers(stage, p: Path, allow_external: bool) -> None:
     folder = os.path.realpath(p.parent)
     for layer in stage.GetUsedLayers():
         real = os.path.realpath(layer.realPath) if layer.realPath else None
-        if real and real != folder and not real.startswith(folder.rstrip(os.sep) + os.sep):
+        if real and not _inside(real, folder):
             raise _error(p, f"the composed stage uses {real!r}, outside the file's folder "
                          f"{folder!r}; pass allow_external=True to compose files from other "
                          "folders")
