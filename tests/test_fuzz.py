@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _fuzz import make_cases, run_cases, write_seeds
+from _fuzz import _json_nodes, make_cases, run_cases, write_seeds
 
 OK = {"loaded", "error"}
 
@@ -275,17 +275,10 @@ def test_calibration_and_glb_files_the_fuzz_found(tmp_path):
     # every number of the meta set to 10**400 (alignment.max_gap gave an OverflowError), NaN, -1
     meta = json.loads(np.load(io.BytesIO(members["meta.json.npy"])).tobytes())
 
-    def numbers(node, path=()):
-        if isinstance(node, dict):
-            for k, v in node.items():
-                yield from numbers(v, path + (k,))
-        elif isinstance(node, list):
-            for i, v in enumerate(node[:3]):
-                yield from numbers(v, path + (i,))
-        elif isinstance(node, (int, float)) and not isinstance(node, bool):
-            yield path
-
-    paths = list(numbers(meta))
+    # the numbers of the meta (the first 3 items of each list), walked by the fuzz's own walker
+    paths = [path for path, v in _json_nodes(meta)
+             if isinstance(v, (int, float)) and not isinstance(v, bool)
+             and all(not isinstance(k, int) or k < 3 for k in path)]
     assert len(paths) >= 5, paths
     for j, path in enumerate(paths):
         for label, value in (("10**400", 10**400), ("NaN", float("nan")), ("-1", -1)):
