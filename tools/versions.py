@@ -65,13 +65,14 @@ def main(argv: list[str]) -> int:
     pinned = _pinned(ref) if ref.is_file() else {}
     print(f"Python {platform.python_version()}; direct dependencies (installed / {ref.name}):")
     differ = 0
-    for name in _direct():
+    direct = _direct()
+    for name in direct:
         have = installed.get(name, "-")
         want = pinned.get(name, "-")
         mark = "" if have == want else "   <- differs"
         differ += bool(mark)
         print(f"  {name:22s} {have:14s} {want}{mark}")
-    print(f"{differ} of {len(_direct())} differ from {ref.name}")
+    print(f"{differ} of {len(direct)} differ from {ref.name}")
     return 0
 
 
