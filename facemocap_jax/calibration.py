@@ -29,7 +29,13 @@ from ._validate import check_instance, check_surface
 from .corrective import PERFORMER_PREFIX, check_corrective, learn_corrective
 from .features import FeaturePoints, MarkerMap, eyelid_vertices, feature_points
 from .markers import MAX_GAP_SECONDS
-from .plausibility import check_extent, marker_extent, marker_fitness, sample_frames
+from .plausibility import (
+    check_extent,
+    marker_extent,
+    marker_fitness,
+    median_residual,
+    sample_frames,
+)
 from .refine import refine_marker_map
 from .retarget import clone_motion
 from .solvers import Hybrid, Solver, check_solver, coefficients, pose_remove, solver_from_settings
@@ -191,9 +197,7 @@ def _fit_residual(cal: Calibration, targets: np.ndarray) -> float | None:
     model = np.asarray(fp.neutral)
     solved = model[None] + (coef.astype(model.dtype) @ fb.reshape(fb.shape[0], -1)
                             ).reshape(-1, *model.shape)
-    fit = marker_fitness(solved, t)[np.asarray(sol.valid, bool)]
-    fit = fit[np.isfinite(fit)]
-    return float(np.median(fit)) if fit.size else None
+    return median_residual(marker_fitness(solved, t), sol.valid)
 
 
 def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_frame, scale,

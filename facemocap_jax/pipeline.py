@@ -34,6 +34,7 @@ from .plausibility import (
     check_residual,
     marker_extent,
     marker_fitness,
+    median_residual,
     sample_frames,
 )
 from .solvers import Solver, coefficients, pose_remove, pose_rotation
@@ -250,20 +251,16 @@ def reconstruct(take: MarkerTake, source: Databank | Calibration, *, solver: Sol
         if bar is not None:
             bar.close()
     al = cal.alignment
-    fit = np.asarray(anim.fitness)
+    fit, valid = np.asarray(anim.fitness), np.asarray(anim.valid, bool)
     if isinstance(source, Calibration):
-        ok = fit[np.asarray(anim.valid, bool)]
-        ok = ok[np.isfinite(ok)]
-        if ok.size:
-            note = check_residual(float(np.median(ok)), cal.fit_residual,
-                                  mm_per_unit=10.0 / al.scale)
+        median = median_residual(fit, valid)
+        if median is not None:
+            note = check_residual(median, cal.fit_residual, mm_per_unit=10.0 / al.scale)
             if note is not None:
                 notes.append(note)
     else:  # the calibration's residual from this solve (calibrate's frames, not a second one)
         idx = sample_frames(fit.shape[0])
-        sub = fit[idx][np.asarray(anim.valid, bool)[idx]]
-        sub = sub[np.isfinite(sub)]
-        cal = cal._replace(fit_residual=float(np.median(sub)) if sub.size else None)
+        cal = cal._replace(fit_residual=median_residual(fit[idx], valid[idx]))
     for note in notes:
         warnings.warn(note, UserWarning, stacklevel=2)
     return Reconstruction(animation=anim, performer=performer, fitness=anim.fitness,

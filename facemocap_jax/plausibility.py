@@ -109,6 +109,15 @@ def marker_fitness(solved, targets, xp=np):
     return xp.sqrt(sq.sum(-1) / (n if xp is np else n.astype(d.dtype)))
 
 
+def median_residual(fitness, valid) -> float | None:
+    """The median of the (T,) ``fitness`` over the ``valid`` frames where it is finite (None
+    when there are none): a take's residual for :func:`check_residual`, and the calibration
+    take's."""
+    fit = np.asarray(fitness)[np.asarray(valid, bool)]
+    fit = fit[np.isfinite(fit)]
+    return float(np.median(fit)) if fit.size else None
+
+
 def _misread(k: int) -> tuple[str, str] | None:
     """(the unit the numbers are in, the unit they were read as) of a take ``10**k`` times its
     expected size, or None."""
