@@ -108,8 +108,7 @@ def bank(face):
 #: each one. Missing locally: the test skips with that command; in CI (FACEMOCAP_REQUIRE_TOOLS=1,
 #: .ci/run installs them all) it fails.
 def _has_validator() -> bool:
-    root = Path(__file__).resolve().parents[1]
-    return shutil.which("node") is not None and (root / "node_modules" / "gltf-validator").is_dir()
+    return shutil.which("node") is not None and (REPO / "node_modules" / "gltf-validator").is_dir()
 
 
 def _has_chromium() -> bool:
