@@ -90,6 +90,15 @@ def _did_you_mean(value: str, names) -> str:
     return f"; did you mean {lower[hit[0]]!r}?" if hit else ""
 
 
+def _check_one_of(value: str, names, what: str, aside: str = "") -> None:
+    """Raise ``WHAT must be one of A, B[ASIDE], got 'V'; did you mean 'A'?`` (ValueError) unless
+    VALUE is one of NAMES."""
+    names = tuple(names)
+    if value not in names:
+        raise ValueError(f"{what} must be one of {', '.join(names)}{aside}, got {value!r}"
+                         f"{_did_you_mean(value, names)}")
+
+
 def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
             generations: int | None = None):
     """The registered solver ``--solver`` (``fm.SOLVERS``), with the options it has as settings:
@@ -101,9 +110,7 @@ def _solver(name: str, *, constraint: str | None = None, seed: int = 0,
 
     from .solvers import SOLVERS
 
-    if name not in SOLVERS:
-        raise ValueError(f"--solver must be one of {', '.join(SOLVERS)}, got {name!r}"
-                         f"{_did_you_mean(name, SOLVERS)}")
+    _check_one_of(name, SOLVERS, "--solver")
     cls = SOLVERS[name]
     fields = {f.name for f in dataclasses.fields(cls)}
     kw = {}

@@ -57,9 +57,9 @@ from ._cli_options import (  # noqa: F401 (_solver, _rename: tested through this
     _check_folder,
     _check_input,
     _check_marker_map,
+    _check_one_of,
     _check_parent,
     _databank_in_takes,
-    _did_you_mean,
     _file_out,
     _int_arg,
     _is_livelink,
@@ -115,9 +115,7 @@ def _cmd_demo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out must be a folder, got the file {str(out)!r}")
-    if args.solver not in (*SOLVERS, "both", "all"):
-        raise ValueError(f"--solver must be one of {', '.join((*SOLVERS, 'both', 'all'))}, got "
-                         f"{args.solver!r}{_did_you_mean(args.solver, (*SOLVERS, 'both', 'all'))}")
+    _check_one_of(args.solver, (*SOLVERS, "both", "all"), "--solver")
     t0 = time.perf_counter()
     face = datasets.synthetic_face(identity=0)
     bank = databank_from_synthetic(face, feature_names=mpeg4.DEFAULT_MARKERS)
@@ -282,10 +280,8 @@ def _cmd_convert(args) -> int:
         _check_parent(args.output, "the output")
     named = None
     if args.format is not None:
-        if args.format not in _NAMED_FORMATS:
-            raise ValueError(f"convert --format must be one of {', '.join(_NAMED_FORMATS)} (else "
-                             f"the output's suffix says the format), got {args.format!r}"
-                             f"{_did_you_mean(args.format, _NAMED_FORMATS)}")
+        _check_one_of(args.format, _NAMED_FORMATS, "convert --format",
+                      " (else the output's suffix says the format)")
         named = args.format
         if dst.suffix.lower() not in _NAMED_FORMATS[named]:
             raise ValueError(f"--format {named} writes {' or '.join(_NAMED_FORMATS[named])} "
@@ -410,9 +406,7 @@ def _formats(fmts: list[str] | None) -> list[str]:
     """``--format`` (repeatable; default glb), each checked against the io registry."""
     fmts = fmts or ["glb"]
     for f in fmts:
-        if f not in _ANIMATION_FORMATS:
-            raise ValueError(f"--format must be one of {', '.join(_ANIMATION_FORMATS)}, got "
-                             f"{f!r}{_did_you_mean(f, _ANIMATION_FORMATS)}")
+        _check_one_of(f, _ANIMATION_FORMATS, "--format")
     return list(dict.fromkeys(fmts))
 
 
