@@ -58,7 +58,7 @@ from .._validate import check_positive, default_float
 from ..types import CORRECTIVE, DEFAULT_CHUNK, Animation, _check_animation
 from ._client_range import client_range
 from ._common import MeshFormatError
-from ._usd_scan import check_used_layers, scan_layers, tf_message
+from ._usd_scan import _error, check_used_layers, scan_layers, tf_message
 
 __all__ = ["save_usd", "load_usd", "usd_name", "SPARSE_TOLERANCE", "USD_SUFFIXES"]
 
@@ -385,10 +385,6 @@ def save_usd(anim: Animation, path, *, shapes_only: bool = False, correctives: b
 
 # ----------------------------------------------------------------------------------------------
 # reading
-
-
-def _error(p: Path, msg: str) -> MeshFormatError:
-    return MeshFormatError(f"{str(p)!r}: {msg}")
 
 
 _FREE_BYTES = 512 << 20  # float64 arrays a stage may declare whatever its size
