@@ -205,9 +205,9 @@ def _calibrate(take, databank, *, rigid, marker_map, solver, nose, reference_fra
                ) -> tuple[Calibration, Targets]:
     """:func:`calibrate`, also returning the calibration take's targets (reconstruct's one
     call solves them without normalizing the take twice). ``checks=False``: no warning on the
-    take's extent and no ``fit_residual`` (reconstruct's one call has both from its solve)."""
+    take's extent and no ``fit_residual`` (reconstruct's one call has both from its solve).
+    ``take``: its labels already matched by the caller (:func:`_subject`)."""
     _check_inputs(take, databank, marker_map, performer_neutral)
-    take = _subject(take, databank, marker_map, rigid, nose)
     solver = check_solver(solver)
     solver.check()
     fp = feature_points(databank, marker_map)
