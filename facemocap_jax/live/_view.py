@@ -294,15 +294,16 @@ class ViewSink(Sink):
             return len(self._clients)
 
     def send(self, frame) -> None:
-        msg = struct.pack(f"<{self._k + 1}f", float(frame.frame), *frame.weights.tolist())
         with self._lock:
             clients = list(self._clients.values())
+        if not clients:  # no page open: nothing to pack (the live loop's every frame)
+            return
+        msg = struct.pack(f"<{self._k + 1}f", float(frame.frame), *frame.weights.tolist())
         for c in clients:  # newest wins: an unsent older frame is replaced
             with c.cond:
                 c.msg = msg
                 c.cond.notify()
-        if clients:
-            self._cut_stuck()
+        self._cut_stuck()
 
     def close(self) -> None:
         self._closed = True
