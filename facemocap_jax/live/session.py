@@ -89,11 +89,9 @@ class Stats:
     def line(self) -> str:
         """The stats line."""
         p50, p99 = self.percentiles()
+        skipped = ", ".join(f"{k} {v}" for k, v in self.skipped().items())
         return (f"stats: frames {self.frames}, dropped {self.dropped}, late {self.late}, "
-                f"malformed {self.malformed}, short {self.short}, "
-                f"unknown_address {self.unknown_address}, all_nan {self.all_nan}, "
-                f"out_of_order {self.out_of_order}, repeated {self.repeated}, "
-                f"errors {self.errors}, stale {self.stale}, restarts {self.restarts}, "
+                f"{skipped}, restarts {self.restarts}, "
                 f"latency p50 {p50:.3f} ms p99 {p99:.3f} ms")
 
     def skipped(self) -> dict[str, int]:
