@@ -552,20 +552,21 @@ def read_gltf(path: Path, error) -> Animation:
                         arr[hidden, m] = np.nan
                 arrays[pre] = arr
             markers, solved = arrays.get("marker"), arrays.get("solved")
-        dt = np.float32
+        f32 = []  # each array cast once, and checked on the cast
         for what, arr in (("the neutral", neutral), ("the morph targets", basis),
                           ("the weights", coeff), ("the marker tracks", markers),
                           ("the solved-marker tracks", solved)):
             with np.errstate(over="ignore", invalid="ignore"):
-                big = None if arr is None else np.isinf(np.asarray(arr).astype(dt))
+                a32 = None if arr is None else np.asarray(arr).astype(np.float32)
+            big = None if a32 is None else np.isinf(a32)
             if big is not None and big.any():
                 raise _Bad(f"{what} hold {int(big.sum())} values beyond the float32 range once "
                            f"in {units if units in _TO_METRES else 'm'} (first: "
                            f"{np.asarray(arr)[big].flat[0]:.6g})")
-        return Animation(neutral.astype(dt), faces, basis.astype(dt), coeff.astype(dt), rate,
-                         basis_names=names, valid=valid,
-                         markers=None if markers is None else markers.astype(dt),
-                         solved_markers=None if solved is None else solved.astype(dt),
+            f32.append(a32)
+        neutral, basis, coeff, markers, solved = f32
+        return Animation(neutral, faces, basis, coeff, rate, basis_names=names, valid=valid,
+                         markers=markers, solved_markers=solved,
                          marker_names=mnames if (markers is not None or solved is not None)
                          else None, units=units if units in _TO_METRES else "m")
     except error:
