@@ -136,10 +136,6 @@ class _Scan:
 
     # prims ------------------------------------------------------------------------------------
 
-    def prims(self, layer, path, depth: int) -> int:
-        """Composed prims under ``path`` in the layer stack ``layer`` roots (an upper bound)."""
-        return sum(self.spec(lay, path, depth) for lay in self.stack(layer, depth))
-
     def spec(self, layer, path, depth: int) -> int:
         """Prims composed from the spec at ``path`` of ``layer``: itself, its children and
         variants, and the targets of its arcs (memoized; deep nesting and cycles refused)."""
@@ -200,17 +196,19 @@ class _Scan:
         return out
 
     def composed(self, layer, path, depth: int) -> int:
-        """:meth:`prims` at ``path``, plus what the arcs of its ancestors bring under it (a
-        reference to ``/B/C`` composes ``C`` from under every target of ``/B``'s arcs too)."""
+        """Composed prims under ``path`` in the layer stack ``layer`` roots (an upper bound),
+        plus what the arcs of its ancestors bring under it (a reference to ``/B/C`` composes
+        ``C`` from under every target of ``/B``'s arcs too)."""
         key = ("*", layer.identifier, str(path))
         if key in self.memo:
             return self.memo[key]
         self.deep(layer, path, depth)
-        n = self.prims(layer, path, depth)
+        layers = self.stack(layer, depth)  # walked once, for the path and each ancestor
+        n = sum(self.spec(lay, path, depth) for lay in layers)
         anc = path.GetParentPath()
         while anc.IsPrimPath() and n <= MAX_PRIMS:
             rel = path.MakeRelativePath(anc)
-            for lay in self.stack(layer, depth):
+            for lay in layers:
                 spec = lay.GetPrimAtPath(anc)
                 for target, at in (self.arcs(lay, spec) if spec is not None else []):
                     n += self.composed(target, at.AppendPath(rel), depth + 1)
