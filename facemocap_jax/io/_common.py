@@ -55,6 +55,12 @@ def _cut(text: str, limit: int = 200) -> str:
     return f"{text[:limit]}... ({len(text)} characters)"
 
 
+def _ascii_number(text: str) -> bool:
+    """Whether ``text`` may go to ``float()`` / ``int()`` as a file's number: ASCII, no ``_``
+    (both take other scripts' digits and Python's ``1_000``, which no file format means)."""
+    return text.isascii() and "_" not in text
+
+
 def _fmt_for(dtype) -> str:
     return "%.17g" if np.dtype(dtype) == np.float64 else "%.9g"
 

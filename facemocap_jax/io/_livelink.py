@@ -48,7 +48,7 @@ from .. import arkit
 from .._files import _atomic_write_bytes, _read_path, _write_path
 from .._validate import check_positive
 from ..types import Animation
-from ._common import TextLines, _short
+from ._common import TextLines, _ascii_number, _short
 
 __all__ = ["load_livelink", "save_livelink"]
 
@@ -295,8 +295,7 @@ def _read_rows(reader, text, header, cols, p):
                     f"{_short(cell)}, expected {_COUNT}{also}")
         cells = [row[j] for j in vcols]
         vals = None
-        joined = "".join(cells)
-        if joined.isascii() and "_" not in joined:  # float() takes other digits and 1_000
+        if _ascii_number("".join(cells)):  # one test for the whole row
             try:
                 with np.errstate(over="ignore"):
                     vals = np.array(cells, dtype=np.float64).astype(np.float32)
@@ -316,7 +315,7 @@ def _bad_cell(cells, vcols, header, p, line) -> None:
     for cell, j in zip(cells, vcols):
         where = f"{str(p)!r} line {line}, column {j + 1} ({header[j]})"
         try:
-            if not cell.isascii() or "_" in cell:
+            if not _ascii_number(cell):
                 raise ValueError
             x = float(cell)
         except ValueError:

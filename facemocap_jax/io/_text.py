@@ -14,6 +14,7 @@ from ._common import (
     _UNITS_TO_CM,
     MarkerFormatError,
     TextLines,
+    _ascii_number,
     _check_take,
     _finish,
     _fmt_for,
@@ -69,7 +70,7 @@ def _parse_float(s: str) -> float:
     s = s.strip()
     if not s:
         return np.nan
-    if not s.isascii() or "_" in s:  # float() takes other scripts' digits and 1_000
+    if not _ascii_number(s):
         raise ValueError(s)
     return float(s)
 
@@ -135,9 +136,8 @@ def load_trc(path, *, units: str = "cm", file_units: str | None = None) -> Marke
             raise MarkerFormatError(f"{str(p)!r}: header line 2/3 lacks {k!r} (has "
                                     f"{_short(keys)})")
     try:
-        if not all(info[k].isascii() and "_" not in info[k] for k in
-                   ("DataRate", "NumFrames", "NumMarkers")):
-            raise ValueError  # int() and float() take other scripts' digits and 1_000
+        if not all(_ascii_number(info[k]) for k in ("DataRate", "NumFrames", "NumMarkers")):
+            raise ValueError
         rate = float(info["DataRate"])
         nframes, nmarkers = int(info["NumFrames"]), int(info["NumMarkers"])
     except ValueError:
