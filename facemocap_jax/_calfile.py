@@ -109,12 +109,7 @@ class _Reader:
             raise self.error("", f"lacks the array {key!r} (a damaged or foreign calibration "
                                     f"file)")
         try:
-            _check_npy_size(self.zf, key)
-            with self.zf.open(key + ".npy") as fh:
-                version = np.lib.format.read_magic(fh)
-                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                        else np.lib.format.read_array_header_2_0)
-                shape, fortran, dtype = read(fh)
+            shape, dtype = _check_npy_size(self.zf, key)
         except Exception as err:  # zip, npy header
             raise self.error(key, f"cannot be read ({type(err).__name__}: {err})") from None
         return tuple(int(s) for s in shape), dtype

@@ -214,9 +214,10 @@ def _check_code_points(a: np.ndarray, key: str) -> None:
                          f"characters (first: code point {int(codes[bad][0]):#x})")
 
 
-def _check_npy_size(zf, key: str) -> None:
+def _check_npy_size(zf, key: str) -> tuple[tuple, np.dtype]:
     """The array ``key`` of an npz archive declares no more bytes than its entry holds (so a
-    corrupt header cannot make numpy allocate terabytes before the read fails)."""
+    corrupt header cannot make numpy allocate terabytes before the read fails). Returns the
+    header's shape and dtype."""
     info = zf.getinfo(key + ".npy")
     archive = getattr(zf.fp, "seek", None) and _archive_size(zf)
     if archive is not None and info.header_offset + info.compress_size > archive:
@@ -237,6 +238,7 @@ def _check_npy_size(zf, key: str) -> None:
     if dtype.hasobject or need > info.file_size - head:
         raise ValueError(f"the array {key!r} declares shape {shape} of {dtype} ({need} bytes) "
                          f"but its entry holds {info.file_size - head} bytes")
+    return shape, dtype
 
 
 def _archive_size(zf) -> int | None:
